@@ -1,0 +1,18 @@
+"""Torch device selection shared by every entry point."""
+
+import torch
+
+from vismpc.errors import ConfigError
+
+
+def resolve_device(name: str = "auto") -> torch.device:
+    """Maps 'auto' | 'cpu' | 'cuda' | 'cuda:N' to a torch.device; 'auto' picks CUDA when present."""
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    try:
+        device = torch.device(name)
+    except RuntimeError as exc:
+        raise ConfigError(f"unknown device {name!r}: use auto, cpu, cuda or cuda:N") from exc
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise ConfigError(f"device {name!r} asked for but CUDA is not available here")
+    return device

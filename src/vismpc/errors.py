@@ -1,0 +1,21 @@
+"""User-facing errors: each carries one clear line; the CLI prints it and exits non-zero."""
+
+
+class VismpcError(Exception):
+    """Base class of every error a user can cause (bad path, bad option, bad file)."""
+
+
+class ConfigError(VismpcError):
+    """A bad option value, unknown name or inconsistent configuration."""
+
+
+class DatasetError(VismpcError):
+    """A dataset that is missing, corrupt, truncated, foreign or of the wrong schema."""
+
+
+class CheckpointError(VismpcError):
+    """A checkpoint that is missing, corrupt or of the wrong schema."""
+
+
+class PlanningError(VismpcError):
+    """A planner could not produce a plan (e.g. every sample had a NaN or infinite cost)."""
