@@ -1,0 +1,168 @@
+"""Planning costs: pure tensor functions of predictions and goals, `[B]` per sequence, lower is better.
+
+Pixel coordinates are (row, col), i.e. (y, x), in pixels, with pixel centres at integers.
+Shapes: `B` sequences, `H` horizon, `P` designated pixels, `h,w` image size, `D` latent size.
+The small dataclasses at the end adapt the functions to the `Cost` protocol
+`cost(pred, goal) -> [B]` by reading a named field of the model's prediction.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+
+# ---- pixel-distance costs (Visual Foresight §5.1) ----------------------------------------------
+def _pixel_weights(weights: Tensor | None, p: int, like: Tensor) -> Tensor:
+    if weights is None:
+        return torch.ones(p, device=like.device, dtype=like.dtype)
+    return torch.as_tensor(weights, device=like.device, dtype=like.dtype)
+
+
+def goal_distance_maps(goals: Tensor, size: tuple[int, int]) -> Tensor:
+    """Euclidean distance `[P,h,w]` of every pixel (row, col) to each goal pixel `goals [P,2]`."""
+    h, w = size
+    rows = torch.arange(h, device=goals.device, dtype=goals.dtype)
+    cols = torch.arange(w, device=goals.device, dtype=goals.dtype)
+    dr = rows[None, :, None] - goals[:, 0, None, None]
+    dc = cols[None, None, :] - goals[:, 1, None, None]
+    return torch.sqrt(dr**2 + dc**2)
+
+
+def expected_pixel_distance(pixel_dists: Tensor, goals: Tensor, weights: Tensor | None = None) -> Tensor:
+    """Eq. 5: Σ_t Σ_p w_p E_{d ~ P_{t,p}} ||d - g_p||_2, costs `[B]`.
+
+    pixel_dists `[B,H,P,h,w]`: per-step distributions of designated pixels (each sums to 1 over h,w);
+    goals `[P,2]` (row, col); weights `[P]` (default all 1).
+    """
+    dist = goal_distance_maps(goals.to(pixel_dists.dtype), pixel_dists.shape[-2:])  # [P,h,w]
+    per = torch.einsum("bhpyx,pyx->bhp", pixel_dists, dist)
+    return per.sum(1) @ _pixel_weights(weights, goals.shape[0], per)
+
+
+def bilinear_at(maps: Tensor, points: Tensor) -> Tensor:
+    """Values of `maps [...,P,h,w]` at float (row, col) `points [P,2]`, bilinear, zero outside: `[...,P]`."""
+    h, w = maps.shape[-2:]
+    r0, c0 = points[:, 0].floor(), points[:, 1].floor()
+    out = torch.zeros(maps.shape[:-2], device=maps.device, dtype=maps.dtype)
+    for dr in (0, 1):
+        for dc in (0, 1):
+            r, c = r0 + dr, c0 + dc
+            wgt = (1 - (points[:, 0] - r).abs()) * (1 - (points[:, 1] - c).abs())
+            inside = (r >= 0) & (r < h) & (c >= 0) & (c < w)
+            ri, ci = r.clamp(0, h - 1).long(), c.clamp(0, w - 1).long()
+            vals = maps[..., torch.arange(points.shape[0], device=maps.device), ri, ci]
+            out = out + vals * (wgt * inside).to(maps.dtype)
+    return out
+
+
+def goal_point_cost(pixel_dists: Tensor, goals: Tensor, weights: Tensor | None = None) -> Tensor:
+    """Eq. 6 as a cost: -Σ_t Σ_p w_p P_{t,p}(g_p), `[B]` (the paper's Σ P_t(g) is a score to
+    maximise, so it is negated here). pixel_dists `[B,H,P,h,w]`, goals `[P,2]` (row, col)."""
+    at_goal = bilinear_at(pixel_dists, goals.to(pixel_dists.dtype))  # [B,H,P]
+    return -(at_goal.sum(1) @ _pixel_weights(weights, goals.shape[0], at_goal))
+
+
+# ---- registration weighting (Visual Foresight §5.2.2) ------------------------------------------
+def registration_weights(photometric_errors: Tensor, eps: float = 1e-6) -> Tensor:
+    """Eq. 10: λ_i = e_i^{-1} / Σ_j e_j^{-1} over the last dim of `photometric_errors [...,N]`,
+    where e_i = ||I_i(d_i) - Î_i(d_i)||_2 >= 0 (eps keeps zero errors finite)."""
+    inv = 1.0 / (photometric_errors + eps)
+    return inv / inv.sum(-1, keepdim=True)
+
+
+def registration_weighted_cost(costs: Tensor, photometric_errors: Tensor, eps: float = 1e-6) -> Tensor:
+    """c = Σ_i λ_i c_i for per-source costs `costs [B,N]` and errors `[N]` or `[B,N]`: `[B]`."""
+    return (registration_weights(photometric_errors, eps) * costs).sum(-1)
+
+
+# ---- latent costs (Keypoints into the Future §9.2, eq. 19) -------------------------------------
+def latent_l2(latents: Tensor, goal: Tensor, squared: bool = False, final_only: bool = False) -> Tensor:
+    """Σ_t ||z_t - z*||_2 (or squared) of predicted latents `[B,H,D]` to a goal `[D]` or `[B,D]`;
+    `final_only` keeps only the last step. Returns `[B]` in float32."""
+    goal = goal.to(latents.dtype)
+    diff = latents - (goal[:, None] if goal.dim() == 2 else goal)
+    if final_only:
+        diff = diff[:, -1:]
+    sq = (diff.float() ** 2).sum(-1)
+    return (sq if squared else sq.sqrt()).sum(1)
+
+
+def trajectory_tracking(latents: Tensor, reference: Tensor) -> Tensor:
+    """Eq. 19 as a cost: Σ_t ||z_t - z_t*||_2^2 for latents `[B,H,D]` and a reference `[H,D]`: `[B]`."""
+    return ((latents.float() - reference.float()) ** 2).sum((-1, -2))
+
+
+def reference_window(reference: Tensor, start: int, horizon: int) -> Tensor:
+    """Steps `start+1 .. start+horizon` of a demonstration `[T,D]` (the states the next H actions
+    should reach), padded with its last state: `[H,D]`."""
+    idx = torch.arange(start + 1, start + 1 + horizon, device=reference.device).clamp_max(reference.shape[0] - 1)
+    return reference[idx]
+
+
+def classifier_cost(success_prob: Tensor) -> Tensor:
+    """Visual Foresight §5.4.2: the negative predicted success probability; `[B]` or `[B,H]`
+    (summed over steps) -> `[B]`."""
+    p = success_prob.float()
+    return -(p.sum(1) if p.dim() == 2 else p)
+
+
+# ---- Cost-protocol adapters ---------------------------------------------------------------------
+@dataclass
+class PixelDistanceCost:
+    """Eq. 5 (kind='expected') or eq. 6 (kind='goal_point') on `pred.<field> [B,H,P,h,w]`;
+    goal: goal pixels `[P,2]` (row, col)."""
+
+    weights: Sequence[float] | None = None
+    kind: str = "expected"
+    field: str = "pixel_dists"
+
+    def __call__(self, pred, goal: Tensor) -> Tensor:
+        fn = {"expected": expected_pixel_distance, "goal_point": goal_point_cost}[self.kind]
+        w = None if self.weights is None else torch.tensor(self.weights)
+        return fn(getattr(pred, self.field), goal, w)
+
+
+@dataclass
+class LatentL2Cost:
+    """`latent_l2` on `pred.<field> [B,H,D]`; goal: a latent `[D]`."""
+
+    squared: bool = False
+    final_only: bool = False
+    field: str = "latents"
+
+    def __call__(self, pred, goal: Tensor) -> Tensor:
+        return latent_l2(getattr(pred, self.field), goal, self.squared, self.final_only)
+
+
+@dataclass
+class TrackingCost:
+    """Eq. 19 on `pred.<field> [B,H,D]`; goal: the reference window `[H,D]`."""
+
+    field: str = "latents"
+
+    def __call__(self, pred, goal: Tensor) -> Tensor:
+        return trajectory_tracking(getattr(pred, self.field), goal)
+
+
+@dataclass
+class ClassifierCost:
+    """Hook for a goal classifier: `classifier(pred, goal) -> success probability [B] or [B,H]`."""
+
+    classifier: Callable
+
+    def __call__(self, pred, goal) -> Tensor:
+        return classifier_cost(self.classifier(pred, goal))
+
+
+@dataclass
+class SumCost:
+    """Σ_k weight_k · cost_k(pred, goal) over `terms` of (weight, cost)."""
+
+    terms: Sequence[tuple[float, Callable]]
+
+    def __call__(self, pred, goal) -> Tensor:
+        return sum(w * c(pred, goal) for w, c in self.terms)

@@ -1,0 +1,87 @@
+"""Camera placement, intrinsics, extrinsics and projection.
+
+Pixel convention (used everywhere in vismpc): continuous (row, col) coordinates with the centre of
+pixel index [r, c] at exactly (r, c); row grows downwards, col to the right. Intrinsics follow the
+OpenCV pinhole model with u = col, v = row, and extrinsics are `world_from_camera` 4x4 matrices in
+the OpenCV camera frame (x right, y down, z forward along the optical axis).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class CameraSpec:
+    """A fixed camera: position and look-at point in world metres, vertical field of view."""
+
+    name: str
+    pos: tuple[float, float, float]
+    lookat: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    up: tuple[float, float, float] = (0.0, 0.0, 1.0)
+    fovy_deg: float = 45.0
+
+    def axes(self) -> np.ndarray:
+        """[3,3] world directions of the OpenCV camera axes as columns (x right, y down, z forward)."""
+        pos, lookat, up = (np.asarray(v, dtype=np.float64) for v in (self.pos, self.lookat, self.up))
+        forward = lookat - pos
+        forward /= np.linalg.norm(forward)
+        right = np.cross(forward, up)
+        if np.linalg.norm(right) < 1e-9:  # looking straight along `up`: fall back to world y as up
+            right = np.cross(forward, np.array([0.0, 1.0, 0.0]))
+        right /= np.linalg.norm(right)
+        down = np.cross(forward, right)
+        return np.stack([right, down, forward], axis=1)
+
+    def mjcf_xyaxes(self) -> str:
+        """MuJoCo `xyaxes` attribute: the camera's x (right) and y (up) axes in world coordinates."""
+        axes = self.axes()
+        right, up = axes[:, 0], -axes[:, 1]
+        return " ".join(f"{v:.9f}" for v in (*right, *up))
+
+
+def intrinsics(fovy_deg: float, height: int, width: int) -> np.ndarray:
+    """[3,3] pinhole matrix K for square pixels and MuJoCo's vertical field of view."""
+    focal = 0.5 * height / np.tan(np.deg2rad(fovy_deg) / 2.0)
+    return np.array([[focal, 0.0, (width - 1) / 2.0], [0.0, focal, (height - 1) / 2.0], [0.0, 0.0, 1.0]])
+
+
+def extrinsics(spec: CameraSpec) -> np.ndarray:
+    """[4,4] world_from_camera transform (OpenCV camera frame)."""
+    transform = np.eye(4)
+    transform[:3, :3] = spec.axes()
+    transform[:3, 3] = spec.pos
+    return transform
+
+
+def project(points_world: np.ndarray, K: np.ndarray, world_from_camera: np.ndarray) -> np.ndarray:
+    """Projects [...,3] world points to [...,3] (row, col, depth); depth is along the optical axis."""
+    camera_from_world = np.linalg.inv(world_from_camera)
+    pts = points_world @ camera_from_world[:3, :3].T + camera_from_world[:3, 3]
+    depth = pts[..., 2]
+    col = K[0, 0] * pts[..., 0] / depth + K[0, 2]
+    row = K[1, 1] * pts[..., 1] / depth + K[1, 2]
+    return np.stack([row, col, depth], axis=-1)
+
+
+def unproject(rows: np.ndarray, cols: np.ndarray, depth: np.ndarray, K: np.ndarray,
+              world_from_camera: np.ndarray) -> np.ndarray:
+    """Lifts pixels (row, col) with optical-axis depth (same shapes) to [...,3] world points."""
+    x = (cols - K[0, 2]) / K[0, 0] * depth
+    y = (rows - K[1, 2]) / K[1, 1] * depth
+    pts = np.stack([x, y, depth], axis=-1)
+    return pts @ world_from_camera[:3, :3].T + world_from_camera[:3, 3]
+
+
+def camera_params(spec: CameraSpec, height: int, width: int) -> dict:
+    """JSON-able description of one camera: name, size, K and world_from_camera."""
+    return {
+        "name": spec.name,
+        "height": height,
+        "width": width,
+        "fovy_deg": spec.fovy_deg,
+        "K": intrinsics(spec.fovy_deg, height, width).tolist(),
+        "world_from_camera": extrinsics(spec).tolist(),
+    }

@@ -1,0 +1,27 @@
+"""Gymnasium ids for the variants, and one `make_env` that accepts a variant name or an id."""
+
+from __future__ import annotations
+
+import gymnasium as gym
+
+from vismpc.envs.tabletop import VARIANTS, TabletopPushEnv
+from vismpc.errors import ConfigError
+
+ENV_IDS = {name: "vismpc/" + "".join(p.capitalize() for p in name.split("-")) + "Push-v0" for name in VARIANTS}
+
+
+def register_envs() -> None:
+    """Registers every variant (idempotent), e.g. `gym.make("vismpc/TopDownPush-v0")`."""
+    for name, env_id in ENV_IDS.items():
+        if env_id not in gym.registry:
+            gym.register(env_id, entry_point="vismpc.envs.tabletop:TabletopPushEnv",
+                         kwargs={"config": name}, max_episode_steps=None)
+
+
+def make_env(name: str, **overrides) -> TabletopPushEnv:
+    """A variant by name ('top-down') or Gymnasium id ('vismpc/TopDownPush-v0'), with config overrides."""
+    variant = {v: k for k, v in ENV_IDS.items()}.get(name, name)
+    if variant not in VARIANTS:
+        raise ConfigError(f"unknown env {name!r}: choose one of {', '.join(VARIANTS)} "
+                          f"(or ids {', '.join(ENV_IDS.values())})")
+    return TabletopPushEnv(variant, **overrides)

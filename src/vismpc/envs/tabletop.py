@@ -1,0 +1,362 @@
+"""The MuJoCo tabletop pushing scene and its Gymnasium environment.
+
+A cylindrical pusher, commanded by an x-y velocity at 10 Hz (dt = 0.1 s), pushes objects on a
+table and is watched by a list of cameras (RGB and depth). Ground truth (object poses, fixed object
+points, segmentation) is exposed for evaluation and label generation only, never as an observation.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import asdict, dataclass, field, replace
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
+
+import gymnasium as gym
+import mujoco
+import numpy as np
+
+from vismpc.envs.cameras import CameraSpec, camera_params
+from vismpc.envs.objects import ObjectSpec, random_distractor, random_l_shape, sugar_box
+from vismpc.errors import ConfigError
+
+PUSHER_RADIUS = 0.015
+PUSHER_HALF_HEIGHT = 0.03
+SEG_BACKGROUND, SEG_PUSHER, SEG_FIRST_OBJECT = 0, 1, 2  # segmentation labels: object k is k + 2
+
+
+def top_down_cameras() -> tuple[CameraSpec, ...]:
+    """Two cameras straight above the table, rotated 90 degrees from each other about z."""
+    return (CameraSpec("top", (0.0, 0.0, 0.72), up=(0.0, 1.0, 0.0)),
+            CameraSpec("top_rot90", (0.0, 0.0, 0.72), up=(-1.0, 0.0, 0.0)))
+
+
+def angled_cameras() -> tuple[CameraSpec, ...]:
+    """Two cameras on adjacent sides of the table, looking down at 45 degrees."""
+    d = 0.62
+    return (CameraSpec("angled_south", (0.0, -d, d)), CameraSpec("angled_east", (d, 0.0, d)))
+
+
+@dataclass(frozen=True)
+class EnvConfig:
+    """Everything that defines a scene variant. Defaults: the keypoint paper's top-down setup."""
+
+    variant: str = "top-down"
+    height: int = 64
+    width: int = 64
+    cameras: tuple[CameraSpec, ...] = field(default_factory=top_down_cameras)
+    depth: bool = True
+    objects: str = "box"            # box | box-on-side | l-shape | multi
+    n_objects: int = 1              # for l-shape / multi: number of L-shaped objects
+    n_distractors: int = 0
+    max_speed: float = 0.25         # m/s, per axis
+    workspace: float = 0.25         # pusher moves in [-workspace, workspace]^2 metres
+    object_range: float = 0.10      # initial object centres in [-object_range, object_range]^2
+    dt: float = 0.1                 # control period (10 Hz)
+    physics_timestep: float = 0.005
+    max_episode_steps: int = 40
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @staticmethod
+    def from_dict(d: dict) -> "EnvConfig":
+        d = dict(d)
+        d["cameras"] = tuple(CameraSpec(**{k: tuple(v) if isinstance(v, list) else v for k, v in c.items()})
+                             for c in d["cameras"])
+        return EnvConfig(**d)
+
+
+VARIANTS: dict[str, EnvConfig] = {
+    "top-down": EnvConfig(),
+    "angled": EnvConfig(variant="angled", cameras=angled_cameras()),
+    "occlusions": EnvConfig(variant="occlusions", cameras=angled_cameras(), objects="box-on-side"),
+    "multi-object": EnvConfig(variant="multi-object", objects="multi", n_objects=2, n_distractors=2),
+    "l-shape": EnvConfig(variant="l-shape", objects="l-shape", n_objects=1),
+}
+
+
+def variant_config(name: str, **overrides) -> EnvConfig:
+    """The named variant's config with field overrides (e.g. height=32); clear error if unknown."""
+    if name not in VARIANTS:
+        raise ConfigError(f"unknown env {name!r}: choose one of {', '.join(VARIANTS)}")
+    bad = set(overrides) - set(EnvConfig.__dataclass_fields__)
+    if bad:
+        raise ConfigError(f"unknown env option(s) {sorted(bad)} for {name!r}")
+    return replace(VARIANTS[name], **overrides)
+
+
+def sample_objects(config: EnvConfig, rng: np.random.Generator) -> tuple[ObjectSpec, ...]:
+    """The objects of one episode: fixed for the box variants, random shapes and colours otherwise."""
+    if config.objects in ("box", "box-on-side"):
+        objs = [sugar_box("obj0", on_side=config.objects == "box-on-side")]
+    elif config.objects == "l-shape":
+        objs = [random_l_shape(rng, f"obj{i}") for i in range(config.n_objects)]
+    elif config.objects == "multi":
+        objs = [sugar_box("obj0")] + [random_l_shape(rng, f"obj{i + 1}") for i in range(config.n_objects)]
+    else:
+        raise ConfigError(f"unknown objects kind {config.objects!r}: box, box-on-side, l-shape or multi")
+    objs += [random_distractor(rng, f"obj{len(objs) + i}") for i in range(config.n_distractors)]
+    return tuple(objs)
+
+
+def scene_xml(config: EnvConfig, objects: tuple[ObjectSpec, ...]) -> str:
+    """MJCF of the whole scene. Rendering is tuned for speed: no shadows, no multisampling."""
+    ws = config.workspace
+    cams = "".join(f'<camera name="{c.name}" pos="{c.pos[0]} {c.pos[1]} {c.pos[2]}" xyaxes="{c.mjcf_xyaxes()}" '
+                   f'fovy="{c.fovy_deg}"/>' for c in config.cameras)
+    bodies = "".join(o.mjcf((0.0, 0.0, o.height + 0.3 * i), (1.0, 0.0, 0.0, 0.0)) for i, o in enumerate(objects))
+    size = max(config.height, config.width, 64)
+    return f"""<mujoco model="vismpc_tabletop">
+  <option timestep="{config.physics_timestep}" integrator="implicitfast"/>
+  <visual><quality shadowsize="0" offsamples="0"/><global offwidth="{size}" offheight="{size}"/>
+    <headlight ambient="0.45 0.45 0.45" diffuse="0.5 0.5 0.5" specular="0 0 0"/></visual>
+  <worldbody>
+    <light pos="0.3 -0.3 1.5" dir="-0.2 0.2 -1" directional="true" castshadow="false" diffuse="0.4 0.4 0.4"/>
+    <geom name="table" type="plane" size="0.6 0.6 0.01" rgba="0.45 0.42 0.4 1" contype="1" conaffinity="1"
+          friction="0.5 0.005 0.0001"/>
+    <body name="pusher" pos="0 0 {PUSHER_HALF_HEIGHT + 0.004}">
+      <joint name="pusher_x" type="slide" axis="1 0 0" range="{-ws} {ws}" limited="true" damping="0.1"/>
+      <joint name="pusher_y" type="slide" axis="0 1 0" range="{-ws} {ws}" limited="true" damping="0.1"/>
+      <geom name="pusher" type="cylinder" size="{PUSHER_RADIUS} {PUSHER_HALF_HEIGHT}" mass="2"
+            rgba="0.15 0.75 0.2 1" contype="2" conaffinity="2" friction="0.2 0.005 0.0001"/>
+    </body>
+    {bodies}
+    {cams}
+  </worldbody>
+  <actuator>
+    <velocity name="vx" joint="pusher_x" kv="400" ctrlrange="{-config.max_speed} {config.max_speed}" ctrllimited="true"/>
+    <velocity name="vy" joint="pusher_y" kv="400" ctrlrange="{-config.max_speed} {config.max_speed}" ctrllimited="true"/>
+  </actuator>
+</mujoco>"""
+
+
+@dataclass
+class EnvState:
+    """An exact snapshot: the episode's objects, MuJoCo's integration state and the step count."""
+
+    objects: tuple[ObjectSpec, ...]
+    physics: np.ndarray
+    step: int
+
+
+def _quat_to_mat(q: np.ndarray) -> np.ndarray:
+    mat = np.zeros(9)
+    mujoco.mju_quat2Mat(mat, np.asarray(q, dtype=np.float64))
+    return mat.reshape(3, 3)
+
+
+def _yaw_quat(yaw: float) -> np.ndarray:
+    return np.array([np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)])
+
+
+class TabletopPushEnv(gym.Env):
+    """Pushing on a table, observed by cameras.
+
+    Action: pusher x-y velocity [2] in m/s, within [-max_speed, max_speed].
+    Observation: {"rgb": {camera: [h,w,3] uint8}, "depth": {camera: [h,w] float32 metres along the
+    optical axis} (if config.depth), "robot": [4] float32 pusher (x, y, vx, vy)}.
+    Info: "object_pose" [O,7] (x, y, z, qw, qx, qy, qz), "object_points" [O,4,3] world points,
+    "pusher" [2]; ground truth for evaluation and baselines only.
+    """
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
+
+    def __init__(self, config: EnvConfig | str = "top-down", render_mode: str | None = None, **overrides):
+        self.config = variant_config(config, **overrides) if isinstance(config, str) else replace(config, **overrides)
+        if self.config.height < 8 or self.config.width < 8:
+            raise ConfigError(f"image size {self.config.height}x{self.config.width} is too small (at least 8x8)")
+        if not self.config.cameras:
+            raise ConfigError("an env needs at least one camera")
+        if render_mode not in (None, "rgb_array"):
+            raise ConfigError(f"unknown render_mode {render_mode!r}: only 'rgb_array'")
+        self.render_mode = render_mode
+        self.camera_names = [c.name for c in self.config.cameras]
+        h, w = self.config.height, self.config.width
+        s = self.config.max_speed
+        self.action_space = gym.spaces.Box(-s, s, shape=(2,), dtype=np.float32)
+        spaces = {"rgb": gym.spaces.Dict({n: gym.spaces.Box(0, 255, (h, w, 3), np.uint8) for n in self.camera_names}),
+                  "robot": gym.spaces.Box(-np.inf, np.inf, (4,), np.float32)}
+        if self.config.depth:
+            spaces["depth"] = gym.spaces.Dict({n: gym.spaces.Box(0.0, np.inf, (h, w), np.float32)
+                                               for n in self.camera_names})
+        self.observation_space = gym.spaces.Dict(spaces)
+        self.model: mujoco.MjModel | None = None
+        self.data: mujoco.MjData | None = None
+        self._renderer: mujoco.Renderer | None = None
+        self.objects: tuple[ObjectSpec, ...] = ()
+        self._step = 0
+        self._build(sample_objects(self.config, np.random.default_rng(0)))
+
+    # ---- scene -------------------------------------------------------------------------------
+    def _build(self, objects: tuple[ObjectSpec, ...]) -> None:
+        """(Re)compiles the model when the objects change; keeps it (and the renderer) otherwise."""
+        if objects == self.objects and self.model is not None:
+            return
+        self.close()
+        self.objects = objects
+        self.model = mujoco.MjModel.from_xml_string(scene_xml(self.config, objects))
+        self.data = mujoco.MjData(self.model)
+        self._n_substeps = max(1, round(self.config.dt / self.config.physics_timestep))
+        self._obj_qpos = [self.model.jnt_qposadr[self.model.joint(f"{o.name}_joint").id] for o in objects]
+        self._obj_qvel = [self.model.jnt_dofadr[self.model.joint(f"{o.name}_joint").id] for o in objects]
+        self._obj_points = [o.points() for o in objects]
+        body_label = np.full(self.model.nbody, SEG_BACKGROUND, dtype=np.int16)
+        body_label[self.model.body("pusher").id] = SEG_PUSHER
+        for k, o in enumerate(objects):
+            body_label[self.model.body(o.name).id] = SEG_FIRST_OBJECT + k
+        self._geom_label = body_label[self.model.geom_bodyid]
+
+    @property
+    def renderer(self) -> mujoco.Renderer:
+        if self._renderer is None:
+            self._renderer = mujoco.Renderer(self.model, self.config.height, self.config.width)
+        return self._renderer
+
+    def camera_params(self) -> list[dict]:
+        """Per camera: name, height, width, K [3,3] and world_from_camera [4,4] (see cameras.py)."""
+        return [camera_params(c, self.config.height, self.config.width) for c in self.config.cameras]
+
+    # ---- Gymnasium API -----------------------------------------------------------------------
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        rng = self.np_random
+        self._build(sample_objects(self.config, rng))
+        mujoco.mj_resetData(self.model, self.data)
+        self._place_objects(rng)
+        self._place_pusher(rng)
+        mujoco.mj_forward(self.model, self.data)
+        self._settle()
+        self._step = 0
+        return self._observation(), self._info()
+
+    def step(self, action):
+        action = np.asarray(action, dtype=np.float64).reshape(2)
+        if not np.all(np.isfinite(action)):
+            raise ConfigError(f"action must be finite, got {action.tolist()}")
+        self.data.ctrl[:2] = np.clip(action, -self.config.max_speed, self.config.max_speed)
+        mujoco.mj_step(self.model, self.data, nstep=self._n_substeps)
+        self._step += 1
+        truncated = self._step >= self.config.max_episode_steps
+        return self._observation(), 0.0, False, truncated, self._info()
+
+    def render(self):
+        """First camera's RGB image [h,w,3] uint8."""
+        return self.render_camera(self.camera_names[0])
+
+    def close(self):
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+
+    # ---- state -------------------------------------------------------------------------------
+    def get_state(self) -> EnvState:
+        spec = mujoco.mjtState.mjSTATE_INTEGRATION
+        physics = np.empty(mujoco.mj_stateSize(self.model, spec))
+        mujoco.mj_getState(self.model, self.data, physics, spec)
+        return EnvState(self.objects, physics, self._step)
+
+    def set_state(self, state: EnvState) -> None:
+        self._build(tuple(state.objects))
+        mujoco.mj_setState(self.model, self.data, np.asarray(state.physics, dtype=np.float64),
+                           mujoco.mjtState.mjSTATE_INTEGRATION)
+        mujoco.mj_forward(self.model, self.data)
+        self._step = state.step
+
+    # ---- sensing -----------------------------------------------------------------------------
+    def render_camera(self, camera: str, kind: str = "rgb") -> np.ndarray:
+        """One camera image: 'rgb' [h,w,3] uint8, 'depth' [h,w] float32 metres, or 'segmentation'
+        [h,w] int16 labels (0 table, 1 pusher, k+2 object k; evaluation and labels only)."""
+        r = self.renderer
+        r.update_scene(self.data, camera)
+        return self._render_current(kind)
+
+    def _render_current(self, kind: str) -> np.ndarray:
+        r = self.renderer
+        if kind == "rgb":
+            return r.render().copy()
+        if kind == "depth":
+            r.enable_depth_rendering()
+            try:
+                return r.render().astype(np.float32)
+            finally:
+                r.disable_depth_rendering()
+        if kind == "segmentation":
+            r.enable_segmentation_rendering()
+            try:
+                seg = r.render()
+            finally:
+                r.disable_segmentation_rendering()
+            geom = seg[..., 0]
+            labels = np.where((seg[..., 1] == mujoco.mjtObj.mjOBJ_GEOM) & (geom >= 0),
+                              self._geom_label[np.clip(geom, 0, None)], SEG_BACKGROUND)
+            return labels.astype(np.int16)
+        raise ConfigError(f"unknown image kind {kind!r}: rgb, depth or segmentation")
+
+    def _observation(self) -> dict:
+        rgb, depth = {}, {}
+        for name in self.camera_names:
+            self.renderer.update_scene(self.data, name)
+            rgb[name] = self._render_current("rgb")
+            if self.config.depth:
+                depth[name] = self._render_current("depth")
+        obs = {"rgb": rgb, "robot": self.pusher_state().astype(np.float32)}
+        if self.config.depth:
+            obs["depth"] = depth
+        return obs
+
+    def pusher_state(self) -> np.ndarray:
+        """[4] pusher x, y, vx, vy."""
+        return np.concatenate([self.data.qpos[:2], self.data.qvel[:2]])
+
+    def object_poses(self) -> np.ndarray:
+        """[O,7] object position (x, y, z) and orientation quaternion (w, x, y, z)."""
+        return np.stack([self.data.qpos[a:a + 7] for a in self._obj_qpos])
+
+    def object_points(self) -> np.ndarray:
+        """[O,4,3] world positions of each object's fixed points."""
+        poses = self.object_poses()
+        return np.stack([pts @ _quat_to_mat(p[3:]).T + p[:3] for pts, p in zip(self._obj_points, poses)])
+
+    def _info(self) -> dict:
+        return {"object_pose": self.object_poses(), "object_points": self.object_points(),
+                "pusher": self.data.qpos[:2].copy()}
+
+    # ---- initial configuration ---------------------------------------------------------------
+    def _footprint_radius(self, obj: ObjectSpec) -> float:
+        return max(np.hypot(abs(p.offset[0]) + p.half[0], abs(p.offset[1]) + p.half[1]) for p in obj.parts)
+
+    def _place_objects(self, rng: np.random.Generator) -> None:
+        """Random non-overlapping x-y positions and yaws within object_range (rejection sampling)."""
+        placed: list[tuple[np.ndarray, float]] = []
+        r_max = self.config.object_range
+        for k, obj in enumerate(self.objects):
+            radius = self._footprint_radius(obj)
+            for attempt in range(200):
+                spread = r_max if attempt < 100 else self.config.workspace - radius
+                xy = rng.uniform(-spread, spread, size=2)
+                if all(np.linalg.norm(xy - c) > radius + r + 0.01 for c, r in placed):
+                    break
+            placed.append((xy, radius))
+            a = self._obj_qpos[k]
+            self.data.qpos[a:a + 3] = (xy[0], xy[1], obj.height + 0.0005)
+            self.data.qpos[a + 3:a + 7] = _yaw_quat(rng.uniform(-np.pi, np.pi))
+
+    def _place_pusher(self, rng: np.random.Generator) -> None:
+        """A random pusher position in the workspace, clear of every object."""
+        ws = self.config.workspace - PUSHER_RADIUS
+        centres = [(self.data.qpos[a:a + 2].copy(), self._footprint_radius(o))
+                   for a, o in zip(self._obj_qpos, self.objects)]
+        for _ in range(500):
+            xy = rng.uniform(-ws, ws, size=2)
+            if all(np.linalg.norm(xy - c) > r + PUSHER_RADIUS + 0.01 for c, r in centres):
+                break
+        self.data.qpos[:2] = xy
+
+    def _settle(self, steps: int = 10) -> None:
+        """Lets objects come to rest on the table with the pusher held still."""
+        self.data.ctrl[:] = 0.0
+        mujoco.mj_step(self.model, self.data, nstep=steps)
+        self.data.qvel[:] = 0.0
+        mujoco.mj_forward(self.model, self.data)

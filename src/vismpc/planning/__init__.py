@@ -1,0 +1,36 @@
+"""Batched optimisers over action sequences `[B,H,A]`: CEM, MPPI, random and gradient shooting.
+
+Planners know nothing of images or models: they call an objective `[B,H,A] -> [B]` (lower is
+better) and return the best sequence `[H,A]`. Every planner takes an `ActionSpec` (bounds and
+discrete choices), a config dataclass with the papers' defaults, a device and a torch.Generator.
+"""
+
+from collections.abc import Callable
+from typing import Protocol
+
+from torch import Tensor
+
+from vismpc.planning.cem import CEMConfig, CEMPlanner
+from vismpc.planning.common import PlannerBase, make_generator, shift_plan
+from vismpc.planning.mppi import MPPIConfig, MPPIPlanner
+from vismpc.planning.shooting import (
+    GradientShootingConfig,
+    GradientShootingPlanner,
+    RandomShootingConfig,
+    RandomShootingPlanner,
+)
+
+
+class Planner(Protocol):
+    """Anything with `plan(objective, warm_start) -> best [H,A]`."""
+
+    horizon: int
+
+    def plan(self, objective: Callable[[Tensor], Tensor], warm_start: Tensor | None = None) -> Tensor: ...
+
+
+__all__ = [
+    "CEMConfig", "CEMPlanner", "GradientShootingConfig", "GradientShootingPlanner", "MPPIConfig",
+    "MPPIPlanner", "Planner", "PlannerBase", "RandomShootingConfig", "RandomShootingPlanner",
+    "make_generator", "shift_plan",
+]
