@@ -1,0 +1,131 @@
+"""Cost functions against hand-computed values. Pixel coordinates are (row, col)."""
+
+import math
+
+import pytest
+import torch
+
+from vismpc import costs
+from vismpc.costs import (
+    ClassifierCost,
+    LatentL2Cost,
+    PixelDistanceCost,
+    SumCost,
+    TrackingCost,
+    classifier_cost,
+    expected_pixel_distance,
+    goal_point_cost,
+    latent_l2,
+    reference_window,
+    registration_weighted_cost,
+    registration_weights,
+    trajectory_tracking,
+)
+
+
+def delta(h, w, r, c):
+    d = torch.zeros(h, w)
+    d[r, c] = 1.0
+    return d
+
+
+def test_expected_distance_of_a_point_mass_is_its_euclidean_distance():
+    # one sequence, one step, one pixel at (row 1, col 1); goal (row 4, col 5): distance 5
+    dist = delta(6, 6, 1, 1)[None, None, None]
+    assert expected_pixel_distance(dist, torch.tensor([[4.0, 5.0]])).item() == pytest.approx(5.0)
+
+
+def test_expected_distance_hand_computed_mixture_steps_and_weights():
+    # step 1: half at (0,0), half at (0,2); goal (0,0) -> 0.5*0 + 0.5*2 = 1
+    # step 2: all at (3,4) -> distance 5
+    # second designated pixel, goal (3,0): step 1 at (3,0) -> 0, step 2 at (0,0) -> 3
+    p1 = torch.stack([0.5 * delta(4, 5, 0, 0) + 0.5 * delta(4, 5, 0, 2), delta(4, 5, 3, 4)])
+    p2 = torch.stack([delta(4, 5, 3, 0), delta(4, 5, 0, 0)])
+    dists = torch.stack([p1, p2], dim=1)[None]  # [B=1,H=2,P=2,4,5]
+    goals = torch.tensor([[0.0, 0.0], [3.0, 0.0]])
+    assert expected_pixel_distance(dists, goals).item() == pytest.approx((1 + 5) + (0 + 3))
+    w = torch.tensor([2.0, 0.5])
+    assert expected_pixel_distance(dists, goals, w).item() == pytest.approx(2 * 6 + 0.5 * 3)
+
+
+def test_row_col_convention():
+    # a pixel at row 0, col 3; goal at row 3, col 0 is distance sqrt(18), goal (0,3) is 0
+    dist = delta(4, 4, 0, 3)[None, None, None]
+    assert expected_pixel_distance(dist, torch.tensor([[0.0, 3.0]])).item() == pytest.approx(0.0)
+    assert expected_pixel_distance(dist, torch.tensor([[3.0, 0.0]])).item() == pytest.approx(math.sqrt(18))
+
+
+def test_goal_point_evaluation_hand_computed():
+    # eq. 6: sum over steps of P_t(g), negated as a cost
+    p = torch.stack([0.25 * delta(3, 3, 1, 2) + 0.75 * delta(3, 3, 0, 0), delta(3, 3, 1, 2)])
+    dists = p[None, :, None]  # [1,2,1,3,3]
+    assert goal_point_cost(dists, torch.tensor([[1.0, 2.0]])).item() == pytest.approx(-1.25)
+    # off-grid goal: bilinear between (1,1) [0] and (1,2): halfway -> 0.5 * value at (1,2)
+    assert goal_point_cost(dists, torch.tensor([[1.0, 1.5]])).item() == pytest.approx(-0.625)
+    # outside the image counts as zero probability
+    assert goal_point_cost(dists, torch.tensor([[7.0, 7.0]])).item() == pytest.approx(0.0)
+
+
+def test_pixel_costs_are_batched():
+    b = torch.stack([delta(5, 5, 0, 0), delta(5, 5, 3, 4)])[:, None, None]  # two sequences
+    out = expected_pixel_distance(b, torch.tensor([[0.0, 0.0]]))
+    assert torch.allclose(out, torch.tensor([0.0, 5.0]))
+
+
+def test_registration_weights_eq_10():
+    # errors 1 and 3: inverse 1 and 1/3, normalised -> 0.75, 0.25
+    lam = registration_weights(torch.tensor([1.0, 3.0]), eps=0.0)
+    assert torch.allclose(lam, torch.tensor([0.75, 0.25]))
+    assert lam.sum().item() == pytest.approx(1.0)
+    c = registration_weighted_cost(torch.tensor([[4.0, 8.0], [0.0, 4.0]]), torch.tensor([1.0, 3.0]), eps=0.0)
+    assert torch.allclose(c, torch.tensor([0.75 * 4 + 0.25 * 8, 0.25 * 4]))
+    # a perfect registration (zero error) takes (almost) all the weight and stays finite
+    lam0 = registration_weights(torch.tensor([0.0, 2.0]))
+    assert torch.isfinite(lam0).all() and lam0[0] > 0.999
+
+
+def test_latent_l2_and_variants():
+    z = torch.tensor([[[3.0, 4.0], [0.0, 1.0]]])  # [B=1,H=2,D=2]
+    goal = torch.zeros(2)
+    assert latent_l2(z, goal).item() == pytest.approx(5.0 + 1.0)
+    assert latent_l2(z, goal, squared=True).item() == pytest.approx(25.0 + 1.0)
+    assert latent_l2(z, goal, final_only=True).item() == pytest.approx(1.0)
+    assert latent_l2(z, torch.tensor([[3.0, 4.0]])).item() == pytest.approx(0.0 + math.sqrt(18))  # per-batch goal
+    assert latent_l2(z.bfloat16(), goal).dtype == torch.float32
+
+
+def test_trajectory_tracking_eq_19_and_reference_window():
+    z = torch.tensor([[[1.0, 1.0], [2.0, 0.0]]])
+    ref = torch.tensor([[0.0, 1.0], [2.0, 2.0]])
+    assert trajectory_tracking(z, ref).item() == pytest.approx(1.0 + 4.0)
+    demo = torch.arange(5.0)[:, None]  # states 0..4
+    assert reference_window(demo, 0, 3).flatten().tolist() == [1.0, 2.0, 3.0]
+    assert reference_window(demo, 3, 3).flatten().tolist() == [4.0, 4.0, 4.0]  # padded with the last
+
+
+def test_classifier_cost_is_negative_probability():
+    assert torch.allclose(classifier_cost(torch.tensor([0.2, 0.9])), torch.tensor([-0.2, -0.9]))
+    assert torch.allclose(classifier_cost(torch.tensor([[0.2, 0.3]])), torch.tensor([-0.5]))
+
+
+def test_cost_protocol_adapters_and_sum():
+    class Pred:
+        latents = torch.tensor([[[3.0, 4.0]]])
+        pixel_dists = delta(3, 3, 0, 0)[None, None, None]
+
+    goal = torch.zeros(2)
+    assert LatentL2Cost()(Pred, goal).item() == pytest.approx(5.0)
+    assert TrackingCost()(Pred, torch.zeros(1, 2)).item() == pytest.approx(25.0)
+    assert PixelDistanceCost()(Pred, torch.tensor([[0.0, 2.0]])).item() == pytest.approx(2.0)
+    assert PixelDistanceCost(kind="goal_point")(Pred, torch.tensor([[0.0, 0.0]])).item() == pytest.approx(-1.0)
+    assert ClassifierCost(lambda pred, g: torch.tensor([0.7]))(Pred, None).item() == pytest.approx(-0.7)
+    total = SumCost([(1.0, LatentL2Cost()), (0.5, LatentL2Cost(squared=True))])
+    assert total(Pred, goal).item() == pytest.approx(5.0 + 12.5)
+
+
+def test_costs_module_has_no_state():
+    # pure functions: same inputs, same outputs, inputs untouched
+    z = torch.randn(2, 3, 4)
+    before = z.clone()
+    assert torch.equal(costs.latent_l2(z, torch.ones(4)), costs.latent_l2(z, torch.ones(4)))
+    assert torch.equal(z, before)
