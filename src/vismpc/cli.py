@@ -1,0 +1,158 @@
+"""The `vismpc` command. Thin: parses options, calls library functions, prints results.
+
+Bad input raises VismpcError (or a usage error); `main` prints one line and exits non-zero.
+`vismpc --debug ...` shows the traceback instead.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+from typer.exceptions import Abort, Exit, TyperException
+
+from vismpc.errors import VismpcError
+
+app = typer.Typer(help="vismpc: visual model-based control of robot manipulation (Visual Foresight and "
+                       "Keypoints into the Future) in MuJoCo pushing scenes.",
+                  no_args_is_help=True, pretty_exceptions_enable=False, add_completion=False)
+dataset_app = typer.Typer(help="Inspect episode datasets written by `vismpc collect`.", no_args_is_help=True)
+app.add_typer(dataset_app, name="dataset")
+_DEBUG = {"on": False}
+
+
+@app.callback()
+def _root(debug: Annotated[bool, typer.Option("--debug", help="Show tracebacks on errors.")] = False) -> None:
+    _DEBUG["on"] = debug
+
+
+def _parse_overrides(items: list[str] | None) -> dict:
+    """`key=value` pairs -> dict with JSON-typed values (ints, floats, bools) where they parse."""
+    out = {}
+    for item in items or []:
+        if "=" not in item:
+            raise typer.BadParameter(f"{item!r} is not key=value", param_hint="--set")
+        key, value = item.split("=", 1)
+        try:
+            out[key] = json.loads(value)
+        except json.JSONDecodeError:
+            out[key] = value
+    return out
+
+
+@app.command()
+def envs() -> None:
+    """List the environment variants and their Gymnasium ids."""
+    from vismpc.envs import ENV_IDS, VARIANTS
+
+    for name, cfg in VARIANTS.items():
+        cams = ", ".join(c.name for c in cfg.cameras)
+        typer.echo(f"{name:14s} {ENV_IDS[name]:28s} objects={cfg.objects:12s} cameras={cams}")
+
+
+@app.command()
+def collect(
+    env: Annotated[str, typer.Option(help="Env variant (see `vismpc envs`) or Gymnasium id.")] = "top-down",
+    episodes: Annotated[int, typer.Option(min=1, help="Total episodes the dataset should hold.")] = 500,
+    length: Annotated[int, typer.Option(min=2, help="Frames per episode (10 Hz).")] = 40,
+    out: Annotated[Path, typer.Option(help="Dataset folder (zarr v3); an existing one is resumed.")] = Path(
+        "runs/data/top-down.zarr"),
+    workers: Annotated[int, typer.Option(min=1, help="Parallel workers (Ray actors when > 1).")] = 1,
+    seed: Annotated[int, typer.Option(help="Seed; episode i's seed derives from it.")] = 0,
+    ray_address: Annotated[Optional[str], typer.Option(help="Connect to this Ray cluster instead of a local one.")] = None,
+    set_: Annotated[Optional[list[str]], typer.Option("--set", help="Env option override key=value, e.g. height=32.")] = None,
+) -> None:
+    """Collect random-policy episodes into a crash-safe dataset (re-run the same command to resume)."""
+    from vismpc.data.collect import collect as run_collect
+
+    store = run_collect(env, out, episodes, length, workers, seed, ray_address, _parse_overrides(set_))
+    _print_info(store.info())
+
+
+def _print_info(info: dict) -> None:
+    cams = ", ".join(f"{c['name']} {c['height']}x{c['width']}" for c in info["cameras"])
+    typer.echo(f"dataset   {info['path']}\nenv       {info['env']}\nepisodes  {info['episodes']}\n"
+               f"steps     {info['steps']} ({info['episode_length']} per episode)\ncameras   {cams}\n"
+               f"arrays    " + ", ".join(f"{k} {v}" for k, v in info["arrays"].items()) + "\n"
+               f"object moves in {100 * info['object_motion_fraction']:.1f}% of steps\n"
+               f"disk      {info['disk_mb']} MB")
+
+
+@dataset_app.command("info")
+def dataset_info(
+    path: Annotated[Path, typer.Argument(help="Dataset folder.")],
+    as_json: Annotated[bool, typer.Option("--json", help="Print JSON instead of text.")] = False,
+    verify: Annotated[bool, typer.Option(help="Read every chunk to check for corruption.")] = False,
+) -> None:
+    """Episodes, steps, cameras, sizes and the fraction of steps in which an object moves."""
+    from vismpc.data.store import EpisodeStore
+
+    store = EpisodeStore.open(path)
+    if verify:
+        store.verify()
+    info = store.info()
+    typer.echo(json.dumps(info, indent=2)) if as_json else _print_info(info)
+
+
+@dataset_app.command("view")
+def dataset_view(
+    path: Annotated[Path, typer.Argument(help="Dataset folder.")],
+    episode: Annotated[int, typer.Option(help="Episode index.")] = 0,
+    out: Annotated[Optional[Path], typer.Option(help="GIF path (default: runs/view/<name>_ep<K>.gif).")] = None,
+    scale: Annotated[int, typer.Option(min=1, max=16, help="Pixel upscaling factor.")] = 3,
+) -> None:
+    """Write a GIF of one episode: every camera side by side, RGB above depth."""
+    from vismpc.data.store import EpisodeStore
+    from vismpc.viz import tile_episode, write_gif
+
+    store = EpisodeStore.open(path)
+    frames = tile_episode(store.episode(episode), store.camera_names, scale)
+    out = out or Path("runs/view") / f"{path.name.removesuffix('.zarr')}_ep{episode}.gif"
+    typer.echo(f"wrote {write_gif(out, frames)} ({len(frames)} frames)")
+
+
+@app.command()
+def demo(
+    out: Annotated[Path, typer.Option(help="Output folder.")] = Path("runs/demo"),
+    episodes: Annotated[int, typer.Option(min=1, help="Episodes to collect.")] = 16,
+    workers: Annotated[int, typer.Option(min=1, help="Parallel collection workers.")] = 2,
+    seed: Annotated[int, typer.Option(help="Seed.")] = 0,
+) -> None:
+    """The main job on its embedded default: collect a small top-down dataset, show it, write GIFs."""
+    from vismpc.data.collect import collect as run_collect
+    from vismpc.viz import tile_episode, write_gif
+
+    out.mkdir(parents=True, exist_ok=True)
+    store = run_collect("top-down", out / "dataset.zarr", episodes, 40, workers, seed)
+    _print_info(store.info())
+    for k in range(min(2, store.n_episodes)):
+        path = write_gif(out / f"episode{k}.gif", tile_episode(store.episode(k), store.camera_names))
+        typer.echo(f"wrote {path}")
+
+
+def main() -> None:
+    """Entry point: runs the app, turning user errors into one line on stderr and a non-zero exit."""
+    try:
+        app(standalone_mode=False)
+    except Exit as exc:
+        sys.exit(exc.exit_code)
+    except Abort:
+        print("vismpc: aborted", file=sys.stderr)
+        sys.exit(130)
+    except TyperException as exc:  # usage errors: unknown option, bad value, missing argument
+        if _DEBUG["on"]:
+            raise
+        message = exc.format_message() if hasattr(exc, "format_message") else str(exc)
+        print(f"vismpc: error: {message}", file=sys.stderr)
+        sys.exit(getattr(exc, "exit_code", 2))
+    except VismpcError as exc:
+        if _DEBUG["on"]:
+            raise
+        print(f"vismpc: error: {exc}", file=sys.stderr)
+        sys.exit(1)
+    except KeyboardInterrupt:
+        print("vismpc: interrupted", file=sys.stderr)
+        sys.exit(130)

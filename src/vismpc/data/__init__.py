@@ -1,0 +1,1 @@
+"""Datasets: the zarr episode store and autonomous random data collection."""

@@ -1,0 +1,231 @@
+"""Autonomous data collection: a scripted random pushing policy, episode rollout, parallel workers.
+
+The random policy follows both papers' scripted collectors: pushes in random directions with
+temporally correlated noise, biased towards the objects so that most episodes move one. It reads
+object positions from the simulator, as the papers' scripted collectors do; models never see them.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Iterator
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from vismpc.data.store import EpisodeStore
+from vismpc.envs import TabletopPushEnv, make_env
+from vismpc.envs.tabletop import variant_config
+from vismpc.errors import ConfigError, DatasetError
+
+
+@dataclass(frozen=True)
+class RandomPushConfig:
+    """Scripted random pushing: aim through a random point of an object, with correlated noise."""
+
+    p_aim: float = 0.85        # probability that a push segment aims at an object (else a random walk)
+    segment_steps: tuple[int, int] = (6, 14)  # push segment length range, steps
+    overshoot: float = 0.08    # metres beyond the object centre that an aimed push heads for
+    aim_jitter: float = 0.02   # std of the aim point around the object centre, metres
+    beta: float = 0.5          # noise filter n_t = beta * u_t + (1 - beta) * n_{t-1}
+    noise_scale: float = 0.35  # noise std as a fraction of max speed
+    speed: tuple[float, float] = (0.5, 1.0)  # commanded speed range, fraction of max speed
+
+
+class RandomPushPolicy:
+    """Stateful scripted policy; `act(env)` returns an action [2] for the current state."""
+
+    def __init__(self, config: RandomPushConfig, rng: np.random.Generator):
+        self.config, self.rng = config, rng
+        self.noise = np.zeros(2)
+        self.steps_left = 0
+        self.target: np.ndarray | None = None
+        self.speed = 1.0
+
+    def _new_segment(self, env: TabletopPushEnv) -> None:
+        c, rng = self.config, self.rng
+        self.steps_left = int(rng.integers(c.segment_steps[0], c.segment_steps[1] + 1))
+        self.speed = rng.uniform(*c.speed) * env.config.max_speed
+        pusher = env.data.qpos[:2]
+        if rng.uniform() < c.p_aim:
+            centres = env.object_poses()[:, :2]
+            centre = centres[rng.integers(len(centres))] + rng.normal(0, c.aim_jitter, 2)
+            direction = centre - pusher
+            direction /= np.linalg.norm(direction) + 1e-9
+            self.target = centre + c.overshoot * direction
+        else:
+            ws = env.config.workspace
+            self.target = rng.uniform(-ws, ws, size=2)
+
+    def act(self, env: TabletopPushEnv) -> np.ndarray:
+        c = self.config
+        if self.steps_left <= 0 or self.target is None:
+            self._new_segment(env)
+        self.steps_left -= 1
+        delta = self.target - env.data.qpos[:2]
+        dist = np.linalg.norm(delta)
+        if dist < 0.01:
+            self.steps_left = 0
+        desired = delta / (dist + 1e-9) * min(self.speed, dist / env.config.dt)
+        self.noise = c.beta * self.rng.normal(0, c.noise_scale * env.config.max_speed, 2) + (1 - c.beta) * self.noise
+        return np.clip(desired + self.noise, -env.config.max_speed, env.config.max_speed).astype(np.float32)
+
+
+def episode_seed(seed: int, index: int) -> int:
+    """The seed of episode `index`: independent of worker count and of resuming."""
+    return int(np.random.SeedSequence([seed, index]).generate_state(1, dtype=np.uint32)[0])
+
+
+def collect_episode(env: TabletopPushEnv, seed: int, length: int,
+                    policy: RandomPushConfig = RandomPushConfig()) -> dict[str, np.ndarray]:
+    """One episode of `length` frames; returns the store's arrays, each [length,...]."""
+    if length < 2:
+        raise ConfigError(f"episode length must be at least 2 frames, got {length}")
+    obs, info = env.reset(seed=seed)
+    pol = RandomPushPolicy(policy, np.random.default_rng(seed))
+    frames: dict[str, list] = {}
+
+    def record(o, i, action):
+        for cam, img in o["rgb"].items():
+            frames.setdefault(f"rgb/{cam}", []).append(img)
+        for cam, img in o.get("depth", {}).items():
+            frames.setdefault(f"depth/{cam}", []).append(img.astype(np.float16))
+        frames.setdefault("robot", []).append(o["robot"])
+        frames.setdefault("object_pose", []).append(i["object_pose"].astype(np.float32))
+        frames.setdefault("object_points", []).append(i["object_points"].astype(np.float32))
+        frames.setdefault("action", []).append(action)
+
+    for _ in range(length - 1):
+        action = pol.act(env)
+        record(obs, info, action)
+        obs, _, _, _, info = env.step(action)
+    record(obs, info, np.zeros(2, dtype=np.float32))
+    return {k: np.stack(v) for k, v in frames.items()}
+
+
+@dataclass(frozen=True)
+class CollectSettings:
+    """What defines a dataset's contents; a resumed run must match these exactly."""
+
+    env: str
+    length: int
+    seed: int
+    env_overrides: tuple[tuple[str, object], ...] = ()
+    policy: RandomPushConfig = RandomPushConfig()
+
+    def to_attrs(self) -> dict:
+        return {"env": self.env, "collection": {"length": self.length, "seed": self.seed,
+                                                 "env_overrides": dict(self.env_overrides),
+                                                 "policy": asdict(self.policy)}}
+
+
+def _open_or_create(out: Path, settings: CollectSettings) -> EpisodeStore:
+    attrs = settings.to_attrs()
+    if out.exists():
+        store = EpisodeStore.open(out, mode="a")
+        old = {"env": store.attrs.get("env"), "collection": store.attrs.get("collection")}
+        if old != json_roundtrip(attrs):
+            raise DatasetError(f"{out}: exists with other collection settings ({old['env']}, "
+                               f"{old['collection']}); use a new --out to collect different data")
+        return store
+    config = variant_config(settings.env, **dict(settings.env_overrides))
+    env = TabletopPushEnv(config)
+    try:
+        env.reset(seed=settings.seed)
+        store = EpisodeStore.create(
+            out, cameras=env.camera_params(), action_dim=2, robot_dim=4, n_objects=len(env.objects),
+            depth=config.depth, episode_length=settings.length, attrs={**attrs, "env_config": config.to_dict()})
+    finally:
+        env.close()
+    return store
+
+
+def json_roundtrip(d: dict) -> dict:
+    import json
+    return json.loads(json.dumps(d))
+
+
+class EpisodeWorker:
+    """Holds one env and collects episodes by index (used inline and as a Ray actor)."""
+
+    def __init__(self, settings: CollectSettings):
+        self.settings = settings
+        self.env = make_env(settings.env, **dict(settings.env_overrides))
+
+    def run(self, index: int) -> tuple[int, int, dict[str, np.ndarray]]:
+        seed = episode_seed(self.settings.seed, index)
+        return index, seed, collect_episode(self.env, seed, self.settings.length, self.settings.policy)
+
+
+def _episodes_inline(settings: CollectSettings, indices: list[int]) -> Iterator[tuple[int, int, dict]]:
+    worker = EpisodeWorker(settings)
+    try:
+        for i in indices:
+            yield worker.run(i)
+    finally:
+        worker.env.close()
+
+
+def _episodes_ray(settings: CollectSettings, indices: list[int], workers: int,
+                  ray_address: str | None) -> Iterator[tuple[int, int, dict]]:
+    """Episodes from Ray actors, yielded in index order (so the store equals a sequential run)."""
+    import ray
+
+    if not ray.is_initialized():
+        env_vars = {"MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"), "LP_NUM_THREADS": "1"}
+        kwargs = {"address": ray_address} if ray_address else {"num_cpus": workers, "include_dashboard": False}
+        ray.init(**kwargs, log_to_driver=False, configure_logging=False,
+                 runtime_env={"env_vars": env_vars})
+    actor_cls = ray.remote(num_cpus=1)(EpisodeWorker)
+    actors = [actor_cls.remote(settings) for _ in range(workers)]
+    pending: dict = {}
+    queue = list(indices)
+    done: dict[int, tuple] = {}
+    next_to_yield = 0
+    free = list(actors)
+    try:
+        while next_to_yield < len(indices):
+            while free and queue:
+                actor = free.pop()
+                pending[actor.run.remote(queue.pop(0))] = actor
+            ready, _ = ray.wait(list(pending), num_returns=1)
+            for ref in ready:
+                free.append(pending.pop(ref))
+                index, seed, ep = ray.get(ref)
+                done[index] = (index, seed, ep)
+            while next_to_yield < len(indices) and indices[next_to_yield] in done:
+                yield done.pop(indices[next_to_yield])
+                next_to_yield += 1
+    finally:
+        for actor in actors:
+            ray.kill(actor)
+
+
+def collect(env: str, out: str | Path, episodes: int, length: int = 40, workers: int = 1, seed: int = 0,
+            ray_address: str | None = None, env_overrides: dict | None = None, progress: bool = True) -> EpisodeStore:
+    """Collects random-policy episodes into `out`, resuming an interrupted run of the same settings.
+
+    Finishes with exactly `episodes` episodes, none duplicated: episode i always has the seed
+    `episode_seed(seed, i)`, whichever worker collects it.
+    """
+    if episodes < 1 or length < 2 or workers < 1:
+        raise ConfigError(f"need episodes >= 1, length >= 2, workers >= 1 (got {episodes}, {length}, {workers})")
+    variant_config(env, **(env_overrides or {}))  # fails fast on an unknown env or option
+    settings = CollectSettings(env, length, seed, tuple(sorted((env_overrides or {}).items())))
+    out = Path(out)
+    store = _open_or_create(out, settings)
+    if store.n_episodes > episodes:
+        raise DatasetError(f"{out}: already holds {store.n_episodes} episodes, more than the {episodes} asked for")
+    todo = list(range(store.n_episodes, episodes))
+    if not todo:
+        return store
+    source = (_episodes_ray(settings, todo, workers, ray_address) if workers > 1 or ray_address
+              else _episodes_inline(settings, todo))
+    with tqdm(total=episodes, initial=store.n_episodes, unit="ep", desc=f"collect {env}", disable=not progress,
+              dynamic_ncols=True) as bar:
+        for index, ep_seed, ep in source:
+            store.append(ep, seed=ep_seed)
+            bar.update(1)
+    return store

@@ -1,0 +1,249 @@
+"""The zarr v3 episode store: per-step arrays flattened over episodes, plus `meta/episode_ends`.
+
+Layout (N steps in all, E episodes, O objects):
+  data/rgb/<camera>      [N,h,w,3] uint8
+  data/depth/<camera>    [N,h,w]   float16, metres along the optical axis
+  data/action            [N,A]     float32, action[t] is taken after frame t (0 on an episode's last frame)
+  data/robot             [N,R]     float32, pusher (x, y, vx, vy)
+  data/object_pose       [N,O,7]   float32, ground truth (x, y, z, qw, qx, qy, qz): evaluation only
+  data/object_points     [N,O,4,3] float32, ground-truth world points on each object: evaluation only
+  meta/episode_ends      [E]       int64, exclusive end step of each episode
+  meta/episode_seeds     [E]       int64, seed each episode was collected with
+Root attributes: schema version, env config, camera parameters, collection settings.
+
+Durability: an append writes every data array first and `episode_ends` last, with chunks of one
+episode; zarr writes each file atomically. Data past the last committed end is invisible on read and
+dropped when the store is reopened for appending, so a crash loses at most the episode in flight.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import zarr
+
+from vismpc.errors import DatasetError
+
+SCHEMA_VERSION = 1
+STORE_KIND = "vismpc-episodes"
+GROUND_TRUTH_KEYS = ("object_pose", "object_points")
+_UNCOMMITTED = -1  # fill value of meta arrays: a slot whose write never finished
+
+
+def _array_specs(cameras: list[dict], action_dim: int, robot_dim: int, n_objects: int,
+                 depth: bool) -> dict[str, tuple[tuple[int, ...], str]]:
+    """Per-step array name -> (shape of one step, dtype)."""
+    specs = {}
+    for cam in cameras:
+        specs[f"rgb/{cam['name']}"] = ((cam["height"], cam["width"], 3), "uint8")
+        if depth:
+            specs[f"depth/{cam['name']}"] = ((cam["height"], cam["width"]), "float16")
+    specs["action"] = ((action_dim,), "float32")
+    specs["robot"] = ((robot_dim,), "float32")
+    specs["object_pose"] = ((n_objects, 7), "float32")
+    specs["object_points"] = ((n_objects, 4, 3), "float32")
+    return specs
+
+
+class EpisodeStore:
+    """A dataset of episodes on disk. Create with `create`, open with `open`; append with `append`."""
+
+    def __init__(self, path: Path, group: zarr.Group, writable: bool):
+        self.path, self._group, self.writable = path, group, writable
+        self.attrs = dict(group.attrs)
+        self.specs = {k: (tuple(v[0]), v[1]) for k, v in self.attrs["arrays"].items()}
+        self._arrays = {k: self._node(f"data/{k}") for k in self.specs}
+        self._ends = self._node("meta/episode_ends")
+        self._seeds = self._node("meta/episode_seeds")
+        self._validate()
+        self.episode_ends = self._committed_ends()
+
+    # ---- construction ------------------------------------------------------------------------
+    @classmethod
+    def create(cls, path: str | Path, *, cameras: list[dict], action_dim: int, robot_dim: int, n_objects: int,
+               depth: bool, episode_length: int, attrs: dict) -> "EpisodeStore":
+        """A new, empty store; `attrs` (JSON-able: env config, collection settings) is kept with it."""
+        path = Path(path)
+        if path.exists():
+            raise DatasetError(f"{path}: already exists; open it to append or choose another path")
+        specs = _array_specs(cameras, action_dim, robot_dim, n_objects, depth)
+        group = zarr.open_group(str(path), mode="w-", zarr_format=3)
+        for name, (shape, dtype) in specs.items():
+            group.create_array(f"data/{name}", shape=(0, *shape), chunks=(episode_length, *shape), dtype=dtype,
+                               fill_value=0)
+        for name in ("episode_ends", "episode_seeds"):
+            group.create_array(f"meta/{name}", shape=(0,), chunks=(4096,), dtype="int64", fill_value=_UNCOMMITTED)
+        group.attrs.update({"schema_version": SCHEMA_VERSION, "kind": STORE_KIND, "cameras": cameras,
+                            "arrays": {k: [list(s), d] for k, (s, d) in specs.items()},
+                            "episode_length": episode_length, "ground_truth_keys": list(GROUND_TRUTH_KEYS),
+                            **json.loads(json.dumps(attrs))})
+        return cls(path, group, writable=True)
+
+    @classmethod
+    def open(cls, path: str | Path, mode: str = "r") -> "EpisodeStore":
+        """Opens and validates a store ('r' read-only, 'a' to append: drops uncommitted data first)."""
+        path = Path(path)
+        if not path.exists():
+            raise DatasetError(f"{path}: no such dataset")
+        if not path.is_dir():
+            raise DatasetError(f"{path}: is a file, not a vismpc dataset folder")
+        if not (path / "zarr.json").is_file():
+            raise DatasetError(f"{path}: not a zarr v3 store (no zarr.json); not a vismpc dataset")
+        try:
+            group = zarr.open_group(str(path), mode="r+" if mode == "a" else "r", zarr_format=3)
+            attrs = dict(group.attrs)
+        except Exception as exc:  # zarr raises many kinds on bad metadata
+            raise DatasetError(f"{path}/zarr.json: unreadable zarr metadata ({type(exc).__name__}: {exc})") from exc
+        if attrs.get("kind") != STORE_KIND:
+            raise DatasetError(f"{path}: a zarr store but not a vismpc dataset (no kind={STORE_KIND!r} attribute)")
+        if attrs.get("schema_version") != SCHEMA_VERSION:
+            raise DatasetError(f"{path}: schema version {attrs.get('schema_version')!r}, this vismpc reads "
+                               f"version {SCHEMA_VERSION}")
+        store = cls(path, group, writable=mode == "a")
+        if mode == "a":
+            store._drop_uncommitted()
+        return store
+
+    def _node(self, name: str) -> zarr.Array:
+        try:
+            return self._group[name]
+        except Exception as exc:
+            raise DatasetError(f"{self.path}/{name}: missing or unreadable ({type(exc).__name__}: {exc})") from exc
+
+    # ---- validation and recovery -------------------------------------------------------------
+    def _validate(self) -> None:
+        for name, (shape, dtype) in self.specs.items():
+            arr = self._arrays[name]
+            if tuple(arr.shape[1:]) != shape or str(arr.dtype) != dtype:
+                raise DatasetError(f"{self.path}/data/{name}: expected [N,{','.join(map(str, shape))}] {dtype}, "
+                                   f"found {list(arr.shape)} {arr.dtype}")
+        for arr, name in ((self._ends, "episode_ends"), (self._seeds, "episode_seeds")):
+            if arr.ndim != 1 or str(arr.dtype) != "int64":
+                raise DatasetError(f"{self.path}/meta/{name}: expected [E] int64, found {list(arr.shape)} {arr.dtype}")
+
+    def _committed_ends(self) -> np.ndarray:
+        """episode_ends without trailing slots a crash left unwritten; anything else invalid is corruption."""
+        ends = self._read(self._ends, slice(None), "meta/episode_ends")
+        n_seeds = int(np.sum(self._read(self._seeds, slice(None), "meta/episode_seeds") != _UNCOMMITTED))
+        valid = len(ends)
+        while valid and ends[valid - 1] == _UNCOMMITTED:
+            valid -= 1
+        ends = ends[:valid]
+        n_data = min(a.shape[0] for a in self._arrays.values())
+        if valid and (np.any(np.diff(ends) <= 0) or ends[0] <= 0 or ends[-1] > n_data or n_seeds < valid):
+            raise DatasetError(f"{self.path}/meta/episode_ends: inconsistent with the data ({valid} episodes ending "
+                               f"at {int(ends[-1])}, {n_data} steps stored); the dataset is corrupt")
+        return ends.astype(np.int64)
+
+    def _drop_uncommitted(self) -> None:
+        """Truncates every array to the committed episodes (after a crash mid-append)."""
+        n = self.n_steps
+        e = len(self.episode_ends)
+        for arr in self._arrays.values():
+            if arr.shape[0] != n:
+                arr.resize((n, *arr.shape[1:]))
+        for arr in (self._ends, self._seeds):
+            if arr.shape[0] != e:
+                arr.resize((e,))
+        for partial in self.path.rglob("*.partial"):  # leftovers of writes killed mid-file
+            partial.unlink(missing_ok=True)
+
+    def _read(self, arr: zarr.Array, sel, name: str) -> np.ndarray:
+        try:
+            return np.asarray(arr[sel])
+        except Exception as exc:
+            raise DatasetError(f"{self.path}/{name}: corrupt or truncated chunk "
+                               f"({type(exc).__name__}: {exc})") from exc
+
+    # ---- reading -----------------------------------------------------------------------------
+    @property
+    def n_episodes(self) -> int:
+        return len(self.episode_ends)
+
+    @property
+    def n_steps(self) -> int:
+        return int(self.episode_ends[-1]) if len(self.episode_ends) else 0
+
+    @property
+    def camera_names(self) -> list[str]:
+        return [c["name"] for c in self.attrs["cameras"]]
+
+    @property
+    def episode_seeds(self) -> np.ndarray:
+        return self._read(self._seeds, slice(0, self.n_episodes), "meta/episode_seeds")
+
+    def episode_slice(self, k: int) -> slice:
+        if not 0 <= k < self.n_episodes:
+            raise DatasetError(f"{self.path}: episode {k} out of range (dataset has {self.n_episodes})")
+        start = int(self.episode_ends[k - 1]) if k > 0 else 0
+        return slice(start, int(self.episode_ends[k]))
+
+    def episode(self, k: int, keys: list[str] | None = None) -> dict[str, np.ndarray]:
+        """Episode k's arrays, keyed like the layout without 'data/' (e.g. 'rgb/top'), each [T,...]."""
+        sl = self.episode_slice(k)
+        return {name: self._read(self._arrays[name], sl, f"data/{name}") for name in (keys or self.specs)}
+
+    def array(self, name: str) -> np.ndarray:
+        """All committed steps of one array [N,...]."""
+        if name not in self._arrays:
+            raise DatasetError(f"{self.path}: no array {name!r}; it has {', '.join(self.specs)}")
+        return self._read(self._arrays[name], slice(0, self.n_steps), f"data/{name}")
+
+    def verify(self) -> None:
+        """Reads every committed chunk: raises DatasetError naming the first corrupt one."""
+        for k in range(self.n_episodes):
+            self.episode(k)
+
+    # ---- writing -----------------------------------------------------------------------------
+    def append(self, episode: dict[str, np.ndarray], seed: int) -> None:
+        """Appends one episode (every array [T,...] with equal T), durable once this returns."""
+        if not self.writable:
+            raise DatasetError(f"{self.path}: opened read-only")
+        missing = set(self.specs) - set(episode)
+        if missing:
+            raise DatasetError(f"episode lacks arrays {sorted(missing)}")
+        lengths = {len(episode[k]) for k in self.specs}
+        if len(lengths) != 1 or 0 in lengths:
+            raise DatasetError(f"episode arrays differ in length or are empty: {sorted(lengths)}")
+        for name, (shape, dtype) in self.specs.items():
+            if tuple(np.shape(episode[name])[1:]) != shape:
+                raise DatasetError(f"episode array {name}: expected [T,{','.join(map(str, shape))}], "
+                                   f"got {list(np.shape(episode[name]))}")
+        t = lengths.pop()
+        start, e = self.n_steps, self.n_episodes
+        for name, (shape, dtype) in self.specs.items():
+            arr = self._arrays[name]
+            arr.resize((start + t, *shape))
+            arr[start:start + t] = np.asarray(episode[name]).astype(dtype, copy=False)
+        self._seeds.resize((e + 1,))
+        self._seeds[e] = seed
+        self._ends.resize((e + 1,))
+        self._ends[e] = start + t  # the commit point
+        self.episode_ends = np.append(self.episode_ends, start + t)
+
+    # ---- summary -----------------------------------------------------------------------------
+    def object_motion_fraction(self, pos_tol: float = 0.002, angle_tol_deg: float = 1.0) -> float:
+        """Fraction of transitions in which any object moved > pos_tol metres or turned > angle_tol."""
+        pose = self.array("object_pose").astype(np.float64)
+        moved, total = 0, 0
+        for k in range(self.n_episodes):
+            p = pose[self.episode_slice(k)]
+            dpos = np.linalg.norm(np.diff(p[..., :3], axis=0), axis=-1)
+            dot = np.abs(np.sum(p[1:, :, 3:] * p[:-1, :, 3:], axis=-1)).clip(0, 1)
+            dang = np.degrees(2 * np.arccos(dot))
+            moved += int(np.sum(np.any((dpos > pos_tol) | (dang > angle_tol_deg), axis=-1)))
+            total += len(p) - 1
+        return moved / total if total else 0.0
+
+    def info(self) -> dict:
+        """A JSON-able summary: episodes, steps, cameras, sizes, object-motion fraction."""
+        size = sum(f.stat().st_size for f in self.path.rglob("*") if f.is_file())
+        return {"path": str(self.path), "episodes": self.n_episodes, "steps": self.n_steps,
+                "env": self.attrs.get("env"), "cameras": [
+                    {"name": c["name"], "height": c["height"], "width": c["width"]} for c in self.attrs["cameras"]],
+                "arrays": {k: [*s] for k, (s, _) in self.specs.items()},
+                "episode_length": self.attrs.get("episode_length"),
+                "object_motion_fraction": round(self.object_motion_fraction(), 4),
+                "disk_mb": round(size / 2**20, 2)}

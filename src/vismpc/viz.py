@@ -1,0 +1,49 @@
+"""Pictures for people: camera tiles, depth colouring, GIF writing."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import imageio.v3 as iio
+import numpy as np
+from matplotlib import colormaps
+
+from vismpc.errors import ConfigError
+
+
+def colorize_depth(depth: np.ndarray, lo: float | None = None, hi: float | None = None) -> np.ndarray:
+    """[...,h,w] depth in metres -> [...,h,w,3] uint8 (viridis, near = bright)."""
+    d = np.asarray(depth, dtype=np.float32)
+    lo = float(np.nanmin(d)) if lo is None else lo
+    hi = float(np.nanmax(d)) if hi is None else hi
+    t = 1.0 - np.clip((d - lo) / max(hi - lo, 1e-6), 0.0, 1.0)
+    return (colormaps["viridis"](t)[..., :3] * 255).astype(np.uint8)
+
+
+def upscale(images: np.ndarray, factor: int) -> np.ndarray:
+    """[...,h,w,C] -> [...,h*f,w*f,C] by pixel repetition (keeps pixels crisp)."""
+    return images.repeat(factor, axis=-3).repeat(factor, axis=-2)
+
+
+def tile_episode(episode: dict[str, np.ndarray], cameras: list[str], scale: int = 3) -> np.ndarray:
+    """Frames [T,H,W,3]: one column per camera, RGB on top and coloured depth below when present."""
+    columns = []
+    for cam in cameras:
+        rows = [episode[f"rgb/{cam}"]]
+        if f"depth/{cam}" in episode:
+            rows.append(colorize_depth(episode[f"depth/{cam}"]))
+        columns.append(np.concatenate(rows, axis=1))
+    pad = np.full((*columns[0].shape[:2], 2, 3), 255, np.uint8)
+    tiled = np.concatenate([x for c in columns for x in (c, pad)][:-1], axis=2)
+    return upscale(tiled, scale)
+
+
+def write_gif(path: str | Path, frames: np.ndarray, fps: float = 10.0) -> Path:
+    """Writes frames [T,H,W,3] uint8 as a looping GIF; creates the parent folder."""
+    frames = np.asarray(frames)
+    if frames.ndim != 4 or frames.shape[-1] != 3 or frames.dtype != np.uint8:
+        raise ConfigError(f"GIF frames must be [T,H,W,3] uint8, got {list(frames.shape)} {frames.dtype}")
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    iio.imwrite(path, frames, duration=1000.0 / fps, loop=0)
+    return path
