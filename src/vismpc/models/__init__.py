@@ -1,0 +1,1 @@
+"""World models: one file per model family, each implementing vismpc.control.WorldModel."""
