@@ -177,9 +177,9 @@ class TabletopPushEnv(gym.Env):
         s = self.config.max_speed
         self.action_space = gym.spaces.Box(-s, s, shape=(2,), dtype=np.float32)
         spaces = {"rgb": gym.spaces.Dict({n: gym.spaces.Box(0, 255, (h, w, 3), np.uint8) for n in self.camera_names}),
-                  "robot": gym.spaces.Box(-np.inf, np.inf, (4,), np.float32)}
+                  "robot": gym.spaces.Box(-10.0, 10.0, (4,), np.float32)}
         if self.config.depth:
-            spaces["depth"] = gym.spaces.Dict({n: gym.spaces.Box(0.0, np.inf, (h, w), np.float32)
+            spaces["depth"] = gym.spaces.Dict({n: gym.spaces.Box(0.0, 100.0, (h, w), np.float32)
                                                for n in self.camera_names})
         self.observation_space = gym.spaces.Dict(spaces)
         self.model: mujoco.MjModel | None = None

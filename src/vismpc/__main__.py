@@ -1,0 +1,5 @@
+"""`python -m vismpc` is the `vismpc` command."""
+
+from vismpc.cli import main
+
+main()

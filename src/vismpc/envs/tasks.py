@@ -1,0 +1,69 @@
+"""Init/goal task sampling and pose error, per the keypoint paper's protocol (§9.2).
+
+A goal is made by applying random control for 15 steps from the initial state; pairs whose object
+moved too little in translation or in rotation are rejected. Errors come from simulator ground truth.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from vismpc.envs.tabletop import EnvState, TabletopPushEnv
+from vismpc.errors import ConfigError
+
+
+@dataclass
+class PushTask:
+    """One init/goal pair: exact simulator states, the goal observation and both object poses [O,7]."""
+
+    seed: int
+    init_state: EnvState
+    goal_state: EnvState
+    goal_obs: dict
+    init_pose: np.ndarray
+    goal_pose: np.ndarray
+
+    def displacement(self, obj: int = 0) -> tuple[float, float]:
+        """(cm, degrees) between the initial and goal pose of object `obj`."""
+        return pose_error(self.init_pose[obj], self.goal_pose[obj])
+
+
+def rotation_angle_deg(q_a: np.ndarray, q_b: np.ndarray) -> float:
+    """Angle in degrees of the relative rotation between unit quaternions (w, x, y, z)."""
+    dot = abs(float(np.dot(q_a, q_b)) / (np.linalg.norm(q_a) * np.linalg.norm(q_b)))
+    return float(np.degrees(2.0 * np.arccos(min(1.0, dot))))
+
+
+def pose_error(pose: np.ndarray, goal: np.ndarray) -> tuple[float, float]:
+    """Position error in cm (x-y plane) and rotation error in degrees between poses [7]."""
+    pos_cm = 100.0 * float(np.linalg.norm(np.asarray(pose[:2]) - np.asarray(goal[:2])))
+    return pos_cm, rotation_angle_deg(np.asarray(pose[3:7]), np.asarray(goal[3:7]))
+
+
+def sample_task(env: TabletopPushEnv, seed: int, goal_steps: int = 15, min_pos_cm: float = 3.0,
+                min_angle_deg: float = 10.0, max_tries: int = 200, obj: int = 0) -> PushTask:
+    """Samples an init/goal pair: reset, random pushing for `goal_steps`, reject if too close.
+
+    Deterministic in `seed`; the env is left at the initial state of the returned task.
+    """
+    from vismpc.data.collect import RandomPushConfig, RandomPushPolicy  # the collector's random control
+
+    rng = np.random.default_rng(seed)
+    for _ in range(max_tries):
+        task_seed = int(rng.integers(2**31))
+        env.reset(seed=task_seed)
+        init_state, init_pose = env.get_state(), env.object_poses()
+        policy = RandomPushPolicy(RandomPushConfig(p_aim=1.0), np.random.default_rng(task_seed))
+        obs = None
+        for _ in range(goal_steps):
+            obs, *_ = env.step(policy.act(env))
+        goal_pose = env.object_poses()
+        pos_cm, angle_deg = pose_error(init_pose[obj], goal_pose[obj])
+        if pos_cm >= min_pos_cm and angle_deg >= min_angle_deg:
+            task = PushTask(task_seed, init_state, env.get_state(), obs, init_pose, goal_pose)
+            env.set_state(init_state)
+            return task
+    raise ConfigError(f"no init/goal pair moved the object by >= {min_pos_cm} cm and >= {min_angle_deg} deg "
+                      f"in {max_tries} tries; lower the thresholds")

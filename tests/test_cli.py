@@ -1,0 +1,77 @@
+import sys
+
+import pytest
+
+from vismpc.cli import main
+
+
+def run_cli(monkeypatch, capsys, *args):
+    monkeypatch.setattr(sys, "argv", ["vismpc", *args])
+    code = 0
+    try:
+        main()
+    except SystemExit as exc:
+        code = exc.code or 0
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+@pytest.fixture(scope="module")
+def small_dataset(tmp_path_factory):
+    from vismpc.data.collect import collect
+
+    path = tmp_path_factory.mktemp("cli") / "d.zarr"
+    collect("top-down", path, 2, 5, seed=0, env_overrides={"height": 16, "width": 16}, progress=False)
+    return path
+
+
+@pytest.mark.parametrize("args, message", [
+    (["collect", "--env", "nope", "--episodes", "1"], "unknown env 'nope'"),
+    (["collect", "--episodes", "0"], "Invalid value for '--episodes'"),
+    (["collect", "--length", "x"], "Invalid value for '--length'"),
+    (["collect", "--bogus"], "No such option: --bogus"),
+    (["collect", "--set", "height"], "is not key=value"),
+    (["collect", "--set", "colour=red", "--episodes", "1"], "unknown env option"),
+    (["dataset", "info", "/definitely/missing.zarr"], "no such dataset"),
+    (["dataset", "info"], "Missing argument"),
+    (["dataset", "view", "/definitely/missing.zarr"], "no such dataset"),
+    (["frobnicate"], "No such command"),
+])
+def test_bad_input_prints_one_line_and_fails(monkeypatch, capsys, args, message):
+    code, out, err = run_cli(monkeypatch, capsys, *args)
+    assert code != 0
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("vismpc: error:") and message in lines[0], err
+    assert "Traceback" not in err + out
+
+
+def test_dataset_errors_name_the_file(monkeypatch, capsys, small_dataset, tmp_path):
+    bad = tmp_path / "bad.zarr"
+    bad.mkdir()
+    (bad / "zarr.json").write_text("{oops")
+    code, _, err = run_cli(monkeypatch, capsys, "dataset", "info", str(bad))
+    assert code == 1 and f"{bad}/zarr.json" in err and len(err.strip().splitlines()) == 1
+    code, _, err = run_cli(monkeypatch, capsys, "dataset", "view", str(small_dataset), "--episode", "7")
+    assert code == 1 and "episode 7 out of range (dataset has 2)" in err
+    code, _, err = run_cli(monkeypatch, capsys, "collect", "--out", str(small_dataset), "--episodes", "3")
+    assert code == 1 and "other collection settings" in err
+
+
+def test_info_and_view(monkeypatch, capsys, small_dataset, tmp_path):
+    code, out, _ = run_cli(monkeypatch, capsys, "dataset", "info", str(small_dataset), "--verify")
+    assert code == 0 and "episodes  2" in out and "top 16x16" in out
+    gif = tmp_path / "v.gif"
+    code, out, _ = run_cli(monkeypatch, capsys, "dataset", "view", str(small_dataset), "--episode", "1",
+                           "--out", str(gif), "--scale", "2")
+    assert code == 0 and gif.exists()
+    import imageio.v3 as iio
+    frames = iio.imread(gif)
+    # 5 frames; two cameras side by side (+2 px gap), RGB above depth, each 16 px scaled by 2
+    assert frames.shape[0] == 5 and frames.shape[1] == 2 * 32 and frames.shape[2] == (2 * 16 + 2) * 2
+
+
+def test_help_everywhere(monkeypatch, capsys):
+    for args in (["--help"], ["collect", "--help"], ["dataset", "info", "--help"], ["dataset", "view", "--help"],
+                 ["demo", "--help"], ["envs", "--help"]):
+        code, out, _ = run_cli(monkeypatch, capsys, *args)
+        assert code == 0 and "Usage" in out
