@@ -49,17 +49,23 @@ def test_uncommitted_data_is_invisible_then_dropped(dataset, tmp_path):
     path = _copy(dataset, tmp_path / "c.zarr")
     store = EpisodeStore.open(path, mode="a")
     ep = store.episode(0)
-    # simulate a crash after the data arrays of a 4th episode were written, before episode_ends
+    # simulate a crash after the data and the seed of a 4th episode were written, before episode_ends
     for name, arr in store._arrays.items():
-        arr.resize((arr.shape[0] + 6, *arr.shape[1:]))
-        arr[18:24] = ep[name]
-    store._ends.resize((4,))  # resized but never written: the slot holds the fill value
+        arr.resize((max(arr.shape[0], 24), *arr.shape[1:]))
+        arr[18:24] = np.flip(ep[name], axis=0)
+    store._seeds.resize((max(store._seeds.shape[0], 4),))
+    store._seeds[3] = 12345
+    (path / "data/action/c").mkdir(exist_ok=True)
+    (path / "data/action/c/junk.partial").write_bytes(b"half a chunk")  # a write killed mid-file
     reader = EpisodeStore.open(path)
-    assert reader.n_episodes == 3 and reader.n_steps == 18
+    assert reader.n_episodes == 3 and reader.n_steps == 18 and len(reader.array("action")) == 18
     appender = EpisodeStore.open(path, mode="a")
-    assert all(a.shape[0] == 18 for a in appender._arrays.values())
+    assert not list(path.rglob("*.partial"))
     appender.append(ep, seed=1)
-    assert EpisodeStore.open(path).n_episodes == 4
+    again = EpisodeStore.open(path)
+    assert again.n_episodes == 4 and again.episode_seeds.tolist()[3] == 1
+    for name in ep:
+        np.testing.assert_array_equal(again.episode(3)[name], ep[name])
 
 
 def test_append_rejects_bad_episodes(dataset, tmp_path):

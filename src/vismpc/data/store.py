@@ -12,8 +12,9 @@ Layout (N steps in all, E episodes, O objects):
 Root attributes: schema version, env config, camera parameters, collection settings.
 
 Durability: an append writes every data array first and `episode_ends` last, with chunks of one
-episode; zarr writes each file atomically. Data past the last committed end is invisible on read and
-dropped when the store is reopened for appending, so a crash loses at most the episode in flight.
+episode; zarr writes each file atomically. Arrays grow by doubling, so they usually hold more rows
+than are committed; rows past the last committed end (and meta slots holding the fill value -1) are
+invisible on read and overwritten by the next append, so a crash loses at most the episode in flight.
 """
 
 from __future__ import annotations
@@ -30,6 +31,12 @@ SCHEMA_VERSION = 1
 STORE_KIND = "vismpc-episodes"
 GROUND_TRUTH_KEYS = ("object_pose", "object_points")
 _UNCOMMITTED = -1  # fill value of meta arrays: a slot whose write never finished
+
+
+def _ensure_capacity(arr: zarr.Array, rows: int) -> None:
+    """Grows an array's first axis to hold `rows`, doubling so that resizes stay rare."""
+    if arr.shape[0] < rows:
+        arr.resize((max(rows, 2 * arr.shape[0], arr.chunks[0]), *arr.shape[1:]))
 
 
 def _array_specs(cameras: list[dict], action_dim: int, robot_dim: int, n_objects: int,
@@ -124,31 +131,29 @@ class EpisodeStore:
                 raise DatasetError(f"{self.path}/meta/{name}: expected [E] int64, found {list(arr.shape)} {arr.dtype}")
 
     def _committed_ends(self) -> np.ndarray:
-        """episode_ends without trailing slots a crash left unwritten; anything else invalid is corruption."""
+        """The committed episode ends: the prefix before the first unwritten (fill value) slot."""
         ends = self._read(self._ends, slice(None), "meta/episode_ends")
-        n_seeds = int(np.sum(self._read(self._seeds, slice(None), "meta/episode_seeds") != _UNCOMMITTED))
-        valid = len(ends)
-        while valid and ends[valid - 1] == _UNCOMMITTED:
-            valid -= 1
+        seeds = self._read(self._seeds, slice(None), "meta/episode_seeds")
+        unwritten = np.flatnonzero(ends == _UNCOMMITTED)
+        valid = int(unwritten[0]) if len(unwritten) else len(ends)
         ends = ends[:valid]
         n_data = min(a.shape[0] for a in self._arrays.values())
-        if valid and (np.any(np.diff(ends) <= 0) or ends[0] <= 0 or ends[-1] > n_data or n_seeds < valid):
+        if valid and (np.any(np.diff(ends) <= 0) or ends[0] <= 0 or ends[-1] > n_data
+                      or np.any(seeds[:valid] == _UNCOMMITTED)):
             raise DatasetError(f"{self.path}/meta/episode_ends: inconsistent with the data ({valid} episodes ending "
                                f"at {int(ends[-1])}, {n_data} steps stored); the dataset is corrupt")
         return ends.astype(np.int64)
 
     def _drop_uncommitted(self) -> None:
-        """Truncates every array to the committed episodes (after a crash mid-append)."""
-        n = self.n_steps
-        e = len(self.episode_ends)
-        for arr in self._arrays.values():
-            if arr.shape[0] != n:
-                arr.resize((n, *arr.shape[1:]))
-        for arr in (self._ends, self._seeds):
-            if arr.shape[0] != e:
-                arr.resize((e,))
-        for partial in self.path.rglob("*.partial"):  # leftovers of writes killed mid-file
+        """Removes leftovers of a crash mid-append: files of killed writes and uncommitted meta slots.
+
+        Data rows past the committed end need no cleaning: the next append overwrites them."""
+        for partial in self.path.rglob("*.partial"):
             partial.unlink(missing_ok=True)
+        e = self.n_episodes
+        for arr, name in ((self._seeds, "meta/episode_seeds"), (self._ends, "meta/episode_ends")):
+            if arr.shape[0] > e:
+                arr[e:] = np.full(arr.shape[0] - e, _UNCOMMITTED, dtype=np.int64)
 
     def _read(self, arr: zarr.Array, sel, name: str) -> np.ndarray:
         try:
@@ -215,11 +220,11 @@ class EpisodeStore:
         start, e = self.n_steps, self.n_episodes
         for name, (shape, dtype) in self.specs.items():
             arr = self._arrays[name]
-            arr.resize((start + t, *shape))
+            _ensure_capacity(arr, start + t)
             arr[start:start + t] = np.asarray(episode[name]).astype(dtype, copy=False)
-        self._seeds.resize((e + 1,))
+        for arr in (self._seeds, self._ends):
+            _ensure_capacity(arr, e + 1)
         self._seeds[e] = seed
-        self._ends.resize((e + 1,))
         self._ends[e] = start + t  # the commit point
         self.episode_ends = np.append(self.episode_ends, start + t)
 
