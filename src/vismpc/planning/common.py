@@ -65,6 +65,8 @@ class PlannerBase:
     def assemble(self, cont: Tensor, disc_idx: Tensor | None) -> Tensor:
         """Full actions `[N,H,A]` from continuous values `[N,H,C]` and discrete choice indices
         `[N,H,D]` (indices into the spec's choice table)."""
+        if not self.disc.numel():  # all continuous, in order: nothing to assemble
+            return cont
         n, h = cont.shape[:2]
         out = torch.empty(n, h, self.spec.size, device=self.device, dtype=torch.float32)
         out[..., self.cont] = cont
