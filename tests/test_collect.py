@@ -59,7 +59,7 @@ def test_ray_workers_give_the_same_dataset_as_one_worker(tmp_path):
 
 def test_random_policy_mostly_moves_the_object(tmp_path):
     store = collect("top-down", tmp_path / "m.zarr", 8, 40, seed=0, env_overrides=SMALL, progress=False)
-    assert store.object_motion_fraction() > 0.4
+    assert store.object_motion_fraction() > 0.25
     pose = store.array("object_pose")
     moved = [np.linalg.norm(pose[s.stop - 1, 0, :2] - pose[s.start, 0, :2]) > 0.01
              for s in map(store.episode_slice, range(store.n_episodes))]

@@ -23,52 +23,65 @@ from vismpc.errors import ConfigError, DatasetError
 
 @dataclass(frozen=True)
 class RandomPushConfig:
-    """Scripted random pushing: aim through a random point of an object, with correlated noise."""
+    """Scripted random pushing: pick an object and a random spot to push it to, walk behind it, push."""
 
-    p_aim: float = 0.85        # probability that a push segment aims at an object (else a random walk)
-    segment_steps: tuple[int, int] = (6, 14)  # push segment length range, steps
-    overshoot: float = 0.08    # metres beyond the object centre that an aimed push heads for
-    aim_jitter: float = 0.02   # std of the aim point around the object centre, metres
+    p_aim: float = 0.85        # probability that a segment pushes an object (else a random walk)
+    segment_steps: tuple[int, int] = (15, 30)  # segment length range, steps
+    goal_range: float = 0.12   # push goals are uniform in [-goal_range, goal_range]^2 metres
+    standoff: float = 0.02     # distance behind the object's edge where a push starts, metres
+    overshoot: float = 0.03    # how far past the push goal the pusher heads, metres
     beta: float = 0.5          # noise filter n_t = beta * u_t + (1 - beta) * n_{t-1}
-    noise_scale: float = 0.35  # noise std as a fraction of max speed
-    speed: tuple[float, float] = (0.5, 1.0)  # commanded speed range, fraction of max speed
+    noise_scale: float = 0.2   # noise std as a fraction of max speed
+    speed: tuple[float, float] = (0.6, 1.0)  # pushing speed range, fraction of max speed
 
 
 class RandomPushPolicy:
-    """Stateful scripted policy; `act(env)` returns an action [2] for the current state."""
+    """Stateful scripted policy; `act(env)` returns an action [2] for the current state.
+
+    A push segment walks to a point behind a random object (opposite a random push goal), then
+    heads through the object to just past the goal; filtered Gaussian noise is added throughout.
+    """
 
     def __init__(self, config: RandomPushConfig, rng: np.random.Generator):
         self.config, self.rng = config, rng
         self.noise = np.zeros(2)
         self.steps_left = 0
-        self.target: np.ndarray | None = None
+        self.waypoints: list[np.ndarray] = []
         self.speed = 1.0
 
     def _new_segment(self, env: TabletopPushEnv) -> None:
         c, rng = self.config, self.rng
         self.steps_left = int(rng.integers(c.segment_steps[0], c.segment_steps[1] + 1))
         self.speed = rng.uniform(*c.speed) * env.config.max_speed
-        pusher = env.data.qpos[:2]
         if rng.uniform() < c.p_aim:
-            centres = env.object_poses()[:, :2]
-            centre = centres[rng.integers(len(centres))] + rng.normal(0, c.aim_jitter, 2)
-            direction = centre - pusher
+            k = int(rng.integers(len(env.objects)))
+            centre = env.object_poses()[k, :2]
+            goal = rng.uniform(-c.goal_range, c.goal_range, size=2)
+            direction = goal - centre
             direction /= np.linalg.norm(direction) + 1e-9
-            self.target = centre + c.overshoot * direction
+            clearance = env.footprint_radius(env.objects[k]) + c.standoff
+            behind = centre - direction * clearance
+            self.waypoints = [behind, goal + c.overshoot * direction]
+            offset = env.data.qpos[:2] - centre
+            if np.dot(offset, direction) > -0.5 * clearance:  # on the wrong side: walk around the object
+                side = np.array([-direction[1], direction[0]])
+                side *= np.sign(np.dot(offset, side)) or 1.0
+                self.waypoints.insert(0, centre + side * clearance)
         else:
             ws = env.config.workspace
-            self.target = rng.uniform(-ws, ws, size=2)
+            self.waypoints = [rng.uniform(-ws, ws, size=2)]
 
     def act(self, env: TabletopPushEnv) -> np.ndarray:
         c = self.config
-        if self.steps_left <= 0 or self.target is None:
+        if self.steps_left <= 0 or not self.waypoints:
             self._new_segment(env)
         self.steps_left -= 1
-        delta = self.target - env.data.qpos[:2]
+        delta = self.waypoints[0] - env.data.qpos[:2]
         dist = np.linalg.norm(delta)
         if dist < 0.01:
-            self.steps_left = 0
-        desired = delta / (dist + 1e-9) * min(self.speed, dist / env.config.dt)
+            self.waypoints.pop(0)
+        speed = self.speed if len(self.waypoints) == 1 else env.config.max_speed  # walk fast, push at random speed
+        desired = delta / (dist + 1e-9) * min(speed, dist / env.config.dt)
         self.noise = c.beta * self.rng.normal(0, c.noise_scale * env.config.max_speed, 2) + (1 - c.beta) * self.noise
         return np.clip(desired + self.noise, -env.config.max_speed, env.config.max_speed).astype(np.float32)
 

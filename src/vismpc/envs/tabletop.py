@@ -34,7 +34,7 @@ def top_down_cameras() -> tuple[CameraSpec, ...]:
 
 def angled_cameras() -> tuple[CameraSpec, ...]:
     """Two cameras on adjacent sides of the table, looking down at 45 degrees."""
-    d = 0.62
+    d = 0.48
     return (CameraSpec("angled_south", (0.0, -d, d)), CameraSpec("angled_east", (d, 0.0, d)))
 
 
@@ -114,7 +114,7 @@ def scene_xml(config: EnvConfig, objects: tuple[ObjectSpec, ...]) -> str:
     <headlight ambient="0.45 0.45 0.45" diffuse="0.5 0.5 0.5" specular="0 0 0"/></visual>
   <worldbody>
     <light pos="0.3 -0.3 1.5" dir="-0.2 0.2 -1" directional="true" castshadow="false" diffuse="0.4 0.4 0.4"/>
-    <geom name="table" type="plane" size="0.6 0.6 0.01" rgba="0.45 0.42 0.4 1" contype="1" conaffinity="1"
+    <geom name="table" type="plane" size="3 3 0.01" rgba="0.45 0.42 0.4 1" contype="1" conaffinity="1"
           friction="0.5 0.005 0.0001"/>
     <body name="pusher" pos="0 0 {PUSHER_HALF_HEIGHT + 0.004}">
       <joint name="pusher_x" type="slide" axis="1 0 0" range="{-ws} {ws}" limited="true" damping="0.1"/>
@@ -324,7 +324,8 @@ class TabletopPushEnv(gym.Env):
                 "pusher": self.data.qpos[:2].copy()}
 
     # ---- initial configuration ---------------------------------------------------------------
-    def _footprint_radius(self, obj: ObjectSpec) -> float:
+    def footprint_radius(self, obj: ObjectSpec) -> float:
+        """Radius (m) of the circle around the object's origin that holds its footprint."""
         return max(np.hypot(abs(p.offset[0]) + p.half[0], abs(p.offset[1]) + p.half[1]) for p in obj.parts)
 
     def _place_objects(self, rng: np.random.Generator) -> None:
@@ -332,7 +333,7 @@ class TabletopPushEnv(gym.Env):
         placed: list[tuple[np.ndarray, float]] = []
         r_max = self.config.object_range
         for k, obj in enumerate(self.objects):
-            radius = self._footprint_radius(obj)
+            radius = self.footprint_radius(obj)
             for attempt in range(200):
                 spread = r_max if attempt < 100 else self.config.workspace - radius
                 xy = rng.uniform(-spread, spread, size=2)
@@ -346,7 +347,7 @@ class TabletopPushEnv(gym.Env):
     def _place_pusher(self, rng: np.random.Generator) -> None:
         """A random pusher position in the workspace, clear of every object."""
         ws = self.config.workspace - PUSHER_RADIUS
-        centres = [(self.data.qpos[a:a + 2].copy(), self._footprint_radius(o))
+        centres = [(self.data.qpos[a:a + 2].copy(), self.footprint_radius(o))
                    for a, o in zip(self._obj_qpos, self.objects)]
         for _ in range(500):
             xy = rng.uniform(-ws, ws, size=2)
