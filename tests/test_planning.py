@@ -232,7 +232,7 @@ def reference_mppi(objective, n, m, h, a_dim, beta, gamma, sigma, low, high, see
     mu = torch.zeros(h, a_dim)
     best, best_cost = None, float("inf")
     for _ in range(m):
-        u = torch.randn(n, h, a_dim, generator=g) * sigma  # eq. 17
+        u = (torch.randn(h, n, a_dim, generator=g) * sigma).transpose(0, 1)  # eq. 17 (drawn time-major)
         acts = torch.zeros(n, h, a_dim)
         for i in range(n):
             prev = torch.zeros(a_dim)  # n_{t<0} = 0

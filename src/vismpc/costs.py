@@ -87,8 +87,9 @@ def latent_l2(latents: Tensor, goal: Tensor, squared: bool = False, final_only: 
     diff = latents - (goal[:, None] if goal.dim() == 2 else goal)
     if final_only:
         diff = diff[:, -1:]
-    sq = (diff.float() ** 2).sum(-1)
-    return (sq if squared else sq.sqrt()).sum(1)
+    if squared:
+        return (diff.float() ** 2).sum((1, 2))
+    return torch.linalg.vector_norm(diff.float(), dim=-1).sum(1)
 
 
 def trajectory_tracking(latents: Tensor, reference: Tensor) -> Tensor:

@@ -1,6 +1,6 @@
 """MPPI as in Keypoints into the Future, appendix §8, eqs. 16-18.
 
-Each of M iterations draws u_t^i ~ N(0, Σ) `[N,H,A]`, filters it over time
+Each of M iterations draws u_t^i ~ N(0, Σ) (time-major, `[H,N,A]`), filters it over time
 n_t = β u_t + (1-β) n_{t-1} (n_{-1} = 0), samples a_t^i = μ_t + n_t^i (clamped to the bounds),
 and refits μ_t = Σ_k e^{-γ c_k} a_t^k / Σ_k e^{-γ c_k} (the paper's e^{γ R_k} with R = -c).
 After M iterations the lowest-cost sampled sequence is returned. Discrete dims, if any, use a
@@ -56,10 +56,10 @@ class MPPIPlanner(PlannerBase):
 
     def sample(self, mean: Tensor, probs: Tensor) -> tuple[Tensor, Tensor | None]:
         """Continuous actions `[N,H,C]` (eqs. 16-18, clamped) and choice indices `[N,H,D]`."""
-        n = self.config.samples
-        u = torch.randn(n, *mean.shape, device=self.device, generator=self.generator) * self.sigma
-        noise = torch.einsum("ts,nsc->ntc", self.filter, u)
-        cont = self.clamp(mean + noise)
+        n, (h, c) = self.config.samples, mean.shape
+        u = torch.randn(h, n, c, device=self.device, generator=self.generator) * self.sigma  # drawn time-major
+        noise = (self.filter @ u.view(h, n * c)).view(h, n, c)  # the filter as one [H,H] x [H,N*C] matmul
+        cont = self.clamp(mean[:, None] + noise).transpose(0, 1)  # [N,H,C] view of a time-major tensor
         idx = self.sample_choices(probs, n) if self.disc.numel() else None
         return cont, idx
 
