@@ -196,6 +196,16 @@ class EpisodeStore:
             raise DatasetError(f"{self.path}: no array {name!r}; it has {', '.join(self.specs)}")
         return self._read(self._arrays[name], slice(0, self.n_steps), f"data/{name}")
 
+    def fingerprint(self) -> str:
+        """A short hash of what defines the contents: settings, episode ends and seeds."""
+        import hashlib
+
+        h = hashlib.sha256(json.dumps({k: self.attrs.get(k) for k in ("env", "collection", "arrays")},
+                                      sort_keys=True).encode())
+        h.update(self.episode_ends.tobytes())
+        h.update(self.episode_seeds.tobytes())
+        return h.hexdigest()[:16]
+
     def verify(self) -> None:
         """Reads every committed chunk: raises DatasetError naming the first corrupt one."""
         for k in range(self.n_episodes):

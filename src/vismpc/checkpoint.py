@@ -1,0 +1,92 @@
+"""Checkpoints: a folder with `model.safetensors`, `config.json` and `meta.json`. Never unpickles.
+
+meta.json holds the schema version, the checkpoint kind (e.g. "descriptors", "dynamics"), the
+vismpc version, the dataset fingerprint and metrics; loading checks schema and kind and fails with
+a CheckpointError naming the file.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from collections.abc import Callable
+from pathlib import Path
+
+import torch
+from safetensors.torch import load_file, save_file
+
+from vismpc import __version__
+from vismpc.errors import CheckpointError
+
+SCHEMA_VERSION = 1
+
+
+def _write_json(path: Path, data: dict) -> None:
+    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".partial")
+    with os.fdopen(fd, "w") as f:
+        json.dump(data, f, indent=2)
+    os.replace(tmp, path)
+
+
+def save_checkpoint(path: str | Path, tensors: dict[str, torch.Tensor] | torch.nn.Module, config: dict,
+                    kind: str, meta: dict | None = None) -> Path:
+    """Writes tensors (or a module's state_dict), its JSON config and meta; each file atomically."""
+    path = Path(path)
+    path.mkdir(parents=True, exist_ok=True)
+    if isinstance(tensors, torch.nn.Module):
+        tensors = tensors.state_dict()
+    tensors = {k: v.detach().to("cpu").contiguous() for k, v in tensors.items()}
+    fd, tmp = tempfile.mkstemp(dir=path, suffix=".partial")
+    os.close(fd)
+    save_file(tensors, tmp)
+    os.replace(tmp, path / "model.safetensors")
+    _write_json(path / "config.json", json.loads(json.dumps(config)))
+    _write_json(path / "meta.json", {"schema_version": SCHEMA_VERSION, "kind": kind, "vismpc_version": __version__,
+                                     **json.loads(json.dumps(meta or {}))})
+    return path
+
+
+def _read_json(path: Path) -> dict:
+    try:
+        return json.loads(path.read_text())
+    except FileNotFoundError as exc:
+        raise CheckpointError(f"{path}: missing; not a vismpc checkpoint") from exc
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise CheckpointError(f"{path}: corrupt JSON ({exc})") from exc
+
+
+def load_checkpoint(path: str | Path, kind: str | None = None,
+                    device: str | torch.device = "cpu") -> tuple[dict[str, torch.Tensor], dict, dict]:
+    """Returns (tensors, config, meta); checks schema version and, if given, the kind."""
+    path = Path(path)
+    if not path.is_dir():
+        raise CheckpointError(f"{path}: no such checkpoint folder")
+    meta = _read_json(path / "meta.json")
+    if meta.get("schema_version") != SCHEMA_VERSION:
+        raise CheckpointError(f"{path}/meta.json: schema version {meta.get('schema_version')!r}, "
+                              f"this vismpc reads {SCHEMA_VERSION}")
+    if kind is not None and meta.get("kind") != kind:
+        raise CheckpointError(f"{path}: a {meta.get('kind')!r} checkpoint, expected {kind!r}")
+    config = _read_json(path / "config.json")
+    weights = path / "model.safetensors"
+    if not weights.is_file():
+        raise CheckpointError(f"{weights}: missing")
+    try:
+        tensors = load_file(str(weights), device=str(device))
+    except Exception as exc:  # safetensors raises its own error types on bad headers/truncation
+        raise CheckpointError(f"{weights}: corrupt or truncated ({type(exc).__name__}: {exc})") from exc
+    return tensors, config, meta
+
+
+def load_module(path: str | Path, build: Callable[[dict], torch.nn.Module], kind: str | None = None,
+                device: str | torch.device = "cpu") -> tuple[torch.nn.Module, dict, dict]:
+    """Builds a module from the checkpoint's config with `build(config)` and loads its weights strictly."""
+    tensors, config, meta = load_checkpoint(path, kind, device)
+    module = build(config).to(device)
+    try:
+        module.load_state_dict(tensors, strict=True)
+    except RuntimeError as exc:
+        raise CheckpointError(f"{path}/model.safetensors: weights do not fit the model in config.json "
+                              f"({str(exc).splitlines()[0]})") from exc
+    return module, config, meta
