@@ -1,14 +1,15 @@
 """Planner speed at the keypoint paper's MPPI setting, against pytorch-mppi and the matmul roofline.
 
-Run:  .venv/bin/python benchmarks/planner_speed.py  [--rounds 7] [--out results/planner_speed.json]
+Run:  .venv/bin/python benchmarks/planner_speed.py  [--rounds 15] [--out results/planner_speed.json]
 
 Setting (Keypoints into the Future, appendix §7.2 and §8): MPPI with N=1000 samples, M=3
 iterations, horizon H=10, β=0.7; dynamics an MLP with two hidden layers of 500 units over an
 18-dimensional keypoint-and-pusher state with one step of history (input z_{t-1:t} = 36 plus a
 2-D action = 38), predicting the change of z; random weights; the latent L2 cost Σ_t ||z_t - z*||.
 
-Measured in one process, one after the other (the median over `rounds` alternating rounds, each
-the mean of several plans, so that load from other processes on the machine hits all contenders):
+Measured in one process, one after the other, in `rounds` alternating rounds, each the mean of
+`reps` plans; the figure is the best round (the roofline also takes the best matmul time), the
+median and worst rounds are kept too, because other processes share this machine's 2 cores:
   vismpc_fp32_ms, vismpc_cem_fp32_ms  vismpc MPPI / CEM (1000 samples, 50 elites, 3 iterations), fp32
   vismpc_bf16_ms                      vismpc MPPI with the rollout in bfloat16 (costs in fp32)
   pytorch_mppi_ms                     pytorch_mppi.MPPI on the same dynamics, cost, N, H, 3 iterations
@@ -216,7 +217,7 @@ def pytorch_mppi_plan_fn(model: KeypointMLP, state, goal, device):
 
 
 def time_contenders(device, rounds: int, reps: int) -> dict:
-    """Median over alternating rounds of the mean ms per plan of each contender."""
+    """Best (and median) over alternating rounds of the mean ms per plan of each contender."""
     torch.manual_seed(0)  # pytorch_mppi draws from the global generator
     model, state, goal, obj32 = problem(device, "fp32")
     model16, _, _, obj16 = problem(device, "bf16")
@@ -236,8 +237,9 @@ def time_contenders(device, rounds: int, reps: int) -> dict:
         for _ in range(rounds):
             for k, fn in contenders.items():
                 samples[k].append(mean_ms(fn, device, reps))
-    out = {k: round(statistics.median(v), 3) for k, v in samples.items()}
-    out["spread_ms"] = {k: [round(min(v), 3), round(max(v), 3)] for k, v in samples.items()}
+    out = {k: round(min(v), 3) for k, v in samples.items()}
+    out["median_ms"] = {k: round(statistics.median(v), 3) for k, v in samples.items()}
+    out["max_ms"] = {k: round(max(v), 3) for k, v in samples.items()}
     return out
 
 
@@ -297,7 +299,7 @@ def run_device(device: torch.device, rounds: int, reps: int) -> dict:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--rounds", type=int, default=7)
+    parser.add_argument("--rounds", type=int, default=15)
     parser.add_argument("--reps", type=int, default=5)
     parser.add_argument("--episodes", type=int, default=10)
     parser.add_argument("--out", default="results/planner_speed.json")
@@ -311,7 +313,9 @@ def main() -> None:
         "machine": {"cpu": platform.processor() or platform.machine(), "threads": torch.get_num_threads(),
                     "torch": torch.__version__, "python": sys.version.split()[0]},
         "notes": [
-            "Times are ms per plan: median over alternating rounds, each the mean of --reps plans; spread_ms gives min/max over rounds.",
+            "Times are ms per plan: the best of --rounds alternating rounds, each the mean of --reps plans (other processes "
+            "shared the 2 cores during the run; median_ms and max_ms show the interference). The roofline likewise uses "
+            "the best time of each matmul.",
             "pytorch_mppi 0.9.1: MPPI(dynamics=plain fp32 step of the same MLP weights, running_cost=||z_t - z*|| per step, "
             "nx=36, noise_sigma=0.25*I (same std 0.5 as vismpc), num_samples=1000, horizon=10, lambda_=1/temperature, "
             "u_min=-1, u_max=1); one plan = reset() then 3 x command(state, shift_nominal_trajectory=False), "
