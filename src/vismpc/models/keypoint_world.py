@@ -1,0 +1,144 @@
+"""The keypoint world model: an encoder to keypoints, the latent map and the dynamics MLP behind
+the `WorldModel` protocol, plus the latent L2 cost of Keypoints into the Future §9.2.
+
+`observe(obs_history)` encodes the last l+1 observations to latents z (keypoints through the
+latent map, then the pusher x-y from `obs["robot"]`); `rollout(state, actions [B,H,2])` simulates
+all samples at once. The ground-truth 3-D encoder reads the simulator's fixed object points from
+`obs["info"]` (the evaluation loop puts the env info there; evaluation baseline only).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Protocol
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+
+from vismpc.costs import latent_l2
+from vismpc.errors import ConfigError
+from vismpc.models.analytic import precision_dtype
+from vismpc.models.dynamics import PUSHER_DIM, KeypointDynamics, load_dynamics, make_latent, split_latent
+
+
+class KeypointEncoder(Protocol):
+    def __call__(self, obs: dict) -> Tensor:
+        """Raw keypoints y `[K,3]` (world frame) of one observation."""
+
+
+@dataclass
+class GroundTruthPointsEncoder:
+    """GT-3D baseline: the simulator's 4 fixed world points of object `obj`, `obs["info"]
+    ["object_points"][obj]` -> `[4,3]`. Ground truth: for the evaluation baseline only."""
+
+    obj: int = 0
+
+    def __call__(self, obs: dict) -> Tensor:
+        info = obs.get("info") if isinstance(obs, dict) else None
+        if info is None or "object_points" not in info:
+            raise ConfigError("the GT-3D encoder needs the env info in obs['info'] (object_points); "
+                              "run it through vismpc.evaluate.keypoints_push")
+        return torch.as_tensor(np.asarray(info["object_points"][self.obj]), dtype=torch.float32)
+
+
+@dataclass
+class KeypointState:
+    """Latent history `[l+1,dz]`, oldest first."""
+
+    history: Tensor
+
+
+@dataclass
+class KeypointPrediction:
+    """Predicted latents `[B,H,dz]` after each action, split into keypoints `[B,H,K',3]` and the
+    pusher `[B,H,2]`."""
+
+    latents: Tensor
+
+    @property
+    def keypoints(self) -> Tensor:
+        return split_latent(self.latents)[0]
+
+    @property
+    def pusher(self) -> Tensor:
+        return split_latent(self.latents)[1]
+
+
+@dataclass
+class KeypointLatentCost:
+    """Latent L2 (§9.2) with the pusher dims scaled by `pusher_weight` (0: object keypoints only):
+    Σ_t ||W(z_t - z*)|| on `pred.latents [B,H,dz]`, goal `[dz]`; `[B]`. `scale` multiplies the
+    cost (metres -> e.g. cm), which sets the useful MPPI temperature."""
+
+    pusher_weight: float = 0.0
+    squared: bool = False
+    final_only: bool = False
+    scale: float = 100.0
+
+    def weights(self, dz: int, device) -> Tensor:
+        w = torch.ones(dz, device=device)
+        w[-PUSHER_DIM:] = self.pusher_weight
+        return w * self.scale
+
+    def __call__(self, pred: KeypointPrediction, goal: Tensor) -> Tensor:
+        w = self.weights(pred.latents.shape[-1], pred.latents.device)
+        return latent_l2(pred.latents.float() * w, goal.to(w.device).float() * w, self.squared, self.final_only)
+
+
+class KeypointWorldModel:
+    """WorldModel over z = (latent_map(encoder(obs)), pusher x-y).
+
+    dynamics: a trained KeypointDynamics; latent_map: its `[...,K,3] -> [...,K',3]` map;
+    encoder: observation -> keypoints `[K,3]`; precision: 'fp32' | 'bf16' (the MLP runs in that
+    dtype, latents accumulate in fp32).
+    """
+
+    def __init__(self, dynamics: KeypointDynamics, latent_map: nn.Module, encoder: KeypointEncoder,
+                 precision: str = "fp32", device: str | torch.device = "cpu") -> None:
+        self.device = torch.device(device)
+        self.dynamics = dynamics.to(self.device).eval()
+        self.latent_map = latent_map.to(self.device).eval()
+        self.encoder = encoder
+        self.dtype = precision_dtype(precision)
+        self.context = dynamics.history + 1
+
+    @classmethod
+    def from_checkpoint(cls, path: str | Path, encoder: KeypointEncoder, precision: str = "fp32",
+                        device: str | torch.device = "cpu") -> "KeypointWorldModel":
+        dynamics, latent_map, _, _ = load_dynamics(path, device)
+        return cls(dynamics, latent_map, encoder, precision, device)
+
+    @torch.inference_mode()
+    def encode(self, obs: dict) -> Tensor:
+        """Latent z `[dz]` of one observation."""
+        y = self.encoder(obs).to(self.device, torch.float32)
+        pusher = torch.as_tensor(np.asarray(obs["robot"])[:PUSHER_DIM], dtype=torch.float32, device=self.device)
+        return make_latent(self.latent_map(y), pusher)
+
+    def encode_goal(self, obs: dict) -> Tensor:
+        """The goal latent z* `[dz]` (pusher part included; the cost decides its weight)."""
+        return self.encode(obs)
+
+    def default_cost(self) -> KeypointLatentCost:
+        return KeypointLatentCost()
+
+    def observe(self, obs: Sequence[dict]) -> KeypointState:
+        """The last l+1 latents (the oldest repeated when fewer observations exist yet)."""
+        if len(obs) == 0:
+            raise ConfigError("observe needs at least one observation")
+        zs = [self.encode(o) for o in list(obs)[-self.context:]]
+        zs = [zs[0]] * (self.context - len(zs)) + zs
+        return KeypointState(torch.stack(zs))
+
+    @torch.inference_mode()
+    def rollout(self, state: KeypointState, actions: Tensor) -> KeypointPrediction:
+        """Latents `[B,H,dz]` after each of `actions [B,H,2]`, all samples at once."""
+        b = actions.shape[0]
+        hist = state.history.to(self.device).expand(b, -1, -1)
+        acts = actions.to(self.device, torch.float32)
+        with torch.autocast(self.device.type, dtype=self.dtype, enabled=self.dtype != torch.float32):
+            latents = self.dynamics.rollout(hist, acts)
+        return KeypointPrediction(latents.float())
