@@ -1,0 +1,131 @@
+"""WorldModel adapter for the DNA/SNA video predictors: real observations in, batched predicted
+images and designated-pixel distributions out (Visual Foresight §3-4).
+
+Pixel coordinates given to and returned from this adapter are in the observation image (e.g.
+64x64); the model may run at a smaller size, and `to_model`/`to_obs` convert (row, col) between
+the two. Designated pixels are tracked between real steps by "predictor propagation": after an
+executed action the distribution becomes the model's one-step-ahead prediction of it (§8.2).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from vismpc.errors import ConfigError
+from vismpc.models.video import VideoPredictor, resize_images
+from vismpc.models.warp import expected_position, point_distribution
+
+
+@dataclass
+class VideoState:
+    """Context for a rollout: images `[1,c,3,h,w]`, robot `[1,c,R]`, the `c-1` actions between the
+    context frames `[1,c-1,A]` and the designated-pixel distributions on the last frame `[1,P,h,w]`."""
+
+    context: Tensor
+    robot: Tensor
+    past_actions: Tensor
+    dists: Tensor
+
+
+@dataclass
+class VideoPrediction:
+    """images `[B,H,3,h,w]`, pixel_dists `[B,H,P,h,w]`, robot `[B,H,R]`, masks `[B,H,S,h,w]` or None."""
+
+    images: Tensor
+    pixel_dists: Tensor
+    robot: Tensor
+    masks: Tensor | None = None
+
+
+class VideoWorldModel:
+    """`observe(obs_list) -> VideoState`, `rollout(state, actions [B,K,A]) -> VideoPrediction`.
+
+    repeat: each planned action is held for `repeat` model steps (so the prediction has K*repeat
+    steps); chunk: most sequences per forward pass; obs_size: (h, w) of the observation images.
+    """
+
+    def __init__(self, model: VideoPredictor, obs_size: tuple[int, int] = (64, 64), repeat: int = 1,
+                 chunk: int = 256, device: str | torch.device = "cpu"):
+        if repeat < 1:
+            raise ConfigError(f"repeat must be >= 1, got {repeat}")
+        self.model = model.to(device).eval()
+        self.config = model.config
+        self.obs_size, self.repeat, self.chunk, self.device = tuple(obs_size), repeat, chunk, torch.device(device)
+        self.size = (self.config.height, self.config.width)
+        self.dists: Tensor | None = None  # [P,h,w] on the current real frame
+        self.last_state: VideoState | None = None
+
+    # ---- pixel coordinates ---------------------------------------------------------------------
+    def _scale(self) -> Tensor:
+        return torch.tensor([self.size[0] / self.obs_size[0], self.size[1] / self.obs_size[1]])
+
+    def to_model(self, pixels) -> Tensor:
+        """(row, col) `[P,2]` in the observation image -> model image coordinates."""
+        return (torch.as_tensor(pixels, dtype=torch.float32) + 0.5) * self._scale() - 0.5
+
+    def to_obs(self, pixels: Tensor) -> Tensor:
+        """(row, col) `[...,2]` in model image coordinates -> observation image coordinates."""
+        return (pixels.float().cpu() + 0.5) / self._scale() - 0.5
+
+    def set_designated(self, pixels) -> None:
+        """Designated pixels `[P,2]` (row, col) in the current observation image."""
+        pts = self.to_model(pixels).reshape(-1, 2)
+        self.dists = point_distribution(pts, *self.size).to(self.device)
+
+    def designated_mean(self) -> Tensor:
+        """Expected designated-pixel positions `[P,2]` in observation coordinates."""
+        return self.to_obs(expected_position(self.dists))
+
+    # ---- WorldModel --------------------------------------------------------------------------
+    def observe(self, obs: Sequence[dict]) -> VideoState:
+        """State from the latest real observations (oldest first; the first is repeated when fewer
+        than `context`). The actions between context frames are read from the pusher velocity of
+        the later frame (velocity control tracks its command within one step)."""
+        if self.dists is None:
+            raise ConfigError("set designated pixels (set_designated) before observing")
+        c = self.config.context
+        obs = list(obs)[-c:]
+        obs = [obs[0]] * (c - len(obs)) + obs
+        rgb = torch.from_numpy(np.stack([o["rgb"][self.config.camera] for o in obs]))
+        images = resize_images(rgb, *self.size).float().div(255.0)[None].to(self.device)
+        robot = torch.from_numpy(np.stack([o["robot"] for o in obs]).astype(np.float32))[None].to(self.device)
+        past = robot[:, 1:, 2:2 + self.config.action_dim]
+        self.last_state = VideoState(images, robot, past, self.dists[None])
+        return self.last_state
+
+    def expand(self, actions: Tensor) -> Tensor:
+        """Planned actions `[B,K,A]` -> model actions `[B,K*repeat,A]`."""
+        return actions.repeat_interleave(self.repeat, dim=1)
+
+    @torch.no_grad()
+    def rollout(self, state: VideoState, actions: Tensor) -> VideoPrediction:
+        """Predictions for planned actions `[B,K,A]` (each held `repeat` steps) from `state`."""
+        future = self.expand(actions.to(self.device, torch.float32))
+        outs = []
+        for part in future.split(self.chunk):
+            b = part.shape[0]
+            acts = torch.cat([state.past_actions.expand(b, -1, -1), part], dim=1)
+            outs.append(self.model(state.context.expand(b, -1, -1, -1, -1), state.robot.expand(b, -1, -1), acts,
+                                   dists=state.dists.expand(b, -1, -1, -1)))
+        return VideoPrediction(*(_cat([getattr(o, k) for o in outs]) for k in ("images", "pixel_dists", "robot", "masks")))
+
+    def advance(self, executed: Tensor, state: VideoState | None = None) -> None:
+        """Predictor propagation: after executing `executed [n,A]` (real steps) from `state` (default
+        the last observed), the designated distributions become the model's prediction after n steps."""
+        state = state or self.last_state
+        repeat, self.repeat = self.repeat, 1
+        try:
+            pred = self.rollout(state, torch.as_tensor(executed, dtype=torch.float32)[None])
+        finally:
+            self.repeat = repeat
+        self.dists = pred.pixel_dists[0, -1]
+
+
+def _cat(parts: list[Tensor | None]) -> Tensor | None:
+    """Chunks concatenated on the batch dim, or None when they hold None."""
+    return None if parts[0] is None else torch.cat(parts)

@@ -1,0 +1,122 @@
+"""DNA/SNA video predictors: shapes, eq. 4 wiring, overfitting a few sequences, train/load round trip."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from vismpc.errors import ConfigError
+from vismpc.models.video import (VideoConfig, VideoPredictor, load_video_model, psnr, ssim, teacher_probability,
+                                 train_video, video_loss)
+from vismpc.models.warp import point_distribution
+
+
+def tiny(model, **kw):
+    return VideoConfig(model=model, height=16, width=16, channels=(4, 8), horizon=3, context=2, **kw)
+
+
+def inputs(b=3, c=2, h=4, size=16, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    ctx = torch.rand(b, c, 3, size, size, generator=g)
+    robot = torch.rand(b, c, 4, generator=g) * 0.1
+    actions = (torch.rand(b, c - 1 + h, 2, generator=g) - 0.5) * 0.5
+    dists = point_distribution(torch.tensor([[5.0, 6.0], [10.0, 3.0]]), size, size).expand(b, -1, -1, -1)
+    return ctx, robot, actions, dists
+
+
+@pytest.mark.parametrize("model", ["dna", "sna", "sna_all"])
+def test_rollout_shapes_and_normalised_dists(model):
+    torch.manual_seed(0)
+    net = VideoPredictor(tiny(model, max_sources=3))
+    out = net(*inputs(h=5))  # 5 steps > max_sources: sna_all keeps I_0 and the latest images
+    assert out.images.shape == (3, 5, 3, 16, 16) and out.robot.shape == (3, 5, 4)
+    assert out.pixel_dists.shape == (3, 5, 2, 16, 16)
+    assert torch.allclose(out.pixel_dists.sum((-2, -1)), torch.ones(3, 5, 2), atol=1e-4)
+    assert (out.masks is None) == (model == "dna")
+    assert out.images.min() >= 0 and out.images.max() <= 1
+
+
+def test_sna_with_all_first_image_mask_reproduces_i0():
+    net = VideoPredictor(tiny("sna"))
+    with torch.no_grad():
+        net.head.weight.zero_()
+        net.head.bias.copy_(torch.tensor([0.0, 0.0, 30.0, -30.0]))  # masks all on I_0
+    ctx, robot, actions, dists = inputs()
+    out = net(ctx, robot, actions, dists=dists)
+    i0 = ctx[:, -1]
+    assert torch.allclose(out.images, i0[:, None].expand_as(out.images), atol=1e-5)
+    assert torch.allclose(out.pixel_dists, dists[:, None].expand_as(out.pixel_dists), atol=1e-5)
+
+
+def moving_square_sequences(n=4, t=5, size=16):
+    """A bright square on a dark background that moves by 4 * action pixels per step."""
+    g = np.random.default_rng(0)
+    images = np.zeros((n, t, 3, size, size), np.float32)
+    actions = g.uniform(-0.25, 0.25, (n, t - 1, 2)).astype(np.float32)
+    for i in range(n):
+        pos = g.uniform(5, 10, 2)
+        for k in range(t):
+            r, c = np.clip(pos.round().astype(int), 2, size - 3)
+            images[i, k, :, r - 2:r + 2, c - 2:c + 2] = np.array([0.9, 0.6, 0.2])[:, None, None]
+            if k < t - 1:
+                pos = pos + 4 * actions[i, k]
+    return torch.from_numpy(images), torch.from_numpy(actions)
+
+
+@pytest.fixture(autouse=True)
+def one_thread():
+    """Small models run fastest on one thread (the machine may be busy)."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+def test_tiny_model_overfits_a_few_sequences():
+    torch.manual_seed(0)
+    cfg = tiny("sna", lr=3e-3, robot_weight=0.0)
+    net = VideoPredictor(cfg)
+    images, actions = moving_square_sequences()
+    robot = torch.zeros(4, 5, 4)
+    opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)
+    losses = []
+    for _ in range(80):
+        out = net(images[:, :2], robot[:, :2], actions)
+        loss, _ = video_loss(out, images[:, 2:], robot[:, 2:], cfg)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(float(loss))
+    assert np.mean(losses[-5:]) < np.mean(losses[:5]) / 3
+
+
+def test_metrics_and_schedule():
+    x = torch.rand(2, 3, 16, 16)
+    assert torch.all(psnr(x, x) > 90) and torch.allclose(ssim(x, x), torch.ones(2), atol=1e-5)
+    assert float(psnr(x, x + 0.1)[0]) == pytest.approx(20.0, abs=0.01)
+    assert float(ssim(x, torch.rand(2, 3, 16, 16))[0]) < 0.5
+    assert teacher_probability(0, 100.0) == pytest.approx(100 / 101)
+    assert teacher_probability(100 * math.log(100), 100.0) == pytest.approx(0.5)
+
+
+def test_bad_config_is_one_clear_error():
+    with pytest.raises(ConfigError, match="unknown video model"):
+        VideoConfig(model="cdna")
+    with pytest.raises(ConfigError, match="divisible by 4"):
+        VideoConfig(height=30)
+
+
+def test_train_video_writes_loadable_checkpoint_with_per_step_metrics(tmp_path):
+    from vismpc.data.collect import collect
+
+    collect("l-shape", tmp_path / "d.zarr", episodes=3, length=8, seed=0, progress=False,
+            env_overrides={"height": 16, "width": 16, "depth": False})
+    cfg = VideoConfig(model="sna", camera="top", height=16, width=16, channels=(4, 8), horizon=3, batch_size=2,
+                      steps=6, eval_every=3, eval_windows=4, val_fraction=0.34)
+    out = train_video(tmp_path / "d.zarr", tmp_path / "ckpt", cfg, progress=False, device="cpu")
+    model = load_video_model(out)
+    assert model.config == cfg
+    metrics = model.meta["metrics"]
+    assert len(metrics["psnr_per_step"]) == 3 and len(metrics["ssim_per_step"]) == 3
+    assert (out / "samples" / "step000006.gif").is_file() and any((out / "tb").iterdir())
