@@ -27,11 +27,15 @@ def pixel_grid(h: int, w: int, device: torch.device | str | None = None,
 
 
 def descriptor_distance_sq(desc: Tensor, ref: Tensor) -> Tensor:
-    """Squared L2 distance of every pixel's descriptor to each reference.
+    """Squared L2 distance of every pixel's descriptor to each reference, as |x|^2 - 2 x.d + |d|^2
+    (one batched matmul, no [B,K,D,h,w] intermediate), clamped at zero against rounding.
 
     desc [B,D,h,w], ref [B or 1,K,D] -> [B,K,h,w]."""
-    diff = desc.unsqueeze(1) - ref.unsqueeze(-1).unsqueeze(-1)  # [B,K,D,h,w]
-    return diff.square().sum(dim=2)
+    b, d, h, w = desc.shape
+    flat = desc.reshape(b, d, h * w)
+    cross = torch.matmul(ref, flat)  # [B,K,h*w]
+    dist = flat.square().sum(1, keepdim=True) - 2 * cross + ref.square().sum(-1, keepdim=True)
+    return dist.clamp_min(0).reshape(b, -1, h, w)
 
 
 def descriptor_heatmap(desc: Tensor, ref: Tensor, eta: float) -> Tensor:
