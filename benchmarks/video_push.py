@@ -1,0 +1,109 @@
+"""Visual Foresight Tables 1 and 2 in simulation: DNA/SNA with pixel-distance costs, CEM, closed loop.
+
+Run (after training a DNA and an SNA checkpoint on the benchmark scene, see the report):
+    python benchmarks/video_push.py --dna runs/video/dna-cpu --sna runs/video/sna-cpu --mode quick
+    python benchmarks/video_push.py --dna ... --sna ... --mode full      # 20 + 8 configs, paper's CEM
+
+Measures, from the simulator's projected ground-truth object points, in pixels of the 64x64 camera
+image: pushing (final distance to goal and improvement; rows DNA + goal-point cost, DNA + expected
+distance, SNA + expected distance) and multi-objective with occlusion (improvement of the moved and
+of the stationary object; rows DNA, SNA, both with expected distance). Writes results/video_push.json
+and results/video_push.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from dataclasses import asdict, replace
+from pathlib import Path
+
+import torch
+
+from vismpc.evaluate.video_push import QUICK, PlanSettings, run_suite
+from vismpc.models.video import load_video_model
+
+MODES = {"quick": (QUICK, 6, 4), "full": (PlanSettings(), 20, 8)}
+PUSH_ROWS = {"dna_goalpoint": ("dna", "goal_point"), "dna_expected": ("dna", "expected"),
+             "sna_expected": ("sna", "expected")}
+PAPER = {"dna_goalpoint": "24.6 ± 10.6 / 2.1 ± 12.4", "dna_expected": "17.5 ± 10.2 / 8.3 ± 11.8",
+         "sna_expected": "18.18 ± 9.5 / 7.7 ± 10.5", "dna": "0.83 ± 1.13 / -1.1 ± 0.9", "sna": "10.6 ± 3.7 / -1.5 ± 0.9"}
+
+
+def fmt(ms) -> str:
+    return f"{ms[0]:.2f} ± {ms[1]:.2f}"
+
+
+def model_info(path: str) -> dict:
+    model = load_video_model(path)
+    meta, cfg = model.meta, model.config
+    return {"checkpoint": path, "model": cfg.model, "size": [cfg.height, cfg.width], "channels": list(cfg.channels),
+            "train_steps": meta.get("step"), "train_time_s": meta.get("train_time_s"),
+            "psnr_per_step": meta["metrics"]["psnr_per_step"], "ssim_per_step": meta["metrics"]["ssim_per_step"]}
+
+
+def markdown(res: dict) -> str:
+    p, m = res["pushing"], res["multi_objective"]
+    lines = [f"# Video-prediction pushing benchmarks ({res['mode']} mode, seed {res['seed']}, "
+             f"{res['wall_s']:.0f} s on {res['device']})", "",
+             f"CEM: {res['settings']['population']} samples, {res['settings']['iterations']} iterations, "
+             f"{res['settings']['blocks']} blocks x {res['settings']['repeat']} steps, "
+             f"{res['settings']['plans']} MPC steps per episode. Pixels of the 64x64 image, from projected "
+             "ground-truth object points.", "",
+             f"## Pushing ({p['n']} configurations, held-out shapes and colours)", "",
+             "| row | final dist. (px) | improvement (px) | plan time / MPC step (s) | paper (dist / imp.) |",
+             "| --- | --- | --- | --- | --- |"]
+    for k, r in p["rows"].items():
+        lines.append(f"| {k} | {fmt(r['final_dist_px'])} | {fmt(r['improvement_px'])} | {fmt(r['plan_time_s'])} "
+                     f"| {PAPER[k]} |")
+    lines += ["", f"## Multi-objective with occlusion ({m['n']} configurations)", "",
+              "| row | moved imp. (px) | stationary imp. (px) | plan time / MPC step (s) | paper (moved / stat.) |",
+              "| --- | --- | --- | --- | --- |"]
+    for k, r in m["rows"].items():
+        lines.append(f"| {k} | {fmt(r['moved_improvement_px'])} | {fmt(r['stationary_improvement_px'])} "
+                     f"| {fmt(r['plan_time_s'])} | {PAPER[k]} |")
+    lines += ["", "## Models", "", "| model | size | train steps | train time (s) | held-out PSNR per step (dB) "
+              "| SSIM per step |", "| --- | --- | --- | --- | --- | --- |"]
+    for k, info in res["models"].items():
+        lines.append(f"| {k} | {info['size'][0]}x{info['size'][1]} {info['channels']} | {info['train_steps']} | "
+                     f"{info['train_time_s']} | {info['psnr_per_step']} | {info['ssim_per_step']} |")
+    return "\n".join(lines) + "\n"
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--dna", required=True)
+    ap.add_argument("--sna", required=True)
+    ap.add_argument("--mode", choices=list(MODES), default="quick")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--device", default="cpu")
+    ap.add_argument("--out", default="results/video_push")
+    args = ap.parse_args()
+    torch.manual_seed(args.seed)
+    settings, n_push, n_multi = MODES[args.mode]
+    settings = replace(settings, seed=args.seed)
+    ckpt = {"dna": args.dna, "sna": args.sna}
+    start = time.perf_counter()
+    push_rows = {}
+    for name, (model, cost) in PUSH_ROWS.items():
+        print(f"pushing: {name}", flush=True)
+        r = run_suite("pushing", ckpt[model], n_push, replace(settings, cost=cost), args.seed, args.device)
+        push_rows[name] = r
+    multi_rows = {}
+    for model in ("dna", "sna"):
+        print(f"multi-objective: {model}", flush=True)
+        multi_rows[model] = run_suite("multi", ckpt[model], n_multi, settings, args.seed, args.device)
+    res = {"mode": args.mode, "seed": args.seed, "wall_s": round(time.perf_counter() - start, 1),
+           "device": args.device, "settings": asdict(settings),
+           "pushing": {"n": n_push, "rows": push_rows}, "multi_objective": {"n": n_multi, "rows": multi_rows},
+           "models": {k: model_info(v) for k, v in ckpt.items()}}
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.with_suffix(".json").write_text(json.dumps(res, indent=1) + "\n")
+    out.with_suffix(".md").write_text(markdown(res))
+    print(markdown(res))
+
+
+if __name__ == "__main__":
+    main()
