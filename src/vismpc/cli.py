@@ -21,6 +21,8 @@ app = typer.Typer(help="vismpc: visual model-based control of robot manipulation
                   no_args_is_help=True, pretty_exceptions_enable=False, add_completion=False)
 dataset_app = typer.Typer(help="Inspect episode datasets written by `vismpc collect`.", no_args_is_help=True)
 app.add_typer(dataset_app, name="dataset")
+train_app = typer.Typer(help="Train models on a dataset collected by `vismpc collect`.", no_args_is_help=True)
+app.add_typer(train_app, name="train")
 _DEBUG = {"on": False}
 
 
@@ -114,23 +116,110 @@ def dataset_view(
     typer.echo(f"wrote {write_gif(out, frames)} ({len(frames)} frames)")
 
 
+@train_app.command("descriptors")
+def train_descriptors_cmd(
+    data: Annotated[Path, typer.Option(help="Dataset folder (two cameras with depth).")],
+    out: Annotated[Path, typer.Option(help="Checkpoint folder to write.")],
+    preset: Annotated[str, typer.Option(help="Network size: small (CPU) or large (GPU).")] = "small",
+    loss: Annotated[str, typer.Option(help="spatial (heatmap + spatial expectation, eq. 14) or contrastive.")] = "spatial",
+    steps: Annotated[int, typer.Option(min=1, help="Optimiser steps.")] = 3000,
+    time_limit: Annotated[Optional[float], typer.Option(help="Stop after this many seconds (best model kept).")] = None,
+    device: Annotated[str, typer.Option(help="auto, cpu, cuda or cuda:N.")] = "auto",
+    seed: Annotated[int, typer.Option(help="Seed.")] = 0,
+) -> None:
+    """Self-supervised dense correspondence: matches between the two views from depth and camera poses."""
+    from vismpc.errors import ConfigError
+    from vismpc.models.descriptors import DescriptorNetConfig, DescriptorTrainConfig, train_descriptors
+
+    if preset not in ("small", "large"):
+        raise ConfigError(f"unknown preset {preset!r}: small or large")
+    net = DescriptorNetConfig.small() if preset == "small" else DescriptorNetConfig.large()
+    cfg = DescriptorTrainConfig(steps=steps, loss=loss, time_limit_s=time_limit, device=device, seed=seed)
+    typer.echo(f"wrote {train_descriptors(data, out, net, cfg)} (TensorBoard: {out}/tb)")
+
+
+@train_app.command("dynamics")
+def train_dynamics_cmd(
+    data: Annotated[Path, typer.Option(help="Dataset folder.")],
+    out: Annotated[Path, typer.Option(help="Folder for the method's keypoints and dynamics checkpoints.")],
+    method: Annotated[str, typer.Option(help="GT-3D, DS, SDS, WDS or WSDS.")] = "SDS",
+    descriptors: Annotated[Optional[Path], typer.Option(help="Descriptor checkpoint (all but GT-3D).")] = None,
+    epochs: Annotated[int, typer.Option(min=1, help="Epochs (paper: 1000).")] = 150,
+    time_limit: Annotated[Optional[float], typer.Option(help="Stop after this many seconds (best model kept).")] = 540.0,
+    device: Annotated[str, typer.Option(help="auto, cpu, cuda or cuda:N.")] = "auto",
+    seed: Annotated[int, typer.Option(help="Seed.")] = 0,
+) -> None:
+    """Keypoint latent dynamics (MLP, multi-step loss, SE(2) augmentation) for one method."""
+    from vismpc.data.store import EpisodeStore
+    from vismpc.evaluate.keypoints_suite import train_method
+    from vismpc.models.dynamics import DynamicsConfig
+
+    net, eta = None, 1.0
+    if descriptors is not None:
+        from vismpc.models.descriptors import load_descriptor_net
+
+        net, cfg = load_descriptor_net(descriptors, device)
+        eta = float(cfg["train"]["eta"])
+    config = DynamicsConfig.cpu_preset(epochs=epochs, max_time_s=time_limit, device=device, seed=seed)
+    paths = train_method(EpisodeStore.open(data), method, out, config, net, eta)
+    typer.echo(f"wrote {paths['dynamics']}" + (f" and {paths['keypoints']}" if method != "GT-3D" else ""))
+
+
+@app.command()
+def evaluate(
+    suite: Annotated[str, typer.Option(help="Benchmark suite: keypoints-push.")] = "keypoints-push",
+    task: Annotated[str, typer.Option(help="top-down, angled or occlusions.")] = "top-down",
+    pairs: Annotated[int, typer.Option(min=1, help="Init/goal pairs (paper: 200; fewer is labelled quick).")] = 200,
+    steps: Annotated[int, typer.Option(min=1, help="MPC steps per pair.")] = 30,
+    methods: Annotated[str, typer.Option(help="Comma-separated subset of GT-3D,DS,SDS,WDS,WSDS.")] = "GT-3D,DS,SDS,WDS,WSDS",
+    models: Annotated[Optional[Path], typer.Option(help="Model cache (default runs/models/<task>).")] = None,
+    out: Annotated[Path, typer.Option(help="Report prefix: writes <out>.json and <out>.md.")] = Path(
+        "runs/evaluate/keypoints_push"),
+    precision: Annotated[str, typer.Option(help="MPPI rollout precision: fp32 or bf16.")] = "bf16",
+    device: Annotated[str, typer.Option(help="auto, cpu, cuda or cuda:N.")] = "auto",
+    seed: Annotated[int, typer.Option(help="Seed.")] = 0,
+) -> None:
+    """Run a paper's benchmark end to end (collect, train, closed-loop MPC) and write its table."""
+    from vismpc.errors import ConfigError
+    from vismpc.evaluate.keypoints_suite import KeypointsPushSuite, run_suite, write_reports
+
+    if suite != "keypoints-push":
+        raise ConfigError(f"unknown suite {suite!r}: keypoints-push")
+    if task not in ("top-down", "angled", "occlusions"):
+        raise ConfigError(f"unknown task {task!r} for keypoints-push: top-down, angled or occlusions")
+    if precision not in ("fp32", "bf16"):
+        raise ConfigError(f"unknown precision {precision!r}: fp32 or bf16")
+    cfg = KeypointsPushSuite(task=task, n_pairs=pairs, mpc_steps=steps, methods=tuple(methods.split(",")),
+                             models_dir=str(models) if models else None, precision=precision, device=device,
+                             seed=seed)
+    write_reports([run_suite(cfg, out.parent / f"{out.name}_{task}")], out)
+    typer.echo(out.with_suffix(".md").read_text())
+
+
 @app.command()
 def demo(
     out: Annotated[Path, typer.Option(help="Output folder.")] = Path("runs/demo"),
-    episodes: Annotated[int, typer.Option(min=1, help="Episodes to collect.")] = 16,
+    episodes: Annotated[int, typer.Option(min=1, help="Episodes to collect for the dataset part.")] = 8,
     workers: Annotated[int, typer.Option(min=1, help="Parallel collection workers.")] = 2,
+    steps: Annotated[int, typer.Option(min=1, help="Closed-loop MPC steps.")] = 30,
+    models: Annotated[Optional[Path], typer.Option(help="SDS model folder (default: the shipped one).")] = None,
+    retrain: Annotated[bool, typer.Option(help="Train small models instead of using the shipped ones.")] = False,
     seed: Annotated[int, typer.Option(help="Seed.")] = 0,
 ) -> None:
-    """The main job on its embedded default: collect a small top-down dataset, show it, write GIFs."""
+    """The main job: collect a little data, then push the box to a goal image with SDS keypoints + MPPI."""
     from vismpc.data.collect import collect as run_collect
+    from vismpc.demo import keypoint_demo
     from vismpc.viz import tile_episode, write_gif
 
     out.mkdir(parents=True, exist_ok=True)
     store = run_collect("top-down", out / "dataset.zarr", episodes, 40, workers, seed)
     _print_info(store.info())
-    for k in range(min(2, store.n_episodes)):
-        path = write_gif(out / f"episode{k}.gif", tile_episode(store.episode(k), store.camera_names))
-        typer.echo(f"wrote {path}")
+    typer.echo(f"wrote {write_gif(out / 'episode0.gif', tile_episode(store.episode(0), store.camera_names))}")
+    result = keypoint_demo(out, models, seed, steps, retrain)
+    (ic, ia), (fc, fa) = result["initial_error"], result["final_error"]
+    typer.echo(f"keypoint MPC ({result['models']}): object pose error {ic:.1f} cm / {ia:.1f} deg -> "
+               f"{fc:.1f} cm / {fa:.1f} deg in {steps} steps ({result['plan_ms']:.0f} ms per plan)\n"
+               f"wrote {result['gif']}")
 
 
 def main() -> None:

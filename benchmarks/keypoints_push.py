@@ -1,0 +1,46 @@
+"""Keypoints into the Future's simulated pushing benchmark (Table 1) in vismpc's MuJoCo scenes.
+
+Run:  .venv/bin/python benchmarks/keypoints_push.py [--task top-down] [--pairs 200 | --quick]
+Writes results/keypoints_push.json and results/keypoints_push.md (and GIFs under runs/keypoints_push/).
+
+CPU budget configuration: 500 random-policy trajectories x 40 steps, descriptor training capped at
+10 minutes, each method's dynamics at 4 minutes (paper: 1000 epochs), 200 init/goal pairs per task
+(--quick: 50), 30 MPC steps of MPPI (N=1000, M=3, H=10) per pair, the same pairs for every method.
+Models are cached under runs/models/<task>/ (delete it to retrain). JSON shape:
+{"mode", "task", "n_pairs", "seed", "wall_s", "avg_trajectory": {"pos_cm", "angle_deg"},
+ "methods": {"GT-3D": {"pos_cm", "angle_deg", "success_rate", ...}, "DS": ..., "SDS": ..., "WDS": ..., "WSDS": ...},
+ "tasks": [same for further tasks]}.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from vismpc.evaluate.keypoints_suite import ALL_METHODS, KeypointsPushSuite, run_suite, write_reports
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--task", action="append", help="top-down (default), angled, occlusions; repeatable")
+    p.add_argument("--pairs", type=int, default=200)
+    p.add_argument("--quick", action="store_true", help="50 pairs, labelled quick")
+    p.add_argument("--steps", type=int, default=30, help="MPC steps per pair")
+    p.add_argument("--methods", default=",".join(ALL_METHODS))
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--precision", default="bf16", choices=["fp32", "bf16"])
+    p.add_argument("--device", default="auto")
+    p.add_argument("--out", type=Path, default=Path("results/keypoints_push"))
+    a = p.parse_args()
+    reports = []
+    for task in a.task or ["top-down"]:
+        suite = KeypointsPushSuite(task=task, n_pairs=50 if a.quick else a.pairs, mpc_steps=a.steps,
+                                   methods=tuple(a.methods.split(",")), seed=a.seed, precision=a.precision,
+                                   device=a.device)
+        reports.append(run_suite(suite, Path("runs/keypoints_push") / task))
+    write_reports(reports, a.out)
+    print(a.out.with_suffix(".md").read_text())
+
+
+if __name__ == "__main__":
+    main()
