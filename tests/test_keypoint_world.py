@@ -75,3 +75,40 @@ def test_latent_cost_weights_pusher():
     assert torch.allclose(obj_only, torch.tensor([0.0, 9.0]), atol=1e-5)  # Σ_t 3 cm
     both = KeypointLatentCost(pusher_weight=1.0, scale=1.0)(pred, goal)
     assert torch.allclose(both, torch.tensor([3 * 0.5 * 2**0.5, 0.09]), atol=1e-5)
+
+
+def test_observe_env_matches_the_env_observation():
+    from vismpc.envs import make_env
+    from vismpc.evaluate.keypoints_push import observe_env
+
+    env = make_env("top-down", height=16, width=16)
+    obs, info = env.reset(seed=3)
+    mine = observe_env(env)
+    assert np.array_equal(mine["robot"], obs["robot"]) and np.array_equal(mine["rgb"]["top"], obs["rgb"]["top"])
+    assert np.allclose(mine["info"]["object_points"], info["object_points"])
+    env.close()
+
+
+def test_gt3d_end_to_end_reduces_pose_error(tmp_path):
+    """Collect a tiny dataset, train GT-3D dynamics briefly, and push the box towards an easy goal."""
+    from vismpc.data.collect import collect
+    from vismpc.evaluate.keypoints_push import evaluate_method, gt3d_factory, summarize
+    from vismpc.models.dynamics import DynamicsConfig, gt3d_arrays, save_dynamics, train_dynamics
+    from vismpc.planning import MPPIConfig
+
+    small = {"height": 16, "width": 16}
+    store = collect("top-down", tmp_path / "d.zarr", episodes=30, length=20, env_overrides=small, progress=False)
+    data = gt3d_arrays(store)
+    assert data.keypoints.shape == (600, 4, 3)
+    cfg = DynamicsConfig(hidden=(128, 128), horizon=5, epochs=30, lr=1e-3, batch_size=64, device="cpu")
+    model, latent_map, metrics = train_dynamics(data.keypoints, data.pusher, data.actions, data.episode_ends,
+                                                None, cfg, progress=False)
+    assert metrics["best_val_loss"] < metrics["history"][0]["val_loss"] / 3
+    path = save_dynamics(tmp_path / "gt3d", model, latent_map, cfg)
+    planner = MPPIConfig(samples=200, iterations=2, horizon=5)
+    results = evaluate_method("top-down", gt3d_factory(path), [2], 15, planner, seed=0, env_overrides=small,
+                              record_frames=True)
+    (r,) = results
+    assert r.final_error[0] < 0.7 * r.init_error[0], (r.init_error, r.final_error)
+    assert len(r.step_errors) == 15 and len(r.frames) == 16 and r.frames[0].shape == (16, 16, 3)
+    assert summarize(results)["final_cm"] == r.final_error[0]

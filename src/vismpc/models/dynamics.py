@@ -48,6 +48,7 @@ class DynamicsConfig:
     augment_translation: float = 0.05  # metres: shifts uniform in [-t, t]^2
     augment_yaw: float = math.pi  # radians: yaws uniform in [-yaw, yaw]
     loss_unit: float = 0.01  # metres per loss unit: eq. 1 is computed in centimetres
+    relative: bool = True  # MLP sees keypoints relative to the pusher: exact x-y translation invariance
     seed: int = 0
     device: str = "auto"
     val_fraction: float = 0.1  # share of episodes held out for best-on-validation selection
@@ -189,17 +190,26 @@ def _block_stats(x: Tensor, n_keypoints: int, floor: float) -> tuple[Tensor, Ten
     return mean, std
 
 
-class KeypointDynamics(nn.Module):
-    """ẑ_{t+1} = z_t + σ_Δ · MLP([norm(z_t), norm(z_t - z_{t-1}), ..., norm(a_t)]).
+def centre_on_pusher(z: Tensor) -> Tensor:
+    """Keypoint x-y relative to the pusher x-y, the pusher part zeroed: `[...,dz] -> [...,dz]`."""
+    kp, pu = split_latent(z)
+    kp = torch.cat([kp[..., :2] - pu[..., None, :], kp[..., 2:]], dim=-1)
+    return make_latent(kp, torch.zeros_like(pu))
 
-    `forward(history [...,l+1,dz] (oldest first), action [...,A]) -> z_{t+1} [...,dz]`.
-    Normalisation statistics are buffers (saved with the weights); set them with `fit_normalization`.
+
+class KeypointDynamics(nn.Module):
+    """ẑ_{t+1} = z_t + σ_Δ · MLP([norm(c(z_t)), norm(z_t - z_{t-1}), ..., norm(a_t)]).
+
+    `forward(history [...,l+1,dz] (oldest first), action [...,A]) -> z_{t+1} [...,dz]`. With
+    `relative`, c centres the current latent on the pusher (the dynamics do not depend on where
+    on the table the push happens); otherwise c is the identity. Normalisation statistics are
+    buffers (saved with the weights); set them with `fit_normalization`.
     """
 
     def __init__(self, n_keypoints: int, hidden: tuple[int, ...] = (500, 500), history: int = 1,
-                 action_dim: int = ACTION_DIM) -> None:
+                 action_dim: int = ACTION_DIM, relative: bool = False) -> None:
         super().__init__()
-        self.n_keypoints, self.history, self.action_dim = n_keypoints, history, action_dim
+        self.n_keypoints, self.history, self.action_dim, self.relative = n_keypoints, history, action_dim, relative
         self.latent_dim = 3 * n_keypoints + PUSHER_DIM
         dz = self.latent_dim
         self.net = _mlp([dz * (history + 1) + action_dim, *hidden, dz])
@@ -211,15 +221,18 @@ class KeypointDynamics(nn.Module):
     def fit_normalization(self, z: Tensor, actions: Tensor, floor: float = 1e-3) -> None:
         """Statistics from latent windows `z [W,T,dz]` and their actions `[W,T-1,A]`."""
         z = z.float()
-        mean, std = _block_stats(z.flatten(0, 1), self.n_keypoints, floor)
+        mean, std = _block_stats(self.centre(z).flatten(0, 1), self.n_keypoints, floor)
         _, dstd = _block_stats((z[:, 1:] - z[:, :-1]).flatten(0, 1), self.n_keypoints, floor)
         a = actions.float().flatten(0, 1)
         self.z_mean.copy_(mean), self.z_std.copy_(std), self.delta_std.copy_(dstd)
         self.action_mean.copy_(a.mean(0)), self.action_std.copy_(a.std(0).clamp_min(1e-6))
 
+    def centre(self, z: Tensor) -> Tensor:
+        return centre_on_pusher(z) if self.relative else z
+
     def features(self, history: Tensor, action: Tensor) -> Tensor:
         """MLP input `[...,dz(l+1)+A]` from `history [...,l+1,dz]` and `action [...,A]`."""
-        current = (history[..., -1, :] - self.z_mean) / self.z_std
+        current = (self.centre(history[..., -1, :]) - self.z_mean) / self.z_std
         deltas = (history[..., 1:, :] - history[..., :-1, :]) / self.delta_std
         parts = [current, deltas.flatten(-2), (action - self.action_mean) / self.action_std]
         return torch.cat(parts, dim=-1)
@@ -370,7 +383,7 @@ def train_dynamics(keypoints, pusher, actions, episode_ends, latent_map: nn.Modu
                            f"{config.horizon} + 1) fits in the episodes; shorten the horizon")
     generator = torch.Generator(device="cpu").manual_seed(config.seed)
     n_out = latent_map(kp[:1].to(device)).shape[-2]
-    model = KeypointDynamics(n_out, config.hidden, config.history, act.shape[1]).to(device)
+    model = KeypointDynamics(n_out, config.hidden, config.history, act.shape[1], config.relative).to(device)
     with torch.no_grad():
         model.fit_normalization(*_normalization_sample(train, latent_map, config, generator))
     params = list(model.parameters()) + list(latent_map.parameters())
@@ -462,12 +475,13 @@ class DynamicsBundle(nn.Module):
 def _bundle_config(model: KeypointDynamics, latent_map: nn.Module, config: DynamicsConfig) -> dict:
     return {"training": config.to_dict(), "n_keypoints_in": latent_map.n_in, "n_keypoints": model.n_keypoints,
             "latent_map": latent_map_kind(latent_map), "hidden": list(config.hidden), "history": model.history,
-            "action_dim": model.action_dim}
+            "action_dim": model.action_dim, "relative": model.relative}
 
 
 def _build_bundle(cfg: dict) -> DynamicsBundle:
     try:
-        dyn = KeypointDynamics(cfg["n_keypoints"], tuple(cfg["hidden"]), cfg["history"], cfg["action_dim"])
+        dyn = KeypointDynamics(cfg["n_keypoints"], tuple(cfg["hidden"]), cfg["history"], cfg["action_dim"],
+                               cfg["relative"])
         return DynamicsBundle(dyn, make_latent_map(cfg["latent_map"], cfg["n_keypoints_in"], cfg["n_keypoints"]))
     except KeyError as exc:
         raise ConfigError(f"dynamics checkpoint config lacks {exc.args[0]!r}") from exc
