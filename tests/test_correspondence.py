@@ -72,7 +72,8 @@ def test_sampled_pairs_label_the_object_and_non_matches(scenes):
     true_b = labels.match_b[np.argmax(same_pixel, axis=1)]  # a's pixel determines its match in b
     assert (np.linalg.norm(labels.nonmatch_b - true_b, axis=-1)[nv] >= 3).all()
     on, off = np.rint(labels.nonmatch_b[:10]).astype(int).T, np.rint(labels.nonmatch_b[10:]).astype(int).T
-    assert (seg_b[on[0], on[1]] >= SEG_FIRST_OBJECT).mean() > 0.9 and (seg_b[off[0], off[1]] < SEG_FIRST_OBJECT).mean() > 0.9
+    assert (seg_b[on[0], on[1]] >= SEG_FIRST_OBJECT).mean() > 0.9
+    assert (seg_b[off[0], off[1]] < SEG_FIRST_OBJECT).mean() > 0.9
     again = sample_training_pairs(depth[a["name"]], a, depth[b["name"]], b, np.random.default_rng(0), n_matches=32,
                                   n_nonmatches=20, pusher_a=robot[:2], pusher_b=robot[:2])
     assert np.array_equal(again.match_a, labels.match_a) and np.array_equal(again.nonmatch_b, labels.nonmatch_b)
@@ -82,6 +83,7 @@ def test_no_object_in_view_gives_invalid_labels():
     env = make_env("top-down", height=32, width=32)
     cams = env.camera_params()
     table = np.full((32, 32), 0.72, dtype=np.float32)  # flat table only: nothing above it
-    labels = sample_training_pairs(table, cams[0], table, cams[1], np.random.default_rng(0), n_matches=8, n_nonmatches=4)
+    labels = sample_training_pairs(table, cams[0], table, cams[1], np.random.default_rng(0), n_matches=8,
+                                   n_nonmatches=4)
     env.close()
     assert not labels.match_valid.any() and not labels.nonmatch_valid.any()

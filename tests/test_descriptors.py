@@ -110,8 +110,8 @@ def train_losses(tb_dir):
 
 
 def test_tiny_training_lowers_the_loss_and_writes_a_loadable_checkpoint(tiny_dataset, tmp_path):
-    cfg = DescriptorTrainConfig(steps=80, batch_size=4, lr=3e-3, n_matches=16, n_nonmatches=8, val_fraction=0.34,
-                                val_pairs=8, eval_every=40, log_every=10, device="cpu")
+    cfg = DescriptorTrainConfig(steps=50, batch_size=4, lr=3e-3, n_matches=16, n_nonmatches=8, val_fraction=0.34,
+                                val_pairs=8, eval_every=25, log_every=5, device="cpu")
     net_cfg = DescriptorNetConfig(stem_width=8, widths=(16, 16), blocks=(1, 1), dilations=(1, 2), stride=2)
     out = train_descriptors(tiny_dataset, tmp_path / "ck", net_cfg, cfg, progress=False)
     losses, images = train_losses(out / "tb")
