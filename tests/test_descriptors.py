@@ -101,6 +101,15 @@ def tiny_dataset(tmp_path_factory):
     return path
 
 
+@pytest.fixture
+def one_thread():
+    """One intra-op thread: on a shared, oversubscribed CPU, OpenMP spinning makes tiny nets 10x slower."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
 def train_losses(tb_dir):
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
@@ -109,7 +118,7 @@ def train_losses(tb_dir):
     return [e.value for e in acc.Scalars("train/total")], acc.Tags()["images"]
 
 
-def test_tiny_training_lowers_the_loss_and_writes_a_loadable_checkpoint(tiny_dataset, tmp_path):
+def test_tiny_training_lowers_the_loss_and_writes_a_loadable_checkpoint(tiny_dataset, tmp_path, one_thread):
     cfg = DescriptorTrainConfig(steps=50, batch_size=4, lr=3e-3, n_matches=16, n_nonmatches=8, val_fraction=0.34,
                                 val_pairs=8, eval_every=25, log_every=5, device="cpu")
     net_cfg = DescriptorNetConfig(stem_width=8, widths=(16, 16), blocks=(1, 1), dilations=(1, 2), stride=2)
