@@ -105,6 +105,24 @@ def _dynamics_config(suite: KeypointsPushSuite) -> DynamicsConfig:
                                      seed=suite.seed, device=suite.torch_device)
 
 
+def selected_keypoints(store: EpisodeStore, net, method: str, eta: float, config: KeypointSetConfig,
+                       camera: str | None, cache_dir: Path, progress: bool = True
+                       ) -> tuple[ReferenceDescriptors, np.ndarray]:
+    """Reference descriptors and dataset keypoints `[N,K,3]` of a method's selection. DS/WDS and
+    SDS/WSDS share a selection (same seed), so each is computed once and cached in cache_dir."""
+    folder = cache_dir / f"keypoints-{METHODS[method][0]}"
+    if (folder / "model.safetensors").exists() and (folder / "keypoints.npy").exists():
+        meta = json.loads((folder / "meta.json").read_text())
+        if meta.get("dataset") == store.fingerprint():
+            return ReferenceDescriptors.load(folder), np.load(folder / "keypoints.npy", allow_pickle=False)
+    ref = build_reference_descriptors(net, store, camera or store.camera_names[0], method, eta, config,
+                                      progress=progress)
+    kp, _ = dataset_keypoints(net, store, ref, progress=progress)
+    ref.save(folder, meta={"dataset": store.fingerprint()})
+    np.save(folder / "keypoints.npy", kp.astype(np.float32), allow_pickle=False)
+    return ref, kp
+
+
 def train_method(store: EpisodeStore, method: str, folder: str | Path, config: DynamicsConfig, net=None,
                  eta: float = 1.0, keypoints: KeypointSetConfig = KeypointSetConfig(), camera: str | None = None,
                  progress: bool = True) -> dict:
@@ -119,10 +137,8 @@ def train_method(store: EpisodeStore, method: str, folder: str | Path, config: D
     else:
         if net is None:
             raise ConfigError(f"method {method} needs a descriptor network (--descriptors)")
-        ref = build_reference_descriptors(net, store, camera or store.camera_names[0], method, eta, keypoints,
-                                          progress=progress)
+        ref, kp = selected_keypoints(store, net, method, eta, keypoints, camera, folder.parent, progress)
         ref.save(paths["keypoints"], meta={"dataset": store.fingerprint()})
-        kp, _ = dataset_keypoints(net, store, ref, progress=progress)
         data = TrajectoryArrays(kp.astype(np.float32), store.array("robot")[:, :2].astype(np.float32),
                                 store.array("action").astype(np.float32), np.asarray(store.episode_ends),
                                 store.fingerprint())
