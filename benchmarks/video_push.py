@@ -24,7 +24,7 @@ import torch
 from vismpc.evaluate.video_push import QUICK, PlanSettings, run_suite
 from vismpc.models.video import load_video_model
 
-MODES = {"quick": (QUICK, 6, 4), "full": (PlanSettings(), 20, 8)}
+MODES = {"quick": (QUICK, 20, 8), "full": (PlanSettings(), 20, 8)}
 PUSH_ROWS = {"dna_goalpoint": ("dna", "goal_point"), "dna_expected": ("dna", "expected"),
              "sna_expected": ("sna", "expected")}
 PAPER = {"dna_goalpoint": "24.6 ± 10.6 / 2.1 ± 12.4", "dna_expected": "17.5 ± 10.2 / 8.3 ± 11.8",
@@ -49,8 +49,11 @@ def markdown(res: dict) -> str:
              f"{res['wall_s']:.0f} s on {res['device']})", "",
              f"CEM: {res['settings']['population']} samples, {res['settings']['iterations']} iterations, "
              f"{res['settings']['blocks']} blocks x {res['settings']['repeat']} steps, "
-             f"{res['settings']['plans']} MPC steps per episode. Pixels of the 64x64 image, from projected "
-             "ground-truth object points.", "",
+             f"{res['settings']['plans']} MPC steps per episode (each executes one block). Distances in pixels "
+             "of the 64x64 `angled_south` image, from projected ground-truth object points (mean of each "
+             "object's top points). Scene: two random L-shapes, unseen seeds (held-out shapes and colours); "
+             "models trained only on random-collector data of the same scene. The paper's column is its "
+             "real-robot result, for reference only.", "",
              f"## Pushing ({p['n']} configurations, held-out shapes and colours)", "",
              "| row | final dist. (px) | improvement (px) | plan time / MPC step (s) | paper (dist / imp.) |",
              "| --- | --- | --- | --- | --- |"]
@@ -79,8 +82,10 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--out", default="results/video_push")
+    ap.add_argument("--threads", type=int, default=1, help="torch CPU threads (1 is fastest on a busy machine)")
     args = ap.parse_args()
     torch.manual_seed(args.seed)
+    torch.set_num_threads(args.threads)
     settings, n_push, n_multi = MODES[args.mode]
     settings = replace(settings, seed=args.seed)
     ckpt = {"dna": args.dna, "sna": args.sna}

@@ -7,7 +7,7 @@ image. Ground truth for scoring: projected mean of each object's fixed top point
 
   pushing:          push object 0 to a goal 6-9 cm away; final distance and improvement (pixels)
   multi-objective:  push object 0 to the far side of object 1, which must stay in place (goal =
-                    its own start pixel); the pusher passes in front of it towards the camera
+                    its own start pixel); going around it, the pusher passes in front of it
 
 Closed loop (§3, §6): CEM over K blocks of an action held `repeat` steps; after each plan the
 first block is executed (`repeat` real steps), the warm start is the plan shifted by one block,
@@ -54,7 +54,7 @@ class PlanSettings:
     seed: int = 0
 
 
-QUICK = PlanSettings(population=64, elites=6, iterations=2, blocks=4, repeat=3, plans=8)
+QUICK = PlanSettings(population=64, elites=6, iterations=2, blocks=5, repeat=3, plans=10)
 
 
 @dataclass
@@ -140,14 +140,15 @@ def sample_pushing_task(env: TabletopPushEnv, seed: int) -> Task:
 
 
 def sample_multi_task(env: TabletopPushEnv, seed: int) -> Task:
-    """Object 1 (stationary) near the centre, object 0 behind it (away from the camera), the goal of
-    object 0 on the camera side of object 1, the pusher behind object 0."""
+    """Object 1 (stationary) near the centre, object 0 in front of it (towards the camera), the goal of
+    object 0 on the far side of object 1 and the pusher in front of object 0, so that pushing object 0
+    around object 1 takes the pusher in front of it (occluding it)."""
     rng = np.random.default_rng(seed)
     env_seed = int(rng.integers(2**31))
     env.reset(seed=env_seed)
     r0, r1 = (env.footprint_radius(o) for o in env.objects)
     b = rng.uniform(-0.03, 0.03, 2)
-    u = _unit(np.pi / 2 + rng.uniform(-0.6, 0.6))  # from object 1 towards object 0: away from the camera
+    u = _unit(-np.pi / 2 + rng.uniform(-0.6, 0.6))  # from object 1 towards object 0 and the camera
     a = b + (r0 + r1 + 0.015) * u
     goal = b - (r1 + 0.05) * u
     pusher = a + (r0 + 0.025) * u
