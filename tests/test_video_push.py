@@ -64,3 +64,12 @@ def test_tiny_closed_loop_plan_moves_designated_pixel_to_goal(env):
 def test_plan_one_task_rejects_pixels_outside_the_image(tmp_path):
     with pytest.raises(ConfigError, match="must lie in the"):
         plan_one_task(tmp_path / "none", (70.0, 3.0), (10.0, 10.0), tmp_path / "x.gif")
+
+
+def test_clicked_pixels_are_scored_with_their_object(env):
+    from dataclasses import replace
+
+    task = sample_pushing_task(env, 2)
+    env.set_state(task.state)
+    off = np.array([[1.5, -2.0]])
+    assert np.allclose(replace(task, offsets=off).tracked_pixels(env), task.designated + off)

@@ -68,6 +68,13 @@ class Task:
     goals: np.ndarray
     objects: tuple[int, ...]
     weights: tuple[float, ...]
+    offsets: np.ndarray | None = None  # [P,2] clicked pixel minus its object's projected point
+
+    def tracked_pixels(self, env: TabletopPushEnv) -> np.ndarray:
+        """Ground-truth positions `[P,2]` of the designated pixels now: each object's projected
+        point plus the click offset (which ignores the object's rotation)."""
+        pix = object_pixels(env)[list(self.objects)]
+        return pix if self.offsets is None else pix + self.offsets
 
 
 @dataclass
@@ -190,7 +197,7 @@ def run_task(env: TabletopPushEnv, task: Task, world: VideoWorldModel, settings:
     controller = make_controller(world, settings, task.weights, world.device)
     world.set_designated(task.designated)
     goals = world.to_model(task.goals).to(world.device)
-    start = np.linalg.norm(object_pixels(env)[list(task.objects)] - task.goals, axis=1)
+    start = np.linalg.norm(task.tracked_pixels(env) - task.goals, axis=1)
     obs, frames, times = observation(env), [], []
     for _ in range(settings.plans):
         t0 = time.perf_counter()
@@ -205,7 +212,7 @@ def run_task(env: TabletopPushEnv, task: Task, world: VideoWorldModel, settings:
             if k < settings.repeat - 1:
                 controller.history.append(obs)
         world.advance(block, state)
-    final = np.linalg.norm(object_pixels(env)[list(task.objects)] - task.goals, axis=1)
+    final = np.linalg.norm(task.tracked_pixels(env) - task.goals, axis=1)
     return TaskResult(start.tolist(), final.tolist(), times, np.stack(frames) if record else None)
 
 
@@ -255,8 +262,9 @@ def plan_one_task(checkpoint: str | Path, start_pixel: tuple[float, float], goal
     """Runs one task in simulation: the scene of `seed`, the designated pixel `start_pixel` moved to
     `goal_pixel` (row, col in the first camera image); `extra_pixels` adds (designated, goal) pairs,
     e.g. an obstacle with goal = itself. Writes a GIF of predictions and heatmaps of each chosen plan.
-    Returns the expected-pixel distances (start, final, from the model's propagation), plan times and
-    the GIF path."""
+    Returns distances to the goals at the start and end, both as tracked by the model's propagation
+    and from ground truth (each clicked pixel follows its nearest object's projected point), the
+    mean planning time per MPC step and the GIF path."""
     env = make_benchmark_env()
     try:
         env.reset(seed=seed)
@@ -269,8 +277,9 @@ def plan_one_task(checkpoint: str | Path, start_pixel: tuple[float, float], goal
         world = _world(checkpoint, settings, device)
         world.set_designated(task.designated)
         start = np.linalg.norm(world.designated_mean().numpy() - task.goals, axis=1)
-        result = run_task(env, replace(task, objects=tuple(_nearest_objects(env, task))), world, settings,
-                          record=True)
+        objects = _nearest_objects(env, task)
+        task = replace(task, objects=tuple(objects), offsets=task.designated - object_pixels(env)[objects])
+        result = run_task(env, task, world, settings, record=True)
         final = np.linalg.norm(world.designated_mean().numpy() - task.goals, axis=1)
         path = write_gif(out_gif, result.frames, fps=4)
     finally:
