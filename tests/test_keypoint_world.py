@@ -100,7 +100,7 @@ def test_gt3d_end_to_end_reduces_pose_error(tmp_path):
     store = collect("top-down", tmp_path / "d.zarr", episodes=30, length=20, env_overrides=small, progress=False)
     data = gt3d_arrays(store)
     assert data.keypoints.shape == (600, 4, 3)
-    cfg = DynamicsConfig(hidden=(128, 128), horizon=5, epochs=30, lr=1e-3, batch_size=64, device="cpu")
+    cfg = DynamicsConfig(hidden=(128, 128), horizon=5, epochs=30, lr=1e-3, batch_size=64, device="cpu", relative=True)
     model, latent_map, metrics = train_dynamics(data.keypoints, data.pusher, data.actions, data.episode_ends,
                                                 None, cfg, progress=False)
     assert metrics["best_val_loss"] < metrics["history"][0]["val_loss"] / 3

@@ -48,7 +48,7 @@ class DynamicsConfig:
     augment_translation: float = 0.05  # metres: shifts uniform in [-t, t]^2
     augment_yaw: float = math.pi  # radians: yaws uniform in [-yaw, yaw]
     loss_unit: float = 0.01  # metres per loss unit: eq. 1 is computed in centimetres
-    relative: bool = True  # MLP sees keypoints relative to the pusher: exact x-y translation invariance
+    relative: bool = False  # MLP sees keypoints relative to the pusher (exact x-y translation invariance)
     seed: int = 0
     device: str = "auto"
     val_fraction: float = 0.1  # share of episodes held out for best-on-validation selection
