@@ -1,0 +1,47 @@
+import numpy as np
+
+from vismpc.data.collect import collect
+from vismpc.evaluate.keypoints_push import evaluate_method
+from vismpc.evaluate.keypoints_suite import ALL_METHODS, KeypointsPushSuite, markdown_table, selected_keypoints, \
+    train_method, world_model_factory
+from vismpc.models.descriptors import DescriptorNetConfig, DescriptorTrainConfig, load_descriptor_net, \
+    train_descriptors
+from vismpc.models.dynamics import DynamicsConfig
+from vismpc.models.keypoints import KeypointSetConfig
+from vismpc.planning import MPPIConfig
+
+SMALL = {"height": 32, "width": 32}
+
+
+def test_tiny_end_to_end_sds_reduces_pose_error(tmp_path):
+    """collect -> train descriptors -> SDS keypoints -> train dynamics -> MPPI: the box gets closer."""
+    store = collect("top-down", tmp_path / "d.zarr", episodes=30, length=20, env_overrides=SMALL, progress=False)
+    train_descriptors(tmp_path / "d.zarr", tmp_path / "desc", DescriptorNetConfig.small(),
+                      DescriptorTrainConfig(steps=150, eval_every=50, val_pairs=32, device="cpu"), progress=False)
+    net, cfg = load_descriptor_net(tmp_path / "desc")
+    kp_cfg = KeypointSetConfig(n_candidates=60, n_spatial=5, min_separation_px=2.0, confidence_images=50)
+    dyn_cfg = DynamicsConfig(hidden=(128, 128), horizon=5, epochs=30, lr=1e-3, batch_size=64, device="cpu")
+    paths = train_method(store, "SDS", tmp_path / "models" / "SDS", dyn_cfg, net, cfg["train"]["eta"], kp_cfg,
+                         progress=False)
+    # the SDS selection is cached and shared with WSDS
+    ref, kp = selected_keypoints(store, net, "WSDS", cfg["train"]["eta"], kp_cfg, None, tmp_path / "models")
+    assert kp.shape == (store.n_steps, len(ref.descriptors), 3) and len(ref.descriptors) == 5
+    # keypoints track the box: their mean follows the ground-truth object centre
+    centre = store.array("object_pose")[:, 0, :2]
+    assert np.median(np.linalg.norm(kp[..., :2].mean(1) - centre, axis=1)) < 0.05
+
+    suite = KeypointsPushSuite(precision="fp32")
+    factory = world_model_factory(suite, "SDS", paths, net)
+    planner = MPPIConfig(samples=200, iterations=2, horizon=5)
+    (r,) = evaluate_method("top-down", factory, [4], 15, planner, seed=0, env_overrides=SMALL)  # an easy task
+    assert r.final_error[0] < 0.85 * r.init_error[0], (r.init_error, r.final_error)
+
+
+def test_markdown_table_layout():
+    row = {"pos_cm": 1.0, "angle_deg": 2.0, "success_rate": 0.5, "pos_cm_median": 0.9, "angle_deg_median": 1.5,
+           "plan_ms": 20.0}
+    report = {"task": "top-down", "n_pairs": 4, "mode": "quick", "seed": 0, "mpc_steps": 30, "precision": "bf16",
+              "wall_s": 60.0, "machine": "cpu", "avg_trajectory": {"pos_cm": 11.0, "angle_deg": 30.0},
+              "methods": {m: row for m in ALL_METHODS}}
+    md = markdown_table(report)
+    assert "| avg. trajectory | 11.00 | 30.00 |" in md and "| SDS | 1.00 | 2.00 | 50% |" in md
