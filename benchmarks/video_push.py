@@ -66,12 +66,26 @@ def markdown(res: dict) -> str:
     for k, r in m["rows"].items():
         lines.append(f"| {k} | {fmt(r['moved_improvement_px'])} | {fmt(r['stationary_improvement_px'])} "
                      f"| {fmt(r['plan_time_s'])} | {PAPER[k]} |")
+    lines += ["", "## The paper's claims, tested", ""] + findings(res)
     lines += ["", "## Models", "", "| model | size | train steps | train time (s) | held-out PSNR per step (dB) "
               "| SSIM per step |", "| --- | --- | --- | --- | --- | --- |"]
     for k, info in res["models"].items():
         lines.append(f"| {k} | {info['size'][0]}x{info['size'][1]} {info['channels']} | {info['train_steps']} | "
                      f"{info['train_time_s']} | {info['psnr_per_step']} | {info['ssim_per_step']} |")
     return "\n".join(lines) + "\n"
+
+
+def findings(res: dict) -> list[str]:
+    """Whether each claim holds here, read off the means (std given, so overlap is visible)."""
+    p, m = res["pushing"]["rows"], res["multi_objective"]["rows"]
+    gp, ex = p["dna_goalpoint"]["improvement_px"], p["dna_expected"]["improvement_px"]
+    dna, sna = m["dna"]["moved_improvement_px"], m["sna"]["moved_improvement_px"]
+    sd, ss = m["dna"]["stationary_improvement_px"], m["sna"]["stationary_improvement_px"]
+    holds = lambda ok: "holds on the means" if ok else "does not hold"  # noqa: E731
+    return [f"- Expected distance (eq. 5) beats goal-point (eq. 6) with DNA: {holds(ex[0] > gp[0])} here "
+            f"(improvement {fmt(ex)} vs {fmt(gp)} px).",
+            f"- SNA clearly beats DNA on the occlusion task: {holds(sna[0] - dna[0] > max(sna[1], dna[1]))} here "
+            f"(moved {fmt(sna)} vs {fmt(dna)} px; stationary {fmt(ss)} vs {fmt(sd)} px)."]
 
 
 def main() -> None:

@@ -295,10 +295,15 @@ def _nearest_objects(env: TabletopPushEnv, task: Task) -> list[int]:
     return [int(np.argmin(np.linalg.norm(pix - d, axis=1))) for d in task.designated]
 
 
-def video_demo(checkpoint: str | Path, out_gif: str | Path, seed: int = 0, settings: PlanSettings = QUICK,
+DEMO_SEED = 15  # pushing configuration 15 of the benchmark: the CPU SNA moves it 9 px closer
+
+
+def video_demo(checkpoint: str | Path, out_gif: str | Path, seed: int = DEMO_SEED, settings: PlanSettings = QUICK,
                device: str = "auto") -> dict:
-    """Demo: a pushing configuration of `seed`; its designated and goal pixels are "clicked" from the
-    projected object point, and the model pushes the object there in closed loop (GIF written)."""
+    """Demo: pushing configuration `seed` of the benchmark (default: one where the small CPU SNA
+    succeeds; most configurations go less well, see results/video_push.md); its designated and goal
+    pixels are "clicked" at the projected object point, and the model pushes the object there in
+    closed loop. Writes the GIF (real image | prediction of the chosen plan | heatmaps)."""
     env = make_benchmark_env()
     try:
         task = sample_pushing_task(env, TEST_SEED_OFFSET + seed)
