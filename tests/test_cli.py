@@ -36,6 +36,17 @@ def small_dataset(tmp_path_factory):
     (["dataset", "info"], "Missing argument"),
     (["dataset", "view", "/definitely/missing.zarr"], "no such dataset"),
     (["frobnicate"], "No such command"),
+    (["plan", "--start-pixel", "3"], "'3' is not row,col"),
+    (["plan", "--start-pixel", "100,3"], "pixels must lie in the 64x64 image"),
+    (["plan", "--model", "/definitely/missing"], "no such checkpoint"),
+    (["evaluate", "--suite", "nope"], "unknown suite 'nope'"),
+    (["evaluate", "--task", "mugs"], "unknown task 'mugs'"),
+    (["train", "dynamics", "--data", "/definitely/missing.zarr", "--out", "/tmp/x"], "no such dataset"),
+    (["train", "descriptors", "--data", "/definitely/missing.zarr", "--out", "/tmp/x", "--preset", "huge"],
+     "unknown preset 'huge'"),
+    (["train", "video", "--data", "/definitely/missing.zarr", "--out", "/tmp/x", "--preset", "tpu"],
+     "unknown video preset 'tpu'"),
+    (["demo", "--method", "telepathy", "--episodes", "1"], "unknown demo method"),
 ])
 def test_bad_input_prints_one_line_and_fails(monkeypatch, capsys, args, message):
     code, out, err = run_cli(monkeypatch, capsys, *args)
@@ -72,6 +83,8 @@ def test_info_and_view(monkeypatch, capsys, small_dataset, tmp_path):
 
 def test_help_everywhere(monkeypatch, capsys):
     for args in (["--help"], ["collect", "--help"], ["dataset", "info", "--help"], ["dataset", "view", "--help"],
-                 ["demo", "--help"], ["envs", "--help"]):
+                 ["demo", "--help"], ["envs", "--help"], ["train", "descriptors", "--help"],
+                 ["train", "dynamics", "--help"], ["train", "video", "--help"], ["evaluate", "--help"],
+                 ["plan", "--help"]):
         code, out, _ = run_cli(monkeypatch, capsys, *args)
         assert code == 0 and "Usage" in out

@@ -165,6 +165,50 @@ def train_dynamics_cmd(
     typer.echo(f"wrote {paths['dynamics']}" + (f" and {paths['keypoints']}" if method != "GT-3D" else ""))
 
 
+@train_app.command("video")
+def train_video_cmd(
+    data: Annotated[Path, typer.Option(help="Dataset folder (see `vismpc.evaluate.video_push.ENV_NAME/ENV_OVERRIDES`).")],
+    out: Annotated[Path, typer.Option(help="Checkpoint folder to write.")],
+    model: Annotated[str, typer.Option(help="dna, sna or sna_all (eq. 3 over all previous frames).")] = "sna",
+    preset: Annotated[str, typer.Option(help="cpu (32x32, small) or gpu (64x64, larger).")] = "cpu",
+    steps: Annotated[Optional[int], typer.Option(min=1, help="Optimiser steps (default: the preset's).")] = None,
+    device: Annotated[str, typer.Option(help="auto, cpu, cuda or cuda:N.")] = "auto",
+    seed: Annotated[int, typer.Option(help="Seed.")] = 0,
+) -> None:
+    """Action-conditioned video prediction (DNA / SNA) with scheduled sampling; writes PSNR/SSIM per step."""
+    from vismpc.models.video import VideoConfig, train_video
+
+    overrides = {"model": model, "seed": seed, **({"steps": steps} if steps else {})}
+    path = train_video(data, out, VideoConfig.preset(preset, **overrides), device=device)
+    typer.echo(f"wrote {path} (TensorBoard: {path}/tb, sample GIFs: {path}/samples)")
+
+
+def _pixel(text: str, name: str) -> tuple[float, float]:
+    try:
+        r, c = (float(v) for v in text.split(","))
+    except ValueError as exc:
+        raise typer.BadParameter(f"{text!r} is not row,col", param_hint=name) from exc
+    return r, c
+
+
+@app.command()
+def plan(
+    model: Annotated[Path, typer.Option(help="Video model checkpoint (DNA or SNA).")] = Path("assets/demo/sna-angled"),
+    start_pixel: Annotated[str, typer.Option(help="Designated pixel row,col in the first camera's 64x64 image.")] = "30,40",
+    goal_pixel: Annotated[str, typer.Option(help="Where that pixel should go, row,col.")] = "24,44",
+    out: Annotated[Path, typer.Option(help="GIF of predictions and designated-pixel heatmaps.")] = Path("runs/plan.gif"),
+    seed: Annotated[int, typer.Option(help="Scene seed.")] = 5,
+    device: Annotated[str, typer.Option(help="auto, cpu, cuda or cuda:N.")] = "auto",
+) -> None:
+    """Visual Foresight: push a clicked pixel to a clicked goal with CEM through the video model."""
+    from vismpc.evaluate.video_push import plan_one_task
+
+    r = plan_one_task(model, _pixel(start_pixel, "--start-pixel"), _pixel(goal_pixel, "--goal-pixel"), out, seed,
+                      device=device)
+    typer.echo(f"designated pixel to goal (ground truth): {r['true_start_dist_px'][0]:.1f} px -> "
+               f"{r['true_final_dist_px'][0]:.1f} px ({1000 * r['plan_time_s']:.0f} ms per plan)\nwrote {r['gif']}")
+
+
 @app.command()
 def evaluate(
     suite: Annotated[str, typer.Option(help="Benchmark suite: keypoints-push.")] = "keypoints-push",
@@ -204,22 +248,37 @@ def demo(
     steps: Annotated[int, typer.Option(min=1, help="Closed-loop MPC steps.")] = 30,
     models: Annotated[Optional[Path], typer.Option(help="SDS model folder (default: the shipped one).")] = None,
     retrain: Annotated[bool, typer.Option(help="Train small models instead of using the shipped ones.")] = False,
+    method: Annotated[str, typer.Option(help="keypoints, video or both.")] = "both",
     seed: Annotated[int, typer.Option(help="Seed.")] = 0,
 ) -> None:
     """The main job: collect a little data, then push the box to a goal image with SDS keypoints + MPPI."""
+    import shutil
+
     from vismpc.data.collect import collect as run_collect
     from vismpc.demo import keypoint_demo
+    from vismpc.errors import ConfigError
     from vismpc.viz import tile_episode, write_gif
 
+    if method not in ("keypoints", "video", "both"):
+        raise ConfigError(f"unknown demo method {method!r}: keypoints, video or both")
     out.mkdir(parents=True, exist_ok=True)
+    shutil.rmtree(out / "dataset.zarr", ignore_errors=True)  # the demo's own scratch data: always fresh
     store = run_collect("top-down", out / "dataset.zarr", episodes, 40, workers, seed)
     _print_info(store.info())
     typer.echo(f"wrote {write_gif(out / 'episode0.gif', tile_episode(store.episode(0), store.camera_names))}")
-    result = keypoint_demo(out, models, seed, steps, retrain)
-    (ic, ia), (fc, fa) = result["initial_error"], result["final_error"]
-    typer.echo(f"keypoint MPC ({result['models']}): object pose error {ic:.1f} cm / {ia:.1f} deg -> "
-               f"{fc:.1f} cm / {fa:.1f} deg in {steps} steps ({result['plan_ms']:.0f} ms per plan)\n"
-               f"wrote {result['gif']}")
+    if method in ("keypoints", "both"):
+        result = keypoint_demo(out, models, seed, steps, retrain)
+        (ic, ia), (fc, fa) = result["initial_error"], result["final_error"]
+        typer.echo(f"keypoint MPC ({result['models']}): object pose error {ic:.1f} cm / {ia:.1f} deg -> "
+                   f"{fc:.1f} cm / {fa:.1f} deg in {steps} steps ({result['plan_ms']:.0f} ms per plan)\n"
+                   f"wrote {result['gif']}")
+    if method in ("video", "both"):
+        from vismpc.demo import video_demo_models
+        from vismpc.evaluate.video_push import video_demo
+
+        r = video_demo(video_demo_models(out, retrain), out / "video_mpc.gif")
+        typer.echo(f"video MPC (SNA + CEM): designated pixel {r['start_dist_px']:.1f} px -> {r['final_dist_px']:.1f} px "
+                   f"from its goal ({1000 * r['plan_time_s']:.0f} ms per plan)\nwrote {r['gif']}")
 
 
 def main() -> None:

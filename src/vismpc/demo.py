@@ -14,6 +14,7 @@ import numpy as np
 from vismpc.viz import upscale, write_gif
 
 SHIPPED = Path(__file__).resolve().parents[2] / "assets" / "demo" / "top-down-sds"
+SHIPPED_VIDEO = SHIPPED.parent / "sna-angled"  # trained by benchmarks/video_push.py (CPU preset SNA)
 
 
 def _has_models(folder: Path) -> bool:
@@ -69,3 +70,18 @@ def keypoint_demo(out: Path, models: Path | None = None, seed: int = 0, steps: i
     return {"gif": str(gif), "models": str(folder), "initial_error": task.displacement(), "final_error": final,
             "plan_ms": 1000 * float(np.mean(controller.plan_times_s if hasattr(controller, "plan_times_s")
                                            else [s.plan_time_s for s in controller.steps]))}
+
+
+def video_demo_models(out: Path, retrain: bool = False, progress: bool = True) -> Path:
+    """The SNA checkpoint for the video demo: the shipped one, or a small one trained under out."""
+    if (SHIPPED_VIDEO / "model.safetensors").exists() and not retrain:
+        return SHIPPED_VIDEO
+    folder = out / "models" / "sna"
+    if not (folder / "model.safetensors").exists():
+        from vismpc.data.collect import collect
+        from vismpc.evaluate.video_push import ENV_NAME, ENV_OVERRIDES
+        from vismpc.models.video import VideoConfig, train_video
+
+        collect(ENV_NAME, out / "video_data.zarr", 200, 30, workers=2, env_overrides=ENV_OVERRIDES, progress=progress)
+        train_video(out / "video_data.zarr", folder, VideoConfig.preset("cpu", model="sna", steps=600), progress=progress)
+    return folder

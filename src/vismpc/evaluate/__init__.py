@@ -1,0 +1,1 @@
+"""Benchmarks of the papers: task suites, closed-loop runs, reports."""
