@@ -24,6 +24,8 @@ app.add_typer(dataset_app, name="dataset")
 train_app = typer.Typer(help="Train models on a dataset collected by `vismpc collect`.", no_args_is_help=True)
 app.add_typer(train_app, name="train")
 _DEBUG = {"on": False}
+DeviceOption = Annotated[str, typer.Option(help="auto (CUDA when present), cpu, cuda or cuda:N.")]
+SeedOption = Annotated[int, typer.Option(help="Seed (runs are reproducible on CPU).")]
 
 
 @app.callback()
@@ -124,8 +126,8 @@ def train_descriptors_cmd(
     loss: Annotated[str, typer.Option(help="spatial (heatmap + spatial expectation, eq. 14) or contrastive.")] = "spatial",
     steps: Annotated[int, typer.Option(min=1, help="Optimiser steps.")] = 3000,
     time_limit: Annotated[Optional[float], typer.Option(help="Stop after this many seconds (best model kept).")] = None,
-    device: Annotated[str, typer.Option(help="auto, cpu, cuda or cuda:N.")] = "auto",
-    seed: Annotated[int, typer.Option(help="Seed.")] = 0,
+    device: DeviceOption = "auto",
+    seed: SeedOption = 0,
 ) -> None:
     """Self-supervised dense correspondence: matches between the two views from depth and camera poses."""
     from vismpc.errors import ConfigError
@@ -146,8 +148,8 @@ def train_dynamics_cmd(
     descriptors: Annotated[Optional[Path], typer.Option(help="Descriptor checkpoint (all but GT-3D).")] = None,
     epochs: Annotated[int, typer.Option(min=1, help="Epochs (paper: 1000).")] = 150,
     time_limit: Annotated[Optional[float], typer.Option(help="Stop after this many seconds (best model kept).")] = 540.0,
-    device: Annotated[str, typer.Option(help="auto, cpu, cuda or cuda:N.")] = "auto",
-    seed: Annotated[int, typer.Option(help="Seed.")] = 0,
+    device: DeviceOption = "auto",
+    seed: SeedOption = 0,
 ) -> None:
     """Keypoint latent dynamics (MLP, multi-step loss, SE(2) augmentation) for one method."""
     from vismpc.data.store import EpisodeStore
@@ -172,8 +174,8 @@ def train_video_cmd(
     model: Annotated[str, typer.Option(help="dna, sna or sna_all (eq. 3 over all previous frames).")] = "sna",
     preset: Annotated[str, typer.Option(help="cpu (32x32, small) or gpu (64x64, larger).")] = "cpu",
     steps: Annotated[Optional[int], typer.Option(min=1, help="Optimiser steps (default: the preset's).")] = None,
-    device: Annotated[str, typer.Option(help="auto, cpu, cuda or cuda:N.")] = "auto",
-    seed: Annotated[int, typer.Option(help="Seed.")] = 0,
+    device: DeviceOption = "auto",
+    seed: SeedOption = 0,
 ) -> None:
     """Action-conditioned video prediction (DNA / SNA) with scheduled sampling; writes PSNR/SSIM per step."""
     from vismpc.models.video import VideoConfig, train_video
@@ -198,7 +200,7 @@ def plan(
     goal_pixel: Annotated[str, typer.Option(help="Where that pixel should go, row,col.")] = "24,44",
     out: Annotated[Path, typer.Option(help="GIF of predictions and designated-pixel heatmaps.")] = Path("runs/plan.gif"),
     seed: Annotated[int, typer.Option(help="Scene seed.")] = 5,
-    device: Annotated[str, typer.Option(help="auto, cpu, cuda or cuda:N.")] = "auto",
+    device: DeviceOption = "auto",
 ) -> None:
     """Visual Foresight: push a clicked pixel to a clicked goal with CEM through the video model."""
     from vismpc.evaluate.video_push import plan_one_task
@@ -220,8 +222,8 @@ def evaluate(
     out: Annotated[Path, typer.Option(help="Report prefix: writes <out>.json and <out>.md.")] = Path(
         "runs/evaluate/keypoints_push"),
     precision: Annotated[str, typer.Option(help="MPPI rollout precision: fp32 or bf16.")] = "bf16",
-    device: Annotated[str, typer.Option(help="auto, cpu, cuda or cuda:N.")] = "auto",
-    seed: Annotated[int, typer.Option(help="Seed.")] = 0,
+    device: DeviceOption = "auto",
+    seed: SeedOption = 0,
 ) -> None:
     """Run a paper's benchmark end to end (collect, train, closed-loop MPC) and write its table."""
     from vismpc.errors import ConfigError
@@ -249,7 +251,7 @@ def demo(
     models: Annotated[Optional[Path], typer.Option(help="SDS model folder (default: the shipped one).")] = None,
     retrain: Annotated[bool, typer.Option(help="Train small models instead of using the shipped ones.")] = False,
     method: Annotated[str, typer.Option(help="keypoints, video or both.")] = "both",
-    seed: Annotated[int, typer.Option(help="Seed.")] = 0,
+    seed: SeedOption = 0,
 ) -> None:
     """The main job: collect a little data, then push the box to a goal image with SDS keypoints + MPPI."""
     import shutil

@@ -35,6 +35,17 @@ def precision_dtype(precision: str) -> torch.dtype:
     return _DTYPES[precision]
 
 
+def unroll(step, state: Tensor, actions: Tensor, params, dtype: torch.dtype) -> Tensor:
+    """States `[B,H,S]` from `state [S]` under `actions [B,H,A]`, with `step(s [B,S], a [B,A], params)`."""
+    s = state.to(actions.device, dtype).expand(actions.shape[0], -1)
+    a = actions.to(dtype)
+    out = []
+    for t in range(actions.shape[1]):
+        s = step(s, a[:, t], params)
+        out.append(s)
+    return torch.stack(out, 1)
+
+
 @dataclass
 class StatePrediction:
     """Predicted states `[B,H,S]` after each action, and the cost-relevant `latents [B,H,D]`
@@ -75,14 +86,7 @@ class PointMassModel:
 
     def rollout(self, state: Tensor, actions: Tensor) -> StatePrediction:
         """States `[B,H,4]` after each of `actions [B,H,2]` from `state [4]`."""
-        b, h, _ = actions.shape
-        s = state.to(actions.device, self.dtype).expand(b, -1)
-        a = actions.to(self.dtype)
-        out = []
-        for t in range(h):
-            s = point_mass_step(s, a[:, t], self.params)
-            out.append(s)
-        states = torch.stack(out, 1)
+        states = unroll(point_mass_step, state, actions, self.params, self.dtype)
         return StatePrediction(states=states, latents=states)
 
 
@@ -155,14 +159,7 @@ class PusherDiscModel:
 
     def rollout(self, state: Tensor, actions: Tensor) -> StatePrediction:
         """States `[B,H,4]` after each of `actions [B,H,2]`; latents are the disc positions."""
-        b, h, _ = actions.shape
-        s = state.to(actions.device, self.dtype).expand(b, -1)
-        a = actions.to(self.dtype)
-        out = []
-        for t in range(h):
-            s = pusher_step(s, a[:, t], self.params)
-            out.append(s)
-        states = torch.stack(out, 1)
+        states = unroll(pusher_step, state, actions, self.params, self.dtype)
         return StatePrediction(states=states, latents=states[..., 2:], pusher=states[..., :2])
 
 
