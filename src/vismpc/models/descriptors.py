@@ -22,6 +22,7 @@ from torch import Tensor, nn
 from vismpc.checkpoint import load_module, save_checkpoint
 from vismpc.data.correspondence import sample_training_pairs
 from vismpc.data.store import EpisodeStore
+from vismpc.data.store import split_episodes as store_split_episodes
 from vismpc.device import resolve_device
 from vismpc.errors import ConfigError, DatasetError
 from vismpc.ops import bilinear_sample, descriptor_distance_sq, expected_depth, pixel_grid, spatial_expectation
@@ -306,12 +307,10 @@ class PairSampler:
 
 
 def split_episodes(n_episodes: int, val_fraction: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
-    """(train, validation) episode indices, a seeded split holding out about val_fraction."""
+    """(train, validation) episodes; descriptor training needs at least one held-out episode."""
     if n_episodes < 2:
         raise DatasetError(f"descriptor training needs at least 2 episodes (one held out), the dataset has {n_episodes}")
-    order = np.random.default_rng(seed).permutation(n_episodes)
-    n_val = min(n_episodes - 1, max(1, round(val_fraction * n_episodes)))
-    return np.sort(order[n_val:]), np.sort(order[:n_val])
+    return store_split_episodes(n_episodes, max(val_fraction, 1e-9), seed)
 
 
 # ---- logging -------------------------------------------------------------------------------------

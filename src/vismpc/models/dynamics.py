@@ -25,6 +25,7 @@ from torch import Tensor, nn
 from tqdm import tqdm
 
 from vismpc.checkpoint import load_module, save_checkpoint
+from vismpc.data.store import split_episodes
 from vismpc.device import resolve_device
 from vismpc.errors import ConfigError, DatasetError
 
@@ -282,15 +283,6 @@ def gather_windows(keypoints: Tensor, pusher: Tensor, actions: Tensor, starts: n
     """Windows `[W,T,K,3]`, `[W,T,2]`, `[W,T,A]` (T = length) from per-frame arrays."""
     idx = torch.as_tensor(starts, dtype=torch.long)[:, None] + torch.arange(length)
     return keypoints[idx], pusher[idx], actions[idx]
-
-
-def split_episodes(n_episodes: int, val_fraction: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
-    """Train and validation episode indices (a seeded permutation; >= 1 validation episode when
-    val_fraction > 0 and there are at least two episodes)."""
-    perm = np.random.default_rng(seed).permutation(n_episodes)
-    n_val = int(round(val_fraction * n_episodes))
-    n_val = min(max(n_val, 1 if val_fraction > 0 and n_episodes > 1 else 0), n_episodes - 1)
-    return np.sort(perm[n_val:]), np.sort(perm[:n_val])
 
 
 # ---- training -----------------------------------------------------------------------------------
