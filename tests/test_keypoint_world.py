@@ -112,3 +112,24 @@ def test_gt3d_end_to_end_reduces_pose_error(tmp_path):
     assert r.final_error[0] < 0.7 * r.init_error[0], (r.init_error, r.final_error)
     assert len(r.step_errors) == 15 and len(r.frames) == 16 and r.frames[0].shape == (16, 16, 3)
     assert summarize(results)["final_cm"] == r.final_error[0]
+
+
+def test_observe_encodes_each_history_frame_once():
+    """The controller passes the same observation objects every step: each is encoded only once."""
+    import numpy as np
+
+    from vismpc.models.dynamics import IdentityKeypoints, KeypointDynamics
+    from vismpc.models.keypoint_world import KeypointWorldModel
+
+    calls = []
+
+    def encoder(obs):
+        calls.append(obs["t"])
+        return torch.full((4, 3), float(obs["t"]))
+
+    model = KeypointWorldModel(KeypointDynamics(4, (8, 8), 1), IdentityKeypoints(4), encoder)
+    frames = [{"t": t, "robot": np.zeros(4, np.float32)} for t in range(4)]
+    for t in range(1, 5):
+        state = model.observe(frames[max(0, t - 2):t])
+        assert torch.equal(state.history[-1, :12], torch.full((12,), float(t - 1)))
+    assert calls == [0, 1, 2, 3]

@@ -104,6 +104,7 @@ class KeypointWorldModel:
         self.encoder = encoder
         self.dtype = precision_dtype(precision)
         self.context = dynamics.history + 1
+        self._encoded: list[tuple[dict, Tensor]] = []  # the last `context` observations and their latents
 
     @classmethod
     def from_checkpoint(cls, path: str | Path, encoder: KeypointEncoder, precision: str = "fp32",
@@ -129,9 +130,19 @@ class KeypointWorldModel:
         """The last l+1 latents (the oldest repeated when fewer observations exist yet)."""
         if len(obs) == 0:
             raise ConfigError("observe needs at least one observation")
-        zs = [self.encode(o) for o in list(obs)[-self.context:]]
+        zs = [self._latent(o) for o in list(obs)[-self.context:]]
         zs = [zs[0]] * (self.context - len(zs)) + zs
         return KeypointState(torch.stack(zs))
+
+    def _latent(self, obs: dict) -> Tensor:
+        """encode(obs), reusing the latent of an observation object seen in the last `context` calls
+        (the controller passes the same history objects every step, so each frame is encoded once)."""
+        for seen, z in self._encoded:
+            if seen is obs:
+                return z
+        z = self.encode(obs)
+        self._encoded = (self._encoded + [(obs, z)])[-self.context:]
+        return z
 
     @torch.inference_mode()
     def rollout(self, state: KeypointState, actions: Tensor) -> KeypointPrediction:
