@@ -177,3 +177,16 @@ def test_latent_split_round_trip():
     assert z.shape == (2, 3, 17)
     k2, p2 = split_latent(z)
     assert torch.equal(k2, kp) and torch.equal(p2, pu)
+
+
+@pytest.mark.parametrize("keep_spread", [False, True])
+def test_spread_factor_keeps_weighted_keypoints_apart(keep_spread):
+    """Independent keypoint noise makes the centroid the easiest latent to predict: without the
+    spread factor W drifts toward uniform rows; with it each row stays on its own keypoint."""
+    kp, pu, act, ends = linear_system(n_episodes=30, length=10, k=2)
+    kp = kp + torch.randn(kp.shape, generator=torch.Generator().manual_seed(5)) * 0.01
+    cfg = DynamicsConfig(hidden=(32, 32), horizon=2, epochs=15, lr=3e-2, batch_size=32, device="cpu",
+                         keep_spread=keep_spread, augment=False)
+    _, latent_map, _ = train_dynamics(kp, pu, act, ends, WeightedKeypoints(2), cfg, progress=False)
+    diag = float(latent_map.weights.diagonal().mean())
+    assert (diag > 0.85) if keep_spread else (diag < 0.8), diag

@@ -54,6 +54,7 @@ class DynamicsConfig:
     device: str = "auto"
     val_fraction: float = 0.1  # share of episodes held out for best-on-validation selection
     max_time_s: float | None = None  # stop after this much training time (the best weights are kept)
+    keep_spread: bool = True  # WDS/WSDS: eq. 1 divided by how much W shrank the keypoints (see spread_factor)
 
     def __post_init__(self) -> None:
         self.hidden = tuple(int(h) for h in self.hidden)
@@ -253,6 +254,21 @@ class KeypointDynamics(nn.Module):
         return torch.stack(out, dim=1)
 
 
+def keypoint_spread(keypoints: Tensor) -> Tensor:
+    """Mean squared distance of keypoints `[...,K,3]` from their per-frame centroid (a scalar)."""
+    return (keypoints - keypoints.mean(-2, keepdim=True)).pow(2).sum(-1).mean()
+
+
+def spread_factor(latent_map: nn.Module, keypoints: Tensor, z: Tensor, config: DynamicsConfig) -> Tensor | float:
+    """max(1, spread(y) / spread(ỹ)) for a WeightedKeypoints map, else 1; `keypoints [B,T,K,3]`,
+    z `[B,T,dz]` its latents. Eq. 3's convexity alone lets W drift to the keypoints' centroid,
+    which is smoother to predict but carries no orientation; scaling eq. 1 by this factor makes
+    shrinking the object cost as much as it saves, while W can still drop unreliable keypoints."""
+    if not (config.keep_spread and isinstance(latent_map, WeightedKeypoints)):
+        return 1.0
+    return (keypoint_spread(keypoints) / keypoint_spread(split_latent(z)[0]).clamp_min(1e-12)).clamp_min(1.0)
+
+
 def multi_step_loss(model: KeypointDynamics, z: Tensor, actions: Tensor, unit: float = 1.0) -> Tensor:
     """Eq. 1: Σ_{h=1}^H ||ẑ_{t+h} - z_{t+h}||² / dz with ẑ_t = z_t, rolled out on the model's own
     predictions; z `[B,l+1+H,dz]` (latent-map outputs), actions `[B,H,A]` (a_t..a_{t+H-1}),
@@ -337,11 +353,12 @@ def _evaluate(model: KeypointDynamics, latent_map: nn.Module, data: _Windows, co
     total, err1, errh = 0.0, 0.0, 0.0
     with torch.no_grad():
         for i in range(0, len(data), 4096):
-            z, a = _latents_and_actions(data.batch(slice(i, i + 4096)), latent_map, config.history)
+            w = data.batch(slice(i, i + 4096))
+            z, a = _latents_and_actions(w, latent_map, config.history)
             ctx = config.history + 1
             pred = model.rollout(z[:, :ctx], a)
             err = ((pred - z[:, ctx:]) / config.loss_unit).pow(2)
-            total += float(err.mean(-1).sum(-1).sum())
+            total += float(err.mean(-1).sum(-1).sum() * spread_factor(latent_map, w.keypoints, z, config))
             dist = torch.linalg.vector_norm(split_latent(pred - z[:, ctx:])[0], dim=-1).mean(-1) * 100  # [B,H]
             err1 += float(dist[:, 0].sum())
             errh += float(dist[:, -1].sum())
@@ -420,8 +437,9 @@ def _train_epoch(model: KeypointDynamics, latent_map: nn.Module, train: _Windows
     total = 0.0
     for i in range(0, len(train), config.batch_size):
         idx = perm[i:i + config.batch_size]
-        z, a = _latents_and_actions(_augmented(train.batch(idx), config, generator), latent_map, config.history)
-        loss = multi_step_loss(model, z, a, config.loss_unit)
+        w = _augmented(train.batch(idx), config, generator)
+        z, a = _latents_and_actions(w, latent_map, config.history)
+        loss = multi_step_loss(model, z, a, config.loss_unit) * spread_factor(latent_map, w.keypoints, z, config)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
