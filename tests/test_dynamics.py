@@ -190,3 +190,19 @@ def test_spread_factor_keeps_weighted_keypoints_apart(keep_spread):
     _, latent_map, _ = train_dynamics(kp, pu, act, ends, WeightedKeypoints(2), cfg, progress=False)
     diag = float(latent_map.weights.diagonal().mean())
     assert (diag > 0.85) if keep_spread else (diag < 0.8), diag
+
+
+def test_cosine_schedule_follows_epochs_or_wall_clock():
+    from vismpc.models.dynamics import _set_lr
+
+    opt = torch.optim.Adam([torch.zeros(1, requires_grad=True)], lr=1.0)
+    cfg = DynamicsConfig(lr=2e-3, epochs=10, lr_schedule="cosine", max_time_s=100.0)
+    lrs = []
+    for epoch, elapsed in ((0, 0.0), (5, 0.0), (1, 50.0), (2, 100.0)):
+        _set_lr(opt, cfg, epoch, elapsed)
+        lrs.append(opt.param_groups[0]["lr"])
+    assert lrs == pytest.approx([2e-3, 1e-3, 1e-3, 0.0], abs=1e-12)
+    _set_lr(opt, DynamicsConfig(lr=2e-3, epochs=10), 9, 1e9)  # constant: untouched
+    assert opt.param_groups[0]["lr"] == 0.0
+    with pytest.raises(ConfigError):
+        DynamicsConfig(lr_schedule="step")

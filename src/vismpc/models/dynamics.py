@@ -54,6 +54,7 @@ class DynamicsConfig:
     device: str = "auto"
     val_fraction: float = 0.1  # share of episodes held out for best-on-validation selection
     max_time_s: float | None = None  # stop after this much training time (the best weights are kept)
+    lr_schedule: str = "constant"  # or "cosine": lr decays to 0 over epochs (or max_time_s, whichever ends first)
     keep_spread: bool = True  # WDS/WSDS: eq. 1 divided by how much W shrank the keypoints (see spread_factor)
 
     def __post_init__(self) -> None:
@@ -61,14 +62,16 @@ class DynamicsConfig:
         if self.history < 0 or self.horizon < 1 or self.epochs < 1 or self.batch_size < 1:
             raise ConfigError(f"dynamics needs history >= 0, horizon >= 1, epochs >= 1, batch_size >= 1; got "
                               f"{self.history}, {self.horizon}, {self.epochs}, {self.batch_size}")
+        if self.lr_schedule not in ("constant", "cosine"):
+            raise ConfigError(f"lr_schedule must be 'constant' or 'cosine', got {self.lr_schedule!r}")
         if not 0.0 <= self.val_fraction < 1.0:
             raise ConfigError(f"val_fraction must be in [0, 1), got {self.val_fraction}")
 
     @classmethod
     def cpu_preset(cls, **overrides) -> "DynamicsConfig":
         """A few minutes on two CPU cores: fewer epochs than the paper's 1000 and a 10x larger lr
-        (Adam at 1e-4 needs the paper's epoch count), with a wall-clock cap."""
-        return replace(cls(epochs=150, lr=1e-3, batch_size=512, max_time_s=540.0), **overrides)
+        (Adam at 1e-4 needs the paper's epoch count) decayed to 0 on a cosine, with a wall-clock cap."""
+        return replace(cls(epochs=150, lr=1e-3, batch_size=512, max_time_s=540.0, lr_schedule="cosine"), **overrides)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -403,6 +406,7 @@ def train_dynamics(keypoints, pusher, actions, episode_ends, latent_map: nn.Modu
     val_data = val if len(val) else train  # no held-out episodes: select on the training windows
     bar = tqdm(range(config.epochs), desc="dynamics", unit="ep", disable=not progress, dynamic_ncols=True)
     for epoch in bar:
+        _set_lr(opt, config, epoch, time.perf_counter() - start)
         model.train(), latent_map.train()
         train_loss = _train_epoch(model, latent_map, train, opt, config, generator)
         model.eval(), latent_map.eval()
@@ -422,6 +426,17 @@ def train_dynamics(keypoints, pusher, actions, episode_ends, latent_map: nn.Modu
     return model, latent_map, {"best_val_loss": best["loss"], "best_epoch": best["epoch"],
                                "epochs_run": len(history), "train_s": time.perf_counter() - start,
                                "train_windows": len(train), "val_windows": len(val_data), "history": history}
+
+
+def _set_lr(opt: torch.optim.Optimizer, config: DynamicsConfig, epoch: int, elapsed_s: float) -> None:
+    """Cosine decay over the run's progress: the larger of the epoch and the wall-clock fraction."""
+    if config.lr_schedule == "constant":
+        return
+    progress = epoch / config.epochs
+    if config.max_time_s:
+        progress = max(progress, elapsed_s / config.max_time_s)
+    for group in opt.param_groups:
+        group["lr"] = config.lr * 0.5 * (1 + math.cos(math.pi * min(progress, 1.0)))
 
 
 def _normalization_sample(train: _Windows, latent_map: nn.Module, config: DynamicsConfig,
