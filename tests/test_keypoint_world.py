@@ -71,9 +71,11 @@ def test_latent_cost_weights_pusher():
     pusher = torch.zeros(2, 3, 2)
     pusher[0] = 0.5  # sample 0: only the pusher is off
     pred = KeypointPrediction(make_latent(kp, pusher))
-    obj_only = KeypointLatentCost(pusher_weight=0.0)(pred, goal)
+    obj_only = KeypointLatentCost(pusher_weight=0.0, final_only=False)(pred, goal)
     assert torch.allclose(obj_only, torch.tensor([0.0, 9.0]), atol=1e-5)  # Σ_t 3 cm
-    both = KeypointLatentCost(pusher_weight=1.0, scale=1.0)(pred, goal)
+    final = KeypointLatentCost()(pred, goal)  # default: the last step only
+    assert torch.allclose(final, torch.tensor([0.0, 3.0]), atol=1e-5)
+    both = KeypointLatentCost(pusher_weight=1.0, scale=1.0, final_only=False)(pred, goal)
     assert torch.allclose(both, torch.tensor([3 * 0.5 * 2**0.5, 0.09]), atol=1e-5)
 
 

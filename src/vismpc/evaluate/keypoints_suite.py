@@ -50,8 +50,8 @@ class KeypointsPushSuite:
     precision: str = "bf16"            # MPPI rollouts; bf16 plans match fp32 within 0.1% (planner benchmark)
     descriptor_steps: int = 3000
     descriptor_time_s: float = 600.0
-    dynamics_epochs: int = 150
-    dynamics_time_s: float = 240.0
+    dynamics_epochs: int = 300
+    dynamics_time_s: float = 540.0     # 10 min descriptors + 5 x 9 min dynamics: the issue's ~1 h budget
     keypoints: KeypointSetConfig = field(default_factory=KeypointSetConfig)
     gifs: int = 3
     device: str = "auto"

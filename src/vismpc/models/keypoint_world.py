@@ -70,12 +70,16 @@ class KeypointPrediction:
 @dataclass
 class KeypointLatentCost:
     """Latent L2 (§9.2) with the pusher dims scaled by `pusher_weight` (0: object keypoints only):
-    Σ_t ||W(z_t - z*)|| on `pred.latents [B,H,dz]`, goal `[dz]`; `[B]`. `scale` multiplies the
-    cost (metres -> e.g. cm), which sets the useful MPPI temperature."""
+    ||W(z_H - z*)|| of the last predicted latent (`final_only`, the default) or Σ_t ||W(z_t - z*)||,
+    on `pred.latents [B,H,dz]`, goal `[dz]`; `[B]`. `scale` multiplies the cost (metres -> e.g. cm),
+    which sets the useful MPPI temperature. The paper's "L2 distance between the latent state and
+    the goal state" does not say which; summing over the horizon also charges the detour the pusher
+    takes to reach the far side of the box and stalls short of the goal (GT-3D on 50 top-down pairs:
+    1.81 cm / 5.9° summed, 1.22 cm / 5.4° final)."""
 
     pusher_weight: float = 0.0
     squared: bool = False
-    final_only: bool = False
+    final_only: bool = True
     scale: float = 100.0
 
     def weights(self, dz: int, device) -> Tensor:
