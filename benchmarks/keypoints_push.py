@@ -4,8 +4,10 @@ Run:  .venv/bin/python benchmarks/keypoints_push.py [--task top-down] [--pairs 2
 Writes results/keypoints_push.json and results/keypoints_push.md (and GIFs under runs/keypoints_push/).
 
 CPU budget configuration: 500 random-policy trajectories x 40 steps, descriptor training capped at
-10 minutes, each method's dynamics at 4 minutes (paper: 1000 epochs), 200 init/goal pairs per task
-(--quick: 50), 30 MPC steps of MPPI (N=1000, M=3, H=10) per pair, the same pairs for every method.
+10 minutes, each method's dynamics at 300 epochs or 9 minutes with a cosine lr decay (paper: 1000
+epochs), 200 init/goal pairs per task (--quick: 50), 30 MPC steps of MPPI (N=1000, M=3, H=10) per
+pair with the final-latent L2 cost, the same pairs for every method. --merge adds or replaces
+tasks in an existing report, so tasks can be run one at a time.
 Models are cached under runs/models/<task>/ (delete it to retrain). JSON shape:
 {"mode", "task", "n_pairs", "seed", "wall_s", "avg_trajectory": {"pos_cm", "angle_deg"},
  "methods": {"GT-3D": {"pos_cm", "angle_deg", "success_rate", ...}, "DS": ..., "SDS": ..., "WDS": ..., "WSDS": ...},
@@ -31,6 +33,7 @@ def main() -> None:
     p.add_argument("--precision", default="bf16", choices=["fp32", "bf16"])
     p.add_argument("--device", default="auto")
     p.add_argument("--out", type=Path, default=Path("results/keypoints_push"))
+    p.add_argument("--merge", action="store_true", help="keep the other tasks already in <out>.json")
     a = p.parse_args()
     reports = []
     for task in a.task or ["top-down"]:
@@ -38,7 +41,7 @@ def main() -> None:
                                    methods=tuple(a.methods.split(",")), seed=a.seed, precision=a.precision,
                                    device=a.device)
         reports.append(run_suite(suite, Path("runs/keypoints_push") / task))
-    write_reports(reports, a.out)
+    write_reports(reports, a.out, merge=a.merge)
     print(a.out.with_suffix(".md").read_text())
 
 

@@ -1,9 +1,11 @@
+import json
+
 import numpy as np
 
 from vismpc.data.collect import collect
 from vismpc.evaluate.keypoints_push import evaluate_method
-from vismpc.evaluate.keypoints_suite import ALL_METHODS, KeypointsPushSuite, markdown_table, selected_keypoints, \
-    train_method, world_model_factory
+from vismpc.evaluate.keypoints_suite import ALL_METHODS, KeypointsPushSuite, markdown_table, read_reports, \
+    selected_keypoints, train_method, world_model_factory, write_reports
 from vismpc.models.descriptors import DescriptorNetConfig, DescriptorTrainConfig, load_descriptor_net, \
     train_descriptors
 from vismpc.models.dynamics import DynamicsConfig
@@ -37,11 +39,28 @@ def test_tiny_end_to_end_sds_reduces_pose_error(tmp_path):
     assert r.final_error[0] < 0.85 * r.init_error[0], (r.init_error, r.final_error)
 
 
-def test_markdown_table_layout():
-    row = {"pos_cm": 1.0, "angle_deg": 2.0, "success_rate": 0.5, "pos_cm_median": 0.9, "angle_deg_median": 1.5,
+def fake_report(task="top-down", pos=1.0):
+    row = {"pos_cm": pos, "angle_deg": 2.0, "success_rate": 0.5, "pos_cm_median": 0.9, "angle_deg_median": 1.5,
            "plan_ms": 20.0}
-    report = {"task": "top-down", "n_pairs": 4, "mode": "quick", "seed": 0, "mpc_steps": 30, "precision": "bf16",
-              "wall_s": 60.0, "machine": "cpu", "avg_trajectory": {"pos_cm": 11.0, "angle_deg": 30.0},
-              "methods": {m: row for m in ALL_METHODS}}
-    md = markdown_table(report)
+    return {"task": task, "n_pairs": 4, "mode": "quick", "seed": 0, "mpc_steps": 30, "precision": "bf16",
+            "wall_s": 60.0, "machine": "cpu", "avg_trajectory": {"pos_cm": 11.0, "angle_deg": 30.0},
+            "methods": {m: row for m in ALL_METHODS}}
+
+
+def test_markdown_table_layout():
+    md = markdown_table(fake_report())
     assert "| avg. trajectory | 11.00 | 30.00 |" in md and "| SDS | 1.00 | 2.00 | 50% |" in md
+    assert "Paper (top-down): avg. trajectory 11.32 / 32.05, GT-3D 1.14 / 4.01" in md
+    assert "not in the paper's Table 1" in markdown_table(fake_report("occlusions"))
+
+
+def test_reports_merge_by_task(tmp_path):
+    out = tmp_path / "kp"
+    write_reports([fake_report("top-down"), fake_report("angled")], out)
+    merged = write_reports([fake_report("angled", 5.0), fake_report("occlusions")], out, merge=True)
+    assert merged["task"] == "top-down" and [t["task"] for t in merged["tasks"]] == ["angled", "occlusions"]
+    assert [r["methods"]["SDS"]["pos_cm"] for r in read_reports(out.with_suffix(".json"))] == [1.0, 5.0, 1.0]
+    assert out.with_suffix(".md").read_text().count("# Keypoints into the Future") == 3
+    write_reports([fake_report("angled")], out)  # without merge: replaced
+    assert read_reports(out.with_suffix(".json"))[0]["task"] == "angled"
+    assert "tasks" not in json.loads(out.with_suffix(".json").read_text())

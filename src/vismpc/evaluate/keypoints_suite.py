@@ -188,6 +188,23 @@ def _row(results) -> dict:
             "plan_ms": 1000 * float(np.mean([r.plan_time_s for r in results]))}
 
 
+# Table 1 of the paper (pos cm, angle deg; 200 pairs). Its extracted text has three of the four
+# task columns: top-down, angled and mugs; the occlusions column is missing.
+PAPER_TABLE1 = {
+    "top-down": {"avg. trajectory": (11.32, 32.05), "GT-3D": (1.14, 4.01), "SDS": (1.19, 3.88), "WDS": (1.16, 4.43),
+                 "DS": (1.12, 4.07), "WSDS": (1.19, 4.00)},
+    "angled": {"avg. trajectory": (11.32, 32.05), "GT-3D": (1.14, 4.01), "SDS": (1.10, 3.97), "WDS": (1.30, 5.12),
+               "DS": (1.45, 5.50), "WSDS": (1.18, 4.86)},
+}
+
+
+def paper_line(task: str) -> str:
+    """The paper's figures for `task` as one Markdown line."""
+    if task not in PAPER_TABLE1:
+        return f"Paper ({task}): not in the paper's Table 1 as extracted here."
+    return f"Paper ({task}): " + ", ".join(f"{k} {p:.2f} / {a:.2f}" for k, (p, a) in PAPER_TABLE1[task].items()) + "."
+
+
 def markdown_table(report: dict) -> str:
     """The paper's Table 1 layout for one task, plus success rate and planning time."""
     avg = report["avg_trajectory"]
@@ -201,8 +218,7 @@ def markdown_table(report: dict) -> str:
     for name, row in report["methods"].items():
         lines.append(f"| {name} | {row['pos_cm']:.2f} | {row['angle_deg']:.2f} | {100 * row['success_rate']:.0f}% | "
                      f"{row['pos_cm_median']:.2f} | {row['angle_deg_median']:.2f} | {row['plan_ms']:.0f} |")
-    lines += ["", "Paper (top-down): avg. trajectory 11.32 cm / 32.05°, GT-3D 1.14 / 4.01, SDS 1.19 / 3.88, "
-              "WDS 1.16 / 4.43, DS 1.12 / 4.07, WSDS 1.19 / 4.00."]
+    lines += ["", paper_line(report["task"])]
     return "\n".join(lines) + "\n"
 
 
@@ -254,9 +270,21 @@ def run_suite(suite: KeypointsPushSuite, out_dir: str | Path, progress: bool = T
     return report
 
 
-def write_reports(reports: list[dict], out: str | Path) -> dict:
-    """Writes `<out>.json` (first task at the top level, the others under "tasks") and `<out>.md`."""
+def read_reports(path: str | Path) -> list[dict]:
+    """The per-task reports of a `write_reports` JSON (top level first, then "tasks")."""
+    data = json.loads(Path(path).read_text())
+    tasks = data.pop("tasks", [])
+    return [data, *tasks]
+
+
+def write_reports(reports: list[dict], out: str | Path, merge: bool = False) -> dict:
+    """Writes `<out>.json` (first task at the top level, the others under "tasks") and `<out>.md`.
+    `merge` keeps the tasks of an existing `<out>.json` that `reports` does not replace."""
     out = Path(out)
+    if merge and out.with_suffix(".json").exists():
+        by_task = {r["task"]: r for r in read_reports(out.with_suffix(".json"))}
+        by_task.update({r["task"]: r for r in reports})  # replaced tasks keep their place
+        reports = list(by_task.values())
     result = {**reports[0], "tasks": reports[1:]} if len(reports) > 1 else reports[0]
     out.parent.mkdir(parents=True, exist_ok=True)
     out.with_suffix(".json").write_text(json.dumps(result, indent=2) + "\n")
