@@ -222,6 +222,7 @@ def evaluate(
     out: Annotated[Path, typer.Option(help="Report prefix: writes <out>.json and <out>.md.")] = Path(
         "runs/evaluate/keypoints_push"),
     precision: Annotated[str, typer.Option(help="MPPI rollout precision: fp32 or bf16.")] = "bf16",
+    merge: Annotated[bool, typer.Option(help="Keep the other tasks already in <out>.json (one table per task).")] = False,
     device: DeviceOption = "auto",
     seed: SeedOption = 0,
 ) -> None:
@@ -238,7 +239,7 @@ def evaluate(
     cfg = KeypointsPushSuite(task=task, n_pairs=pairs, mpc_steps=steps, methods=tuple(methods.split(",")),
                              models_dir=str(models) if models else None, precision=precision, device=device,
                              seed=seed)
-    write_reports([run_suite(cfg, out.parent / f"{out.name}_{task}")], out)
+    write_reports([run_suite(cfg, out.parent / f"{out.name}_{task}")], out, merge=merge)
     typer.echo(out.with_suffix(".md").read_text())
 
 
