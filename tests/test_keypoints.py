@@ -8,7 +8,8 @@ from vismpc.envs import make_env
 from vismpc.envs.cameras import unproject
 from vismpc.errors import ConfigError
 from vismpc.models.keypoints import (DescriptorKeypointEncoder, KeypointSetConfig, ReferenceDescriptors,
-                                     build_reference_descriptors, dataset_keypoints, reference_frame, select_spatial)
+                                     build_reference_descriptors, dataset_keypoints, reference_frame, rigidity,
+                                     select_spatial)
 
 
 class PositionNet(nn.Module):
@@ -37,6 +38,19 @@ def test_select_spatial_greedy_with_separation():
     conf = np.array([0.9, 0.95, 0.5, 0.7, 0.1])
     assert select_spatial(pixels, conf, 3, 3.0).tolist() == [1, 3, 2]  # 0 is too close to 1
     assert select_spatial(pixels, conf, 5, 100.0).tolist() == [1]
+
+
+def test_rigidity_flags_a_keypoint_that_jumps_between_object_points():
+    rng = np.random.default_rng(0)
+    body = rng.normal(size=(5, 3)) * 0.05  # 5 points of one rigid object, metres
+    yaw = rng.uniform(-3, 3, 60)
+    c, s = np.cos(yaw), np.sin(yaw)
+    rot = np.stack([np.stack([c, -s, 0 * c], -1), np.stack([s, c, 0 * c], -1), np.stack([0 * c, 0 * c, 1 + 0 * c], -1)], 1)
+    world = np.einsum("nij,kj->nki", rot, body) + rng.normal(size=(60, 1, 3)) * 0.1  # [N,5,3] rigid motion
+    world[::2, 4] = world[::2, 0]  # keypoint 4 flips to point 0 in every other frame
+    score = rigidity(world)
+    assert score.shape == (5,)
+    assert np.all(score[:4] < 1e-6) and score[4] > 0.01
 
 
 def test_ds_and_sds_keypoints_lie_on_the_object(store):

@@ -2,7 +2,10 @@
 
 - **DS**: K = 50 reference descriptors sampled from the object region of a reference image.
 - **SDS**: 100 candidates; keep the K* with the highest average confidence (eq. 15) over training
-  images that are also at least `min_separation_px` apart in the reference image.
+  images that are also at least `min_separation_px` apart in the reference image. Ours: only the
+  most rigid `rigid_fraction` of the candidates compete (`rigidity`), because confidence alone
+  favoured descriptors that flip between the flat box's symmetric corners (1.2-1.6 cm median
+  tracking error against 0.3 cm for the rigid ones on `top-down`).
 - **WDS / WSDS**: DS / SDS keypoints through the learnable convex combination of eq. 3
   (`vismpc.models.dynamics.WeightedKeypoints`), trained jointly with the dynamics.
 
@@ -41,6 +44,7 @@ class KeypointSetConfig:
     n_spatial: int = 5            # K* of SDS / WSDS
     min_separation_px: float = 4.0
     confidence_images: int = 400  # training frames that score each candidate's confidence
+    rigid_fraction: float = 0.5   # SDS / WSDS: the most rigid share of candidates that compete (paper: 1.0)
     seed: int = 0
 
 
@@ -133,6 +137,17 @@ def sample_reference_descriptors(net: nn.Module, store: EpisodeStore, camera: st
                                 camera, eta, "DS")
 
 
+def rigidity(world: np.ndarray) -> np.ndarray:
+    """How much each keypoint breaks rigidity, `[C]` metres, from world keypoints `[N,C,3]` of one
+    rigid object over N frames: the median over the other keypoints of the std over frames of the
+    distance between the two. A keypoint that tracks a fixed object point scores ~0; one that
+    jumps between look-alike points scores high. Self-supervised: no object pose is needed."""
+    dist = np.linalg.norm(world[:, :, None] - world[:, None], axis=-1)  # [N,C,C]
+    spread = np.nanstd(dist, axis=0)
+    np.fill_diagonal(spread, np.nan)
+    return np.nanmedian(spread, axis=1)
+
+
 def select_spatial(pixels: np.ndarray, confidence: np.ndarray, k: int, min_separation: float) -> np.ndarray:
     """Greedy SDS choice: indices of the k most confident candidates at least min_separation apart
     (pixels [C,2], confidence [C]); fewer if the candidates cannot be spread that far."""
@@ -160,9 +175,12 @@ def build_reference_descriptors(net: nn.Module, store: EpisodeStore, camera: str
     cands = sample_reference_descriptors(net, store, camera, config.n_candidates, eta, rng)
     frames = np.sort(rng.choice(store.n_steps, size=min(config.confidence_images, store.n_steps), replace=False))
     rgb, depth = store.array(f"rgb/{camera}")[frames], store.array(f"depth/{camera}")[frames]
-    _, conf = localize_frames(net, cands, rgb, depth, camera_dict(store, camera), progress=progress)
+    world, conf = localize_frames(net, cands, rgb, depth, camera_dict(store, camera), progress=progress)
     mean_conf = conf.mean(axis=0)
-    keep = select_spatial(cands.pixels.numpy(), mean_conf, config.n_spatial, config.min_separation_px)
+    n_rigid = max(config.n_spatial, int(round(config.rigid_fraction * len(mean_conf))))
+    rigid = np.sort(np.argsort(rigidity(world), kind="stable")[:n_rigid])
+    keep = rigid[select_spatial(cands.pixels.numpy()[rigid], mean_conf[rigid], config.n_spatial,
+                                config.min_separation_px)]
     return ReferenceDescriptors(cands.descriptors[keep].contiguous(), cands.pixels[keep].contiguous(), camera, eta,
                                 method, torch.from_numpy(mean_conf[keep]).float())
 
