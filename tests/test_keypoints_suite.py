@@ -3,7 +3,8 @@ import json
 import numpy as np
 
 from vismpc.data.collect import collect
-from vismpc.evaluate.keypoints_push import evaluate_method
+from vismpc.envs.tabletop import quat_to_mat
+from vismpc.evaluate.keypoints_push import evaluate_method, tracking_error_cm
 from vismpc.evaluate.keypoints_suite import ALL_METHODS, KeypointsPushSuite, markdown_table, read_reports, \
     selected_keypoints, train_method, world_model_factory, write_reports
 from vismpc.models.descriptors import DescriptorNetConfig, DescriptorTrainConfig, load_descriptor_net, \
@@ -64,3 +65,17 @@ def test_reports_merge_by_task(tmp_path):
     write_reports([fake_report("angled")], out)  # without merge: replaced
     assert read_reports(out.with_suffix(".json"))[0]["task"] == "angled"
     assert "tasks" not in json.loads(out.with_suffix(".json").read_text())
+
+
+def test_tracking_error_is_zero_for_object_points_and_large_for_a_jumping_keypoint():
+    rng = np.random.default_rng(1)
+    yaw = rng.uniform(-np.pi, np.pi, 40)
+    pose = np.zeros((40, 7))
+    pose[:, :2] = rng.uniform(-0.2, 0.2, (40, 2))
+    pose[:, 2], pose[:, 3], pose[:, 6] = 0.02, np.cos(yaw / 2), np.sin(yaw / 2)  # yaw about z, (w, x, y, z)
+    body = np.array([[0.08, 0.04, 0.0], [-0.08, 0.04, 0.0], [0.08, -0.04, 0.0]])
+    world = np.stack([body @ quat_to_mat(q).T + p[:3] for p, q in zip(pose, pose[:, 3:])])  # [N,3,3]
+    world[::2, 2] = world[::2, 1]  # keypoint 2 flips to the symmetric corner in half the frames
+    err = tracking_error_cm(world, pose)
+    assert err[0] < 1e-6 and err[1] < 1e-6
+    assert err[2] > 5.0  # the corners are 16 cm apart; half the frames sit there

@@ -141,7 +141,8 @@ class EnvState:
     step: int
 
 
-def _quat_to_mat(q: np.ndarray) -> np.ndarray:
+def quat_to_mat(q: np.ndarray) -> np.ndarray:
+    """Rotation matrix [3,3] of a unit quaternion (w, x, y, z) [4]."""
     mat = np.zeros(9)
     mujoco.mju_quat2Mat(mat, np.asarray(q, dtype=np.float64))
     return mat.reshape(3, 3)
@@ -317,7 +318,7 @@ class TabletopPushEnv(gym.Env):
     def object_points(self) -> np.ndarray:
         """[O,4,3] world positions of each object's fixed points."""
         poses = self.object_poses()
-        return np.stack([pts @ _quat_to_mat(p[3:]).T + p[:3] for pts, p in zip(self._obj_points, poses)])
+        return np.stack([pts @ quat_to_mat(p[3:]).T + p[:3] for pts, p in zip(self._obj_points, poses)])
 
     def _info(self) -> dict:
         return {"object_pose": self.object_poses(), "object_points": self.object_points(),

@@ -26,6 +26,7 @@ from vismpc.actions import ActionSpec
 from vismpc.control import Cost, MPCController
 from vismpc.costs import LatentL2Cost
 from vismpc.envs import TabletopPushEnv, make_env
+from vismpc.envs.tabletop import quat_to_mat
 from vismpc.envs.tasks import PushTask, pose_error, sample_task
 from vismpc.planning import MPPIConfig, MPPIPlanner
 
@@ -120,6 +121,15 @@ def summarize(results: Sequence[TaskResult]) -> dict:
             "final_cm": float(final[:, 0].mean()), "final_deg": float(final[:, 1].mean()),
             "final_cm_median": float(np.median(final[:, 0])), "final_deg_median": float(np.median(final[:, 1])),
             "plan_time_s": float(np.mean([r.plan_time_s for r in results]))}
+
+
+def tracking_error_cm(keypoints: np.ndarray, object_pose: np.ndarray) -> np.ndarray:
+    """How well keypoints `[N,K,3]` (world, m) follow fixed points of the object whose simulator
+    pose is `object_pose [N,7]`: per keypoint, the median distance in cm of its object-frame
+    position from its median object-frame position, `[K]`. Evaluation only (reads ground truth)."""
+    rot = np.stack([quat_to_mat(q) for q in object_pose[:, 3:7]])  # [N,3,3] world_from_object
+    local = np.einsum("nji,nkj->nki", rot, keypoints - object_pose[:, None, :3])
+    return 100.0 * np.median(np.linalg.norm(local - np.median(local, axis=0), axis=-1), axis=0)
 
 
 # ---- GT-3D end to end ---------------------------------------------------------------------------
