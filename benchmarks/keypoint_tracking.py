@@ -8,7 +8,7 @@ on its dataset (runs/data/<task>.zarr). Writes results/keypoint_tracking.{json,m
 Tracking error (`vismpc.evaluate.keypoints_push.tracking_error_cm`): each keypoint's median
 distance, in cm, from a fixed point of the object (simulator pose, for evaluation only) over every
 `--stride`-th frame of the dataset. JSON: {"tasks": {task: {selection: {"median_cm", "max_cm",
-"per_keypoint_cm"}}}, "frames", "wall_s"}.
+"per_keypoint_cm"}}}, "frames": {task: n}, "wall_s"}.
 """
 
 from __future__ import annotations
@@ -16,7 +16,6 @@ from __future__ import annotations
 import argparse
 import json
 import time
-from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -47,7 +46,7 @@ def task_tracking(task: str, stride: int) -> tuple[dict, int]:
     pose = store.array("object_pose")[frames, 0].astype(np.float64)
     out = {}
     for name, (method, config) in SELECTIONS.items():
-        ref = build_reference_descriptors(net, store, camera, method, eta, replace(config), progress=True)
+        ref = build_reference_descriptors(net, store, camera, method, eta, config, progress=True)
         world, _ = localize_frames(net, ref, rgb, depth, camera_dict(store, camera), progress=True)
         err = tracking_error_cm(world.astype(np.float64), pose)
         out[name] = {"median_cm": float(np.median(err)), "max_cm": float(err.max()),
@@ -72,9 +71,9 @@ def main() -> None:
     p.add_argument("--out", type=Path, default=Path("results/keypoint_tracking"))
     a = p.parse_args()
     torch.manual_seed(0)
-    start, result = time.perf_counter(), {"tasks": {}, "stride": a.stride}
+    start, result = time.perf_counter(), {"tasks": {}, "frames": {}, "stride": a.stride}
     for task in a.task or ["top-down"]:
-        result["tasks"][task], result["frames"] = task_tracking(task, a.stride)
+        result["tasks"][task], result["frames"][task] = task_tracking(task, a.stride)
     result["wall_s"] = time.perf_counter() - start
     a.out.parent.mkdir(parents=True, exist_ok=True)
     a.out.with_suffix(".json").write_text(json.dumps(result, indent=2) + "\n")

@@ -4,8 +4,8 @@
 - **SDS**: 100 candidates; keep the K* with the highest average confidence (eq. 15) over training
   images that are also at least `min_separation_px` apart in the reference image. Ours: only the
   most rigid `rigid_fraction` of the candidates compete (`rigidity`), because confidence alone
-  favoured descriptors that flip between the flat box's symmetric corners (1.2-1.6 cm median
-  tracking error against 0.3 cm for the rigid ones on `top-down`).
+  favoured descriptors that flip between the flat box's symmetric corners (median tracking error
+  on `top-down` 1.13 cm against 0.34 cm: `benchmarks/keypoint_tracking.py`).
 - **WDS / WSDS**: DS / SDS keypoints through the learnable convex combination of eq. 3
   (`vismpc.models.dynamics.WeightedKeypoints`), trained jointly with the dynamics.
 
