@@ -28,6 +28,8 @@ def main() -> None:
     p.add_argument("--pairs", type=int, default=200)
     p.add_argument("--quick", action="store_true", help="50 pairs, labelled quick")
     p.add_argument("--steps", type=int, default=30, help="MPC steps per pair")
+    p.add_argument("--task-start", default="contact", choices=["contact", "reset"],
+                   help="init state once the random pusher reaches the object (default) or right after reset")
     p.add_argument("--methods", default=",".join(ALL_METHODS))
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--precision", default="bf16", choices=["fp32", "bf16"])
@@ -38,8 +40,8 @@ def main() -> None:
     reports = []
     for task in a.task or ["top-down"]:
         suite = KeypointsPushSuite(task=task, n_pairs=50 if a.quick else a.pairs, mpc_steps=a.steps,
-                                   methods=tuple(a.methods.split(",")), seed=a.seed, precision=a.precision,
-                                   device=a.device)
+                                   task_start=a.task_start, methods=tuple(a.methods.split(",")), seed=a.seed,
+                                   precision=a.precision, device=a.device)
         reports.append(run_suite(suite, Path("runs/keypoints_push") / task))
     write_reports(reports, a.out, merge=a.merge)
     print(a.out.with_suffix(".md").read_text())

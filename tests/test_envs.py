@@ -151,3 +151,20 @@ def test_task_sampling_rejects_close_pairs_and_is_deterministic():
     assert np.array_equal(again.goal_pose, tasks[0].goal_pose)
     with pytest.raises(ConfigError, match="no init/goal pair"):
         sample_task(env, seed=0, min_pos_cm=500.0, max_tries=2)
+
+
+def test_contact_start_puts_the_pusher_behind_the_object_and_pushes_it_further():
+    env = make_env("top-down", **SMALL)
+    gaps, moved = {"contact": [], "reset": []}, {"contact": [], "reset": []}
+    for start in gaps:
+        for s in range(6):
+            t = sample_task(env, seed=s, start=start, min_pos_cm=0.0, min_angle_deg=0.0)
+            env.set_state(t.init_state)
+            gap = np.linalg.norm(env.data.qpos[:2] - t.init_pose[0, :2]) - env.footprint_radius(env.objects[0])
+            gaps[start].append(gap)
+            moved[start].append(t.displacement()[0])
+    assert max(gaps["contact"]) < 0.04  # within the collector's standoff (2 cm) plus its 1 cm waypoint tolerance
+    assert np.mean(gaps["reset"]) > 0.05
+    assert np.mean(moved["contact"]) > 1.5 * np.mean(moved["reset"])
+    with pytest.raises(ConfigError, match="unknown task start"):
+        sample_task(env, seed=0, start="nowhere")

@@ -58,7 +58,7 @@ def keypoint_demo(out: Path, models: Path | None = None, seed: int = 0, steps: i
     env = make_env("top-down")
     model = KeypointWorldModel.from_checkpoint(folder / "dynamics", DescriptorKeypointEncoder(net, ref, env.camera_params()),
                                                precision="bf16")
-    task = sample_task(env, seed=20_000 + seed)
+    task = sample_task(env, seed=20_000 + seed, start="reset")  # a short push: the demo's 30 steps
     planner = MPPIPlanner(ActionSpec.from_space(env.action_space), MPPIConfig(), seed=seed)
     controller = MPCController(model, model.default_cost(), planner, context=model.context)
     frames, final = record_episode(env, model, controller, task, steps)

@@ -48,13 +48,15 @@ class RandomPushPolicy:
         self.steps_left = 0
         self.waypoints: list[np.ndarray] = []
         self.speed = 1.0
+        self.target: int | None = None  # the object this segment pushes (None: a random walk)
 
     def _new_segment(self, env: TabletopPushEnv) -> None:
         c, rng = self.config, self.rng
         self.steps_left = int(rng.integers(c.segment_steps[0], c.segment_steps[1] + 1))
         self.speed = rng.uniform(*c.speed) * env.config.max_speed
+        self.target = None
         if rng.uniform() < c.p_aim:
-            k = int(rng.integers(len(env.objects)))
+            k = self.target = int(rng.integers(len(env.objects)))
             centre = env.object_poses()[k, :2]
             goal = rng.uniform(-c.goal_range, c.goal_range, size=2)
             direction = goal - centre
@@ -71,10 +73,22 @@ class RandomPushPolicy:
             ws = env.config.workspace
             self.waypoints = [rng.uniform(-ws, ws, size=2)]
 
-    def act(self, env: TabletopPushEnv) -> np.ndarray:
-        c = self.config
+    def _segment(self, env: TabletopPushEnv) -> None:
         if self.steps_left <= 0 or not self.waypoints:
             self._new_segment(env)
+
+    def approach(self, env: TabletopPushEnv, max_steps: int = 100) -> int:
+        """Steps `env` until the pusher stands behind an object it is about to push; returns the steps taken."""
+        for steps in range(max_steps):
+            self._segment(env)
+            if self.target is not None and len(self.waypoints) == 1:
+                return steps
+            env.step(self.act(env))
+        return max_steps
+
+    def act(self, env: TabletopPushEnv) -> np.ndarray:
+        c = self.config
+        self._segment(env)
         self.steps_left -= 1
         delta = self.waypoints[0] - env.data.qpos[:2]
         dist = np.linalg.norm(delta)

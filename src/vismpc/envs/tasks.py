@@ -2,6 +2,10 @@
 
 A goal is made by applying random control for 15 steps from the initial state; pairs whose object
 moved too little in translation or in rotation are rejected. Errors come from simulator ground truth.
+By default the initial state is taken once the random pusher has walked up behind the object
+(`start="contact"`), so that all 15 steps push: top-down pairs then start 13.6 cm / 27.9 deg apart on
+average (the paper: 11.3 cm / 32 deg); from the reset state (`start="reset"`) half the steps are
+spent walking and pairs start 5.8 cm / 26 deg apart.
 """
 
 from __future__ import annotations
@@ -43,19 +47,24 @@ def pose_error(pose: np.ndarray, goal: np.ndarray) -> tuple[float, float]:
 
 
 def sample_task(env: TabletopPushEnv, seed: int, goal_steps: int = 15, min_pos_cm: float = 3.0,
-                min_angle_deg: float = 10.0, max_tries: int = 200, obj: int = 0) -> PushTask:
-    """Samples an init/goal pair: reset, random pushing for `goal_steps`, reject if too close.
+                min_angle_deg: float = 10.0, max_tries: int = 200, obj: int = 0, start: str = "contact") -> PushTask:
+    """Samples an init/goal pair: reset (and, for start="contact", walk up to an object), random
+    pushing for `goal_steps`, reject if too close.
 
     Deterministic in `seed`; the env is left at the initial state of the returned task.
     """
+    if start not in ("contact", "reset"):
+        raise ConfigError(f"unknown task start {start!r}: contact or reset")
     from vismpc.data.collect import RandomPushConfig, RandomPushPolicy  # the collector's random control
 
     rng = np.random.default_rng(seed)
     for _ in range(max_tries):
         task_seed = int(rng.integers(2**31))
         env.reset(seed=task_seed)
-        init_state, init_pose = env.get_state(), env.object_poses()
         policy = RandomPushPolicy(RandomPushConfig(p_aim=1.0), np.random.default_rng(task_seed))
+        if start == "contact":
+            policy.approach(env)
+        init_state, init_pose = env.get_state(), env.object_poses()
         obs = None
         for _ in range(goal_steps):
             obs, *_ = env.step(policy.act(env))

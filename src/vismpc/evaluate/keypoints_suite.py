@@ -45,6 +45,7 @@ class KeypointsPushSuite:
     workers: int = 2
     n_pairs: int = 200
     mpc_steps: int = 30
+    task_start: str = "contact"        # where init states are taken (`vismpc.envs.tasks.sample_task`)
     methods: tuple[str, ...] = ALL_METHODS
     seed: int = 0
     precision: str = "bf16"            # MPPI rollouts; bf16 plans match fp32 within 0.1% (planner benchmark)
@@ -62,6 +63,8 @@ class KeypointsPushSuite:
             raise ConfigError(f"unknown method(s) {unknown}: choose from {', '.join(ALL_METHODS)}")
         if self.n_pairs < 1 or self.mpc_steps < 1:
             raise ConfigError("need n_pairs >= 1 and mpc_steps >= 1")
+        if self.task_start not in ("contact", "reset"):
+            raise ConfigError(f"unknown task start {self.task_start!r}: contact or reset")
 
     @property
     def torch_device(self) -> str:
@@ -175,7 +178,8 @@ def world_model_factory(suite: KeypointsPushSuite, method: str, paths: dict, net
 def sample_tasks(suite: KeypointsPushSuite) -> list[PushTask]:
     """The init/goal pairs every method is evaluated on (seeds disjoint from the training data's)."""
     env = make_env(suite.task)
-    tasks = [sample_task(env, seed=10_000 + suite.seed * 1_000_003 + i) for i in range(suite.n_pairs)]
+    tasks = [sample_task(env, seed=10_000 + suite.seed * 1_000_003 + i, start=suite.task_start)
+             for i in range(suite.n_pairs)]
     env.close()
     return tasks
 
@@ -242,7 +246,7 @@ def run_suite(suite: KeypointsPushSuite, out_dir: str | Path, progress: bool = T
     tasks = sample_tasks(suite)
     disp = np.array([t.displacement() for t in tasks])
     report = {"mode": suite.mode, "task": suite.task, "n_pairs": suite.n_pairs, "seed": suite.seed,
-              "mpc_steps": suite.mpc_steps, "precision": suite.precision,
+              "mpc_steps": suite.mpc_steps, "task_start": suite.task_start, "precision": suite.precision,
               "machine": (f"{platform.machine()} CPU ({os.cpu_count()} cores)" if suite.torch_device == "cpu"
                           else suite.torch_device),
               "avg_trajectory": {"pos_cm": float(disp[:, 0].mean()), "angle_deg": float(disp[:, 1].mean())},
