@@ -209,11 +209,15 @@ def paper_line(task: str) -> str:
     return f"Paper ({task}): " + ", ".join(f"{k} {p:.2f} / {a:.2f}" for k, (p, a) in PAPER_TABLE1[task].items()) + "."
 
 
+START_TEXT = {"contact": "once the random pusher reaches the object", "reset": "right after reset"}
+
+
 def markdown_table(report: dict) -> str:
     """The paper's Table 1 layout for one task, plus success rate and planning time."""
     avg = report["avg_trajectory"]
     lines = [f"# Keypoints into the Future, Table 1 in vismpc's simulator: `{report['task']}`", "",
              f"{report['n_pairs']} init/goal pairs ({report['mode']} mode), seed {report['seed']}, "
+             f"init states {START_TEXT[report.get('task_start', 'reset')]}, "
              f"{report['mpc_steps']} MPC steps, MPPI N=1000 M=3 H=10 ({report['precision']} rollouts), "
              f"wall time {report['wall_s'] / 60:.1f} min on {report['machine']}.", "",
              "| method | pos, cm | angle, ° | success (<3 cm, <30°) | median pos, cm | median angle, ° | plan, ms |",
