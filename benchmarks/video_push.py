@@ -1,7 +1,7 @@
 """Visual Foresight Tables 1 and 2 in simulation: DNA/SNA with pixel-distance costs, CEM, closed loop.
 
 Run (after training a DNA and an SNA checkpoint on the benchmark scene, see the report):
-    python benchmarks/video_push.py --dna runs/video/dna-cpu --sna runs/video/sna-cpu --mode quick
+    python benchmarks/video_push.py --dna runs/video/dna-cpu --sna runs/video/sna-cpu --mode quick --out results/video_push_quick
     python benchmarks/video_push.py --dna ... --sna ... --mode full      # 20 + 8 configs, paper's CEM
 
 Measures, from the simulator's projected ground-truth object points, in pixels of the 64x64 camera
