@@ -109,7 +109,7 @@ def test_gt3d_end_to_end_reduces_pose_error(tmp_path):
     path = save_dynamics(tmp_path / "gt3d", model, latent_map, cfg)
     planner = MPPIConfig(samples=200, iterations=2, horizon=5)
     results = evaluate_method("top-down", gt3d_factory(path), [2], 15, planner, seed=0, env_overrides=small,
-                              record_frames=True)
+                              record_frames=True, task_start="reset")  # an easy task: a short push
     (r,) = results
     assert r.final_error[0] < 0.7 * r.init_error[0], (r.init_error, r.final_error)
     assert len(r.step_errors) == 15 and len(r.frames) == 16 and r.frames[0].shape == (16, 16, 3)

@@ -36,7 +36,8 @@ def test_tiny_end_to_end_sds_reduces_pose_error(tmp_path):
     suite = KeypointsPushSuite(precision="fp32")
     factory = world_model_factory(suite, "SDS", paths, net)
     planner = MPPIConfig(samples=200, iterations=2, horizon=5)
-    (r,) = evaluate_method("top-down", factory, [4], 15, planner, seed=0, env_overrides=SMALL)  # an easy task
+    (r,) = evaluate_method("top-down", factory, [4], 15, planner, seed=0, env_overrides=SMALL,
+                           task_start="reset")  # an easy task
     assert r.final_error[0] < 0.85 * r.init_error[0], (r.init_error, r.final_error)
 
 

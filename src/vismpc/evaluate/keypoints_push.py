@@ -93,8 +93,10 @@ def run_task(env: TabletopPushEnv, controller: MPCController, goal_fn: Callable[
 def evaluate_method(env_name: str, world_model_factory: WorldModelFactory, tasks: Sequence[int | PushTask],
                     mpc_steps: int = 30, planner_config: MPPIConfig | None = None, seed: int = 0,
                     cost: Cost | None = None, record_frames: bool = False, env_overrides: dict | None = None,
-                    device: str | torch.device = "cpu", progress: bool = False) -> list[TaskResult]:
-    """Closed-loop MPPI + latent L2 on each task (a `sample_task` seed or a PushTask).
+                    device: str | torch.device = "cpu", progress: bool = False,
+                    task_start: str = "contact") -> list[TaskResult]:
+    """Closed-loop MPPI + latent L2 on each task (a `sample_task` seed, sampled with `task_start`,
+    or a PushTask).
 
     world_model_factory(env) -> a WorldModel with `encode_goal(obs) -> [D]` and, optionally,
     `context` (observations per `observe`) and `default_cost()` (used when `cost` is None;
@@ -106,7 +108,7 @@ def evaluate_method(env_name: str, world_model_factory: WorldModelFactory, tasks
     spec = ActionSpec.from_space(env.action_space)
     results = []
     for i, task in enumerate(tqdm(tasks, desc=f"mpc {env_name}", unit="task", disable=not progress)):
-        task = task if isinstance(task, PushTask) else sample_task(env, int(task))
+        task = task if isinstance(task, PushTask) else sample_task(env, int(task), start=task_start)
         planner = MPPIPlanner(spec, planner_config or MPPIConfig(), device=device, seed=seed + i)
         controller = MPCController(model, cost, planner, context=getattr(model, "context", 1))
         results.append(run_task(env, controller, model.encode_goal, task, mpc_steps, record_frames))
