@@ -3,9 +3,9 @@
 A goal is made by applying random control for 15 steps from the initial state; pairs whose object
 moved too little in translation or in rotation are rejected. Errors come from simulator ground truth.
 By default the initial state is taken once the random pusher has walked up behind the object
-(`start="contact"`), so that all 15 steps push: top-down pairs then start 13.6 cm / 27.9 deg apart on
-average (the paper: 11.3 cm / 32 deg); from the reset state (`start="reset"`) half the steps are
-spent walking and pairs start 5.8 cm / 26 deg apart.
+(`start="contact"`), so that all 15 steps push: 200 top-down pairs then start 12.7 cm / 28.8 deg
+apart on average (the paper: 11.3 cm / 32 deg). From the reset state (`start="reset"`) part of the
+steps are spent walking and the pairs start 5.8 cm / 23 deg apart.
 """
 
 from __future__ import annotations
