@@ -41,6 +41,7 @@ def small_dataset(tmp_path_factory):
     (["plan", "--model", "/definitely/missing"], "no such checkpoint"),
     (["evaluate", "--suite", "nope"], "unknown suite 'nope'"),
     (["evaluate", "--task", "mugs"], "unknown task 'mugs'"),
+    (["evaluate", "--task-start", "nowhere"], "unknown task start 'nowhere'"),
     (["train", "dynamics", "--data", "/definitely/missing.zarr", "--out", "/tmp/x"], "no such dataset"),
     (["train", "descriptors", "--data", "/definitely/missing.zarr", "--out", "/tmp/x", "--preset", "huge"],
      "unknown preset 'huge'"),

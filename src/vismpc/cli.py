@@ -217,6 +217,8 @@ def evaluate(
     task: Annotated[str, typer.Option(help="top-down, angled or occlusions.")] = "top-down",
     pairs: Annotated[int, typer.Option(min=1, help="Init/goal pairs (paper: 200; fewer is labelled quick).")] = 200,
     steps: Annotated[int, typer.Option(min=1, help="MPC steps per pair.")] = 30,
+    task_start: Annotated[str, typer.Option(help="Init states: contact (once the random pusher reaches the object, "
+                                            "the paper's displacement) or reset.")] = "contact",
     methods: Annotated[str, typer.Option(help="Comma-separated subset of GT-3D,DS,SDS,WDS,WSDS.")] = "GT-3D,DS,SDS,WDS,WSDS",
     models: Annotated[Optional[Path], typer.Option(help="Model cache (default runs/models/<task>).")] = None,
     out: Annotated[Path, typer.Option(help="Report prefix: writes <out>.json and <out>.md.")] = Path(
@@ -236,7 +238,8 @@ def evaluate(
         raise ConfigError(f"unknown task {task!r} for keypoints-push: top-down, angled or occlusions")
     if precision not in ("fp32", "bf16"):
         raise ConfigError(f"unknown precision {precision!r}: fp32 or bf16")
-    cfg = KeypointsPushSuite(task=task, n_pairs=pairs, mpc_steps=steps, methods=tuple(methods.split(",")),
+    cfg = KeypointsPushSuite(task=task, n_pairs=pairs, mpc_steps=steps, task_start=task_start,
+                             methods=tuple(methods.split(",")),
                              models_dir=str(models) if models else None, precision=precision, device=device,
                              seed=seed)
     write_reports([run_suite(cfg, out.parent / f"{out.name}_{task}")], out, merge=merge)
