@@ -19,6 +19,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from vismpc.envs.tasks import TASK_STARTS
 from vismpc.evaluate.keypoints_suite import ALL_METHODS, KeypointsPushSuite, run_suite, write_reports
 
 
@@ -28,7 +29,7 @@ def main() -> None:
     p.add_argument("--pairs", type=int, default=200)
     p.add_argument("--quick", action="store_true", help="50 pairs, labelled quick")
     p.add_argument("--steps", type=int, default=30, help="MPC steps per pair")
-    p.add_argument("--task-start", default="contact", choices=["contact", "reset"],
+    p.add_argument("--task-start", default="contact", choices=list(TASK_STARTS),
                    help="init state once the random pusher reaches the object (default) or right after reset")
     p.add_argument("--methods", default=",".join(ALL_METHODS))
     p.add_argument("--seed", type=int, default=0)

@@ -1,8 +1,8 @@
 """Visual Foresight Tables 1 and 2 in simulation: DNA/SNA with pixel-distance costs, CEM, closed loop.
 
 Run (after training a DNA and an SNA checkpoint on the benchmark scene, see the report):
-    python benchmarks/video_push.py --dna runs/video/dna-cpu --sna runs/video/sna-cpu --mode quick --out results/video_push_quick
-    python benchmarks/video_push.py --dna ... --sna ... --mode full      # 20 + 8 configs, paper's CEM
+    python benchmarks/video_push.py --dna runs/video/dna-cpu --sna assets/demo/sna-angled --mode full  # paper's CEM
+    python benchmarks/video_push.py --dna ... --sna ... --mode quick --out results/video_push_quick   # CPU budget
 
 Measures, from the simulator's projected ground-truth object points, in pixels of the 64x64 camera
 image: pushing (final distance to goal and improvement; rows DNA + goal-point cost, DNA + expected

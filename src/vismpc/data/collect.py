@@ -73,22 +73,21 @@ class RandomPushPolicy:
             ws = env.config.workspace
             self.waypoints = [rng.uniform(-ws, ws, size=2)]
 
-    def _segment(self, env: TabletopPushEnv) -> None:
+    def _ensure_segment(self, env: TabletopPushEnv) -> None:
         if self.steps_left <= 0 or not self.waypoints:
             self._new_segment(env)
 
-    def approach(self, env: TabletopPushEnv, max_steps: int = 100) -> int:
-        """Steps `env` until the pusher stands behind an object it is about to push; returns the steps taken."""
-        for steps in range(max_steps):
-            self._segment(env)
+    def approach(self, env: TabletopPushEnv, max_steps: int = 100) -> None:
+        """Steps `env` (at most `max_steps`) until the pusher stands behind an object it is about to push."""
+        for _ in range(max_steps):
+            self._ensure_segment(env)
             if self.target is not None and len(self.waypoints) == 1:
-                return steps
+                return
             env.step(self.act(env))
-        return max_steps
 
     def act(self, env: TabletopPushEnv) -> np.ndarray:
         c = self.config
-        self._segment(env)
+        self._ensure_segment(env)
         self.steps_left -= 1
         delta = self.waypoints[0] - env.data.qpos[:2]
         dist = np.linalg.norm(delta)

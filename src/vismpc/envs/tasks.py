@@ -18,6 +18,15 @@ from vismpc.envs.tabletop import EnvState, TabletopPushEnv
 from vismpc.errors import ConfigError
 
 
+TASK_STARTS = {"contact": "once the random pusher reaches the object", "reset": "right after reset"}
+
+
+def check_task_start(start: str) -> None:
+    """Raises ConfigError unless `start` names one of TASK_STARTS."""
+    if start not in TASK_STARTS:
+        raise ConfigError(f"unknown task start {start!r}: {' or '.join(TASK_STARTS)}")
+
+
 @dataclass
 class PushTask:
     """One init/goal pair: exact simulator states, the goal observation and both object poses [O,7]."""
@@ -53,8 +62,7 @@ def sample_task(env: TabletopPushEnv, seed: int, goal_steps: int = 15, min_pos_c
 
     Deterministic in `seed`; the env is left at the initial state of the returned task.
     """
-    if start not in ("contact", "reset"):
-        raise ConfigError(f"unknown task start {start!r}: contact or reset")
+    check_task_start(start)
     from vismpc.data.collect import RandomPushConfig, RandomPushPolicy  # the collector's random control
 
     rng = np.random.default_rng(seed)

@@ -20,7 +20,7 @@ from tqdm import tqdm
 from vismpc.data.collect import collect
 from vismpc.data.store import EpisodeStore
 from vismpc.envs import make_env
-from vismpc.envs.tasks import PushTask, sample_task
+from vismpc.envs.tasks import TASK_STARTS, PushTask, check_task_start, sample_task
 from vismpc.errors import ConfigError
 from vismpc.evaluate.keypoints_push import evaluate_method, gt3d_factory
 from vismpc.models.dynamics import DynamicsConfig, TrajectoryArrays, gt3d_arrays, make_latent_map, save_dynamics, \
@@ -63,8 +63,7 @@ class KeypointsPushSuite:
             raise ConfigError(f"unknown method(s) {unknown}: choose from {', '.join(ALL_METHODS)}")
         if self.n_pairs < 1 or self.mpc_steps < 1:
             raise ConfigError("need n_pairs >= 1 and mpc_steps >= 1")
-        if self.task_start not in ("contact", "reset"):
-            raise ConfigError(f"unknown task start {self.task_start!r}: contact or reset")
+        check_task_start(self.task_start)  # before any collection or training
 
     @property
     def torch_device(self) -> str:
@@ -209,15 +208,12 @@ def paper_line(task: str) -> str:
     return f"Paper ({task}): " + ", ".join(f"{k} {p:.2f} / {a:.2f}" for k, (p, a) in PAPER_TABLE1[task].items()) + "."
 
 
-START_TEXT = {"contact": "once the random pusher reaches the object", "reset": "right after reset"}
-
-
 def markdown_table(report: dict) -> str:
     """The paper's Table 1 layout for one task, plus success rate and planning time."""
     avg = report["avg_trajectory"]
     lines = [f"# Keypoints into the Future, Table 1 in vismpc's simulator: `{report['task']}`", "",
              f"{report['n_pairs']} init/goal pairs ({report['mode']} mode), seed {report['seed']}, "
-             f"init states {START_TEXT[report.get('task_start', 'reset')]}, "
+             f"init states {TASK_STARTS[report.get('task_start', 'reset')]}, "
              f"{report['mpc_steps']} MPC steps, MPPI N=1000 M=3 H=10 ({report['precision']} rollouts), "
              f"wall time {report['wall_s'] / 60:.1f} min on {report['machine']}.", "",
              "| method | pos, cm | angle, ° | success (<3 cm, <30°) | median pos, cm | median angle, ° | plan, ms |",
