@@ -109,6 +109,14 @@ def test_missing_foreign_and_corrupt_files_give_clear_errors(dataset, tmp_path):
     with pytest.raises(DatasetError, match="schema version 99"):
         EpisodeStore.open(version)
 
+    header = _copy(dataset, tmp_path / "header.zarr")
+    meta = json.loads((header / "zarr.json").read_text())
+    del meta["attributes"]["arrays"]
+    (header / "zarr.json").write_text(json.dumps(meta))
+    with pytest.raises(DatasetError, match="incomplete dataset header \\(no arrays\\)"):
+        EpisodeStore.open(header)
+    assert [p.name for p in dataset.parent.iterdir()] == ["d.zarr"]  # no building folder left behind
+
     truncated = _copy(dataset, tmp_path / "trunc.zarr")
     chunk = next(p for p in (truncated / "data/rgb/top").rglob("*") if p.is_file() and p.name != "zarr.json")
     chunk.write_bytes(chunk.read_bytes()[:10])

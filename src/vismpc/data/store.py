@@ -20,6 +20,8 @@ invisible on read and overwritten by the next append, so a crash loses at most t
 from __future__ import annotations
 
 import json
+import os
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -63,12 +65,18 @@ def _array_specs(cameras: list[dict], action_dim: int, robot_dim: int, n_objects
     return specs
 
 
+_HEADER_KEYS = ("arrays", "cameras", "episode_length")  # written with kind and schema_version at creation
+
+
 class EpisodeStore:
     """A dataset of episodes on disk. Create with `create`, open with `open`; append with `append`."""
 
     def __init__(self, path: Path, group: zarr.Group, writable: bool):
         self.path, self._group, self.writable = path, group, writable
         self.attrs = dict(group.attrs)
+        missing = [k for k in _HEADER_KEYS if k not in self.attrs]
+        if missing:
+            raise DatasetError(f"{path}/zarr.json: incomplete dataset header (no {', '.join(missing)})")
         self.specs = {k: (tuple(v[0]), v[1]) for k, v in self.attrs["arrays"].items()}
         self._arrays = {k: self._node(f"data/{k}") for k in self.specs}
         self._ends = self._node("meta/episode_ends")
@@ -80,12 +88,17 @@ class EpisodeStore:
     @classmethod
     def create(cls, path: str | Path, *, cameras: list[dict], action_dim: int, robot_dim: int, n_objects: int,
                depth: bool, episode_length: int, attrs: dict) -> "EpisodeStore":
-        """A new, empty store; `attrs` (JSON-able: env config, collection settings) is kept with it."""
+        """A new, empty store; `attrs` (JSON-able: env config, collection settings) is kept with it.
+
+        Built in a hidden sibling folder and renamed into place, so `path` never holds a half-made store
+        (a crash during creation leaves nothing there to open or resume)."""
         path = Path(path)
         if path.exists():
             raise DatasetError(f"{path}: already exists; open it to append or choose another path")
         specs = _array_specs(cameras, action_dim, robot_dim, n_objects, depth)
-        group = zarr.open_group(str(path), mode="w-", zarr_format=3)
+        building = path.with_name(f".{path.name}.creating-{os.getpid()}")
+        shutil.rmtree(building, ignore_errors=True)
+        group = zarr.open_group(str(building), mode="w-", zarr_format=3)
         for name, (shape, dtype) in specs.items():
             group.create_array(f"data/{name}", shape=(0, *shape), chunks=(episode_length, *shape), dtype=dtype,
                                fill_value=0)
@@ -95,7 +108,12 @@ class EpisodeStore:
                             "arrays": {k: [list(s), d] for k, (s, d) in specs.items()},
                             "episode_length": episode_length, "ground_truth_keys": list(GROUND_TRUTH_KEYS),
                             **json.loads(json.dumps(attrs))})
-        return cls(path, group, writable=True)
+        try:
+            os.rename(building, path)
+        except OSError as exc:
+            shutil.rmtree(building, ignore_errors=True)
+            raise DatasetError(f"{path}: could not be created ({exc})") from exc
+        return cls(path, zarr.open_group(str(path), mode="r+", zarr_format=3), writable=True)
 
     @classmethod
     def open(cls, path: str | Path, mode: str = "r") -> "EpisodeStore":
