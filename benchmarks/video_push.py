@@ -16,7 +16,9 @@ from __future__ import annotations
 import argparse
 import json
 import time
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, replace
+from multiprocessing import get_context
 from pathlib import Path
 
 import torch
@@ -88,6 +90,14 @@ def findings(res: dict) -> list[str]:
             f"(moved {fmt(sna)} vs {fmt(dna)} px; stationary {fmt(ss)} vs {fmt(sd)} px)."]
 
 
+def run_row(kind: str, checkpoint: str, n: int, settings: PlanSettings, seed: int, device: str, threads: int) -> dict:
+    """One table row in its own process (`threads` torch threads)."""
+    torch.manual_seed(seed)
+    torch.set_num_threads(threads)
+    print(f"{kind}: {Path(checkpoint).name} {settings.cost}", flush=True)
+    return run_suite(kind, checkpoint, n, settings, seed, device)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--dna", required=True)
@@ -96,25 +106,24 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--out", default="results/video_push")
-    ap.add_argument("--threads", type=int, default=1, help="torch CPU threads (1 is fastest on a busy machine)")
+    ap.add_argument("--threads", type=int, default=1, help="torch CPU threads per worker (1 is fastest on a busy machine)")
+    ap.add_argument("--workers", type=int, default=1, help="rows run in parallel processes (one per CPU core)")
     args = ap.parse_args()
-    torch.manual_seed(args.seed)
-    torch.set_num_threads(args.threads)
     settings, n_push, n_multi = MODES[args.mode]
     settings = replace(settings, seed=args.seed)
     ckpt = {"dna": args.dna, "sna": args.sna}
+    jobs = [("pushing", name, model, cost) for name, (model, cost) in PUSH_ROWS.items()]
+    jobs += [("multi", model, model, "expected") for model in ("dna", "sna")]
     start = time.perf_counter()
-    push_rows = {}
-    for name, (model, cost) in PUSH_ROWS.items():
-        print(f"pushing: {name}", flush=True)
-        r = run_suite("pushing", ckpt[model], n_push, replace(settings, cost=cost), args.seed, args.device)
-        push_rows[name] = r
-    multi_rows = {}
-    for model in ("dna", "sna"):
-        print(f"multi-objective: {model}", flush=True)
-        multi_rows[model] = run_suite("multi", ckpt[model], n_multi, settings, args.seed, args.device)
+    with ProcessPoolExecutor(args.workers, mp_context=get_context("spawn")) as pool:
+        futures = [pool.submit(run_row, kind, ckpt[model], {"pushing": n_push, "multi": n_multi}[kind],
+                               replace(settings, cost=cost), args.seed, args.device, args.threads)
+                   for kind, _, model, cost in jobs]
+        done = [f.result() for f in futures]
+    push_rows = {name: r for (kind, name, *_), r in zip(jobs, done) if kind == "pushing"}
+    multi_rows = {name: r for (kind, name, *_), r in zip(jobs, done) if kind == "multi"}
     res = {"mode": args.mode, "seed": args.seed, "wall_s": round(time.perf_counter() - start, 1),
-           "device": args.device, "settings": asdict(settings),
+           "device": args.device, "workers": args.workers, "settings": asdict(settings),
            "pushing": {"n": n_push, "rows": push_rows}, "multi_objective": {"n": n_multi, "rows": multi_rows},
            "models": {k: model_info(v) for k, v in ckpt.items()}}
     out = Path(args.out)

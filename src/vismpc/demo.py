@@ -14,7 +14,7 @@ import numpy as np
 from vismpc.viz import upscale, write_gif
 
 SHIPPED = Path(__file__).resolve().parents[2] / "assets" / "demo" / "top-down-sds"
-SHIPPED_VIDEO = SHIPPED.parent / "sna-angled"  # trained by benchmarks/video_push.py (CPU preset SNA)
+SHIPPED_VIDEO = SHIPPED.parent / "sna-angled"  # the "small" preset SNA (32x32) trained on the benchmark scene
 
 
 def _has_models(folder: Path) -> bool:
@@ -83,5 +83,5 @@ def video_demo_models(out: Path, retrain: bool = False, progress: bool = True) -
         from vismpc.models.video import VideoConfig, train_video
 
         collect(ENV_NAME, out / "video_data.zarr", 200, 30, workers=2, env_overrides=ENV_OVERRIDES, progress=progress)
-        train_video(out / "video_data.zarr", folder, VideoConfig.preset("cpu", model="sna", steps=600), progress=progress)
+        train_video(out / "video_data.zarr", folder, VideoConfig.preset("small", model="sna", steps=600), progress=progress)
     return folder
