@@ -100,6 +100,14 @@ def test_metrics_and_schedule():
     assert teacher_probability(100 * math.log(100), 100.0) == pytest.approx(0.5)
 
 
+@pytest.mark.parametrize("name, size", [("small", 32), ("cpu", 64), ("gpu", 64)])
+def test_presets_build_models_of_their_size(name, size):
+    cfg = VideoConfig.preset(name, model="sna")
+    assert (cfg.height, cfg.width) == (size, size)
+    out = VideoPredictor(cfg)(*inputs(b=1, h=1, size=size))
+    assert out.images.shape == (1, 1, 3, size, size)
+
+
 def test_bad_config_is_one_clear_error():
     with pytest.raises(ConfigError, match="unknown video model"):
         VideoConfig(model="cdna")
