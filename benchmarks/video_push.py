@@ -57,17 +57,21 @@ def markdown(res: dict) -> str:
              "models trained only on random-collector data of the same scene. The paper's column is its "
              "real-robot result, for reference only.", "",
              f"## Pushing ({p['n']} configurations, held-out shapes and colours)", "",
-             "| row | final dist. (px) | improvement (px) | plan time / MPC step (s) | paper (dist / imp.) |",
-             "| --- | --- | --- | --- | --- |"]
+             "| row | final dist. (px) | improvement (px) | model's tracking error (px) | plan time / MPC step (s) "
+             "| paper (dist / imp.) |", "| --- | --- | --- | --- | --- | --- |"]
     for k, r in p["rows"].items():
-        lines.append(f"| {k} | {fmt(r['final_dist_px'])} | {fmt(r['improvement_px'])} | {fmt(r['plan_time_s'])} "
-                     f"| {PAPER[k]} |")
+        lines.append(f"| {k} | {fmt(r['final_dist_px'])} | {fmt(r['improvement_px'])} | {tracking(r)} "
+                     f"| {fmt(r['plan_time_s'])} | {PAPER[k]} |")
     lines += ["", f"## Multi-objective with occlusion ({m['n']} configurations)", "",
-              "| row | moved imp. (px) | stationary imp. (px) | plan time / MPC step (s) | paper (moved / stat.) |",
-              "| --- | --- | --- | --- | --- |"]
+              "| row | moved imp. (px) | stationary imp. (px) | model's tracking error, moved / stat. (px) "
+              "| plan time / MPC step (s) | paper (moved / stat.) |", "| --- | --- | --- | --- | --- | --- |"]
     for k, r in m["rows"].items():
         lines.append(f"| {k} | {fmt(r['moved_improvement_px'])} | {fmt(r['stationary_improvement_px'])} "
-                     f"| {fmt(r['plan_time_s'])} | {PAPER[k]} |")
+                     f"| {tracking(r)} | {fmt(r['plan_time_s'])} | {PAPER[k]} |")
+    lines += ["", "Model's tracking error: at the end of the episode, the distance between where the model's "
+              "designated-pixel distribution (propagated through its predictions of the executed actions) puts "
+              "its mean and where the object's ground-truth point is; large values mean the planner was "
+              "steering by a wrong belief."]
     lines += ["", "## The paper's claims, tested", ""] + findings(res)
     lines += ["", "## Models", "", "| model | size | train steps | train time (s) | held-out PSNR per step (dB) "
               "| SSIM per step |", "| --- | --- | --- | --- | --- | --- |"]
@@ -75,6 +79,11 @@ def markdown(res: dict) -> str:
         lines.append(f"| {k} | {info['size'][0]}x{info['size'][1]} {info['channels']} | {info['train_steps']} | "
                      f"{info['train_time_s']} | {info['psnr_per_step']} | {info['ssim_per_step']} |")
     return "\n".join(lines) + "\n"
+
+
+def tracking(row: dict) -> str:
+    """The model's end-of-episode tracking error per designated pixel, 'mean ± std / ...'."""
+    return " / ".join(fmt(t) for t in row.get("tracking_error_px", [])) or "-"
 
 
 def findings(res: dict) -> list[str]:

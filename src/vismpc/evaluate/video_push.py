@@ -82,6 +82,7 @@ class TaskResult:
     start_dist_px: list[float]     # per designated pixel, ground truth
     final_dist_px: list[float]
     plan_times_s: list[float]
+    tracking_error_px: list[float]  # per designated pixel at the end: model-propagated mean vs ground truth
     frames: np.ndarray | None = None
 
     @property
@@ -212,8 +213,10 @@ def run_task(env: TabletopPushEnv, task: Task, world: VideoWorldModel, settings:
             if k < settings.repeat - 1:
                 controller.history.append(obs)
         world.advance(block, state)
-    final = np.linalg.norm(task.tracked_pixels(env) - task.goals, axis=1)
-    return TaskResult(start.tolist(), final.tolist(), times, np.stack(frames) if record else None)
+    truth = task.tracked_pixels(env)
+    final = np.linalg.norm(truth - task.goals, axis=1)
+    tracking = np.linalg.norm(world.designated_mean().numpy() - truth, axis=1)
+    return TaskResult(start.tolist(), final.tolist(), times, tracking.tolist(), np.stack(frames) if record else None)
 
 
 def _heat(dist: np.ndarray, size: tuple[int, int]) -> np.ndarray:
@@ -341,8 +344,11 @@ def run_suite(kind: str, checkpoint: str | Path, n: int, settings: PlanSettings,
     imp = np.array([r.improvement_px for r in results])  # [n,P]
     final = np.array([r.final_dist_px for r in results])
     times = [t for r in results for t in r.plan_times_s]
-    out = {"plan_time_s": _mean_std(times), "tasks": [{"start": r.start_dist_px, "final": r.final_dist_px}
-                                                      for r in results]}
+    track = np.array([r.tracking_error_px for r in results])
+    out = {"plan_time_s": _mean_std(times),
+           "tracking_error_px": [_mean_std(track[:, p]) for p in range(track.shape[1])],
+           "tasks": [{"start": r.start_dist_px, "final": r.final_dist_px, "tracking_error": r.tracking_error_px}
+                     for r in results]}
     if kind == "pushing":
         out.update(final_dist_px=_mean_std(final[:, 0]), improvement_px=_mean_std(imp[:, 0]))
     else:
