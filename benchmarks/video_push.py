@@ -1,8 +1,8 @@
 """Visual Foresight Tables 1 and 2 in simulation: DNA/SNA with pixel-distance costs, CEM, closed loop.
 
-Run (after training a DNA and an SNA checkpoint on the benchmark scene, see the report):
-    python benchmarks/video_push.py --dna runs/video/dna-cpu --sna assets/demo/sna-angled --mode full  # paper's CEM
-    python benchmarks/video_push.py --dna ... --sna ... --mode quick --out results/video_push_quick   # CPU budget
+Run (after training a DNA and an SNA checkpoint on the benchmark scene, see the README):
+    python benchmarks/video_push.py --dna runs/video64/dna --sna runs/video64/sna --mode quick --workers 2
+    python benchmarks/video_push.py --dna ... --sna ... --mode full --out results/video_push_full  # paper's CEM
 
 Measures, from the simulator's projected ground-truth object points, in pixels of the 64x64 camera
 image: pushing (final distance to goal and improvement; rows DNA + goal-point cost, DNA + expected
@@ -99,12 +99,13 @@ def findings(res: dict) -> list[str]:
             f"(moved {fmt(sna)} vs {fmt(dna)} px; stationary {fmt(ss)} vs {fmt(sd)} px)."]
 
 
-def run_row(kind: str, checkpoint: str, n: int, settings: PlanSettings, seed: int, device: str, threads: int) -> dict:
+def run_row(kind: str, checkpoint: str, n: int, settings: PlanSettings, seed: int, device: str, threads: int,
+            gif: str | None) -> dict:
     """One table row in its own process (`threads` torch threads)."""
     torch.manual_seed(seed)
     torch.set_num_threads(threads)
     print(f"{kind}: {Path(checkpoint).name} {settings.cost}", flush=True)
-    return run_suite(kind, checkpoint, n, settings, seed, device)
+    return run_suite(kind, checkpoint, n, settings, seed, device, gif=gif)
 
 
 def main() -> None:
@@ -116,6 +117,8 @@ def main() -> None:
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--out", default="results/video_push")
     ap.add_argument("--threads", type=int, default=1, help="torch CPU threads per worker (1 is fastest on a busy machine)")
+    ap.add_argument("--gifs", default=None, help="folder for a GIF of each row's first configuration "
+                    "(real image | prediction of the chosen plan | designated-pixel heatmaps)")
     ap.add_argument("--workers", type=int, default=1, help="rows run in parallel processes (one per CPU core)")
     args = ap.parse_args()
     settings, n_push, n_multi = MODES[args.mode]
@@ -126,8 +129,9 @@ def main() -> None:
     start = time.perf_counter()
     with ProcessPoolExecutor(args.workers, mp_context=get_context("spawn")) as pool:
         futures = [pool.submit(run_row, kind, ckpt[model], {"pushing": n_push, "multi": n_multi}[kind],
-                               replace(settings, cost=cost), args.seed, args.device, args.threads)
-                   for kind, _, model, cost in jobs]
+                               replace(settings, cost=cost), args.seed, args.device, args.threads,
+                               args.gifs and str(Path(args.gifs) / f"{kind}_{name}.gif"))
+                   for kind, name, model, cost in jobs]
         done = [f.result() for f in futures]
     push_rows = {name: r for (kind, name, *_), r in zip(jobs, done) if kind == "pushing"}
     multi_rows = {name: r for (kind, name, *_), r in zip(jobs, done) if kind == "multi"}

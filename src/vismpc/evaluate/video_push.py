@@ -304,7 +304,7 @@ DEMO_SEED = 15  # pushing configuration 15 of the benchmark: the CPU SNA moves i
 def video_demo(checkpoint: str | Path, out_gif: str | Path, seed: int = DEMO_SEED, settings: PlanSettings = QUICK,
                device: str = "auto") -> dict:
     """Demo: pushing configuration `seed` of the benchmark (default: one where the small CPU SNA
-    succeeds; most configurations go less well, see results/video_push.md); its designated and goal
+    succeeds; most configurations go less well, see results/video_push_small_quick.md); its designated and goal
     pixels are "clicked" at the projected object point, and the model pushes the object there in
     closed loop. Writes the GIF (real image | prediction of the chosen plan | heatmaps)."""
     env = make_benchmark_env()
@@ -325,8 +325,9 @@ def _mean_std(xs) -> list[float]:
 
 
 def run_suite(kind: str, checkpoint: str | Path, n: int, settings: PlanSettings, seed: int = 0,
-              device: str = "cpu", progress: bool = True) -> dict:
-    """Runs `n` configurations of 'pushing' or 'multi'; returns per-task and aggregate figures."""
+              device: str = "cpu", progress: bool = True, gif: str | Path | None = None) -> dict:
+    """Runs `n` configurations of 'pushing' or 'multi'; returns per-task and aggregate figures.
+    `gif`: also writes the first configuration's episode there (see `run_task(record=True)`)."""
     sampler = {"pushing": sample_pushing_task, "multi": sample_multi_task}.get(kind)
     if sampler is None:
         raise ConfigError(f"unknown suite {kind!r}: pushing or multi")
@@ -335,7 +336,10 @@ def run_suite(kind: str, checkpoint: str | Path, n: int, settings: PlanSettings,
     try:
         for i in range(n):
             task = sampler(env, TEST_SEED_OFFSET + 1000 * seed + i)
-            results.append(run_task(env, task, world, settings))
+            results.append(run_task(env, task, world, settings, record=gif is not None and i == 0))
+            if results[-1].frames is not None:
+                write_gif(gif, results[-1].frames, fps=4)
+                results[-1].frames = None
             if progress:
                 print(f"  {kind} {i + 1}/{n}: start {np.round(results[-1].start_dist_px, 1)} "
                       f"final {np.round(results[-1].final_dist_px, 1)}", flush=True)
