@@ -121,10 +121,34 @@ def test_bad_env_inputs():
         make_env("top-down", colour="red")
     with pytest.raises(ConfigError, match="too small"):
         make_env("top-down", height=2, width=2)
+    with pytest.raises(ConfigError, match="unknown placement 'touching'"):
+        make_env("angled", placement="touching")
     env = make_env("top-down", **SMALL)
     env.reset(seed=0)
     with pytest.raises(ConfigError, match="finite"):
         env.step(np.array([np.nan, 0.0]))
+
+
+def test_contact_placement_starts_objects_closer_without_touching():
+    """'contact' placement tests the shapes, not their footprint circles: L-shapes start closer
+    (median centre distance over 20 resets) and never in contact with each other (seed 13 needed a
+    new yaw per attempt). 'circle' falls back to an overlapping spot after 200 failed attempts (4 of 100
+    seeds with two L-shapes); it stays as it is so that existing datasets regenerate exactly."""
+    seps = {}
+    for placement in ("circle", "contact"):
+        env = make_env("angled", objects="l-shape", n_objects=2, depth=False, placement=placement, **SMALL)
+        seps[placement] = []
+        for seed in range(20):
+            env.reset(seed=seed)
+            xy = env.object_poses()[:, :2]
+            seps[placement].append(np.linalg.norm(xy[0] - xy[1]))
+            if placement == "contact":
+                labels = env._geom_label[env.data.contact.geom[:env.data.ncon]] - SEG_FIRST_OBJECT
+                assert not ((labels >= 0).all(1) & (labels[:, 0] != labels[:, 1])).any(), f"seed {seed}"
+        env.close()
+    assert np.median(seps["contact"]) < np.median(seps["circle"]) - 0.03
+    close = {k: np.mean(np.array(v) < 0.15) for k, v in seps.items()}  # fraction starting < 15 cm apart
+    assert close["contact"] >= 0.25 and close["circle"] <= 0.1, close
 
 
 def test_pose_error_hand_values():

@@ -53,6 +53,7 @@ class EnvConfig:
     max_speed: float = 0.25         # m/s, per axis
     workspace: float = 0.25         # pusher moves in [-workspace, workspace]^2 metres
     object_range: float = 0.10      # initial object centres in [-object_range, object_range]^2
+    placement: str = "circle"       # circle: footprint circles 1 cm apart | contact: shapes 1 cm apart
     dt: float = 0.1                 # control period (10 Hz)
     physics_timestep: float = 0.005
     max_episode_steps: int = 40
@@ -170,6 +171,8 @@ class TabletopPushEnv(gym.Env):
             raise ConfigError(f"image size {self.config.height}x{self.config.width} is too small (at least 8x8)")
         if not self.config.cameras:
             raise ConfigError("an env needs at least one camera")
+        if self.config.placement not in ("circle", "contact"):
+            raise ConfigError(f"unknown placement {self.config.placement!r}: circle or contact")
         if render_mode not in (None, "rgb_array"):
             raise ConfigError(f"unknown render_mode {render_mode!r}: only 'rgb_array'")
         self.render_mode = render_mode
@@ -330,20 +333,43 @@ class TabletopPushEnv(gym.Env):
         return max(np.hypot(abs(p.offset[0]) + p.half[0], abs(p.offset[1]) + p.half[1]) for p in obj.parts)
 
     def _place_objects(self, rng: np.random.Generator) -> None:
-        """Random non-overlapping x-y positions and yaws within object_range (rejection sampling)."""
+        """Random non-overlapping x-y positions and yaws within object_range (rejection sampling).
+        placement 'circle': footprint circles (conservative: L-shapes start ~20 cm apart);
+        'contact': the shapes themselves stay 1 cm apart (MuJoCo's collision test), so objects can
+        start close, nested or side by side, and random pushes often push one into another."""
         placed: list[tuple[np.ndarray, float]] = []
         r_max = self.config.object_range
         for k, obj in enumerate(self.objects):
             radius = self.footprint_radius(obj)
+            a = self._obj_qpos[k]
+            contact = self.config.placement == "contact"
+            yaw = None
             for attempt in range(200):
                 spread = r_max if attempt < 100 else self.config.workspace - radius
                 xy = rng.uniform(-spread, spread, size=2)
-                if all(np.linalg.norm(xy - c) > radius + r + 0.01 for c, r in placed):
+                if contact:
+                    yaw = rng.uniform(-np.pi, np.pi)
+                    self.data.qpos[a:a + 7] = (xy[0], xy[1], obj.height + 0.0005, *_yaw_quat(yaw))
+                    if not self._touches_earlier_object(k):
+                        break
+                elif all(np.linalg.norm(xy - c) > radius + r + 0.01 for c, r in placed):
                     break
             placed.append((xy, radius))
-            a = self._obj_qpos[k]
             self.data.qpos[a:a + 3] = (xy[0], xy[1], obj.height + 0.0005)
-            self.data.qpos[a + 3:a + 7] = _yaw_quat(rng.uniform(-np.pi, np.pi))
+            self.data.qpos[a + 3:a + 7] = _yaw_quat(rng.uniform(-np.pi, np.pi) if yaw is None else yaw)
+
+    def _touches_earlier_object(self, k: int, gap: float = 0.01) -> bool:
+        """Whether object k's geometry comes within `gap` metres of objects 0..k-1 (qpos as set)."""
+        margin = self.model.geom_margin.copy()
+        self.model.geom_margin[:] = gap
+        try:
+            mujoco.mj_forward(self.model, self.data)
+        finally:
+            self.model.geom_margin[:] = margin
+        n = self.data.ncon
+        labels = self._geom_label[self.data.contact.geom[:n]] - SEG_FIRST_OBJECT  # [n,2] object index or < 0
+        hit = ((labels == k) & (labels[:, ::-1] >= 0) & (labels[:, ::-1] < k)).any(1)
+        return bool(hit.any())
 
     def _place_pusher(self, rng: np.random.Generator) -> None:
         """A random pusher position in the workspace, clear of every object."""
