@@ -42,6 +42,7 @@ def model_info(path: str) -> dict:
     meta, cfg = model.meta, model.config
     return {"checkpoint": path, "model": cfg.model, "size": [cfg.height, cfg.width], "channels": list(cfg.channels),
             "train_steps": meta.get("step"), "train_time_s": meta.get("train_time_s"),
+            "dataset": meta.get("dataset"), "dataset_fingerprint": meta.get("dataset_fingerprint"),
             "psnr_per_step": meta["metrics"]["psnr_per_step"], "ssim_per_step": meta["metrics"]["ssim_per_step"]}
 
 
@@ -73,11 +74,12 @@ def markdown(res: dict) -> str:
               "its mean and where the object's ground-truth point is; large values mean the planner was "
               "steering by a wrong belief."]
     lines += ["", "## The paper's claims, tested", ""] + findings(res)
-    lines += ["", "## Models", "", "| model | size | train steps | train time (s) | held-out PSNR per step (dB) "
-              "| SSIM per step |", "| --- | --- | --- | --- | --- | --- |"]
+    lines += ["", "## Models", "", "| model | size | train steps | train time (s) | training data "
+              "| held-out PSNR per step (dB) | SSIM per step |", "| --- | --- | --- | --- | --- | --- | --- |"]
     for k, info in res["models"].items():
         lines.append(f"| {k} | {info['size'][0]}x{info['size'][1]} {info['channels']} | {info['train_steps']} | "
-                     f"{info['train_time_s']} | {info['psnr_per_step']} | {info['ssim_per_step']} |")
+                     f"{info['train_time_s']} | {info.get('dataset')} | {info['psnr_per_step']} | "
+                     f"{info['ssim_per_step']} |")
     return "\n".join(lines) + "\n"
 
 
