@@ -172,7 +172,7 @@ def train_video_cmd(
     data: Annotated[Path, typer.Option(help="Dataset folder (see `vismpc.evaluate.video_push.ENV_NAME/ENV_OVERRIDES`).")],
     out: Annotated[Path, typer.Option(help="Checkpoint folder to write.")],
     model: Annotated[str, typer.Option(help="dna, sna or sna_all (eq. 3 over all previous frames).")] = "sna",
-    preset: Annotated[str, typer.Option(help="small (32x32, minutes on a CPU), cpu (64x64 narrow, ~35 min on one core) or gpu (64x64, wider, 20k steps).")] = "cpu",
+    preset: Annotated[str, typer.Option(help="small (32x32, minutes on a CPU), cpu (64x64 narrow, ~30 min on one core) or gpu (64x64, wider, 20k steps).")] = "cpu",
     steps: Annotated[Optional[int], typer.Option(min=1, help="Optimiser steps (default: the preset's).")] = None,
     device: DeviceOption = "auto",
     seed: SeedOption = 0,

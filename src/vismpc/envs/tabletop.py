@@ -339,11 +339,11 @@ class TabletopPushEnv(gym.Env):
         start close, nested or side by side, and random pushes often push one into another."""
         placed: list[tuple[np.ndarray, float]] = []
         r_max = self.config.object_range
+        contact = self.config.placement == "contact"
         for k, obj in enumerate(self.objects):
             radius = self.footprint_radius(obj)
             a = self._obj_qpos[k]
-            contact = self.config.placement == "contact"
-            yaw = None
+            yaw = None  # contact placement draws one per attempt; circle placement once the spot is found
             for attempt in range(200):
                 spread = r_max if attempt < 100 else self.config.workspace - radius
                 xy = rng.uniform(-spread, spread, size=2)

@@ -78,7 +78,7 @@ class VideoConfig:
     @staticmethod
     def preset(name: str, **overrides) -> "VideoConfig":
         """'small': 32x32, narrow (the demo's model, minutes on a CPU core); 'cpu': 64x64, as narrow
-        (about 35 min on one CPU core); 'gpu': 64x64, the larger model."""
+        (about 30 min on one CPU core); 'gpu': 64x64, the larger model."""
         if name not in PRESETS:
             raise ConfigError(f"unknown video preset {name!r}: choose one of {', '.join(PRESETS)}")
         return replace(VideoConfig(), **{**PRESETS[name], **overrides})
@@ -98,11 +98,11 @@ class VideoConfig:
         return VideoConfig(**d)
 
 
+_SMALL = dict(height=32, width=32, channels=(12, 24), max_flow=2.0, batch_size=12, horizon=6, steps=2800,
+              ss_k=300.0, eval_every=700, eval_windows=32, threads=1)
 PRESETS: dict[str, dict] = {
-    "small": dict(height=32, width=32, channels=(12, 24), max_flow=2.0, batch_size=12, horizon=6, steps=2800,
-                  ss_k=300.0, eval_every=700, eval_windows=32, threads=1),
-    "cpu": dict(height=64, width=64, channels=(12, 24), max_flow=3.0, batch_size=12, horizon=6, steps=2800,
-                ss_k=300.0, eval_every=700, eval_windows=32, threads=1),
+    "small": _SMALL,
+    "cpu": {**_SMALL, "height": 64, "width": 64, "max_flow": 3.0},  # the same network at full size
     "gpu": dict(height=64, width=64, channels=(32, 64), max_flow=3.0, batch_size=32, horizon=10, steps=20000,
                 ss_k=900.0, eval_every=1000, eval_windows=256),
 }
