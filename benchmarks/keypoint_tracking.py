@@ -24,8 +24,8 @@ import torch
 from vismpc.data.store import EpisodeStore
 from vismpc.errors import ConfigError
 from vismpc.evaluate.keypoints_push import tracking_error_cm
-from vismpc.models.descriptors import load_descriptor_net
-from vismpc.models.keypoints import KeypointSetConfig, build_reference_descriptors, camera_dict, localize_frames
+from vismpc.methods.keypoints.descriptors import load_descriptor_net
+from vismpc.methods.keypoints.keypoint_sets import KeypointSetConfig, build_reference_descriptors, camera_dict, localize_frames
 
 SELECTIONS = {"DS": ("DS", KeypointSetConfig()),
               "SDS (paper: confidence only)": ("SDS", KeypointSetConfig(rigid_fraction=1.0)),

@@ -36,7 +36,7 @@ import torch
 from vismpc.actions import ActionSpec
 from vismpc.control import MPCController
 from vismpc.costs import latent_l2
-from vismpc.models.analytic import PusherDiscCost, PusherDiscEnv, PusherDiscModel, precision_dtype
+from vismpc.methods.analytic import PusherDiscCost, PusherDiscEnv, PusherDiscModel, precision_dtype
 from vismpc.planning import CEMConfig, CEMPlanner, MPPIConfig, MPPIPlanner
 
 S, A, HID, HIST = 18, 2, 500, 1  # state dim, action dim, hidden units, steps of history

@@ -24,7 +24,7 @@ from pathlib import Path
 import torch
 
 from vismpc.evaluate.video_push import QUICK, PlanSettings, run_suite
-from vismpc.models.video import load_video_model
+from vismpc.methods.video.model import load_video_model
 
 MODES = {"quick": (QUICK, 20, 8), "full": (PlanSettings(), 20, 8)}
 PUSH_ROWS = {"dna_goalpoint": ("dna", "goal_point"), "dna_expected": ("dna", "expected"),

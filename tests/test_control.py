@@ -9,7 +9,7 @@ from vismpc.actions import ActionSpec
 from vismpc.control import EpisodeRecord, MPCController
 from vismpc.costs import LatentL2Cost, TrackingCost, reference_window
 from vismpc.errors import ConfigError, PlanningError
-from vismpc.models.analytic import (
+from vismpc.methods.analytic import (
     PointMassEnv,
     PointMassModel,
     PusherDiscCost,

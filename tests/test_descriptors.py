@@ -8,7 +8,7 @@ import torch
 
 from vismpc.data.collect import collect
 from vismpc.errors import CheckpointError, ConfigError, DatasetError
-from vismpc.models.descriptors import (DescriptorNet, DescriptorNetConfig, DescriptorTrainConfig, PairBatch,
+from vismpc.methods.keypoints.descriptors import (DescriptorNet, DescriptorNetConfig, DescriptorTrainConfig, PairBatch,
                                        descriptor_rgb, heatmap_loss, load_descriptor_net, match_pixel_errors,
                                        pixelwise_contrastive_loss, spatial_losses, spatial_pixel_loss, split_episodes,
                                        target_heatmap, train_descriptors)

@@ -5,7 +5,7 @@ import pytest
 import torch
 
 from vismpc.errors import CheckpointError, ConfigError, DatasetError
-from vismpc.models.dynamics import (
+from vismpc.methods.keypoints.dynamics import (
     DynamicsConfig,
     IdentityKeypoints,
     KeypointDynamics,
@@ -193,7 +193,7 @@ def test_spread_factor_keeps_weighted_keypoints_apart(keep_spread):
 
 
 def test_cosine_schedule_follows_epochs_or_wall_clock():
-    from vismpc.models.dynamics import _set_lr
+    from vismpc.methods.keypoints.dynamics import _set_lr
 
     opt = torch.optim.Adam([torch.zeros(1, requires_grad=True)], lr=1.0)
     cfg = DynamicsConfig(lr=2e-3, epochs=10, lr_schedule="cosine", max_time_s=100.0)

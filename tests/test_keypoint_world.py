@@ -3,8 +3,8 @@ import pytest
 import torch
 
 from vismpc.errors import ConfigError
-from vismpc.models.dynamics import KeypointDynamics, WeightedKeypoints, make_latent
-from vismpc.models.keypoint_world import (
+from vismpc.methods.keypoints.dynamics import KeypointDynamics, WeightedKeypoints, make_latent
+from vismpc.methods.keypoints.world import (
     GroundTruthPointsEncoder,
     KeypointLatentCost,
     KeypointPrediction,
@@ -95,7 +95,7 @@ def test_gt3d_end_to_end_reduces_pose_error(tmp_path):
     """Collect a tiny dataset, train GT-3D dynamics briefly, and push the box towards an easy goal."""
     from vismpc.data.collect import collect
     from vismpc.evaluate.keypoints_push import evaluate_method, gt3d_factory, summarize
-    from vismpc.models.dynamics import DynamicsConfig, gt3d_arrays, save_dynamics, train_dynamics
+    from vismpc.methods.keypoints.dynamics import DynamicsConfig, gt3d_arrays, save_dynamics, train_dynamics
     from vismpc.planning import MPPIConfig
 
     small = {"height": 16, "width": 16}
@@ -120,8 +120,8 @@ def test_observe_encodes_each_history_frame_once():
     """The controller passes the same observation objects every step: each is encoded only once."""
     import numpy as np
 
-    from vismpc.models.dynamics import IdentityKeypoints, KeypointDynamics
-    from vismpc.models.keypoint_world import KeypointWorldModel
+    from vismpc.methods.keypoints.dynamics import IdentityKeypoints, KeypointDynamics
+    from vismpc.methods.keypoints.world import KeypointWorldModel
 
     calls = []
 

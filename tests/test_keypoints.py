@@ -7,7 +7,7 @@ from vismpc.data.collect import collect
 from vismpc.envs import make_env
 from vismpc.envs.cameras import unproject
 from vismpc.errors import ConfigError
-from vismpc.models.keypoints import (DescriptorKeypointEncoder, KeypointSetConfig, ReferenceDescriptors,
+from vismpc.methods.keypoints.keypoint_sets import (DescriptorKeypointEncoder, KeypointSetConfig, ReferenceDescriptors,
                                      build_reference_descriptors, dataset_keypoints, reference_frame, rigidity,
                                      select_spatial)
 

@@ -7,10 +7,10 @@ from vismpc.envs.tabletop import quat_to_mat
 from vismpc.evaluate.keypoints_push import evaluate_method, tracking_error_cm
 from vismpc.evaluate.keypoints_suite import ALL_METHODS, KeypointsPushSuite, markdown_table, read_reports, \
     selected_keypoints, train_method, world_model_factory, write_reports
-from vismpc.models.descriptors import DescriptorNetConfig, DescriptorTrainConfig, load_descriptor_net, \
+from vismpc.methods.keypoints.descriptors import DescriptorNetConfig, DescriptorTrainConfig, load_descriptor_net, \
     train_descriptors
-from vismpc.models.dynamics import DynamicsConfig
-from vismpc.models.keypoints import KeypointSetConfig
+from vismpc.methods.keypoints.dynamics import DynamicsConfig
+from vismpc.methods.keypoints.keypoint_sets import KeypointSetConfig
 from vismpc.planning import MPPIConfig
 
 SMALL = {"height": 32, "width": 32}

@@ -7,9 +7,9 @@ import pytest
 import torch
 
 from vismpc.errors import ConfigError
-from vismpc.models.video import (VideoConfig, VideoPredictor, load_video_model, psnr, ssim, teacher_probability,
+from vismpc.methods.video.model import (VideoConfig, VideoPredictor, load_video_model, psnr, ssim, teacher_probability,
                                  train_video, video_loss)
-from vismpc.models.warp import point_distribution
+from vismpc.nn.warp import point_distribution
 
 
 def tiny(model, **kw):

@@ -7,8 +7,8 @@ import torch
 from vismpc.errors import ConfigError
 from vismpc.evaluate.video_push import (PlanSettings, make_benchmark_env, object_pixels, plan_one_task, run_task,
                                         sample_multi_task, sample_pushing_task)
-from vismpc.models.video import VideoConfig, VideoPredictor
-from vismpc.models.video_world import VideoWorldModel
+from vismpc.methods.video.model import VideoConfig, VideoPredictor
+from vismpc.methods.video.world import VideoWorldModel
 
 
 class ActionFlow(VideoPredictor):

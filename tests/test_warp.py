@@ -2,7 +2,7 @@
 
 import torch
 
-from vismpc.models.warp import (composite, expected_position, normalise, pixel_grid, point_distribution,
+from vismpc.nn.warp import (composite, expected_position, normalise, pixel_grid, point_distribution,
                                 propagate, warp)
 
 

@@ -131,7 +131,7 @@ def train_descriptors_cmd(
 ) -> None:
     """Self-supervised dense correspondence: matches between the two views from depth and camera poses."""
     from vismpc.errors import ConfigError
-    from vismpc.models.descriptors import DescriptorNetConfig, DescriptorTrainConfig, train_descriptors
+    from vismpc.methods.keypoints.descriptors import DescriptorNetConfig, DescriptorTrainConfig, train_descriptors
 
     if preset not in ("small", "large"):
         raise ConfigError(f"unknown preset {preset!r}: small or large")
@@ -154,11 +154,11 @@ def train_dynamics_cmd(
     """Keypoint latent dynamics (MLP, multi-step loss, SE(2) augmentation) for one method."""
     from vismpc.data.store import EpisodeStore
     from vismpc.evaluate.keypoints_suite import train_method
-    from vismpc.models.dynamics import DynamicsConfig
+    from vismpc.methods.keypoints.dynamics import DynamicsConfig
 
     net, eta = None, 1.0
     if descriptors is not None:
-        from vismpc.models.descriptors import load_descriptor_net
+        from vismpc.methods.keypoints.descriptors import load_descriptor_net
 
         net, cfg = load_descriptor_net(descriptors, device)
         eta = float(cfg["train"]["eta"])
@@ -178,7 +178,7 @@ def train_video_cmd(
     seed: SeedOption = 0,
 ) -> None:
     """Action-conditioned video prediction (DNA / SNA) with scheduled sampling; writes PSNR/SSIM per step."""
-    from vismpc.models.video import VideoConfig, train_video
+    from vismpc.methods.video.model import VideoConfig, train_video
 
     overrides = {"model": model, "seed": seed, **({"steps": steps} if steps else {})}
     path = train_video(data, out, VideoConfig.preset(preset, **overrides), device=device)

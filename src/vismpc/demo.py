@@ -25,8 +25,8 @@ def train_small_sds(folder: Path, data: Path, progress: bool = True) -> Path:
     """Collects 150 episodes, trains descriptors and SDS dynamics with short time caps, into folder."""
     from vismpc.data.collect import collect
     from vismpc.evaluate.keypoints_suite import train_method
-    from vismpc.models.descriptors import DescriptorTrainConfig, load_descriptor_net, train_descriptors
-    from vismpc.models.dynamics import DynamicsConfig
+    from vismpc.methods.keypoints.descriptors import DescriptorTrainConfig, load_descriptor_net, train_descriptors
+    from vismpc.methods.keypoints.dynamics import DynamicsConfig
 
     store = collect("top-down", data, 150, 40, workers=2, seed=0, progress=progress)
     train_descriptors(data, folder / "descriptors", train_config=DescriptorTrainConfig(time_limit_s=150.0),
@@ -45,9 +45,9 @@ def keypoint_demo(out: Path, models: Path | None = None, seed: int = 0, steps: i
     from vismpc.envs import make_env
     from vismpc.envs.tasks import sample_task
     from vismpc.evaluate.keypoint_viz import record_episode
-    from vismpc.models.descriptors import load_descriptor_net
-    from vismpc.models.keypoint_world import KeypointWorldModel
-    from vismpc.models.keypoints import DescriptorKeypointEncoder, ReferenceDescriptors
+    from vismpc.methods.keypoints.descriptors import load_descriptor_net
+    from vismpc.methods.keypoints.world import KeypointWorldModel
+    from vismpc.methods.keypoints.keypoint_sets import DescriptorKeypointEncoder, ReferenceDescriptors
     from vismpc.planning import MPPIConfig, MPPIPlanner
 
     folder = models or (SHIPPED if _has_models(SHIPPED) and not retrain else out / "models")
@@ -80,7 +80,7 @@ def video_demo_models(out: Path, retrain: bool = False, progress: bool = True) -
     if not (folder / "model.safetensors").exists():
         from vismpc.data.collect import collect
         from vismpc.evaluate.video_push import ENV_NAME, ENV_OVERRIDES
-        from vismpc.models.video import VideoConfig, train_video
+        from vismpc.methods.video.model import VideoConfig, train_video
 
         collect(ENV_NAME, out / "video_data.zarr", 200, 30, workers=2, env_overrides=ENV_OVERRIDES, progress=progress)
         train_video(out / "video_data.zarr", folder, VideoConfig.preset("small", model="sna", steps=600), progress=progress)

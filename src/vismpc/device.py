@@ -1,4 +1,4 @@
-"""Torch device selection shared by every entry point."""
+"""Torch device and precision selection shared by every entry point."""
 
 import torch
 
@@ -16,3 +16,13 @@ def resolve_device(name: str = "auto") -> torch.device:
     if device.type == "cuda" and not torch.cuda.is_available():
         raise ConfigError(f"device {name!r} asked for but CUDA is not available here")
     return device
+
+
+_DTYPES = {"fp32": torch.float32, "bf16": torch.bfloat16}
+
+
+def precision_dtype(precision: str) -> torch.dtype:
+    """torch dtype for 'fp32' | 'bf16'."""
+    if precision not in _DTYPES:
+        raise ConfigError(f"unknown precision {precision!r}: use fp32 or bf16")
+    return _DTYPES[precision]

@@ -11,7 +11,7 @@ from vismpc.envs import TabletopPushEnv
 from vismpc.envs.cameras import project
 from vismpc.envs.tasks import PushTask, pose_error
 from vismpc.evaluate.keypoints_push import observe_env
-from vismpc.models.dynamics import split_latent
+from vismpc.methods.keypoints.dynamics import split_latent
 from vismpc.viz import upscale
 
 GOAL, CURRENT, PLAN = (255, 60, 60), (40, 120, 255), (255, 230, 0)

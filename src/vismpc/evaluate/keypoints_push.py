@@ -138,7 +138,7 @@ def tracking_error_cm(keypoints: np.ndarray, object_pose: np.ndarray) -> np.ndar
 def gt3d_factory(checkpoint: str | Path, precision: str = "fp32", device: str | torch.device = "cpu"
                  ) -> WorldModelFactory:
     """A factory of the GT-3D world model from a dynamics checkpoint."""
-    from vismpc.models.keypoint_world import GroundTruthPointsEncoder, KeypointWorldModel
+    from vismpc.methods.keypoints.world import GroundTruthPointsEncoder, KeypointWorldModel
 
     return lambda env: KeypointWorldModel.from_checkpoint(checkpoint, GroundTruthPointsEncoder(), precision, device)
 
@@ -146,7 +146,7 @@ def gt3d_factory(checkpoint: str | Path, precision: str = "fp32", device: str | 
 def train_gt3d(dataset: str | Path, out: str | Path, config=None, progress: bool = True) -> dict:
     """Trains the GT-3D dynamics on an EpisodeStore and saves it to `out`; returns the metrics."""
     from vismpc.data.store import EpisodeStore
-    from vismpc.models.dynamics import DynamicsConfig, gt3d_arrays, save_dynamics, train_dynamics
+    from vismpc.methods.keypoints.dynamics import DynamicsConfig, gt3d_arrays, save_dynamics, train_dynamics
 
     config = config or DynamicsConfig.cpu_preset()
     data = gt3d_arrays(EpisodeStore.open(dataset))

@@ -23,9 +23,9 @@ from vismpc.envs import make_env
 from vismpc.envs.tasks import TASK_STARTS, PushTask, check_task_start, sample_task
 from vismpc.errors import ConfigError
 from vismpc.evaluate.keypoints_push import evaluate_method, gt3d_factory
-from vismpc.models.dynamics import DynamicsConfig, TrajectoryArrays, gt3d_arrays, make_latent_map, save_dynamics, \
+from vismpc.methods.keypoints.dynamics import DynamicsConfig, TrajectoryArrays, gt3d_arrays, make_latent_map, save_dynamics, \
     train_dynamics
-from vismpc.models.keypoints import METHODS, DescriptorKeypointEncoder, KeypointSetConfig, ReferenceDescriptors, \
+from vismpc.methods.keypoints.keypoint_sets import METHODS, DescriptorKeypointEncoder, KeypointSetConfig, ReferenceDescriptors, \
     build_reference_descriptors, dataset_keypoints
 from vismpc.planning import MPPIConfig
 
@@ -92,7 +92,7 @@ def ensure_dataset(suite: KeypointsPushSuite, progress: bool = True) -> EpisodeS
 
 def ensure_descriptors(suite: KeypointsPushSuite, progress: bool = True):
     """(network, config) of the descriptor model, trained on the dataset if not cached."""
-    from vismpc.models.descriptors import DescriptorTrainConfig, load_descriptor_net, train_descriptors
+    from vismpc.methods.keypoints.descriptors import DescriptorTrainConfig, load_descriptor_net, train_descriptors
 
     path = suite.models_path / "descriptors"
     if not (path / "model.safetensors").exists():
@@ -165,7 +165,7 @@ def ensure_method(suite: KeypointsPushSuite, method: str, store: EpisodeStore, n
 
 def world_model_factory(suite: KeypointsPushSuite, method: str, paths: dict, net=None):
     """env -> KeypointWorldModel of `method` (GT-3D reads simulator points; the rest see pixels)."""
-    from vismpc.models.keypoint_world import KeypointWorldModel
+    from vismpc.methods.keypoints.world import KeypointWorldModel
 
     if method == "GT-3D":
         return gt3d_factory(paths["dynamics"], suite.precision, suite.torch_device)

@@ -29,8 +29,8 @@ from vismpc.costs import PixelDistanceCost
 from vismpc.envs import TabletopPushEnv, make_env
 from vismpc.envs.cameras import project
 from vismpc.errors import ConfigError
-from vismpc.models.video import load_video_model
-from vismpc.models.video_world import VideoWorldModel
+from vismpc.methods.video.model import load_video_model
+from vismpc.methods.video.world import VideoWorldModel
 from vismpc.planning import CEMConfig, CEMPlanner
 from vismpc.viz import upscale, write_gif
 

@@ -20,8 +20,8 @@ from torch import Tensor, nn
 
 from vismpc.costs import latent_l2
 from vismpc.errors import ConfigError
-from vismpc.models.analytic import precision_dtype
-from vismpc.models.dynamics import PUSHER_DIM, KeypointDynamics, load_dynamics, make_latent, split_latent
+from vismpc.device import precision_dtype
+from vismpc.methods.keypoints.dynamics import PUSHER_DIM, KeypointDynamics, load_dynamics, make_latent, split_latent
 
 
 class KeypointEncoder(Protocol):

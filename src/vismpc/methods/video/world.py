@@ -17,8 +17,8 @@ import torch
 from torch import Tensor
 
 from vismpc.errors import ConfigError
-from vismpc.models.video import VideoPredictor, resize_images
-from vismpc.models.warp import expected_position, point_distribution
+from vismpc.methods.video.model import VideoPredictor, resize_images
+from vismpc.nn.warp import expected_position, point_distribution
 
 
 @dataclass

@@ -7,7 +7,7 @@
   favoured descriptors that flip between the flat box's symmetric corners (median tracking error
   on `top-down` 1.13 cm against 0.34 cm: `benchmarks/keypoint_tracking.py`).
 - **WDS / WSDS**: DS / SDS keypoints through the learnable convex combination of eq. 3
-  (`vismpc.models.dynamics.WeightedKeypoints`), trained jointly with the dynamics.
+  (`vismpc.methods.keypoints.dynamics.WeightedKeypoints`), trained jointly with the dynamics.
 
 The object region comes from depth (above the table, pusher removed by its recorded position),
 never from ground-truth poses or segmentation. Keypoints are localised in the world frame with

@@ -30,8 +30,8 @@ from tqdm import tqdm
 
 from vismpc.checkpoint import load_module, save_checkpoint
 from vismpc.errors import ConfigError, DatasetError
-from vismpc.models.convlstm import ConvLSTMCell
-from vismpc.models.warp import composite, normalise, warp
+from vismpc.nn.convlstm import ConvLSTMCell
+from vismpc.nn.warp import composite, normalise, warp
 
 MODELS = ("dna", "sna", "sna_all")
 

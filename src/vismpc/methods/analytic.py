@@ -23,17 +23,8 @@ import torch
 from torch import Tensor
 
 from vismpc.actions import ActionSpec
+from vismpc.device import precision_dtype
 from vismpc.errors import ConfigError
-
-_DTYPES = {"fp32": torch.float32, "bf16": torch.bfloat16}
-
-
-def precision_dtype(precision: str) -> torch.dtype:
-    """torch dtype for 'fp32' | 'bf16'."""
-    if precision not in _DTYPES:
-        raise ConfigError(f"unknown precision {precision!r}: use fp32 or bf16")
-    return _DTYPES[precision]
-
 
 def unroll(step, state: Tensor, actions: Tensor, params, dtype: torch.dtype) -> Tensor:
     """States `[B,H,S]` from `state [S]` under `actions [B,H,A]`, with `step(s [B,S], a [B,A], params)`."""

@@ -1,0 +1,1 @@
+"""Keypoints into the Future: dense descriptors, keypoint sets, keypoint dynamics and world model."""

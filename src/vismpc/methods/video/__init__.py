@@ -1,0 +1,1 @@
+"""Visual Foresight: action-conditioned video prediction (DNA, SNA) and its world model."""

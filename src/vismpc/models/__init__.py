@@ -1,1 +1,0 @@
-"""World models: one file per model family, each implementing vismpc.control.WorldModel."""

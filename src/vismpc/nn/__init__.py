@@ -1,0 +1,1 @@
+"""Generic neural-network blocks shared by several methods: ConvLSTM, flow warping."""
