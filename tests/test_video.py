@@ -7,8 +7,10 @@ import pytest
 import torch
 
 from vismpc.errors import ConfigError
-from vismpc.methods.video.model import (VideoConfig, VideoPredictor, load_video_model, psnr, ssim, teacher_probability,
-                                 train_video, video_loss)
+from vismpc.methods.video.model import (PRESETS, VideoConfig, VideoPredictor, VideoTraining, load_video_model,
+                                        teacher_probability, train_video, video_loss)
+from vismpc.metrics import psnr, ssim
+from vismpc.train import TrainConfig
 from vismpc.nn.warp import point_distribution
 
 
@@ -75,11 +77,11 @@ def one_thread():
 
 def test_tiny_model_overfits_a_few_sequences():
     torch.manual_seed(0)
-    cfg = tiny("sna", lr=3e-3, robot_weight=0.0)
+    cfg = tiny("sna", robot_weight=0.0)
     net = VideoPredictor(cfg)
     images, actions = moving_square_sequences()
     robot = torch.zeros(4, 5, 4)
-    opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)
+    opt = torch.optim.Adam(net.parameters(), lr=3e-3)
     losses = []
     for _ in range(80):
         out = net(images[:, :2], robot[:, :2], actions)
@@ -102,7 +104,7 @@ def test_metrics_and_schedule():
 
 @pytest.mark.parametrize("name, size", [("small", 32), ("cpu", 64), ("gpu", 64)])
 def test_presets_build_models_of_their_size(name, size):
-    cfg = VideoConfig.preset(name, model="sna")
+    cfg = PRESETS.make(name, {"model.model": "sna"}).model
     assert (cfg.height, cfg.width) == (size, size)
     out = VideoPredictor(cfg)(*inputs(b=1, h=1, size=size))
     assert out.images.shape == (1, 1, 3, size, size)
@@ -120,11 +122,13 @@ def test_train_video_writes_loadable_checkpoint_with_per_step_metrics(tmp_path):
 
     collect("l-shape", tmp_path / "d.zarr", episodes=3, length=8, seed=0, progress=False,
             env_overrides={"height": 16, "width": 16, "depth": False})
-    cfg = VideoConfig(model="sna", camera="top", height=16, width=16, channels=(4, 8), horizon=3, batch_size=2,
-                      steps=6, eval_every=3, eval_windows=4, val_fraction=0.34)
-    out = train_video(tmp_path / "d.zarr", tmp_path / "ckpt", cfg, progress=False, device="cpu")
+    cfg = VideoConfig(model="sna", camera="top", height=16, width=16, channels=(4, 8), horizon=3, eval_windows=4,
+                      val_fraction=0.34)
+    result = train_video(tmp_path / "d.zarr", tmp_path / "ckpt", VideoTraining(cfg, TrainConfig(
+        steps=6, batch_size=2, eval_every=3, device="cpu")), progress=False)
+    out = result.path
     model = load_video_model(out)
     assert model.config == cfg
     metrics = model.meta["metrics"]
     assert len(metrics["psnr_per_step"]) == 3 and len(metrics["ssim_per_step"]) == 3
-    assert (out / "samples" / "step000006.gif").is_file() and any((out / "tb").iterdir())
+    assert (out / "samples" / "step000006.gif").is_file() and any((out / "tensorboard").iterdir())

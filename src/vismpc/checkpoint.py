@@ -1,12 +1,15 @@
 """Checkpoints: a folder with `model.safetensors`, `config.json` and `meta.json`. Never unpickles.
 
 meta.json holds the schema version, the checkpoint kind (e.g. "descriptors", "dynamics"), the
-vismpc version, the dataset fingerprint and metrics; loading checks schema and kind and fails with
-a CheckpointError naming the file.
+vismpc version, the dataset fingerprint, metrics, how it was trained (`training`, see vismpc.train)
+and the SHA-256 of the other two files; it is written last, so loading detects a folder whose files
+come from two different writes. Loading checks schema, kind and hashes and fails with a
+CheckpointError naming the file.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import tempfile
@@ -19,7 +22,11 @@ from safetensors.torch import load_file, save_file
 from vismpc import __version__
 from vismpc.errors import CheckpointError
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2  # 2: config.json is {'model': ..., ...} with strict keys; meta.json holds file hashes
+
+
+def _sha256(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
 
 
 def _write_json(path: Path, data: dict) -> None:
@@ -42,8 +49,9 @@ def save_checkpoint(path: str | Path, tensors: dict[str, torch.Tensor] | torch.n
     save_file(tensors, tmp)
     os.replace(tmp, path / "model.safetensors")
     _write_json(path / "config.json", json.loads(json.dumps(config)))
+    files = {name: _sha256(path / name) for name in ("model.safetensors", "config.json")}
     _write_json(path / "meta.json", {"schema_version": SCHEMA_VERSION, "kind": kind, "vismpc_version": __version__,
-                                     **json.loads(json.dumps(meta or {}))})
+                                     **json.loads(json.dumps(meta or {})), "files_sha256": files})
     return path
 
 
@@ -56,9 +64,8 @@ def _read_json(path: Path) -> dict:
         raise CheckpointError(f"{path}: corrupt JSON ({exc})") from exc
 
 
-def load_checkpoint(path: str | Path, kind: str | None = None,
-                    device: str | torch.device = "cpu") -> tuple[dict[str, torch.Tensor], dict, dict]:
-    """Returns (tensors, config, meta); checks schema version and, if given, the kind."""
+def load_checkpoint_meta(path: str | Path, kind: str | None = None) -> dict:
+    """meta.json of a checkpoint folder, its schema version and (if given) kind checked."""
     path = Path(path)
     if not path.is_dir():
         raise CheckpointError(f"{path}: no such checkpoint folder")
@@ -68,10 +75,22 @@ def load_checkpoint(path: str | Path, kind: str | None = None,
                               f"this vismpc reads {SCHEMA_VERSION}")
     if kind is not None and meta.get("kind") != kind:
         raise CheckpointError(f"{path}: a {meta.get('kind')!r} checkpoint, expected {kind!r}")
+    return meta
+
+
+def load_checkpoint(path: str | Path, kind: str | None = None,
+                    device: str | torch.device = "cpu") -> tuple[dict[str, torch.Tensor], dict, dict]:
+    """Returns (tensors, config, meta); checks schema version, the kind (if given) and file hashes."""
+    path = Path(path)
+    meta = load_checkpoint_meta(path, kind)
     config = _read_json(path / "config.json")
     weights = path / "model.safetensors"
     if not weights.is_file():
         raise CheckpointError(f"{weights}: missing")
+    for name, digest in meta.get("files_sha256", {}).items():
+        if _sha256(path / name) != digest:
+            raise CheckpointError(f"{path / name}: does not match meta.json (an interrupted or mixed write); "
+                                  f"retrain or restore this checkpoint")
     try:
         tensors = load_file(str(weights), device=str(device))
     except Exception as exc:  # safetensors raises its own error types on bad headers/truncation

@@ -19,3 +19,7 @@ class CheckpointError(VismpcError):
 
 class PlanningError(VismpcError):
     """A planner could not produce a plan (e.g. every sample had a NaN or infinite cost)."""
+
+
+class TrainingError(VismpcError):
+    """Training cannot go on (e.g. the loss became NaN or infinite)."""

@@ -11,34 +11,36 @@ I_0 is the last real context frame: the current camera image, on which designate
 
 Shapes: `B` batch, `c` context frames, `H` predicted steps, `A` action and `R` robot-state dims,
 `P` designated pixels, images `[3,h,w]` float in [0,1]. Also here: the training objective
-(L2 + optional gradient difference, scheduled sampling), held-out PSNR/SSIM, `train_video` and
-`load_video_model`.
+(L2 + optional gradient difference, scheduled sampling) and held-out PSNR/SSIM as a `Recipe` for
+the shared trainer (`vismpc.train`), the presets and `load_video_model`. In bf16 the convolutions
+run under autocast; flows, mask softmax, warping and distribution normalisation stay fp32.
 """
 
 from __future__ import annotations
 
 import math
-import time
-from dataclasses import asdict, dataclass, field, fields, replace
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
-from tqdm import tqdm
 
-from vismpc.checkpoint import load_module, save_checkpoint
+from vismpc.checkpoint import load_module
+from vismpc.config import Presets, from_dict, to_dict
 from vismpc.errors import ConfigError, DatasetError
+from vismpc.metrics import psnr, ssim
 from vismpc.nn.convlstm import ConvLSTMCell
 from vismpc.nn.warp import composite, normalise, warp
+from vismpc.train import Logger, StepContext, TrainConfig, TrainResult, train
 
 MODELS = ("dna", "sna", "sna_all")
 
 
 @dataclass(frozen=True)
 class VideoConfig:
-    """Model and training settings; `VideoConfig.preset('small'|'cpu'|'gpu', **overrides)` for the sizes."""
+    """Model, data and objective settings (training budget and optimiser: `VideoTraining.train`)."""
 
     model: str = "sna"
     camera: str = "angled_south"
@@ -51,19 +53,12 @@ class VideoConfig:
     action_scale: float = 4.0              # actions (m/s) and robot state (m, m/s) are multiplied by this
     max_flow: float = 3.0                  # largest flow component, pixels per step at model resolution
     max_sources: int = 8                   # sna_all: I_0 plus the latest max_sources - 1 images
-    # training
     horizon: int = 8                       # predicted steps per training sequence
-    batch_size: int = 16
-    steps: int = 20000
-    lr: float = 1e-3
     gdl_weight: float = 0.0                # weight of the gradient-difference term
     robot_weight: float = 1.0              # weight of the pusher-state prediction loss
     ss_k: float = 900.0                    # scheduled sampling: teacher prob k / (k + exp(step / k))
     val_fraction: float = 0.1
-    eval_every: int = 1000
     eval_windows: int = 64
-    seed: int = 0
-    threads: int = 0                       # torch CPU threads (0: leave as is)
 
     def __post_init__(self) -> None:
         if self.model not in MODELS:
@@ -75,37 +70,26 @@ class VideoConfig:
         if self.max_sources < 2:
             raise ConfigError(f"max_sources must be at least 2, got {self.max_sources}")
 
-    @staticmethod
-    def preset(name: str, **overrides) -> "VideoConfig":
-        """'small': 32x32, narrow (the demo's model, minutes on a CPU core); 'cpu': 64x64, as narrow
-        (about 30 min on one CPU core); 'gpu': 64x64, the larger model."""
-        if name not in PRESETS:
-            raise ConfigError(f"unknown video preset {name!r}: choose one of {', '.join(PRESETS)}")
-        return replace(VideoConfig(), **{**PRESETS[name], **overrides})
 
-    def to_dict(self) -> dict:
-        return asdict(self)
+@dataclass(frozen=True)
+class VideoTraining:
+    """What `vismpc train dna|sna|sna_all` runs: the model and the trainer's settings."""
 
-    @staticmethod
-    def from_dict(d: dict) -> "VideoConfig":
-        known = {f.name for f in fields(VideoConfig)}
-        bad = set(d) - known
-        if bad:
-            raise ConfigError(f"unknown video config key(s) {sorted(bad)}")
-        d = dict(d)
-        if "channels" in d:
-            d["channels"] = tuple(d["channels"])
-        return VideoConfig(**d)
+    model: VideoConfig = field(default_factory=VideoConfig)
+    train: TrainConfig = field(default_factory=lambda: TrainConfig(steps=20000, batch_size=16, lr=1e-3,
+                                                                   eval_every=1000, precision="bf16"))
 
 
-_SMALL = dict(height=32, width=32, channels=(12, 24), max_flow=2.0, batch_size=12, horizon=6, steps=2800,
-              ss_k=300.0, eval_every=700, eval_windows=32, threads=1)
-PRESETS: dict[str, dict] = {
-    "small": _SMALL,
-    "cpu": {**_SMALL, "height": 64, "width": 64, "max_flow": 3.0},  # the same network at full size
-    "gpu": dict(height=64, width=64, channels=(32, 64), max_flow=3.0, batch_size=32, horizon=10, steps=20000,
-                ss_k=900.0, eval_every=1000, eval_windows=256),
-}
+_SMALL = {"model.height": 32, "model.width": 32, "model.channels": (12, 24), "model.max_flow": 2.0,
+          "model.horizon": 6, "model.ss_k": 300.0, "model.eval_windows": 32,
+          "train.batch_size": 12, "train.steps": 2800, "train.eval_every": 700, "train.threads": 1}
+PRESETS = Presets(VideoTraining(), {
+    "small": _SMALL,                                                            # the demo's model, minutes on one core
+    "cpu": {**_SMALL, "model.height": 64, "model.width": 64, "model.max_flow": 3.0},  # the same network at 64x64
+    "gpu": {"model.channels": (32, 64), "model.horizon": 10, "train.batch_size": 32, "train.steps": 20000,
+            "model.eval_windows": 256},
+}, doc={"small": "32x32, ConvLSTM widths 12/24, 2800 steps (the demo's shipped SNA)",
+        "cpu": "64x64, widths 12/24, 2800 steps of batch 12", "gpu": "64x64, widths 32/64, 20k steps of batch 32"})
 
 
 @dataclass
@@ -165,7 +149,7 @@ class VideoPredictor(nn.Module):
         h2, st[1] = self.lstm2(torch.cat([e2, tiled], dim=1), st[1])
         h3, st[2] = self.lstm3(torch.cat([F.interpolate(h2, scale_factor=2.0), h1], dim=1), st[2])
         d = F.relu(self.dec(torch.cat([F.interpolate(h3, scale_factor=2.0), x], dim=1)))
-        out = self.head(d)
+        out = self.head(d).float()  # flows and mask logits in fp32 under bf16 autocast
         nf = 2 * self.n_flows
         flows = self.config.max_flow * torch.tanh(out[:, :nf]).unflatten(1, (self.n_flows, 2))
         next_robot = robot + self.robot_step(cond) / s
@@ -175,6 +159,11 @@ class VideoPredictor(nn.Module):
                 sources: _Sources) -> tuple[Tensor, Tensor | None, Tensor | None]:
         """Next image `[B,3,h,w]`, distributions `[B,P,h,w]` and masks `[B,S,h,w]` from the
         current input `x`, its distributions `dist` and `sources` (sources[0] is I_0)."""
+        with torch.autocast(device_type=x.device.type, enabled=False):
+            return self._compose(x.float(), dist, flows, logits, sources)
+
+    def _compose(self, x: Tensor, dist: Tensor | None, flows: Tensor, logits: Tensor,
+                 sources: _Sources) -> tuple[Tensor, Tensor | None, Tensor | None]:
         model = self.config.model
         if model == "dna":
             warped = warp(x, flows[:, 0])
@@ -266,28 +255,6 @@ def video_loss(out: VideoOutput, images: Tensor, robot: Tensor, config: VideoCon
     return loss, {k: float(v.detach()) for k, v in parts.items()}
 
 
-def psnr(pred: Tensor, target: Tensor) -> Tensor:
-    """Peak signal-to-noise ratio (dB, peak 1) of images `[...,C,h,w]`: `[...]`."""
-    mse = ((pred - target) ** 2).mean((-3, -2, -1)).clamp_min(1e-10)
-    return -10.0 * torch.log10(mse)
-
-
-def ssim(pred: Tensor, target: Tensor, window: int = 7, sigma: float = 1.5) -> Tensor:
-    """Mean SSIM (Wang et al. 2004, Gaussian window, valid region) of images `[...,C,h,w]`: `[...]`."""
-    shape = pred.shape[:-3]
-    x, y = pred.reshape(-1, *pred.shape[-3:]), target.reshape(-1, *target.shape[-3:])
-    ch = x.shape[1]
-    g = torch.exp(-((torch.arange(window, dtype=x.dtype, device=x.device) - window // 2) ** 2) / (2 * sigma**2))
-    g = g / g.sum()
-    k = (g[:, None] * g[None, :]).expand(ch, 1, window, window)
-    blur = lambda z: F.conv2d(z, k, groups=ch)  # noqa: E731
-    mx, my = blur(x), blur(y)
-    vx, vy, cxy = blur(x * x) - mx**2, blur(y * y) - my**2, blur(x * y) - mx * my
-    c1, c2 = 0.01**2, 0.03**2
-    s = ((2 * mx * my + c1) * (2 * cxy + c2)) / ((mx**2 + my**2 + c1) * (vx + vy + c2))
-    return s.mean((-3, -2, -1)).reshape(shape)
-
-
 # ---- data ------------------------------------------------------------------------------------
 class VideoSequences:
     """Training windows of `context + horizon` frames from an episode store, resized to the model
@@ -372,71 +339,66 @@ def teacher_probability(step: int, k: float) -> float:
     return k / (k + math.exp(min(step / k, 700.0)))
 
 
-def train_video(dataset_path: str | Path, out_dir: str | Path, config: VideoConfig | None = None,
-                progress: bool = True, device: str = "auto") -> Path:
-    """Trains a DNA/SNA model on an episode store and writes a checkpoint folder to `out_dir`
-    (model.safetensors, config.json, meta.json with held-out PSNR/SSIM per step and the training
-    time), TensorBoard logs under `out_dir/tb` and predicted-vs-true GIF strips under
-    `out_dir/samples`. Returns `out_dir`."""
-    from torch.utils.tensorboard import SummaryWriter
+class VideoRecipe:
+    """The trainer's recipe for DNA/SNA: windows of the dataset, eq. 1/3/4 rollouts with scheduled
+    sampling, L2 (+ gdl, + robot state); held-out PSNR/SSIM per step, selected on held-out L2."""
 
-    from vismpc.device import resolve_device
-    from vismpc.viz import upscale, write_gif
+    select = "val_l2"
 
-    config = config or VideoConfig()
-    dev = resolve_device(device)
-    if config.threads:
-        torch.set_num_threads(config.threads)
-    torch.manual_seed(config.seed)
-    rng = np.random.default_rng(config.seed)
-    gen = torch.Generator(device=dev).manual_seed(config.seed)
-    data = VideoSequences(dataset_path, config)
-    out_dir = Path(out_dir)
-    model = VideoPredictor(config).to(dev)
-    opt = torch.optim.Adam(model.parameters(), lr=config.lr)
-    writer = SummaryWriter(str(out_dir / "tb"))
-    start, metrics, history = time.perf_counter(), {}, []
+    def __init__(self, dataset_path: str | Path, config: VideoConfig, seed: int = 0):
+        self.config, self.seed, self.dataset = config, seed, str(dataset_path)
+        self.kind = "video"
+        self.data = VideoSequences(dataset_path, config)
+        self.fingerprint = self.data.fingerprint
 
-    def evaluate_and_save(step: int) -> None:
-        nonlocal metrics
-        metrics = evaluate_video(model, data, config.eval_windows, dev, config.seed)
-        for k, v in enumerate(metrics["psnr_per_step"]):
-            writer.add_scalar(f"val/psnr_step{k + 1}", v, step)
-        writer.add_scalar("val/l2", metrics["val_l2"], step)
-        ctx, rob, act, fut, _ = split_window(data.batch(data.val[:1], config.context, dev), config.context)
-        with torch.no_grad():
-            frames = strip(model(ctx, rob, act).images, fut)
-        writer.add_image("val/true_top_pred_bottom", np.concatenate(list(frames), axis=1), step, dataformats="HWC")
-        write_gif(out_dir / "samples" / f"step{step:06d}.gif", upscale(frames, 4), fps=4)
-        history.append({"step": step, **metrics})
-        save_checkpoint(out_dir, model, config.to_dict(), kind="video", meta={
-            "dataset": str(dataset_path), "dataset_fingerprint": data.fingerprint, "step": step,
-            "train_time_s": round(time.perf_counter() - start, 1), "metrics": metrics, "history": history})
+    def build(self) -> VideoPredictor:
+        return VideoPredictor(self.config)
 
-    bar = tqdm(range(1, config.steps + 1), desc=f"train {config.model}", disable=not progress, dynamic_ncols=True)
-    for step in bar:
-        batch = data.batch(rng.choice(data.train, size=config.batch_size), config.context, dev)
-        ctx, rob, act, fut, fut_rob = split_window(batch, config.context)
-        p = teacher_probability(step, config.ss_k)
-        out = model(ctx, rob, act, truth=(fut, fut_rob), teacher_prob=p, generator=gen)
-        loss, parts = video_loss(out, fut, fut_rob, config)
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        opt.step()
-        if step % 25 == 0 or step == 1:
-            for k, v in parts.items():
-                writer.add_scalar(f"train/{k}", v, step)
-            writer.add_scalar("train/teacher_prob", p, step)
-            bar.set_postfix(l2=f"{parts['l2']:.5f}", tp=f"{p:.2f}")
-        if step % config.eval_every == 0 or step == config.steps:
-            evaluate_and_save(step)
-    writer.close()
-    return out_dir
+    def steps_per_epoch(self, batch_size: int) -> int:
+        return max(1, len(self.data.train) // batch_size)
+
+    def batch(self, ctx: StepContext) -> dict[str, Tensor]:
+        starts = ctx.shard(ctx.rng.choice(self.data.train, size=ctx.batch_size))
+        return self.data.batch(starts, self.config.context, ctx.device)
+
+    def loss(self, model: VideoPredictor, batch: dict[str, Tensor], ctx: StepContext) -> tuple[Tensor, dict]:
+        ctx_im, rob, act, fut, fut_rob = split_window(batch, self.config.context)
+        p = teacher_probability(ctx.step + 1, self.config.ss_k)
+        out = model(ctx_im, rob, act, truth=(fut, fut_rob), teacher_prob=p, generator=ctx.generator)
+        loss, parts = video_loss(out, fut, fut_rob, self.config)
+        return loss, {**parts, "teacher_prob": p}
+
+    def evaluate(self, model: VideoPredictor, log: Logger, step: int) -> dict:
+        from vismpc.viz import upscale, write_gif
+
+        device = next(model.parameters()).device
+        metrics = evaluate_video(model, self.data, self.config.eval_windows, device, self.seed)
+        log.scalars("val", {f"psnr_step{k + 1}": v for k, v in enumerate(metrics["psnr_per_step"])}, step)
+        ctx_im, rob, act, fut, _ = split_window(self.data.batch(self.data.val[:1], self.config.context, device),
+                                                self.config.context)
+        frames = strip(model(ctx_im, rob, act).images, fut)
+        log.image("val/true_top_pred_bottom", np.concatenate(list(frames), axis=1), step)
+        if log.folder is not None:
+            write_gif(log.folder / "samples" / f"step{step:06d}.gif", upscale(frames, 4), fps=4)
+        return metrics
+
+    def checkpoint_config(self) -> dict:
+        return {"model": to_dict(self.config), "dataset": self.dataset}
+
+
+def train_video(dataset_path: str | Path, out_dir: str | Path, training: VideoTraining | None = None,
+                progress: bool = True, overwrite: bool = False) -> TrainResult:
+    """Trains a DNA/SNA model through the shared trainer into the checkpoint folder `out_dir`
+    (TensorBoard under `out_dir/tensorboard`, predicted-vs-true GIF strips under `out_dir/samples`)."""
+    training = training or VideoTraining()
+    recipe = VideoRecipe(dataset_path, training.model, training.train.seed)
+    return train(recipe, out_dir, training.train, progress=progress, overwrite=overwrite)
 
 
 def load_video_model(path: str | Path, device: str | torch.device = "cpu") -> VideoPredictor:
     """A trained VideoPredictor in eval mode; its config is `.config` and the checkpoint's meta `.meta`."""
-    model, _, meta = load_module(path, lambda d: VideoPredictor(VideoConfig.from_dict(d)), kind="video",
-                                 device=device)
+    model, _, meta = load_module(path, lambda d: VideoPredictor(from_dict(VideoConfig, d.get("model", {}),
+                                                                          f"{path}/config.json model")),
+                                 kind="video", device=device)
     model.meta = meta
     return model.eval()

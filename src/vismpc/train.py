@@ -1,0 +1,456 @@
+"""The one trainer: every learned model in vismpc trains through `train(recipe, out_dir, config)`.
+
+A method supplies a `Recipe` (its model, batches, loss and evaluation); the trainer owns the rest:
+seeding, device, precision (fp32 or bf16 autocast), the Adam optimiser and its schedule, budgets in
+steps or epochs, best-on-validation selection, TensorBoard (`<out>/tensorboard`), the progress
+bar, data-parallel training under `torchrun` and checkpoints.
+
+Determinism and resume. Every step's randomness comes from the step number: `StepContext.rng`
+(numpy) and `.generator` (torch) are seeded with (seed, step), epoch orders with (seed, epoch),
+so the data order needs no state. Every `checkpoint_every` steps the run state (weights, optimiser,
+best weights, torch RNG, history) is written atomically to `<out>/train_state.safetensors`; the
+same command after a kill (even SIGKILL) resumes from it and ends with weights bitwise equal, on
+CPU, to an uninterrupted run. The finished checkpoint (`model.safetensors`, `config.json`,
+`meta.json`, best-on-validation weights) is written only when the budget is done, so a finished
+checkpoint is never replaced by an unfinished or killed run. Same command again: nothing to do.
+
+Data parallel: under `torchrun --nproc_per_node N` (gloo on CPU, NCCL on CUDA) each process takes
+its `ctx.shard` of the same global batch and gradients are averaged, so N processes train the
+model that one process would with the same global batch (up to float summation order).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import time
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Protocol
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+
+from vismpc.checkpoint import load_checkpoint_meta, save_checkpoint
+from vismpc.config import to_dict
+from vismpc.device import resolve_device
+from vismpc.errors import CheckpointError, ConfigError, TrainingError
+
+STATE_FILE = "train_state.safetensors"
+TENSORBOARD = "tensorboard"
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """How to train; the defaults of each method's presets are its paper's settings where given.
+
+    Budget: `steps` optimiser steps, or `epochs` passes over the recipe's data (steps = epochs x
+    the recipe's steps per epoch); exactly one is non-zero. `max_time_s` is only a safety cap: a
+    run it cuts short says so in meta.json (`training.cut_short`)."""
+
+    steps: int = 0
+    epochs: int = 0
+    batch_size: int = 16               # global batch, split across torchrun processes
+    lr: float = 1e-3
+    weight_decay: float = 0.0
+    schedule: str = "constant"         # or "cosine": lr decays to 0 over the budget
+    grad_clip: float = 0.0             # max gradient norm (0: none)
+    precision: str = "fp32"            # or "bf16": autocast (the recipe keeps fp32 where numerics need it)
+    eval_every: int = 0                # steps between evaluations (0: every epoch, or 10 per run)
+    checkpoint_every: int = 0          # steps between resume states (0: at every evaluation)
+    log_every: int = 25
+    max_time_s: float | None = None
+    seed: int = 0
+    device: str = "auto"
+    threads: int = 0                   # torch intra-op threads (0: leave as is)
+
+    def __post_init__(self) -> None:
+        if (self.steps > 0) == (self.epochs > 0) or self.steps < 0 or self.epochs < 0:
+            raise ConfigError(f"train: give a budget of steps or of epochs (one of them > 0), got steps={self.steps}, "
+                              f"epochs={self.epochs}")
+        if self.batch_size < 1 or self.lr <= 0 or self.log_every < 1:
+            raise ConfigError("train: batch_size and log_every must be >= 1 and lr > 0")
+        if self.schedule not in ("constant", "cosine"):
+            raise ConfigError(f"train.schedule must be constant or cosine, got {self.schedule!r}")
+        if self.precision not in ("fp32", "bf16"):
+            raise ConfigError(f"train.precision must be fp32 or bf16, got {self.precision!r}")
+
+
+@dataclass
+class StepContext:
+    """What a recipe's `batch`/`loss` get for one step: the step, its epoch and index in the
+    epoch, seeded randomness, the device and this process's share of the global batch."""
+
+    step: int
+    epoch: int
+    index: int
+    total_steps: int
+    seed: int
+    batch_size: int
+    device: torch.device
+    rank: int = 0
+    world: int = 1
+    training: bool = True
+
+    @property
+    def rng(self) -> np.random.Generator:
+        """numpy randomness of this step, the same on every process and after a resume."""
+        return np.random.default_rng([self.seed, 0, self.step])
+
+    @property
+    def generator(self) -> torch.Generator:
+        """torch (CPU) randomness of this step."""
+        return torch.Generator().manual_seed(int(np.random.default_rng([self.seed, 1, self.step]).integers(2**62)))
+
+    def permutation(self, n: int) -> np.ndarray:
+        """This epoch's order of `n` items."""
+        return np.random.default_rng([self.seed, 2, self.epoch]).permutation(n)
+
+    def epoch_batch(self, n: int) -> np.ndarray:
+        """The global batch of item indices `[batch_size]` of this step (epochs drop their last
+        partial batch, so every process always gets equal shards)."""
+        b = min(self.batch_size, n)
+        return self.permutation(n)[self.index * b:(self.index + 1) * b]
+
+    def shard(self, x):
+        """This process's share `x[rank::world]` of a global batch (array, tensor or list)."""
+        return x[self.rank::self.world] if self.world > 1 else x
+
+
+class Recipe(Protocol):
+    """What a method gives the trainer. `kind` names the checkpoint; `select` the validation
+    metric to minimise; `fingerprint` identifies the data (a resume on other data is refused)."""
+
+    kind: str
+    select: str
+    fingerprint: str
+
+    def build(self) -> nn.Module:
+        """A fresh model (seeded by the trainer)."""
+
+    def steps_per_epoch(self, batch_size: int) -> int:
+        """Optimiser steps in one pass over the training data."""
+
+    def batch(self, ctx: StepContext) -> Any:
+        """This process's share of step `ctx.step`'s batch, on `ctx.device`."""
+
+    def loss(self, model: nn.Module, batch: Any, ctx: StepContext) -> tuple[Tensor, dict[str, float]]:
+        """(scalar loss to minimise, named parts to log)."""
+
+    def evaluate(self, model: nn.Module, log: Logger, step: int) -> dict[str, float]:
+        """Held-out metrics (must include `select`); may log images through `log`."""
+
+    def checkpoint_config(self) -> dict:
+        """config.json of the checkpoint (enough to rebuild the model)."""
+
+
+@dataclass
+class TrainResult:
+    """The finished checkpoint folder and its meta.json content."""
+
+    path: Path
+    meta: dict
+
+    @property
+    def metrics(self) -> dict:
+        return self.meta.get("metrics", {})
+
+
+class Logger:
+    """TensorBoard scalars and images (process 0 only), plus a folder for sample files."""
+
+    def __init__(self, folder: Path | None, purge_step: int | None = None):
+        self.folder = folder
+        self.writer = None
+        if folder is not None:
+            from torch.utils.tensorboard import SummaryWriter
+
+            self.writer = SummaryWriter(str(folder / TENSORBOARD), purge_step=purge_step)
+
+    def scalars(self, prefix: str, values: dict[str, float], step: int) -> None:
+        if self.writer is not None:
+            for k, v in values.items():
+                if isinstance(v, (int, float)) and not isinstance(v, bool):
+                    self.writer.add_scalar(f"{prefix}/{k}", v, step)
+
+    def image(self, name: str, image: np.ndarray, step: int) -> None:
+        """An image `[H,W,3]` uint8 or float in [0,1]."""
+        if self.writer is not None:
+            self.writer.add_image(name, image, step, dataformats="HWC")
+
+    def close(self) -> None:
+        if self.writer is not None:
+            self.writer.close()
+
+
+# ---- distributed --------------------------------------------------------------------------------
+@dataclass
+class _Processes:
+    rank: int = 0
+    world: int = 1
+
+    @classmethod
+    def start(cls, device: torch.device) -> "_Processes":
+        world = int(os.environ.get("WORLD_SIZE", "1"))
+        if world <= 1:
+            return cls()
+        import torch.distributed as dist
+
+        if not dist.is_initialized():
+            dist.init_process_group("nccl" if device.type == "cuda" else "gloo")
+        return cls(dist.get_rank(), dist.get_world_size())
+
+    def average_gradients(self, params: list[nn.Parameter]) -> None:
+        """Mean of the gradients over processes, in one flat all-reduce."""
+        if self.world == 1:
+            return
+        import torch.distributed as dist
+
+        grads = [p.grad if p.grad is not None else torch.zeros_like(p) for p in params]
+        flat = torch.cat([g.reshape(-1) for g in grads])
+        dist.all_reduce(flat)
+        flat /= self.world
+        offset = 0
+        for p, g in zip(params, grads):
+            n = g.numel()
+            p.grad = flat[offset:offset + n].view_as(p).clone()
+            offset += n
+
+    def barrier(self) -> None:
+        if self.world > 1:
+            import torch.distributed as dist
+
+            dist.barrier()
+
+
+def local_device(name: str) -> torch.device:
+    """`resolve_device(name)`, on CUDA one GPU per torchrun process (LOCAL_RANK)."""
+    device = resolve_device(name)
+    if device.type == "cuda" and device.index is None and "LOCAL_RANK" in os.environ:
+        device = torch.device("cuda", int(os.environ["LOCAL_RANK"]))
+        torch.cuda.set_device(device)
+    return device
+
+
+# ---- run state (resume) -------------------------------------------------------------------------
+def _optimizer_state(opt: torch.optim.Optimizer) -> tuple[dict[str, Tensor], dict]:
+    """An optimiser's state_dict split into tensors and JSON (never pickled)."""
+    sd = opt.state_dict()
+    tensors, scalars = {}, {}
+    for pid, entries in sd["state"].items():
+        for key, value in entries.items():
+            if torch.is_tensor(value):
+                tensors[f"optim.{pid}.{key}"] = value
+            else:
+                scalars[f"{pid}.{key}"] = value
+    return tensors, {"param_groups": sd["param_groups"], "scalars": scalars}
+
+
+def _load_optimizer_state(opt: torch.optim.Optimizer, tensors: dict[str, Tensor], info: dict) -> None:
+    state: dict[int, dict] = {}
+    for name, value in tensors.items():
+        if name.startswith("optim."):
+            _, pid, key = name.split(".", 2)
+            state.setdefault(int(pid), {})[key] = value
+    for name, value in info["scalars"].items():
+        pid, key = name.split(".", 1)
+        state.setdefault(int(pid), {})[key] = value
+    opt.load_state_dict({"state": state, "param_groups": info["param_groups"]})
+
+
+def _write_state(path: Path, tensors: dict[str, Tensor], info: dict) -> None:
+    from safetensors.torch import save_file
+
+    tmp = path.with_name(path.name + f".partial-{os.getpid()}")
+    save_file({k: v.detach().cpu().contiguous() for k, v in tensors.items()}, str(tmp),
+              metadata={"state": json.dumps(info)})
+    os.replace(tmp, path)
+
+
+def _read_state(path: Path) -> tuple[dict[str, Tensor], dict]:
+    from safetensors import safe_open
+
+    try:
+        with safe_open(str(path), framework="pt") as f:
+            info = json.loads(f.metadata()["state"])
+            tensors = {k: f.get_tensor(k) for k in f.keys()}
+    except Exception as exc:  # a torn or foreign file
+        raise CheckpointError(f"{path}: unreadable training state ({type(exc).__name__}: {exc}); "
+                              f"delete it to start this run again") from exc
+    return tensors, info
+
+
+# ---- the loop -----------------------------------------------------------------------------------
+def _lr(config: TrainConfig, step: int, total: int) -> float:
+    if config.schedule == "constant":
+        return config.lr
+    return config.lr * 0.5 * (1 + math.cos(math.pi * min(step / total, 1.0)))
+
+
+@contextmanager
+def autocast(precision: str, device: torch.device) -> Iterator[None]:
+    """bf16 autocast on CPU or CUDA for 'bf16', nothing for 'fp32'."""
+    if precision == "bf16":
+        with torch.autocast(device_type=device.type, dtype=torch.bfloat16):
+            yield
+    else:
+        yield
+
+
+def run_key(recipe: Recipe, config: TrainConfig) -> str:
+    """What makes two runs the same run: model config, training config (less device, threads and
+    the time cap) and the data."""
+    train = {k: v for k, v in to_dict(config).items() if k not in ("device", "threads", "max_time_s")}
+    return json.dumps({"kind": recipe.kind, "config": recipe.checkpoint_config(), "train": train,
+                       "data": recipe.fingerprint}, sort_keys=True)
+
+
+def _finished_meta(out: Path) -> dict | None:
+    if not (out / "meta.json").exists():
+        return None
+    try:
+        meta = load_checkpoint_meta(out)
+    except CheckpointError:
+        return None
+    return meta if meta.get("training", {}).get("finished") else None
+
+
+def train(recipe: Recipe, out_dir: str | Path, config: TrainConfig, progress: bool = True,
+          overwrite: bool = False, on_step: Callable[[int, dict], None] | None = None) -> TrainResult:
+    """Trains `recipe` for `config`'s budget into the checkpoint folder `out_dir` (see the module
+    docstring); returns the finished checkpoint. `overwrite` lets a run of another configuration
+    replace a finished checkpoint there (the old one stays until the new one finishes)."""
+    from tqdm import tqdm
+
+    out = Path(out_dir)
+    device = local_device(config.device)
+    if config.threads:
+        torch.set_num_threads(config.threads)
+    procs = _Processes.start(device)
+    if config.batch_size % procs.world:
+        raise ConfigError(f"train.batch_size {config.batch_size} must divide by the {procs.world} processes")
+    key = run_key(recipe, config)
+    finished = _finished_meta(out)
+    if finished is not None and not overwrite:
+        if finished["training"].get("run_key") == key:
+            return TrainResult(out, finished)
+        raise ConfigError(f"{out} holds a finished {finished.get('kind')} checkpoint of another configuration: "
+                          f"choose another --out, or --overwrite (the old one is kept until the new run finishes)")
+    state_path = out / STATE_FILE
+
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(config.seed)
+        model = recipe.build()
+    model = model.to(device)
+    params = [p for p in model.parameters() if p.requires_grad]
+    opt = torch.optim.Adam(params, lr=config.lr, weight_decay=config.weight_decay)
+    spe = max(1, recipe.steps_per_epoch(config.batch_size))
+    total = config.steps or config.epochs * spe
+    eval_every = config.eval_every or (spe if config.epochs else max(1, total // 10))
+    ckpt_every = config.checkpoint_every or eval_every
+
+    step, best, history, elapsed, best_tensors = 0, None, [], 0.0, None
+    if state_path.exists():
+        tensors, info = _read_state(state_path)
+        if info.get("run_key") != key:
+            raise ConfigError(f"{state_path} belongs to an unfinished run of another configuration or dataset: "
+                              f"use another --out, or delete that file to start over")
+        model.load_state_dict({k[6:]: v for k, v in tensors.items() if k.startswith("model.")}, strict=True)
+        _load_optimizer_state(opt, tensors, info["optimizer"])
+        best_tensors = {k[5:]: v for k, v in tensors.items() if k.startswith("best.")} or None
+        torch.set_rng_state(tensors["rng.torch"])
+        step, best, history, elapsed = info["step"], info["best"], info["history"], info["elapsed_s"]
+    torch.manual_seed(config.seed + 7919 * procs.rank) if step == 0 else None
+
+    main = procs.rank == 0
+    if main:
+        out.mkdir(parents=True, exist_ok=True)
+    log = Logger(out if main else None, purge_step=step + 1 if step else None)
+    bar = tqdm(total=total, initial=step, desc=f"train {recipe.kind}", disable=not (progress and main),
+               dynamic_ncols=True, unit="step")
+    start, cut_short, parts = time.perf_counter() - elapsed, None, {}
+
+    def save_state() -> None:
+        if not main:
+            return
+        tensors = {f"model.{k}": v for k, v in model.state_dict().items()}
+        opt_tensors, opt_info = _optimizer_state(opt)
+        tensors.update(opt_tensors)
+        if best_tensors is not None:
+            tensors.update({f"best.{k}": v for k, v in best_tensors.items()})
+        tensors["rng.torch"] = torch.get_rng_state()
+        _write_state(state_path, tensors, {"run_key": key, "step": step, "best": best, "history": history,
+                                           "elapsed_s": time.perf_counter() - start, "optimizer": opt_info})
+
+    model.train()
+    while step < total:
+        ctx = StepContext(step, step // spe, step % spe, total, config.seed, config.batch_size, device,
+                          procs.rank, procs.world)
+        for group in opt.param_groups:
+            group["lr"] = _lr(config, step, total)
+        batch = recipe.batch(ctx)
+        with autocast(config.precision, device):
+            loss, parts = recipe.loss(model, batch, ctx)
+        if not torch.isfinite(loss.detach()):
+            raise TrainingError(f"{recipe.kind}: the loss became {float(loss)} at step {step + 1}; the last resume "
+                                f"state in {out} is kept (try a lower train.lr, or train.precision=fp32)")
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        procs.average_gradients(params)
+        if config.grad_clip > 0:
+            torch.nn.utils.clip_grad_norm_(params, config.grad_clip)
+        opt.step()
+        step += 1
+        bar.update(1)
+        if step % config.log_every == 0 or step == 1:
+            log.scalars("train", {"loss": float(loss.detach()), **parts, "lr": opt.param_groups[0]["lr"]}, step)
+            bar.set_postfix(loss=f"{float(loss.detach()):.4g}", best=f"{best['value']:.4g}" if best else "-")
+        if config.max_time_s is not None and time.perf_counter() - start > config.max_time_s and step < total:
+            cut_short = f"the {config.max_time_s:g} s time cap stopped it at step {step} of {total}"
+        if step % eval_every == 0 or step == total or cut_short:
+            model.eval()
+            with torch.no_grad():
+                metrics = recipe.evaluate(model, log, step)
+            model.train()
+            if recipe.select not in metrics:
+                raise ConfigError(f"{recipe.kind}: evaluation gave no {recipe.select!r} to select the best model on")
+            log.scalars("val", metrics, step)
+            history.append({"step": step, **metrics})
+            value = float(metrics[recipe.select])
+            if best is None or (math.isfinite(value) and value <= best["value"]):
+                best = {"value": value, "step": step, "metrics": metrics}
+                best_tensors = {k: v.detach().clone().cpu() for k, v in model.state_dict().items()}
+            if on_step is not None:
+                on_step(step, metrics)
+        if step % ckpt_every == 0 or step == total or cut_short:
+            save_state()
+        if cut_short:
+            break
+    bar.close()
+    log.close()
+    train_s = time.perf_counter() - start
+    meta = {"dataset_fingerprint": recipe.fingerprint, "metrics": best["metrics"] if best else {},
+            "training": {"finished": True, "run_key": key, "config": to_dict(config), "steps": step,
+                         "total_steps": total, "steps_per_epoch": spe, "epochs": round(step / spe, 3),
+                         "best_step": best["step"] if best else None, "select": recipe.select,
+                         "cut_short": cut_short, "train_time_s": round(train_s, 1), "processes": procs.world,
+                         "history": history}}
+    if main:
+        save_checkpoint(out, best_tensors if best_tensors is not None else model.state_dict(),
+                        recipe.checkpoint_config(), kind=recipe.kind, meta=meta)
+        state_path.unlink(missing_ok=True)
+    procs.barrier()
+    return TrainResult(out, {"kind": recipe.kind, **meta})
+
+
+def describe_training(meta: dict) -> str:
+    """One line for reports: steps, epochs, time and whether a time cap cut the run short."""
+    t = meta.get("training", {})
+    if not t:
+        return "trained before the shared trainer (no budget recorded)"
+    line = f"{t['steps']} steps ({t['epochs']:g} epochs), {t['train_time_s'] / 60:.1f} min"
+    return line + (f"; CUT SHORT: {t['cut_short']}" if t.get("cut_short") else "")
