@@ -8,11 +8,14 @@ import torch
 
 from vismpc.data.collect import collect
 from vismpc.errors import CheckpointError, ConfigError, DatasetError
-from vismpc.methods.keypoints.descriptors import (DescriptorNet, DescriptorNetConfig, DescriptorTrainConfig, PairBatch,
+from vismpc.methods.keypoints.descriptors import (PRESETS, DescriptorLossConfig, DescriptorNet, DescriptorNetConfig,
+                                       DescriptorTraining, PairBatch,
                                        descriptor_rgb, heatmap_loss, load_descriptor_net, match_pixel_errors,
                                        pixelwise_contrastive_loss, spatial_losses, spatial_pixel_loss, split_episodes,
                                        target_heatmap, train_descriptors)
+from vismpc.config import from_dict
 from vismpc.ops import pixel_grid
+from vismpc.train import TrainConfig
 
 
 def coordinate_descriptors(h, w, scale=0.6):
@@ -50,7 +53,7 @@ def test_spatial_pixel_loss_is_l1_over_valid_matches():
 
 def test_perfect_descriptors_give_zero_spatial_losses():
     desc = coordinate_descriptors(20, 24)
-    cfg = DescriptorTrainConfig(eta=0.5, sigma=1.0)
+    cfg = DescriptorLossConfig(eta=0.5, sigma=1.0)
     batch = make_batch([[5.0, 6.0], [10.0, 12.0], [0.0, 0.0]], [[5.0, 6.0], [10.0, 12.0], [9.0, 9.0]],
                        [True, True, False])  # the invalid third match is wrong on purpose
     losses = spatial_losses(desc, desc, batch, cfg)
@@ -74,7 +77,7 @@ def test_contrastive_loss_known_values():
     assert math.isclose(moved["match"].item(), 2 * 0.1 ** 2, rel_tol=1e-4)
 
 
-@pytest.mark.parametrize("config", [DescriptorNetConfig.small(), DescriptorNetConfig(stride=1, widths=(16,),
+@pytest.mark.parametrize("config", [PRESETS.make("small").net, DescriptorNetConfig(stride=1, widths=(16,),
                                                                                     blocks=(1,), dilations=(2,))])
 def test_network_outputs_full_resolution_descriptors(config):
     net = DescriptorNet(replace(config, descriptor_dim=5))
@@ -87,7 +90,7 @@ def test_bad_configs_raise_config_errors():
     with pytest.raises(ConfigError, match="one entry per stage"):
         DescriptorNet(DescriptorNetConfig(widths=(32, 32), blocks=(1,), dilations=(1, 2)))
     with pytest.raises(ConfigError, match="unknown loss"):
-        DescriptorTrainConfig(loss="triplet").validate()
+        DescriptorLossConfig(loss="triplet")
     with pytest.raises(DatasetError, match="at least 2 episodes"):
         split_episodes(1, 0.1, seed=0)
     train, val = split_episodes(10, 0.2, seed=3)
@@ -115,26 +118,25 @@ def train_losses(tb_dir):
 
     acc = EventAccumulator(str(tb_dir))
     acc.Reload()
-    return [e.value for e in acc.Scalars("train/total")], acc.Tags()["images"]
+    return [e.value for e in acc.Scalars("train/loss")], acc.Tags()["images"]
 
 
 def test_tiny_training_lowers_the_loss_and_writes_a_loadable_checkpoint(tiny_dataset, tmp_path, one_thread):
-    cfg = DescriptorTrainConfig(steps=50, batch_size=4, lr=3e-3, n_matches=16, n_nonmatches=8, val_fraction=0.34,
-                                val_pairs=8, eval_every=25, log_every=5, device="cpu")
+    cfg = DescriptorLossConfig(n_matches=16, n_nonmatches=8, val_fraction=0.34, val_pairs=8)
     net_cfg = DescriptorNetConfig(stem_width=8, widths=(16, 16), blocks=(1, 1), dilations=(1, 2), stride=2)
-    out = train_descriptors(tiny_dataset, tmp_path / "ck", net_cfg, cfg, progress=False)
-    losses, images = train_losses(out / "tb")
+    run = TrainConfig(steps=50, batch_size=4, lr=3e-3, eval_every=25, log_every=5, device="cpu")
+    out = train_descriptors(tiny_dataset, tmp_path / "ck", DescriptorTraining(net_cfg, cfg, run), progress=False).path
+    losses, images = train_losses(out / "tensorboard")
     assert np.mean(losses[-2:]) < 0.5 * np.mean(losses[:2])
     assert {"val/descriptors_a", "val/descriptors_b", "val/heatmap_b"} <= set(images)
     net, config = load_descriptor_net(out, "cpu")
-    assert config["train"]["eta"] == cfg.eta and DescriptorNetConfig.from_dict(config["net"]) == net_cfg
+    assert config["loss"]["eta"] == cfg.eta and from_dict(DescriptorNetConfig, config["net"]) == net_cfg
     assert net(torch.rand(1, 3, 32, 32)).shape == (1, 3, 32, 32)
     meta = json.loads((out / "meta.json").read_text())
     assert meta["kind"] == "descriptors" and meta["metrics"]["val_median_px"] < 10
-    again = train_descriptors(tiny_dataset, tmp_path / "ck2", net_cfg, replace(cfg, steps=3, eval_every=3),
-                              progress=False)
-    first = train_descriptors(tiny_dataset, tmp_path / "ck3", net_cfg, replace(cfg, steps=3, eval_every=3),
-                              progress=False)
+    short = DescriptorTraining(net_cfg, cfg, replace(run, steps=3, eval_every=3))
+    again = train_descriptors(tiny_dataset, tmp_path / "ck2", short, progress=False).path
+    first = train_descriptors(tiny_dataset, tmp_path / "ck3", short, progress=False).path
     a, b = load_descriptor_net(again)[0].state_dict(), load_descriptor_net(first)[0].state_dict()
     assert all(torch.equal(a[k], b[k]) for k in a)  # same seed, same weights
     with pytest.raises(CheckpointError):

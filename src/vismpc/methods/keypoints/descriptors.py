@@ -4,14 +4,14 @@ The network maps an RGB image [B,3,h,w] in [0,1] to a full-resolution descriptor
 (Dense Object Nets; "Keypoints into the Future" appendix 6). It is trained self-supervised on two
 camera views of the same time step, with matches from depth and the known cameras
 (vismpc.data.correspondence), using the heatmap + spatial expectation losses (eqs. 9-14) or,
-alternatively, the pixelwise contrastive loss of Dense Object Nets.
+alternatively, the pixelwise contrastive loss of Dense Object Nets. Training goes through the
+shared trainer (`vismpc.train`) with `DescriptorRecipe`; sizes are `PRESETS` ('small' for CPU,
+'large' for GPU).
 """
 
 from __future__ import annotations
 
-import math
-import time
-from dataclasses import asdict, dataclass, fields
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 
 import numpy as np
@@ -19,13 +19,15 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from vismpc.checkpoint import load_module, save_checkpoint
+from vismpc.checkpoint import load_module
+from vismpc.config import Presets, from_dict, to_dict
 from vismpc.data.correspondence import sample_training_pairs
 from vismpc.data.store import EpisodeStore
 from vismpc.data.store import split_episodes as store_split_episodes
 from vismpc.device import resolve_device
 from vismpc.errors import ConfigError, DatasetError
 from vismpc.ops import bilinear_sample, descriptor_distance_sq, expected_depth, pixel_grid, spatial_expectation
+from vismpc.train import Logger, StepContext, TrainConfig, TrainResult, train
 
 KIND = "descriptors"
 
@@ -46,17 +48,6 @@ class DescriptorNetConfig:
     stride: int = 2
     groups: int = 8  # GroupNorm groups
 
-    @staticmethod
-    def small() -> "DescriptorNetConfig":
-        """CPU preset: half-resolution stages, trains at 64x64 on two cores in minutes."""
-        return DescriptorNetConfig(stem_width=16, widths=(32, 32, 32), blocks=(1, 1, 2), dilations=(1, 2, 4), stride=2)
-
-    @staticmethod
-    def large() -> "DescriptorNetConfig":
-        """GPU preset: no striding (as in the paper), wider and deeper dilated stages."""
-        return DescriptorNetConfig(stem_width=64, widths=(64, 128, 256, 256), blocks=(2, 2, 2, 2),
-                                   dilations=(1, 2, 4, 8), stride=1)
-
     def validate(self) -> None:
         if not (len(self.widths) == len(self.blocks) == len(self.dilations)) or not self.widths:
             raise ConfigError(f"descriptor net: widths, blocks and dilations need one entry per stage (got "
@@ -65,10 +56,6 @@ class DescriptorNetConfig:
             raise ConfigError("descriptor net: need descriptor_dim >= 1, stride in {1, 2, 4}, blocks >= 1")
         if any(w % self.groups for w in (self.stem_width, *self.widths)):
             raise ConfigError(f"descriptor net: every width must be divisible by groups={self.groups}")
-
-    @staticmethod
-    def from_dict(d: dict) -> "DescriptorNetConfig":
-        return DescriptorNetConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items()})
 
 
 def _conv_norm(c_in: int, c_out: int, groups: int, dilation: int = 1, stride: int = 1) -> nn.Sequential:
@@ -183,14 +170,10 @@ def pixelwise_contrastive_loss(desc_a: Tensor, desc_b: Tensor, batch: PairBatch,
 
 
 @dataclass(frozen=True)
-class DescriptorTrainConfig:
-    """Training settings. loss: 'spatial' (eq. 14: heatmap_weight * eq. 9 + spatial_weight * eq. 12 +
+class DescriptorLossConfig:
+    """Objective and labels. loss: 'spatial' (eq. 14: heatmap_weight * eq. 9 + spatial_weight * eq. 12 +
     depth_weight * eq. 13; the paper's eq. 14 is depth_weight = spatial_weight) or 'contrastive'."""
 
-    steps: int = 3000
-    batch_size: int = 8
-    lr: float = 1e-3
-    weight_decay: float = 0.0
     loss: str = "spatial"
     eta: float = 1.0             # heatmap temperature (eq. 7), descriptor units
     sigma: float = 1.0           # ground-truth heatmap width (eq. 6), pixels
@@ -203,21 +186,37 @@ class DescriptorTrainConfig:
     depth_tolerance: float = 0.01
     val_fraction: float = 0.1
     val_pairs: int = 128
-    eval_every: int = 200
-    log_every: int = 20
-    time_limit_s: float | None = None  # stop early (after a final evaluation) once this much time has passed
-    seed: int = 0
-    device: str = "auto"
 
     def validate(self) -> None:
         if self.loss not in ("spatial", "contrastive"):
             raise ConfigError(f"descriptor training: unknown loss {self.loss!r}: spatial or contrastive")
-        if self.steps < 1 or self.batch_size < 1 or self.n_matches < 1 or self.eval_every < 1 or self.log_every < 1:
-            raise ConfigError("descriptor training: steps, batch_size, n_matches, eval_every and log_every must be >= 1")
-        if self.eta <= 0 or self.sigma <= 0 or self.lr <= 0:
-            raise ConfigError("descriptor training: eta, sigma and lr must be positive")
+        if self.n_matches < 1 or self.val_pairs < 1:
+            raise ConfigError("descriptor training: n_matches and val_pairs must be >= 1")
+        if self.eta <= 0 or self.sigma <= 0:
+            raise ConfigError("descriptor training: eta and sigma must be positive")
         if not 0 < self.val_fraction < 1:
             raise ConfigError(f"descriptor training: val_fraction must be in (0, 1), got {self.val_fraction}")
+
+    def __post_init__(self) -> None:
+        self.validate()
+
+
+@dataclass(frozen=True)
+class DescriptorTraining:
+    """What `vismpc train descriptors` runs: network, objective and the trainer's settings."""
+
+    net: DescriptorNetConfig = field(default_factory=lambda: DescriptorNetConfig(
+        stem_width=16, widths=(32, 32, 32), blocks=(1, 1, 2), dilations=(1, 2, 4), stride=2))
+    loss: DescriptorLossConfig = field(default_factory=DescriptorLossConfig)
+    train: TrainConfig = field(default_factory=lambda: TrainConfig(steps=1400, batch_size=8, lr=1e-3, eval_every=200,
+                                                                   log_every=20))
+
+
+PRESETS = Presets(DescriptorTraining(), {
+    "small": {},   # half-resolution stages: 1400 steps take about 10 min at 64x64 on two CPU cores
+    "large": {"net.stem_width": 64, "net.widths": (64, 128, 256, 256), "net.blocks": (2, 2, 2, 2),
+              "net.dilations": (1, 2, 4, 8), "net.stride": 1, "train.steps": 3000},   # no striding, as in the paper (GPU)
+}, doc={"small": "CPU: half-resolution dilated stages, 1400 steps", "large": "GPU: full resolution, 3000 steps"})
 
 
 def correspondence_logits(desc_a: Tensor, desc_b: Tensor, points_a: Tensor, eta: float) -> Tensor:
@@ -232,7 +231,7 @@ def _softmax_2d(logits: Tensor) -> Tensor:
     return torch.softmax(logits.reshape(b, k, h * w), dim=-1).reshape(b, k, h, w)
 
 
-def spatial_losses(desc_a: Tensor, desc_b: Tensor, batch: PairBatch, cfg: DescriptorTrainConfig) -> dict[str, Tensor]:
+def spatial_losses(desc_a: Tensor, desc_b: Tensor, batch: PairBatch, cfg: DescriptorLossConfig) -> dict[str, Tensor]:
     """Heatmap (eq. 9), spatial pixel (eq. 12) and depth (eq. 13) losses and their total (eq. 14)."""
     logits = correspondence_logits(desc_a, desc_b, batch.match_a, cfg.eta)
     prob = _softmax_2d(logits)
@@ -244,7 +243,7 @@ def spatial_losses(desc_a: Tensor, desc_b: Tensor, batch: PairBatch, cfg: Descri
     return losses
 
 
-def pair_losses(desc_a: Tensor, desc_b: Tensor, batch: PairBatch, cfg: DescriptorTrainConfig) -> dict[str, Tensor]:
+def pair_losses(desc_a: Tensor, desc_b: Tensor, batch: PairBatch, cfg: DescriptorLossConfig) -> dict[str, Tensor]:
     """The configured loss (cfg.loss) of descriptor images [B,D,h,w] of a batch of pairs; 'total' is minimised."""
     if cfg.loss == "contrastive":
         return pixelwise_contrastive_loss(desc_a, desc_b, batch, cfg.margin)
@@ -266,7 +265,7 @@ def match_pixel_errors(desc_a: Tensor, desc_b: Tensor, batch: PairBatch, eta: fl
 class PairSampler:
     """Draws pairs of different cameras at one time step from chosen episodes, with their labels."""
 
-    def __init__(self, store: EpisodeStore, episodes: np.ndarray, cfg: DescriptorTrainConfig):
+    def __init__(self, store: EpisodeStore, episodes: np.ndarray, cfg: DescriptorLossConfig):
         self.cams = store.attrs["cameras"]
         names = [c["name"] for c in self.cams]
         if len(names) < 2:
@@ -334,8 +333,8 @@ def heatmap_overlay(rgb: Tensor, heatmap: Tensor, target: Tensor) -> Tensor:
 class _Validator:
     """A fixed validation set of labelled pairs, evaluated in chunks: loss and match pixel errors."""
 
-    def __init__(self, sampler: PairSampler, cfg: DescriptorTrainConfig, device: torch.device):
-        rng = np.random.default_rng([cfg.seed, 1])
+    def __init__(self, sampler: PairSampler, cfg: DescriptorLossConfig, seed: int, chunk: int = 16):
+        rng = np.random.default_rng([seed, 1])
         n = cfg.val_pairs
         steps = rng.integers(0, len(sampler.steps), size=n)
         cam_a = np.arange(n) % len(sampler.cams)
@@ -344,97 +343,99 @@ class _Validator:
         if not self.batch.match_valid.any():
             raise DatasetError("no correspondences in the validation episodes: no object seen above the table by "
                                "two cameras (check the depth images and camera parameters)")
-        self.cfg, self.device = cfg, device
+        self.cfg, self.chunk = cfg, chunk
 
     @torch.no_grad()
     def __call__(self, net: nn.Module) -> tuple[dict[str, float], tuple[Tensor, Tensor]]:
-        net.eval()
+        device = next(net.parameters()).device
         errors, losses, first = [], [], None
-        for start in range(0, self.cfg.val_pairs, self.cfg.batch_size):
-            part = PairBatch(**{f.name: getattr(self.batch, f.name)[start:start + self.cfg.batch_size]
-                                for f in fields(self.batch)}).to(self.device)
+        for start in range(0, self.cfg.val_pairs, self.chunk):
+            part = PairBatch(**{f.name: getattr(self.batch, f.name)[start:start + self.chunk]
+                                for f in fields(self.batch)}).to(device)
             desc_a, desc_b = describe_pairs(net, part)
             if first is None:
                 first = (desc_a[0].cpu(), desc_b[0].cpu())
             errors.append(match_pixel_errors(desc_a, desc_b, part, self.cfg.eta).cpu())
             losses.append(pair_losses(desc_a, desc_b, part, self.cfg)["total"].item())
-        net.train()
         err = torch.cat(errors)
         metrics = {"val_loss": float(np.mean(losses)), "val_median_px": float(err.median()),
                    "val_mean_px": float(err.mean()), "val_within_2px": float((err < 2).float().mean()),
                    "val_matches": len(err)}
         return metrics, first
 
-    def log_images(self, writer, desc: tuple[Tensor, Tensor], step: int, eta: float) -> None:
+    def log_images(self, log: Logger, desc: tuple[Tensor, Tensor], step: int, eta: float) -> None:
         b = self.batch
-        writer.add_image("val/rgb_a", b.rgb_a[0], step)
-        writer.add_image("val/descriptors_a", descriptor_rgb(desc[0]), step)
-        writer.add_image("val/descriptors_b", descriptor_rgb(desc[1]), step)
+        hwc = lambda x: x.permute(1, 2, 0).numpy()  # noqa: E731
+        log.image("val/rgb_a", hwc(b.rgb_a[0]), step)
+        log.image("val/descriptors_a", hwc(descriptor_rgb(desc[0])), step)
+        log.image("val/descriptors_b", hwc(descriptor_rgb(desc[1])), step)
         if b.match_valid[0, 0]:
             logits = correspondence_logits(desc[0][None], desc[1][None], b.match_a[:1, :1], eta)
-            writer.add_image("val/heatmap_b", heatmap_overlay(b.rgb_b[0], logits.exp()[0, 0], b.match_b[0, 0]), step)
+            log.image("val/heatmap_b", hwc(heatmap_overlay(b.rgb_b[0], logits.exp()[0, 0], b.match_b[0, 0])), step)
 
 
 # ---- training ------------------------------------------------------------------------------------
+class DescriptorRecipe:
+    """The trainer's recipe: two-view pairs with labels from depth and cameras, eq. 14 (or the
+    contrastive loss); selected on the held-out median match error in pixels. The losses run in
+    fp32 (the heatmaps of eq. 7 exponentiate descriptor distances); only the network autocasts."""
+
+    kind = KIND
+    select = "val_median_px"
+
+    def __init__(self, dataset_path: str | Path, net: DescriptorNetConfig, loss: DescriptorLossConfig, seed: int = 0):
+        net.validate()
+        loss.validate()
+        self.net_config, self.cfg = net, loss
+        store = EpisodeStore.open(dataset_path)
+        self.fingerprint = store.fingerprint()
+        train_eps, val_eps = split_episodes(store.n_episodes, loss.val_fraction, seed)
+        self.train_data = PairSampler(store, train_eps, loss)
+        self.validator = _Validator(PairSampler(store, val_eps, loss), loss, seed)
+
+    def build(self) -> DescriptorNet:
+        return DescriptorNet(self.net_config)
+
+    def steps_per_epoch(self, batch_size: int) -> int:
+        return max(1, len(self.train_data.steps) // batch_size)
+
+    def batch(self, ctx: StepContext) -> PairBatch:
+        batch = self.train_data.sample(ctx.batch_size, ctx.rng)
+        if ctx.world > 1:
+            batch = PairBatch(**{f.name: ctx.shard(getattr(batch, f.name)) for f in fields(batch)})
+        return batch.to(ctx.device)
+
+    def loss(self, model: DescriptorNet, batch: PairBatch, ctx: StepContext) -> tuple[Tensor, dict]:
+        desc_a, desc_b = describe_pairs(model, batch)
+        with torch.autocast(device_type=desc_a.device.type, enabled=False):
+            losses = pair_losses(desc_a.float(), desc_b.float(), batch, self.cfg)
+        return losses["total"], {k: float(v.detach()) for k, v in losses.items() if k != "total"}
+
+    def evaluate(self, model: DescriptorNet, log: Logger, step: int) -> dict:
+        metrics, desc = self.validator(model)
+        self.validator.log_images(log, desc, step, self.cfg.eta)
+        return metrics
+
+    def checkpoint_config(self) -> dict:
+        return {"net": to_dict(self.net_config), "loss": to_dict(self.cfg)}
+
+
 def build_descriptor_net(config: dict) -> DescriptorNet:
-    """The network described by a checkpoint's config.json ({"net": ..., "train": ...})."""
-    return DescriptorNet(DescriptorNetConfig.from_dict(config["net"]))
+    """The network described by a checkpoint's config.json ({"net": ..., "loss": ...})."""
+    return DescriptorNet(from_dict(DescriptorNetConfig, config.get("net", {}), "descriptors config.json net"))
 
 
 def load_descriptor_net(path: str | Path, device: str | torch.device = "cpu") -> tuple[DescriptorNet, dict]:
-    """(network in eval mode, config dict {"net": ..., "train": ...}) of a descriptors checkpoint."""
+    """(network in eval mode, config dict {"net": ..., "loss": ...}) of a descriptors checkpoint;
+    `config["loss"]["eta"]` is the heatmap temperature its keypoints are localised with."""
     net, config, _ = load_module(path, build_descriptor_net, kind=KIND, device=resolve_device(str(device)))
     return net.eval(), config
 
 
-def train_descriptors(dataset_path: str | Path, out_dir: str | Path,
-                      net_config: DescriptorNetConfig | None = None, train_config: DescriptorTrainConfig | None = None,
-                      progress: bool = True) -> Path:
-    """Trains a descriptor network on two-view pairs of a dataset; writes the best-on-validation
-    checkpoint (kind 'descriptors') to out_dir and TensorBoard logs to out_dir/tb. Returns out_dir."""
-    from torch.utils.tensorboard import SummaryWriter
-    from tqdm import tqdm
-
-    net_config, cfg = net_config or DescriptorNetConfig.small(), train_config or DescriptorTrainConfig()
-    net_config.validate()
-    cfg.validate()
-    device = resolve_device(cfg.device)
-    store = EpisodeStore.open(dataset_path)
-    train_eps, val_eps = split_episodes(store.n_episodes, cfg.val_fraction, cfg.seed)
-    train_data, val_data = PairSampler(store, train_eps, cfg), PairSampler(store, val_eps, cfg)
-    validate = _Validator(val_data, cfg, device)
-    with torch.random.fork_rng(devices=[]):
-        torch.manual_seed(cfg.seed)
-        net = DescriptorNet(net_config).to(device)
-    opt = torch.optim.Adam(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
-    rng = np.random.default_rng([cfg.seed, 0])
-    out_dir = Path(out_dir)
-    writer = SummaryWriter(str(out_dir / "tb"))
-    config = {"net": asdict(net_config), "train": asdict(cfg)}
-    best, start = {"val_median_px": math.inf}, time.monotonic()
-    bar = tqdm(range(1, cfg.steps + 1), desc="descriptors", disable=not progress, dynamic_ncols=True)
-    for step in bar:
-        batch = train_data.sample(cfg.batch_size, rng).to(device)
-        losses = pair_losses(*describe_pairs(net, batch), batch, cfg)
-        opt.zero_grad(set_to_none=True)
-        losses["total"].backward()
-        opt.step()
-        if step % cfg.log_every == 0:
-            for k, v in losses.items():
-                writer.add_scalar(f"train/{k}", v.item(), step)
-        out_of_time = cfg.time_limit_s is not None and time.monotonic() - start > cfg.time_limit_s
-        if step % cfg.eval_every == 0 or step == cfg.steps or out_of_time:
-            metrics, desc = validate(net)
-            for k, v in metrics.items():
-                writer.add_scalar(f"val/{k.removeprefix('val_')}", v, step)
-            validate.log_images(writer, desc, step, cfg.eta)
-            if metrics["val_median_px"] <= best["val_median_px"]:
-                best = {**metrics, "step": step, "train_loss": losses["total"].item()}
-                save_checkpoint(out_dir, net, config, kind=KIND,
-                                meta={"dataset": store.fingerprint(), "metrics": best})
-            bar.set_postfix(loss=f"{losses['total'].item():.3g}", val_px=f"{metrics['val_median_px']:.2f}",
-                            best=f"{best['val_median_px']:.2f}")
-        if out_of_time:
-            break
-    writer.close()
-    return out_dir
+def train_descriptors(dataset_path: str | Path, out_dir: str | Path, training: DescriptorTraining | None = None,
+                      progress: bool = True, overwrite: bool = False) -> TrainResult:
+    """Trains a descriptor network on two-view pairs of a dataset through the shared trainer; the
+    checkpoint (kind 'descriptors') holds the best-on-validation weights."""
+    training = training or DescriptorTraining()
+    recipe = DescriptorRecipe(dataset_path, training.net, training.loss, training.train.seed)
+    return train(recipe, out_dir, training.train, progress=progress, overwrite=overwrite)
