@@ -1,11 +1,9 @@
-import os
 import signal
 import subprocess
 import sys
 import time
 
 import numpy as np
-import pytest
 
 from vismpc.data.collect import RandomPushConfig, collect
 from vismpc.data.store import EpisodeStore
