@@ -192,3 +192,134 @@ def test_contact_start_puts_the_pusher_behind_the_object_and_pushes_it_further()
     assert np.mean(moved["contact"]) > 1.5 * np.mean(moved["reset"])
     with pytest.raises(ConfigError, match="unknown task start"):
         sample_task(env, seed=0, start="nowhere")
+
+
+# ---- Gymnasium conventions: TimeLimit, render modes, goals ------------------------------------
+
+FAST = {"height": 16, "width": 16, "depth": False}
+
+
+def _steps_until_truncated(env, limit=1000):
+    env.reset(seed=0)
+    for n in range(1, limit + 1):
+        *_, terminated, truncated, _ = env.step(np.zeros(2, dtype=np.float32))
+        assert not terminated
+        if truncated:
+            return n
+    return None
+
+
+def test_gym_make_truncates_at_the_registered_or_requested_episode_length():
+    env = gym.make(ENV_IDS["top-down"], **FAST)
+    assert env.spec.max_episode_steps == VARIANTS["top-down"].max_episode_steps == 40
+    assert _steps_until_truncated(env) == 40
+    env.close()
+    env = gym.make(ENV_IDS["l-shape"], max_episode_steps=100, **FAST)
+    assert _steps_until_truncated(env) == 100  # the env itself no longer stops at 40
+    env.close()
+    assert _steps_until_truncated(make_env("top-down", **FAST), limit=60) is None  # bare env: never truncates
+
+
+def test_render_honours_render_mode():
+    env = make_env("angled", render_mode="rgb_array", **SMALL)
+    obs, _ = env.reset(seed=3)
+    frame = env.render()
+    assert frame.shape == (32, 32, 3) and frame.dtype == np.uint8
+    assert np.array_equal(frame, obs["rgb"][env.camera_names[0]])  # the first camera
+    env = make_env("angled", render_mode="depth_array", **SMALL)
+    obs, _ = env.reset(seed=3)
+    depth = env.render()
+    assert depth.shape == (32, 32) and depth.dtype == np.float32
+    assert np.array_equal(depth, obs["depth"][env.camera_names[0]])
+    env = make_env("angled", **SMALL)
+    env.reset(seed=3)
+    assert env.render() is None
+    assert env.metadata["render_modes"] == ["rgb_array", "depth_array"] and env.metadata["render_fps"] == 10
+    assert make_env("top-down", dt=0.05, **FAST).metadata["render_fps"] == 20
+    with pytest.raises(ConfigError, match="unknown render_mode 'human'") as err:
+        make_env("top-down", render_mode="human", **FAST)
+    assert "\n" not in str(err.value)
+    env = gym.make(ENV_IDS["top-down"], render_mode="rgb_array", **FAST)
+    env.reset(seed=0)
+    assert env.render().shape == (16, 16, 3)
+
+
+def _yawed(pose, deg, dx=0.0):
+    """pose [7] moved by dx metres in x and turned by `deg` degrees about z."""
+    yaw = np.deg2rad(deg)
+    q = np.array([np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)])
+    w1, x1, y1, z1 = q
+    w2, x2, y2, z2 = pose[3:]
+    quat = [w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2, w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
+            w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2, w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2]
+    return np.array([pose[0] + dx, pose[1], pose[2], *quat])
+
+
+def test_goal_gives_success_pose_error_and_reward_in_every_info():
+    from gymnasium.utils.passive_env_checker import env_step_passive_checker
+
+    from vismpc.envs.tasks import SUCCESS_ANGLE_DEG, SUCCESS_POS_CM, pose_distance
+
+    assert (SUCCESS_POS_CM, SUCCESS_ANGLE_DEG) == (3.0, 30.0)
+    env = make_env("top-down", **FAST)
+    _, info = env.reset(seed=0)
+    assert "success" not in info and "pose_error" not in info and env.goal is None  # no goal, nothing faked
+    _, reward, _, _, info = env.step(np.zeros(2))
+    assert reward == 0.0 and "success" not in info
+    pose = env.object_poses()[0].copy()
+    cases = [((0.02, 0.0), True), ((0.04, 0.0), False), ((0.0, 20.0), True), ((0.0, 35.0), False)]
+    for (dx, deg), success in cases:
+        env.set_goal(_yawed(pose, deg, dx))
+        _, reward, terminated, _, info = env.step(np.zeros(2))  # the pusher is far away: the box stays put
+        pos_cm, angle_deg = info["pose_error"]
+        assert pos_cm == pytest.approx(100 * dx, abs=0.05) and angle_deg == pytest.approx(deg, abs=0.1)
+        assert info["success"] is success and not terminated
+        assert reward == pytest.approx(-(pos_cm / 3.0 + angle_deg / 30.0)) == -pose_distance(pos_cm, angle_deg)
+        assert np.array_equal(info["goal_pose"], env.goal) and info["goal_object"] == 0
+    env_step_passive_checker(env, env.action_space.sample())  # Gymnasium's checks of step's returns, with a goal
+    env.set_goal(None)
+    assert "success" not in env.step(np.zeros(2))[4]
+    env.set_goal(_yawed(pose, 0.0))
+    assert "success" not in env.reset(seed=1)[1]  # a reset clears the goal
+
+
+def test_goal_from_a_push_task_via_reset_options_or_set_goal():
+    env = make_env("top-down", **FAST)
+    task = sample_task(env, seed=0)
+    _, info = env.reset(seed=5, options={"task": task})  # starts at the task's initial state with its goal
+    assert np.array_equal(info["object_pose"], task.init_pose)
+    assert info["pose_error"] == pytest.approx(task.displacement()) and not info["success"]
+    env.set_state(task.goal_state)
+    for goal in (task, task.goal_state, task.goal_pose, task.goal_pose[0]):
+        env.set_goal(goal)
+        assert np.allclose(env.goal, task.goal_pose[0])
+    _, info = env.reset(seed=5, options={"goal_pose": task.goal_pose[0]})
+    assert info["pose_error"] == pose_error(info["object_pose"][0], task.goal_pose[0])  # a fresh scene, same goal
+    # the multi-object scene: the goal is for one chosen object
+    env = make_env("multi-object", **FAST)
+    _, info = env.reset(seed=2)
+    _, info = env.reset(seed=2, options={"goal": info["object_pose"], "goal_object": 2})
+    assert info["goal_object"] == 2 and info["success"] and info["pose_error"][0] < 1e-6
+
+
+def test_bad_goals_and_reset_options():
+    env = make_env("top-down", **FAST)
+    env.reset(seed=0)
+    with pytest.raises(ConfigError, match="a goal pose is"):
+        env.set_goal(np.zeros(3))
+    with pytest.raises(ConfigError, match="a goal pose is"):
+        env.set_goal(np.zeros(7))  # no rotation
+    with pytest.raises(ConfigError, match="goal object 1 is out of range"):
+        env.set_goal(env.object_poses()[0], obj=1)
+    with pytest.raises(ConfigError, match="the goal state has 5 object"):
+        env.set_goal(make_env("multi-object", **FAST).get_state())
+    with pytest.raises(ConfigError, match=r"unknown reset option\(s\) \['goal_pos'\]"):
+        env.reset(options={"goal_pos": np.zeros(7)})
+    with pytest.raises(ConfigError, match="either 'goal' or 'goal_pose'"):
+        env.reset(options={"goal": env.object_poses()[0], "goal_pose": env.object_poses()[0]})
+
+
+def test_check_env_with_a_render_mode():
+    env = gym.make(ENV_IDS["top-down"], render_mode="rgb_array", **FAST).unwrapped
+    check_env(env, skip_render_check=False)
+    env.close()

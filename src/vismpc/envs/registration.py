@@ -11,15 +11,21 @@ ENV_IDS = {name: "vismpc/" + "".join(p.capitalize() for p in name.split("-")) + 
 
 
 def register_envs() -> None:
-    """Registers every variant (idempotent), e.g. `gym.make("vismpc/TopDownPush-v0")`."""
+    """Registers every variant (idempotent), e.g. `gym.make("vismpc/TopDownPush-v0")`, with its
+    episode length (`EnvConfig.max_episode_steps`, 40) as Gymnasium's TimeLimit: override it with
+    `gym.make(id, max_episode_steps=100)`."""
     for name, env_id in ENV_IDS.items():
         if env_id not in gym.registry:
             gym.register(env_id, entry_point="vismpc.envs.tabletop:TabletopPushEnv",
-                         kwargs={"config": name}, max_episode_steps=None)
+                         kwargs={"config": name}, max_episode_steps=VARIANTS[name].max_episode_steps)
 
 
 def make_env(name: str, **overrides) -> TabletopPushEnv:
-    """A variant by name ('top-down') or Gymnasium id ('vismpc/TopDownPush-v0'), with config overrides."""
+    """A variant by name ('top-down') or Gymnasium id ('vismpc/TopDownPush-v0'), with config overrides.
+
+    The bare env, no wrappers: it never truncates (callers step it as long as they like and use its
+    methods directly); `gym.make(ENV_IDS[name], ...)` gives the Gymnasium-wrapped one with a TimeLimit.
+    """
     variant = {v: k for k, v in ENV_IDS.items()}.get(name, name)
     if variant not in VARIANTS:
         raise ConfigError(f"unknown env {name!r}: choose one of {', '.join(VARIANTS)} "

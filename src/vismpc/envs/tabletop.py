@@ -3,6 +3,13 @@
 A cylindrical pusher, commanded by an x-y velocity at 10 Hz (dt = 0.1 s), pushes objects on a
 table and is watched by a list of cameras (RGB and depth). Ground truth (object poses, fixed object
 points, segmentation) is exposed for evaluation and label generation only, never as an observation.
+
+Gymnasium conventions: the env never truncates by itself; `gym.make` wraps it in a TimeLimit of
+`config.max_episode_steps` (or the `max_episode_steps` given to `gym.make`). An episode may have a
+goal pose for one object (`set_goal`, or `reset(options=...)`); with one, every info reports the
+keypoint paper's success criterion (`vismpc.envs.tasks.is_success`) and the reward is the negative
+`vismpc.envs.tasks.pose_distance`. Reaching the goal does not terminate the episode: both papers
+judge the pose after a fixed number of steps.
 """
 
 from __future__ import annotations
@@ -19,11 +26,14 @@ import numpy as np
 
 from vismpc.envs.cameras import CameraSpec, camera_params
 from vismpc.envs.objects import ObjectSpec, random_distractor, random_l_shape, sugar_box
+from vismpc.envs.tasks import is_success, pose_distance, pose_error
 from vismpc.errors import ConfigError
 
 PUSHER_RADIUS = 0.015
 PUSHER_HALF_HEIGHT = 0.03
 SEG_BACKGROUND, SEG_PUSHER, SEG_FIRST_OBJECT = 0, 1, 2  # segmentation labels: object k is k + 2
+RENDER_MODES = ("rgb_array", "depth_array")  # the first camera's RGB [h,w,3] uint8 / depth [h,w] float32 m
+RESET_OPTIONS = ("task", "goal", "goal_pose", "goal_object")
 
 
 def top_down_cameras() -> tuple[CameraSpec, ...]:
@@ -56,7 +66,7 @@ class EnvConfig:
     placement: str = "circle"       # circle: footprint circles 1 cm apart | contact: shapes 1 cm apart
     dt: float = 0.1                 # control period (10 Hz)
     physics_timestep: float = 0.005
-    max_episode_steps: int = 40
+    max_episode_steps: int = 40     # the registered TimeLimit (gym.make); the env itself never truncates
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -160,10 +170,14 @@ class TabletopPushEnv(gym.Env):
     Observation: {"rgb": {camera: [h,w,3] uint8}, "depth": {camera: [h,w] float32 metres along the
     optical axis} (if config.depth), "robot": [4] float32 pusher (x, y, vx, vy)}.
     Info: "object_pose" [O,7] (x, y, z, qw, qx, qy, qz), "object_points" [O,4,3] world points,
-    "pusher" [2]; ground truth for evaluation and baselines only.
+    "pusher" [2]; ground truth for evaluation and baselines only. With a goal (`set_goal`) also
+    "goal_pose" [7], "goal_object" (its object index), "pose_error" (cm, degrees) and "success" (bool).
+    Reward: -pose_distance(*pose_error) with a goal, else 0. Never terminates or truncates by itself.
+    render(): per render_mode, the first camera's RGB [h,w,3] uint8 ("rgb_array"), its depth [h,w]
+    float32 metres ("depth_array") or None (render_mode None); other views: `render_camera`.
     """
 
-    metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
+    metadata = {"render_modes": list(RENDER_MODES), "render_fps": 10}  # 10 Hz control (dt = 0.1 s)
 
     def __init__(self, config: EnvConfig | str = "top-down", render_mode: str | None = None, **overrides):
         self.config = variant_config(config, **overrides) if isinstance(config, str) else replace(config, **overrides)
@@ -173,9 +187,11 @@ class TabletopPushEnv(gym.Env):
             raise ConfigError("an env needs at least one camera")
         if self.config.placement not in ("circle", "contact"):
             raise ConfigError(f"unknown placement {self.config.placement!r}: circle or contact")
-        if render_mode not in (None, "rgb_array"):
-            raise ConfigError(f"unknown render_mode {render_mode!r}: only 'rgb_array'")
+        if render_mode is not None and render_mode not in RENDER_MODES:
+            raise ConfigError(f"unknown render_mode {render_mode!r}: None, {' or '.join(map(repr, RENDER_MODES))}")
         self.render_mode = render_mode
+        fps = 1.0 / self.config.dt
+        self.metadata = {**type(self).metadata, "render_fps": round(fps) if abs(fps - round(fps)) < 1e-9 else fps}
         self.camera_names = [c.name for c in self.config.cameras]
         h, w = self.config.height, self.config.width
         s = self.config.max_speed
@@ -191,6 +207,8 @@ class TabletopPushEnv(gym.Env):
         self._renderer: mujoco.Renderer | None = None
         self.objects: tuple[ObjectSpec, ...] = ()
         self._step = 0
+        self._goal: np.ndarray | None = None  # [7] goal pose of object self._goal_obj
+        self._goal_obj = 0
         self._build(sample_objects(self.config, np.random.default_rng(0)))
 
     # ---- scene -------------------------------------------------------------------------------
@@ -224,7 +242,17 @@ class TabletopPushEnv(gym.Env):
 
     # ---- Gymnasium API -----------------------------------------------------------------------
     def reset(self, *, seed: int | None = None, options: dict | None = None):
+        """A new random scene (and no goal), then `options`, all optional: "task" (a PushTask: start
+        at its init state with its goal), "goal" or "goal_pose" (anything `set_goal` takes) and
+        "goal_object" (the object index it is for)."""
+        options = dict(options or {})
+        bad = sorted(set(options) - set(RESET_OPTIONS))
+        if bad:
+            raise ConfigError(f"unknown reset option(s) {bad}: choose from {', '.join(RESET_OPTIONS)}")
+        if "goal" in options and "goal_pose" in options:
+            raise ConfigError("give reset either 'goal' or 'goal_pose', not both")
         super().reset(seed=seed)
+        self._goal = None
         rng = self.np_random
         self._build(sample_objects(self.config, rng))
         mujoco.mj_resetData(self.model, self.data)
@@ -233,6 +261,12 @@ class TabletopPushEnv(gym.Env):
         mujoco.mj_forward(self.model, self.data)
         self._settle()
         self._step = 0
+        task = options.get("task")
+        if task is not None:
+            self.set_state(task.init_state)
+        goal = options.get("goal", options.get("goal_pose", task))
+        if goal is not None:
+            self.set_goal(goal, options.get("goal_object"))
         return self._observation(), self._info()
 
     def step(self, action):
@@ -242,17 +276,63 @@ class TabletopPushEnv(gym.Env):
         self.data.ctrl[:2] = np.clip(action, -self.config.max_speed, self.config.max_speed)
         mujoco.mj_step(self.model, self.data, nstep=self._n_substeps)
         self._step += 1
-        truncated = self._step >= self.config.max_episode_steps
-        return self._observation(), 0.0, False, truncated, self._info()
+        info = self._info()
+        reward = -pose_distance(*info["pose_error"]) if self._goal is not None else 0.0
+        return self._observation(), reward, False, False, info
 
     def render(self):
-        """First camera's RGB image [h,w,3] uint8."""
-        return self.render_camera(self.camera_names[0])
+        """Per render_mode: "rgb_array" the first camera's RGB [h,w,3] uint8, "depth_array" its depth
+        [h,w] float32 metres, None: None (Gymnasium's convention)."""
+        if self.render_mode is None:
+            return None
+        return self.render_camera(self.camera_names[0], "rgb" if self.render_mode == "rgb_array" else "depth")
 
     def close(self):
         if self._renderer is not None:
             self._renderer.close()
             self._renderer = None
+
+    # ---- goal --------------------------------------------------------------------------------
+    def set_goal(self, goal, obj: int | None = None) -> None:
+        """Sets this episode's goal for object `obj` (default 0, or a PushTask's own object): a pose
+        [7] (x, y, z, qw, qx, qy, qz), poses [O,7], an EnvState (e.g. `PushTask.goal_state`) or a
+        PushTask (its goal_pose); None clears it. The next reset clears it too."""
+        if goal is None:
+            self._goal = None
+            return
+        if hasattr(goal, "goal_pose") and hasattr(goal, "init_state"):  # a PushTask
+            obj = getattr(goal, "obj", 0) if obj is None else obj
+            goal = goal.goal_pose
+        obj = 0 if obj is None else int(obj)
+        if not 0 <= obj < len(self.objects):
+            raise ConfigError(f"goal object {obj} is out of range: the scene has {len(self.objects)} object(s)")
+        if isinstance(goal, EnvState):
+            goal = self._state_object_poses(goal)
+        pose = np.asarray(goal, dtype=np.float64)
+        if pose.ndim == 2 and pose.shape[1] == 7 and obj < pose.shape[0]:
+            pose = pose[obj]
+        if pose.shape != (7,) or not np.all(np.isfinite(pose)) or np.linalg.norm(pose[3:]) < 1e-6:
+            raise ConfigError(f"a goal pose is [7] (x, y, z, qw, qx, qy, qz) or [O,7] with a unit quaternion, "
+                              f"got shape {list(pose.shape)}")
+        self._goal, self._goal_obj = pose.copy(), obj
+
+    @property
+    def goal(self) -> np.ndarray | None:
+        """The goal pose [7] of object `goal_object`, or None."""
+        return None if self._goal is None else self._goal.copy()
+
+    @property
+    def goal_object(self) -> int:
+        """Index of the object the goal is for."""
+        return self._goal_obj
+
+    def _state_object_poses(self, state: EnvState) -> np.ndarray:
+        """[O,7] object poses held in an EnvState of a scene with as many objects as this one."""
+        size = mujoco.mj_stateSize(self.model, mujoco.mjtState.mjSTATE_INTEGRATION)
+        if len(state.objects) != len(self.objects) or np.size(state.physics) != size:
+            raise ConfigError(f"the goal state has {len(state.objects)} object(s), this scene {len(self.objects)}")
+        qpos = np.asarray(state.physics, dtype=np.float64)[1:1 + self.model.nq]  # layout: time, qpos, qvel, ...
+        return np.stack([qpos[a:a + 7] for a in self._obj_qpos])
 
     # ---- state -------------------------------------------------------------------------------
     def get_state(self) -> EnvState:
@@ -324,8 +404,13 @@ class TabletopPushEnv(gym.Env):
         return np.stack([pts @ quat_to_mat(p[3:]).T + p[:3] for pts, p in zip(self._obj_points, poses)])
 
     def _info(self) -> dict:
-        return {"object_pose": self.object_poses(), "object_points": self.object_points(),
+        info = {"object_pose": self.object_poses(), "object_points": self.object_points(),
                 "pusher": self.data.qpos[:2].copy()}
+        if self._goal is not None:
+            err = pose_error(info["object_pose"][self._goal_obj], self._goal)
+            info.update(goal_pose=self._goal.copy(), goal_object=self._goal_obj, pose_error=err,
+                        success=is_success(*err))
+        return info
 
     # ---- initial configuration ---------------------------------------------------------------
     def footprint_radius(self, obj: ObjectSpec) -> float:
