@@ -7,19 +7,21 @@ import torch
 from vismpc.errors import CheckpointError, ConfigError, DatasetError
 from vismpc.methods.keypoints.dynamics import (
     DynamicsConfig,
+    DynamicsTraining,
     IdentityKeypoints,
+    TrajectoryArrays,
     KeypointDynamics,
     WeightedKeypoints,
     load_dynamics,
     make_latent,
     multi_step_loss,
-    save_dynamics,
     se2_augment,
     se2_transform,
     split_latent,
     train_dynamics,
     window_starts,
 )
+from vismpc.train import TrainConfig
 
 DT = 0.1
 
@@ -126,27 +128,33 @@ def test_multi_step_loss_zero_for_perfect_model():
     assert float(multi_step_loss(model, z[:, :h + 2], act[None, 1:1 + h] + 0.1)) > 1e-4
 
 
-def test_tiny_model_learns_linear_dynamics():
+def fit(tmp, kp, pu, act, ends, latent_map="identity", name="ck", model=None, **train):
+    """Trains through the shared trainer; returns (dynamics, latent map, config, meta)."""
+    data = TrajectoryArrays(*(np.asarray(x) for x in (kp, pu, act)), np.asarray(ends))
+    train = {"device": "cpu", **train}
+    result = train_dynamics(data, tmp / name, DynamicsTraining(model or DynamicsConfig(), TrainConfig(**train)),
+                            latent_map, progress=False)
+    return load_dynamics(result.path)
+
+
+def test_tiny_model_learns_linear_dynamics(tmp_path):
     kp, pu, act, ends = linear_system()
-    cfg = DynamicsConfig(hidden=(64, 64), horizon=3, epochs=25, lr=3e-3, batch_size=64, augment=True,
-                         device="cpu", val_fraction=0.2)
-    model, latent_map, metrics = train_dynamics(kp, pu, act, ends, None, cfg, progress=False)
-    first, best = metrics["history"][0]["val_loss"], metrics["best_val_loss"]
+    cfg = DynamicsConfig(hidden=(64, 64), horizon=3, augment=True, val_fraction=0.2)
+    model, latent_map, _, meta = fit(tmp_path, kp, pu, act, ends, model=cfg, epochs=25, lr=3e-3, batch_size=64)
+    history = meta["training"]["history"]
+    first, best = history[0]["val_loss"], meta["metrics"]["val_loss"]
     assert best < first / 10, (first, best)
-    assert metrics["best_epoch"] == int(np.argmin([h["val_loss"] for h in metrics["history"]]))
+    assert meta["training"]["best_step"] == history[int(np.argmin([h["val_loss"] for h in history]))]["step"]
     assert isinstance(latent_map, IdentityKeypoints) and not model.training
 
 
 def test_weighted_latent_map_trains_jointly_and_checkpoint_round_trips(tmp_path):
     kp, pu, act, ends = linear_system(n_episodes=12, length=10, k=2)
-    cfg = DynamicsConfig(hidden=(32, 32), horizon=2, epochs=2, lr=1e-2, batch_size=32, device="cpu", seed=3)
-    wk = WeightedKeypoints(2)
-    alpha0 = wk.alpha.detach().clone()
-    model, latent_map, metrics = train_dynamics(kp, pu, act, ends, wk, cfg, progress=False, log_dir=tmp_path / "tb")
-    assert not torch.equal(latent_map.alpha.detach(), alpha0)  # α is trained with the dynamics
-    assert any((tmp_path / "tb").iterdir())
-    path = save_dynamics(tmp_path / "ck", model, latent_map, cfg, meta={"metrics": {"best": metrics["best_val_loss"]}})
-    model2, map2, config, meta = load_dynamics(path)
+    model, latent_map, config, meta = fit(tmp_path, kp, pu, act, ends, "weighted", model=DynamicsConfig(
+        hidden=(32, 32), horizon=2), epochs=2, lr=1e-2, batch_size=32, seed=3)
+    assert not torch.equal(latent_map.alpha.detach(), WeightedKeypoints(2).alpha)  # α is trained with the dynamics
+    assert any((tmp_path / "ck" / "tensorboard").iterdir())
+    model2, map2, _, _ = load_dynamics(tmp_path / "ck")
     hist = make_latent(latent_map(kp[:4]), pu[:4])[None].expand(3, -1, -1)[:, :2]
     actions = torch.randn(3, 5, 2) * 0.1
     with torch.no_grad():
@@ -157,18 +165,18 @@ def test_weighted_latent_map_trains_jointly_and_checkpoint_round_trips(tmp_path)
         load_dynamics(tmp_path / "missing")
 
 
-def test_training_is_deterministic_and_validates_inputs():
+def test_training_is_deterministic_and_validates_inputs(tmp_path):
     kp, pu, act, ends = linear_system(n_episodes=6, length=8)
-    cfg = DynamicsConfig(hidden=(16,), horizon=2, epochs=2, batch_size=16, device="cpu")
-    a = train_dynamics(kp, pu, act, ends, None, cfg, progress=False)[2]["history"]
-    b = train_dynamics(kp, pu, act, ends, None, cfg, progress=False)[2]["history"]
+    small = DynamicsConfig(hidden=(16,), horizon=2)
+    a = fit(tmp_path, kp, pu, act, ends, name="a", model=small, epochs=2, batch_size=16)[3]["training"]["history"]
+    b = fit(tmp_path, kp, pu, act, ends, name="b", model=small, epochs=2, batch_size=16)[3]["training"]["history"]
     assert a == b
     with pytest.raises(DatasetError, match="no training window"):
-        train_dynamics(kp, pu, act, ends, None, DynamicsConfig(horizon=20, device="cpu"), progress=False)
+        fit(tmp_path, kp, pu, act, ends, name="c", model=DynamicsConfig(horizon=20), epochs=1)
     with pytest.raises(DatasetError, match="keypoints must be"):
-        train_dynamics(kp[..., :2], pu, act, ends, None, cfg, progress=False)
+        fit(tmp_path, kp[..., :2], pu, act, ends, name="d", model=small, epochs=1)
     with pytest.raises(DatasetError, match="episode_ends"):
-        train_dynamics(kp, pu, act, ends[:-1], None, cfg, progress=False)
+        fit(tmp_path, kp, pu, act, ends[:-1], name="e", model=small, epochs=1)
 
 
 def test_latent_split_round_trip():
@@ -180,29 +188,26 @@ def test_latent_split_round_trip():
 
 
 @pytest.mark.parametrize("keep_spread", [False, True])
-def test_spread_factor_keeps_weighted_keypoints_apart(keep_spread):
+def test_spread_factor_keeps_weighted_keypoints_apart(keep_spread, tmp_path):
     """Independent keypoint noise makes the centroid the easiest latent to predict: without the
     spread factor W drifts toward uniform rows; with it each row stays on its own keypoint."""
     kp, pu, act, ends = linear_system(n_episodes=30, length=10, k=2)
     kp = kp + torch.randn(kp.shape, generator=torch.Generator().manual_seed(5)) * 0.01
-    cfg = DynamicsConfig(hidden=(32, 32), horizon=2, epochs=15, lr=3e-2, batch_size=32, device="cpu",
-                         keep_spread=keep_spread, augment=False)
-    _, latent_map, _ = train_dynamics(kp, pu, act, ends, WeightedKeypoints(2), cfg, progress=False)
-    diag = float(latent_map.weights.diagonal().mean())
+    cfg = DynamicsConfig(hidden=(32, 32), horizon=2, keep_spread=keep_spread, augment=False)
+    _, latent_map, _, _ = fit(tmp_path, kp, pu, act, ends, "weighted", model=cfg, epochs=15, lr=3e-2, batch_size=32)
+    diag = float(latent_map.weights.detach().diagonal().mean())
     assert (diag > 0.85) if keep_spread else (diag < 0.8), diag
 
 
-def test_cosine_schedule_follows_epochs_or_wall_clock():
-    from vismpc.methods.keypoints.dynamics import _set_lr
+def test_presets_are_step_or_epoch_budgets_and_bad_keys_are_one_line_errors():
+    from vismpc.methods.keypoints.dynamics import PRESETS
 
-    opt = torch.optim.Adam([torch.zeros(1, requires_grad=True)], lr=1.0)
-    cfg = DynamicsConfig(lr=2e-3, epochs=10, lr_schedule="cosine", max_time_s=100.0)
-    lrs = []
-    for epoch, elapsed in ((0, 0.0), (5, 0.0), (1, 50.0), (2, 100.0)):
-        _set_lr(opt, cfg, epoch, elapsed)
-        lrs.append(opt.param_groups[0]["lr"])
-    assert lrs == pytest.approx([2e-3, 1e-3, 1e-3, 0.0], abs=1e-12)
-    _set_lr(opt, DynamicsConfig(lr=2e-3, epochs=10), 9, 1e9)  # constant: untouched
-    assert opt.param_groups[0]["lr"] == 0.0
-    with pytest.raises(ConfigError):
-        DynamicsConfig(lr_schedule="step")
+    cpu = PRESETS.make("cpu")
+    assert cpu.train.epochs == 120 and cpu.train.schedule == "cosine" and cpu.train.max_time_s is None
+    assert PRESETS.make("paper").train.epochs == 1000 and PRESETS.make("paper").train.lr == 1e-4
+    with pytest.raises(ConfigError, match="unknown key"):
+        PRESETS.make("cpu", {"train.epoch": 3})
+    with pytest.raises(ConfigError, match="expected an integer"):
+        PRESETS.make("cpu", {"train.epochs": "many"})
+    with pytest.raises(ConfigError, match="unknown preset"):
+        PRESETS.make("huge")

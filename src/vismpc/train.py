@@ -111,10 +111,9 @@ class StepContext:
         return np.random.default_rng([self.seed, 2, self.epoch]).permutation(n)
 
     def epoch_batch(self, n: int) -> np.ndarray:
-        """The global batch of item indices `[batch_size]` of this step (epochs drop their last
-        partial batch, so every process always gets equal shards)."""
-        b = min(self.batch_size, n)
-        return self.permutation(n)[self.index * b:(self.index + 1) * b]
+        """The global batch of item indices `[<=batch_size]` of this step in this epoch's order of `n`
+        items (an epoch of ceil(n / batch_size) steps ends with a partial batch)."""
+        return self.permutation(n)[self.index * self.batch_size:(self.index + 1) * self.batch_size]
 
     def shard(self, x):
         """This process's share `x[rank::world]` of a global batch (array, tensor or list)."""

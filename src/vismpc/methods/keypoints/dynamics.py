@@ -14,71 +14,64 @@ keypoints, `dz` latent size, `A` action size, `H` loss horizon, `l` history.
 
 from __future__ import annotations
 
+import hashlib
 import math
-import time
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 import torch
 from torch import Tensor, nn
-from tqdm import tqdm
 
-from vismpc.checkpoint import load_module, save_checkpoint
+from vismpc.checkpoint import load_module
+from vismpc.config import Presets, from_dict, to_dict
 from vismpc.data.store import split_episodes
-from vismpc.device import resolve_device
 from vismpc.errors import ConfigError, DatasetError
+from vismpc.train import Logger, StepContext, TrainConfig, TrainResult, local_device, train
 
 PUSHER_DIM = 2
 ACTION_DIM = 2
 
 
 # ---- configuration ------------------------------------------------------------------------------
-@dataclass
+@dataclass(frozen=True)
 class DynamicsConfig:
-    """Dynamics training settings; architecture, optimiser and lr are the paper's (§7.2)."""
+    """Model and objective; the architecture is the paper's (§7.2). Optimiser and budget: `DynamicsTraining`."""
 
     hidden: tuple[int, ...] = (500, 500)
     history: int = 1  # l: the model sees z_{t-l:t}
     horizon: int = 10  # H of the multi-step loss, eq. 1 (the MPC horizon of §8)
-    lr: float = 1e-4
-    epochs: int = 1000
-    batch_size: int = 256
-    weight_decay: float = 0.0
     augment: bool = True  # SE(2) trajectory augmentation, §7.1
     augment_translation: float = 0.05  # metres: shifts uniform in [-t, t]^2
     augment_yaw: float = math.pi  # radians: yaws uniform in [-yaw, yaw]
     loss_unit: float = 0.01  # metres per loss unit: eq. 1 is computed in centimetres
     relative: bool = False  # MLP sees keypoints relative to the pusher (exact x-y translation invariance)
-    seed: int = 0
-    device: str = "auto"
     val_fraction: float = 0.1  # share of episodes held out for best-on-validation selection
-    max_time_s: float | None = None  # stop after this much training time (the best weights are kept)
-    lr_schedule: str = "constant"  # or "cosine": lr decays to 0 over epochs (or max_time_s, whichever ends first)
     keep_spread: bool = True  # WDS/WSDS: eq. 1 divided by how much W shrank the keypoints (see spread_factor)
 
     def __post_init__(self) -> None:
-        self.hidden = tuple(int(h) for h in self.hidden)
-        if self.history < 0 or self.horizon < 1 or self.epochs < 1 or self.batch_size < 1:
-            raise ConfigError(f"dynamics needs history >= 0, horizon >= 1, epochs >= 1, batch_size >= 1; got "
-                              f"{self.history}, {self.horizon}, {self.epochs}, {self.batch_size}")
-        if self.lr_schedule not in ("constant", "cosine"):
-            raise ConfigError(f"lr_schedule must be 'constant' or 'cosine', got {self.lr_schedule!r}")
+        object.__setattr__(self, "hidden", tuple(int(h) for h in self.hidden))
+        if self.history < 0 or self.horizon < 1:
+            raise ConfigError(f"dynamics needs history >= 0 and horizon >= 1; got {self.history}, {self.horizon}")
         if not 0.0 <= self.val_fraction < 1.0:
             raise ConfigError(f"val_fraction must be in [0, 1), got {self.val_fraction}")
 
-    @classmethod
-    def cpu_preset(cls, **overrides) -> "DynamicsConfig":
-        """A few minutes on two CPU cores: fewer epochs than the paper's 1000 and a 10x larger lr
-        (Adam at 1e-4 needs the paper's epoch count) decayed to 0 on a cosine, with a wall-clock cap."""
-        return replace(cls(epochs=150, lr=1e-3, batch_size=512, max_time_s=540.0, lr_schedule="cosine"), **overrides)
 
-    def to_dict(self) -> dict:
-        return asdict(self)
+@dataclass(frozen=True)
+class DynamicsTraining:
+    """What `vismpc train <keypoint method>` runs: the dynamics and the trainer's settings (the
+    paper's: Adam at 1e-4 for 1000 epochs)."""
 
-    @classmethod
-    def from_dict(cls, d: dict) -> "DynamicsConfig":
-        return cls(**d)
+    model: DynamicsConfig = field(default_factory=DynamicsConfig)
+    train: TrainConfig = field(default_factory=lambda: TrainConfig(epochs=1000, batch_size=256, lr=1e-4))
+
+
+PRESETS = Presets(DynamicsTraining(), {
+    "paper": {},
+    # about 9 min for SDS on one quiet CPU core with 500 x 40 frames (the first wave's wall-clock
+    # budget reached 86-196 epochs); a 10x larger lr decayed to 0 on a cosine makes up for the epochs
+    "cpu": {"train.epochs": 120, "train.lr": 1e-3, "train.batch_size": 512, "train.schedule": "cosine"},
+}, doc={"paper": "1000 epochs of batch 256 at lr 1e-4", "cpu": "120 epochs of batch 512, lr 1e-3 with cosine decay"})
 
 
 # ---- latent maps (eq. 3) -----------------------------------------------------------------------
@@ -369,76 +362,6 @@ def _evaluate(model: KeypointDynamics, latent_map: nn.Module, data: _Windows, co
     return {"loss": total / n, "err1_cm": err1 / n, "errH_cm": errh / n}
 
 
-def train_dynamics(keypoints, pusher, actions, episode_ends, latent_map: nn.Module | None = None,
-                   config: DynamicsConfig | None = None, progress: bool = True,
-                   log_dir: str | Path | None = None) -> tuple[KeypointDynamics, nn.Module, dict]:
-    """Trains the dynamics (and the latent map's α, if it has parameters) with eq. 1.
-
-    keypoints `[N,K,3]` world-frame points, pusher `[N,2]`, actions `[N,A]` (action t is taken
-    after frame t), episode_ends `[E]`. latent_map: `[...,K,3] -> [...,K',3]` (default identity).
-    Returns the best-on-validation model and latent map (eval mode, on the config's device) and
-    metrics {best_val_loss, best_epoch, epochs_run, train_s, history: [...]}.
-    """
-    config = config or DynamicsConfig()
-    device = resolve_device(config.device)
-    kp, pu, act = (torch.as_tensor(np.asarray(x), dtype=torch.float32) for x in (keypoints, pusher, actions))
-    ends = np.asarray(episode_ends, dtype=np.int64)
-    _check_inputs(kp, pu, act, ends)
-    torch.manual_seed(config.seed)
-    latent_map = (latent_map or IdentityKeypoints(kp.shape[1])).to(device)
-    length = config.history + config.horizon + 1
-    train_ep, val_ep = split_episodes(len(ends), config.val_fraction, config.seed)
-    train, val = (_Windows(*gather_windows(kp, pu, act, window_starts(ends, length, eps), length)).to(device)
-                  for eps in (train_ep, val_ep))
-    if len(train) == 0:
-        raise DatasetError(f"no training window of {length} frames (history {config.history} + horizon "
-                           f"{config.horizon} + 1) fits in the episodes; shorten the horizon")
-    generator = torch.Generator(device="cpu").manual_seed(config.seed)
-    n_out = latent_map(kp[:1].to(device)).shape[-2]
-    model = KeypointDynamics(n_out, config.hidden, config.history, act.shape[1], config.relative).to(device)
-    with torch.no_grad():
-        model.fit_normalization(*_normalization_sample(train, latent_map, config, generator))
-    params = list(model.parameters()) + list(latent_map.parameters())
-    opt = torch.optim.Adam(params, lr=config.lr, weight_decay=config.weight_decay)
-    writer = _writer(log_dir)
-    best = {"loss": float("inf"), "epoch": -1, "state": None}
-    history, start = [], time.perf_counter()
-    val_data = val if len(val) else train  # no held-out episodes: select on the training windows
-    bar = tqdm(range(config.epochs), desc="dynamics", unit="ep", disable=not progress, dynamic_ncols=True)
-    for epoch in bar:
-        _set_lr(opt, config, epoch, time.perf_counter() - start)
-        model.train(), latent_map.train()
-        train_loss = _train_epoch(model, latent_map, train, opt, config, generator)
-        model.eval(), latent_map.eval()
-        scores = _evaluate(model, latent_map, val_data, config)
-        metrics = {"train_loss": train_loss, **{f"val_{k}": v for k, v in scores.items()}}
-        history.append({"epoch": epoch, **metrics})
-        _log(writer, metrics, epoch)
-        if metrics["val_loss"] < best["loss"]:
-            best = {"loss": metrics["val_loss"], "epoch": epoch, "state": _snapshot(model, latent_map)}
-        bar.set_postfix(train=f"{train_loss:.3f}", val=f"{metrics['val_loss']:.3f}", best=f"{best['loss']:.3f}")
-        if config.max_time_s is not None and time.perf_counter() - start > config.max_time_s:
-            break
-    if writer is not None:
-        writer.close()
-    _restore(model, latent_map, best["state"])
-    model.eval(), latent_map.eval()
-    return model, latent_map, {"best_val_loss": best["loss"], "best_epoch": best["epoch"],
-                               "epochs_run": len(history), "train_s": time.perf_counter() - start,
-                               "train_windows": len(train), "val_windows": len(val_data), "history": history}
-
-
-def _set_lr(opt: torch.optim.Optimizer, config: DynamicsConfig, epoch: int, elapsed_s: float) -> None:
-    """Cosine decay over the run's progress: the larger of the epoch and the wall-clock fraction."""
-    if config.lr_schedule == "constant":
-        return
-    progress = epoch / config.epochs
-    if config.max_time_s:
-        progress = max(progress, elapsed_s / config.max_time_s)
-    for group in opt.param_groups:
-        group["lr"] = config.lr * 0.5 * (1 + math.cos(math.pi * min(progress, 1.0)))
-
-
 def _normalization_sample(train: _Windows, latent_map: nn.Module, config: DynamicsConfig,
                           generator: torch.Generator) -> tuple[Tensor, Tensor]:
     """Latent windows and actions of the (augmented) training data, for the statistics."""
@@ -446,48 +369,7 @@ def _normalization_sample(train: _Windows, latent_map: nn.Module, config: Dynami
     return make_latent(latent_map(w.keypoints), w.pusher), w.actions[:, :-1]
 
 
-def _train_epoch(model: KeypointDynamics, latent_map: nn.Module, train: _Windows, opt: torch.optim.Optimizer,
-                 config: DynamicsConfig, generator: torch.Generator) -> float:
-    perm = torch.randperm(len(train), generator=generator).to(train.keypoints.device)
-    total = 0.0
-    for i in range(0, len(train), config.batch_size):
-        idx = perm[i:i + config.batch_size]
-        w = _augmented(train.batch(idx), config, generator)
-        z, a = _latents_and_actions(w, latent_map, config.history)
-        loss = multi_step_loss(model, z, a, config.loss_unit) * spread_factor(latent_map, w.keypoints, z, config)
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        opt.step()
-        total += float(loss.detach()) * len(idx)
-    return total / len(train)
-
-
-def _snapshot(model: nn.Module, latent_map: nn.Module) -> dict:
-    return {"model": {k: v.detach().clone() for k, v in model.state_dict().items()},
-            "latent_map": {k: v.detach().clone() for k, v in latent_map.state_dict().items()}}
-
-
-def _restore(model: nn.Module, latent_map: nn.Module, state: dict | None) -> None:
-    if state is not None:
-        model.load_state_dict(state["model"])
-        latent_map.load_state_dict(state["latent_map"])
-
-
-def _writer(log_dir: str | Path | None):
-    if log_dir is None:
-        return None
-    from torch.utils.tensorboard import SummaryWriter
-
-    return SummaryWriter(str(log_dir))
-
-
-def _log(writer, metrics: dict, step: int) -> None:
-    if writer is not None:
-        for k, v in metrics.items():
-            writer.add_scalar(f"dynamics/{k}", v, step)
-
-
-# ---- checkpoints --------------------------------------------------------------------------------
+# ---- the trainer's recipe and checkpoints ----------------------------------------------------------
 class DynamicsBundle(nn.Module):
     """The dynamics and its latent map in one module, so one checkpoint holds both
     (keys `dynamics.*`, `latent_map.*`)."""
@@ -497,31 +379,99 @@ class DynamicsBundle(nn.Module):
         self.dynamics, self.latent_map = dynamics, latent_map
 
 
-def _bundle_config(model: KeypointDynamics, latent_map: nn.Module, config: DynamicsConfig) -> dict:
-    return {"training": config.to_dict(), "n_keypoints_in": latent_map.n_in, "n_keypoints": model.n_keypoints,
-            "latent_map": latent_map_kind(latent_map), "hidden": list(config.hidden), "history": model.history,
-            "action_dim": model.action_dim, "relative": model.relative}
-
-
 def _build_bundle(cfg: dict) -> DynamicsBundle:
     try:
-        dyn = KeypointDynamics(cfg["n_keypoints"], tuple(cfg["hidden"]), cfg["history"], cfg["action_dim"],
-                               cfg["relative"])
+        model = from_dict(DynamicsConfig, cfg["model"], "dynamics config.json model")
+        dyn = KeypointDynamics(cfg["n_keypoints"], model.hidden, model.history, cfg["action_dim"], model.relative)
         return DynamicsBundle(dyn, make_latent_map(cfg["latent_map"], cfg["n_keypoints_in"], cfg["n_keypoints"]))
     except KeyError as exc:
         raise ConfigError(f"dynamics checkpoint config lacks {exc.args[0]!r}") from exc
 
 
-def save_dynamics(path: str | Path, model: KeypointDynamics, latent_map: nn.Module, config: DynamicsConfig,
-                  meta: dict | None = None) -> Path:
-    """One checkpoint folder for the dynamics and its latent map (kind 'dynamics')."""
-    return save_checkpoint(path, DynamicsBundle(model, latent_map), _bundle_config(model, latent_map, config),
-                           kind="dynamics", meta=meta)
+def _array_fingerprint(*arrays: np.ndarray) -> str:
+    h = hashlib.sha256()
+    for a in arrays:
+        h.update(np.ascontiguousarray(a).tobytes())
+    return h.hexdigest()[:16]
+
+
+class DynamicsRecipe:
+    """The trainer's recipe: windows of l+1+H frames, SE(2)-augmented (§7.1), eq. 1 through the
+    latent map (eq. 3 for WDS/WSDS, trained jointly); one evaluation per epoch, selected on the
+    held-out eq. 1 loss. Epoch order and augmentation come from the trainer's seeded context."""
+
+    kind = "dynamics"
+    select = "val_loss"
+
+    def __init__(self, data: TrajectoryArrays, config: DynamicsConfig, latent_map: str = "identity",
+                 n_keypoints: int | None = None, seed: int = 0, device: str | torch.device = "cpu",
+                 extra_meta: dict | None = None):
+        kp, pu, act = (torch.as_tensor(np.asarray(x), dtype=torch.float32)
+                       for x in (data.keypoints, data.pusher, data.actions))
+        ends = np.asarray(data.episode_ends, dtype=np.int64)
+        _check_inputs(kp, pu, act, ends)
+        self.config, self.seed, self.latent_kind = config, seed, latent_map
+        self.n_in, self.n_out, self.action_dim = kp.shape[1], n_keypoints or kp.shape[1], act.shape[1]
+        self.fingerprint = data.fingerprint or _array_fingerprint(kp.numpy(), pu.numpy(), act.numpy(), ends)
+        self.extra_meta = dict(extra_meta or {})
+        length = config.history + config.horizon + 1
+        train_ep, val_ep = split_episodes(len(ends), config.val_fraction, seed)
+        self.train_w, val = (_Windows(*gather_windows(kp, pu, act, window_starts(ends, length, eps), length))
+                             .to(torch.device(device)) for eps in (train_ep, val_ep))
+        if len(self.train_w) == 0:
+            raise DatasetError(f"no training window of {length} frames (history {config.history} + horizon "
+                               f"{config.horizon} + 1) fits in the episodes; shorten the horizon")
+        self.val_w = val if len(val) else self.train_w  # no held-out episodes: select on the training windows
+
+    def build(self) -> DynamicsBundle:
+        latent_map = make_latent_map(self.latent_kind, self.n_in, self.n_out)
+        model = KeypointDynamics(self.n_out, self.config.hidden, self.config.history, self.action_dim,
+                                 self.config.relative)
+        generator = torch.Generator().manual_seed(self.seed)
+        with torch.no_grad():
+            train_cpu = self.train_w.to(torch.device("cpu"))
+            model.fit_normalization(*_normalization_sample(train_cpu, latent_map, self.config, generator))
+        return DynamicsBundle(model, latent_map)
+
+    def steps_per_epoch(self, batch_size: int) -> int:
+        return -(-len(self.train_w) // batch_size)
+
+    def batch(self, ctx: StepContext) -> _Windows:
+        idx = torch.as_tensor(ctx.epoch_batch(len(self.train_w)), device=self.train_w.keypoints.device)
+        w = _augmented(self.train_w.batch(idx), self.config, ctx.generator)
+        return _Windows(ctx.shard(w.keypoints), ctx.shard(w.pusher), ctx.shard(w.actions)).to(ctx.device)
+
+    def loss(self, model: DynamicsBundle, w: _Windows, ctx: StepContext) -> tuple[Tensor, dict]:
+        z, a = _latents_and_actions(w, model.latent_map, self.config.history)
+        loss = multi_step_loss(model.dynamics, z, a, self.config.loss_unit)
+        return loss * spread_factor(model.latent_map, w.keypoints, z, self.config), {"eq1": float(loss.detach())}
+
+    def evaluate(self, model: DynamicsBundle, log: Logger, step: int) -> dict:
+        scores = _evaluate(model.dynamics, model.latent_map, self.val_w.to(next(model.parameters()).device),
+                           self.config)
+        return {f"val_{k}": v for k, v in scores.items()}
+
+    def checkpoint_config(self) -> dict:
+        return {"model": to_dict(self.config), "n_keypoints_in": self.n_in, "n_keypoints": self.n_out,
+                "latent_map": self.latent_kind, "action_dim": self.action_dim, **self.extra_meta}
+
+
+def train_dynamics(data: TrajectoryArrays, out_dir: str | Path, training: DynamicsTraining | None = None,
+                   latent_map: str = "identity", progress: bool = True, overwrite: bool = False,
+                   extra_config: dict | None = None) -> TrainResult:
+    """Trains the dynamics (and the latent map's α for 'weighted') on per-frame arrays through the
+    shared trainer; the checkpoint folder `out_dir` (kind 'dynamics') holds both. `extra_config`
+    (e.g. {"method": "SDS"}) is stored in config.json."""
+    training = training or DynamicsTraining()
+    recipe = DynamicsRecipe(data, training.model, latent_map, seed=training.train.seed,
+                            device=local_device(training.train.device),
+                            extra_meta=extra_config)
+    return train(recipe, out_dir, training.train, progress=progress, overwrite=overwrite)
 
 
 def load_dynamics(path: str | Path, device: str | torch.device = "cpu"
                   ) -> tuple[KeypointDynamics, nn.Module, dict, dict]:
-    """(dynamics, latent map, config, meta) from a `save_dynamics` folder, in eval mode."""
+    """(dynamics, latent map, config, meta) of a dynamics checkpoint, in eval mode."""
     bundle, cfg, meta = load_module(path, _build_bundle, kind="dynamics", device=device)
     bundle.eval()
     return bundle.dynamics, bundle.latent_map, cfg, meta

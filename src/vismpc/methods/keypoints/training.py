@@ -1,0 +1,65 @@
+"""Training one keypoint method (GT-3D, DS, SDS, WDS, WSDS) from an episode store.
+
+GT-3D: the simulator's 4 fixed object points -> dynamics. The others: reference descriptors chosen
+by the method (keypoint_sets.py), localised in every frame with the descriptor network, then the
+dynamics (with eq. 3's latent map for WDS/WSDS). Everything trains through the shared trainer.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from vismpc.data.store import EpisodeStore
+from vismpc.errors import ConfigError
+from vismpc.methods.keypoints.dynamics import DynamicsTraining, TrajectoryArrays, gt3d_arrays, train_dynamics
+from vismpc.methods.keypoints.keypoint_sets import (METHODS, KeypointSetConfig, ReferenceDescriptors,
+                                                    build_reference_descriptors, dataset_keypoints)
+
+KEYPOINT_METHODS = ("GT-3D", "DS", "SDS", "WDS", "WSDS")
+
+
+def selected_keypoints(store: EpisodeStore, net, method: str, eta: float, config: KeypointSetConfig,
+                       camera: str | None, cache_dir: Path, progress: bool = True
+                       ) -> tuple[ReferenceDescriptors, np.ndarray]:
+    """Reference descriptors and dataset keypoints `[N,K,3]` of a method's selection. DS/WDS and
+    SDS/WSDS share a selection (same seed), so each is computed once and cached in cache_dir."""
+    folder = Path(cache_dir) / f"keypoints-{METHODS[method][0]}"
+    if (folder / "model.safetensors").exists() and (folder / "keypoints.npy").exists():
+        meta = json.loads((folder / "meta.json").read_text())
+        if meta.get("dataset") == store.fingerprint():
+            return ReferenceDescriptors.load(folder), np.load(folder / "keypoints.npy", allow_pickle=False)
+    ref = build_reference_descriptors(net, store, camera or store.camera_names[0], method, eta, config,
+                                      progress=progress)
+    kp, _ = dataset_keypoints(net, store, ref, progress=progress)
+    ref.save(folder, meta={"dataset": store.fingerprint()})
+    np.save(folder / "keypoints.npy", kp.astype(np.float32), allow_pickle=False)
+    return ref, kp
+
+
+def train_keypoint_method(store: EpisodeStore, method: str, folder: str | Path, training: DynamicsTraining,
+                          net=None, eta: float = 1.0, keypoints: KeypointSetConfig | None = None,
+                          camera: str | None = None, progress: bool = True, overwrite: bool = False) -> dict:
+    """Picks a method's reference descriptors (not GT-3D), localises them in every frame, trains the
+    dynamics and saves both under `folder` (`folder/keypoints`, `folder/dynamics`); returns the paths."""
+    if method not in KEYPOINT_METHODS:
+        raise ConfigError(f"unknown method {method!r}: choose from {', '.join(KEYPOINT_METHODS)}")
+    folder = Path(folder)
+    paths = {"dynamics": folder / "dynamics", "keypoints": folder / "keypoints"}
+    if method == "GT-3D":
+        data, latent_map = gt3d_arrays(store), "identity"
+    else:
+        if net is None:
+            raise ConfigError(f"method {method} needs a descriptor network (--descriptors)")
+        ref, kp = selected_keypoints(store, net, method, eta, keypoints or KeypointSetConfig(), camera, folder.parent,
+                                     progress)
+        ref.save(paths["keypoints"], meta={"dataset": store.fingerprint()})
+        data = TrajectoryArrays(kp.astype(np.float32), store.array("robot")[:, :2].astype(np.float32),
+                                store.array("action").astype(np.float32), np.asarray(store.episode_ends),
+                                store.fingerprint())
+        latent_map = METHODS[method][1]
+    train_dynamics(data, paths["dynamics"], training, latent_map, progress=progress, overwrite=overwrite,
+                   extra_config={"method": method})
+    return paths
