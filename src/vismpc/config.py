@@ -144,6 +144,12 @@ def parse_sets(items: list[str] | None) -> dict[str, Any]:
             value = yaml.safe_load(text) if text.strip() else ""
         except yaml.YAMLError as exc:
             raise ConfigError(f"--set {item!r}: cannot read the value ({str(exc).splitlines()[0]})") from exc
+        if isinstance(value, str):  # YAML 1.1 reads 1e-3 as a string
+            try:
+                value = float(value) if any(ch in value for ch in ".eE") or value.lower() in ("inf", "nan") \
+                    else int(value)
+            except ValueError:
+                pass
         out[key.strip()] = value
     return out
 

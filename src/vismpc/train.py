@@ -308,7 +308,8 @@ def run_key(recipe: Recipe, config: TrainConfig) -> str:
                        "data": recipe.fingerprint}, sort_keys=True)
 
 
-def _finished_meta(out: Path) -> dict | None:
+def finished_meta(out: Path) -> dict | None:
+    """meta.json of a finished checkpoint folder, or None."""
     if not (out / "meta.json").exists():
         return None
     try:
@@ -333,7 +334,7 @@ def train(recipe: Recipe, out_dir: str | Path, config: TrainConfig, progress: bo
     if config.batch_size % procs.world:
         raise ConfigError(f"train.batch_size {config.batch_size} must divide by the {procs.world} processes")
     key = run_key(recipe, config)
-    finished = _finished_meta(out)
+    finished = finished_meta(out)
     if finished is not None and not overwrite:
         if finished["training"].get("run_key") == key:
             return TrainResult(out, finished)
@@ -363,7 +364,8 @@ def train(recipe: Recipe, out_dir: str | Path, config: TrainConfig, progress: bo
         best_tensors = {k[5:]: v for k, v in tensors.items() if k.startswith("best.")} or None
         torch.set_rng_state(tensors["rng.torch"])
         step, best, history, elapsed = info["step"], info["best"], info["history"], info["elapsed_s"]
-    torch.manual_seed(config.seed + 7919 * procs.rank) if step == 0 else None
+    if step == 0:  # a fresh run: torch's global RNG (if a recipe uses it) starts from the seed
+        torch.manual_seed(config.seed + 7919 * procs.rank)
 
     main = procs.rank == 0
     if main:
@@ -386,51 +388,53 @@ def train(recipe: Recipe, out_dir: str | Path, config: TrainConfig, progress: bo
                                            "elapsed_s": time.perf_counter() - start, "optimizer": opt_info})
 
     model.train()
-    while step < total:
-        ctx = StepContext(step, step // spe, step % spe, total, config.seed, config.batch_size, device,
-                          procs.rank, procs.world)
-        for group in opt.param_groups:
-            group["lr"] = _lr(config, step, total)
-        batch = recipe.batch(ctx)
-        with autocast(config.precision, device):
-            loss, parts = recipe.loss(model, batch, ctx)
-        if not torch.isfinite(loss.detach()):
-            raise TrainingError(f"{recipe.kind}: the loss became {float(loss)} at step {step + 1}; the last resume "
-                                f"state in {out} is kept (try a lower train.lr, or train.precision=fp32)")
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        procs.average_gradients(params)
-        if config.grad_clip > 0:
-            torch.nn.utils.clip_grad_norm_(params, config.grad_clip)
-        opt.step()
-        step += 1
-        bar.update(1)
-        if step % config.log_every == 0 or step == 1:
-            log.scalars("train", {"loss": float(loss.detach()), **parts, "lr": opt.param_groups[0]["lr"]}, step)
-            bar.set_postfix(loss=f"{float(loss.detach()):.4g}", best=f"{best['value']:.4g}" if best else "-")
-        if config.max_time_s is not None and time.perf_counter() - start > config.max_time_s and step < total:
-            cut_short = f"the {config.max_time_s:g} s time cap stopped it at step {step} of {total}"
-        if step % eval_every == 0 or step == total or cut_short:
-            model.eval()
-            with torch.no_grad():
-                metrics = recipe.evaluate(model, log, step)
-            model.train()
-            if recipe.select not in metrics:
-                raise ConfigError(f"{recipe.kind}: evaluation gave no {recipe.select!r} to select the best model on")
-            log.scalars("val", metrics, step)
-            history.append({"step": step, **metrics})
-            value = float(metrics[recipe.select])
-            if best is None or (math.isfinite(value) and value <= best["value"]):
-                best = {"value": value, "step": step, "metrics": metrics}
-                best_tensors = {k: v.detach().clone().cpu() for k, v in model.state_dict().items()}
-            if on_step is not None:
-                on_step(step, metrics)
-        if step % ckpt_every == 0 or step == total or cut_short:
-            save_state()
-        if cut_short:
-            break
-    bar.close()
-    log.close()
+    try:
+        while step < total:
+            ctx = StepContext(step, step // spe, step % spe, total, config.seed, config.batch_size, device,
+                              procs.rank, procs.world)
+            for group in opt.param_groups:
+                group["lr"] = _lr(config, step, total)
+            batch = recipe.batch(ctx)
+            with autocast(config.precision, device):
+                loss, parts = recipe.loss(model, batch, ctx)
+            if not torch.isfinite(loss.detach()):
+                raise TrainingError(f"{recipe.kind}: the loss became {float(loss)} at step {step + 1}; the last resume "
+                                    f"state in {out} is kept (try a lower train.lr, or train.precision=fp32)")
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            procs.average_gradients(params)
+            if config.grad_clip > 0:
+                torch.nn.utils.clip_grad_norm_(params, config.grad_clip)
+            opt.step()
+            step += 1
+            bar.update(1)
+            if step % config.log_every == 0 or step == 1:
+                log.scalars("train", {"loss": float(loss.detach()), **parts, "lr": opt.param_groups[0]["lr"]}, step)
+                bar.set_postfix(loss=f"{float(loss.detach()):.4g}", best=f"{best['value']:.4g}" if best else "-")
+            if config.max_time_s is not None and time.perf_counter() - start > config.max_time_s and step < total:
+                cut_short = f"the {config.max_time_s:g} s time cap stopped it at step {step} of {total}"
+            if step % eval_every == 0 or step == total or cut_short:
+                model.eval()
+                with torch.no_grad():
+                    metrics = recipe.evaluate(model, log, step)
+                model.train()
+                if recipe.select not in metrics:
+                    raise ConfigError(f"{recipe.kind}: evaluation gave no {recipe.select!r} to select the best model on")
+                log.scalars("val", metrics, step)
+                history.append({"step": step, **metrics})
+                value = float(metrics[recipe.select])
+                if best is None or (math.isfinite(value) and value <= best["value"]):
+                    best = {"value": value, "step": step, "metrics": metrics}
+                    best_tensors = {k: v.detach().clone().cpu() for k, v in model.state_dict().items()}
+                if on_step is not None:
+                    on_step(step, metrics)
+            if step % ckpt_every == 0 or step == total or cut_short:
+                save_state()
+            if cut_short:
+                break
+    finally:
+        bar.close()
+        log.close()
     train_s = time.perf_counter() - start
     meta = {"dataset_fingerprint": recipe.fingerprint, "metrics": best["metrics"] if best else {},
             "training": {"finished": True, "run_key": key, "config": to_dict(config), "steps": step,

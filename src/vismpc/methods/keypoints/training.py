@@ -41,9 +41,11 @@ def selected_keypoints(store: EpisodeStore, net, method: str, eta: float, config
 
 def train_keypoint_method(store: EpisodeStore, method: str, folder: str | Path, training: DynamicsTraining,
                           net=None, eta: float = 1.0, keypoints: KeypointSetConfig | None = None,
-                          camera: str | None = None, progress: bool = True, overwrite: bool = False) -> dict:
+                          camera: str | None = None, progress: bool = True, overwrite: bool = False,
+                          descriptors: str | Path | None = None) -> dict:
     """Picks a method's reference descriptors (not GT-3D), localises them in every frame, trains the
-    dynamics and saves both under `folder` (`folder/keypoints`, `folder/dynamics`); returns the paths."""
+    dynamics and saves both under `folder` (`folder/keypoints`, `folder/dynamics`); returns the paths.
+    `descriptors` (the network's checkpoint path) is recorded so the folder rebuilds its world model."""
     if method not in KEYPOINT_METHODS:
         raise ConfigError(f"unknown method {method!r}: choose from {', '.join(KEYPOINT_METHODS)}")
     folder = Path(folder)
@@ -61,5 +63,5 @@ def train_keypoint_method(store: EpisodeStore, method: str, folder: str | Path, 
                                 store.fingerprint())
         latent_map = METHODS[method][1]
     train_dynamics(data, paths["dynamics"], training, latent_map, progress=progress, overwrite=overwrite,
-                   extra_config={"method": method})
+                   extra_config={"method": method, **({"descriptors": str(descriptors)} if descriptors else {})})
     return paths

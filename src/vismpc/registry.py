@@ -1,0 +1,202 @@
+"""The method registry: a method name -> its presets (config + training budget), how it trains,
+how a checkpoint becomes a world model, and its default cost. The CLI and the library look methods
+up here, so adding a method is one package under `vismpc/methods/` and one `register(...)` call.
+
+    from vismpc.registry import get_method
+    m = get_method("sna")
+    result = m.train(data="runs/data/angled.zarr", out="runs/sna", preset="cpu", overrides={"train.steps": 100})
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from vismpc.config import Presets, override
+from vismpc.errors import ConfigError
+
+# train_fn(data, out, config, inputs, progress, overwrite) -> vismpc.train.TrainResult
+TrainFn = Callable[..., Any]
+# world_model_fn(checkpoint, env, device, precision) -> a WorldModel
+WorldModelFn = Callable[..., Any]
+
+
+@dataclass(frozen=True)
+class Method:
+    """One trainable method. `fixed` are overrides the method implies (e.g. the video model kind);
+    `inputs` names extra paths its training needs (e.g. "descriptors")."""
+
+    name: str
+    family: str
+    summary: str
+    presets: Presets
+    default_preset: str
+    train_fn: TrainFn
+    fixed: Mapping[str, Any] = field(default_factory=dict)
+    inputs: tuple[str, ...] = ()
+    world_model_fn: WorldModelFn | None = None
+    default_cost_fn: Callable[[], Any] | None = None
+
+    def config(self, preset: str | None = None, overrides: Mapping[str, Any] | None = None) -> Any:
+        """The method's full config: defaults, then the preset, then its fixed keys, then `overrides`."""
+        cfg = self.presets.make(preset or self.default_preset)
+        cfg = override(cfg, self.fixed) if self.fixed else cfg
+        bad = sorted(set(overrides or {}) & set(self.fixed))
+        if bad:
+            raise ConfigError(f"{self.name}: {', '.join(bad)} is fixed by the method (choose another method instead)")
+        return override(cfg, overrides) if overrides else cfg
+
+    def train(self, data: str | Path, out: str | Path, preset: str | None = None,
+              overrides: Mapping[str, Any] | None = None, inputs: Mapping[str, Any] | None = None,
+              progress: bool = True, overwrite: bool = False):
+        """Trains through the shared trainer; returns its TrainResult."""
+        inputs = dict(inputs or {})
+        missing = [k for k in self.inputs if inputs.get(k) is None]
+        if missing:
+            raise ConfigError(f"{self.name} needs --{missing[0]} (a checkpoint folder)")
+        return self.train_fn(Path(data), Path(out), self.config(preset, overrides), inputs, progress, overwrite)
+
+    def world_model(self, checkpoint: str | Path, env, device: str = "cpu", precision: str = "fp32"):
+        """The method's WorldModel for `env` from a checkpoint it trained."""
+        if self.world_model_fn is None:
+            raise ConfigError(f"{self.name} is not a world model (it is trained as a part of another method)")
+        return self.world_model_fn(Path(checkpoint), env, device, precision)
+
+    def default_cost(self):
+        """The cost the method plans with by default (the paper's)."""
+        if self.default_cost_fn is None:
+            raise ConfigError(f"{self.name} has no planning cost of its own")
+        return self.default_cost_fn()
+
+
+METHODS: dict[str, Method] = {}
+RENAMED = {"video": "dna, sna or sna_all", "dynamics": "gt3d, ds, sds, wds or wsds"}
+
+
+def register(method: Method) -> Method:
+    """Adds a method (its name must be new)."""
+    if method.name in METHODS:
+        raise ConfigError(f"method {method.name!r} is registered twice")
+    METHODS[method.name] = method
+    return method
+
+
+def get_method(name: str) -> Method:
+    """The registered method `name` (case-insensitive; 'GT-3D' is 'gt3d'), else a one-line error."""
+    _register_builtin()
+    key = name.lower().replace("-", "")
+    if key in RENAMED:
+        raise ConfigError(f"`{name}` is no longer a method name: train one of {RENAMED[key]} "
+                          f"(e.g. `vismpc train {RENAMED[key].split(',')[0]} --data ... --out ...`)")
+    if key not in METHODS:
+        raise ConfigError(f"unknown method {name!r}: choose one of {', '.join(METHODS)}")
+    return METHODS[key]
+
+
+def method_names() -> list[str]:
+    _register_builtin()
+    return list(METHODS)
+
+
+# ---- the built-in methods ---------------------------------------------------------------------------
+def _train_video(data, out, cfg, inputs, progress, overwrite):
+    from vismpc.methods.video.model import train_video
+
+    return train_video(data, out, cfg, progress=progress, overwrite=overwrite)
+
+
+def _video_world(checkpoint, env, device, precision):
+    from vismpc.device import resolve_device
+    from vismpc.methods.video.model import load_video_model
+    from vismpc.methods.video.world import VideoWorldModel
+
+    dev = resolve_device(device)
+    return VideoWorldModel(load_video_model(checkpoint, dev), obs_size=(env.config.height, env.config.width),
+                           device=dev)
+
+
+def _video_cost():
+    from vismpc.costs import PixelDistanceCost
+
+    return PixelDistanceCost(kind="expected")
+
+
+def _train_descriptors(data, out, cfg, inputs, progress, overwrite):
+    from vismpc.methods.keypoints.descriptors import train_descriptors
+
+    return train_descriptors(data, out, cfg, progress=progress, overwrite=overwrite)
+
+
+def _keypoint_trainer(method: str) -> TrainFn:
+    def train_fn(data, out, cfg, inputs, progress, overwrite):
+        from vismpc.data.store import EpisodeStore
+        from vismpc.methods.keypoints.descriptors import load_descriptor_net
+        from vismpc.methods.keypoints.training import train_keypoint_method
+        from vismpc.train import TrainResult, finished_meta
+
+        net, eta = None, 1.0
+        if inputs.get("descriptors") is not None:
+            net, dcfg = load_descriptor_net(inputs["descriptors"], "cpu")
+            eta = float(dcfg["loss"]["eta"])
+        train_keypoint_method(EpisodeStore.open(data), method, out, cfg, net, eta, progress=progress,
+                              overwrite=overwrite, descriptors=inputs.get("descriptors"))
+        return TrainResult(out / "dynamics", finished_meta(out / "dynamics") or {})
+    return train_fn
+
+
+def _keypoint_world(method: str) -> WorldModelFn:
+    def world_fn(folder, env, device, precision):
+        from vismpc.methods.keypoints.world import GroundTruthPointsEncoder, KeypointWorldModel
+
+        if method == "GT-3D":  # reads obs["ground_truth"]: run it in an env wrapped in GroundTruthPoints
+            encoder = GroundTruthPointsEncoder()
+        else:
+            import json
+
+            from vismpc.methods.keypoints.descriptors import load_descriptor_net
+            from vismpc.methods.keypoints.keypoint_sets import DescriptorKeypointEncoder, ReferenceDescriptors
+
+            config = json.loads((folder / "dynamics" / "config.json").read_text())
+            if not config.get("descriptors"):
+                raise ConfigError(f"{folder}/dynamics/config.json names no descriptor checkpoint")
+            net, _ = load_descriptor_net(config["descriptors"], device)
+            encoder = DescriptorKeypointEncoder(net, ReferenceDescriptors.load(folder / "keypoints"),
+                                                env.camera_params())
+        return KeypointWorldModel.from_checkpoint(folder / "dynamics", encoder, precision, device)
+    return world_fn
+
+
+def _keypoint_cost():
+    from vismpc.methods.keypoints.world import KeypointLatentCost
+
+    return KeypointLatentCost()
+
+
+_DONE = {"builtin": False}
+
+
+def _register_builtin() -> None:
+    if _DONE["builtin"]:
+        return
+    _DONE["builtin"] = True
+    from vismpc.methods.keypoints import descriptors, dynamics
+    from vismpc.methods.video import model as video
+
+    for name, summary in (("dna", "Visual Foresight DNA: warps the previous frame by a predicted flow (eq. 1)"),
+                          ("sna", "Visual Foresight SNA: composites the warped frame with the context frame (eq. 4)"),
+                          ("sna_all", "SNA over the context frame and every previous frame (eq. 3)")):
+        register(Method(name, "video", summary, video.PRESETS, "cpu", _train_video, {"model.model": name},
+                        world_model_fn=_video_world, default_cost_fn=_video_cost))
+    register(Method("descriptors", "keypoints", "dense correspondence descriptors, self-supervised from two views "
+                    "(keypoint paper eqs. 9-14); needed by ds, sds, wds, wsds", descriptors.PRESETS, "small",
+                    _train_descriptors))
+    for name, label, summary in (("gt3d", "GT-3D", "ground-truth 3-D object points + dynamics (baseline)"),
+                                 ("ds", "DS", "50 random descriptor keypoints + dynamics"),
+                                 ("sds", "SDS", "5 confident, spread, rigid descriptor keypoints + dynamics"),
+                                 ("wds", "WDS", "DS with the learnt convex combination of eq. 3"),
+                                 ("wsds", "WSDS", "SDS with the learnt convex combination of eq. 3")):
+        register(Method(name, "keypoints", summary, dynamics.PRESETS, "cpu", _keypoint_trainer(label),
+                        inputs=() if name == "gt3d" else ("descriptors",), world_model_fn=_keypoint_world(label),
+                        default_cost_fn=_keypoint_cost))

@@ -1,0 +1,192 @@
+"""The shared trainer: exact resume after SIGKILL, independence from machine load, finished
+checkpoints that survive killed runs, bf16 against fp32, torchrun against one process."""
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from safetensors.torch import load_file
+
+from vismpc.checkpoint import load_checkpoint
+from vismpc.config import from_dict, override, parse_sets
+from vismpc.data.collect import collect
+from vismpc.errors import CheckpointError, ConfigError
+from vismpc.train import STATE_FILE, TrainConfig
+
+VISMPC = [sys.executable, "-m", "vismpc"]
+ENV = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+GT3D = ["--set", "model.hidden=[32,32]", "--set", "model.horizon=3", "--set", "train.batch_size=8",
+        "--set", "train.checkpoint_every=20", "--set", "train.eval_every=100", "--set", "train.threads=1",
+        "--device", "cpu"]
+
+
+@pytest.fixture(scope="module")
+def push_data(tmp_path_factory):
+    path = tmp_path_factory.mktemp("data") / "d.zarr"
+    collect("top-down", path, episodes=6, length=20, seed=0, progress=False, env_overrides={"height": 16, "width": 16})
+    return path
+
+
+@pytest.fixture(scope="module")
+def video_data(tmp_path_factory):
+    path = tmp_path_factory.mktemp("vdata") / "v.zarr"
+    collect("l-shape", path, episodes=4, length=10, seed=0, progress=False,
+            env_overrides={"height": 16, "width": 16, "depth": False})
+    return path
+
+
+def train_gt3d(data, out, steps, extra=(), check=True, background=False):
+    cmd = [*VISMPC, "train", "gt3d", "--data", str(data), "--out", str(out), "--steps", str(steps), *GT3D, *extra]
+    if background:
+        return subprocess.Popen(cmd, env=ENV, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    return subprocess.run(cmd, env=ENV, capture_output=True, text=True, check=check)
+
+
+def weights(folder: Path) -> dict:
+    return load_file(str(folder / "model.safetensors"))
+
+
+def assert_bitwise_equal(a: dict, b: dict) -> None:
+    assert a.keys() == b.keys()
+    for k in a:
+        assert torch.equal(a[k], b[k]), k
+
+
+def state_step(folder: Path) -> int:
+    from vismpc.train import _read_state
+
+    try:
+        return _read_state(folder / STATE_FILE)[1]["step"]
+    except (CheckpointError, FileNotFoundError, KeyError):
+        return -1
+
+
+def test_sigkilled_training_resumes_to_bitwise_equal_weights(push_data, tmp_path):
+    steps = 1500
+    train_gt3d(push_data, tmp_path / "straight", steps)
+    proc = train_gt3d(push_data, tmp_path / "killed", steps, background=True)
+    folder = tmp_path / "killed" / "dynamics"
+    deadline = time.time() + 120
+    while state_step(folder) < 200 and proc.poll() is None and time.time() < deadline:
+        time.sleep(0.01)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    killed_at = state_step(folder)
+    assert 0 < killed_at < steps and not (folder / "meta.json").exists(), killed_at  # really killed mid-run
+    train_gt3d(push_data, tmp_path / "killed", steps)  # the same command resumes
+    assert_bitwise_equal(weights(tmp_path / "straight" / "dynamics"), weights(folder))
+    meta = json.loads((folder / "meta.json").read_text())
+    assert meta["training"]["steps"] == steps and meta["training"]["finished"] and not (folder / STATE_FILE).exists()
+    again = train_gt3d(push_data, tmp_path / "killed", steps)  # finished: nothing to do, nothing changes
+    assert "wrote" in again.stdout
+    assert_bitwise_equal(weights(tmp_path / "straight" / "dynamics"), weights(folder))
+
+
+def test_a_busy_machine_gives_the_same_weights(push_data, tmp_path):
+    train_gt3d(push_data, tmp_path / "quiet", 300)
+    hogs = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(2)]
+    try:
+        train_gt3d(push_data, tmp_path / "busy", 300)
+    finally:
+        for h in hogs:
+            h.kill()
+    assert_bitwise_equal(weights(tmp_path / "quiet" / "dynamics"), weights(tmp_path / "busy" / "dynamics"))
+
+
+def test_a_finished_checkpoint_survives_a_new_run_killed_in_its_folder(push_data, tmp_path):
+    train_gt3d(push_data, tmp_path / "m", 100)
+    folder = tmp_path / "m" / "dynamics"
+    before = {p.name: p.read_bytes() for p in folder.iterdir() if p.is_file()}
+    other = train_gt3d(push_data, tmp_path / "m", 200, check=False)  # another configuration: refused
+    assert other.returncode != 0 and "--overwrite" in other.stderr and "Traceback" not in other.stderr
+    proc = train_gt3d(push_data, tmp_path / "m", 3000, extra=["--overwrite"], background=True)
+    deadline = time.time() + 120
+    while state_step(folder) < 40 and proc.poll() is None and time.time() < deadline:
+        time.sleep(0.01)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert state_step(folder) > 0
+    after = {p.name: p.read_bytes() for p in folder.iterdir() if p.is_file() and p.name != STATE_FILE}
+    assert after == before
+    load_checkpoint(folder, "dynamics")  # still loads, hashes intact
+
+
+def test_bf16_video_training_reaches_a_loss_near_fp32(video_data, tmp_path):
+    from vismpc.methods.video.model import VideoConfig, VideoTraining, train_video
+
+    cfg = VideoConfig(model="sna", camera="top", height=16, width=16, channels=(4, 8), horizon=3, eval_windows=8,
+                      val_fraction=0.25, ss_k=20.0)
+    losses = {}
+    for precision in ("fp32", "bf16"):
+        run = TrainConfig(steps=60, batch_size=4, lr=3e-3, eval_every=60, precision=precision, device="cpu",
+                          threads=1)
+        losses[precision] = train_video(video_data, tmp_path / precision, VideoTraining(cfg, run),
+                                        progress=False).metrics["val_l2"]
+    assert losses["bf16"] < 1.5 * losses["fp32"], losses
+
+
+def test_two_process_torchrun_matches_one_process(video_data, tmp_path):
+    common = ["train", "sna", "--data", str(video_data), "--preset", "small", "--steps", "8", "--device", "cpu",
+              "--set", "model.camera=top", "--set", "model.height=16", "--set", "model.width=16",
+              "--set", "model.channels=[4,8]", "--set", "model.horizon=3", "--set", "model.eval_windows=4",
+              "--set", "model.val_fraction=0.25", "--set", "model.ss_k=0.001", "--set", "train.batch_size=4",
+              "--set", "train.eval_every=8", "--set", "train.precision=fp32"]
+    subprocess.run([*VISMPC, *common, "--out", str(tmp_path / "one")], env=ENV, check=True, capture_output=True)
+    torchrun = shutil.which("torchrun", path=str(Path(sys.executable).parent)) or "torchrun"
+    done = subprocess.run([torchrun, "--nproc_per_node", "2", "--master_port", str(29500 + os.getpid() % 1000),
+                           "-m", "vismpc", *common, "--out", str(tmp_path / "two")], env=ENV, capture_output=True,
+                          text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-2000:]
+    one, two = weights(tmp_path / "one"), weights(tmp_path / "two")
+    assert one.keys() == two.keys()
+    for k in one:
+        assert torch.allclose(one[k], two[k], rtol=1e-4, atol=1e-5), k
+    assert json.loads((tmp_path / "two" / "meta.json").read_text())["training"]["processes"] == 2
+
+
+def test_strict_configs_reject_unknown_and_mistyped_keys():
+    cfg = TrainConfig(steps=10)
+    assert override(cfg, {"lr": 0.5}).lr == 0.5
+    with pytest.raises(ConfigError, match="unknown key.*lrr"):
+        override(cfg, {"lrr": 0.5})
+    with pytest.raises(ConfigError, match="expected a number"):
+        override(cfg, {"lr": "fast"})
+    with pytest.raises(ConfigError, match="steps or of epochs"):
+        TrainConfig(steps=10, epochs=3)
+    with pytest.raises(ConfigError, match="unknown key"):
+        from_dict(TrainConfig, {"steps": 1, "time_limit_s": 3})
+    assert parse_sets(["a.b=3", "c=[1,2]", "d=sna", "e=true"]) == {"a.b": 3, "c": [1, 2], "d": "sna", "e": True}
+    with pytest.raises(ConfigError, match="not key=value"):
+        parse_sets(["steps"])
+
+
+def test_a_checkpoint_with_files_from_two_writes_is_refused(tmp_path):
+    from vismpc.checkpoint import save_checkpoint
+
+    save_checkpoint(tmp_path / "a", {"w": torch.zeros(3)}, {"model": {}}, kind="x")
+    save_checkpoint(tmp_path / "b", {"w": torch.ones(3)}, {"model": {}}, kind="x")
+    shutil.copy(tmp_path / "b" / "model.safetensors", tmp_path / "a" / "model.safetensors")
+    with pytest.raises(CheckpointError, match="does not match meta.json"):
+        load_checkpoint(tmp_path / "a")
+
+
+def test_nan_loss_stops_with_one_line_and_keeps_the_resume_state(push_data, tmp_path):
+    result = train_gt3d(push_data, tmp_path / "nan", 50, extra=["--set", "train.lr=1e30"], check=False)
+    assert result.returncode != 0
+    last = result.stderr.strip().splitlines()[-1]
+    assert last.startswith("vismpc: error:") and "loss became" in last, last
+
+
+def test_old_train_commands_name_their_new_form():
+    for old in (["train", "video", "--data", "d", "--out", "o", "--model", "sna"],
+                ["train", "dynamics", "--data", "d", "--out", "o", "--method", "SDS"]):
+        r = subprocess.run([*VISMPC, *old], env=ENV, capture_output=True, text=True)
+        assert r.returncode != 0 and "vismpc train s" in r.stderr and "Traceback" not in r.stderr, r.stderr
