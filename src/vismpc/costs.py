@@ -45,18 +45,12 @@ def expected_pixel_distance(pixel_dists: Tensor, goals: Tensor, weights: Tensor 
 
 def bilinear_at(maps: Tensor, points: Tensor) -> Tensor:
     """Values of `maps [...,P,h,w]` at float (row, col) `points [P,2]`, bilinear, zero outside: `[...,P]`."""
-    h, w = maps.shape[-2:]
-    r0, c0 = points[:, 0].floor(), points[:, 1].floor()
-    out = torch.zeros(maps.shape[:-2], device=maps.device, dtype=maps.dtype)
-    for dr in (0, 1):
-        for dc in (0, 1):
-            r, c = r0 + dr, c0 + dc
-            wgt = (1 - (points[:, 0] - r).abs()) * (1 - (points[:, 1] - c).abs())
-            inside = (r >= 0) & (r < h) & (c >= 0) & (c < w)
-            ri, ci = r.clamp(0, h - 1).long(), c.clamp(0, w - 1).long()
-            vals = maps[..., torch.arange(points.shape[0], device=maps.device), ri, ci]
-            out = out + vals * (wgt * inside).to(maps.dtype)
-    return out
+    from vismpc.ops import sample_per_channel
+
+    lead, (p, h, w) = maps.shape[:-3], maps.shape[-3:]
+    flat = maps.reshape(-1, p, h, w)
+    pts = points.to(maps.dtype).expand(flat.shape[0], -1, -1)
+    return sample_per_channel(flat, pts, padding="zeros").reshape(*lead, p)
 
 
 def goal_point_cost(pixel_dists: Tensor, goals: Tensor, weights: Tensor | None = None) -> Tensor:

@@ -76,22 +76,36 @@ def expected_depth(prob: Tensor, depth: Tensor, valid: Tensor | None = None, eps
     return torch.einsum("bkhw,bhw->bk", weight, depth) / weight.sum(dim=(-2, -1)).clamp_min(eps)
 
 
-def bilinear_sample(img: Tensor, pts: Tensor) -> Tensor:
-    """Bilinear values of img at continuous (row, col) points, clamped to the border.
+def to_grid_sample(pts: Tensor, h: int, w: int) -> Tensor:
+    """(row, col) pixel coordinates `[...,2]` -> grid_sample's (x, y) in [-1, 1] (align_corners=True)."""
+    x = pts[..., 1] * (2.0 / max(w - 1, 1)) - 1.0
+    y = pts[..., 0] * (2.0 / max(h - 1, 1)) - 1.0
+    return torch.stack([x, y], dim=-1)
+
+
+def bilinear_sample(img: Tensor, pts: Tensor, padding: str = "border") -> Tensor:
+    """Bilinear values of img at continuous (row, col) points; outside the image 'border' clamps
+    and 'zeros' gives 0 (beyond one pixel of the edge).
 
     img [B,C,h,w], pts [B,K,2] -> [B,K,C]."""
-    h, w = img.shape[-2:]
-    x = pts[..., 1] / max(w - 1, 1) * 2 - 1
-    y = pts[..., 0] / max(h - 1, 1) * 2 - 1
-    grid = torch.stack([x, y], dim=-1).unsqueeze(2).to(img.dtype)  # [B,K,1,2]
-    out = F.grid_sample(img, grid, mode="bilinear", padding_mode="border", align_corners=True)
+    grid = to_grid_sample(pts, *img.shape[-2:]).unsqueeze(2).to(img.dtype)  # [B,K,1,2]
+    out = F.grid_sample(img, grid, mode="bilinear", padding_mode=padding, align_corners=True)
     return out.squeeze(-1).transpose(1, 2)
 
 
-def sample_per_channel(maps: Tensor, pts: Tensor) -> Tensor:
+def sample_per_channel(maps: Tensor, pts: Tensor, padding: str = "border") -> Tensor:
     """Bilinear value of map k at point k. maps [B,K,h,w], pts [B,K,2] -> [B,K]."""
     b, k, h, w = maps.shape
-    return bilinear_sample(maps.reshape(b * k, 1, h, w), pts.reshape(b * k, 1, 2)).reshape(b, k)
+    return bilinear_sample(maps.reshape(b * k, 1, h, w), pts.reshape(b * k, 1, 2), padding).reshape(b, k)
+
+
+def to_float_images(images, device: torch.device | str | None = None, channels_last: bool = True) -> Tensor:
+    """uint8 images (array or tensor) -> float in [0,1], `[...,h,w,3]` -> `[...,3,h,w]` (or, with
+    `channels_last=False`, `[...,3,h,w]` kept as it is). The one uint8 -> float conversion."""
+    x = torch.as_tensor(images).to(device)
+    if channels_last:
+        x = x.movedim(-1, -3)
+    return x.float().div_(255.0).contiguous()
 
 
 def unproject_points(pix: Tensor, depth: Tensor, K: Tensor, world_from_camera: Tensor) -> Tensor:

@@ -57,22 +57,31 @@ def extrinsics(spec: CameraSpec) -> np.ndarray:
 
 
 def project(points_world: np.ndarray, K: np.ndarray, world_from_camera: np.ndarray) -> np.ndarray:
-    """Projects [...,3] world points to [...,3] (row, col, depth); depth is along the optical axis."""
-    camera_from_world = np.linalg.inv(world_from_camera)
-    pts = points_world @ camera_from_world[:3, :3].T + camera_from_world[:3, 3]
-    depth = pts[..., 2]
-    col = K[0, 0] * pts[..., 0] / depth + K[0, 2]
-    row = K[1, 1] * pts[..., 1] / depth + K[1, 2]
-    return np.stack([row, col, depth], axis=-1)
+    """Projects [...,3] world points to [...,3] (row, col, depth); depth is along the optical axis
+    (numpy front of `vismpc.ops.project_points`, in float64)."""
+    import torch
+
+    from vismpc.ops import project_points
+
+    pts = np.asarray(points_world, dtype=np.float64)
+    pix, depth = project_points(torch.from_numpy(pts.reshape(1, -1, 3)), torch.as_tensor(K, dtype=torch.float64)[None],
+                                torch.as_tensor(world_from_camera, dtype=torch.float64)[None])
+    return np.concatenate([pix[0].numpy(), depth[0, :, None].numpy()], -1).reshape(*pts.shape[:-1], 3)
 
 
 def unproject(rows: np.ndarray, cols: np.ndarray, depth: np.ndarray, K: np.ndarray,
               world_from_camera: np.ndarray) -> np.ndarray:
-    """Lifts pixels (row, col) with optical-axis depth (same shapes) to [...,3] world points."""
-    x = (cols - K[0, 2]) / K[0, 0] * depth
-    y = (rows - K[1, 2]) / K[1, 1] * depth
-    pts = np.stack([x, y, depth], axis=-1)
-    return pts @ world_from_camera[:3, :3].T + world_from_camera[:3, 3]
+    """Lifts pixels (row, col) with optical-axis depth (same shapes) to [...,3] world points
+    (numpy front of `vismpc.ops.unproject_points`, in float64)."""
+    import torch
+
+    from vismpc.ops import unproject_points
+
+    rows, cols, depth = np.broadcast_arrays(*(np.asarray(x, dtype=np.float64) for x in (rows, cols, depth)))
+    pix = torch.from_numpy(np.stack([rows, cols], -1).reshape(1, -1, 2))
+    out = unproject_points(pix, torch.from_numpy(depth.reshape(1, -1)), torch.as_tensor(K, dtype=torch.float64)[None],
+                           torch.as_tensor(world_from_camera, dtype=torch.float64)[None])
+    return out[0].numpy().reshape(*rows.shape, 3)
 
 
 def camera_params(spec: CameraSpec, height: int, width: int) -> dict:

@@ -14,13 +14,13 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from vismpc.errors import ConfigError
+from vismpc.ops import pixel_grid as _pixel_grid_hw2
+from vismpc.ops import to_grid_sample
 
 
 def pixel_grid(h: int, w: int, device=None, dtype=torch.float32) -> Tensor:
-    """(row, col) coordinates of every pixel centre, `[2,h,w]`."""
-    rows = torch.arange(h, device=device, dtype=dtype)
-    cols = torch.arange(w, device=device, dtype=dtype)
-    return torch.stack(torch.meshgrid(rows, cols, indexing="ij"))
+    """(row, col) coordinates of every pixel centre, channels first `[2,h,w]` (`ops.pixel_grid` moved)."""
+    return _pixel_grid_hw2(h, w, device, dtype).permute(2, 0, 1)
 
 
 def warp(x: Tensor, flow: Tensor, padding: str = "border") -> Tensor:
@@ -35,10 +35,7 @@ def warp(x: Tensor, flow: Tensor, padding: str = "border") -> Tensor:
         raise ConfigError(f"unknown warp padding {padding!r}: border or zeros")
     h, w = x.shape[-2:]
     src = pixel_grid(h, w, x.device, flow.dtype) - flow  # [B,2,h,w] (row, col) to sample
-    # grid_sample wants (x, y) = (col, row) normalised to [-1, 1] with align_corners=True
-    gx = src[:, 1] * (2.0 / max(w - 1, 1)) - 1.0
-    gy = src[:, 0] * (2.0 / max(h - 1, 1)) - 1.0
-    grid = torch.stack([gx, gy], dim=-1).to(x.dtype)
+    grid = to_grid_sample(src.permute(0, 2, 3, 1), h, w).to(x.dtype)  # [B,h,w,2]
     return F.grid_sample(x, grid, mode="bilinear", padding_mode=padding, align_corners=True)
 
 

@@ -26,7 +26,8 @@ from vismpc.data.store import EpisodeStore
 from vismpc.data.store import split_episodes as store_split_episodes
 from vismpc.device import resolve_device
 from vismpc.errors import ConfigError, DatasetError
-from vismpc.ops import bilinear_sample, descriptor_distance_sq, expected_depth, pixel_grid, spatial_expectation
+from vismpc.ops import (bilinear_sample, descriptor_distance_sq, expected_depth, pixel_grid, spatial_expectation,
+                        to_float_images)
 from vismpc.train import Logger, StepContext, TrainConfig, TrainResult, train
 
 KIND = "descriptors"
@@ -296,7 +297,7 @@ class PairSampler:
             return torch.from_numpy(np.stack([getattr(lab, name) for lab in labels])).to(dtype)
 
         def images(cam: np.ndarray) -> Tensor:
-            return torch.from_numpy(self.rgb[cam, steps]).permute(0, 3, 1, 2).float().contiguous() / 255.0
+            return to_float_images(self.rgb[cam, steps])
 
         return PairBatch(rgb_a=images(cam_a), rgb_b=images(cam_b),
                          depth_b=torch.from_numpy(self.depth[cam_b, steps].astype(np.float32)),

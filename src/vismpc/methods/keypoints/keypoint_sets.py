@@ -28,7 +28,7 @@ from vismpc.checkpoint import load_checkpoint, save_checkpoint
 from vismpc.data.correspondence import object_mask_from_depth
 from vismpc.data.store import EpisodeStore
 from vismpc.errors import ConfigError, DatasetError
-from vismpc.ops import localize
+from vismpc.ops import localize, to_float_images
 
 KIND = "keypoints"
 METHODS = {"DS": ("random", "identity"), "SDS": ("spatial", "identity"),
@@ -84,7 +84,7 @@ def camera_dict(store: EpisodeStore, camera: str) -> dict:
 
 def _images(rgb: np.ndarray, device: torch.device) -> Tensor:
     """uint8 [B,h,w,3] -> float [B,3,h,w] in [0,1]."""
-    return torch.from_numpy(np.ascontiguousarray(rgb)).to(device).permute(0, 3, 1, 2).float() / 255.0
+    return to_float_images(np.ascontiguousarray(rgb), device)
 
 
 def _cam_tensors(cam: dict, device: torch.device) -> tuple[Tensor, Tensor]:

@@ -33,6 +33,7 @@ from vismpc.errors import ConfigError, DatasetError
 from vismpc.metrics import psnr, ssim
 from vismpc.nn.convlstm import ConvLSTMCell
 from vismpc.nn.warp import composite, normalise, warp
+from vismpc.ops import to_float_images
 from vismpc.train import Logger, StepContext, TrainConfig, TrainResult, train
 
 MODELS = ("dna", "sna", "sna_all")
@@ -287,7 +288,7 @@ class VideoSequences:
     def batch(self, starts: np.ndarray, context: int, device) -> dict[str, Tensor]:
         """Windows starting at `starts [B]`: images `[B,T,3,h,w]` float, actions `[B,T-1,A]`, robot `[B,T,R]`."""
         idx = torch.from_numpy(starts)[:, None] + torch.arange(self.length)
-        return {"images": (self.images[idx].float() / 255.0).to(device),
+        return {"images": to_float_images(self.images[idx], device, channels_last=False),
                 "actions": self.actions[idx[:, :-1]].to(device), "robot": self.robot[idx].to(device)}
 
 
