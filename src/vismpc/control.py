@@ -1,24 +1,33 @@
-"""MPC controller: a world model, a cost and a planner in closed loop with any Gymnasium env.
+"""The one closed-loop runner: an MPC controller (world model + cost + planner), `run_episode` with
+hooks, and `parallel_map` to run many episodes on Ray workers.
 
-At every real step the controller builds the objective `actions [B,H,A] -> cost [B]` from the
-model's rollout from the current state, plans with the previous best plan shifted by one step as
-the warm start, executes the first action and records the plan, its predicted cost and the
-planning wall time.
+At every plan the controller builds the objective `actions [B,H,A] -> cost [B]` from the model's
+rollout from the current state, plans with the previous best plan shifted by one step as the warm
+start and returns the plan's record. `run_episode` drives any Gymnasium env with it:
+
+    reset -> [plan -> `repeat` real steps (each observation joins the model's context) -> executed] ... -> end
+
+and calls each hook at every one of those points (`Hook`): GIFs, live views, logs and belief
+updates such as Visual Foresight's designated-pixel propagation are hooks, never copies of the
+loop. World models see observations only; the env's `info` (simulator ground truth) goes to the
+hooks and the episode record, i.e. to evaluation.
 """
 
 from __future__ import annotations
 
+import os
 import time
 from collections import deque
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
-from typing import Any, Protocol
+from typing import Any, Protocol, TypeVar
 
 import numpy as np
 import torch
 from torch import Tensor
 
 from vismpc.actions import ActionSpec
+from vismpc.errors import ConfigError
 from vismpc.planning import Planner, shift_plan
 
 Observation = Any  # an env observation: an array or a dict of arrays
@@ -26,7 +35,8 @@ State = Any  # whatever a world model's observe returns (a tensor, or a dataclas
 Prediction = Any  # a small dataclass of predicted tensors, e.g. latents [B,H,D]
 Goal = Any  # whatever the cost compares against: goal pixels [P,2], a latent [D], a reference [H,D]
 
-__all__ = ["Cost", "EpisodeRecord", "MPCController", "Planner", "StepRecord", "WorldModel"]
+__all__ = ["Cost", "EpisodeRecord", "GoalConditionedWorldModel", "Hook", "MPCController", "PlanEvent", "PlanRecord",
+           "Planner", "StepEvent", "StepRecord", "WorldModel", "parallel_map", "run_episode"]
 
 
 class WorldModel(Protocol):
@@ -42,31 +52,60 @@ class Cost(Protocol):
         """Costs `[B]`, lower is better."""
 
 
-@dataclass
-class StepRecord:
-    """One real step: the plan `[H,A]`, the executed action `[A]`, the planner's predicted cost of
-    the plan, planning wall time (s), and the env's reward and info."""
+class GoalConditionedWorldModel(WorldModel, Protocol):
+    """A world model that is given its goal as an observation (a goal image) and knows the cost
+    that compares its predictions with that goal (e.g. keypoints: latent L2)."""
 
+    context: int  # how many recent observations `observe` uses
+
+    def encode_goal(self, obs: Observation) -> Goal:
+        """The goal its default cost compares against, from a goal observation."""
+
+    def default_cost(self) -> Cost:
+        """The cost of this model's predictions against an `encode_goal` goal."""
+
+
+# ---- records and events ------------------------------------------------------------------------
+@dataclass
+class PlanRecord:
+    """One plan: the real step `step` it was made at, the plan `[H,A]`, the planner's cost of it,
+    planning wall time (s, observe + plan) and the real actions executed from it `[n,A]` (filled
+    in as they run; `n` is `repeat` unless the episode ended first)."""
+
+    step: int
     plan: Tensor
-    action: np.ndarray
     predicted_cost: float
     plan_time_s: float
+    executed: np.ndarray
+
+
+@dataclass
+class StepRecord:
+    """One real step: the action `[A]`, the env's reward, termination flags and info (simulator
+    ground truth: for evaluation, never for world models)."""
+
+    action: np.ndarray
     reward: float = 0.0
+    terminated: bool = False
+    truncated: bool = False
     info: dict = field(default_factory=dict)
 
 
 @dataclass
 class EpisodeRecord:
-    """A closed-loop episode; `success` is the env's `info['success']` (or termination)."""
+    """A closed-loop episode: its plans, its real steps, `success` (the last info's 'success', else
+    termination) and the infos after reset and after the last step."""
 
+    plans: list[PlanRecord]
     steps: list[StepRecord]
     success: bool
+    initial_info: dict
     final_info: dict
 
     @property
-    def plans(self) -> Tensor:
-        """`[T,H,A]`"""
-        return torch.stack([s.plan for s in self.steps])
+    def plan_sequences(self) -> Tensor:
+        """`[P,H,A]`"""
+        return torch.stack([p.plan for p in self.plans])
 
     @property
     def actions(self) -> np.ndarray:
@@ -75,40 +114,91 @@ class EpisodeRecord:
 
     @property
     def predicted_costs(self) -> np.ndarray:
-        """`[T]`"""
-        return np.array([s.predicted_cost for s in self.steps])
+        """`[P]`"""
+        return np.array([p.predicted_cost for p in self.plans])
 
     @property
     def plan_times_s(self) -> np.ndarray:
-        """`[T]`"""
-        return np.array([s.plan_time_s for s in self.steps])
+        """`[P]`"""
+        return np.array([p.plan_time_s for p in self.plans])
 
     @property
     def total_reward(self) -> float:
         return float(sum(s.reward for s in self.steps))
 
 
-class MPCController:
-    """Replans every step; `act(obs, goal)` returns the first action of the new best plan.
+@dataclass
+class PlanEvent:
+    """What hooks see of a plan: its record, the latest observation it was planned from, the
+    model's state and the goal."""
 
-    model: WorldModel; cost: Cost; planner: Planner (its horizon sets H); spec: the action spec
-    (used for the warm-start shift; defaults to `planner.spec`); context: how many recent
-    observations `model.observe` receives; warm_start: shift the previous plan into the next one.
+    record: PlanRecord
+    obs: Observation
+    state: State
+    goal: Goal
+
+
+@dataclass
+class StepEvent:
+    """What hooks see of a real step: its record and the observation after it; `index` counts real
+    steps from 0."""
+
+    index: int
+    record: StepRecord
+    obs: Observation
+
+
+class Hook:
+    """Called by `run_episode`, in this order: `on_reset`, then per plan `on_plan`, `on_step` for
+    each real step of it, `on_executed`, and finally `on_end`. Subclass and override what you need
+    (the defaults do nothing). Hooks may read ground truth (`info`); world models never get it."""
+
+    def on_reset(self, obs: Observation, info: dict, goal: Goal) -> None:
+        """After `env.reset`; `goal` is the first plan's goal."""
+
+    def on_plan(self, event: PlanEvent) -> None:
+        """After planning, before any of the plan's actions runs."""
+
+    def on_step(self, event: StepEvent) -> None:
+        """After each real `env.step`."""
+
+    def on_executed(self, event: PlanEvent) -> None:
+        """After the plan's actions ran (`event.record.executed`), before the next plan."""
+
+    def on_end(self, record: EpisodeRecord) -> None:
+        """After the last step."""
+
+
+# ---- controller --------------------------------------------------------------------------------
+class MPCController:
+    """Replans from its observation history; `plan(goal)` returns the new plan's record.
+
+    model: WorldModel; cost: Cost; planner: Planner (its horizon sets H, its spec the warm-start
+    shift); context: how many recent observations `model.observe` receives; warm_start: shift the
+    previous plan into the next one.
     """
 
-    def __init__(self, model: WorldModel, cost: Cost, planner: Planner, spec: ActionSpec | None = None,
-                 context: int = 1, warm_start: bool = True) -> None:
+    def __init__(self, model: WorldModel, cost: Cost, planner: Planner, context: int = 1,
+                 warm_start: bool = True) -> None:
+        if context < 1:
+            raise ConfigError(f"controller context must be >= 1, got {context}")
         self.model, self.cost, self.planner = model, cost, planner
-        self.spec = spec if spec is not None else planner.spec
         self.context = context
         self.use_warm_start = warm_start
         self.reset()
+
+    @property
+    def spec(self) -> ActionSpec:
+        return self.planner.spec
 
     def reset(self) -> None:
         """Forget the observation history and the previous plan."""
         self.history: deque = deque(maxlen=self.context)
         self.previous_plan: Tensor | None = None
-        self.steps: list[StepRecord] = []
+
+    def observe(self, obs: Observation) -> None:
+        """Adds a real observation to the context (oldest dropped)."""
+        self.history.append(obs)
 
     def objective(self, state: State, goal: Goal) -> Callable[[Tensor], Tensor]:
         """`actions [B,H,A] -> costs [B]` for the model's predictions from `state`."""
@@ -120,39 +210,171 @@ class MPCController:
             return None
         return shift_plan(self.previous_plan, self.spec)
 
-    def act(self, obs: Observation, goal: Goal) -> np.ndarray:
-        """Plans from `obs` towards `goal` and returns the first action `[A]` (float32)."""
-        self.history.append(obs)
+    def plan(self, goal: Goal, step: int = 0) -> tuple[PlanRecord, State]:
+        """Plans from the observation history towards `goal`; returns the plan's record (made at
+        real step `step`) and the model state it was planned from."""
+        if not self.history:
+            raise ConfigError("the controller has no observation yet: observe(obs) before plan(goal)")
         start = time.perf_counter()
         state = self.model.observe(list(self.history))
-        objective = self.objective(state, goal)
-        plan = self.planner.plan(objective, self.warm_start())
+        plan = self.planner.plan(self.objective(state, goal), self.warm_start())
         elapsed = time.perf_counter() - start
-        predicted = getattr(self.planner, "last_cost", float("nan"))
-        if not np.isfinite(predicted):
-            with torch.no_grad():
-                predicted = float(objective(plan[None])[0])
         self.previous_plan = plan
-        action = plan[0].detach().cpu().numpy().astype(np.float32)
-        self.steps.append(StepRecord(plan=plan.detach().cpu(), action=action, predicted_cost=float(predicted),
-                                     plan_time_s=elapsed))
-        return action
+        record = PlanRecord(step, plan.detach().cpu(), float(self.planner.last_cost), elapsed,
+                            np.zeros((0, self.spec.size), np.float32))
+        return record, state
 
-    def run_episode(self, env, goal: Goal | None = None, max_steps: int = 100, seed: int | None = None,
-                    options: dict | None = None, goal_fn: Callable[[int, dict], Goal] | None = None) -> EpisodeRecord:
-        """Runs one episode in a Gymnasium `env` until termination, truncation or `max_steps`.
+    def act(self, obs: Observation, goal: Goal) -> np.ndarray:
+        """Observes `obs`, plans towards `goal` and returns the plan's first action `[A]` (float32)."""
+        self.observe(obs)
+        record, _ = self.plan(goal)
+        return first_action(record)
 
-        The goal is `goal`, or `goal_fn(step, info)` when given (e.g. a tracking reference window).
-        """
-        self.reset()
-        obs, info = env.reset(seed=seed, options=options)
-        success = bool(info.get("success", False))
-        for step in range(max_steps):
-            g = goal_fn(step, info) if goal_fn is not None else goal
-            action = self.act(obs, g)
+
+def first_action(record: PlanRecord) -> np.ndarray:
+    """The action `[A]` float32 a plan executes first."""
+    return record.plan[0].numpy().astype(np.float32)
+
+
+# ---- the episode runner ------------------------------------------------------------------------
+def run_episode(env, controller: MPCController, goal: Goal | None = None, steps: int = 100, *, repeat: int = 1,
+                hooks: Iterable[Hook] = (), seed: int | None = None, options: dict | None = None,
+                goal_fn: Callable[[int], Goal] | None = None) -> EpisodeRecord:
+    """Runs `controller` in the Gymnasium `env` for at most `steps` real steps (fewer if the env
+    terminates or truncates) and returns the record.
+
+    env.reset(seed, options) starts the episode. Each plan's first action is executed `repeat` real
+    steps (Visual Foresight's action blocks; the planner's horizon counts blocks), and every
+    observation in between joins the controller's context. The goal is `goal`, or `goal_fn(t)` for
+    the plan made after `t` real steps (e.g. a tracking reference window). Hooks see every plan and
+    every step (see `Hook`).
+    """
+    if repeat < 1 or steps < 1:
+        raise ConfigError(f"run_episode needs steps >= 1 and repeat >= 1, got {steps} and {repeat}")
+    hooks = list(hooks)
+    controller.reset()
+    obs, info = env.reset(seed=seed, options=options)
+    initial_info = dict(info)
+    goal_at = goal_fn if goal_fn is not None else (lambda t: goal)
+    for h in hooks:
+        h.on_reset(obs, initial_info, goal_at(0))
+    plans: list[PlanRecord] = []
+    records: list[StepRecord] = []
+    success, done = bool(info.get("success", False)), False
+    while len(records) < steps and not done:
+        g = goal_at(len(records))
+        controller.observe(obs)
+        plan, state = controller.plan(g, step=len(records))
+        plans.append(plan)
+        event = PlanEvent(plan, obs, state, g)
+        for h in hooks:
+            h.on_plan(event)
+        action, executed = first_action(plan), []
+        for k in range(min(repeat, steps - len(records))):
+            if k > 0:
+                controller.observe(obs)  # the intermediate observations of a block are context too
             obs, reward, terminated, truncated, info = env.step(action)
-            self.steps[-1].reward, self.steps[-1].info = float(reward), dict(info)
+            executed.append(action)
+            step = StepRecord(action, float(reward), bool(terminated), bool(truncated), dict(info))
+            records.append(step)
+            for h in hooks:
+                h.on_step(StepEvent(len(records) - 1, step, obs))
             success = bool(info.get("success", terminated))
             if terminated or truncated:
+                done = True
                 break
-        return EpisodeRecord(steps=list(self.steps), success=success, final_info=dict(info))
+        plan.executed = np.stack(executed)
+        for h in hooks:
+            h.on_executed(event)
+    record = EpisodeRecord(plans, records, success, initial_info, dict(info))
+    for h in hooks:
+        h.on_end(record)
+    return record
+
+
+class FrameRecorder(Hook):
+    """Keeps `frame(obs)` of the first and of every later real observation (e.g. the first camera's
+    RGB image, `lambda obs: obs["rgb"]["top"]`)."""
+
+    def __init__(self, frame: Callable[[Observation], np.ndarray]) -> None:
+        self.frame, self.frames = frame, []
+
+    def on_reset(self, obs, info, goal) -> None:
+        self.frames = [self.frame(obs)]
+
+    def on_step(self, event: StepEvent) -> None:
+        self.frames.append(self.frame(event.obs))
+
+
+# ---- many episodes on Ray workers ----------------------------------------------------------------
+J = TypeVar("J")
+R = TypeVar("R")
+
+
+class _Worker:
+    """One Ray actor: builds its runner once (env, models loaded from checkpoint paths) and runs jobs
+    with one intra-op torch thread."""
+
+    def __init__(self, make_runner: Callable[[], Callable]) -> None:
+        torch.set_num_threads(1)
+        self.runner = make_runner()
+
+    def run(self, index: int, job):
+        return index, self.runner(job)
+
+
+def parallel_map(make_runner: Callable[[], Callable[[J], R]], jobs: Sequence[J], workers: int = 1,
+                 ray_address: str | None = None, progress: str | None = None, gpus_per_worker: float = 0.0
+                 ) -> list[R]:
+    """`[runner(job) for job in jobs]`, where each worker builds `runner = make_runner()` once.
+
+    workers 1 (and no ray_address): in this process. Otherwise `workers` Ray actors (one CPU and one
+    torch thread each; `ray_address` connects to a cluster), as `vismpc collect` does; results come
+    back in job order. `make_runner` is pickled (cloudpickle): give it checkpoint paths, not loaded
+    models, so each worker loads its own. Results must depend on the job only (seed planners from the
+    job's index) to be independent of the worker count. `progress`: a tqdm label, or None.
+    """
+    from tqdm import tqdm
+
+    jobs = list(jobs)
+    if workers < 1:
+        raise ConfigError(f"need workers >= 1, got {workers}")
+    bar = tqdm(total=len(jobs), desc=progress, unit="ep", disable=progress is None, dynamic_ncols=True)
+    if workers == 1 and ray_address is None:
+        runner, out = make_runner(), []
+        for job in jobs:
+            out.append(runner(job))
+            bar.update(1)
+        bar.close()
+        return out
+    import ray
+
+    if not ray.is_initialized():
+        env_vars = {"MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"), "LP_NUM_THREADS": "1", "OMP_NUM_THREADS": "1"}
+        if "PYOPENGL_PLATFORM" in os.environ:
+            env_vars["PYOPENGL_PLATFORM"] = os.environ["PYOPENGL_PLATFORM"]
+        kwargs = {"address": ray_address} if ray_address else {"num_cpus": workers, "include_dashboard": False}
+        ray.init(**kwargs, log_to_driver=False, configure_logging=False, runtime_env={"env_vars": env_vars})
+    workers = max(1, min(workers, len(jobs), int(ray.cluster_resources().get("CPU", workers))))
+    actor_cls = ray.remote(num_cpus=1, num_gpus=gpus_per_worker)(_Worker)
+    actors = [actor_cls.remote(make_runner) for _ in range(workers)]
+    results: dict[int, R] = {}
+    pending: dict = {}
+    queue = list(enumerate(jobs))
+    free = list(actors)
+    try:
+        while len(results) < len(jobs):
+            while free and queue:
+                actor = free.pop()
+                pending[actor.run.remote(*queue.pop(0))] = actor
+            ready, _ = ray.wait(list(pending), num_returns=1)
+            for ref in ready:
+                free.append(pending.pop(ref))
+                index, result = ray.get(ref)
+                results[index] = result
+                bar.update(1)
+    finally:
+        bar.close()
+        for actor in actors:
+            ray.kill(actor)
+    return [results[i] for i in range(len(jobs))]

@@ -10,6 +10,8 @@ from typing import Protocol
 
 from torch import Tensor
 
+from vismpc.actions import ActionSpec
+
 from vismpc.planning.cem import CEMConfig, CEMPlanner
 from vismpc.planning.common import PlannerBase, make_generator, shift_plan
 from vismpc.planning.mppi import MPPIConfig, MPPIPlanner
@@ -22,9 +24,13 @@ from vismpc.planning.shooting import (
 
 
 class Planner(Protocol):
-    """Anything with `plan(objective, warm_start) -> best [H,A]`."""
+    """What the MPC controller needs of a planner: its action spec (bounds; the warm-start shift
+    appends its neutral action), its horizon H, `plan(objective, warm_start) -> best [H,A]`, and
+    `last_cost`, the objective's value of the plan the last `plan` call returned."""
 
+    spec: ActionSpec
     horizon: int
+    last_cost: float
 
     def plan(self, objective: Callable[[Tensor], Tensor], warm_start: Tensor | None = None) -> Tensor: ...
 

@@ -48,7 +48,7 @@ class PlannerBase:
         self.half_range = (self.high - self.low) / 2  # [C]
         self.centre = spec.centre(self.device)  # [A]
         self.values, self.valid = spec.choices(self.device)  # [D,V]
-        self.last_cost: float = float("nan")
+        self.last_cost: float = float("nan")  # the objective's value of the plan `plan` last returned
         self._best_cost: Tensor | None = None
         self._best_plan: Tensor | None = None
 

@@ -3,8 +3,10 @@ the `WorldModel` protocol, plus the latent L2 cost of Keypoints into the Future 
 
 `observe(obs_history)` encodes the last l+1 observations to latents z (keypoints through the
 latent map, then the pusher x-y from `obs["robot"]`); `rollout(state, actions [B,H,2])` simulates
-all samples at once. The ground-truth 3-D encoder reads the simulator's fixed object points from
-`obs["info"]` (the evaluation loop puts the env info there; evaluation baseline only).
+all samples at once. The ground-truth 3-D encoder (the GT-3D baseline) reads the simulator's fixed
+object points from `obs["ground_truth"]["object_points"]`, which only the
+`vismpc.envs.wrappers.GroundTruthPoints` wrapper adds; no other encoder gets that wrapper.
+`KeypointWorldModel` is a `vismpc.control.GoalConditionedWorldModel` (goal images, latent L2).
 """
 
 from __future__ import annotations
@@ -19,8 +21,8 @@ import torch
 from torch import Tensor, nn
 
 from vismpc.costs import latent_l2
-from vismpc.errors import ConfigError
 from vismpc.device import precision_dtype
+from vismpc.errors import ConfigError
 from vismpc.methods.keypoints.dynamics import PUSHER_DIM, KeypointDynamics, load_dynamics, make_latent, split_latent
 
 
@@ -31,17 +33,18 @@ class KeypointEncoder(Protocol):
 
 @dataclass
 class GroundTruthPointsEncoder:
-    """GT-3D baseline: the simulator's 4 fixed world points of object `obj`, `obs["info"]
-    ["object_points"][obj]` -> `[4,3]`. Ground truth: for the evaluation baseline only."""
+    """GT-3D baseline: the simulator's 4 fixed world points of object `obj`,
+    `obs["ground_truth"]["object_points"][obj]` -> `[4,3]` (added by the `GroundTruthPoints` env
+    wrapper). Ground truth: for this evaluation baseline only."""
 
     obj: int = 0
 
     def __call__(self, obs: dict) -> Tensor:
-        info = obs.get("info") if isinstance(obs, dict) else None
-        if info is None or "object_points" not in info:
-            raise ConfigError("the GT-3D encoder needs the env info in obs['info'] (object_points); "
-                              "run it through vismpc.evaluate.keypoints_push")
-        return torch.as_tensor(np.asarray(info["object_points"][self.obj]), dtype=torch.float32)
+        truth = obs.get("ground_truth", {}) if isinstance(obs, dict) else {}
+        if "object_points" not in truth:
+            raise ConfigError("the GT-3D encoder needs obs['ground_truth']['object_points']: wrap the env in "
+                              "vismpc.envs.wrappers.GroundTruthPoints")
+        return torch.as_tensor(np.asarray(truth["object_points"][self.obj]), dtype=torch.float32)
 
 
 @dataclass
@@ -112,7 +115,7 @@ class KeypointWorldModel:
 
     @classmethod
     def from_checkpoint(cls, path: str | Path, encoder: KeypointEncoder, precision: str = "fp32",
-                        device: str | torch.device = "cpu") -> "KeypointWorldModel":
+                        device: str | torch.device = "cpu") -> KeypointWorldModel:
         dynamics, latent_map, _, _ = load_dynamics(path, device)
         return cls(dynamics, latent_map, encoder, precision, device)
 
@@ -124,10 +127,11 @@ class KeypointWorldModel:
         return make_latent(self.latent_map(y), pusher)
 
     def encode_goal(self, obs: dict) -> Tensor:
-        """The goal latent z* `[dz]` (pusher part included; the cost decides its weight)."""
+        """The goal latent z* `[dz]` of a goal observation (pusher part included; the cost decides its weight)."""
         return self.encode(obs)
 
     def default_cost(self) -> KeypointLatentCost:
+        """Latent L2 to the goal latent, final step, object keypoints only (§9.2)."""
         return KeypointLatentCost()
 
     def observe(self, obs: Sequence[dict]) -> KeypointState:

@@ -4,7 +4,8 @@ images and designated-pixel distributions out (Visual Foresight §3-4).
 Pixel coordinates given to and returned from this adapter are in the observation image (e.g.
 64x64); the model may run at a smaller size, and `to_model`/`to_obs` convert (row, col) between
 the two. Designated pixels are tracked between real steps by "predictor propagation": after an
-executed action the distribution becomes the model's one-step-ahead prediction of it (§8.2).
+executed action the distribution becomes the model's one-step-ahead prediction of it (§8.2); in
+closed loop the `DesignatedPixelPropagation` hook does this after each plan's actions ran.
 """
 
 from __future__ import annotations
@@ -16,6 +17,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from vismpc.control import Hook, PlanEvent
 from vismpc.errors import ConfigError
 from vismpc.methods.video.model import VideoPredictor, resize_images
 from vismpc.nn.warp import expected_position, point_distribution
@@ -112,7 +114,8 @@ class VideoWorldModel:
             acts = torch.cat([state.past_actions.expand(b, -1, -1), part], dim=1)
             outs.append(self.model(state.context.expand(b, -1, -1, -1, -1), state.robot.expand(b, -1, -1), acts,
                                    dists=state.dists.expand(b, -1, -1, -1)))
-        return VideoPrediction(*(_cat([getattr(o, k) for o in outs]) for k in ("images", "pixel_dists", "robot", "masks")))
+        fields = ("images", "pixel_dists", "robot", "masks")
+        return VideoPrediction(*(_cat([getattr(o, k) for o in outs]) for k in fields))
 
     def advance(self, executed: Tensor, state: VideoState | None = None) -> None:
         """Predictor propagation: after executing `executed [n,A]` (real steps) from `state` (default
@@ -124,6 +127,18 @@ class VideoWorldModel:
         finally:
             self.repeat = repeat
         self.dists = pred.pixel_dists[0, -1]
+
+
+class DesignatedPixelPropagation(Hook):
+    """Runner hook (`vismpc.control.run_episode`): after each plan's actions ran on the real system,
+    moves the world model's designated-pixel distributions by its prediction of those actions from
+    the state the plan was made from (`VideoWorldModel.advance`), before the next plan observes."""
+
+    def __init__(self, world: VideoWorldModel) -> None:
+        self.world = world
+
+    def on_executed(self, event: PlanEvent) -> None:
+        self.world.advance(torch.as_tensor(event.record.executed), event.state)
 
 
 def _cat(parts: list[Tensor | None]) -> Tensor | None:
