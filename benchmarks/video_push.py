@@ -4,6 +4,10 @@ Run (after training a DNA and an SNA checkpoint on the benchmark scene, see the 
     python benchmarks/video_push.py --dna runs/video64/dna --sna runs/video64/sna --mode quick --workers 2
     python benchmarks/video_push.py --dna ... --sna ... --mode full --out results/video_push_full  # paper's CEM
 
+Every configuration of every row is one episode of `vismpc.control.run_episode`; `--workers N` runs
+them on N Ray actors (one torch thread each; `--ray-address` for a cluster), and the results do not
+depend on N.
+
 Measures, from the simulator's projected ground-truth object points, in pixels of the 64x64 camera
 image: pushing (final distance to goal and improvement; rows DNA + goal-point cost, DNA + expected
 distance, SNA + expected distance) and multi-objective with occlusion (improvement of the moved and
@@ -16,15 +20,14 @@ from __future__ import annotations
 import argparse
 import json
 import time
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, replace
-from multiprocessing import get_context
 from pathlib import Path
 
 import torch
 
-from vismpc.evaluate.video_push import QUICK, PlanSettings, run_suite
+from vismpc.evaluate.video_push import QUICK, PlanSettings, run_jobs, suite_jobs, summarize_suite
 from vismpc.methods.video.model import load_video_model
+from vismpc.viz import write_gif
 
 MODES = {"quick": (QUICK, 20, 8), "full": (PlanSettings(), 20, 8)}
 PUSH_ROWS = {"dna_goalpoint": ("dna", "goal_point"), "dna_expected": ("dna", "expected"),
@@ -101,15 +104,6 @@ def findings(res: dict) -> list[str]:
             f"(moved {fmt(sna)} vs {fmt(dna)} px; stationary {fmt(ss)} vs {fmt(sd)} px)."]
 
 
-def run_row(kind: str, checkpoint: str, n: int, settings: PlanSettings, seed: int, device: str, threads: int,
-            gif: str | None) -> dict:
-    """One table row in its own process (`threads` torch threads)."""
-    torch.manual_seed(seed)
-    torch.set_num_threads(threads)
-    print(f"{kind}: {Path(checkpoint).name} {settings.cost}", flush=True)
-    return run_suite(kind, checkpoint, n, settings, seed, device, gif=gif)
-
-
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--dna", required=True)
@@ -118,25 +112,30 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--out", default="results/video_push")
-    ap.add_argument("--threads", type=int, default=1, help="torch CPU threads per worker (1 is fastest on a busy machine)")
+    ap.add_argument("--threads", type=int, default=1, help="torch CPU threads with --workers 1 (Ray workers use 1)")
     ap.add_argument("--gifs", default=None, help="folder for a GIF of each row's first configuration "
                     "(real image | prediction of the chosen plan | designated-pixel heatmaps)")
-    ap.add_argument("--workers", type=int, default=1, help="rows run in parallel processes (one per CPU core)")
+    ap.add_argument("--workers", type=int, default=1, help="Ray workers for the episodes (1: in this process)")
+    ap.add_argument("--ray-address", default=None, help="run the workers on this Ray cluster")
     args = ap.parse_args()
     settings, n_push, n_multi = MODES[args.mode]
     settings = replace(settings, seed=args.seed)
     ckpt = {"dna": args.dna, "sna": args.sna}
-    jobs = [("pushing", name, model, cost) for name, (model, cost) in PUSH_ROWS.items()]
-    jobs += [("multi", model, model, "expected") for model in ("dna", "sna")]
+    rows = [("pushing", name, model, cost) for name, (model, cost) in PUSH_ROWS.items()]
+    rows += [("multi", model, model, "expected") for model in ("dna", "sna")]
+    jobs = [suite_jobs(kind, ckpt[model], {"pushing": n_push, "multi": n_multi}[kind], replace(settings, cost=cost),
+                       args.seed, gif=args.gifs is not None) for kind, name, model, cost in rows]
+    torch.set_num_threads(args.threads)
     start = time.perf_counter()
-    with ProcessPoolExecutor(args.workers, mp_context=get_context("spawn")) as pool:
-        futures = [pool.submit(run_row, kind, ckpt[model], {"pushing": n_push, "multi": n_multi}[kind],
-                               replace(settings, cost=cost), args.seed, args.device, args.threads,
-                               args.gifs and str(Path(args.gifs) / f"{kind}_{name}.gif"))
-                   for kind, name, model, cost in jobs]
-        done = [f.result() for f in futures]
-    push_rows = {name: r for (kind, name, *_), r in zip(jobs, done) if kind == "pushing"}
-    multi_rows = {name: r for (kind, name, *_), r in zip(jobs, done) if kind == "multi"}
+    results = run_jobs([j for row in jobs for j in row], args.device, args.workers, args.ray_address)
+    done, k = [], 0
+    for (kind, name, *_), row in zip(rows, jobs, strict=True):
+        part, k = results[k:k + len(row)], k + len(row)
+        if args.gifs:
+            write_gif(Path(args.gifs) / f"{kind}_{name}.gif", part[0].frames, fps=4)
+        done.append(summarize_suite(kind, part))
+    push_rows = {name: r for (kind, name, *_), r in zip(rows, done, strict=True) if kind == "pushing"}
+    multi_rows = {name: r for (kind, name, *_), r in zip(rows, done, strict=True) if kind == "multi"}
     res = {"mode": args.mode, "seed": args.seed, "wall_s": round(time.perf_counter() - start, 1),
            "device": args.device, "workers": args.workers, "settings": asdict(settings),
            "pushing": {"n": n_push, "rows": push_rows}, "multi_objective": {"n": n_multi, "rows": multi_rows},

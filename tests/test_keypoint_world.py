@@ -10,11 +10,14 @@ from vismpc.methods.keypoints.world import (
     KeypointPrediction,
     KeypointWorldModel,
 )
+from vismpc.planning import MPPIConfig
 
 
 def gt_obs(points, pusher):
-    """A minimal observation: the robot state and the env info the GT-3D encoder reads."""
-    return {"robot": np.array([*pusher, 0.0, 0.0], np.float32), "info": {"object_points": np.asarray(points)[None]}}
+    """A minimal observation: the robot state and the ground truth the GT-3D encoder reads (as the
+    GroundTruthPoints wrapper adds it)."""
+    return {"robot": np.array([*pusher, 0.0, 0.0], np.float32),
+            "ground_truth": {"object_points": np.asarray(points)[None]}}
 
 
 def small_model(precision="fp32", seed=0):
@@ -23,11 +26,11 @@ def small_model(precision="fp32", seed=0):
     return KeypointWorldModel(dyn, WeightedKeypoints(4), GroundTruthPointsEncoder(), precision=precision)
 
 
-def test_gt_encoder_reads_info_and_fails_clearly():
+def test_gt_encoder_reads_the_ground_truth_key_and_fails_clearly_without_it():
     pts = np.arange(12, dtype=np.float32).reshape(4, 3)
     assert torch.equal(GroundTruthPointsEncoder()(gt_obs(pts, (0, 0))), torch.as_tensor(pts))
-    with pytest.raises(ConfigError, match="obs\\['info'\\]"):
-        GroundTruthPointsEncoder()({"robot": np.zeros(4)})
+    with pytest.raises(ConfigError, match="GroundTruthPoints"):
+        GroundTruthPointsEncoder()({"robot": np.zeros(4), "info": {"object_points": pts[None]}})
 
 
 def test_observe_pads_history_and_rollout_is_batched():
@@ -79,34 +82,87 @@ def test_latent_cost_weights_pusher():
     assert torch.allclose(both, torch.tensor([3 * 0.5 * 2**0.5, 0.09]), atol=1e-5)
 
 
-def test_observe_env_matches_the_env_observation():
+def test_reset_to_state_observes_the_restored_state_and_ground_truth_is_opt_in():
     from vismpc.envs import make_env
-    from vismpc.evaluate.keypoints_push import observe_env
+    from vismpc.envs.wrappers import GroundTruthPoints, ResetToState
 
-    env = make_env("top-down", height=16, width=16)
-    obs, info = env.reset(seed=3)
-    mine = observe_env(env)
+    base = make_env("top-down", height=16, width=16)
+    obs, info = base.reset(seed=3)
+    state = base.get_state()
+    base.reset(seed=4)  # somewhere else
+    env = ResetToState(base)
+    mine, mine_info = env.reset(options={"state": state})
+    assert set(mine) == set(obs) == {"rgb", "depth", "robot"}
     assert np.array_equal(mine["robot"], obs["robot"]) and np.array_equal(mine["rgb"]["top"], obs["rgb"]["top"])
-    assert np.allclose(mine["info"]["object_points"], info["object_points"])
-    env.close()
+    assert np.allclose(mine["depth"]["top"], obs["depth"]["top"])
+    assert np.allclose(mine_info["object_points"], info["object_points"])
+    gt_env = GroundTruthPoints(env)
+    gt, _ = gt_env.reset(options={"state": state})
+    assert np.allclose(gt["ground_truth"]["object_points"], info["object_points"])
+    after, *_ = gt_env.step(np.array([0.2, 0.0], np.float32))
+    assert np.allclose(after["ground_truth"]["object_points"], base.object_points())
+    assert gt_env.observation_space["ground_truth"]["object_points"].shape == (1, 4, 3)
+    base.close()
+
+
+class SpyEncoder:
+    """A keypoint encoder that records the keys of every observation it is given."""
+
+    def __init__(self, inner=None):
+        self.keys, self.inner = set(), inner
+
+    def __call__(self, obs):
+        self.keys |= set(obs)
+        return self.inner(obs) if self.inner else torch.as_tensor(obs["rgb"]["top"][:4, :3, 0] / 255.0)
+
+
+class SpyFactory:
+    """WorldModelFactory of a random keypoint model with a SpyEncoder (GT-3D's encoder inside when
+    `ground_truth`)."""
+
+    def __init__(self, ground_truth):
+        self.ground_truth, self.models = ground_truth, []
+
+    def __call__(self, env):
+        torch.manual_seed(0)
+        inner = GroundTruthPointsEncoder() if self.ground_truth else None
+        model = KeypointWorldModel(KeypointDynamics(4, hidden=(8, 8), history=1), WeightedKeypoints(4),
+                                   SpyEncoder(inner))
+        self.models.append(model)
+        return model
+
+
+def test_world_models_never_see_ground_truth_but_gt3d_gets_it_through_its_wrapper():
+    from vismpc.evaluate.keypoints_push import evaluate_method
+
+    small, planner = {"height": 16, "width": 16}, MPPIConfig(samples=16, iterations=1, horizon=2)
+    learned = SpyFactory(ground_truth=False)
+    (r,) = evaluate_method("top-down", learned, [0], 3, planner, env_overrides=small, task_start="reset")
+    assert learned.models[0].encoder.keys == {"rgb", "depth", "robot"}  # no info, no ground truth
+    assert len(r.step_errors) == 3  # the evaluation still scores with the simulator's poses
+    gt3d = SpyFactory(ground_truth=True)
+    (g,) = evaluate_method("top-down", gt3d, [0], 3, planner, env_overrides=small, task_start="reset")
+    assert gt3d.models[0].encoder.keys == {"rgb", "depth", "robot", "ground_truth"}
+    assert g.init_error == r.init_error and len(g.step_errors) == 3
 
 
 def test_gt3d_end_to_end_reduces_pose_error(tmp_path):
     """Collect a tiny dataset, train GT-3D dynamics briefly, and push the box towards an easy goal."""
     from vismpc.data.collect import collect
     from vismpc.evaluate.keypoints_push import evaluate_method, gt3d_factory, summarize
-    from vismpc.methods.keypoints.dynamics import DynamicsConfig, gt3d_arrays, save_dynamics, train_dynamics
+    from vismpc.methods.keypoints.dynamics import DynamicsConfig, DynamicsTraining, gt3d_arrays, train_dynamics
     from vismpc.planning import MPPIConfig
+    from vismpc.train import TrainConfig
 
     small = {"height": 16, "width": 16}
     store = collect("top-down", tmp_path / "d.zarr", episodes=30, length=20, env_overrides=small, progress=False)
     data = gt3d_arrays(store)
     assert data.keypoints.shape == (600, 4, 3)
-    cfg = DynamicsConfig(hidden=(128, 128), horizon=5, epochs=30, lr=1e-3, batch_size=64, device="cpu", relative=True)
-    model, latent_map, metrics = train_dynamics(data.keypoints, data.pusher, data.actions, data.episode_ends,
-                                                None, cfg, progress=False)
-    assert metrics["best_val_loss"] < metrics["history"][0]["val_loss"] / 3
-    path = save_dynamics(tmp_path / "gt3d", model, latent_map, cfg)
+    cfg = DynamicsTraining(DynamicsConfig(hidden=(128, 128), horizon=5, relative=True),
+                           TrainConfig(epochs=30, lr=1e-3, batch_size=64, device="cpu"))
+    result = train_dynamics(data, tmp_path / "gt3d", cfg, progress=False)
+    assert result.metrics["val_loss"] < result.meta["training"]["history"][0]["val_loss"] / 3
+    path = result.path
     planner = MPPIConfig(samples=200, iterations=2, horizon=5)
     results = evaluate_method("top-down", gt3d_factory(path), [2], 15, planner, seed=0, env_overrides=small,
                               record_frames=True, task_start="reset")  # an easy task: a short push

@@ -1,44 +1,84 @@
 import json
 
 import numpy as np
+import pytest
 
 from vismpc.data.collect import collect
 from vismpc.envs.tabletop import quat_to_mat
 from vismpc.evaluate.keypoints_push import evaluate_method, tracking_error_cm
-from vismpc.evaluate.keypoints_suite import ALL_METHODS, KeypointsPushSuite, markdown_table, read_reports, \
-    selected_keypoints, train_method, world_model_factory, write_reports
-from vismpc.methods.keypoints.descriptors import DescriptorNetConfig, DescriptorTrainConfig, load_descriptor_net, \
-    train_descriptors
-from vismpc.methods.keypoints.dynamics import DynamicsConfig
+from vismpc.evaluate.keypoints_suite import (
+    ALL_METHODS,
+    KeypointsPushSuite,
+    markdown_table,
+    read_reports,
+    world_model_factory,
+    write_reports,
+)
+from vismpc.methods.keypoints.descriptors import PRESETS as DESCRIPTOR_PRESETS
+from vismpc.methods.keypoints.descriptors import load_descriptor_net, train_descriptors
+from vismpc.methods.keypoints.dynamics import DynamicsConfig, DynamicsTraining
 from vismpc.methods.keypoints.keypoint_sets import KeypointSetConfig
+from vismpc.methods.keypoints.training import selected_keypoints, train_keypoint_method
 from vismpc.planning import MPPIConfig
+from vismpc.train import TrainConfig
 
 SMALL = {"height": 32, "width": 32}
 
 
-def test_tiny_end_to_end_sds_reduces_pose_error(tmp_path):
-    """collect -> train descriptors -> SDS keypoints -> train dynamics -> MPPI: the box gets closer."""
+@pytest.fixture(scope="module")
+def tiny_models(tmp_path_factory):
+    """collect -> train descriptors -> SDS keypoints -> train SDS and GT-3D dynamics, all tiny."""
+    tmp_path = tmp_path_factory.mktemp("kp")
     store = collect("top-down", tmp_path / "d.zarr", episodes=30, length=20, env_overrides=SMALL, progress=False)
-    train_descriptors(tmp_path / "d.zarr", tmp_path / "desc", DescriptorNetConfig.small(),
-                      DescriptorTrainConfig(steps=150, eval_every=50, val_pairs=32, device="cpu"), progress=False)
+    desc = DESCRIPTOR_PRESETS.make("small", {"train.steps": 150, "train.eval_every": 50, "loss.val_pairs": 32,
+                                             "train.device": "cpu"})
+    train_descriptors(tmp_path / "d.zarr", tmp_path / "desc", desc, progress=False)
     net, cfg = load_descriptor_net(tmp_path / "desc")
     kp_cfg = KeypointSetConfig(n_candidates=60, n_spatial=5, min_separation_px=2.0, confidence_images=50)
-    dyn_cfg = DynamicsConfig(hidden=(128, 128), horizon=5, epochs=30, lr=1e-3, batch_size=64, device="cpu")
-    paths = train_method(store, "SDS", tmp_path / "models" / "SDS", dyn_cfg, net, cfg["train"]["eta"], kp_cfg,
-                         progress=False)
+    dyn = DynamicsTraining(DynamicsConfig(hidden=(128, 128), horizon=5),
+                           TrainConfig(epochs=30, lr=1e-3, batch_size=64, device="cpu"))
+    paths = {m: train_keypoint_method(store, m, tmp_path / "models" / m, dyn, net, cfg["loss"]["eta"], kp_cfg,
+                                      progress=False) for m in ("SDS", "GT-3D")}
+    return {"store": store, "net": net, "eta": cfg["loss"]["eta"], "kp_cfg": kp_cfg, "paths": paths,
+            "descriptors": tmp_path / "desc", "models": tmp_path / "models"}
+
+
+def test_tiny_end_to_end_sds_reduces_pose_error(tiny_models):
+    """collect -> train descriptors -> SDS keypoints -> train dynamics -> MPPI: the box gets closer."""
+    store, net, eta, kp_cfg = (tiny_models[k] for k in ("store", "net", "eta", "kp_cfg"))
     # the SDS selection is cached and shared with WSDS
-    ref, kp = selected_keypoints(store, net, "WSDS", cfg["train"]["eta"], kp_cfg, None, tmp_path / "models")
+    ref, kp = selected_keypoints(store, net, "WSDS", eta, kp_cfg, None, tiny_models["models"])
     assert kp.shape == (store.n_steps, len(ref.descriptors), 3) and len(ref.descriptors) == 5
     # keypoints track the box: their mean follows the ground-truth object centre
     centre = store.array("object_pose")[:, 0, :2]
     assert np.median(np.linalg.norm(kp[..., :2].mean(1) - centre, axis=1)) < 0.05
 
     suite = KeypointsPushSuite(precision="fp32")
-    factory = world_model_factory(suite, "SDS", paths, net)
+    factory = world_model_factory(suite, "SDS", tiny_models["paths"]["SDS"], tiny_models["descriptors"])
+    assert not factory.ground_truth
     planner = MPPIConfig(samples=200, iterations=2, horizon=5)
     (r,) = evaluate_method("top-down", factory, [4], 15, planner, seed=0, env_overrides=SMALL,
                            task_start="reset")  # an easy task
     assert r.final_error[0] < 0.85 * r.init_error[0], (r.init_error, r.final_error)
+
+
+def test_evaluation_figures_do_not_depend_on_the_number_of_ray_workers(tiny_models):
+    """Each worker loads the models from their checkpoints; task i's planner is seeded (seed, i)."""
+    import ray
+
+    started = not ray.is_initialized()
+    suite = KeypointsPushSuite(precision="fp32", device="cpu")
+    planner = MPPIConfig(samples=64, iterations=2, horizon=4)
+    factory = world_model_factory(suite, "SDS", tiny_models["paths"]["SDS"], tiny_models["descriptors"])
+    try:
+        runs = [evaluate_method("top-down", factory, [4, 5, 6], 4, planner, seed=1, env_overrides=SMALL,
+                                task_start="reset", gifs=1, workers=w) for w in (1, 2)]
+    finally:
+        if started:
+            ray.shutdown()
+    one, two = ([r.to_dict() | {"plan_time_s": 0.0} for r in run] for run in runs)
+    assert one == two and len({r["seed"] for r in one}) == 3
+    assert np.array_equal(runs[0][0].overlay, runs[1][0].overlay) and runs[1][1].overlay is None
 
 
 def fake_report(task="top-down", pos=1.0):

@@ -4,9 +4,17 @@ import numpy as np
 import pytest
 import torch
 
+from vismpc.api import plan_clicked_task
+from vismpc.control import Hook
 from vismpc.errors import ConfigError
-from vismpc.evaluate.video_push import (PlanSettings, make_benchmark_env, object_pixels, plan_one_task, run_task,
-                                        sample_multi_task, sample_pushing_task)
+from vismpc.evaluate.video_push import (
+    PlanSettings,
+    make_benchmark_env,
+    object_pixels,
+    run_task,
+    sample_multi_task,
+    sample_pushing_task,
+)
 from vismpc.methods.video.model import VideoConfig, VideoPredictor
 from vismpc.methods.video.world import VideoWorldModel
 
@@ -46,6 +54,19 @@ def test_multi_task_goal_lies_past_the_stationary_object(env):
     assert np.dot(a - b, task.goals[0] - b) < 0  # the moved object's goal is on the obstacle's far side
 
 
+class Beliefs(Hook):
+    """Records the world model's designated-pixel mean at every plan."""
+
+    def __init__(self, world):
+        self.world, self.means, self.steps = world, [], 0
+
+    def on_plan(self, event):
+        self.means.append(self.world.designated_mean().numpy())
+
+    def on_step(self, event):
+        self.steps += 1
+
+
 def test_tiny_closed_loop_plan_moves_designated_pixel_to_goal(env):
     torch.manual_seed(0)
     model = ActionFlow(VideoConfig(model="dna", height=16, width=16, channels=(2, 4), context=1))
@@ -54,16 +75,29 @@ def test_tiny_closed_loop_plan_moves_designated_pixel_to_goal(env):
     settings = PlanSettings(population=32, elites=4, iterations=2, blocks=2, repeat=2, plans=3)
     world.set_designated(task.designated)
     start = np.linalg.norm(world.designated_mean().numpy() - task.goals, axis=1)[0]
-    result = run_task(env, task, world, settings, record=True)
+    beliefs = Beliefs(world)
+    result = run_task(env, task, world, settings, record=True, hooks=[beliefs])
     final = np.linalg.norm(world.designated_mean().numpy() - task.goals, axis=1)[0]
     assert final < 0.5 * start
     assert result.frames.shape[0] == 3 * 2 * 2 and result.frames.dtype == np.uint8
-    assert len(result.plan_times_s) == 3
+    assert len(result.plan_times_s) == 3 and beliefs.steps == 3 * 2
+    # the designated pixels are propagated after each executed block, before the next plan
+    assert all(np.linalg.norm(a - b) > 0.1 for a, b in zip(beliefs.means[:-1], beliefs.means[1:], strict=True))
 
 
-def test_plan_one_task_rejects_pixels_outside_the_image(tmp_path):
+def test_a_run_is_reproducible_and_starts_from_the_task_state(env):
+    model = ActionFlow(VideoConfig(model="dna", height=16, width=16, channels=(2, 4), context=2))
+    settings = PlanSettings(population=16, elites=4, iterations=1, blocks=2, repeat=2, plans=2)
+    task = sample_pushing_task(env, 1)
+    runs = [run_task(env, task, VideoWorldModel(model, repeat=2), settings) for _ in range(2)]
+    assert runs[0].final_dist_px == runs[1].final_dist_px and runs[0].tracking_error_px == runs[1].tracking_error_px
+    env.set_state(task.state)
+    assert np.allclose(runs[0].start_dist_px, np.linalg.norm(task.tracked_pixels(env) - task.goals, axis=1))
+
+
+def test_planning_a_clicked_task_rejects_pixels_outside_the_image(tmp_path):
     with pytest.raises(ConfigError, match="must lie in the"):
-        plan_one_task(tmp_path / "none", (70.0, 3.0), (10.0, 10.0), tmp_path / "x.gif")
+        plan_clicked_task(tmp_path / "none", (70.0, 3.0), (10.0, 10.0), tmp_path / "x.gif")
 
 
 def test_clicked_pixels_are_scored_with_their_object(env):
@@ -73,3 +107,24 @@ def test_clicked_pixels_are_scored_with_their_object(env):
     env.set_state(task.state)
     off = np.array([[1.5, -2.0]])
     assert np.allclose(replace(task, offsets=off).tracked_pixels(env), task.designated + off)
+
+
+def test_the_benchmark_suite_runs_from_a_checkpoint_and_writes_its_gif(tmp_path):
+    """The benchmark's path: a worker loads the model from its checkpoint, samples configuration i
+    of the suite and runs it through the episode runner; the first one's GIF panels are written."""
+    from vismpc.checkpoint import save_checkpoint
+    from vismpc.config import to_dict
+    from vismpc.evaluate.video_push import run_suite
+
+    torch.manual_seed(0)
+    cfg = VideoConfig(model="sna", height=16, width=16, channels=(2, 4), context=2)
+    save_checkpoint(tmp_path / "sna", VideoPredictor(cfg), {"model": to_dict(cfg)}, kind="video", meta={})
+    settings = PlanSettings(population=8, elites=2, iterations=1, blocks=2, repeat=2, plans=2)
+    out = run_suite("multi", tmp_path / "sna", 2, settings, progress=False, gif=tmp_path / "m.gif")
+    assert len(out["tasks"]) == 2 and len(out["tasks"][0]["final"]) == 2  # moved object and obstacle
+    assert {"moved_improvement_px", "stationary_improvement_px", "plan_time_s"} <= set(out)
+    import imageio.v3 as iio
+
+    assert iio.imread(tmp_path / "m.gif").shape[0] == 2 * 2 * 2  # plans x blocks x repeat panels
+    with pytest.raises(ConfigError, match="unknown suite"):
+        run_suite("juggling", tmp_path / "sna", 1, settings)

@@ -1,16 +1,14 @@
-"""GIFs of keypoint MPC episodes: current keypoints, goal keypoints and the planned pusher path,
-all projected from world-frame latents into the first camera image."""
+"""GIFs of keypoint MPC episodes, drawn by a runner hook while the episode runs: current keypoints,
+goal keypoints and the planned pusher path, all projected from world-frame latents into the first
+camera image."""
 
 from __future__ import annotations
 
 import numpy as np
 import torch
 
-from vismpc.control import MPCController
-from vismpc.envs import TabletopPushEnv
+from vismpc.control import Hook, PlanEvent, StepEvent
 from vismpc.envs.cameras import project
-from vismpc.envs.tasks import PushTask, pose_error
-from vismpc.evaluate.keypoints_push import observe_env
 from vismpc.methods.keypoints.dynamics import split_latent
 from vismpc.viz import upscale
 
@@ -47,37 +45,43 @@ def latent_pixels(latents: torch.Tensor, cam: dict, pusher_z: float = 0.034) -> 
     return kp_px, project(p3, K, T)[..., :2]
 
 
-def record_episode(env: TabletopPushEnv, model, controller: MPCController, task: PushTask, steps: int,
-                   scale: int = 4) -> tuple[np.ndarray, tuple[float, float]]:
-    """Runs MPC on `task` and returns annotated frames [T+1,H,W,3] and the final error (cm, deg).
+class KeypointOverlay(Hook):
+    """Runner hook drawing each plan's frame: the first camera's image (upscaled by `scale`) with the
+    goal keypoints (red rings), the current ones (blue) and the planned pusher path (yellow), plus
+    the final frame after the last step; `frames [P+1,H,W,3]` once the episode ended.
 
-    Red rings: goal keypoints; blue: current keypoints; yellow: the planned pusher path."""
-    cam = env.camera_params()[0]
-    env.set_state(task.goal_state)
-    goal = model.encode_goal(observe_env(env))
-    goal_kp, _ = latent_pixels(goal, cam)
-    env.set_state(task.init_state)
-    obs = observe_env(env)
-    controller.reset()
-    frames = []
+    model: the KeypointWorldModel being run (its state gives the current keypoints; its rollout of
+    the chosen plan, the pusher path); camera: that camera's parameters (`env.camera_params()[0]`).
+    """
 
-    def frame(o, plan_px=None):
-        img = upscale(np.asarray(o["rgb"][cam["name"]]), scale).copy()
-        cur_kp, _ = latent_pixels(model.encode(o), cam)
-        draw_marks(img, goal_kp, GOAL, scale, radius=2, ring=True)
-        draw_marks(img, cur_kp, CURRENT, scale, radius=1)
+    def __init__(self, model, camera: dict, scale: int = 4) -> None:
+        self.model, self.cam, self.scale = model, camera, scale
+        self._frames: list[np.ndarray] = []
+
+    @property
+    def frames(self) -> np.ndarray:
+        return np.stack(self._frames)
+
+    def on_reset(self, obs, info, goal) -> None:
+        self._frames, self._last = [], obs
+        self.goal_px, _ = latent_pixels(goal, self.cam)
+
+    def on_plan(self, event: PlanEvent) -> None:
+        pred = self.model.rollout(event.state, event.record.plan[None])
+        _, plan_px = latent_pixels(pred.latents[0], self.cam)
+        self._frames.append(self.frame(event.obs, event.state.history[-1], plan_px))
+
+    def on_step(self, event: StepEvent) -> None:
+        self._last = event.obs
+
+    def on_end(self, record) -> None:
+        self._frames.append(self.frame(self._last, self.model.encode(self._last)))
+
+    def frame(self, obs: dict, latent: torch.Tensor, plan_px: np.ndarray | None = None) -> np.ndarray:
+        img = upscale(np.asarray(obs["rgb"][self.cam["name"]]), self.scale).copy()
+        cur_kp, _ = latent_pixels(latent, self.cam)
+        draw_marks(img, self.goal_px, GOAL, self.scale, radius=2, ring=True)
+        draw_marks(img, cur_kp, CURRENT, self.scale, radius=1)
         if plan_px is not None:
-            draw_marks(img, plan_px, PLAN, scale, radius=0)
+            draw_marks(img, plan_px, PLAN, self.scale, radius=0)
         return img
-
-    error = task.displacement()
-    for _ in range(steps):
-        action = controller.act(obs, goal)
-        state = model.observe(list(controller.history))
-        _, plan_pusher = latent_pixels(model.rollout(state, controller.steps[-1].plan[None]).latents[0], cam)
-        frames.append(frame(obs, plan_pusher))
-        step_obs, _, _, _, info = env.step(action)
-        obs = {**step_obs, "info": info}
-        error = pose_error(info["object_pose"][0], task.goal_pose[0])
-    frames.append(frame(obs))
-    return np.stack(frames), error

@@ -1,11 +1,13 @@
 """Closed-loop evaluation of latent-goal pushing (Keypoints into the Future §9.2).
 
-For each task (an init/goal pair from `vismpc.envs.tasks.sample_task`) the env is put in the goal
-state to encode the goal latent, reset to the initial state, and MPC (MPPI by default, with the
-latent L2 cost) runs for `mpc_steps` real steps. Pose errors come from simulator ground truth.
-
-Observations passed to world models carry the env info under `obs["info"]`; only ground-truth
-baselines (GT-3D) may read it. Run the GT-3D baseline end to end with
+For each task (an init/goal pair from `vismpc.envs.tasks.sample_task`) the env is reset to the goal
+state to encode the goal latent from its observation, then `vismpc.control.run_episode` runs MPC
+(MPPI by default, with the model's latent L2 cost) for `mpc_steps` real steps from the initial
+state. Pose errors come from simulator ground truth in the env's info, which only the evaluation
+reads; world models get observations. The GT-3D baseline reads the simulator's object points
+through the `GroundTruthPoints` wrapper, which only it gets. Tasks can run on Ray workers
+(`workers`, `ray_address`); task i's planner is seeded with `seed + i`, so the results do not
+depend on the worker count. Run the GT-3D baseline end to end with
 `python -m vismpc.evaluate.keypoints_push --help`.
 """
 
@@ -14,29 +16,78 @@ from __future__ import annotations
 import argparse
 import json
 import time
-from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass, field
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from functools import partial
 from pathlib import Path
+from typing import Protocol
 
 import numpy as np
 import torch
-from tqdm import tqdm
 
 from vismpc.actions import ActionSpec
-from vismpc.control import Cost, MPCController
-from vismpc.costs import LatentL2Cost
+from vismpc.control import (
+    Cost,
+    FrameRecorder,
+    GoalConditionedWorldModel,
+    Hook,
+    MPCController,
+    parallel_map,
+    run_episode,
+)
 from vismpc.envs import TabletopPushEnv, make_env
 from vismpc.envs.tabletop import quat_to_mat
 from vismpc.envs.tasks import PushTask, pose_error, sample_task
+from vismpc.envs.wrappers import GroundTruthPoints, ResetToState
 from vismpc.planning import MPPIConfig, MPPIPlanner
 
-WorldModelFactory = Callable[[TabletopPushEnv], object]  # env -> world model with encode_goal(obs)
+
+class WorldModelFactory(Protocol):
+    """Builds the world model to evaluate for an env (called once per worker, so it should hold
+    checkpoint paths, not loaded models). `ground_truth`: the model reads simulator ground truth
+    (GT-3D), so the env is wrapped in `GroundTruthPoints`; False for models that learn from pixels."""
+
+    ground_truth: bool
+
+    def __call__(self, env: TabletopPushEnv) -> GoalConditionedWorldModel: ...
+
+
+@dataclass(frozen=True)
+class KeypointModelFactory:
+    """A keypoint method's `KeypointWorldModel` from checkpoint folders: the dynamics and, for
+    learned keypoints, the reference descriptors (`keypoints`) and the descriptor network
+    (`descriptors`). Without descriptors it is GT-3D: the simulator's object points."""
+
+    dynamics: Path
+    keypoints: Path | None = None
+    descriptors: Path | None = None
+    precision: str = "fp32"
+    device: str = "cpu"
+
+    @property
+    def ground_truth(self) -> bool:
+        return self.descriptors is None
+
+    def __call__(self, env: TabletopPushEnv):
+        from vismpc.methods.keypoints.world import GroundTruthPointsEncoder, KeypointWorldModel
+
+        if self.ground_truth:
+            encoder = GroundTruthPointsEncoder()
+        else:
+            from vismpc.methods.keypoints.descriptors import load_descriptor_net
+            from vismpc.methods.keypoints.keypoint_sets import DescriptorKeypointEncoder, ReferenceDescriptors
+
+            net, _ = load_descriptor_net(self.descriptors, self.device)
+            encoder = DescriptorKeypointEncoder(net, ReferenceDescriptors.load(self.keypoints),
+                                                env.unwrapped.camera_params())
+        return KeypointWorldModel.from_checkpoint(self.dynamics, encoder, self.precision, self.device)
 
 
 @dataclass
 class TaskResult:
     """One task's outcome: errors (cm, deg) of the initial and final object pose to the goal, the
-    error after every step `[T,2]`, mean planning time, and optional first-camera frames."""
+    error after every step `[T,2]`, mean planning time, optional first-camera frames `[T+1,h,w,3]`
+    and optional annotated GIF frames (`KeypointOverlay`)."""
 
     seed: int
     init_error: tuple[float, float]
@@ -44,76 +95,82 @@ class TaskResult:
     step_errors: list[tuple[float, float]]
     plan_time_s: float
     frames: list[np.ndarray] = field(default_factory=list)
+    overlay: np.ndarray | None = None
 
     def to_dict(self) -> dict:
-        d = asdict(self)
-        d.pop("frames")
-        return d
+        return {"seed": self.seed, "init_error": tuple(self.init_error), "final_error": tuple(self.final_error),
+                "step_errors": [tuple(e) for e in self.step_errors], "plan_time_s": self.plan_time_s}
 
 
-def observe_env(env: TabletopPushEnv) -> dict:
-    """The env's observation of its current state, with the ground-truth info under 'info'
-    (built from the env's public sensing API, so it works right after `set_state`)."""
-    obs = {"rgb": {c: env.render_camera(c, "rgb") for c in env.camera_names},
-           "robot": env.pusher_state().astype(np.float32)}
-    if env.config.depth:
-        obs["depth"] = {c: env.render_camera(c, "depth") for c in env.camera_names}
-    obs["info"] = {"object_pose": env.object_poses(), "object_points": env.object_points(),
-                   "pusher": env.pusher_state()[:2].copy()}
-    return obs
+def wrap_env(env: TabletopPushEnv, ground_truth: bool = False):
+    """The evaluation's view of a bare env: exact task starts (`ResetToState`) and, for GT-3D only,
+    the simulator's object points in the observation (`GroundTruthPoints`)."""
+    env = ResetToState(env)
+    return GroundTruthPoints(env) if ground_truth else env
 
 
-def _with_info(obs: dict, info: dict) -> dict:
-    return {**obs, "info": info}
-
-
-def run_task(env: TabletopPushEnv, controller: MPCController, goal_fn: Callable[[dict], torch.Tensor],
-             task: PushTask, mpc_steps: int, record_frames: bool = False, obj: int = 0) -> TaskResult:
-    """Encodes the goal from the goal state, then runs MPC from the initial state for `mpc_steps`."""
-    env.set_state(task.goal_state)
-    goal = goal_fn(observe_env(env))
-    env.set_state(task.init_state)
-    obs = observe_env(env)
-    controller.reset()
-    errors, frames = [], []
-    for _ in range(mpc_steps):
-        if record_frames:
-            frames.append(obs["rgb"][env.camera_names[0]])
-        action = controller.act(obs, goal)
-        step_obs, _, _, _, info = env.step(action)
-        obs = _with_info(step_obs, info)
-        errors.append(pose_error(info["object_pose"][obj], task.goal_pose[obj]))
-    if record_frames:
-        frames.append(obs["rgb"][env.camera_names[0]])
+def run_task(env, controller: MPCController, model: GoalConditionedWorldModel, task: PushTask, mpc_steps: int,
+             hooks: Sequence[Hook] = (), record_frames: bool = False, obj: int = 0) -> TaskResult:
+    """Encodes the goal from the goal state's observation, then runs MPC from the initial state for
+    `mpc_steps` in `env` (a `wrap_env` env); errors of object `obj` from the env's info."""
+    goal_obs, _ = env.reset(options={"state": task.goal_state})
+    goal = model.encode_goal(goal_obs)
+    camera = env.unwrapped.camera_names[0]
+    frames = FrameRecorder(lambda obs: obs["rgb"][camera]) if record_frames else None
+    record = run_episode(env, controller, goal, mpc_steps, options={"state": task.init_state},
+                         hooks=[*hooks, *([frames] if frames else [])])
+    errors = [pose_error(s.info["object_pose"][obj], task.goal_pose[obj]) for s in record.steps]
     final = errors[-1] if errors else task.displacement(obj)
-    return TaskResult(task.seed, task.displacement(obj), final, errors,
-                      float(np.mean([s.plan_time_s for s in controller.steps])) if controller.steps else 0.0, frames)
+    return TaskResult(task.seed, task.displacement(obj), final, errors, float(np.mean(record.plan_times_s)),
+                      frames.frames if frames else [])
+
+
+class TaskRunner:
+    """One worker's evaluation: an env and the world model, built once; `runner((i, task))` runs
+    task i (a PushTask, or a `sample_task` seed sampled with `task_start`) with the planner seeded
+    `seed + i`. Tasks with i < `gifs` also return the `KeypointOverlay` GIF frames."""
+
+    def __init__(self, env_name: str, factory: WorldModelFactory, mpc_steps: int, planner_config: MPPIConfig,
+                 seed: int, cost: Cost | None, record_frames: bool, env_overrides: dict, device: str,
+                 task_start: str, gifs: int) -> None:
+        self.base = make_env(env_name, **env_overrides)
+        self.env = wrap_env(self.base, factory.ground_truth)
+        self.model = factory(self.base)
+        self.cost = cost or self.model.default_cost()
+        self.spec = ActionSpec.from_space(self.env.action_space)
+        self.mpc_steps, self.planner_config, self.seed, self.device = mpc_steps, planner_config, seed, device
+        self.record_frames, self.task_start, self.gifs = record_frames, task_start, gifs
+
+    def __call__(self, job: tuple[int, int | PushTask]) -> TaskResult:
+        from vismpc.evaluate.keypoint_viz import KeypointOverlay
+
+        i, task = job
+        task = task if isinstance(task, PushTask) else sample_task(self.base, int(task), start=self.task_start)
+        planner = MPPIPlanner(self.spec, self.planner_config, device=self.device, seed=self.seed + i)
+        controller = MPCController(self.model, self.cost, planner, context=self.model.context)
+        overlay = KeypointOverlay(self.model, self.base.camera_params()[0]) if i < self.gifs else None
+        result = run_task(self.env, controller, self.model, task, self.mpc_steps, [overlay] if overlay else [],
+                          self.record_frames)
+        result.overlay = overlay.frames if overlay else None
+        return result
 
 
 def evaluate_method(env_name: str, world_model_factory: WorldModelFactory, tasks: Sequence[int | PushTask],
                     mpc_steps: int = 30, planner_config: MPPIConfig | None = None, seed: int = 0,
                     cost: Cost | None = None, record_frames: bool = False, env_overrides: dict | None = None,
-                    device: str | torch.device = "cpu", progress: bool = False,
-                    task_start: str = "contact") -> list[TaskResult]:
-    """Closed-loop MPPI + latent L2 on each task (a `sample_task` seed, sampled with `task_start`,
-    or a PushTask).
+                    device: str | torch.device = "cpu", progress: bool = False, task_start: str = "contact",
+                    gifs: int = 0, workers: int = 1, ray_address: str | None = None) -> list[TaskResult]:
+    """Closed-loop MPPI on each task (a `sample_task` seed, sampled with `task_start`, or a PushTask)
+    with the model's default cost (or `cost`); task i's planner is seeded with `seed + i`.
 
-    world_model_factory(env) -> a WorldModel with `encode_goal(obs) -> [D]` and, optionally,
-    `context` (observations per `observe`) and `default_cost()` (used when `cost` is None;
-    otherwise LatentL2Cost). The planner of task i is seeded with `seed + i`.
+    world_model_factory(env) -> a GoalConditionedWorldModel (see `WorldModelFactory`); `workers` > 1
+    or a `ray_address` runs the tasks on Ray workers, each building its own env and model. `gifs`:
+    the first that many tasks also return annotated frames (`TaskResult.overlay`).
     """
-    env = make_env(env_name, **(env_overrides or {}))
-    model = world_model_factory(env)
-    cost = cost or (model.default_cost() if hasattr(model, "default_cost") else LatentL2Cost())
-    spec = ActionSpec.from_space(env.action_space)
-    results = []
-    for i, task in enumerate(tqdm(tasks, desc=f"mpc {env_name}", unit="task", disable=not progress)):
-        task = task if isinstance(task, PushTask) else sample_task(env, int(task), start=task_start)
-        planner = MPPIPlanner(spec, planner_config or MPPIConfig(), device=device, seed=seed + i)
-        controller = MPCController(model, cost, planner, context=getattr(model, "context", 1))
-        results.append(run_task(env, controller, model.encode_goal, task, mpc_steps, record_frames))
-    env.close()
-    return results
+    make_runner = partial(TaskRunner, env_name, world_model_factory, mpc_steps, planner_config or MPPIConfig(), seed,
+                          cost, record_frames, dict(env_overrides or {}), str(device), task_start, gifs)
+    return parallel_map(make_runner, list(enumerate(tasks)), workers, ray_address,
+                        progress=f"mpc {env_name}" if progress else None)
 
 
 def summarize(results: Sequence[TaskResult]) -> dict:
@@ -136,26 +193,19 @@ def tracking_error_cm(keypoints: np.ndarray, object_pose: np.ndarray) -> np.ndar
 
 # ---- GT-3D end to end ---------------------------------------------------------------------------
 def gt3d_factory(checkpoint: str | Path, precision: str = "fp32", device: str | torch.device = "cpu"
-                 ) -> WorldModelFactory:
+                 ) -> KeypointModelFactory:
     """A factory of the GT-3D world model from a dynamics checkpoint."""
-    from vismpc.methods.keypoints.world import GroundTruthPointsEncoder, KeypointWorldModel
-
-    return lambda env: KeypointWorldModel.from_checkpoint(checkpoint, GroundTruthPointsEncoder(), precision, device)
+    return KeypointModelFactory(Path(checkpoint), precision=precision, device=str(device))
 
 
-def train_gt3d(dataset: str | Path, out: str | Path, config=None, progress: bool = True) -> dict:
-    """Trains the GT-3D dynamics on an EpisodeStore and saves it to `out`; returns the metrics."""
+def train_gt3d(dataset: str | Path, out: str | Path, training=None, progress: bool = True) -> dict:
+    """Trains the GT-3D dynamics on an EpisodeStore into `out` (the `cpu` preset by default); returns meta."""
     from vismpc.data.store import EpisodeStore
-    from vismpc.methods.keypoints.dynamics import DynamicsConfig, gt3d_arrays, save_dynamics, train_dynamics
+    from vismpc.methods.keypoints.dynamics import PRESETS, gt3d_arrays, train_dynamics
 
-    config = config or DynamicsConfig.cpu_preset()
     data = gt3d_arrays(EpisodeStore.open(dataset))
-    model, latent_map, metrics = train_dynamics(data.keypoints, data.pusher, data.actions, data.episode_ends, None,
-                                                config, progress=progress, log_dir=Path(out) / "tensorboard")
-    summary = {k: v for k, v in metrics.items() if k != "history"}
-    save_dynamics(out, model, latent_map, config, meta={"dataset_fingerprint": data.fingerprint,
-                                                       "method": "gt3d", "metrics": summary})
-    return metrics
+    return train_dynamics(data, out, training or PRESETS.make("cpu"), progress=progress,
+                          extra_config={"method": "GT-3D"}).meta
 
 
 def main(argv: Sequence[str] | None = None) -> None:
@@ -169,12 +219,15 @@ def main(argv: Sequence[str] | None = None) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--precision", default="fp32")
     p.add_argument("--out", help="write per-task results and the summary as JSON here")
+    p.add_argument("--workers", type=int, default=1, help="Ray workers for the episodes (1: in this process)")
+    p.add_argument("--ray-address", help="run the workers on this Ray cluster")
     a = p.parse_args(argv)
     if a.train:
         train_gt3d(a.train, a.model)
     start = time.perf_counter()
     results = evaluate_method(a.env, gt3d_factory(a.model, a.precision), list(range(a.tasks)), a.steps,
-                              MPPIConfig(temperature=a.temperature), a.seed, progress=True)
+                              MPPIConfig(temperature=a.temperature), a.seed, progress=True, workers=a.workers,
+                              ray_address=a.ray_address)
     summary = {**summarize(results), "wall_s": time.perf_counter() - start}
     print(json.dumps(summary, indent=2))
     if a.out:

@@ -22,14 +22,12 @@ from vismpc.data.store import EpisodeStore
 from vismpc.envs import make_env
 from vismpc.envs.tasks import TASK_STARTS, PushTask, check_task_start, sample_task
 from vismpc.errors import ConfigError
-from vismpc.evaluate.keypoints_push import evaluate_method, gt3d_factory
-from vismpc.methods.keypoints.dynamics import DynamicsConfig, TrajectoryArrays, gt3d_arrays, make_latent_map, save_dynamics, \
-    train_dynamics
-from vismpc.methods.keypoints.keypoint_sets import METHODS, DescriptorKeypointEncoder, KeypointSetConfig, ReferenceDescriptors, \
-    build_reference_descriptors, dataset_keypoints
+from vismpc.evaluate.keypoints_push import KeypointModelFactory, evaluate_method, gt3d_factory
+from vismpc.methods.keypoints.keypoint_sets import KeypointSetConfig
+from vismpc.methods.keypoints.training import KEYPOINT_METHODS as ALL_METHODS
+from vismpc.methods.keypoints.training import selected_keypoints, train_keypoint_method  # noqa: F401 (re-exported)
 from vismpc.planning import MPPIConfig
 
-ALL_METHODS = ("GT-3D", "DS", "SDS", "WDS", "WSDS")
 SUCCESS_CM, SUCCESS_DEG = 3.0, 30.0  # the paper's hardware success criterion
 
 
@@ -42,17 +40,16 @@ class KeypointsPushSuite:
     models_dir: str | None = None      # default runs/models/<task>
     episodes: int = 500
     length: int = 40
-    workers: int = 2
+    workers: int = 2                   # Ray workers for collection and for the closed-loop episodes
+    ray_address: str | None = None     # run them on this Ray cluster
     n_pairs: int = 200
     mpc_steps: int = 30
     task_start: str = "contact"        # where init states are taken (`vismpc.envs.tasks.sample_task`)
     methods: tuple[str, ...] = ALL_METHODS
     seed: int = 0
     precision: str = "bf16"            # MPPI rollouts; bf16 plans match fp32 within 0.1% (planner benchmark)
-    descriptor_steps: int = 3000
-    descriptor_time_s: float = 600.0
-    dynamics_epochs: int = 300
-    dynamics_time_s: float = 540.0     # 10 min descriptors + 5 x 9 min dynamics: the issue's ~1 h budget
+    descriptor_steps: int = 1400       # ~10 min on the quiet 2-core CPU (the first wave's 600 s cap stopped near 1300)
+    dynamics_epochs: int = 120         # ~9 min per method for SDS on one quiet core (the first wave's cap: 86-196)
     keypoints: KeypointSetConfig = field(default_factory=KeypointSetConfig)
     gifs: int = 3
     device: str = "auto"
@@ -87,91 +84,46 @@ class KeypointsPushSuite:
 def ensure_dataset(suite: KeypointsPushSuite, progress: bool = True) -> EpisodeStore:
     """The training dataset, collected (or resumed) with the random policy if needed."""
     return collect(suite.task, suite.data_path, suite.episodes, suite.length, workers=suite.workers, seed=suite.seed,
-                   progress=progress)
+                   ray_address=suite.ray_address, progress=progress)
 
 
 def ensure_descriptors(suite: KeypointsPushSuite, progress: bool = True):
-    """(network, config) of the descriptor model, trained on the dataset if not cached."""
-    from vismpc.methods.keypoints.descriptors import DescriptorTrainConfig, load_descriptor_net, train_descriptors
+    """(network, config) of the descriptor model, trained on the dataset unless already finished."""
+    from vismpc.config import override
+    from vismpc.methods.keypoints.descriptors import PRESETS, load_descriptor_net, train_descriptors
 
     path = suite.models_path / "descriptors"
-    if not (path / "model.safetensors").exists():
-        cfg = DescriptorTrainConfig(steps=suite.descriptor_steps, time_limit_s=suite.descriptor_time_s,
-                                    seed=suite.seed, device=suite.torch_device)
-        train_descriptors(suite.data_path, path, train_config=cfg, progress=progress)
+    training = override(PRESETS.make("small"), {"train.steps": suite.descriptor_steps, "train.seed": suite.seed,
+                                                "train.device": suite.torch_device})
+    train_descriptors(suite.data_path, path, training, progress=progress)
     return load_descriptor_net(path, suite.torch_device)
 
 
-def _dynamics_config(suite: KeypointsPushSuite) -> DynamicsConfig:
-    return DynamicsConfig.cpu_preset(epochs=suite.dynamics_epochs, max_time_s=suite.dynamics_time_s,
-                                     seed=suite.seed, device=suite.torch_device)
+def dynamics_training(suite: KeypointsPushSuite):
+    """The suite's dynamics budget: the `cpu` preset with `dynamics_epochs` epochs."""
+    from vismpc.methods.keypoints.dynamics import PRESETS
 
-
-def selected_keypoints(store: EpisodeStore, net, method: str, eta: float, config: KeypointSetConfig,
-                       camera: str | None, cache_dir: Path, progress: bool = True
-                       ) -> tuple[ReferenceDescriptors, np.ndarray]:
-    """Reference descriptors and dataset keypoints `[N,K,3]` of a method's selection. DS/WDS and
-    SDS/WSDS share a selection (same seed), so each is computed once and cached in cache_dir."""
-    folder = cache_dir / f"keypoints-{METHODS[method][0]}"
-    if (folder / "model.safetensors").exists() and (folder / "keypoints.npy").exists():
-        meta = json.loads((folder / "meta.json").read_text())
-        if meta.get("dataset") == store.fingerprint():
-            return ReferenceDescriptors.load(folder), np.load(folder / "keypoints.npy", allow_pickle=False)
-    ref = build_reference_descriptors(net, store, camera or store.camera_names[0], method, eta, config,
-                                      progress=progress)
-    kp, _ = dataset_keypoints(net, store, ref, progress=progress)
-    ref.save(folder, meta={"dataset": store.fingerprint()})
-    np.save(folder / "keypoints.npy", kp.astype(np.float32), allow_pickle=False)
-    return ref, kp
-
-
-def train_method(store: EpisodeStore, method: str, folder: str | Path, config: DynamicsConfig, net=None,
-                 eta: float = 1.0, keypoints: KeypointSetConfig = KeypointSetConfig(), camera: str | None = None,
-                 progress: bool = True) -> dict:
-    """Picks a method's reference descriptors (not GT-3D), localises them in every frame, trains the
-    dynamics (with the latent map of eq. 3 for WDS/WSDS) and saves both under `folder`."""
-    if method not in ALL_METHODS:
-        raise ConfigError(f"unknown method {method!r}: choose from {', '.join(ALL_METHODS)}")
-    folder = Path(folder)
-    paths = {"dynamics": folder / "dynamics", "keypoints": folder / "keypoints"}
-    if method == "GT-3D":
-        data, latent_map = gt3d_arrays(store), None
-    else:
-        if net is None:
-            raise ConfigError(f"method {method} needs a descriptor network (--descriptors)")
-        ref, kp = selected_keypoints(store, net, method, eta, keypoints, camera, folder.parent, progress)
-        ref.save(paths["keypoints"], meta={"dataset": store.fingerprint()})
-        data = TrajectoryArrays(kp.astype(np.float32), store.array("robot")[:, :2].astype(np.float32),
-                                store.array("action").astype(np.float32), np.asarray(store.episode_ends),
-                                store.fingerprint())
-        latent_map = make_latent_map(METHODS[method][1], kp.shape[1])
-    model, latent_map, metrics = train_dynamics(data.keypoints, data.pusher, data.actions, data.episode_ends,
-                                                latent_map, config, progress=progress,
-                                                log_dir=folder / "tensorboard")
-    summary = {k: v for k, v in metrics.items() if k != "history"}
-    save_dynamics(paths["dynamics"], model, latent_map, config,
-                  meta={"dataset_fingerprint": data.fingerprint, "method": method, "metrics": summary})
-    return paths
+    return PRESETS.make("cpu", {"train.epochs": suite.dynamics_epochs, "train.seed": suite.seed,
+                                "train.device": suite.torch_device})
 
 
 def ensure_method(suite: KeypointsPushSuite, method: str, store: EpisodeStore, net=None, eta: float = 1.0,
                   progress: bool = True) -> dict:
-    """One method's models under models_dir/<method>, trained first if not cached."""
-    folder = suite.models_path / method
-    if (folder / "dynamics" / "model.safetensors").exists():
-        return {"dynamics": folder / "dynamics", "keypoints": folder / "keypoints"}
-    return train_method(store, method, folder, _dynamics_config(suite), net, eta, suite.keypoints, progress=progress)
+    """One method's models under models_dir/<method>, trained unless already finished."""
+    return train_keypoint_method(store, method, suite.models_path / method, dynamics_training(suite), net, eta,
+                                 suite.keypoints, progress=progress)
 
 
-def world_model_factory(suite: KeypointsPushSuite, method: str, paths: dict, net=None):
-    """env -> KeypointWorldModel of `method` (GT-3D reads simulator points; the rest see pixels)."""
-    from vismpc.methods.keypoints.world import KeypointWorldModel
-
+def world_model_factory(suite: KeypointsPushSuite, method: str, paths: dict, descriptors: str | Path | None = None
+                        ) -> KeypointModelFactory:
+    """The factory of `method`'s world model from its checkpoint folders (GT-3D reads simulator
+    points; the rest see pixels through the descriptor network at `descriptors`, by default
+    `models_dir/descriptors`). Each evaluation worker loads the models from these paths."""
     if method == "GT-3D":
         return gt3d_factory(paths["dynamics"], suite.precision, suite.torch_device)
-    ref = ReferenceDescriptors.load(paths["keypoints"])
-    return lambda env: KeypointWorldModel.from_checkpoint(
-        paths["dynamics"], DescriptorKeypointEncoder(net, ref, env.camera_params()), suite.precision, suite.torch_device)
+    return KeypointModelFactory(Path(paths["dynamics"]), Path(paths["keypoints"]),
+                                Path(descriptors or suite.models_path / "descriptors"), suite.precision,
+                                suite.torch_device)
 
 
 def sample_tasks(suite: KeypointsPushSuite) -> list[PushTask]:
@@ -230,17 +182,13 @@ def run_suite(suite: KeypointsPushSuite, out_dir: str | Path, progress: bool = T
     """Runs the whole benchmark; writes report JSON/Markdown and GIFs to out_dir and returns the report."""
     import platform
 
-    from vismpc.control import MPCController
-    from vismpc.actions import ActionSpec
-    from vismpc.evaluate.keypoint_viz import record_episode
-    from vismpc.planning import MPPIPlanner
     from vismpc.viz import write_gif
 
     start = time.perf_counter()
     out_dir = Path(out_dir)
     store = ensure_dataset(suite, progress)
     net, net_cfg = (ensure_descriptors(suite, progress) if any(m != "GT-3D" for m in suite.methods) else (None, {}))
-    eta = float(net_cfg.get("train", {}).get("eta", 1.0))
+    eta = float(net_cfg.get("loss", {}).get("eta", 1.0))
     paths = {m: ensure_method(suite, m, store, net, eta, progress) for m in suite.methods}
     train_s = time.perf_counter() - start
     tasks = sample_tasks(suite)
@@ -253,20 +201,14 @@ def run_suite(suite: KeypointsPushSuite, out_dir: str | Path, progress: bool = T
               "methods": {}, "config": json.loads(json.dumps(asdict(suite), default=str))}
     per_task = {}
     for method in tqdm(suite.methods, desc="methods", disable=not progress):
-        factory = world_model_factory(suite, method, paths[method], net)
+        factory = world_model_factory(suite, method, paths[method])
         results = evaluate_method(suite.task, factory, tasks, suite.mpc_steps, MPPIConfig(), suite.seed,
-                                  device=suite.torch_device, progress=progress)
+                                  device=suite.torch_device, progress=progress, gifs=suite.gifs,
+                                  workers=suite.workers, ray_address=suite.ray_address)
         report["methods"][method] = _row(results)
         per_task[method] = [r.to_dict() for r in results]
-        env = make_env(suite.task)
-        model = factory(env)
-        spec = ActionSpec.from_space(env.action_space)
-        for k, task in enumerate(tasks[:suite.gifs]):
-            controller = MPCController(model, model.default_cost(), MPPIPlanner(spec, MPPIConfig(), device=suite.torch_device, seed=suite.seed + k),
-                                       context=model.context)
-            frames, _ = record_episode(env, model, controller, task, suite.mpc_steps)
-            write_gif(out_dir / "gifs" / f"{suite.task}_{method}_pair{k}.gif", frames)
-        env.close()
+        for k, r in enumerate(results[:suite.gifs]):  # drawn while the evaluation ran (KeypointOverlay)
+            write_gif(out_dir / "gifs" / f"{suite.task}_{method}_pair{k}.gif", r.overlay)
     report["train_s"] = train_s
     report["wall_s"] = time.perf_counter() - start
     out_dir.mkdir(parents=True, exist_ok=True)

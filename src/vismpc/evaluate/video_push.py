@@ -9,28 +9,35 @@ image. Ground truth for scoring: projected mean of each object's fixed top point
   multi-objective:  push object 0 to the far side of object 1, which must stay in place (goal =
                     its own start pixel); going around it, the pusher passes in front of it
 
-Closed loop (§3, §6): CEM over K blocks of an action held `repeat` steps; after each plan the
-first block is executed (`repeat` real steps), the warm start is the plan shifted by one block,
-and designated pixels are propagated by the model's prediction of the executed actions.
+Closed loop (§3, §6) through `vismpc.control.run_episode`: CEM over K blocks of an action held
+`repeat` steps; after each plan the first block is executed (`repeat` real steps, every
+observation joining the model's context), the warm start is the plan shifted by one block, and the
+`DesignatedPixelPropagation` hook moves the designated pixels by the model's prediction of the
+executed actions. GIF panels are a hook too (`VideoPanels`). Suites run their configurations on
+Ray workers (`workers`, `ray_address`); every configuration's planner has the same seed
+(`settings.seed`), so results do not depend on the worker count. User-facing entry points (plan a
+clicked task, the demo) are in `vismpc.api`.
 """
 
 from __future__ import annotations
 
-import time
-from dataclasses import asdict, dataclass, replace
+from collections.abc import Sequence
+from dataclasses import dataclass
+from functools import partial
 from pathlib import Path
 
 import numpy as np
 import torch
 
 from vismpc.actions import ActionSpec
-from vismpc.control import MPCController
+from vismpc.control import Hook, MPCController, PlanEvent, parallel_map, run_episode
 from vismpc.costs import PixelDistanceCost
 from vismpc.envs import TabletopPushEnv, make_env
 from vismpc.envs.cameras import project
+from vismpc.envs.wrappers import ResetToState
 from vismpc.errors import ConfigError
 from vismpc.methods.video.model import load_video_model
-from vismpc.methods.video.world import VideoWorldModel
+from vismpc.methods.video.world import DesignatedPixelPropagation, VideoWorldModel
 from vismpc.planning import CEMConfig, CEMPlanner
 from vismpc.viz import upscale, write_gif
 
@@ -70,10 +77,12 @@ class Task:
     weights: tuple[float, ...]
     offsets: np.ndarray | None = None  # [P,2] clicked pixel minus its object's projected point
 
-    def tracked_pixels(self, env: TabletopPushEnv) -> np.ndarray:
-        """Ground-truth positions `[P,2]` of the designated pixels now: each object's projected
-        point plus the click offset (which ignores the object's rotation)."""
-        pix = object_pixels(env)[list(self.objects)]
+    def tracked_pixels(self, env: TabletopPushEnv, object_points: np.ndarray | None = None) -> np.ndarray:
+        """Ground-truth positions `[P,2]` of the designated pixels: each object's projected point
+        plus the click offset (which ignores the object's rotation), now or for the simulator's
+        `object_points [O,4,3]` (e.g. from an env info)."""
+        pts = None if object_points is None else np.asarray(object_points).mean(1)
+        pix = object_pixels(env, points=pts)[list(self.objects)]
         return pix if self.offsets is None else pix + self.offsets
 
 
@@ -87,7 +96,7 @@ class TaskResult:
 
     @property
     def improvement_px(self) -> list[float]:
-        return [s - f for s, f in zip(self.start_dist_px, self.final_dist_px)]
+        return [s - f for s, f in zip(self.start_dist_px, self.final_dist_px, strict=True)]
 
 
 # ---- scene and ground truth -------------------------------------------------------------------
@@ -101,12 +110,6 @@ def object_pixels(env: TabletopPushEnv, camera: int = 0, points: np.ndarray | No
     cam = env.camera_params()[camera]
     pts = env.object_points().mean(1) if points is None else points
     return project(pts, np.array(cam["K"]), np.array(cam["world_from_camera"]))[..., :2]
-
-
-def observation(env: TabletopPushEnv) -> dict:
-    """The env's current observation (RGB of every camera and the pusher state)."""
-    return {"rgb": {c: env.render_camera(c) for c in env.camera_names},
-            "robot": env.pusher_state().astype(np.float32)}
 
 
 def arrange(env: TabletopPushEnv, seed: int, xy: dict[int, np.ndarray], pusher: np.ndarray) -> None:
@@ -181,42 +184,42 @@ def _task(env: TabletopPushEnv, seed: int, objects: tuple[int, ...], goal_world:
 
 
 # ---- closed loop ------------------------------------------------------------------------------
-def make_controller(world: VideoWorldModel, settings: PlanSettings, weights, device="cpu") -> MPCController:
-    """CEM over `blocks` actions within the env's velocity bounds, with the §6 warm start."""
-    spec = ActionSpec.box([-0.25, -0.25], [0.25, 0.25])
+def load_world(checkpoint: str | Path, settings: PlanSettings, device: str = "cpu") -> VideoWorldModel:
+    """The video world model of a DNA/SNA checkpoint, each planned action held `settings.repeat` steps."""
+    from vismpc.device import resolve_device
+
+    dev = resolve_device(device)
+    return VideoWorldModel(load_video_model(checkpoint, dev), repeat=settings.repeat, device=dev)
+
+
+def make_controller(world: VideoWorldModel, settings: PlanSettings, weights, spec: ActionSpec,
+                    device="cpu") -> MPCController:
+    """CEM over `blocks` actions within the action bounds `spec` (the env's), with the §6 warm start."""
     cfg = CEMConfig(horizon=settings.blocks, population=settings.population, elites=settings.elites,
                     iterations=settings.iterations)
     planner = CEMPlanner(spec, cfg, device=device, seed=settings.seed)
     cost = PixelDistanceCost(weights=list(weights), kind=settings.cost)
-    return MPCController(world, cost, planner, spec, context=world.config.context, warm_start=True)
+    return MPCController(world, cost, planner, context=world.config.context, warm_start=True)
 
 
 def run_task(env: TabletopPushEnv, task: Task, world: VideoWorldModel, settings: PlanSettings,
-             record: bool = False) -> TaskResult:
-    """One closed-loop episode from `task.state`; scores with projected ground truth."""
-    env.set_state(task.state)
-    controller = make_controller(world, settings, task.weights, world.device)
+             record: bool = False, hooks: Sequence[Hook] = ()) -> TaskResult:
+    """One closed-loop episode from `task.state` in the bare benchmark `env`; scores with projected
+    ground truth from the env's info. `record`: keep the `VideoPanels` GIF frames."""
+    controller = make_controller(world, settings, task.weights, ActionSpec.from_space(env.action_space),
+                                 world.device)
     world.set_designated(task.designated)
     goals = world.to_model(task.goals).to(world.device)
-    start = np.linalg.norm(task.tracked_pixels(env) - task.goals, axis=1)
-    obs, frames, times = observation(env), [], []
-    for _ in range(settings.plans):
-        t0 = time.perf_counter()
-        controller.act(obs, goals)
-        times.append(time.perf_counter() - t0)
-        plan, state = controller.previous_plan, world.last_state
-        block = plan[0].expand(settings.repeat, -1)
-        if record:
-            frames += _panels(env, world, state, plan, task)
-        for k in range(settings.repeat):  # the controller appends the last observation itself
-            obs, *_ = env.step(block[k].cpu().numpy())
-            if k < settings.repeat - 1:
-                controller.history.append(obs)
-        world.advance(block, state)
-    truth = task.tracked_pixels(env)
+    panels = VideoPanels(world, task.goals) if record else None
+    hooks = [DesignatedPixelPropagation(world), *([panels] if panels else []), *hooks]
+    episode = run_episode(ResetToState(env), controller, goals, settings.plans * settings.repeat,
+                          repeat=settings.repeat, options={"state": task.state}, hooks=hooks)
+    start = np.linalg.norm(task.tracked_pixels(env, episode.initial_info["object_points"]) - task.goals, axis=1)
+    truth = task.tracked_pixels(env, episode.final_info["object_points"])
     final = np.linalg.norm(truth - task.goals, axis=1)
     tracking = np.linalg.norm(world.designated_mean().numpy() - truth, axis=1)
-    return TaskResult(start.tolist(), final.tolist(), times, tracking.tolist(), np.stack(frames) if record else None)
+    return TaskResult(start.tolist(), final.tolist(), episode.plan_times_s.tolist(), tracking.tolist(),
+                      np.stack(panels.frames) if panels else None)
 
 
 def _heat(dist: np.ndarray, size: tuple[int, int]) -> np.ndarray:
@@ -235,88 +238,34 @@ def _mark(img: np.ndarray, pts: np.ndarray, colour) -> np.ndarray:
     return img
 
 
-def _panels(env, world: VideoWorldModel, state, plan: torch.Tensor, task: Task) -> list[np.ndarray]:
-    """GIF frames for one plan: real image with designated (white) and goal (green) pixels, then per
-    predicted step the predicted image and each designated pixel's heatmap, side by side."""
-    pred = world.rollout(state, plan[None])
-    h, w = world.obs_size
-    real = env.render_camera(world.config.camera)
-    real = _mark(_mark(real, world.designated_mean().numpy(), (255, 255, 255)), task.goals, (0, 255, 0))
-    frames = []
-    for t in range(pred.images.shape[1]):
-        img = (pred.images[0, t].permute(1, 2, 0).cpu().numpy() * 255).round().astype(np.uint8)
-        row = [real, upscale(img, h // img.shape[0])]
-        row += [_heat(pred.pixel_dists[0, t, p].cpu().numpy(), (h, w)) for p in range(pred.pixel_dists.shape[2])]
-        frames.append(upscale(np.concatenate(row, axis=1), 3))
-    return frames
+class VideoPanels(Hook):
+    """Runner hook keeping GIF frames of each plan: the real image with the designated (white, the
+    model's belief) and goal (green) pixels, then per predicted step the predicted image and each
+    designated pixel's heatmap, side by side. goals: `[P,2]` (row, col) in the observation image."""
+
+    def __init__(self, world: VideoWorldModel, goals: np.ndarray) -> None:
+        self.world, self.goals, self.frames = world, np.asarray(goals), []
+
+    def on_reset(self, obs, info, goal) -> None:
+        self.frames = []
+
+    def on_plan(self, event: PlanEvent) -> None:
+        world = self.world
+        pred = world.rollout(event.state, event.record.plan[None])
+        h, w = world.obs_size
+        real = np.asarray(event.obs["rgb"][world.config.camera])
+        real = _mark(_mark(real, world.designated_mean().numpy(), (255, 255, 255)), self.goals, (0, 255, 0))
+        for t in range(pred.images.shape[1]):
+            img = (pred.images[0, t].permute(1, 2, 0).cpu().numpy() * 255).round().astype(np.uint8)
+            row = [real, upscale(img, h // img.shape[0])]
+            row += [_heat(pred.pixel_dists[0, t, p].cpu().numpy(), (h, w)) for p in range(pred.pixel_dists.shape[2])]
+            self.frames.append(upscale(np.concatenate(row, axis=1), 3))
 
 
-# ---- user-facing entry points -----------------------------------------------------------------
-def _world(checkpoint: str | Path, settings: PlanSettings, device: str) -> VideoWorldModel:
-    from vismpc.device import resolve_device
-
-    dev = resolve_device(device)
-    return VideoWorldModel(load_video_model(checkpoint, dev), repeat=settings.repeat, device=dev)
-
-
-def plan_one_task(checkpoint: str | Path, start_pixel: tuple[float, float], goal_pixel: tuple[float, float],
-                  out_gif: str | Path, seed: int = 0, settings: PlanSettings = QUICK, device: str = "auto",
-                  extra_pixels: list[tuple[tuple[float, float], tuple[float, float]]] | None = None) -> dict:
-    """Runs one task in simulation: the scene of `seed`, the designated pixel `start_pixel` moved to
-    `goal_pixel` (row, col in the first camera image); `extra_pixels` adds (designated, goal) pairs,
-    e.g. an obstacle with goal = itself. Writes a GIF of predictions and heatmaps of each chosen plan.
-    Returns distances to the goals at the start and end, both as tracked by the model's propagation
-    and from ground truth (each clicked pixel follows its nearest object's projected point), the
-    mean planning time per MPC step and the GIF path."""
-    env = make_benchmark_env()
-    try:
-        env.reset(seed=seed)
-        pairs = [(start_pixel, goal_pixel)] + list(extra_pixels or [])
-        h, w = env.config.height, env.config.width
-        if any(not (0 <= p[0] < h and 0 <= p[1] < w) for pair in pairs for p in pair):
-            raise ConfigError(f"pixels must lie in the {h}x{w} image as row,col, got {pairs}")
-        task = Task(seed, env.get_state(), np.array([p[0] for p in pairs], float),
-                    np.array([p[1] for p in pairs], float), tuple(range(len(pairs))), (1.0,) * len(pairs))
-        world = _world(checkpoint, settings, device)
-        world.set_designated(task.designated)
-        start = np.linalg.norm(world.designated_mean().numpy() - task.goals, axis=1)
-        objects = _nearest_objects(env, task)
-        task = replace(task, objects=tuple(objects), offsets=task.designated - object_pixels(env)[objects])
-        result = run_task(env, task, world, settings, record=True)
-        final = np.linalg.norm(world.designated_mean().numpy() - task.goals, axis=1)
-        path = write_gif(out_gif, result.frames, fps=4)
-    finally:
-        env.close()
-    return {"gif": str(path), "tracked_start_dist_px": start.tolist(), "tracked_final_dist_px": final.tolist(),
-            "true_start_dist_px": result.start_dist_px, "true_final_dist_px": result.final_dist_px,
-            "plan_time_s": float(np.mean(result.plan_times_s)), "settings": asdict(settings)}
-
-
-def _nearest_objects(env: TabletopPushEnv, task: Task) -> list[int]:
+def nearest_objects(env: TabletopPushEnv, task: Task) -> list[int]:
     """For ground-truth scoring of clicked pixels: the object whose projected point is nearest each."""
     pix = object_pixels(env)
     return [int(np.argmin(np.linalg.norm(pix - d, axis=1))) for d in task.designated]
-
-
-DEMO_SEED = 15  # pushing configuration 15 of the benchmark: the CPU SNA moves it 9 px closer
-
-
-def video_demo(checkpoint: str | Path, out_gif: str | Path, seed: int = DEMO_SEED, settings: PlanSettings = QUICK,
-               device: str = "auto") -> dict:
-    """Demo: pushing configuration `seed` of the benchmark (default: one where the small CPU SNA
-    succeeds; most configurations go less well, see results/video_push_small_quick.md); its designated and goal
-    pixels are "clicked" at the projected object point, and the model pushes the object there in
-    closed loop. Writes the GIF (real image | prediction of the chosen plan | heatmaps)."""
-    env = make_benchmark_env()
-    try:
-        task = sample_pushing_task(env, TEST_SEED_OFFSET + seed)
-        world = _world(checkpoint, settings, device)
-        result = run_task(env, task, world, settings, record=True)
-    finally:
-        env.close()
-    path = write_gif(out_gif, result.frames, fps=4)
-    return {"gif": str(path), "start_dist_px": result.start_dist_px[0], "final_dist_px": result.final_dist_px[0],
-            "improvement_px": result.improvement_px[0], "plan_time_s": float(np.mean(result.plan_times_s))}
 
 
 # ---- benchmark suites -------------------------------------------------------------------------
@@ -324,27 +273,62 @@ def _mean_std(xs) -> list[float]:
     return [round(float(np.mean(xs)), 3), round(float(np.std(xs)), 3)]
 
 
-def run_suite(kind: str, checkpoint: str | Path, n: int, settings: PlanSettings, seed: int = 0,
-              device: str = "cpu", progress: bool = True, gif: str | Path | None = None) -> dict:
-    """Runs `n` configurations of 'pushing' or 'multi'; returns per-task and aggregate figures.
-    `gif`: also writes the first configuration's episode there (see `run_task(record=True)`)."""
-    sampler = {"pushing": sample_pushing_task, "multi": sample_multi_task}.get(kind)
-    if sampler is None:
+SAMPLERS = {"pushing": sample_pushing_task, "multi": sample_multi_task}
+
+
+def suite_seed(seed: int, index: int) -> int:
+    """The scene seed of configuration `index` of a suite run with `seed`."""
+    return TEST_SEED_OFFSET + 1000 * seed + index
+
+
+class SuiteRunner:
+    """One worker's share of the suites: the benchmark env and a world model per checkpoint, built
+    once; `runner((kind, checkpoint, settings, seed, index, record))` runs configuration `index` of
+    suite `kind` run with `seed` (see `run_suite`)."""
+
+    def __init__(self, device: str = "cpu") -> None:
+        self.env, self.device, self.worlds = make_benchmark_env(), device, {}
+
+    def __call__(self, job: tuple[str, str, PlanSettings, int, int, bool]) -> TaskResult:
+        kind, checkpoint, settings, seed, index, record = job
+        key = (str(checkpoint), settings.repeat)
+        if key not in self.worlds:
+            self.worlds[key] = load_world(checkpoint, settings, self.device)
+        torch.manual_seed(settings.seed)
+        task = SAMPLERS[kind](self.env, suite_seed(seed, index))
+        return run_task(self.env, task, self.worlds[key], settings, record=record)
+
+
+def suite_jobs(kind: str, checkpoint: str | Path, n: int, settings: PlanSettings, seed: int = 0,
+               gif: bool = False) -> list[tuple]:
+    """The `SuiteRunner` jobs of `n` configurations of suite `kind` (`gif`: record the first)."""
+    if kind not in SAMPLERS:
         raise ConfigError(f"unknown suite {kind!r}: pushing or multi")
-    env, world = make_benchmark_env(), _world(checkpoint, settings, device)
-    results = []
-    try:
-        for i in range(n):
-            task = sampler(env, TEST_SEED_OFFSET + 1000 * seed + i)
-            results.append(run_task(env, task, world, settings, record=gif is not None and i == 0))
-            if results[-1].frames is not None:
-                write_gif(gif, results[-1].frames, fps=4)
-                results[-1].frames = None
-            if progress:
-                print(f"  {kind} {i + 1}/{n}: start {np.round(results[-1].start_dist_px, 1)} "
-                      f"final {np.round(results[-1].final_dist_px, 1)}", flush=True)
-    finally:
-        env.close()
+    return [(kind, str(checkpoint), settings, seed, i, gif and i == 0) for i in range(n)]
+
+
+def run_jobs(jobs: Sequence[tuple], device: str = "cpu", workers: int = 1, ray_address: str | None = None,
+             progress: bool = True) -> list[TaskResult]:
+    """Runs `suite_jobs` (of any suites and checkpoints) on `workers` Ray workers (1: in this process)."""
+    return parallel_map(partial(SuiteRunner, device), jobs, workers, ray_address,
+                        progress="video configurations" if progress else None)
+
+
+def run_suite(kind: str, checkpoint: str | Path, n: int, settings: PlanSettings, seed: int = 0,
+              device: str = "cpu", progress: bool = True, gif: str | Path | None = None, workers: int = 1,
+              ray_address: str | None = None) -> dict:
+    """Runs `n` configurations of 'pushing' or 'multi'; returns per-task and aggregate figures.
+    `gif`: also writes the first configuration's episode there (`VideoPanels`). Configuration i's
+    scene seed derives from (`seed`, i); every planner is seeded with `settings.seed`."""
+    jobs = suite_jobs(kind, checkpoint, n, settings, seed, gif is not None)
+    results = run_jobs(jobs, device, workers, ray_address, progress)
+    if gif is not None:
+        write_gif(gif, results[0].frames, fps=4)
+    return summarize_suite(kind, results)
+
+
+def summarize_suite(kind: str, results: Sequence[TaskResult]) -> dict:
+    """Per-task and aggregate figures of one suite's results."""
     imp = np.array([r.improvement_px for r in results])  # [n,P]
     final = np.array([r.final_dist_px for r in results])
     times = [t for r in results for t in r.plan_times_s]
