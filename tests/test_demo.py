@@ -1,10 +1,10 @@
 import numpy as np
 
-from vismpc.demo import SHIPPED, SHIPPED_VIDEO, _has_models, keypoint_demo
+from vismpc.api import SHIPPED, SHIPPED_VIDEO, has_keypoint_models, keypoint_demo
 
 
 def test_shipped_models_load_and_drive_the_keypoint_demo(tmp_path):
-    assert _has_models(SHIPPED) and (SHIPPED_VIDEO / "model.safetensors").exists()
+    assert has_keypoint_models(SHIPPED) and (SHIPPED_VIDEO / "model.safetensors").exists()
     result = keypoint_demo(tmp_path, steps=3)
     assert result["models"] == str(SHIPPED)
     import imageio.v3 as iio

@@ -203,10 +203,10 @@ def plan(
     device: DeviceOption = "auto",
 ) -> None:
     """Visual Foresight: push a clicked pixel to a clicked goal with CEM through the video model."""
-    from vismpc.evaluate.video_push import plan_one_task
+    from vismpc.api import plan_clicked_task
 
-    r = plan_one_task(model, _pixel(start_pixel, "--start-pixel"), _pixel(goal_pixel, "--goal-pixel"), out, seed,
-                      device=device)
+    r = plan_clicked_task(model, _pixel(start_pixel, "--start-pixel"), _pixel(goal_pixel, "--goal-pixel"), out, seed,
+                          device=device)
     typer.echo(f"designated pixel to goal (ground truth): {r['true_start_dist_px'][0]:.1f} px -> "
                f"{r['true_final_dist_px'][0]:.1f} px ({1000 * r['plan_time_s']:.0f} ms per plan)\nwrote {r['gif']}")
 
@@ -225,6 +225,9 @@ def evaluate(
         "runs/evaluate/keypoints_push"),
     precision: Annotated[str, typer.Option(help="MPPI rollout precision: fp32 or bf16.")] = "bf16",
     merge: Annotated[bool, typer.Option(help="Keep the other tasks already in <out>.json (one table per task).")] = False,
+    workers: Annotated[int, typer.Option(min=1, help="Ray workers for collection and the closed-loop episodes "
+                                         "(1: in this process); results do not depend on it.")] = 2,
+    ray_address: Annotated[Optional[str], typer.Option(help="Run the workers on this Ray cluster.")] = None,
     device: DeviceOption = "auto",
     seed: SeedOption = 0,
 ) -> None:
@@ -241,7 +244,7 @@ def evaluate(
     cfg = KeypointsPushSuite(task=task, n_pairs=pairs, mpc_steps=steps, task_start=task_start,
                              methods=tuple(methods.split(",")),
                              models_dir=str(models) if models else None, precision=precision, device=device,
-                             seed=seed)
+                             seed=seed, workers=workers, ray_address=ray_address)
     write_reports([run_suite(cfg, out.parent / f"{out.name}_{task}")], out, merge=merge)
     typer.echo(out.with_suffix(".md").read_text())
 
@@ -260,8 +263,8 @@ def demo(
     """The main job: collect a little data, then push the box to a goal image with SDS keypoints + MPPI."""
     import shutil
 
+    from vismpc.api import keypoint_demo, video_demo, video_demo_models
     from vismpc.data.collect import collect as run_collect
-    from vismpc.demo import keypoint_demo
     from vismpc.errors import ConfigError
     from vismpc.viz import tile_episode, write_gif
 
@@ -279,9 +282,6 @@ def demo(
                    f"{fc:.1f} cm / {fa:.1f} deg in {steps} steps ({result['plan_ms']:.0f} ms per plan)\n"
                    f"wrote {result['gif']}")
     if method in ("video", "both"):
-        from vismpc.demo import video_demo_models
-        from vismpc.evaluate.video_push import video_demo
-
         r = video_demo(video_demo_models(out, retrain), out / "video_mpc.gif")
         typer.echo(f"video MPC (SNA + CEM): designated pixel {r['start_dist_px']:.1f} px -> {r['final_dist_px']:.1f} px "
                    f"from its goal ({1000 * r['plan_time_s']:.0f} ms per plan)\nwrote {r['gif']}")

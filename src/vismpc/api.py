@@ -1,0 +1,169 @@
+"""Library entry points shared by the CLI (and, later, the browser page): plan one clicked task with
+Visual Foresight, and the two closed-loop demos. Each runs `vismpc.control.run_episode` with hooks
+that draw its GIF while the episode runs.
+
+- `plan_clicked_task`: push a clicked pixel to a clicked goal pixel with a DNA/SNA model + CEM.
+- `video_demo`: the same on a benchmark configuration the shipped SNA solves.
+- `keypoint_demo`: SDS keypoints + MPPI push the box to a goal image.
+
+They use the small models shipped in `assets/demo/` (trained by this project's benchmarks,
+`benchmarks/keypoints_push.py` and `benchmarks/video_push.py`) or, when those are missing or
+`retrain` is set, train small ones under the output folder and reuse them on the next run.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, replace
+from pathlib import Path
+
+import numpy as np
+
+from vismpc.errors import ConfigError
+from vismpc.viz import upscale, write_gif
+
+SHIPPED = Path(__file__).resolve().parents[2] / "assets" / "demo" / "top-down-sds"
+SHIPPED_VIDEO = SHIPPED.parent / "sna-angled"  # the "small" preset SNA (32x32) trained on the benchmark scene
+DEMO_SEED = 15  # pushing configuration 15 of the video benchmark: the small CPU SNA moves it 9 px closer
+
+
+# ---- Visual Foresight ---------------------------------------------------------------------------
+def plan_clicked_task(checkpoint: str | Path, start_pixel: tuple[float, float], goal_pixel: tuple[float, float],
+                      out_gif: str | Path, seed: int = 0, settings=None, device: str = "auto",
+                      extra_pixels: list[tuple[tuple[float, float], tuple[float, float]]] | None = None) -> dict:
+    """Runs one task in simulation: the video benchmark's scene of `seed`, the designated pixel
+    `start_pixel` moved to `goal_pixel` (row, col in the first camera image); `extra_pixels` adds
+    (designated, goal) pairs, e.g. an obstacle with goal = itself. `settings`: a
+    `vismpc.evaluate.video_push.PlanSettings` (default QUICK). Writes a GIF of predictions and
+    heatmaps of each chosen plan. Returns distances to the goals at the start and end, both as
+    tracked by the model's propagation and from ground truth (each clicked pixel follows its nearest
+    object's projected point), the mean planning time per MPC step and the GIF path."""
+    from vismpc.evaluate.video_push import (
+        QUICK,
+        Task,
+        load_world,
+        make_benchmark_env,
+        nearest_objects,
+        object_pixels,
+        run_task,
+    )
+
+    settings = settings or QUICK
+    env = make_benchmark_env()
+    try:
+        env.reset(seed=seed)
+        pairs = [(start_pixel, goal_pixel)] + list(extra_pixels or [])
+        h, w = env.config.height, env.config.width
+        if any(not (0 <= p[0] < h and 0 <= p[1] < w) for pair in pairs for p in pair):
+            raise ConfigError(f"pixels must lie in the {h}x{w} image as row,col, got {pairs}")
+        task = Task(seed, env.get_state(), np.array([p[0] for p in pairs], float),
+                    np.array([p[1] for p in pairs], float), tuple(range(len(pairs))), (1.0,) * len(pairs))
+        world = load_world(checkpoint, settings, device)
+        world.set_designated(task.designated)
+        start = np.linalg.norm(world.designated_mean().numpy() - task.goals, axis=1)
+        objects = nearest_objects(env, task)
+        task = replace(task, objects=tuple(objects), offsets=task.designated - object_pixels(env)[objects])
+        result = run_task(env, task, world, settings, record=True)
+        final = np.linalg.norm(world.designated_mean().numpy() - task.goals, axis=1)
+        path = write_gif(out_gif, result.frames, fps=4)
+    finally:
+        env.close()
+    return {"gif": str(path), "tracked_start_dist_px": start.tolist(), "tracked_final_dist_px": final.tolist(),
+            "true_start_dist_px": result.start_dist_px, "true_final_dist_px": result.final_dist_px,
+            "plan_time_s": float(np.mean(result.plan_times_s)), "settings": asdict(settings)}
+
+
+def video_demo(checkpoint: str | Path, out_gif: str | Path, seed: int = DEMO_SEED, settings=None,
+               device: str = "auto") -> dict:
+    """Demo: pushing configuration `seed` of the video benchmark (default: one where the small CPU
+    SNA succeeds; most configurations go less well, see results/video_push_small_quick.md); its
+    designated and goal pixels are "clicked" at the projected object point, and the model pushes the
+    object there in closed loop. Writes the GIF (real image | prediction of the chosen plan | heatmaps)."""
+    from vismpc.evaluate.video_push import (
+        QUICK,
+        TEST_SEED_OFFSET,
+        load_world,
+        make_benchmark_env,
+        run_task,
+        sample_pushing_task,
+    )
+
+    settings = settings or QUICK
+    env = make_benchmark_env()
+    try:
+        task = sample_pushing_task(env, TEST_SEED_OFFSET + seed)
+        result = run_task(env, task, load_world(checkpoint, settings, device), settings, record=True)
+    finally:
+        env.close()
+    path = write_gif(out_gif, result.frames, fps=4)
+    return {"gif": str(path), "start_dist_px": result.start_dist_px[0], "final_dist_px": result.final_dist_px[0],
+            "improvement_px": result.improvement_px[0], "plan_time_s": float(np.mean(result.plan_times_s))}
+
+
+def video_demo_models(out: Path, retrain: bool = False, progress: bool = True) -> Path:
+    """The SNA checkpoint for the video demo: the shipped one, or a small one trained under out."""
+    if (SHIPPED_VIDEO / "model.safetensors").exists() and not retrain:
+        return SHIPPED_VIDEO
+    folder = out / "models" / "sna"
+    if not (folder / "model.safetensors").exists():
+        from vismpc.data.collect import collect
+        from vismpc.evaluate.video_push import ENV_NAME, ENV_OVERRIDES
+        from vismpc.methods.video.model import VideoConfig, train_video
+
+        collect(ENV_NAME, out / "video_data.zarr", 200, 30, workers=2, env_overrides=ENV_OVERRIDES,
+                progress=progress)
+        train_video(out / "video_data.zarr", folder, VideoConfig.preset("small", model="sna", steps=600),
+                    progress=progress)
+    return folder
+
+
+# ---- Keypoints into the Future ------------------------------------------------------------------
+def has_keypoint_models(folder: Path) -> bool:
+    """Whether `folder` holds descriptors, keypoints and dynamics checkpoints."""
+    return all((folder / p / "model.safetensors").exists() for p in ("descriptors", "keypoints", "dynamics"))
+
+
+def train_small_sds(folder: Path, data: Path, progress: bool = True) -> Path:
+    """Collects 150 episodes, trains descriptors and SDS dynamics with short time caps, into folder."""
+    from vismpc.data.collect import collect
+    from vismpc.evaluate.keypoints_suite import train_method
+    from vismpc.methods.keypoints.descriptors import DescriptorTrainConfig, load_descriptor_net, train_descriptors
+    from vismpc.methods.keypoints.dynamics import DynamicsConfig
+
+    store = collect("top-down", data, 150, 40, workers=2, seed=0, progress=progress)
+    train_descriptors(data, folder / "descriptors", train_config=DescriptorTrainConfig(time_limit_s=150.0),
+                      progress=progress)
+    net, cfg = load_descriptor_net(folder / "descriptors")
+    train_method(store, "SDS", folder, DynamicsConfig.cpu_preset(max_time_s=150.0), net, cfg["train"]["eta"],
+                 progress=progress)
+    return folder
+
+
+def keypoint_demo(out: Path, models: Path | None = None, seed: int = 0, steps: int = 30, retrain: bool = False,
+                  progress: bool = True) -> dict:
+    """Runs one init/goal task with MPPI on SDS keypoints; writes keypoints_mpc.gif (annotated frames
+    beside the goal image); returns the initial and final pose errors and the planning time."""
+    from vismpc.actions import ActionSpec
+    from vismpc.control import MPCController
+    from vismpc.envs import make_env
+    from vismpc.envs.tasks import sample_task
+    from vismpc.evaluate.keypoint_viz import KeypointOverlay
+    from vismpc.evaluate.keypoints_push import KeypointModelFactory, run_task, wrap_env
+    from vismpc.planning import MPPIConfig, MPPIPlanner
+
+    folder = models or (SHIPPED if has_keypoint_models(SHIPPED) and not retrain else out / "models")
+    if not has_keypoint_models(folder):
+        train_small_sds(folder, out / "train_data.zarr", progress)
+    env = make_env("top-down")
+    model = KeypointModelFactory(folder / "dynamics", folder / "keypoints", folder / "descriptors", "bf16")(env)
+    task = sample_task(env, seed=20_000 + seed, start="reset")  # a short push: the demo's 30 steps
+    planner = MPPIPlanner(ActionSpec.from_space(env.action_space), MPPIConfig(), seed=seed)
+    controller = MPCController(model, model.default_cost(), planner, context=model.context)
+    overlay = KeypointOverlay(model, env.camera_params()[0])
+    result = run_task(wrap_env(env), controller, model, task, steps, hooks=[overlay])
+    frames = overlay.frames
+    goal = upscale(np.asarray(task.goal_obs["rgb"][env.camera_names[0]]), frames.shape[1] // env.config.height)
+    gap = np.full((frames.shape[1], 4, 3), 255, np.uint8)
+    gif = write_gif(out / "keypoints_mpc.gif", np.stack([np.concatenate([f, gap, goal], axis=1) for f in frames]))
+    env.close()
+    return {"gif": str(gif), "models": str(folder), "initial_error": result.init_error,
+            "final_error": result.final_error, "plan_ms": 1000 * result.plan_time_s}
