@@ -7,7 +7,9 @@ CPU budget configuration: 500 random-policy trajectories x 40 steps, descriptor 
 10 minutes, each method's dynamics at 300 epochs or 9 minutes with a cosine lr decay (paper: 1000
 epochs), 200 init/goal pairs per task (--quick: 50), 30 MPC steps of MPPI (N=1000, M=3, H=10) per
 pair with the final-latent L2 cost, the same pairs for every method. --merge adds or replaces
-tasks in an existing report, so tasks can be run one at a time.
+tasks in an existing report, so tasks can be run one at a time. --workers N (default 2) collects and
+runs the closed-loop episodes on N Ray actors (--ray-address: a cluster); the figures do not depend
+on N (pair i's planner is seeded from (seed, i)), only the planning times do.
 Models are cached under runs/models/<task>/ (delete it to retrain). JSON shape:
 {"mode", "task", "n_pairs", "seed", "wall_s", "avg_trajectory": {"pos_cm", "angle_deg"},
  "methods": {"GT-3D": {"pos_cm", "angle_deg", "success_rate", ...}, "DS": ..., "SDS": ..., "WDS": ..., "WSDS": ...},
@@ -37,12 +39,15 @@ def main() -> None:
     p.add_argument("--device", default="auto")
     p.add_argument("--out", type=Path, default=Path("results/keypoints_push"))
     p.add_argument("--merge", action="store_true", help="keep the other tasks already in <out>.json")
+    p.add_argument("--workers", type=int, default=2, help="Ray workers for collection and episodes (1: in process)")
+    p.add_argument("--ray-address", default=None, help="run the workers on this Ray cluster")
     a = p.parse_args()
     reports = []
     for task in a.task or ["top-down"]:
         suite = KeypointsPushSuite(task=task, n_pairs=50 if a.quick else a.pairs, mpc_steps=a.steps,
                                    task_start=a.task_start, methods=tuple(a.methods.split(",")), seed=a.seed,
-                                   precision=a.precision, device=a.device)
+                                   precision=a.precision, device=a.device, workers=a.workers,
+                                   ray_address=a.ray_address)
         reports.append(run_suite(suite, Path("runs/keypoints_push") / task))
     write_reports(reports, a.out, merge=a.merge)
     print(a.out.with_suffix(".md").read_text())

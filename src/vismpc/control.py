@@ -311,6 +311,11 @@ J = TypeVar("J")
 R = TypeVar("R")
 
 
+def gpu_share(device: str, workers: int) -> float:
+    """The GPU share of each of `workers` Ray actors running on torch `device` ("cuda..." -> 1/workers)."""
+    return 1.0 / workers if str(device).startswith("cuda") else 0.0
+
+
 class _Worker:
     """One Ray actor: builds its runner once (env, models loaded from checkpoint paths) and runs jobs
     with one intra-op torch thread."""
@@ -333,6 +338,7 @@ def parallel_map(make_runner: Callable[[], Callable[[J], R]], jobs: Sequence[J],
     back in job order. `make_runner` is pickled (cloudpickle): give it checkpoint paths, not loaded
     models, so each worker loads its own. Results must depend on the job only (seed planners from the
     job's index) to be independent of the worker count. `progress`: a tqdm label, or None.
+    `gpus_per_worker`: each actor's Ray GPU share (`gpu_share`; Ray hides GPUs from actors without one).
     """
     from tqdm import tqdm
 

@@ -32,6 +32,7 @@ from vismpc.control import (
     GoalConditionedWorldModel,
     Hook,
     MPCController,
+    gpu_share,
     parallel_map,
     run_episode,
 )
@@ -170,7 +171,7 @@ def evaluate_method(env_name: str, world_model_factory: WorldModelFactory, tasks
     make_runner = partial(TaskRunner, env_name, world_model_factory, mpc_steps, planner_config or MPPIConfig(), seed,
                           cost, record_frames, dict(env_overrides or {}), str(device), task_start, gifs)
     return parallel_map(make_runner, list(enumerate(tasks)), workers, ray_address,
-                        progress=f"mpc {env_name}" if progress else None)
+                        progress=f"mpc {env_name}" if progress else None, gpus_per_worker=gpu_share(device, workers))
 
 
 def summarize(results: Sequence[TaskResult]) -> dict:

@@ -30,7 +30,7 @@ import numpy as np
 import torch
 
 from vismpc.actions import ActionSpec
-from vismpc.control import Hook, MPCController, PlanEvent, parallel_map, run_episode
+from vismpc.control import Hook, MPCController, PlanEvent, gpu_share, parallel_map, run_episode
 from vismpc.costs import PixelDistanceCost
 from vismpc.envs import TabletopPushEnv, make_env
 from vismpc.envs.cameras import project
@@ -311,7 +311,8 @@ def run_jobs(jobs: Sequence[tuple], device: str = "cpu", workers: int = 1, ray_a
              progress: bool = True) -> list[TaskResult]:
     """Runs `suite_jobs` (of any suites and checkpoints) on `workers` Ray workers (1: in this process)."""
     return parallel_map(partial(SuiteRunner, device), jobs, workers, ray_address,
-                        progress="video configurations" if progress else None)
+                        progress="video configurations" if progress else None,
+                        gpus_per_worker=gpu_share(device, workers))
 
 
 def run_suite(kind: str, checkpoint: str | Path, n: int, settings: PlanSettings, seed: int = 0,
