@@ -348,10 +348,12 @@ def parallel_map(make_runner: Callable[[], Callable[[J], R]], jobs: Sequence[J],
     bar = tqdm(total=len(jobs), desc=progress, unit="ep", disable=progress is None, dynamic_ncols=True)
     if workers == 1 and ray_address is None:
         runner, out = make_runner(), []
-        for job in jobs:
-            out.append(runner(job))
-            bar.update(1)
-        bar.close()
+        try:
+            for job in jobs:
+                out.append(runner(job))
+                bar.update(1)
+        finally:
+            bar.close()
         return out
     import ray
 
