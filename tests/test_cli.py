@@ -42,11 +42,20 @@ def small_dataset(tmp_path_factory):
     (["evaluate", "--suite", "nope"], "unknown suite 'nope'"),
     (["evaluate", "--task", "mugs"], "unknown task 'mugs'"),
     (["evaluate", "--task-start", "nowhere"], "unknown task start 'nowhere'"),
-    (["train", "dynamics", "--data", "/definitely/missing.zarr", "--out", "/tmp/x"], "no such dataset"),
+    (["train", "sds", "--data", "/definitely/missing.zarr", "--out", "/tmp/x", "--descriptors", "/tmp/d"],
+     "no such checkpoint folder"),
+    (["train", "gt3d", "--data", "/definitely/missing.zarr", "--out", "/tmp/x"], "no such dataset"),
+    (["train", "sds", "--data", "/definitely/missing.zarr", "--out", "/tmp/x"], "sds needs --descriptors"),
+    (["train", "transporter", "--data", "/definitely/missing.zarr", "--out", "/tmp/x"], "unknown method"),
+    (["train", "sna", "--data", "/definitely/missing.zarr", "--out", "/tmp/x", "--set", "train.stepz=3"],
+     "unknown key(s) stepz"),
+    (["train", "sna", "--data", "/definitely/missing.zarr", "--out", "/tmp/x", "--set", "model.model=dna"],
+     "fixed by the method"),
     (["train", "descriptors", "--data", "/definitely/missing.zarr", "--out", "/tmp/x", "--preset", "huge"],
      "unknown preset 'huge'"),
-    (["train", "video", "--data", "/definitely/missing.zarr", "--out", "/tmp/x", "--preset", "tpu"],
-     "unknown video preset 'tpu'"),
+    (["train", "sna", "--data", "/definitely/missing.zarr", "--out", "/tmp/x", "--preset", "tpu"],
+     "unknown preset 'tpu'"),
+    (["train", "video", "--data", "/definitely/missing.zarr", "--out", "/tmp/x"], "vismpc train dna"),
     (["demo", "--method", "telepathy", "--episodes", "1"], "unknown demo method"),
 ])
 def test_bad_input_prints_one_line_and_fails(monkeypatch, capsys, args, message):
@@ -84,8 +93,8 @@ def test_info_and_view(monkeypatch, capsys, small_dataset, tmp_path):
 
 def test_help_everywhere(monkeypatch, capsys):
     for args in (["--help"], ["collect", "--help"], ["dataset", "info", "--help"], ["dataset", "view", "--help"],
-                 ["demo", "--help"], ["envs", "--help"], ["train", "descriptors", "--help"],
-                 ["train", "dynamics", "--help"], ["train", "video", "--help"], ["evaluate", "--help"],
+                 ["demo", "--help"], ["envs", "--help"], ["train", "--help"],
+                 ["train", "sna", "--help"], ["evaluate", "--help"],
                  ["plan", "--help"]):
         code, out, _ = run_cli(monkeypatch, capsys, *args)
         assert code == 0 and "Usage" in out

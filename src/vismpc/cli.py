@@ -21,8 +21,6 @@ app = typer.Typer(help="vismpc: visual model-based control of robot manipulation
                   no_args_is_help=True, pretty_exceptions_enable=False, add_completion=False)
 dataset_app = typer.Typer(help="Inspect episode datasets written by `vismpc collect`.", no_args_is_help=True)
 app.add_typer(dataset_app, name="dataset")
-train_app = typer.Typer(help="Train models on a dataset collected by `vismpc collect`.", no_args_is_help=True)
-app.add_typer(train_app, name="train")
 _DEBUG = {"on": False}
 DeviceOption = Annotated[str, typer.Option(help="auto (CUDA when present), cpu, cuda or cuda:N.")]
 SeedOption = Annotated[int, typer.Option(help="Seed (runs are reproducible on CPU).")]
@@ -118,71 +116,65 @@ def dataset_view(
     typer.echo(f"wrote {write_gif(out, frames)} ({len(frames)} frames)")
 
 
-@train_app.command("descriptors")
-def train_descriptors_cmd(
-    data: Annotated[Path, typer.Option(help="Dataset folder (two cameras with depth).")],
-    out: Annotated[Path, typer.Option(help="Checkpoint folder to write.")],
-    preset: Annotated[str, typer.Option(help="Network size: small (CPU) or large (GPU).")] = "small",
-    loss: Annotated[str, typer.Option(help="spatial (heatmap + spatial expectation, eq. 14) or contrastive.")] = "spatial",
-    steps: Annotated[int, typer.Option(min=1, help="Optimiser steps.")] = 3000,
-    time_limit: Annotated[Optional[float], typer.Option(help="Stop after this many seconds (best model kept).")] = None,
+def _methods_help() -> str:
+    from vismpc.registry import METHODS, method_names
+
+    method_names()
+    rows = "\n".join(f"  {m.name:12s} {m.summary} (presets: {', '.join(m.presets.names)}; default "
+                     f"{m.default_preset})" for m in METHODS.values())
+    return ("Train a method through the shared trainer (resumable: re-run the same command after a stop).\n\n"
+            f"Methods:\n{rows}\n\nEvery setting can be changed with --set, e.g. --set train.steps=500 "
+            "--set model.channels=[16,32]; see the method's config in its checkpoint's config.json.")
+
+
+@app.command("train", help=_methods_help(), no_args_is_help=True)
+def train_cmd(
+    method: Annotated[str, typer.Argument(help="Method name (see above), e.g. sna, descriptors, sds.")],
+    data: Annotated[Path, typer.Option(help="Dataset folder written by `vismpc collect`.")],
+    out: Annotated[Path, typer.Option(help="Checkpoint folder (keypoint methods: a folder with keypoints/ and "
+                                           "dynamics/).")],
+    preset: Annotated[Optional[str], typer.Option(help="Size/budget preset (default: the method's CPU one).")] = None,
+    set_: Annotated[Optional[list[str]], typer.Option("--set", help="Config override key=value (dotted keys, e.g. "
+                                                                    "train.steps=500).")] = None,
+    steps: Annotated[Optional[int], typer.Option(min=1, help="Budget in optimiser steps (= --set train.steps).")] = None,
+    epochs: Annotated[Optional[int], typer.Option(min=1, help="Budget in epochs (= --set train.epochs).")] = None,
+    precision: Annotated[Optional[str], typer.Option(help="fp32 or bf16 (autocast).")] = None,
+    descriptors: Annotated[Optional[Path], typer.Option(help="Descriptor checkpoint (ds, sds, wds, wsds).")] = None,
+    overwrite: Annotated[bool, typer.Option(help="Replace a finished checkpoint of another configuration in --out "
+                                                 "(kept until the new run finishes).")] = False,
     device: DeviceOption = "auto",
     seed: SeedOption = 0,
+    old_model: Annotated[Optional[str], typer.Option("--model", hidden=True)] = None,
+    old_method: Annotated[Optional[str], typer.Option("--method", hidden=True)] = None,
+    old_time_limit: Annotated[Optional[float], typer.Option("--time-limit", hidden=True)] = None,
+    old_loss: Annotated[Optional[str], typer.Option("--loss", hidden=True)] = None,
 ) -> None:
-    """Self-supervised dense correspondence: matches between the two views from depth and camera poses."""
+    from vismpc.config import parse_sets
     from vismpc.errors import ConfigError
-    from vismpc.methods.keypoints.descriptors import DescriptorNetConfig, DescriptorTrainConfig, train_descriptors
+    from vismpc.registry import get_method
+    from vismpc.train import describe_training
 
-    if preset not in ("small", "large"):
-        raise ConfigError(f"unknown preset {preset!r}: small or large")
-    net = DescriptorNetConfig.small() if preset == "small" else DescriptorNetConfig.large()
-    cfg = DescriptorTrainConfig(steps=steps, loss=loss, time_limit_s=time_limit, device=device, seed=seed)
-    typer.echo(f"wrote {train_descriptors(data, out, net, cfg)} (TensorBoard: {out}/tb)")
-
-
-@train_app.command("dynamics")
-def train_dynamics_cmd(
-    data: Annotated[Path, typer.Option(help="Dataset folder.")],
-    out: Annotated[Path, typer.Option(help="Folder for the method's keypoints and dynamics checkpoints.")],
-    method: Annotated[str, typer.Option(help="GT-3D, DS, SDS, WDS or WSDS.")] = "SDS",
-    descriptors: Annotated[Optional[Path], typer.Option(help="Descriptor checkpoint (all but GT-3D).")] = None,
-    epochs: Annotated[int, typer.Option(min=1, help="Epochs (paper: 1000).")] = 150,
-    time_limit: Annotated[Optional[float], typer.Option(help="Stop after this many seconds (best model kept).")] = 540.0,
-    device: DeviceOption = "auto",
-    seed: SeedOption = 0,
-) -> None:
-    """Keypoint latent dynamics (MLP, multi-step loss, SE(2) augmentation) for one method."""
-    from vismpc.data.store import EpisodeStore
-    from vismpc.evaluate.keypoints_suite import train_method
-    from vismpc.methods.keypoints.dynamics import DynamicsConfig
-
-    net, eta = None, 1.0
-    if descriptors is not None:
-        from vismpc.methods.keypoints.descriptors import load_descriptor_net
-
-        net, cfg = load_descriptor_net(descriptors, device)
-        eta = float(cfg["train"]["eta"])
-    config = DynamicsConfig.cpu_preset(epochs=epochs, max_time_s=time_limit, device=device, seed=seed)
-    paths = train_method(EpisodeStore.open(data), method, out, config, net, eta)
-    typer.echo(f"wrote {paths['dynamics']}" + (f" and {paths['keypoints']}" if method != "GT-3D" else ""))
-
-
-@train_app.command("video")
-def train_video_cmd(
-    data: Annotated[Path, typer.Option(help="Dataset folder (see `vismpc.evaluate.video_push.ENV_NAME/ENV_OVERRIDES`).")],
-    out: Annotated[Path, typer.Option(help="Checkpoint folder to write.")],
-    model: Annotated[str, typer.Option(help="dna, sna or sna_all (eq. 3 over all previous frames).")] = "sna",
-    preset: Annotated[str, typer.Option(help="small (32x32, minutes on a CPU), cpu (64x64 narrow, ~30 min on one core) or gpu (64x64, wider, 20k steps).")] = "cpu",
-    steps: Annotated[Optional[int], typer.Option(min=1, help="Optimiser steps (default: the preset's).")] = None,
-    device: DeviceOption = "auto",
-    seed: SeedOption = 0,
-) -> None:
-    """Action-conditioned video prediction (DNA / SNA) with scheduled sampling; writes PSNR/SSIM per step."""
-    from vismpc.methods.video.model import VideoConfig, train_video
-
-    overrides = {"model": model, "seed": seed, **({"steps": steps} if steps else {})}
-    path = train_video(data, out, VideoConfig.preset(preset, **overrides), device=device)
-    typer.echo(f"wrote {path} (TensorBoard: {path}/tb, sample GIFs: {path}/samples)")
+    renamed = {"--model": (old_model, f"`vismpc train {old_model} ...`"),
+               "--method": (old_method, f"`vismpc train {str(old_method).lower().replace('-', '')} ...`"),
+               "--time-limit": (old_time_limit, "a budget in steps or epochs (--steps/--epochs; a safety cap is "
+                                                "--set train.max_time_s=...)"),
+               "--loss": (old_loss, f"--set loss.loss={old_loss}")}
+    for option, (value, new) in renamed.items():
+        if value is not None:
+            raise ConfigError(f"`vismpc train {method} {option}` was renamed: use {new}")
+    m = get_method(method)
+    overrides = {"train.device": device, "train.seed": seed, **parse_sets(set_)}
+    if steps is not None:
+        overrides.update({"train.steps": steps, "train.epochs": 0})
+    if epochs is not None:
+        overrides.update({"train.epochs": epochs, "train.steps": 0})
+    if precision is not None:
+        overrides["train.precision"] = precision
+    result = m.train(data, out, preset, overrides, {"descriptors": descriptors}, overwrite=overwrite)
+    typer.echo(f"wrote {result.path} ({describe_training(result.meta)}; TensorBoard: {result.path}/tensorboard)")
+    metrics = {k: v for k, v in result.metrics.items() if isinstance(v, (int, float))}
+    if metrics:
+        typer.echo("best on validation: " + ", ".join(f"{k} {v:.4g}" for k, v in list(metrics.items())[:6]))
 
 
 def _pixel(text: str, name: str) -> tuple[float, float]:
