@@ -107,12 +107,10 @@ def video_demo_models(out: Path, retrain: bool = False, progress: bool = True) -
     if not (folder / "model.safetensors").exists():
         from vismpc.data.collect import collect
         from vismpc.evaluate.video_push import ENV_NAME, ENV_OVERRIDES
-        from vismpc.methods.video.model import VideoConfig, train_video
 
         collect(ENV_NAME, out / "video_data.zarr", 200, 30, workers=2, env_overrides=ENV_OVERRIDES,
                 progress=progress)
-        train_video(out / "video_data.zarr", folder, VideoConfig.preset("small", model="sna", steps=600),
-                    progress=progress)
+        train_method("sna", out / "video_data.zarr", folder, "small", {"train.steps": 600}, progress=progress)
     return folder
 
 
@@ -123,19 +121,26 @@ def has_keypoint_models(folder: Path) -> bool:
 
 
 def train_small_sds(folder: Path, data: Path, progress: bool = True) -> Path:
-    """Collects 150 episodes, trains descriptors and SDS dynamics with short time caps, into folder."""
+    """Collects 150 episodes, trains descriptors (300 steps) and SDS dynamics (100 epochs) into
+    folder: about 2.5 min each on the quiet 2-core CPU (the budgets of the former 150 s caps)."""
     from vismpc.data.collect import collect
-    from vismpc.evaluate.keypoints_suite import train_method
-    from vismpc.methods.keypoints.descriptors import DescriptorTrainConfig, load_descriptor_net, train_descriptors
-    from vismpc.methods.keypoints.dynamics import DynamicsConfig
 
-    store = collect("top-down", data, 150, 40, workers=2, seed=0, progress=progress)
-    train_descriptors(data, folder / "descriptors", train_config=DescriptorTrainConfig(time_limit_s=150.0),
-                      progress=progress)
-    net, cfg = load_descriptor_net(folder / "descriptors")
-    train_method(store, "SDS", folder, DynamicsConfig.cpu_preset(max_time_s=150.0), net, cfg["train"]["eta"],
+    collect("top-down", data, 150, 40, workers=2, seed=0, progress=progress)
+    train_method("descriptors", data, folder / "descriptors", overrides={"train.steps": 300}, progress=progress)
+    train_method("sds", data, folder, overrides={"train.epochs": 100}, descriptors=folder / "descriptors",
                  progress=progress)
     return folder
+
+
+def train_method(method: str, data: str | Path, out: str | Path, preset: str | None = None,
+                 overrides: dict | None = None, descriptors: str | Path | None = None, progress: bool = True,
+                 overwrite: bool = False):
+    """Trains a registered method (`vismpc train METHOD`) through the shared trainer: its preset
+    (default: the method's CPU one), dotted `overrides` (e.g. {"train.steps": 500}), and for
+    ds/sds/wds/wsds the descriptor checkpoint. Returns the `vismpc.train.TrainResult`."""
+    from vismpc.registry import get_method
+
+    return get_method(method).train(data, out, preset, overrides, {"descriptors": descriptors}, progress, overwrite)
 
 
 def keypoint_demo(out: Path, models: Path | None = None, seed: int = 0, steps: int = 30, retrain: bool = False,

@@ -162,7 +162,7 @@ def train_cmd(
     for option, (value, new) in renamed.items():
         if value is not None:
             raise ConfigError(f"`vismpc train {method} {option}` was renamed: use {new}")
-    m = get_method(method)
+    get_method(method)  # a renamed or unknown name fails before anything else
     overrides = {"train.device": device, "train.seed": seed, **parse_sets(set_)}
     if steps is not None:
         overrides.update({"train.steps": steps, "train.epochs": 0})
@@ -170,7 +170,9 @@ def train_cmd(
         overrides.update({"train.epochs": epochs, "train.steps": 0})
     if precision is not None:
         overrides["train.precision"] = precision
-    result = m.train(data, out, preset, overrides, {"descriptors": descriptors}, overwrite=overwrite)
+    from vismpc.api import train_method
+
+    result = train_method(method, data, out, preset, overrides, descriptors, overwrite=overwrite)
     typer.echo(f"wrote {result.path} ({describe_training(result.meta)}; TensorBoard: {result.path}/tensorboard)")
     metrics = {k: v for k, v in result.metrics.items() if isinstance(v, (int, float))}
     if metrics:

@@ -148,23 +148,18 @@ def _keypoint_trainer(method: str) -> TrainFn:
 
 def _keypoint_world(method: str) -> WorldModelFn:
     def world_fn(folder, env, device, precision):
-        from vismpc.methods.keypoints.world import GroundTruthPointsEncoder, KeypointWorldModel
+        """A method folder (`keypoints/`, `dynamics/`) as a world model; the descriptor network is
+        the one its dynamics config names, else `folder/descriptors`. GT-3D reads
+        obs["ground_truth"]: run it in an env wrapped in `vismpc.envs.wrappers.GroundTruthPoints`."""
+        import json
 
-        if method == "GT-3D":  # reads obs["ground_truth"]: run it in an env wrapped in GroundTruthPoints
-            encoder = GroundTruthPointsEncoder()
-        else:
-            import json
+        from vismpc.methods.keypoints.world import KeypointModelFactory
 
-            from vismpc.methods.keypoints.descriptors import load_descriptor_net
-            from vismpc.methods.keypoints.keypoint_sets import DescriptorKeypointEncoder, ReferenceDescriptors
-
+        descriptors = None
+        if method != "GT-3D":
             config = json.loads((folder / "dynamics" / "config.json").read_text())
-            if not config.get("descriptors"):
-                raise ConfigError(f"{folder}/dynamics/config.json names no descriptor checkpoint")
-            net, _ = load_descriptor_net(config["descriptors"], device)
-            encoder = DescriptorKeypointEncoder(net, ReferenceDescriptors.load(folder / "keypoints"),
-                                                env.camera_params())
-        return KeypointWorldModel.from_checkpoint(folder / "dynamics", encoder, precision, device)
+            descriptors = Path(config.get("descriptors") or folder / "descriptors")
+        return KeypointModelFactory(folder / "dynamics", folder / "keypoints", descriptors, precision, str(device))(env)
     return world_fn
 
 

@@ -40,6 +40,7 @@ from vismpc.envs import TabletopPushEnv, make_env
 from vismpc.envs.tabletop import quat_to_mat
 from vismpc.envs.tasks import PushTask, pose_error, sample_task
 from vismpc.envs.wrappers import GroundTruthPoints, ResetToState
+from vismpc.methods.keypoints.world import KeypointModelFactory  # noqa: F401 (its home; imported from here)
 from vismpc.planning import MPPIConfig, MPPIPlanner
 
 
@@ -51,37 +52,6 @@ class WorldModelFactory(Protocol):
     ground_truth: bool
 
     def __call__(self, env: TabletopPushEnv) -> GoalConditionedWorldModel: ...
-
-
-@dataclass(frozen=True)
-class KeypointModelFactory:
-    """A keypoint method's `KeypointWorldModel` from checkpoint folders: the dynamics and, for
-    learned keypoints, the reference descriptors (`keypoints`) and the descriptor network
-    (`descriptors`). Without descriptors it is GT-3D: the simulator's object points."""
-
-    dynamics: Path
-    keypoints: Path | None = None
-    descriptors: Path | None = None
-    precision: str = "fp32"
-    device: str = "cpu"
-
-    @property
-    def ground_truth(self) -> bool:
-        return self.descriptors is None
-
-    def __call__(self, env: TabletopPushEnv):
-        from vismpc.methods.keypoints.world import GroundTruthPointsEncoder, KeypointWorldModel
-
-        if self.ground_truth:
-            encoder = GroundTruthPointsEncoder()
-        else:
-            from vismpc.methods.keypoints.descriptors import load_descriptor_net
-            from vismpc.methods.keypoints.keypoint_sets import DescriptorKeypointEncoder, ReferenceDescriptors
-
-            net, _ = load_descriptor_net(self.descriptors, self.device)
-            encoder = DescriptorKeypointEncoder(net, ReferenceDescriptors.load(self.keypoints),
-                                                env.unwrapped.camera_params())
-        return KeypointWorldModel.from_checkpoint(self.dynamics, encoder, self.precision, self.device)
 
 
 @dataclass

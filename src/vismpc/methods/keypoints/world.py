@@ -161,3 +161,32 @@ class KeypointWorldModel:
         with torch.autocast(self.device.type, dtype=self.dtype, enabled=self.dtype != torch.float32):
             latents = self.dynamics.rollout(hist, acts)
         return KeypointPrediction(latents.float())
+
+
+@dataclass(frozen=True)
+class KeypointModelFactory:
+    """A keypoint method's `KeypointWorldModel` from checkpoint folders: the dynamics and, for
+    learned keypoints, the reference descriptors (`keypoints`) and the descriptor network
+    (`descriptors`). Without descriptors it is GT-3D: the simulator's object points."""
+
+    dynamics: Path
+    keypoints: Path | None = None
+    descriptors: Path | None = None
+    precision: str = "fp32"
+    device: str = "cpu"
+
+    @property
+    def ground_truth(self) -> bool:
+        return self.descriptors is None
+
+    def __call__(self, env) -> "KeypointWorldModel":
+        if self.ground_truth:
+            encoder = GroundTruthPointsEncoder()
+        else:
+            from vismpc.methods.keypoints.descriptors import load_descriptor_net
+            from vismpc.methods.keypoints.keypoint_sets import DescriptorKeypointEncoder, ReferenceDescriptors
+
+            net, _ = load_descriptor_net(self.descriptors, self.device)
+            encoder = DescriptorKeypointEncoder(net, ReferenceDescriptors.load(self.keypoints),
+                                                env.unwrapped.camera_params())
+        return KeypointWorldModel.from_checkpoint(self.dynamics, encoder, self.precision, self.device)
