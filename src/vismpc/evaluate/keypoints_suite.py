@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from vismpc.checkpoint import load_checkpoint_meta
 from vismpc.data.collect import collect
 from vismpc.data.store import EpisodeStore
 from vismpc.envs import make_env
@@ -27,6 +28,7 @@ from vismpc.methods.keypoints.keypoint_sets import KeypointSetConfig
 from vismpc.methods.keypoints.training import KEYPOINT_METHODS as ALL_METHODS
 from vismpc.methods.keypoints.training import selected_keypoints, train_keypoint_method  # noqa: F401 (re-exported)
 from vismpc.planning import MPPIConfig
+from vismpc.train import describe_training
 
 SUCCESS_CM, SUCCESS_DEG = 3.0, 30.0  # the paper's hardware success criterion
 
@@ -175,6 +177,9 @@ def markdown_table(report: dict) -> str:
         lines.append(f"| {name} | {row['pos_cm']:.2f} | {row['angle_deg']:.2f} | {100 * row['success_rate']:.0f}% | "
                      f"{row['pos_cm_median']:.2f} | {row['angle_deg_median']:.2f} | {row['plan_ms']:.0f} |")
     lines += ["", paper_line(report["task"])]
+    if report.get("training"):
+        lines += ["", "Training (shared trainer, budgets in steps/epochs): " + "; ".join(
+            f"{name} {text}" for name, text in report["training"].items()) + "."]
     return "\n".join(lines) + "\n"
 
 
@@ -209,6 +214,9 @@ def run_suite(suite: KeypointsPushSuite, out_dir: str | Path, progress: bool = T
         per_task[method] = [r.to_dict() for r in results]
         for k, r in enumerate(results[:suite.gifs]):  # drawn while the evaluation ran (KeypointOverlay)
             write_gif(out_dir / "gifs" / f"{suite.task}_{method}_pair{k}.gif", r.overlay)
+    report["training"] = {m: describe_training(load_checkpoint_meta(paths[m]["dynamics"])) for m in suite.methods}
+    if net is not None:
+        report["training"]["descriptors"] = describe_training(load_checkpoint_meta(suite.models_path / "descriptors"))
     report["train_s"] = train_s
     report["wall_s"] = time.perf_counter() - start
     out_dir.mkdir(parents=True, exist_ok=True)
