@@ -4,10 +4,12 @@ import sys
 import time
 
 import numpy as np
+import pytest
 
 from vismpc.data.collect import RandomPushConfig, collect
 from vismpc.data.store import EpisodeStore
-from vismpc.errors import DatasetError
+from vismpc.errors import ConfigError, DatasetError
+from vismpc.parallel import gpu_share, parallel_imap, parallel_map
 
 SMALL = {"height": 16, "width": 16}
 CLI = [sys.executable, "-m", "vismpc", "collect", "--env", "top-down", "--length", "10", "--seed", "11",
@@ -77,3 +79,26 @@ def test_aimless_policy_moves_the_object_less(tmp_path):
         return np.mean([np.linalg.norm(np.diff(p[:, 0, :2], axis=0), axis=-1).sum() for p in eps])
 
     assert motion(RandomPushConfig()) > 2 * motion(RandomPushConfig(p_aim=0.0))
+
+
+class _Square:
+    """A `vismpc.parallel` worker that records its calls and whether it was closed."""
+
+    closed = 0
+
+    def __call__(self, job: int) -> int:
+        return job * job
+
+    def close(self) -> None:
+        type(self).closed += 1
+
+
+def test_parallel_map_in_process_keeps_job_order_and_closes_the_worker():
+    assert parallel_map(_Square, [3, 1, 2]) == [9, 1, 4] and _Square.closed == 1
+    it = parallel_imap(_Square, range(5))
+    assert next(it) == 0
+    it.close()  # a consumer that stops early (e.g. a failed store append) still closes the worker
+    assert _Square.closed == 2
+    with pytest.raises(ConfigError):
+        parallel_map(_Square, [1], workers=0)
+    assert gpu_share("cuda:0", 4) == 0.25 and gpu_share("cpu", 4) == 0.0

@@ -151,8 +151,8 @@ def keypoint_demo(out: Path, models: Path | None = None, seed: int = 0, steps: i
     from vismpc.control import MPCController
     from vismpc.envs import make_env
     from vismpc.envs.tasks import sample_task
-    from vismpc.evaluate.keypoint_viz import KeypointOverlay
     from vismpc.evaluate.keypoints_push import KeypointModelFactory, run_task, wrap_env
+    from vismpc.methods.keypoints.viz import KeypointOverlay
     from vismpc.planning import MPPIConfig, MPPIPlanner
 
     folder = models or (SHIPPED if has_keypoint_models(SHIPPED) and not retrain else out / "models")

@@ -1,5 +1,5 @@
-"""The one closed-loop runner: an MPC controller (world model + cost + planner), `run_episode` with
-hooks, and `parallel_map` to run many episodes on Ray workers.
+"""The one closed-loop runner: an MPC controller (world model + cost + planner) and `run_episode`
+with hooks. Many episodes on Ray workers: `vismpc.parallel.parallel_map`.
 
 At every plan the controller builds the objective `actions [B,H,A] -> cost [B]` from the model's
 rollout from the current state, plans with the previous best plan shifted by one step as the warm
@@ -15,12 +15,11 @@ hooks and the episode record, i.e. to evaluation.
 
 from __future__ import annotations
 
-import os
 import time
 from collections import deque
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
-from typing import Any, Protocol, TypeVar
+from typing import Any, Protocol
 
 import numpy as np
 import torch
@@ -36,7 +35,7 @@ Prediction = Any  # a small dataclass of predicted tensors, e.g. latents [B,H,D]
 Goal = Any  # whatever the cost compares against: goal pixels [P,2], a latent [D], a reference [H,D]
 
 __all__ = ["Cost", "EpisodeRecord", "GoalConditionedWorldModel", "Hook", "MPCController", "PlanEvent", "PlanRecord",
-           "Planner", "StepEvent", "StepRecord", "WorldModel", "parallel_map", "run_episode"]
+           "Planner", "StepEvent", "StepRecord", "WorldModel", "run_episode"]
 
 
 class WorldModel(Protocol):
@@ -304,85 +303,3 @@ class FrameRecorder(Hook):
 
     def on_step(self, event: StepEvent) -> None:
         self.frames.append(self.frame(event.obs))
-
-
-# ---- many episodes on Ray workers ----------------------------------------------------------------
-J = TypeVar("J")
-R = TypeVar("R")
-
-
-def gpu_share(device: str, workers: int) -> float:
-    """The GPU share of each of `workers` Ray actors running on torch `device` ("cuda..." -> 1/workers)."""
-    return 1.0 / workers if str(device).startswith("cuda") else 0.0
-
-
-class _Worker:
-    """One Ray actor: builds its runner once (env, models loaded from checkpoint paths) and runs jobs
-    with one intra-op torch thread."""
-
-    def __init__(self, make_runner: Callable[[], Callable]) -> None:
-        torch.set_num_threads(1)
-        self.runner = make_runner()
-
-    def run(self, index: int, job):
-        return index, self.runner(job)
-
-
-def parallel_map(make_runner: Callable[[], Callable[[J], R]], jobs: Sequence[J], workers: int = 1,
-                 ray_address: str | None = None, progress: str | None = None, gpus_per_worker: float = 0.0
-                 ) -> list[R]:
-    """`[runner(job) for job in jobs]`, where each worker builds `runner = make_runner()` once.
-
-    workers 1 (and no ray_address): in this process. Otherwise `workers` Ray actors (one CPU and one
-    torch thread each; `ray_address` connects to a cluster), as `vismpc collect` does; results come
-    back in job order. `make_runner` is pickled (cloudpickle): give it checkpoint paths, not loaded
-    models, so each worker loads its own. Results must depend on the job only (seed planners from the
-    job's index) to be independent of the worker count. `progress`: a tqdm label, or None.
-    `gpus_per_worker`: each actor's Ray GPU share (`gpu_share`; Ray hides GPUs from actors without one).
-    """
-    from tqdm import tqdm
-
-    jobs = list(jobs)
-    if workers < 1:
-        raise ConfigError(f"need workers >= 1, got {workers}")
-    bar = tqdm(total=len(jobs), desc=progress, unit="ep", disable=progress is None, dynamic_ncols=True)
-    if workers == 1 and ray_address is None:
-        runner, out = make_runner(), []
-        try:
-            for job in jobs:
-                out.append(runner(job))
-                bar.update(1)
-        finally:
-            bar.close()
-        return out
-    import ray
-
-    if not ray.is_initialized():
-        env_vars = {"MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"), "LP_NUM_THREADS": "1", "OMP_NUM_THREADS": "1"}
-        if "PYOPENGL_PLATFORM" in os.environ:
-            env_vars["PYOPENGL_PLATFORM"] = os.environ["PYOPENGL_PLATFORM"]
-        kwargs = {"address": ray_address} if ray_address else {"num_cpus": workers, "include_dashboard": False}
-        ray.init(**kwargs, log_to_driver=False, configure_logging=False, runtime_env={"env_vars": env_vars})
-    workers = max(1, min(workers, len(jobs), int(ray.cluster_resources().get("CPU", workers))))
-    actor_cls = ray.remote(num_cpus=1, num_gpus=gpus_per_worker)(_Worker)
-    actors = [actor_cls.remote(make_runner) for _ in range(workers)]
-    results: dict[int, R] = {}
-    pending: dict = {}
-    queue = list(enumerate(jobs))
-    free = list(actors)
-    try:
-        while len(results) < len(jobs):
-            while free and queue:
-                actor = free.pop()
-                pending[actor.run.remote(*queue.pop(0))] = actor
-            ready, _ = ray.wait(list(pending), num_returns=1)
-            for ref in ready:
-                free.append(pending.pop(ref))
-                index, result = ray.get(ref)
-                results[index] = result
-                bar.update(1)
-    finally:
-        bar.close()
-        for actor in actors:
-            ray.kill(actor)
-    return [results[i] for i in range(len(jobs))]

@@ -1,4 +1,5 @@
-"""Autonomous data collection: episode rollout with the scripted random policy, parallel workers.
+"""Autonomous data collection: episode rollout with the scripted random policy, on parallel
+workers (`vismpc.parallel`), resumable.
 
 The policy (`RandomPushConfig`, `RandomPushPolicy`) lives in `vismpc.envs.policy`, so that task
 sampling in `vismpc.envs` needs nothing from `vismpc.data`; it is re-exported here unchanged.
@@ -6,20 +7,19 @@ sampling in `vismpc.envs` needs nothing from `vismpc.data`; it is re-exported he
 
 from __future__ import annotations
 
-import os
-from collections.abc import Iterator
+from contextlib import closing
 from dataclasses import asdict, dataclass
+from functools import partial
 from pathlib import Path
 
 import numpy as np
-from tqdm import tqdm
 
 from vismpc.data.store import EpisodeStore
 from vismpc.envs import TabletopPushEnv, make_env
 from vismpc.envs.policy import RandomPushConfig, RandomPushPolicy
 from vismpc.envs.tabletop import variant_config
 from vismpc.errors import ConfigError, DatasetError
-
+from vismpc.parallel import parallel_imap
 
 DEFAULT_POLICY = RandomPushConfig()
 
@@ -99,59 +99,19 @@ def json_roundtrip(d: dict) -> dict:
 
 
 class EpisodeWorker:
-    """Holds one env and collects episodes by index (used inline and as a Ray actor)."""
+    """Holds one env and collects episodes by index: `worker(i) -> (seed, arrays)` (a
+    `vismpc.parallel` worker, in this process or on a Ray actor)."""
 
     def __init__(self, settings: CollectSettings):
         self.settings = settings
         self.env = make_env(settings.env, **dict(settings.env_overrides))
 
-    def run(self, index: int) -> tuple[int, int, dict[str, np.ndarray]]:
+    def __call__(self, index: int) -> tuple[int, dict[str, np.ndarray]]:
         seed = episode_seed(self.settings.seed, index)
-        return index, seed, collect_episode(self.env, seed, self.settings.length, self.settings.policy)
+        return seed, collect_episode(self.env, seed, self.settings.length, self.settings.policy)
 
-
-def _episodes_inline(settings: CollectSettings, indices: list[int]) -> Iterator[tuple[int, int, dict]]:
-    worker = EpisodeWorker(settings)
-    try:
-        for i in indices:
-            yield worker.run(i)
-    finally:
-        worker.env.close()
-
-
-def _episodes_ray(settings: CollectSettings, indices: list[int], workers: int,
-                  ray_address: str | None) -> Iterator[tuple[int, int, dict]]:
-    """Episodes from Ray actors, yielded in index order (so the store equals a sequential run)."""
-    import ray
-
-    if not ray.is_initialized():
-        env_vars = {"MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"), "LP_NUM_THREADS": "1"}
-        kwargs = {"address": ray_address} if ray_address else {"num_cpus": workers, "include_dashboard": False}
-        ray.init(**kwargs, log_to_driver=False, configure_logging=False,
-                 runtime_env={"env_vars": env_vars})
-    actor_cls = ray.remote(num_cpus=1)(EpisodeWorker)
-    actors = [actor_cls.remote(settings) for _ in range(workers)]
-    pending: dict = {}
-    queue = list(indices)
-    done: dict[int, tuple] = {}
-    next_to_yield = 0
-    free = list(actors)
-    try:
-        while next_to_yield < len(indices):
-            while free and queue:
-                actor = free.pop()
-                pending[actor.run.remote(queue.pop(0))] = actor
-            ready, _ = ray.wait(list(pending), num_returns=1)
-            for ref in ready:
-                free.append(pending.pop(ref))
-                index, seed, ep = ray.get(ref)
-                done[index] = (index, seed, ep)
-            while next_to_yield < len(indices) and indices[next_to_yield] in done:
-                yield done.pop(indices[next_to_yield])
-                next_to_yield += 1
-    finally:
-        for actor in actors:
-            ray.kill(actor)
+    def close(self) -> None:
+        self.env.close()
 
 
 def collect(env: str, out: str | Path, episodes: int, length: int = 40, workers: int = 1, seed: int = 0,
@@ -172,11 +132,9 @@ def collect(env: str, out: str | Path, episodes: int, length: int = 40, workers:
     todo = list(range(store.n_episodes, episodes))
     if not todo:
         return store
-    source = (_episodes_ray(settings, todo, workers, ray_address) if workers > 1 or ray_address
-              else _episodes_inline(settings, todo))
-    with tqdm(total=episodes, initial=store.n_episodes, unit="ep", desc=f"collect {env}", disable=not progress,
-              dynamic_ncols=True) as bar:
-        for index, ep_seed, ep in source:
+    source = parallel_imap(partial(EpisodeWorker, settings), todo, workers, ray_address,
+                           progress=f"collect {env}" if progress else None, done=store.n_episodes)
+    with closing(source):  # episodes arrive in index order, each stored (committed) at once
+        for ep_seed, ep in source:
             store.append(ep, seed=ep_seed)
-            bar.update(1)
     return store

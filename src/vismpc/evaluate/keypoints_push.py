@@ -32,8 +32,6 @@ from vismpc.control import (
     GoalConditionedWorldModel,
     Hook,
     MPCController,
-    gpu_share,
-    parallel_map,
     run_episode,
 )
 from vismpc.envs import TabletopPushEnv, make_env
@@ -41,6 +39,7 @@ from vismpc.envs.tabletop import quat_to_mat
 from vismpc.envs.tasks import PushTask, pose_error, sample_task
 from vismpc.envs.wrappers import GroundTruthPoints, ResetToState
 from vismpc.methods.keypoints.world import KeypointModelFactory  # noqa: F401 (its home; imported from here)
+from vismpc.parallel import gpu_share, parallel_map
 from vismpc.planning import MPPIConfig, MPPIPlanner
 
 
@@ -113,7 +112,7 @@ class TaskRunner:
         self.record_frames, self.task_start, self.gifs = record_frames, task_start, gifs
 
     def __call__(self, job: tuple[int, int | PushTask]) -> TaskResult:
-        from vismpc.evaluate.keypoint_viz import KeypointOverlay
+        from vismpc.methods.keypoints.viz import KeypointOverlay
 
         i, task = job
         task = task if isinstance(task, PushTask) else sample_task(self.base, int(task), start=self.task_start)

@@ -13,7 +13,7 @@ Closed loop (§3, §6) through `vismpc.control.run_episode`: CEM over K blocks o
 `repeat` steps; after each plan the first block is executed (`repeat` real steps, every
 observation joining the model's context), the warm start is the plan shifted by one block, and the
 `DesignatedPixelPropagation` hook moves the designated pixels by the model's prediction of the
-executed actions. GIF panels are a hook too (`VideoPanels`). Suites run their configurations on
+executed actions. GIF panels are a hook too (`vismpc.methods.video.viz.VideoPanels`). Suites run their configurations on
 Ray workers (`workers`, `ray_address`); every configuration's planner has the same seed
 (`settings.seed`), so results do not depend on the worker count. User-facing entry points (plan a
 clicked task, the demo) are in `vismpc.api`.
@@ -30,16 +30,18 @@ import numpy as np
 import torch
 
 from vismpc.actions import ActionSpec
-from vismpc.control import Hook, MPCController, PlanEvent, gpu_share, parallel_map, run_episode
+from vismpc.control import Hook, MPCController, run_episode
 from vismpc.costs import PixelDistanceCost
 from vismpc.envs import TabletopPushEnv, make_env
 from vismpc.envs.cameras import project
 from vismpc.envs.wrappers import ResetToState
 from vismpc.errors import ConfigError
 from vismpc.methods.video.model import load_video_model
+from vismpc.methods.video.viz import VideoPanels
 from vismpc.methods.video.world import DesignatedPixelPropagation, VideoWorldModel
+from vismpc.parallel import gpu_share, parallel_map
 from vismpc.planning import CEMConfig, CEMPlanner
-from vismpc.viz import upscale, write_gif
+from vismpc.viz import write_gif
 
 ENV_NAME = "angled"
 ENV_OVERRIDES = {"objects": "l-shape", "n_objects": 2, "depth": False}
@@ -220,46 +222,6 @@ def run_task(env: TabletopPushEnv, task: Task, world: VideoWorldModel, settings:
     tracking = np.linalg.norm(world.designated_mean().numpy() - truth, axis=1)
     return TaskResult(start.tolist(), final.tolist(), episode.plan_times_s.tolist(), tracking.tolist(),
                       np.stack(panels.frames) if panels else None)
-
-
-def _heat(dist: np.ndarray, size: tuple[int, int]) -> np.ndarray:
-    """A distribution `[h,w]` as an RGB heatmap `[H,W,3]` at `size` (peak normalised)."""
-    from matplotlib import colormaps
-
-    d = dist / max(float(dist.max()), 1e-12)
-    img = (colormaps["inferno"](d)[..., :3] * 255).astype(np.uint8)
-    return upscale(img, size[0] // d.shape[0])
-
-
-def _mark(img: np.ndarray, pts: np.ndarray, colour) -> np.ndarray:
-    img = img.copy()
-    for r, c in np.round(pts).astype(int):
-        img[max(r - 1, 0):r + 2, max(c - 1, 0):c + 2] = colour
-    return img
-
-
-class VideoPanels(Hook):
-    """Runner hook keeping GIF frames of each plan: the real image with the designated (white, the
-    model's belief) and goal (green) pixels, then per predicted step the predicted image and each
-    designated pixel's heatmap, side by side. goals: `[P,2]` (row, col) in the observation image."""
-
-    def __init__(self, world: VideoWorldModel, goals: np.ndarray) -> None:
-        self.world, self.goals, self.frames = world, np.asarray(goals), []
-
-    def on_reset(self, obs, info, goal) -> None:
-        self.frames = []
-
-    def on_plan(self, event: PlanEvent) -> None:
-        world = self.world
-        pred = world.rollout(event.state, event.record.plan[None])
-        h, w = world.obs_size
-        real = np.asarray(event.obs["rgb"][world.config.camera])
-        real = _mark(_mark(real, world.designated_mean().numpy(), (255, 255, 255)), self.goals, (0, 255, 0))
-        for t in range(pred.images.shape[1]):
-            img = (pred.images[0, t].permute(1, 2, 0).cpu().numpy() * 255).round().astype(np.uint8)
-            row = [real, upscale(img, h // img.shape[0])]
-            row += [_heat(pred.pixel_dists[0, t, p].cpu().numpy(), (h, w)) for p in range(pred.pixel_dists.shape[2])]
-            self.frames.append(upscale(np.concatenate(row, axis=1), 3))
 
 
 def nearest_objects(env: TabletopPushEnv, task: Task) -> list[int]:

@@ -1,6 +1,6 @@
-"""GIFs of keypoint MPC episodes, drawn by a runner hook while the episode runs: current keypoints,
-goal keypoints and the planned pusher path, all projected from world-frame latents into the first
-camera image."""
+"""How keypoint predictions are drawn: GIFs of keypoint MPC episodes, by a runner hook while the
+episode runs (`KeypointOverlay`): current keypoints, goal keypoints and the planned pusher path,
+all projected from world-frame latents into the first camera image."""
 
 from __future__ import annotations
 

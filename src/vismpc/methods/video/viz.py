@@ -1,0 +1,52 @@
+"""How video predictions are drawn: GIF panels of Visual Foresight episodes, by a runner hook while
+the episode runs (`VideoPanels`): the real image with the designated and goal pixels, the predicted
+images of the chosen plan and each designated pixel's predicted distribution as a heatmap."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from vismpc.control import Hook, PlanEvent
+from vismpc.methods.video.world import VideoWorldModel
+from vismpc.viz import upscale
+
+
+def _heat(dist: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """A distribution `[h,w]` as an RGB heatmap `[H,W,3]` at `size` (peak normalised)."""
+    from matplotlib import colormaps
+
+    d = dist / max(float(dist.max()), 1e-12)
+    img = (colormaps["inferno"](d)[..., :3] * 255).astype(np.uint8)
+    return upscale(img, size[0] // d.shape[0])
+
+
+def _mark(img: np.ndarray, pts: np.ndarray, colour) -> np.ndarray:
+    img = img.copy()
+    for r, c in np.round(pts).astype(int):
+        img[max(r - 1, 0):r + 2, max(c - 1, 0):c + 2] = colour
+    return img
+
+
+class VideoPanels(Hook):
+    """Runner hook keeping GIF frames of each plan: the real image with the designated (white, the
+    model's belief) and goal (green) pixels, then per predicted step the predicted image and each
+    designated pixel's heatmap, side by side, 3x upscaled: `frames`, one `[3h,3w(2+P),3]` uint8 image
+    per predicted step of each plan. goals: `[P,2]` (row, col) in the observation image `[h,w]`."""
+
+    def __init__(self, world: VideoWorldModel, goals: np.ndarray) -> None:
+        self.world, self.goals, self.frames = world, np.asarray(goals), []
+
+    def on_reset(self, obs, info, goal) -> None:
+        self.frames = []
+
+    def on_plan(self, event: PlanEvent) -> None:
+        world = self.world
+        pred = world.rollout(event.state, event.record.plan[None])
+        h, w = world.obs_size
+        real = np.asarray(event.obs["rgb"][world.config.camera])
+        real = _mark(_mark(real, world.designated_mean().numpy(), (255, 255, 255)), self.goals, (0, 255, 0))
+        for t in range(pred.images.shape[1]):
+            img = (pred.images[0, t].permute(1, 2, 0).cpu().numpy() * 255).round().astype(np.uint8)
+            row = [real, upscale(img, h // img.shape[0])]
+            row += [_heat(pred.pixel_dists[0, t, p].cpu().numpy(), (h, w)) for p in range(pred.pixel_dists.shape[2])]
+            self.frames.append(upscale(np.concatenate(row, axis=1), 3))

@@ -1,0 +1,130 @@
+"""Ray plumbing shared by data collection and evaluation: run jobs on worker actors, results in
+job order.
+
+Each worker builds `worker = make_worker()` once (an env, models loaded from checkpoint paths)
+and maps jobs with it; `make_worker` is pickled (cloudpickle) to the actors, so give it paths, not
+loaded models. One worker (and no Ray address) runs in this process. Results must depend on the
+job only (seed from the job's index) to be independent of the worker count.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Callable, Iterable, Iterator
+from typing import TypeVar
+
+from vismpc.errors import ConfigError
+
+J = TypeVar("J")
+R = TypeVar("R")
+
+__all__ = ["gpu_share", "init_ray", "parallel_imap", "parallel_map"]
+
+
+def gpu_share(device: str, workers: int) -> float:
+    """The GPU share of each of `workers` Ray actors running on torch `device` ("cuda..." -> 1/workers)."""
+    return 1.0 / workers if str(device).startswith("cuda") else 0.0
+
+
+def init_ray(workers: int, address: str | None = None) -> None:
+    """Starts Ray (`workers` CPUs, no dashboard) or connects to the cluster at `address`, unless it
+    is running already. Actors get one OpenMP/llvmpipe thread and this process's GL backend."""
+    import ray
+
+    if ray.is_initialized():
+        return
+    env_vars = {"MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"), "LP_NUM_THREADS": "1", "OMP_NUM_THREADS": "1"}
+    if "PYOPENGL_PLATFORM" in os.environ:
+        env_vars["PYOPENGL_PLATFORM"] = os.environ["PYOPENGL_PLATFORM"]
+    kwargs = {"address": address} if address else {"num_cpus": workers, "include_dashboard": False}
+    ray.init(**kwargs, log_to_driver=False, configure_logging=False, runtime_env={"env_vars": env_vars})
+
+
+def _close(worker) -> None:
+    close = getattr(worker, "close", None)
+    if callable(close):
+        close()
+
+
+class _Actor:
+    """One Ray actor: builds its worker once and runs jobs with one intra-op torch thread."""
+
+    def __init__(self, make_worker: Callable[[], Callable]) -> None:
+        import torch
+
+        torch.set_num_threads(1)
+        self.worker = make_worker()
+
+    def run(self, index: int, job):
+        return index, self.worker(job)
+
+
+def parallel_imap(make_worker: Callable[[], Callable[[J], R]], jobs: Iterable[J], workers: int = 1,
+                  ray_address: str | None = None, progress: str | None = None, gpus_per_worker: float = 0.0,
+                  done: int = 0, unit: str = "ep") -> Iterator[R]:
+    """Yields `worker(job)` for each job in job order, each as soon as it and all before it are done.
+
+    workers 1 (and no ray_address): in this process (the worker's `close()`, if any, runs at the end).
+    Otherwise `workers` Ray actors (one CPU and one torch thread each, see `init_ray`), killed when
+    the iterator finishes or is closed. progress: a tqdm label, or None; `done` jobs finished
+    before (a resumed run) start the bar. gpus_per_worker: each actor's Ray GPU share (`gpu_share`;
+    Ray hides GPUs from actors without one).
+    """
+    from tqdm import tqdm
+
+    jobs = list(jobs)
+    if workers < 1:
+        raise ConfigError(f"need workers >= 1, got {workers}")
+    bar = tqdm(total=done + len(jobs), initial=done, desc=progress, unit=unit, disable=progress is None,
+               dynamic_ncols=True)
+    if workers == 1 and not ray_address:
+        worker = make_worker()
+        try:
+            for job in jobs:
+                result = worker(job)
+                bar.update(1)
+                yield result
+        finally:
+            bar.close()
+            _close(worker)
+        return
+    import ray
+
+    init_ray(workers, ray_address)
+    workers = max(1, min(workers, len(jobs), int(ray.cluster_resources().get("CPU", workers))))
+    actor_cls = ray.remote(num_cpus=1, num_gpus=gpus_per_worker)(_Actor)
+    actors = [actor_cls.remote(make_worker) for _ in range(workers)]
+    results: dict[int, R] = {}
+    pending: dict = {}
+    queue = list(enumerate(jobs))
+    free = list(actors)
+    next_index = 0
+    try:
+        while next_index < len(jobs):
+            while free and queue:
+                actor = free.pop()
+                pending[actor.run.remote(*queue.pop(0))] = actor
+            ready, _ = ray.wait(list(pending), num_returns=1)
+            for ref in ready:
+                free.append(pending.pop(ref))
+                index, result = ray.get(ref)
+                results[index] = result
+                bar.update(1)
+            while next_index in results:
+                yield results.pop(next_index)
+                next_index += 1
+    finally:
+        bar.close()
+        for actor in actors:
+            ray.kill(actor)
+
+
+def parallel_map(make_worker: Callable[[], Callable[[J], R]], jobs: Iterable[J], workers: int = 1,
+                 ray_address: str | None = None, progress: str | None = None, gpus_per_worker: float = 0.0
+                 ) -> list[R]:
+    """`[worker(job) for job in jobs]` on `workers` workers (see `parallel_imap`)."""
+    it = parallel_imap(make_worker, jobs, workers, ray_address, progress, gpus_per_worker)
+    try:
+        return list(it)
+    finally:
+        it.close()
