@@ -27,6 +27,7 @@ import torch
 
 from vismpc.evaluate.video_push import QUICK, PlanSettings, run_jobs, suite_jobs, summarize_suite
 from vismpc.methods.video.model import load_video_model
+from vismpc.train import describe_training
 from vismpc.viz import write_gif
 
 MODES = {"quick": (QUICK, 20, 8), "full": (PlanSettings(), 20, 8)}
@@ -43,9 +44,12 @@ def fmt(ms) -> str:
 def model_info(path: str) -> dict:
     model = load_video_model(path)
     meta, cfg = model.meta, model.config
+    training = meta.get("training", {})
     return {"checkpoint": path, "model": cfg.model, "size": [cfg.height, cfg.width], "channels": list(cfg.channels),
-            "train_steps": meta.get("step"), "train_time_s": meta.get("train_time_s"),
-            "dataset": meta.get("dataset"), "dataset_fingerprint": meta.get("dataset_fingerprint"),
+            "train_steps": training.get("steps", meta.get("step")),
+            "train_time_s": training.get("train_time_s", meta.get("train_time_s")), "training": describe_training(meta),
+            "dataset": meta.get("dataset") or json.loads((Path(path) / "config.json").read_text()).get("dataset"),
+            "dataset_fingerprint": meta.get("dataset_fingerprint"),
             "psnr_per_step": meta["metrics"]["psnr_per_step"], "ssim_per_step": meta["metrics"]["ssim_per_step"]}
 
 
@@ -77,11 +81,11 @@ def markdown(res: dict) -> str:
               "its mean and where the object's ground-truth point is; large values mean the planner was "
               "steering by a wrong belief."]
     lines += ["", "## The paper's claims, tested", ""] + findings(res)
-    lines += ["", "## Models", "", "| model | size | train steps | train time (s) | training data "
-              "| held-out PSNR per step (dB) | SSIM per step |", "| --- | --- | --- | --- | --- | --- | --- |"]
+    lines += ["", "## Models", "", "| model | size | training | training data "
+              "| held-out PSNR per step (dB) | SSIM per step |", "| --- | --- | --- | --- | --- | --- |"]
     for k, info in res["models"].items():
-        lines.append(f"| {k} | {info['size'][0]}x{info['size'][1]} {info['channels']} | {info['train_steps']} | "
-                     f"{info['train_time_s']} | {info.get('dataset')} | {info['psnr_per_step']} | "
+        lines.append(f"| {k} | {info['size'][0]}x{info['size'][1]} {info['channels']} | "
+                     f"{info.get('training', info['train_steps'])} | {info.get('dataset')} | {info['psnr_per_step']} | "
                      f"{info['ssim_per_step']} |")
     return "\n".join(lines) + "\n"
 
