@@ -23,7 +23,9 @@ demo: setup
 	$(VENV)/bin/vismpc demo --out runs/demo
 
 test: setup
+	$(VENV)/bin/ruff check src tests benchmarks scripts
 	$(PY) -m pytest -q -n 2 --dist loadfile tests
 
 benchmarks: setup
 	$(PY) benchmarks/env_throughput.py
+	$(PY) benchmarks/train_speed.py

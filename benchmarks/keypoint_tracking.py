@@ -25,7 +25,12 @@ from vismpc.data.store import EpisodeStore
 from vismpc.errors import ConfigError
 from vismpc.evaluate.keypoints_push import tracking_error_cm
 from vismpc.methods.keypoints.descriptors import load_descriptor_net
-from vismpc.methods.keypoints.keypoint_sets import KeypointSetConfig, build_reference_descriptors, camera_dict, localize_frames
+from vismpc.methods.keypoints.keypoint_sets import (
+    KeypointSetConfig,
+    build_reference_descriptors,
+    camera_dict,
+    localize_frames,
+)
 
 SELECTIONS = {"DS": ("DS", KeypointSetConfig()),
               "SDS (paper: confidence only)": ("SDS", KeypointSetConfig(rigid_fraction=1.0)),

@@ -34,7 +34,7 @@ from pathlib import Path
 import torch
 
 from vismpc.actions import ActionSpec
-from vismpc.control import MPCController
+from vismpc.control import MPCController, run_episode
 from vismpc.costs import latent_l2
 from vismpc.methods.analytic import PusherDiscCost, PusherDiscEnv, PusherDiscModel, precision_dtype
 from vismpc.planning import CEMConfig, CEMPlanner, MPPIConfig, MPPIPlanner
@@ -166,7 +166,7 @@ def roofline_ms(device, dtype, reps: int = 30, rounds: int = 5) -> tuple[float, 
         w = torch.randn(k, n, generator=g).to(device, dtype)
         for _ in range(5):
             torch.mm(x, w)
-        best = min(mean_ms(lambda: torch.mm(x, w), device, reps) for _ in range(rounds))
+        best = min(mean_ms(lambda: torch.mm(x, w), device, reps) for _ in range(rounds))  # noqa: B023 (called here)
         per[f"{N}x{k}x{n}_gflops"] = round(2 * N * k * n / best / 1e6, 1)
         total += best
     return total * H * M, per
@@ -265,7 +265,8 @@ def pusher_success(precision: str, episodes: int = 10) -> float:
         env.reset(seed=seed)
         model = PusherDiscModel(precision=precision)
         planner = MPPIPlanner(model.spec, MPPIConfig(), seed=seed)
-        wins += MPCController(model, PusherDiscCost(), planner).run_episode(env, env.goal, max_steps=100, seed=seed).success
+        controller = MPCController(model, PusherDiscCost(), planner)
+        wins += run_episode(env, controller, env.goal, steps=100, seed=seed).success
     return wins / episodes
 
 
@@ -288,8 +289,10 @@ def run_device(device: torch.device, rounds: int, reps: int) -> dict:
     out = time_contenders(device, rounds, reps)
     out["roofline_fp32_ms"], out["matmul_fp32"] = roofline_ms(device, torch.float32)
     out["roofline_bf16_ms"], out["matmul_bf16"] = roofline_ms(device, torch.bfloat16)
-    out["roofline_fp32_ms"], out["roofline_bf16_ms"] = round(out["roofline_fp32_ms"], 3), round(out["roofline_bf16_ms"], 3)
-    out["speedup_vs_pytorch_mppi"] = round(out["pytorch_mppi_ms"] / min(out["vismpc_fp32_ms"], out["vismpc_bf16_ms"]), 3)
+    for key in ("roofline_fp32_ms", "roofline_bf16_ms"):
+        out[key] = round(out[key], 3)
+    fastest = min(out["vismpc_fp32_ms"], out["vismpc_bf16_ms"])
+    out["speedup_vs_pytorch_mppi"] = round(out["pytorch_mppi_ms"] / fastest, 3)
     out["speedup_vs_pytorch_mppi_fp32_only"] = round(out["pytorch_mppi_ms"] / out["vismpc_fp32_ms"], 3)
     out["fp32_roofline_fraction"] = round(out["roofline_fp32_ms"] / out["vismpc_fp32_ms"], 3)
     out["bf16_roofline_fraction"] = round(out["roofline_bf16_ms"] / out["vismpc_bf16_ms"], 3)

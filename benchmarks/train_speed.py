@@ -64,7 +64,7 @@ def main() -> None:
     torch.set_num_threads(a.threads)
     data = datasets(ROOT / "runs" / "bench")
     runs = recipes(data)
-    steps = dict(zip(runs, a.steps))
+    steps = dict(zip(runs, a.steps, strict=False))
     best: dict[str, dict[str, float]] = {name: {} for name in runs}
     start = time.perf_counter()
     for r in range(a.rounds):

@@ -34,7 +34,8 @@ MODES = {"quick": (QUICK, 20, 8), "full": (PlanSettings(), 20, 8)}
 PUSH_ROWS = {"dna_goalpoint": ("dna", "goal_point"), "dna_expected": ("dna", "expected"),
              "sna_expected": ("sna", "expected")}
 PAPER = {"dna_goalpoint": "24.6 ± 10.6 / 2.1 ± 12.4", "dna_expected": "17.5 ± 10.2 / 8.3 ± 11.8",
-         "sna_expected": "18.18 ± 9.5 / 7.7 ± 10.5", "dna": "0.83 ± 1.13 / -1.1 ± 0.9", "sna": "10.6 ± 3.7 / -1.5 ± 0.9"}
+         "sna_expected": "18.18 ± 9.5 / 7.7 ± 10.5", "dna": "0.83 ± 1.13 / -1.1 ± 0.9",
+         "sna": "10.6 ± 3.7 / -1.5 ± 0.9"}
 
 
 def fmt(ms) -> str:

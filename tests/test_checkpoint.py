@@ -22,13 +22,21 @@ def test_round_trip_and_errors(tmp_path):
         load_checkpoint(path, kind="other")
     with pytest.raises(CheckpointError, match="no such checkpoint"):
         load_checkpoint(tmp_path / "missing")
-    (path / "config.json").write_text(json.dumps({"n_in": 4, "n_out": 2}))
-    with pytest.raises(CheckpointError, match="do not fit"):
+    (path / "config.json").write_text(json.dumps({"n_in": 4, "n_out": 2}))  # edited after the write
+    with pytest.raises(CheckpointError, match="does not match meta.json"):
         load_module(path, build)
-    weights = path / "model.safetensors"
+    wrong = save_checkpoint(tmp_path / "wrong", net, {"n_in": 4, "n_out": 2}, kind="toy")
+    with pytest.raises(CheckpointError, match="do not fit"):
+        load_module(wrong, build)
+    weights = wrong / "model.safetensors"
     weights.write_bytes(weights.read_bytes()[:20])
+    with pytest.raises(CheckpointError, match="does not match meta.json"):
+        load_checkpoint(wrong)
+    meta = json.loads((wrong / "meta.json").read_text())
+    meta.pop("files_sha256")  # a checkpoint without hashes: the weights are still checked when read
+    (wrong / "meta.json").write_text(json.dumps(meta))
     with pytest.raises(CheckpointError, match="corrupt or truncated"):
-        load_checkpoint(path)
+        load_checkpoint(wrong)
     (path / "meta.json").write_text("{bad")
     with pytest.raises(CheckpointError, match="meta.json: corrupt JSON"):
         load_checkpoint(path)

@@ -6,14 +6,27 @@ import numpy as np
 import pytest
 import torch
 
+from vismpc.config import from_dict
 from vismpc.data.collect import collect
 from vismpc.errors import CheckpointError, ConfigError, DatasetError
-from vismpc.methods.keypoints.descriptors import (PRESETS, DescriptorLossConfig, DescriptorNet, DescriptorNetConfig,
-                                       DescriptorTraining, PairBatch,
-                                       descriptor_rgb, heatmap_loss, load_descriptor_net, match_pixel_errors,
-                                       pixelwise_contrastive_loss, spatial_losses, spatial_pixel_loss, split_episodes,
-                                       target_heatmap, train_descriptors)
-from vismpc.config import from_dict
+from vismpc.methods.keypoints.descriptors import (
+    PRESETS,
+    DescriptorLossConfig,
+    DescriptorNet,
+    DescriptorNetConfig,
+    DescriptorTraining,
+    PairBatch,
+    descriptor_rgb,
+    heatmap_loss,
+    load_descriptor_net,
+    match_pixel_errors,
+    pixelwise_contrastive_loss,
+    spatial_losses,
+    spatial_pixel_loss,
+    split_episodes,
+    target_heatmap,
+    train_descriptors,
+)
 from vismpc.ops import pixel_grid
 from vismpc.train import TrainConfig
 

@@ -9,8 +9,8 @@ from vismpc.methods.keypoints.dynamics import (
     DynamicsConfig,
     DynamicsTraining,
     IdentityKeypoints,
-    TrajectoryArrays,
     KeypointDynamics,
+    TrajectoryArrays,
     WeightedKeypoints,
     load_dynamics,
     make_latent,
@@ -41,7 +41,7 @@ def test_se2_identity_and_rigidity():
     kp, pu, act = box_trajectory()
     b = kp.shape[0]
     same = se2_transform(kp, pu, act, torch.zeros(b), torch.zeros(b, 2))
-    for x, y in zip(same, (kp, pu, act)):
+    for x, y in zip(same, (kp, pu, act), strict=False):
         assert torch.allclose(x, y)
     kp2, pu2, act2 = se2_augment(kp, pu, act, torch.Generator().manual_seed(1), translation=0.2)
     assert not torch.allclose(kp2, kp)

@@ -7,9 +7,16 @@ from vismpc.data.collect import collect
 from vismpc.envs import make_env
 from vismpc.envs.cameras import unproject
 from vismpc.errors import ConfigError
-from vismpc.methods.keypoints.keypoint_sets import (DescriptorKeypointEncoder, KeypointSetConfig, ReferenceDescriptors,
-                                     build_reference_descriptors, dataset_keypoints, reference_frame, rigidity,
-                                     select_spatial)
+from vismpc.methods.keypoints.keypoint_sets import (
+    DescriptorKeypointEncoder,
+    KeypointSetConfig,
+    ReferenceDescriptors,
+    build_reference_descriptors,
+    dataset_keypoints,
+    reference_frame,
+    rigidity,
+    select_spatial,
+)
 
 
 class PositionNet(nn.Module):
@@ -45,7 +52,8 @@ def test_rigidity_flags_a_keypoint_that_jumps_between_object_points():
     body = rng.normal(size=(5, 3)) * 0.05  # 5 points of one rigid object, metres
     yaw = rng.uniform(-3, 3, 60)
     c, s = np.cos(yaw), np.sin(yaw)
-    rot = np.stack([np.stack([c, -s, 0 * c], -1), np.stack([s, c, 0 * c], -1), np.stack([0 * c, 0 * c, 1 + 0 * c], -1)], 1)
+    zero, one = 0 * c, 1 + 0 * c
+    rot = np.stack([np.stack([c, -s, zero], -1), np.stack([s, c, zero], -1), np.stack([zero, zero, one], -1)], 1)
     world = np.einsum("nij,kj->nki", rot, body) + rng.normal(size=(60, 1, 3)) * 0.1  # [N,5,3] rigid motion
     world[::2, 4] = world[::2, 0]  # keypoint 4 flips to point 0 in every other frame
     score = rigidity(world)

@@ -115,7 +115,7 @@ def test_tracking_error_is_zero_for_object_points_and_large_for_a_jumping_keypoi
     pose[:, :2] = rng.uniform(-0.2, 0.2, (40, 2))
     pose[:, 2], pose[:, 3], pose[:, 6] = 0.02, np.cos(yaw / 2), np.sin(yaw / 2)  # yaw about z, (w, x, y, z)
     body = np.array([[0.08, 0.04, 0.0], [-0.08, 0.04, 0.0], [0.08, -0.04, 0.0]])
-    world = np.stack([body @ quat_to_mat(q).T + p[:3] for p, q in zip(pose, pose[:, 3:])])  # [N,3,3]
+    world = np.stack([body @ quat_to_mat(q).T + p[:3] for p, q in zip(pose, pose[:, 3:], strict=False)])  # [N,3,3]
     world[::2, 2] = world[::2, 1]  # keypoint 2 flips to the symmetric corner in half the frames
     err = tracking_error_cm(world, pose)
     assert err[0] < 1e-6 and err[1] < 1e-6

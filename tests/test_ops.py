@@ -4,8 +4,18 @@ import numpy as np
 import torch
 
 from vismpc.envs.cameras import CameraSpec, camera_params, project, unproject
-from vismpc.ops import (bilinear_sample, descriptor_distribution, descriptor_heatmap, expected_depth, localize,
-                        normalize_heatmap, pixel_grid, project_points, spatial_expectation, unproject_points)
+from vismpc.ops import (
+    bilinear_sample,
+    descriptor_distribution,
+    descriptor_heatmap,
+    expected_depth,
+    localize,
+    normalize_heatmap,
+    pixel_grid,
+    project_points,
+    spatial_expectation,
+    unproject_points,
+)
 
 
 def gaussian_descriptor_image(h, w, centre, scale):

@@ -36,7 +36,8 @@ def make(name, spec=SPEC, horizon=3, seed=0, **kw):
         cfg = dict(horizon=horizon, samples=500, iterations=10, noise_std=0.2, temperature=50.0)
         return MPPIPlanner(spec, MPPIConfig(**{**cfg, **kw}), seed=seed)
     if name == "random":
-        return RandomShootingPlanner(spec, RandomShootingConfig(**{**dict(horizon=horizon, samples=5000), **kw}), seed=seed)
+        config = RandomShootingConfig(**{**dict(horizon=horizon, samples=5000), **kw})
+        return RandomShootingPlanner(spec, config, seed=seed)
     cfg = dict(horizon=horizon, restarts=4, steps=100)
     return GradientShootingPlanner(spec, GradientShootingConfig(**{**cfg, **kw}), seed=seed)
 

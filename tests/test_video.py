@@ -7,11 +7,19 @@ import pytest
 import torch
 
 from vismpc.errors import ConfigError
-from vismpc.methods.video.model import (PRESETS, VideoConfig, VideoPredictor, VideoTraining, load_video_model,
-                                        teacher_probability, train_video, video_loss)
+from vismpc.methods.video.model import (
+    PRESETS,
+    VideoConfig,
+    VideoPredictor,
+    VideoTraining,
+    load_video_model,
+    teacher_probability,
+    train_video,
+    video_loss,
+)
 from vismpc.metrics import psnr, ssim
-from vismpc.train import TrainConfig
 from vismpc.nn.warp import point_distribution
+from vismpc.train import TrainConfig
 
 
 def tiny(model, **kw):

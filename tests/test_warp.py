@@ -2,8 +2,7 @@
 
 import torch
 
-from vismpc.nn.warp import (composite, expected_position, normalise, pixel_grid, point_distribution,
-                                propagate, warp)
+from vismpc.nn.warp import composite, expected_position, normalise, pixel_grid, point_distribution, propagate, warp
 
 
 def constant_flow(b, h, w, dr, dc):

@@ -54,7 +54,7 @@ class ActionSpec:
         """All-continuous spec from per-dimension bounds."""
         if len(low) != len(high):
             raise ConfigError(f"low has {len(low)} entries but high has {len(high)}")
-        return cls(tuple(Continuous(float(lo), float(hi)) for lo, hi in zip(low, high)))
+        return cls(tuple(Continuous(float(lo), float(hi)) for lo, hi in zip(low, high, strict=False)))
 
     @classmethod
     def from_space(cls, space) -> ActionSpec:

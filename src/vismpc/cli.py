@@ -9,7 +9,7 @@ from __future__ import annotations
 import json
 import sys
 from pathlib import Path
-from typing import Annotated, Optional
+from typing import Annotated
 
 import typer
 from typer.exceptions import Abort, Exit, TyperException
@@ -64,8 +64,9 @@ def collect(
         "runs/data/top-down.zarr"),
     workers: Annotated[int, typer.Option(min=1, help="Parallel workers (Ray actors when > 1).")] = 1,
     seed: Annotated[int, typer.Option(help="Seed; episode i's seed derives from it.")] = 0,
-    ray_address: Annotated[Optional[str], typer.Option(help="Connect to this Ray cluster instead of a local one.")] = None,
-    set_: Annotated[Optional[list[str]], typer.Option("--set", help="Env option override key=value, e.g. height=32.")] = None,
+    ray_address: Annotated[str | None, typer.Option(help="Connect to this Ray cluster instead of a local one.")] = None,
+    set_: Annotated[list[str] | None, typer.Option("--set", help="Env option override key=value, e.g. "
+                                                                 "height=32.")] = None,
 ) -> None:
     """Collect random-policy episodes into a crash-safe dataset (re-run the same command to resume)."""
     from vismpc.data.collect import collect as run_collect
@@ -103,7 +104,7 @@ def dataset_info(
 def dataset_view(
     path: Annotated[Path, typer.Argument(help="Dataset folder.")],
     episode: Annotated[int, typer.Option(help="Episode index.")] = 0,
-    out: Annotated[Optional[Path], typer.Option(help="GIF path (default: runs/view/<name>_ep<K>.gif).")] = None,
+    out: Annotated[Path | None, typer.Option(help="GIF path (default: runs/view/<name>_ep<K>.gif).")] = None,
     scale: Annotated[int, typer.Option(min=1, max=16, help="Pixel upscaling factor.")] = 3,
 ) -> None:
     """Write a GIF of one episode: every camera side by side, RGB above depth."""
@@ -133,21 +134,21 @@ def train_cmd(
     data: Annotated[Path, typer.Option(help="Dataset folder written by `vismpc collect`.")],
     out: Annotated[Path, typer.Option(help="Checkpoint folder (keypoint methods: a folder with keypoints/ and "
                                            "dynamics/).")],
-    preset: Annotated[Optional[str], typer.Option(help="Size/budget preset (default: the method's CPU one).")] = None,
-    set_: Annotated[Optional[list[str]], typer.Option("--set", help="Config override key=value (dotted keys, e.g. "
+    preset: Annotated[str | None, typer.Option(help="Size/budget preset (default: the method's CPU one).")] = None,
+    set_: Annotated[list[str] | None, typer.Option("--set", help="Config override key=value (dotted keys, e.g. "
                                                                     "train.steps=500).")] = None,
-    steps: Annotated[Optional[int], typer.Option(min=1, help="Budget in optimiser steps (= --set train.steps).")] = None,
-    epochs: Annotated[Optional[int], typer.Option(min=1, help="Budget in epochs (= --set train.epochs).")] = None,
-    precision: Annotated[Optional[str], typer.Option(help="fp32 or bf16 (autocast).")] = None,
-    descriptors: Annotated[Optional[Path], typer.Option(help="Descriptor checkpoint (ds, sds, wds, wsds).")] = None,
+    steps: Annotated[int | None, typer.Option(min=1, help="Budget in optimiser steps (= --set train.steps).")] = None,
+    epochs: Annotated[int | None, typer.Option(min=1, help="Budget in epochs (= --set train.epochs).")] = None,
+    precision: Annotated[str | None, typer.Option(help="fp32 or bf16 (autocast).")] = None,
+    descriptors: Annotated[Path | None, typer.Option(help="Descriptor checkpoint (ds, sds, wds, wsds).")] = None,
     overwrite: Annotated[bool, typer.Option(help="Replace a finished checkpoint of another configuration in --out "
                                                  "(kept until the new run finishes).")] = False,
     device: DeviceOption = "auto",
     seed: SeedOption = 0,
-    old_model: Annotated[Optional[str], typer.Option("--model", hidden=True)] = None,
-    old_method: Annotated[Optional[str], typer.Option("--method", hidden=True)] = None,
-    old_time_limit: Annotated[Optional[float], typer.Option("--time-limit", hidden=True)] = None,
-    old_loss: Annotated[Optional[str], typer.Option("--loss", hidden=True)] = None,
+    old_model: Annotated[str | None, typer.Option("--model", hidden=True)] = None,
+    old_method: Annotated[str | None, typer.Option("--method", hidden=True)] = None,
+    old_time_limit: Annotated[float | None, typer.Option("--time-limit", hidden=True)] = None,
+    old_loss: Annotated[str | None, typer.Option("--loss", hidden=True)] = None,
 ) -> None:
     from vismpc.config import parse_sets
     from vismpc.errors import ConfigError
@@ -190,9 +191,11 @@ def _pixel(text: str, name: str) -> tuple[float, float]:
 @app.command()
 def plan(
     model: Annotated[Path, typer.Option(help="Video model checkpoint (DNA or SNA).")] = Path("assets/demo/sna-angled"),
-    start_pixel: Annotated[str, typer.Option(help="Designated pixel row,col in the first camera's 64x64 image.")] = "30,40",
+    start_pixel: Annotated[str, typer.Option(help="Designated pixel row,col in the first camera's 64x64 "
+                                                  "image.")] = "30,40",
     goal_pixel: Annotated[str, typer.Option(help="Where that pixel should go, row,col.")] = "24,44",
-    out: Annotated[Path, typer.Option(help="GIF of predictions and designated-pixel heatmaps.")] = Path("runs/plan.gif"),
+    out: Annotated[Path, typer.Option(help="GIF of predictions and designated-pixel heatmaps.")] = Path(
+        "runs/plan.gif"),
     seed: Annotated[int, typer.Option(help="Scene seed.")] = 5,
     device: DeviceOption = "auto",
 ) -> None:
@@ -213,15 +216,17 @@ def evaluate(
     steps: Annotated[int, typer.Option(min=1, help="MPC steps per pair.")] = 30,
     task_start: Annotated[str, typer.Option(help="Init states: contact (once the random pusher reaches the object, "
                                             "the paper's displacement) or reset.")] = "contact",
-    methods: Annotated[str, typer.Option(help="Comma-separated subset of GT-3D,DS,SDS,WDS,WSDS.")] = "GT-3D,DS,SDS,WDS,WSDS",
-    models: Annotated[Optional[Path], typer.Option(help="Model cache (default runs/models/<task>).")] = None,
+    methods: Annotated[str, typer.Option(help="Comma-separated subset of GT-3D,DS,SDS,WDS,WSDS.")] = \
+        "GT-3D,DS,SDS,WDS,WSDS",
+    models: Annotated[Path | None, typer.Option(help="Model cache (default runs/models/<task>).")] = None,
     out: Annotated[Path, typer.Option(help="Report prefix: writes <out>.json and <out>.md.")] = Path(
         "runs/evaluate/keypoints_push"),
     precision: Annotated[str, typer.Option(help="MPPI rollout precision: fp32 or bf16.")] = "bf16",
-    merge: Annotated[bool, typer.Option(help="Keep the other tasks already in <out>.json (one table per task).")] = False,
+    merge: Annotated[bool, typer.Option(help="Keep the other tasks already in <out>.json (one table per "
+                                             "task).")] = False,
     workers: Annotated[int, typer.Option(min=1, help="Ray workers for collection and the closed-loop episodes "
                                          "(1: in this process); results do not depend on it.")] = 2,
-    ray_address: Annotated[Optional[str], typer.Option(help="Run the workers on this Ray cluster.")] = None,
+    ray_address: Annotated[str | None, typer.Option(help="Run the workers on this Ray cluster.")] = None,
     device: DeviceOption = "auto",
     seed: SeedOption = 0,
 ) -> None:
@@ -249,7 +254,7 @@ def demo(
     episodes: Annotated[int, typer.Option(min=1, help="Episodes to collect for the dataset part.")] = 8,
     workers: Annotated[int, typer.Option(min=1, help="Parallel collection workers.")] = 2,
     steps: Annotated[int, typer.Option(min=1, help="Closed-loop MPC steps.")] = 30,
-    models: Annotated[Optional[Path], typer.Option(help="SDS model folder (default: the shipped one).")] = None,
+    models: Annotated[Path | None, typer.Option(help="SDS model folder (default: the shipped one).")] = None,
     retrain: Annotated[bool, typer.Option(help="Train small models instead of using the shipped ones.")] = False,
     method: Annotated[str, typer.Option(help="keypoints, video or both.")] = "both",
     seed: SeedOption = 0,
@@ -277,7 +282,8 @@ def demo(
                    f"wrote {result['gif']}")
     if method in ("video", "both"):
         r = video_demo(video_demo_models(out, retrain), out / "video_mpc.gif")
-        typer.echo(f"video MPC (SNA + CEM): designated pixel {r['start_dist_px']:.1f} px -> {r['final_dist_px']:.1f} px "
+        typer.echo(f"video MPC (SNA + CEM): designated pixel {r['start_dist_px']:.1f} px -> "
+                   f"{r['final_dist_px']:.1f} px "
                    f"from its goal ({1000 * r['plan_time_s']:.0f} ms per plan)\nwrote {r['gif']}")
 
 

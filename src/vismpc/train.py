@@ -193,7 +193,7 @@ class _Processes:
     world: int = 1
 
     @classmethod
-    def start(cls, device: torch.device) -> "_Processes":
+    def start(cls, device: torch.device) -> _Processes:
         world = int(os.environ.get("WORLD_SIZE", "1"))
         if world <= 1:
             return cls()
@@ -214,7 +214,7 @@ class _Processes:
         dist.all_reduce(flat)
         flat /= self.world
         offset = 0
-        for p, g in zip(params, grads):
+        for p, g in zip(params, grads, strict=False):
             n = g.numel()
             p.grad = flat[offset:offset + n].view_as(p).clone()
             offset += n
@@ -419,7 +419,8 @@ def train(recipe: Recipe, out_dir: str | Path, config: TrainConfig, progress: bo
                     metrics = recipe.evaluate(model, log, step)
                 model.train()
                 if recipe.select not in metrics:
-                    raise ConfigError(f"{recipe.kind}: evaluation gave no {recipe.select!r} to select the best model on")
+                    raise ConfigError(f"{recipe.kind}: evaluation gave no {recipe.select!r} to select the best "
+                                      f"model on")
                 log.scalars("val", metrics, step)
                 history.append({"step": step, **metrics})
                 value = float(metrics[recipe.select])

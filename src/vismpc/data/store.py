@@ -87,7 +87,7 @@ class EpisodeStore:
     # ---- construction ------------------------------------------------------------------------
     @classmethod
     def create(cls, path: str | Path, *, cameras: list[dict], action_dim: int, robot_dim: int, n_objects: int,
-               depth: bool, episode_length: int, attrs: dict) -> "EpisodeStore":
+               depth: bool, episode_length: int, attrs: dict) -> EpisodeStore:
         """A new, empty store; `attrs` (JSON-able: env config, collection settings) is kept with it.
 
         Built in a hidden sibling folder and renamed into place, so `path` never holds a half-made store
@@ -116,7 +116,7 @@ class EpisodeStore:
         return cls(path, zarr.open_group(str(path), mode="r+", zarr_format=3), writable=True)
 
     @classmethod
-    def open(cls, path: str | Path, mode: str = "r") -> "EpisodeStore":
+    def open(cls, path: str | Path, mode: str = "r") -> EpisodeStore:
         """Opens and validates a store ('r' read-only, 'a' to append: drops uncommitted data first)."""
         path = Path(path)
         if not path.exists():
@@ -178,7 +178,7 @@ class EpisodeStore:
         for partial in self.path.rglob("*.partial"):
             partial.unlink(missing_ok=True)
         e = self.n_episodes
-        for arr, name in ((self._seeds, "meta/episode_seeds"), (self._ends, "meta/episode_ends")):
+        for arr, _name in ((self._seeds, "meta/episode_seeds"), (self._ends, "meta/episode_ends")):
             if arr.shape[0] > e:
                 arr[e:] = np.full(arr.shape[0] - e, _UNCOMMITTED, dtype=np.int64)
 
@@ -249,13 +249,13 @@ class EpisodeStore:
         lengths = {len(episode[k]) for k in self.specs}
         if len(lengths) != 1 or 0 in lengths:
             raise DatasetError(f"episode arrays differ in length or are empty: {sorted(lengths)}")
-        for name, (shape, dtype) in self.specs.items():
+        for name, (shape, _dtype) in self.specs.items():
             if tuple(np.shape(episode[name])[1:]) != shape:
                 raise DatasetError(f"episode array {name}: expected [T,{','.join(map(str, shape))}], "
                                    f"got {list(np.shape(episode[name]))}")
         t = lengths.pop()
         start, e = self.n_steps, self.n_episodes
-        for name, (shape, dtype) in self.specs.items():
+        for name, (_shape, dtype) in self.specs.items():
             arr = self._arrays[name]
             _ensure_capacity(arr, start + t)
             arr[start:start + t] = np.asarray(episode[name]).astype(dtype, copy=False)

@@ -72,7 +72,7 @@ class EnvConfig:
         return asdict(self)
 
     @staticmethod
-    def from_dict(d: dict) -> "EnvConfig":
+    def from_dict(d: dict) -> EnvConfig:
         d = dict(d)
         d["cameras"] = tuple(CameraSpec(**{k: tuple(v) if isinstance(v, list) else v for k, v in c.items()})
                              for c in d["cameras"])
@@ -401,7 +401,7 @@ class TabletopPushEnv(gym.Env):
     def object_points(self) -> np.ndarray:
         """[O,4,3] world positions of each object's fixed points."""
         poses = self.object_poses()
-        return np.stack([pts @ quat_to_mat(p[3:]).T + p[:3] for pts, p in zip(self._obj_points, poses)])
+        return np.stack([pts @ quat_to_mat(p[3:]).T + p[:3] for pts, p in zip(self._obj_points, poses, strict=False)])
 
     def _info(self) -> dict:
         info = {"object_pose": self.object_poses(), "object_points": self.object_points(),
@@ -460,7 +460,7 @@ class TabletopPushEnv(gym.Env):
         """A random pusher position in the workspace, clear of every object."""
         ws = self.config.workspace - PUSHER_RADIUS
         centres = [(self.data.qpos[a:a + 2].copy(), self.footprint_radius(o))
-                   for a, o in zip(self._obj_qpos, self.objects)]
+                   for a, o in zip(self._obj_qpos, self.objects, strict=False)]
         for _ in range(500):
             xy = rng.uniform(-ws, ws, size=2)
             if all(np.linalg.norm(xy - c) > r + PUSHER_RADIUS + 0.01 for c, r in centres):

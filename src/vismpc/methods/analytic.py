@@ -24,7 +24,7 @@ from torch import Tensor
 
 from vismpc.actions import ActionSpec
 from vismpc.device import precision_dtype
-from vismpc.errors import ConfigError
+
 
 def unroll(step, state: Tensor, actions: Tensor, params, dtype: torch.dtype) -> Tensor:
     """States `[B,H,S]` from `state [S]` under `actions [B,H,A]`, with `step(s [B,S], a [B,A], params)`."""

@@ -11,7 +11,6 @@ from typing import Protocol
 from torch import Tensor
 
 from vismpc.actions import ActionSpec
-
 from vismpc.planning.cem import CEMConfig, CEMPlanner
 from vismpc.planning.common import PlannerBase, make_generator, shift_plan
 from vismpc.planning.mppi import MPPIConfig, MPPIPlanner

@@ -37,7 +37,8 @@ class GradientShootingConfig:
 
     def __post_init__(self) -> None:
         if self.restarts < 1 or self.steps < 0:
-            raise ConfigError(f"gradient shooting needs restarts >= 1 and steps >= 0, got {self.restarts}, {self.steps}")
+            raise ConfigError(f"gradient shooting needs restarts >= 1 and steps >= 0, got {self.restarts}, "
+                              f"{self.steps}")
 
 
 class _UniformSampling(PlannerBase):
@@ -105,7 +106,7 @@ class GradientShootingPlanner(_UniformSampling):
             for step in range(self.config.steps + 1):
                 actions = self.assemble(self.to_actions(theta), idx)
                 raw = objective(actions)
-                costs = self.evaluate(lambda _: raw, actions.detach())
+                costs = self.evaluate(lambda _: raw, actions.detach())  # noqa: B023 (called at once)
                 if step == self.config.steps:
                     break
                 loss = torch.where(torch.isfinite(costs), raw, torch.zeros_like(raw)).sum()

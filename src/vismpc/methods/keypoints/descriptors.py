@@ -26,8 +26,14 @@ from vismpc.data.store import EpisodeStore
 from vismpc.data.store import split_episodes as store_split_episodes
 from vismpc.device import resolve_device
 from vismpc.errors import ConfigError, DatasetError
-from vismpc.ops import (bilinear_sample, descriptor_distance_sq, expected_depth, pixel_grid, spatial_expectation,
-                        to_float_images)
+from vismpc.ops import (
+    bilinear_sample,
+    descriptor_distance_sq,
+    expected_depth,
+    pixel_grid,
+    spatial_expectation,
+    to_float_images,
+)
 from vismpc.train import Logger, StepContext, TrainConfig, TrainResult, train
 
 KIND = "descriptors"
@@ -87,9 +93,10 @@ class DescriptorNet(nn.Module):
         g = config.groups
         self.stem = nn.Sequential(_conv_norm(3, config.stem_width, g), nn.ReLU())
         self.down = (nn.Identity() if config.stride == 1 else
-                     nn.Sequential(_conv_norm(config.stem_width, config.stem_width, g, stride=config.stride), nn.ReLU()))
+                     nn.Sequential(_conv_norm(config.stem_width, config.stem_width, g, stride=config.stride),
+                                   nn.ReLU()))
         layers, c = [], config.stem_width
-        for width, n, dilation in zip(config.widths, config.blocks, config.dilations):
+        for width, n, dilation in zip(config.widths, config.blocks, config.dilations, strict=False):
             for _ in range(n):
                 layers.append(BasicBlock(c, width, dilation, g))
                 c = width
@@ -125,7 +132,7 @@ class PairBatch:
     nonmatch_b: Tensor
     nonmatch_valid: Tensor
 
-    def to(self, device: torch.device) -> "PairBatch":
+    def to(self, device: torch.device) -> PairBatch:
         return PairBatch(**{f.name: getattr(self, f.name).to(device) for f in fields(self)})
 
 
@@ -216,7 +223,7 @@ class DescriptorTraining:
 PRESETS = Presets(DescriptorTraining(), {
     "small": {},   # half-resolution stages: 1400 steps take about 10 min at 64x64 on two CPU cores
     "large": {"net.stem_width": 64, "net.widths": (64, 128, 256, 256), "net.blocks": (2, 2, 2, 2),
-              "net.dilations": (1, 2, 4, 8), "net.stride": 1, "train.steps": 3000},   # no striding, as in the paper (GPU)
+              "net.dilations": (1, 2, 4, 8), "net.stride": 1, "train.steps": 3000},  # no striding, as the paper (GPU)
 }, doc={"small": "CPU: half-resolution dilated stages, 1400 steps", "large": "GPU: full resolution, 3000 steps"})
 
 
@@ -291,7 +298,7 @@ class PairSampler:
         labels = [sample_training_pairs(self.depth[a, t], self.cams[a], self.depth[b, t], self.cams[b], rng,
                                         self.cfg.n_matches, self.cfg.n_nonmatches, pusher_a=self.robot[t],
                                         pusher_b=self.robot[t], tolerance=self.cfg.depth_tolerance)
-                  for t, a, b in zip(steps, cam_a, cam_b)]
+                  for t, a, b in zip(steps, cam_a, cam_b, strict=False)]
 
         def stack(name: str, dtype=torch.float32) -> Tensor:
             return torch.from_numpy(np.stack([getattr(lab, name) for lab in labels])).to(dtype)
@@ -309,7 +316,8 @@ class PairSampler:
 def split_episodes(n_episodes: int, val_fraction: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
     """(train, validation) episodes; descriptor training needs at least one held-out episode."""
     if n_episodes < 2:
-        raise DatasetError(f"descriptor training needs at least 2 episodes (one held out), the dataset has {n_episodes}")
+        raise DatasetError(f"descriptor training needs at least 2 episodes (one held out), the dataset has "
+                           f"{n_episodes}")
     return store_split_episodes(n_episodes, max(val_fraction, 1e-9), seed)
 
 

@@ -170,7 +170,7 @@ def se2_augment(keypoints: Tensor, pusher: Tensor, actions: Tensor, generator: t
 # ---- the dynamics MLP ---------------------------------------------------------------------------
 def _mlp(sizes: list[int]) -> nn.Sequential:
     layers: list[nn.Module] = []
-    for i, (a, b) in enumerate(zip(sizes[:-1], sizes[1:])):
+    for i, (a, b) in enumerate(zip(sizes[:-1], sizes[1:], strict=False)):
         layers.append(nn.Linear(a, b))
         if i < len(sizes) - 2:
             layers.append(nn.ReLU())
@@ -307,10 +307,10 @@ class _Windows:
     def __len__(self) -> int:
         return self.keypoints.shape[0]
 
-    def batch(self, idx: Tensor) -> "_Windows":
+    def batch(self, idx: Tensor) -> _Windows:
         return _Windows(self.keypoints[idx], self.pusher[idx], self.actions[idx])
 
-    def to(self, device: torch.device) -> "_Windows":
+    def to(self, device: torch.device) -> _Windows:
         return _Windows(self.keypoints.to(device), self.pusher.to(device), self.actions.to(device))
 
 

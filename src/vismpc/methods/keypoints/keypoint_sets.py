@@ -68,7 +68,7 @@ class ReferenceDescriptors:
                                kind=KIND, meta=meta)
 
     @staticmethod
-    def load(path: str | Path) -> "ReferenceDescriptors":
+    def load(path: str | Path) -> ReferenceDescriptors:
         t, cfg, _ = load_checkpoint(path, kind=KIND)
         return ReferenceDescriptors(t["descriptors"], t["pixels"], cfg["camera"], cfg["eta"], cfg["method"],
                                     t.get("confidence"))
@@ -161,9 +161,10 @@ def select_spatial(pixels: np.ndarray, confidence: np.ndarray, k: int, min_separ
 
 
 def build_reference_descriptors(net: nn.Module, store: EpisodeStore, camera: str, method: str, eta: float,
-                                config: KeypointSetConfig = KeypointSetConfig(), progress: bool = False
+                                config: KeypointSetConfig | None = None, progress: bool = False
                                 ) -> ReferenceDescriptors:
     """Reference descriptors of a method (DS, SDS, WDS, WSDS) from a training dataset."""
+    config = config or KeypointSetConfig()
     if method not in METHODS:
         raise ConfigError(f"unknown keypoint method {method!r}: choose one of {', '.join(METHODS)}")
     rng = np.random.default_rng(config.seed)

@@ -15,8 +15,13 @@ import numpy as np
 from vismpc.data.store import EpisodeStore
 from vismpc.errors import ConfigError
 from vismpc.methods.keypoints.dynamics import DynamicsTraining, TrajectoryArrays, gt3d_arrays, train_dynamics
-from vismpc.methods.keypoints.keypoint_sets import (METHODS, KeypointSetConfig, ReferenceDescriptors,
-                                                    build_reference_descriptors, dataset_keypoints)
+from vismpc.methods.keypoints.keypoint_sets import (
+    METHODS,
+    KeypointSetConfig,
+    ReferenceDescriptors,
+    build_reference_descriptors,
+    dataset_keypoints,
+)
 
 KEYPOINT_METHODS = ("GT-3D", "DS", "SDS", "WDS", "WSDS")
 

@@ -179,7 +179,7 @@ class KeypointModelFactory:
     def ground_truth(self) -> bool:
         return self.descriptors is None
 
-    def __call__(self, env) -> "KeypointWorldModel":
+    def __call__(self, env) -> KeypointWorldModel:
         if self.ground_truth:
             encoder = GroundTruthPointsEncoder()
         else:

@@ -283,7 +283,8 @@ class VideoSequences:
             raise DatasetError(f"{dataset_path}: no episode has {self.length} frames for context + horizon")
 
     def _windows(self, starts: np.ndarray, ends: np.ndarray) -> np.ndarray:
-        return np.array([s for a, e in zip(starts, ends) for s in range(a, e - self.length + 1)], dtype=np.int64)
+        return np.array([s for a, e in zip(starts, ends, strict=True) for s in range(a, e - self.length + 1)],
+                        dtype=np.int64)
 
     def batch(self, starts: np.ndarray, context: int, device) -> dict[str, Tensor]:
         """Windows starting at `starts [B]`: images `[B,T,3,h,w]` float, actions `[B,T-1,A]`, robot `[B,T,R]`."""
