@@ -32,17 +32,10 @@ def _root(debug: Annotated[bool, typer.Option("--debug", help="Show tracebacks o
 
 
 def _parse_overrides(items: list[str] | None) -> dict:
-    """`key=value` pairs -> dict with JSON-typed values (ints, floats, bools) where they parse."""
-    out = {}
-    for item in items or []:
-        if "=" not in item:
-            raise typer.BadParameter(f"{item!r} is not key=value", param_hint="--set")
-        key, value = item.split("=", 1)
-        try:
-            out[key] = json.loads(value)
-        except json.JSONDecodeError:
-            out[key] = value
-    return out
+    """`key=value` pairs -> dict, values read as YAML scalars or lists (`vismpc.config.parse_sets`)."""
+    from vismpc.config import parse_sets
+
+    return parse_sets(items)
 
 
 @app.command()

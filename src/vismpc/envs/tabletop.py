@@ -15,7 +15,7 @@ judge the pose after a fixed number of steps.
 from __future__ import annotations
 
 import os
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import dataclass, field
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
@@ -24,6 +24,7 @@ import gymnasium as gym
 import mujoco
 import numpy as np
 
+from vismpc.config import from_dict, override, to_dict
 from vismpc.envs.cameras import CameraSpec, camera_params
 from vismpc.envs.objects import ObjectSpec, random_distractor, random_l_shape, sugar_box
 from vismpc.envs.tasks import is_success, pose_distance, pose_error
@@ -69,14 +70,12 @@ class EnvConfig:
     max_episode_steps: int = 40     # the registered TimeLimit (gym.make); the env itself never truncates
 
     def to_dict(self) -> dict:
-        return asdict(self)
+        return to_dict(self)
 
     @staticmethod
     def from_dict(d: dict) -> EnvConfig:
-        d = dict(d)
-        d["cameras"] = tuple(CameraSpec(**{k: tuple(v) if isinstance(v, list) else v for k, v in c.items()})
-                             for c in d["cameras"])
-        return EnvConfig(**d)
+        """Strict: an unknown or mistyped option is a one-line ConfigError (vismpc.config)."""
+        return from_dict(EnvConfig, d, "env config")
 
 
 VARIANTS: dict[str, EnvConfig] = {
@@ -95,7 +94,7 @@ def variant_config(name: str, **overrides) -> EnvConfig:
     bad = set(overrides) - set(EnvConfig.__dataclass_fields__)
     if bad:
         raise ConfigError(f"unknown env option(s) {sorted(bad)} for {name!r}")
-    return replace(VARIANTS[name], **overrides)
+    return override(VARIANTS[name], overrides, f"env {name!r}")
 
 
 def sample_objects(config: EnvConfig, rng: np.random.Generator) -> tuple[ObjectSpec, ...]:
@@ -180,7 +179,7 @@ class TabletopPushEnv(gym.Env):
     metadata = {"render_modes": list(RENDER_MODES), "render_fps": 10}  # 10 Hz control (dt = 0.1 s)
 
     def __init__(self, config: EnvConfig | str = "top-down", render_mode: str | None = None, **overrides):
-        self.config = variant_config(config, **overrides) if isinstance(config, str) else replace(config, **overrides)
+        self.config = variant_config(config, **overrides) if isinstance(config, str) else override(config, overrides)
         if self.config.height < 8 or self.config.width < 8:
             raise ConfigError(f"image size {self.config.height}x{self.config.width} is too small (at least 8x8)")
         if not self.config.cameras:
