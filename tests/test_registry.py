@@ -86,3 +86,32 @@ def test_a_new_method_is_one_recipe_and_one_registration(tmp_path):
             register(METHODS["line"])
     finally:
         METHODS.pop("line", None)
+
+
+def test_a_keypoint_method_trains_from_the_cli_and_becomes_a_world_model(tmp_path):
+    """`vismpc train descriptors`, then `vismpc train sds --descriptors`, then the registry's world model."""
+    import os
+    import subprocess
+    import sys
+
+    from vismpc.data.collect import collect
+    from vismpc.envs import make_env
+    from vismpc.envs.wrappers import current_observation
+
+    collect("top-down", tmp_path / "d.zarr", episodes=4, length=12, seed=0, progress=False,
+            env_overrides={"height": 32, "width": 32})
+    env_vars = {**os.environ, "OMP_NUM_THREADS": "1"}
+    base = [sys.executable, "-m", "vismpc", "train"]
+    subprocess.run([*base, "descriptors", "--data", str(tmp_path / "d.zarr"), "--out", str(tmp_path / "desc"),
+                    "--steps", "20", "--set", "loss.val_pairs=8", "--device", "cpu"], env=env_vars, check=True,
+                   capture_output=True)
+    done = subprocess.run([*base, "sds", "--data", str(tmp_path / "d.zarr"), "--out", str(tmp_path / "sds"),
+                           "--descriptors", str(tmp_path / "desc"), "--epochs", "2", "--set", "model.horizon=3",
+                           "--device", "cpu"], env=env_vars, check=True, capture_output=True, text=True)
+    assert "wrote" in done.stdout and "2 epochs" in done.stdout
+    env = make_env("top-down", height=32, width=32)
+    env.reset(seed=0)
+    model = get_method("sds").world_model(tmp_path / "sds", env)
+    state = model.observe([current_observation(env)])
+    pred = model.rollout(state, torch.zeros(3, 4, 2))
+    assert pred.latents.shape[:2] == (3, 4) and torch.isfinite(pred.latents).all()
