@@ -97,7 +97,7 @@ def test_tiny_model_overfits_a_few_sequences():
         opt.zero_grad()
         loss.backward()
         opt.step()
-        losses.append(float(loss))
+        losses.append(float(loss.detach()))
     assert np.mean(losses[-5:]) < np.mean(losses[:5]) / 3
 
 

@@ -21,6 +21,7 @@ from vismpc.control import Hook, PlanEvent
 from vismpc.errors import ConfigError
 from vismpc.methods.video.model import VideoPredictor, resize_images
 from vismpc.nn.warp import expected_position, point_distribution
+from vismpc.ops import to_float_images
 
 
 @dataclass
@@ -94,7 +95,7 @@ class VideoWorldModel:
         obs = list(obs)[-c:]
         obs = [obs[0]] * (c - len(obs)) + obs
         rgb = torch.from_numpy(np.stack([o["rgb"][self.config.camera] for o in obs]))
-        images = resize_images(rgb, *self.size).float().div(255.0)[None].to(self.device)
+        images = to_float_images(resize_images(rgb, *self.size), self.device, channels_last=False)[None]
         robot = torch.from_numpy(np.stack([o["robot"] for o in obs]).astype(np.float32))[None].to(self.device)
         past = robot[:, 1:, 2:2 + self.config.action_dim]
         self.last_state = VideoState(images, robot, past, self.dists[None])
