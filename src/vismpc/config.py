@@ -71,27 +71,16 @@ def _coerce(value: Any, hint: Any, where: str) -> Any:
         if not isinstance(value, Mapping):
             raise ConfigError(f"{where}: expected a mapping, got {value!r}")
         return dict(value)
-    if hint is bool:
-        if not isinstance(value, bool):
-            raise ConfigError(f"{where}: expected true or false, got {value!r}")
-        return value
-    if hint is int:
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise ConfigError(f"{where}: expected an integer, got {value!r}")
-        return value
-    if hint is float:
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise ConfigError(f"{where}: expected a number, got {value!r}")
-        return float(value)
-    if hint is str:
-        if not isinstance(value, str):
-            raise ConfigError(f"{where}: expected a string, got {value!r}")
-        return value
+    if hint in _SCALARS:
+        accepted, name = _SCALARS[hint]
+        if not isinstance(value, accepted) or (hint is not bool and isinstance(value, bool)):
+            raise ConfigError(f"{where}: expected {name}, got {value!r}")
+        return float(value) if hint is float else value
     return value
 
 
-def _hints(cls: type) -> dict[str, Any]:
-    return typing.get_type_hints(cls)
+_SCALARS = {bool: (bool, "true or false"), int: (int, "an integer"), float: ((int, float), "a number"),
+            str: (str, "a string")}
 
 
 def from_dict(cls: type[T], data: Mapping, where: str | None = None) -> T:
@@ -100,7 +89,7 @@ def from_dict(cls: type[T], data: Mapping, where: str | None = None) -> T:
     where = where or cls.__name__
     if not isinstance(data, Mapping):
         raise ConfigError(f"{where}: expected a mapping, got {data!r}")
-    hints, names = _hints(cls), [f.name for f in dataclasses.fields(cls) if f.init]
+    hints, names = typing.get_type_hints(cls), [f.name for f in dataclasses.fields(cls) if f.init]
     unknown = sorted(set(data) - set(names))
     if unknown:
         raise ConfigError(f"{where}: unknown key(s) {', '.join(unknown)} (known: {', '.join(names)})")
@@ -157,8 +146,8 @@ def parse_sets(items: list[str] | None) -> dict[str, Any]:
 class Presets:
     """Named override dicts for one config class: `presets.make("cpu", {"train.steps": 10})`."""
 
-    def __init__(self, default: Any, presets: Mapping[str, Mapping[str, Any]], doc: Mapping[str, str] | None = None):
-        self.default, self.presets, self.doc = default, dict(presets), dict(doc or {})
+    def __init__(self, default: Any, presets: Mapping[str, Mapping[str, Any]]):
+        self.default, self.presets = default, dict(presets)
 
     @property
     def names(self) -> list[str]:

@@ -25,9 +25,10 @@ import json
 import math
 import os
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
+from functools import cached_property
 from pathlib import Path
 from typing import Any, Protocol
 
@@ -96,12 +97,12 @@ class StepContext:
     world: int = 1
     training: bool = True
 
-    @property
+    @cached_property
     def rng(self) -> np.random.Generator:
         """numpy randomness of this step, the same on every process and after a resume."""
         return np.random.default_rng([self.seed, 0, self.step])
 
-    @property
+    @cached_property
     def generator(self) -> torch.Generator:
         """torch (CPU) randomness of this step."""
         return torch.Generator().manual_seed(int(np.random.default_rng([self.seed, 1, self.step]).integers(2**62)))
@@ -320,7 +321,7 @@ def finished_meta(out: Path) -> dict | None:
 
 
 def train(recipe: Recipe, out_dir: str | Path, config: TrainConfig, progress: bool = True,
-          overwrite: bool = False, on_step: Callable[[int, dict], None] | None = None) -> TrainResult:
+          overwrite: bool = False) -> TrainResult:
     """Trains `recipe` for `config`'s budget into the checkpoint folder `out_dir` (see the module
     docstring); returns the finished checkpoint. `overwrite` lets a run of another configuration
     replace a finished checkpoint there (the old one stays until the new one finishes)."""
@@ -427,8 +428,6 @@ def train(recipe: Recipe, out_dir: str | Path, config: TrainConfig, progress: bo
                 if best is None or (math.isfinite(value) and value <= best["value"]):
                     best = {"value": value, "step": step, "metrics": metrics}
                     best_tensors = {k: v.detach().clone().cpu() for k, v in model.state_dict().items()}
-                if on_step is not None:
-                    on_step(step, metrics)
             if step % ckpt_every == 0 or step == total or cut_short:
                 save_state()
             if cut_short:

@@ -38,7 +38,7 @@ from vismpc.envs import TabletopPushEnv, make_env
 from vismpc.envs.tabletop import quat_to_mat
 from vismpc.envs.tasks import PushTask, pose_error, sample_task
 from vismpc.envs.wrappers import GroundTruthPoints, ResetToState
-from vismpc.methods.keypoints.world import KeypointModelFactory  # noqa: F401 (its home; imported from here)
+from vismpc.methods.keypoints.world import KeypointModelFactory
 from vismpc.parallel import gpu_share, parallel_map
 from vismpc.planning import MPPIConfig, MPPIPlanner
 

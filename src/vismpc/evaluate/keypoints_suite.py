@@ -26,7 +26,7 @@ from vismpc.errors import ConfigError
 from vismpc.evaluate.keypoints_push import KeypointModelFactory, evaluate_method, gt3d_factory
 from vismpc.methods.keypoints.keypoint_sets import KeypointSetConfig
 from vismpc.methods.keypoints.training import KEYPOINT_METHODS as ALL_METHODS
-from vismpc.methods.keypoints.training import selected_keypoints, train_keypoint_method  # noqa: F401 (re-exported)
+from vismpc.methods.keypoints.training import train_keypoint_method
 from vismpc.planning import MPPIConfig
 from vismpc.train import describe_training
 

@@ -224,7 +224,7 @@ PRESETS = Presets(DescriptorTraining(), {
     "small": {},   # half-resolution stages: 1400 steps take about 10 min at 64x64 on two CPU cores
     "large": {"net.stem_width": 64, "net.widths": (64, 128, 256, 256), "net.blocks": (2, 2, 2, 2),
               "net.dilations": (1, 2, 4, 8), "net.stride": 1, "train.steps": 3000},  # no striding, as the paper (GPU)
-}, doc={"small": "CPU: half-resolution dilated stages, 1400 steps", "large": "GPU: full resolution, 3000 steps"})
+})
 
 
 def correspondence_logits(desc_a: Tensor, desc_b: Tensor, points_a: Tensor, eta: float) -> Tensor:

@@ -71,7 +71,7 @@ PRESETS = Presets(DynamicsTraining(), {
     # about 9 min for SDS on one quiet CPU core with 500 x 40 frames (the first wave's wall-clock
     # budget reached 86-196 epochs); a 10x larger lr decayed to 0 on a cosine makes up for the epochs
     "cpu": {"train.epochs": 120, "train.lr": 1e-3, "train.batch_size": 512, "train.schedule": "cosine"},
-}, doc={"paper": "1000 epochs of batch 256 at lr 1e-4", "cpu": "120 epochs of batch 512, lr 1e-3 with cosine decay"})
+})
 
 
 # ---- latent maps (eq. 3) -----------------------------------------------------------------------

@@ -89,8 +89,7 @@ PRESETS = Presets(VideoTraining(), {
     "cpu": {**_SMALL, "model.height": 64, "model.width": 64, "model.max_flow": 3.0},  # the same network at 64x64
     "gpu": {"model.channels": (32, 64), "model.horizon": 10, "train.batch_size": 32, "train.steps": 20000,
             "model.eval_windows": 256},
-}, doc={"small": "32x32, ConvLSTM widths 12/24, 2800 steps (the demo's shipped SNA)",
-        "cpu": "64x64, widths 12/24, 2800 steps of batch 12", "gpu": "64x64, widths 32/64, 20k steps of batch 32"})
+})
 
 
 @dataclass
@@ -345,11 +344,11 @@ class VideoRecipe:
     """The trainer's recipe for DNA/SNA: windows of the dataset, eq. 1/3/4 rollouts with scheduled
     sampling, L2 (+ gdl, + robot state); held-out PSNR/SSIM per step, selected on held-out L2."""
 
+    kind = "video"
     select = "val_l2"
 
     def __init__(self, dataset_path: str | Path, config: VideoConfig, seed: int = 0):
         self.config, self.seed, self.dataset = config, seed, str(dataset_path)
-        self.kind = "video"
         self.data = VideoSequences(dataset_path, config)
         self.fingerprint = self.data.fingerprint
 
