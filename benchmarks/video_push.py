@@ -1,7 +1,7 @@
 """Visual Foresight Tables 1 and 2 in simulation: DNA/SNA with pixel-distance costs, CEM, closed loop.
 
 Run (after training a DNA and an SNA checkpoint on the benchmark scene, see the README):
-    python benchmarks/video_push.py --dna runs/video64/dna --sna runs/video64/sna --mode quick --workers 2
+    python benchmarks/video_push.py --dna runs/video/dna --sna runs/video/sna --mode quick --workers 2
     python benchmarks/video_push.py --dna ... --sna ... --mode full --out results/video_push_full  # paper's CEM
 
 Every configuration of every row is one episode of `vismpc.control.run_episode`; `--workers N` runs
@@ -9,10 +9,13 @@ them on N Ray actors (one torch thread each; `--ray-address` for a cluster), and
 depend on N.
 
 Measures, from the simulator's projected ground-truth object points, in pixels of the 64x64 camera
-image: pushing (final distance to goal and improvement; rows DNA + goal-point cost, DNA + expected
-distance, SNA + expected distance) and multi-objective with occlusion (improvement of the moved and
-of the stationary object; rows DNA, SNA, both with expected distance). Writes results/video_push.json
-and results/video_push.md.
+image: pushing at the paper's start distances (20-30 px, ~25 cm; final distance to goal and
+improvement; rows DNA + goal-point cost, DNA + expected distance, SNA + expected distance), the
+first set's short pushes (6-9 cm, ~8 px; `pushing_short`, same rows) and multi-objective with
+occlusion (improvement of the moved and of the stationary object; rows DNA, SNA, both with expected
+distance). Each model's foresight metric (held-out prediction error of the propagated designated
+pixel after 5/10/15 steps, per kind of push; `vismpc.methods.video.foresight`) is reported beside
+it. Writes results/video_push.json and results/video_push.md.
 """
 
 from __future__ import annotations
@@ -25,12 +28,12 @@ from pathlib import Path
 
 import torch
 
-from vismpc.evaluate.video_push import QUICK, PlanSettings, run_jobs, suite_jobs, summarize_suite
+from vismpc.evaluate.video_push import QUICK, SUITE_PLANS, PlanSettings, run_jobs, suite_jobs, summarize_suite
 from vismpc.methods.video.model import load_video_model
 from vismpc.train import describe_training
 from vismpc.viz import write_gif
 
-MODES = {"quick": (QUICK, 20, 8), "full": (PlanSettings(), 20, 8)}
+MODES = {"quick": (QUICK, 20, 8), "full": (PlanSettings(), 20, 8)}  # settings, configurations per pushing / multi suite
 PUSH_ROWS = {"dna_goalpoint": ("dna", "goal_point"), "dna_expected": ("dna", "expected"),
              "sna_expected": ("sna", "expected")}
 PAPER = {"dna_goalpoint": "24.6 ± 10.6 / 2.1 ± 12.4", "dna_expected": "17.5 ± 10.2 / 8.3 ± 11.8",
@@ -51,27 +54,35 @@ def model_info(path: str) -> dict:
             "train_time_s": training.get("train_time_s", meta.get("train_time_s")), "training": describe_training(meta),
             "dataset": meta.get("dataset") or json.loads((Path(path) / "config.json").read_text()).get("dataset"),
             "dataset_fingerprint": meta.get("dataset_fingerprint"),
-            "psnr_per_step": meta["metrics"]["psnr_per_step"], "ssim_per_step": meta["metrics"]["ssim_per_step"]}
+            "psnr_per_step": meta["metrics"]["psnr_per_step"], "ssim_per_step": meta["metrics"]["ssim_per_step"],
+            "foresight": meta["metrics"].get("foresight")}
 
 
 def markdown(res: dict) -> str:
-    p, m = res["pushing"], res["multi_objective"]
+    m = res["multi_objective"]
     lines = [f"# Video-prediction pushing benchmarks ({res['mode']} mode, seed {res['seed']}, "
              f"{res['wall_s']:.0f} s on {res['device']})", "",
              f"CEM: {res['settings']['population']} samples, {res['settings']['iterations']} iterations, "
              f"{res['settings']['blocks']} blocks x {res['settings']['repeat']} steps, "
-             f"{res['settings']['plans']} MPC steps per episode (each executes one block). Distances in pixels "
+             "MPC steps per episode as given per table (each executes one block). Distances in pixels "
              "of the 64x64 `angled_south` image, from projected ground-truth object points (mean of each "
              "object's top points). Scene: two random L-shapes, unseen seeds (held-out shapes and colours); "
              "models trained only on random-collector data of the same scene. The paper's column is its "
              "real-robot result, for reference only.", "",
-             f"## Pushing ({p['n']} configurations, held-out shapes and colours)", "",
-             "| row | final dist. (px) | improvement (px) | model's tracking error (px) | plan time / MPC step (s) "
-             "| paper (dist / imp.) |", "| --- | --- | --- | --- | --- | --- |"]
-    for k, r in p["rows"].items():
-        lines.append(f"| {k} | {fmt(r['final_dist_px'])} | {fmt(r['improvement_px'])} | {tracking(r)} "
-                     f"| {fmt(r['plan_time_s'])} | {PAPER[k]} |")
-    lines += ["", f"## Multi-objective with occlusion ({m['n']} configurations)", "",
+             ]
+    for key, title in (("pushing", "Pushing at the paper's distances (20-30 px, ~25 cm)"),
+                       ("pushing_short", "Short pushes (the first set: 6-9 cm, ~8 px)")):
+        if key not in res:
+            continue
+        sec = res[key]
+        lines += [f"## {title}: {sec['n']} configurations, {sec['plans']} MPC steps, held-out shapes and colours", "",
+                  "| row | start dist. (px) | final dist. (px) | improvement (px) | model's tracking error (px) "
+                  "| plan time / MPC step (s) | paper (dist / imp.) |", "| --- | --- | --- | --- | --- | --- | --- |"]
+        for k, r in sec["rows"].items():
+            lines.append(f"| {k} | {fmt(r['start_dist_px'])} | {fmt(r['final_dist_px'])} | {fmt(r['improvement_px'])} "
+                         f"| {tracking(r)} | {fmt(r['plan_time_s'])} | {PAPER[k]} |")
+        lines.append("")
+    lines += [f"## Multi-objective with occlusion ({m['n']} configurations, {m['plans']} MPC steps)", "",
               "| row | moved imp. (px) | stationary imp. (px) | model's tracking error, moved / stat. (px) "
               "| plan time / MPC step (s) | paper (moved / stat.) |", "| --- | --- | --- | --- | --- | --- |"]
     for k, r in m["rows"].items():
@@ -88,6 +99,17 @@ def markdown(res: dict) -> str:
         lines.append(f"| {k} | {info['size'][0]}x{info['size'][1]} {info['channels']} | "
                      f"{info.get('training', info['train_steps'])} | {info.get('dataset')} | {info['psnr_per_step']} | "
                      f"{info['ssim_per_step']} |")
+    lines += ["", "## Foresight: prediction apart from planning", "",
+              "Held-out episodes of the training data; a designated pixel on each object's true point in the "
+              "last context frame, pushed through the model's prediction of the episode's real actions; error "
+              "(px, 64x64 image) of its mean vs the true point after 5 / 10 / 15 predicted steps. `pusher`: the "
+              "object moved and touched the pusher; `object`: it moved, touched another object, never the "
+              "pusher; `still`: it did not move.", "",
+              "| model | class | n | 5 steps | 10 steps | 15 steps |", "| --- | --- | --- | --- | --- | --- |"]
+    for k, info in res["models"].items():
+        for name, f in (info.get("foresight") or {}).items():
+            lines.append(f"| {k} | {name} | {f['n']} | {fmt(f['step5_px'])} | {fmt(f['step10_px'])} "
+                         f"| {fmt(f['step15_px'])} |")
     return "\n".join(lines) + "\n"
 
 
@@ -99,13 +121,20 @@ def tracking(row: dict) -> str:
 def findings(res: dict) -> list[str]:
     """Whether each claim holds here, read off the means (std given, so overlap is visible)."""
     p, m = res["pushing"]["rows"], res["multi_objective"]["rows"]
-    gp, ex = p["dna_goalpoint"]["improvement_px"], p["dna_expected"]["improvement_px"]
+    gp, ex, sn = (p[k]["improvement_px"] for k in ("dna_goalpoint", "dna_expected", "sna_expected"))
     dna, sna = m["dna"]["moved_improvement_px"], m["sna"]["moved_improvement_px"]
     sd, ss = m["dna"]["stationary_improvement_px"], m["sna"]["stationary_improvement_px"]
     holds = lambda ok: "holds on the means" if ok else "does not hold"  # noqa: E731
     return [f"- Expected distance (eq. 5) beats goal-point (eq. 6) with DNA: {holds(ex[0] > gp[0])} here "
             f"(improvement {fmt(ex)} vs {fmt(gp)} px).",
-            f"- SNA clearly beats DNA on the occlusion task: {holds(sna[0] - dna[0] > max(sna[1], dna[1]))} here "
+            f"- DNA + expected distance gains >= 8.3 px (the paper's Table 1) from the paper's start distance: "
+            f"{holds(ex[0] >= 8.3)} here ({fmt(ex)} px from {fmt(p['dna_expected']['start_dist_px'])} px; "
+            f"SNA {fmt(sn)} px, the paper's 7.7).",
+            f"- Multi-objective: SNA moves its object >= 10.6 px while the obstacle stays within 2 px "
+            f"(stationary improvement >= -2): {holds(sna[0] >= 10.6 and ss[0] >= -2.0)} here "
+            f"(moved {fmt(sna)} px, stationary {fmt(ss)} px).",
+            f"- SNA beats DNA on the occlusion task (total improvement, moved + stationary): "
+            f"{holds(sna[0] + ss[0] > dna[0] + sd[0])} here "
             f"(moved {fmt(sna)} vs {fmt(dna)} px; stationary {fmt(ss)} vs {fmt(sd)} px)."]
 
 
@@ -122,13 +151,15 @@ def main() -> None:
                     "(real image | prediction of the chosen plan | designated-pixel heatmaps)")
     ap.add_argument("--workers", type=int, default=1, help="Ray workers for the episodes (1: in this process)")
     ap.add_argument("--ray-address", default=None, help="run the workers on this Ray cluster")
+    ap.add_argument("--short", action="store_true", help="also run the first set's short pushes (6-9 cm)")
     args = ap.parse_args()
     settings, n_push, n_multi = MODES[args.mode]
     settings = replace(settings, seed=args.seed)
     ckpt = {"dna": args.dna, "sna": args.sna}
-    rows = [("pushing", name, model, cost) for name, (model, cost) in PUSH_ROWS.items()]
+    suites = ["pushing"] + (["pushing_short"] if args.short else [])
+    rows = [(kind, name, model, cost) for kind in suites for name, (model, cost) in PUSH_ROWS.items()]
     rows += [("multi", model, model, "expected") for model in ("dna", "sna")]
-    jobs = [suite_jobs(kind, ckpt[model], {"pushing": n_push, "multi": n_multi}[kind], replace(settings, cost=cost),
+    jobs = [suite_jobs(kind, ckpt[model], n_multi if kind == "multi" else n_push, replace(settings, cost=cost),
                        args.seed, gif=args.gifs is not None) for kind, name, model, cost in rows]
     torch.set_num_threads(args.threads)
     start = time.perf_counter()
@@ -139,12 +170,14 @@ def main() -> None:
         if args.gifs:
             write_gif(Path(args.gifs) / f"{kind}_{name}.gif", part[0].frames, fps=4)
         done.append(summarize_suite(kind, part))
-    push_rows = {name: r for (kind, name, *_), r in zip(rows, done, strict=True) if kind == "pushing"}
-    multi_rows = {name: r for (kind, name, *_), r in zip(rows, done, strict=True) if kind == "multi"}
     res = {"mode": args.mode, "seed": args.seed, "wall_s": round(time.perf_counter() - start, 1),
-           "device": args.device, "workers": args.workers, "settings": asdict(settings),
-           "pushing": {"n": n_push, "rows": push_rows}, "multi_objective": {"n": n_multi, "rows": multi_rows},
-           "models": {k: model_info(v) for k, v in ckpt.items()}}
+           "device": args.device, "workers": args.workers, "settings": asdict(settings)}
+    for kind in suites + ["multi"]:
+        section = {name: r for (knd, name, *_), r in zip(rows, done, strict=True) if knd == kind}
+        res["multi_objective" if kind == "multi" else kind] = {
+            "n": n_multi if kind == "multi" else n_push, "plans": settings.plans or SUITE_PLANS[kind], "rows": section}
+    res.update({
+           "models": {k: model_info(v) for k, v in ckpt.items()}})
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.with_suffix(".json").write_text(json.dumps(res, indent=1) + "\n")

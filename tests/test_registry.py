@@ -19,7 +19,7 @@ def test_builtin_methods_and_their_presets():
     assert {"dna", "sna", "sna_all", "descriptors", "gt3d", "ds", "sds", "wds", "wsds"} <= set(names)
     assert get_method("GT-3D") is get_method("gt3d")
     sna = get_method("sna").config("cpu", {"train.steps": 7})
-    assert sna.model.model == "sna" and sna.train.steps == 7 and sna.train.precision == "bf16"
+    assert sna.model.model == "sna" and sna.train.steps == 7 and sna.train.precision == "auto"
     assert get_method("sds").config().train.epochs == 120 and get_method("sds").inputs == ("descriptors",)
     with pytest.raises(ConfigError, match="fixed by the method"):
         get_method("dna").config(None, {"model.model": "sna"})

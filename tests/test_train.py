@@ -189,3 +189,17 @@ def test_old_train_commands_name_their_new_form():
                 ["train", "dynamics", "--data", "d", "--out", "o", "--method", "SDS"]):
         r = subprocess.run([*VISMPC, *old], env=ENV, capture_output=True, text=True)
         assert r.returncode != 0 and "vismpc train s" in r.stderr and "Traceback" not in r.stderr, r.stderr
+
+
+def test_auto_precision_is_bf16_only_where_the_hardware_has_it(monkeypatch):
+    from vismpc import device
+
+    assert device.resolve_precision("fp32") == "fp32" and device.resolve_precision("bf16") == "bf16"
+    for native, expected in ((True, "bf16"), (False, "fp32")):
+        monkeypatch.setattr(device, "cpu_has_native_bf16", lambda native=native: native)
+        assert device.resolve_precision("auto", "cpu") == expected
+        assert device.precision_dtype("auto") == {"bf16": torch.bfloat16, "fp32": torch.float32}[expected]
+    with pytest.raises(ConfigError, match="unknown precision"):
+        device.resolve_precision("fp16")
+    with pytest.raises(ConfigError, match="auto, fp32 or bf16"):
+        TrainConfig(steps=1, precision="fp16")

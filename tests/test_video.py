@@ -110,7 +110,7 @@ def test_metrics_and_schedule():
     assert teacher_probability(100 * math.log(100), 100.0) == pytest.approx(0.5)
 
 
-@pytest.mark.parametrize("name, size", [("small", 32), ("cpu", 64), ("gpu", 64)])
+@pytest.mark.parametrize("name, size", [("small", 32), ("cpu", 32), ("cpu64", 64), ("gpu", 64)])
 def test_presets_build_models_of_their_size(name, size):
     cfg = PRESETS.make(name, {"model.model": "sna"}).model
     assert (cfg.height, cfg.width) == (size, size)

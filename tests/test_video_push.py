@@ -38,13 +38,17 @@ def env():
     e.close()
 
 
-def test_pushing_task_designates_object_and_a_distant_goal(env):
-    task = sample_pushing_task(env, 3)
-    env.set_state(task.state)
-    assert np.allclose(task.designated, object_pixels(env)[[0]], atol=1e-6)
-    assert 3.0 < np.linalg.norm(task.goals[0] - task.designated[0]) < 20.0
-    again = sample_pushing_task(env, 3)
-    assert np.allclose(again.goals, task.goals) and np.allclose(again.designated, task.designated)
+@pytest.mark.parametrize("distance, band", [("paper", (20.0, 30.5)), ("short", (3.0, 20.0))])
+def test_pushing_task_designates_object_and_a_distant_goal(env, distance, band):
+    for seed in range(3):
+        task = sample_pushing_task(env, seed, distance=distance)
+        env.set_state(task.state)
+        assert np.allclose(task.designated, object_pixels(env)[[0]], atol=1e-6)
+        assert band[0] < np.linalg.norm(task.goals[0] - task.designated[0]) < band[1]
+        again = sample_pushing_task(env, seed, distance=distance)
+        assert np.allclose(again.goals, task.goals) and np.allclose(again.designated, task.designated)
+    with pytest.raises(ConfigError, match="unknown pushing distance"):
+        sample_pushing_task(env, 0, distance="far")
 
 
 def test_multi_task_goal_lies_past_the_stationary_object(env):

@@ -24,6 +24,7 @@ from vismpc.viz import upscale, write_gif
 SHIPPED = Path(__file__).resolve().parents[2] / "assets" / "demo" / "top-down-sds"
 SHIPPED_VIDEO = SHIPPED.parent / "sna-angled"  # the "small" preset SNA (32x32) trained on the benchmark scene
 DEMO_SEED = 15  # pushing configuration 15 of the video benchmark: the small CPU SNA moves it 9 px closer
+DEMO_SUITE = "pushing_short"  # the video benchmark suite the demo's configuration comes from
 
 
 # ---- Visual Foresight ---------------------------------------------------------------------------
@@ -80,17 +81,18 @@ def video_demo(checkpoint: str | Path, out_gif: str | Path, seed: int = DEMO_SEE
     object there in closed loop. Writes the GIF (real image | prediction of the chosen plan | heatmaps)."""
     from vismpc.evaluate.video_push import (
         QUICK,
+        SAMPLERS,
+        SUITE_PLANS,
         TEST_SEED_OFFSET,
         load_world,
         make_benchmark_env,
         run_task,
-        sample_pushing_task,
     )
 
-    settings = settings or QUICK
+    settings = settings or replace(QUICK, plans=SUITE_PLANS[DEMO_SUITE])
     env = make_benchmark_env()
     try:
-        task = sample_pushing_task(env, TEST_SEED_OFFSET + seed)
+        task = SAMPLERS[DEMO_SUITE](env, TEST_SEED_OFFSET + seed)
         result = run_task(env, task, load_world(checkpoint, settings, device), settings, record=True)
     finally:
         env.close()

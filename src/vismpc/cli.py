@@ -132,7 +132,8 @@ def train_cmd(
                                                                     "train.steps=500).")] = None,
     steps: Annotated[int | None, typer.Option(min=1, help="Budget in optimiser steps (= --set train.steps).")] = None,
     epochs: Annotated[int | None, typer.Option(min=1, help="Budget in epochs (= --set train.epochs).")] = None,
-    precision: Annotated[str | None, typer.Option(help="fp32 or bf16 (autocast).")] = None,
+    precision: Annotated[str | None, typer.Option(help="auto (bf16 where the hardware has it natively: AMX, "
+                                                       "AVX512-BF16, CUDA; else fp32), fp32 or bf16.")] = None,
     descriptors: Annotated[Path | None, typer.Option(help="Descriptor checkpoint (ds, sds, wds, wsds).")] = None,
     overwrite: Annotated[bool, typer.Option(help="Replace a finished checkpoint of another configuration in --out "
                                                  "(kept until the new run finishes).")] = False,
@@ -171,6 +172,10 @@ def train_cmd(
     metrics = {k: v for k, v in result.metrics.items() if isinstance(v, (int, float))}
     if metrics:
         typer.echo("best on validation: " + ", ".join(f"{k} {v:.4g}" for k, v in list(metrics.items())[:6]))
+    if "foresight" in result.metrics:
+        from vismpc.methods.video.foresight import describe_foresight
+
+        typer.echo(describe_foresight(result.metrics["foresight"]))
 
 
 def _pixel(text: str, name: str) -> tuple[float, float]:
@@ -214,7 +219,8 @@ def evaluate(
     models: Annotated[Path | None, typer.Option(help="Model cache (default runs/models/<task>).")] = None,
     out: Annotated[Path, typer.Option(help="Report prefix: writes <out>.json and <out>.md.")] = Path(
         "runs/evaluate/keypoints_push"),
-    precision: Annotated[str, typer.Option(help="MPPI rollout precision: fp32 or bf16.")] = "bf16",
+    precision: Annotated[str, typer.Option(help="MPPI rollout precision: auto (bf16 where native), fp32 "
+                                                "or bf16.")] = "auto",
     merge: Annotated[bool, typer.Option(help="Keep the other tasks already in <out>.json (one table per "
                                              "task).")] = False,
     workers: Annotated[int, typer.Option(min=1, help="Ray workers for collection and the closed-loop episodes "
@@ -231,8 +237,8 @@ def evaluate(
         raise ConfigError(f"unknown suite {suite!r}: keypoints-push")
     if task not in ("top-down", "angled", "occlusions"):
         raise ConfigError(f"unknown task {task!r} for keypoints-push: top-down, angled or occlusions")
-    if precision not in ("fp32", "bf16"):
-        raise ConfigError(f"unknown precision {precision!r}: fp32 or bf16")
+    if precision not in ("auto", "fp32", "bf16"):
+        raise ConfigError(f"unknown precision {precision!r}: auto, fp32 or bf16")
     cfg = KeypointsPushSuite(task=task, n_pairs=pairs, mpc_steps=steps, task_start=task_start,
                              methods=tuple(methods.split(",")),
                              models_dir=str(models) if models else None, precision=precision, device=device,

@@ -1,5 +1,8 @@
 """Torch device and precision selection shared by every entry point."""
 
+import functools
+from pathlib import Path
+
 import torch
 
 from vismpc.errors import ConfigError
@@ -19,10 +22,33 @@ def resolve_device(name: str = "auto") -> torch.device:
 
 
 _DTYPES = {"fp32": torch.float32, "bf16": torch.bfloat16}
+PRECISIONS = ("auto", "fp32", "bf16")
 
 
-def precision_dtype(precision: str) -> torch.dtype:
-    """torch dtype for 'fp32' | 'bf16'."""
-    if precision not in _DTYPES:
-        raise ConfigError(f"unknown precision {precision!r}: use fp32 or bf16")
-    return _DTYPES[precision]
+@functools.cache
+def cpu_has_native_bf16() -> bool:
+    """Whether this CPU does bf16 matrix work in hardware (AMX or AVX512-BF16, read from
+    /proc/cpuinfo); without it oneDNN emulates bf16 and it runs ~3x slower than fp32."""
+    try:
+        flags = Path("/proc/cpuinfo").read_text().split()
+    except OSError:
+        return False
+    return "amx_bf16" in flags or "avx512_bf16" in flags
+
+
+def resolve_precision(precision: str, device: torch.device | str = "cpu") -> str:
+    """'auto' -> 'bf16' where it is fast (CUDA with bf16 support, a CPU with native bf16), else
+    'fp32'; 'fp32' and 'bf16' are returned as given."""
+    if precision not in PRECISIONS:
+        raise ConfigError(f"unknown precision {precision!r}: use {', '.join(PRECISIONS)}")
+    if precision != "auto":
+        return precision
+    device = torch.device(device)
+    if device.type == "cuda":
+        return "bf16" if torch.cuda.is_bf16_supported() else "fp32"
+    return "bf16" if device.type == "cpu" and cpu_has_native_bf16() else "fp32"
+
+
+def precision_dtype(precision: str, device: torch.device | str = "cpu") -> torch.dtype:
+    """torch dtype for 'fp32' | 'bf16' | 'auto' (see `resolve_precision`)."""
+    return _DTYPES[resolve_precision(precision, device)]

@@ -114,7 +114,7 @@ def _video_world(checkpoint, env, device, precision):
 
     dev = resolve_device(device)
     return VideoWorldModel(load_video_model(checkpoint, dev), obs_size=(env.config.height, env.config.width),
-                           device=dev)
+                           device=dev, precision=precision)
 
 
 def _video_cost():

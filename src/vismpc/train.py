@@ -38,7 +38,7 @@ from torch import Tensor, nn
 
 from vismpc.checkpoint import load_checkpoint_meta, save_checkpoint
 from vismpc.config import to_dict
-from vismpc.device import resolve_device
+from vismpc.device import resolve_device, resolve_precision
 from vismpc.errors import CheckpointError, ConfigError, TrainingError
 
 STATE_FILE = "train_state.safetensors"
@@ -60,7 +60,8 @@ class TrainConfig:
     weight_decay: float = 0.0
     schedule: str = "constant"         # or "cosine": lr decays to 0 over the budget
     grad_clip: float = 0.0             # max gradient norm (0: none)
-    precision: str = "fp32"            # or "bf16": autocast (the recipe keeps fp32 where numerics need it)
+    precision: str = "fp32"            # "bf16": autocast (fp32 kept where numerics need it); "auto": bf16 where
+                                       # the hardware does it natively (AMX, AVX512-BF16, CUDA), else fp32
     eval_every: int = 0                # steps between evaluations (0: every epoch, or 10 per run)
     checkpoint_every: int = 0          # steps between resume states (0: at every evaluation)
     log_every: int = 25
@@ -77,8 +78,8 @@ class TrainConfig:
             raise ConfigError("train: batch_size and log_every must be >= 1 and lr > 0")
         if self.schedule not in ("constant", "cosine"):
             raise ConfigError(f"train.schedule must be constant or cosine, got {self.schedule!r}")
-        if self.precision not in ("fp32", "bf16"):
-            raise ConfigError(f"train.precision must be fp32 or bf16, got {self.precision!r}")
+        if self.precision not in ("auto", "fp32", "bf16"):
+            raise ConfigError(f"train.precision must be auto, fp32 or bf16, got {self.precision!r}")
 
 
 @dataclass
@@ -293,8 +294,8 @@ def _lr(config: TrainConfig, step: int, total: int) -> float:
 
 @contextmanager
 def autocast(precision: str, device: torch.device) -> Iterator[None]:
-    """bf16 autocast on CPU or CUDA for 'bf16', nothing for 'fp32'."""
-    if precision == "bf16":
+    """bf16 autocast on CPU or CUDA for 'bf16' (and 'auto' where bf16 is native), nothing for 'fp32'."""
+    if resolve_precision(precision, device) == "bf16":
         with torch.autocast(device_type=device.type, dtype=torch.bfloat16):
             yield
     else:
@@ -441,7 +442,7 @@ def train(recipe: Recipe, out_dir: str | Path, config: TrainConfig, progress: bo
                          "total_steps": total, "steps_per_epoch": spe, "epochs": round(step / spe, 3),
                          "best_step": best["step"] if best else None, "select": recipe.select,
                          "cut_short": cut_short, "train_time_s": round(train_s, 1), "processes": procs.world,
-                         "history": history}}
+                         "precision": resolve_precision(config.precision, device), "history": history}}
     if main:
         save_checkpoint(out, best_tensors if best_tensors is not None else model.state_dict(),
                         recipe.checkpoint_config(), kind=recipe.kind, meta=meta)
@@ -456,4 +457,5 @@ def describe_training(meta: dict) -> str:
     if not t:
         return "trained before the shared trainer (no budget recorded)"
     line = f"{t['steps']} steps ({t['epochs']:g} epochs), {t['train_time_s'] / 60:.1f} min"
+    line += f" in {t['precision']}" if t.get("precision") else ""
     return line + (f"; CUT SHORT: {t['cut_short']}" if t.get("cut_short") else "")

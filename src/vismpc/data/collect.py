@@ -46,6 +46,7 @@ def collect_episode(env: TabletopPushEnv, seed: int, length: int,
         frames.setdefault("robot", []).append(o["robot"])
         frames.setdefault("object_pose", []).append(i["object_pose"].astype(np.float32))
         frames.setdefault("object_points", []).append(i["object_points"].astype(np.float32))
+        frames.setdefault("object_contacts", []).append(i["object_contacts"])
         frames.setdefault("action", []).append(action)
 
     for _ in range(length - 1):

@@ -7,6 +7,8 @@ Layout (N steps in all, E episodes, O objects):
   data/robot             [N,R]     float32, pusher (x, y, vx, vy)
   data/object_pose       [N,O,7]   float32, ground truth (x, y, z, qw, qx, qy, qz): evaluation only
   data/object_points     [N,O,4,3] float32, ground-truth world points on each object: evaluation only
+  data/object_contacts   [N,O,2]   uint8, ground truth: object touches (the pusher, another object);
+                                   evaluation only, absent from datasets collected before it existed
   meta/episode_ends      [E]       int64, exclusive end step of each episode
   meta/episode_seeds     [E]       int64, seed each episode was collected with
 Root attributes: schema version, env config, camera parameters, collection settings.
@@ -31,7 +33,7 @@ from vismpc.errors import DatasetError
 
 SCHEMA_VERSION = 1
 STORE_KIND = "vismpc-episodes"
-GROUND_TRUTH_KEYS = ("object_pose", "object_points")
+GROUND_TRUTH_KEYS = ("object_pose", "object_points", "object_contacts")
 _UNCOMMITTED = -1  # fill value of meta arrays: a slot whose write never finished
 
 
@@ -62,6 +64,7 @@ def _array_specs(cameras: list[dict], action_dim: int, robot_dim: int, n_objects
     specs["robot"] = ((robot_dim,), "float32")
     specs["object_pose"] = ((n_objects, 7), "float32")
     specs["object_points"] = ((n_objects, 4, 3), "float32")
+    specs["object_contacts"] = ((n_objects, 2), "uint8")
     return specs
 
 

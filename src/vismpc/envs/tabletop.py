@@ -402,9 +402,23 @@ class TabletopPushEnv(gym.Env):
         poses = self.object_poses()
         return np.stack([pts @ quat_to_mat(p[3:]).T + p[:3] for pts, p in zip(self._obj_points, poses, strict=False)])
 
+    def object_contacts(self) -> np.ndarray:
+        """[O,2] uint8 per object: (touching the pusher, touching another object) in the current
+        physics state (MuJoCo's active contacts); ground truth for evaluation only."""
+        n = self.data.ncon
+        out = np.zeros((len(self.objects), 2), dtype=np.uint8)
+        if n == 0:
+            return out
+        labels = self._geom_label[self.data.contact.geom[:n]]  # [n,2] segmentation labels
+        for a, b in (labels.T, labels[:, ::-1].T):
+            obj = a >= SEG_FIRST_OBJECT
+            out[a[obj & (b == SEG_PUSHER)] - SEG_FIRST_OBJECT, 0] = 1
+            out[a[obj & (b >= SEG_FIRST_OBJECT) & (b != a)] - SEG_FIRST_OBJECT, 1] = 1
+        return out
+
     def _info(self) -> dict:
         info = {"object_pose": self.object_poses(), "object_points": self.object_points(),
-                "pusher": self.data.qpos[:2].copy()}
+                "object_contacts": self.object_contacts(), "pusher": self.data.qpos[:2].copy()}
         if self._goal is not None:
             err = pose_error(info["object_pose"][self._goal_obj], self._goal)
             info.update(goal_pose=self._goal.copy(), goal_object=self._goal_obj, pose_error=err,

@@ -20,6 +20,7 @@ from tqdm import tqdm
 from vismpc.checkpoint import load_checkpoint_meta
 from vismpc.data.collect import collect
 from vismpc.data.store import EpisodeStore
+from vismpc.device import resolve_precision
 from vismpc.envs import make_env
 from vismpc.envs.tasks import TASK_STARTS, PushTask, check_task_start, sample_task
 from vismpc.errors import ConfigError
@@ -49,7 +50,7 @@ class KeypointsPushSuite:
     task_start: str = "contact"        # where init states are taken (`vismpc.envs.tasks.sample_task`)
     methods: tuple[str, ...] = ALL_METHODS
     seed: int = 0
-    precision: str = "bf16"            # MPPI rollouts; bf16 plans match fp32 within 0.1% (planner benchmark)
+    precision: str = "auto"            # MPPI rollouts: bf16 where native (plans match fp32 within 0.1%), else fp32
     descriptor_steps: int = 1400       # ~10 min on the quiet 2-core CPU (the first wave's 600 s cap stopped near 1300)
     dynamics_epochs: int = 120         # ~9 min per method for SDS on one quiet core (the first wave's cap: 86-196)
     keypoints: KeypointSetConfig = field(default_factory=KeypointSetConfig)
@@ -199,7 +200,8 @@ def run_suite(suite: KeypointsPushSuite, out_dir: str | Path, progress: bool = T
     tasks = sample_tasks(suite)
     disp = np.array([t.displacement() for t in tasks])
     report = {"mode": suite.mode, "task": suite.task, "n_pairs": suite.n_pairs, "seed": suite.seed,
-              "mpc_steps": suite.mpc_steps, "task_start": suite.task_start, "precision": suite.precision,
+              "mpc_steps": suite.mpc_steps, "task_start": suite.task_start,
+              "precision": resolve_precision(suite.precision, suite.torch_device),
               "machine": (f"{platform.machine()} CPU ({os.cpu_count()} cores)" if suite.torch_device == "cpu"
                           else suite.torch_device),
               "avg_trajectory": {"pos_cm": float(disp[:, 0].mean()), "angle_deg": float(disp[:, 1].mean())},

@@ -22,7 +22,7 @@ clicked task, the demo) are in `vismpc.api`.
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from functools import partial
 from pathlib import Path
 
@@ -58,12 +58,13 @@ class PlanSettings:
     iterations: int = 3
     blocks: int = 5
     repeat: int = 3
-    plans: int = 10            # MPC steps per episode (plans * repeat real steps)
+    plans: int | None = None   # MPC steps per episode (plans * repeat real steps); None: the suite's (SUITE_PLANS)
     cost: str = "expected"     # expected (eq. 5) | goal_point (eq. 6)
     seed: int = 0
+    precision: str = "auto"    # model rollouts: auto (bf16 where native) | fp32 | bf16 (VideoWorldModel)
 
 
-QUICK = PlanSettings(population=64, elites=6, iterations=2, blocks=5, repeat=3, plans=10)
+QUICK = PlanSettings(population=64, elites=6, iterations=2, blocks=5, repeat=3)
 
 
 @dataclass
@@ -134,22 +135,49 @@ def _unit(angle: float) -> np.ndarray:
     return np.array([np.cos(angle), np.sin(angle)])
 
 
-def sample_pushing_task(env: TabletopPushEnv, seed: int) -> Task:
-    """Object 0 at a random spot, goal 6-9 cm away, pusher 6-8 cm from the object, object 1 elsewhere."""
+PUSH_DISTANCES = {"paper": (20.0, 30.0), "short": None}  # start-to-goal pixels (None: 6-9 cm, today's first set)
+PAPER_PLANS = 15  # MPC steps (45 real steps) for a paper-distance push: ~25 cm at 1-2 cm per step plus the approach
+
+
+def sample_pushing_task(env: TabletopPushEnv, seed: int, distance: str = "paper") -> Task:
+    """Object 0 at a random spot and a goal for it; pusher 2-4 cm from the object's footprint, object 1
+    elsewhere. distance 'paper': the goal 20-30 px from the object's point in the 64x64 image (mean
+    ~25 px, Visual Foresight Table 1's start distance; ~20-30 cm here); 'short': 6-9 cm (~8 px)."""
+    if distance not in PUSH_DISTANCES:
+        raise ConfigError(f"unknown pushing distance {distance!r}: {' or '.join(PUSH_DISTANCES)}")
+    band = PUSH_DISTANCES[distance]
     rng = np.random.default_rng(seed)
     for _ in range(100):
         env_seed = int(rng.integers(2**31))
         env.reset(seed=env_seed)
         r0, r1 = (env.footprint_radius(o) for o in env.objects)
-        a = rng.uniform(-0.06, 0.06, 2)
-        goal = a + rng.uniform(0.06, 0.09) * _unit(rng.uniform(-np.pi, np.pi))
-        pusher = a + rng.uniform(r0 + 0.02, r0 + 0.04) * _unit(rng.uniform(-np.pi, np.pi))
-        other = rng.uniform(-0.15, 0.15, 2)
-        if (np.abs(goal).max() < 0.14 and np.abs(pusher).max() < 0.2 and np.linalg.norm(other - a) > r0 + r1 + 0.01
-                and min(np.linalg.norm(other - goal), np.linalg.norm(other - pusher)) > r1 + 0.03):
+        top = env.object_points().mean(1)[0] - np.r_[env.object_poses()[0, :2], 0.0]  # top point - origin (x, y)
+        for _ in range(1 if band is None else 200):  # short: one draw per scene (the first set's sequence)
+            a = rng.uniform(-0.06, 0.06, 2) if band is None else rng.uniform(-0.12, 0.12, 2)
+            reach = rng.uniform(0.06, 0.09) if band is None else rng.uniform(0.12, 0.34)
+            goal = a + reach * _unit(rng.uniform(-np.pi, np.pi))
+            pusher = a + rng.uniform(r0 + 0.02, r0 + 0.04) * _unit(rng.uniform(-np.pi, np.pi))
+            other = rng.uniform(-0.15, 0.15, 2)
+            ok = (np.abs(goal).max() < 0.14 and np.abs(pusher).max() < 0.2
+                  and np.linalg.norm(other - a) > r0 + r1 + 0.01
+                  and min(np.linalg.norm(other - goal), np.linalg.norm(other - pusher)) > r1 + 0.03)
+            if ok and band is not None:  # the designated pixel (top point) and the goal pixel, as `_task` makes them
+                pix = object_pixels(env, points=np.array([top + np.r_[a, 0.0], np.r_[goal, top[2]]]))
+                ok = (band[0] + 0.5 <= np.linalg.norm(pix[1] - pix[0]) <= band[1] - 0.5
+                      and _segment_clear(a, goal, other, r0 + r1 + 0.01))
+            if ok:
+                break
+        if ok:
             break
     arrange(env, env_seed, {0: a, 1: other}, pusher)
     return _task(env, seed, objects=(0,), goal_world={0: goal}, weights=(1.0,))
+
+
+def _segment_clear(a: np.ndarray, b: np.ndarray, point: np.ndarray, radius: float) -> bool:
+    """Whether the segment a-b passes farther than `radius` from `point` (the push path avoids object 1)."""
+    d = b - a
+    t = np.clip(np.dot(point - a, d) / (np.dot(d, d) + 1e-12), 0.0, 1.0)
+    return bool(np.linalg.norm(a + t * d - point) > radius)
 
 
 def sample_multi_task(env: TabletopPushEnv, seed: int) -> Task:
@@ -191,7 +219,8 @@ def load_world(checkpoint: str | Path, settings: PlanSettings, device: str = "cp
     from vismpc.device import resolve_device
 
     dev = resolve_device(device)
-    return VideoWorldModel(load_video_model(checkpoint, dev), repeat=settings.repeat, device=dev)
+    return VideoWorldModel(load_video_model(checkpoint, dev), repeat=settings.repeat, device=dev,
+                           precision=settings.precision)
 
 
 def make_controller(world: VideoWorldModel, settings: PlanSettings, weights, spec: ActionSpec,
@@ -214,7 +243,8 @@ def run_task(env: TabletopPushEnv, task: Task, world: VideoWorldModel, settings:
     goals = world.to_model(task.goals).to(world.device)
     panels = VideoPanels(world, task.goals) if record else None
     hooks = [DesignatedPixelPropagation(world), *([panels] if panels else []), *hooks]
-    episode = run_episode(ResetToState(env), controller, goals, settings.plans * settings.repeat,
+    plans = PAPER_PLANS if settings.plans is None else settings.plans
+    episode = run_episode(ResetToState(env), controller, goals, plans * settings.repeat,
                           repeat=settings.repeat, options={"state": task.state}, hooks=hooks)
     start = np.linalg.norm(task.tracked_pixels(env, episode.initial_info["object_points"]) - task.goals, axis=1)
     truth = task.tracked_pixels(env, episode.final_info["object_points"])
@@ -235,7 +265,9 @@ def _mean_std(xs) -> list[float]:
     return [round(float(np.mean(xs)), 3), round(float(np.std(xs)), 3)]
 
 
-SAMPLERS = {"pushing": sample_pushing_task, "multi": sample_multi_task}
+SAMPLERS = {"pushing": sample_pushing_task, "pushing_short": partial(sample_pushing_task, distance="short"),
+            "multi": sample_multi_task}
+SUITE_PLANS = {"pushing": PAPER_PLANS, "pushing_short": 10, "multi": 10}  # MPC steps when settings.plans is None
 
 
 def suite_seed(seed: int, index: int) -> int:
@@ -253,7 +285,7 @@ class SuiteRunner:
 
     def __call__(self, job: tuple[str, str, PlanSettings, int, int, bool]) -> TaskResult:
         kind, checkpoint, settings, seed, index, record = job
-        key = (str(checkpoint), settings.repeat)
+        key = (str(checkpoint), settings.repeat, settings.precision)
         if key not in self.worlds:
             self.worlds[key] = load_world(checkpoint, settings, self.device)
         torch.manual_seed(settings.seed)
@@ -265,7 +297,9 @@ def suite_jobs(kind: str, checkpoint: str | Path, n: int, settings: PlanSettings
                gif: bool = False) -> list[tuple]:
     """The `SuiteRunner` jobs of `n` configurations of suite `kind` (`gif`: record the first)."""
     if kind not in SAMPLERS:
-        raise ConfigError(f"unknown suite {kind!r}: pushing or multi")
+        raise ConfigError(f"unknown suite {kind!r}: {', '.join(SAMPLERS)}")
+    if settings.plans is None:
+        settings = replace(settings, plans=SUITE_PLANS[kind])
     return [(kind, str(checkpoint), settings, seed, i, gif and i == 0) for i in range(n)]
 
 
@@ -300,8 +334,9 @@ def summarize_suite(kind: str, results: Sequence[TaskResult]) -> dict:
            "tracking_error_px": [_mean_std(track[:, p]) for p in range(track.shape[1])],
            "tasks": [{"start": r.start_dist_px, "final": r.final_dist_px, "tracking_error": r.tracking_error_px}
                      for r in results]}
-    if kind == "pushing":
-        out.update(final_dist_px=_mean_std(final[:, 0]), improvement_px=_mean_std(imp[:, 0]))
+    if kind.startswith("pushing"):
+        out.update(start_dist_px=_mean_std(np.array([r.start_dist_px for r in results])[:, 0]),
+                   final_dist_px=_mean_std(final[:, 0]), improvement_px=_mean_std(imp[:, 0]))
     else:
         out.update(moved_improvement_px=_mean_std(imp[:, 0]), stationary_improvement_px=_mean_std(imp[:, 1]))
     return out

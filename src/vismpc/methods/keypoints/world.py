@@ -109,7 +109,7 @@ class KeypointWorldModel:
         self.dynamics = dynamics.to(self.device).eval()
         self.latent_map = latent_map.to(self.device).eval()
         self.encoder = encoder
-        self.dtype = precision_dtype(precision)
+        self.dtype = precision_dtype(precision, device)
         self.context = dynamics.history + 1
         self._encoded: list[tuple[dict, Tensor]] = []  # the last `context` observations and their latents
 

@@ -60,6 +60,7 @@ class VideoConfig:
     ss_k: float = 900.0                    # scheduled sampling: teacher prob k / (k + exp(step / k))
     val_fraction: float = 0.1
     eval_windows: int = 64
+    foresight_windows: int = 32            # held-out windows per class for the foresight metric (0: off)
 
     def __post_init__(self) -> None:
         if self.model not in MODELS:
@@ -78,15 +79,22 @@ class VideoTraining:
 
     model: VideoConfig = field(default_factory=VideoConfig)
     train: TrainConfig = field(default_factory=lambda: TrainConfig(steps=20000, batch_size=16, lr=1e-3,
-                                                                   eval_every=1000, precision="bf16"))
+                                                                   eval_every=1000, precision="auto"))
 
 
 _SMALL = {"model.height": 32, "model.width": 32, "model.channels": (12, 24), "model.max_flow": 2.0,
           "model.horizon": 6, "model.ss_k": 300.0, "model.eval_windows": 32,
           "train.batch_size": 12, "train.steps": 2800, "train.eval_every": 700, "train.threads": 1}
+# cpu: the benchmark's model. On a CPU without native bf16 the paper's CEM (600 rollouts of 16 steps per
+# MPC step) costs ~6x more at 64x64 than at 32x32 for the same widths, and the small models controlled
+# alike at both sizes (results/video_push_small_quick.md), so the budget goes into width (24/48),
+# horizon (10 steps; plans look 15 ahead) and contact-rich data rather than resolution.
+_CPU = {**_SMALL, "model.channels": (24, 48), "model.horizon": 10, "model.eval_windows": 64,
+        "train.batch_size": 12, "train.steps": 3000, "train.eval_every": 500, "train.schedule": "cosine"}
 PRESETS = Presets(VideoTraining(), {
     "small": _SMALL,                                                            # the demo's model, minutes on one core
-    "cpu": {**_SMALL, "model.height": 64, "model.width": 64, "model.max_flow": 3.0},  # the same network at 64x64
+    "cpu": _CPU,
+    "cpu64": {**_SMALL, "model.height": 64, "model.width": 64, "model.max_flow": 3.0},  # the first wave's benchmark
     "gpu": {"model.channels": (32, 64), "model.horizon": 10, "train.batch_size": 32, "train.steps": 20000,
             "model.eval_windows": 256},
 })
@@ -276,6 +284,7 @@ class VideoSequences:
         starts = np.concatenate([[0], ends[:-1]])
         n_val = max(1, int(round(config.val_fraction * len(ends)))) if len(ends) > 1 else 0
         split = len(ends) - n_val
+        self.val_bounds = (starts[split:], ends[split:]) if n_val else (starts, ends)  # held-out episodes
         self.train = self._windows(starts[:split], ends[:split])
         self.val = self._windows(starts[split:], ends[split:]) if n_val else self.train
         if len(self.train) == 0:
@@ -285,9 +294,10 @@ class VideoSequences:
         return np.array([s for a, e in zip(starts, ends, strict=True) for s in range(a, e - self.length + 1)],
                         dtype=np.int64)
 
-    def batch(self, starts: np.ndarray, context: int, device) -> dict[str, Tensor]:
-        """Windows starting at `starts [B]`: images `[B,T,3,h,w]` float, actions `[B,T-1,A]`, robot `[B,T,R]`."""
-        idx = torch.from_numpy(starts)[:, None] + torch.arange(self.length)
+    def batch(self, starts: np.ndarray, context: int, device, length: int | None = None) -> dict[str, Tensor]:
+        """Windows of `length` (default context + horizon) frames starting at `starts [B]`: images
+        `[B,T,3,h,w]` float, actions `[B,T-1,A]`, robot `[B,T,R]`."""
+        idx = torch.from_numpy(starts)[:, None] + torch.arange(length or self.length)
         return {"images": to_float_images(self.images[idx], device, channels_last=False),
                 "actions": self.actions[idx[:, :-1]].to(device), "robot": self.robot[idx].to(device)}
 
@@ -351,6 +361,12 @@ class VideoRecipe:
         self.config, self.seed, self.dataset = config, seed, str(dataset_path)
         self.data = VideoSequences(dataset_path, config)
         self.fingerprint = self.data.fingerprint
+        self.foresight = None
+        if config.foresight_windows > 0:
+            from vismpc.methods.video.foresight import ForesightWindows
+
+            self.foresight = ForesightWindows(self.data, dataset_path, config.camera, config.context,
+                                              config.foresight_windows, seed)
 
     def build(self) -> VideoPredictor:
         return VideoPredictor(self.config)
@@ -375,6 +391,12 @@ class VideoRecipe:
         device = next(model.parameters()).device
         metrics = evaluate_video(model, self.data, self.config.eval_windows, device, self.seed)
         log.scalars("val", {f"psnr_step{k + 1}": v for k, v in enumerate(metrics["psnr_per_step"])}, step)
+        if self.foresight is not None and len(self.foresight):
+            from vismpc.methods.video.foresight import foresight_error
+
+            metrics["foresight"] = foresight_error(model, self.data, self.foresight, device)
+            log.scalars("foresight", {f"{k}_step{t}": v[f"step{t}_px"][0] for k, v in metrics["foresight"].items()
+                                      for t in (5, 10, 15)}, step)
         ctx_im, rob, act, fut, _ = split_window(self.data.batch(self.data.val[:1], self.config.context, device),
                                                 self.config.context)
         frames = strip(model(ctx_im, rob, act).images, fut)

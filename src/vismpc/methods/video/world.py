@@ -22,6 +22,7 @@ from vismpc.errors import ConfigError
 from vismpc.methods.video.model import VideoPredictor, resize_images
 from vismpc.nn.warp import expected_position, point_distribution
 from vismpc.ops import to_float_images
+from vismpc.train import autocast
 
 
 @dataclass
@@ -49,14 +50,24 @@ class VideoWorldModel:
     """`observe(obs_list) -> VideoState`, `rollout(state, actions [B,K,A]) -> VideoPrediction`.
 
     repeat: each planned action is held for `repeat` model steps (so the prediction has K*repeat
-    steps); chunk: most sequences per forward pass; obs_size: (h, w) of the observation images.
+    steps); chunk: most sequences per forward pass (all CEM samples at once by default);
+    obs_size: (h, w) of the observation images; precision: 'fp32', 'bf16' (autocast: the
+    convolutions in bf16, flows, masks, warping and distributions in fp32) or 'auto' (bf16 where
+    the hardware has it natively, see `vismpc.device.resolve_precision`); channels_last: run the
+    convolutions in NHWC memory format (faster for wide models on oneDNN, see benchmarks/video_speed.py).
     """
 
     def __init__(self, model: VideoPredictor, obs_size: tuple[int, int] = (64, 64), repeat: int = 1,
-                 chunk: int = 256, device: str | torch.device = "cpu"):
+                 chunk: int = 256, device: str | torch.device = "cpu", precision: str = "fp32",
+                 channels_last: bool = False):
+        from vismpc.device import resolve_precision
+
         if repeat < 1:
             raise ConfigError(f"repeat must be >= 1, got {repeat}")
+        self.precision = resolve_precision(precision, device)
         self.model = model.to(device).eval()
+        if channels_last:
+            self.model = self.model.to(memory_format=torch.channels_last)
         self.config = model.config
         self.obs_size, self.repeat, self.chunk, self.device = tuple(obs_size), repeat, chunk, torch.device(device)
         self.size = (self.config.height, self.config.width)
@@ -113,8 +124,11 @@ class VideoWorldModel:
         for part in future.split(self.chunk):
             b = part.shape[0]
             acts = torch.cat([state.past_actions.expand(b, -1, -1), part], dim=1)
-            outs.append(self.model(state.context.expand(b, -1, -1, -1, -1), state.robot.expand(b, -1, -1), acts,
-                                   dists=state.dists.expand(b, -1, -1, -1)))
+            with autocast(self.precision, self.device):
+                out = self.model(state.context.expand(b, -1, -1, -1, -1), state.robot.expand(b, -1, -1), acts,
+                                 dists=state.dists.expand(b, -1, -1, -1))
+            out.images, out.robot = out.images.float(), out.robot.float()
+            outs.append(out)
         fields = ("images", "pixel_dists", "robot", "masks")
         return VideoPrediction(*(_cat([getattr(o, k) for o in outs]) for k in fields))
 
