@@ -29,6 +29,7 @@ from pathlib import Path
 import torch
 
 from vismpc.evaluate.video_push import QUICK, SUITE_PLANS, PlanSettings, run_jobs, suite_jobs, summarize_suite
+from vismpc.methods.video.foresight import checkpoint_foresight
 from vismpc.methods.video.model import load_video_model
 from vismpc.train import describe_training
 from vismpc.viz import write_gif
@@ -55,7 +56,7 @@ def model_info(path: str) -> dict:
             "dataset": meta.get("dataset") or json.loads((Path(path) / "config.json").read_text()).get("dataset"),
             "dataset_fingerprint": meta.get("dataset_fingerprint"),
             "psnr_per_step": meta["metrics"]["psnr_per_step"], "ssim_per_step": meta["metrics"]["ssim_per_step"],
-            "foresight": meta["metrics"].get("foresight")}
+            "foresight": checkpoint_foresight(path)}
 
 
 def markdown(res: dict) -> str:
@@ -105,11 +106,12 @@ def markdown(res: dict) -> str:
               "(px, 64x64 image) of its mean vs the true point after 5 / 10 / 15 predicted steps. `pusher`: the "
               "object moved and touched the pusher; `object`: it moved, touched another object, never the "
               "pusher; `still`: it did not move.", "",
+              "In brackets: the error of predicting no motion (the true displacement).", "",
               "| model | class | n | 5 steps | 10 steps | 15 steps |", "| --- | --- | --- | --- | --- | --- |"]
     for k, info in res["models"].items():
         for name, f in (info.get("foresight") or {}).items():
-            lines.append(f"| {k} | {name} | {f['n']} | {fmt(f['step5_px'])} | {fmt(f['step10_px'])} "
-                         f"| {fmt(f['step15_px'])} |")
+            cells = [f"{fmt(f[f'step{t}_px'])} ({f[f'no_motion_step{t}_px'][0]:.2f})" for t in (5, 10, 15)]
+            lines.append(f"| {k} | {name} | {f['n']} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
 

@@ -43,6 +43,7 @@ from vismpc.train import TrainConfig, train
 ROOT = Path(__file__).resolve().parents[1]
 PATHS = {  # name -> (precision, threads, channels_last)
     "today_fp32_1thread": ("fp32", 1, False),
+    "auto_1thread_cl": ("auto", 1, True),
     "new_auto_2threads_cl": ("auto", 2, True),
     "bf16_2threads_cl": ("bf16", 2, True),
 }
@@ -54,18 +55,24 @@ def training_speed(model_path: str, data: str, steps: int, rounds: int) -> dict:
     cfg = from_dict(TrainConfig, model.meta["training"]["config"], "training config")
     recipe = VideoRecipe(data, replace(model.config, eval_windows=4, foresight_windows=0))
     best: dict[str, float] = {}
+    variants = [("fp32", cfg.threads), ("bf16", cfg.threads), ("fp32", 2)]  # (precision, threads)
     for r in range(rounds):
-        for precision in (("fp32", "bf16") if r % 2 == 0 else ("bf16", "fp32")):
+        for precision, threads in (variants if r % 2 == 0 else variants[::-1]):
             run = override(cfg, {"steps": steps, "epochs": 0, "precision": precision, "eval_every": steps,
-                                 "checkpoint_every": steps, "device": "cpu", "max_time_s": None, "log_every": 10_000})
+                                 "checkpoint_every": steps, "device": "cpu", "max_time_s": None, "log_every": 10_000,
+                                 "threads": threads})
             with tempfile.TemporaryDirectory() as tmp:
                 meta = train(recipe, tmp, run, progress=False).meta
             rate = steps / meta["training"]["train_time_s"]
-            best[precision] = max(best.get(precision, 0.0), rate)
-            print(f"train round {r + 1} {precision}: {rate:.3f} steps/s", flush=True)
-    return {"train_threads": cfg.threads, "train_batch": cfg.batch_size, "train_horizon": model.config.horizon,
-            "train_fp32_steps_per_s": round(best["fp32"], 4), "train_bf16_steps_per_s": round(best["bf16"], 4),
-            "train_bf16_speedup": round(best["bf16"] / best["fp32"], 3)}
+            key = f"{precision}_{threads}"
+            best[key] = max(best.get(key, 0.0), rate)
+            print(f"train round {r + 1} {precision} {threads} thread(s): {rate:.3f} steps/s", flush=True)
+    one = cfg.threads
+    return {"train_threads": one, "train_batch": cfg.batch_size, "train_horizon": model.config.horizon,
+            "train_fp32_steps_per_s": round(best[f"fp32_{one}"], 4),
+            "train_bf16_steps_per_s": round(best[f"bf16_{one}"], 4),
+            "train_bf16_speedup": round(best[f"bf16_{one}"] / best[f"fp32_{one}"], 3),
+            "train_fp32_2threads_steps_per_s": round(best["fp32_2"], 4)}
 
 
 def cem_step(model_path: str, states: int, settings: PlanSettings) -> dict:
@@ -125,7 +132,9 @@ def markdown(res: dict) -> str:
              f"| training fp32 steps/s ({res['train_threads']} thread, batch {res['train_batch']}, horizon "
              f"{res['train_horizon']}) | {res['train_fp32_steps_per_s']} | |",
              f"| training bf16 steps/s | {res['train_bf16_steps_per_s']} | |",
-             f"| `train_bf16_speedup` | {res['train_bf16_speedup']}x | >= 2 |"]
+             f"| `train_bf16_speedup` | {res['train_bf16_speedup']}x | >= 2 |",
+             f"| training fp32 steps/s, one process with 2 threads | {res['train_fp32_2threads_steps_per_s']} "
+             "| vs 2 x the 1-thread rate for two processes |"]
     for name in PATHS:
         lines.append(f"| CEM step, {name} (s) | {res[f'cem_step_s_{name}']} | |")
     lines += [f"| `cem_step_speedup` (today / new) | {res['cem_step_speedup']}x | >= 3 |",

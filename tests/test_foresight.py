@@ -63,6 +63,7 @@ def test_foresight_of_a_still_model_is_the_true_motion(dataset):
         sel = np.array(windows.labels) == name
         for t in STEPS:
             assert m[f"step{t}_px"][0] == pytest.approx(displacement[sel, t - 1].mean(), abs=0.3)
+            assert m[f"no_motion_step{t}_px"][0] == pytest.approx(displacement[sel, t - 1].mean(), abs=1e-3)
     if "still" in metrics:
         assert metrics["still"]["step15_px"][0] < 0.5
-    assert "after 5 / 10 / 15 steps" in describe_foresight(metrics)
+    assert "after 5 / 10 / 15 predicted steps" in describe_foresight(metrics)

@@ -87,7 +87,8 @@ def _label(moved: bool, contacts: np.ndarray | None) -> str | None:
 @torch.no_grad()
 def foresight_error(model, data, windows: ForesightWindows, device, chunk: int = 64) -> dict:
     """Per class: mean and std of the propagated designated-pixel mean's error (px) after each of
-    `STEPS` predicted steps, and the number of windows. `model` a VideoPredictor, `data` the
+    `STEPS` predicted steps, the same for a model that predicts no motion (`no_motion_*`: the
+    true displacement), and the number of windows. `model` a VideoPredictor, `data` the
     `VideoSequences` the windows came from (model-size images)."""
     cfg = model.config
     scale = torch.tensor([cfg.height / windows.obs_size[0], cfg.width / windows.obs_size[1]])
@@ -106,13 +107,30 @@ def foresight_error(model, data, windows: ForesightWindows, device, chunk: int =
         errors.append(np.linalg.norm(mean.numpy() - windows.truth[part], axis=-1))
     model.train(was_training)
     err = np.concatenate(errors) if errors else np.zeros((0, windows.horizon))
+    still = np.linalg.norm(windows.truth - windows.first[:, None], axis=-1)  # [W,H] error of predicting no motion
     labels = np.array(windows.labels)
     out = {}
     for name in CLASSES:
-        sel = err[labels == name] if len(labels) else err[:0]
-        if len(sel):
-            out[name] = {"n": int(len(sel)), **{f"step{t}_px": _mean_std(sel[:, t - 1]) for t in STEPS}}
+        sel = labels == name if len(labels) else np.zeros(0, bool)
+        if sel.any():
+            out[name] = {"n": int(sel.sum()), **{f"step{t}_px": _mean_std(err[sel, t - 1]) for t in STEPS},
+                         **{f"no_motion_step{t}_px": _mean_std(still[sel, t - 1]) for t in STEPS}}
     return out
+
+
+def checkpoint_foresight(path, device="cpu", per_class: int = 32, seed: int = 0) -> dict:
+    """`foresight_error` of a video checkpoint on its own dataset's held-out episodes (the windows
+    its training evaluated, for the same `per_class` and `seed`)."""
+    import json
+    from pathlib import Path
+
+    from vismpc.methods.video.model import VideoSequences, load_video_model
+
+    model = load_video_model(path, device)
+    dataset = json.loads((Path(path) / "config.json").read_text())["dataset"]
+    data = VideoSequences(dataset, model.config)
+    windows = ForesightWindows(data, dataset, model.config.camera, model.config.context, per_class, seed)
+    return foresight_error(model, data, windows, device)
 
 
 def _mean_std(x: np.ndarray) -> list[float]:
@@ -120,10 +138,13 @@ def _mean_std(x: np.ndarray) -> list[float]:
 
 
 def describe_foresight(metrics: dict | None) -> str:
-    """One line per class: 'pusher (n=32): 1.2 / 2.3 / 3.4 px after 5 / 10 / 15 steps'."""
+    """One line: 'pusher (n=32) 1.2 / 2.3 / 3.4 px (no motion 2.0 / 4.1 / 6.3); ...' after 5 / 10 / 15 steps."""
     if not metrics:
         return "foresight: not measured"
-    lines = [f"{name} (n={m['n']}): " + " / ".join(f"{m[f'step{t}_px'][0]:.2f}" for t in STEPS)
-             + f" px after {' / '.join(map(str, STEPS))} steps" for name, m in metrics.items()]
-    return "foresight error of the designated-pixel mean, " + "; ".join(lines)
-
+    parts = []
+    for name, m in metrics.items():
+        model = " / ".join(f"{m[f'step{t}_px'][0]:.2f}" for t in STEPS)
+        still = " / ".join(f"{m[f'no_motion_step{t}_px'][0]:.2f}" for t in STEPS if f"no_motion_step{t}_px" in m)
+        parts.append(f"{name} (n={m['n']}) {model} px" + (f" (no motion {still})" if still else ""))
+    return (f"foresight error of the designated-pixel mean after {' / '.join(map(str, STEPS))} predicted steps: "
+            + "; ".join(parts))
