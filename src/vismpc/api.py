@@ -22,9 +22,9 @@ from vismpc.errors import ConfigError
 from vismpc.viz import upscale, write_gif
 
 SHIPPED = Path(__file__).resolve().parents[2] / "assets" / "demo" / "top-down-sds"
-SHIPPED_VIDEO = SHIPPED.parent / "sna-angled"  # the "small" preset SNA (32x32) trained on the benchmark scene
-DEMO_SEED = 15  # pushing configuration 15 of the video benchmark: the small CPU SNA moves it 9 px closer
-DEMO_SUITE = "pushing_short"  # the video benchmark suite the demo's configuration comes from
+SHIPPED_VIDEO = SHIPPED.parent / "sna-angled"  # the "cpu" preset SNA (32x32, 24/48) the video benchmark uses
+DEMO_SEED = 5  # paper-distance pushing configuration 5: the first the shipped SNA halves (22.1 -> 4.5 px)
+DEMO_SUITE = "pushing"  # the video benchmark suite the demo's configuration comes from
 
 
 # ---- Visual Foresight ---------------------------------------------------------------------------
@@ -75,8 +75,8 @@ def plan_clicked_task(checkpoint: str | Path, start_pixel: tuple[float, float], 
 
 def video_demo(checkpoint: str | Path, out_gif: str | Path, seed: int = DEMO_SEED, settings=None,
                device: str = "auto") -> dict:
-    """Demo: pushing configuration `seed` of the video benchmark (default: one where the small CPU
-    SNA succeeds; most configurations go less well, see results/video_push_small_quick.md); its
+    """Demo: pushing configuration `seed` of the video benchmark (default: the first one the shipped
+    SNA brings within half its start distance; 9 of 20 go less well, see results/video_push.md); its
     designated and goal pixels are "clicked" at the projected object point, and the model pushes the
     object there in closed loop. Writes the GIF (real image | prediction of the chosen plan | heatmaps)."""
     from vismpc.evaluate.video_push import (

@@ -5,7 +5,9 @@ unseen seeds give held-out objects), as collected for training; the model sees `
 Tasks are given as a user would click them: designated pixels and goal pixels in the first camera
 image. Ground truth for scoring: projected mean of each object's fixed top points.
 
-  pushing:          push object 0 to a goal 6-9 cm away; final distance and improvement (pixels)
+  pushing:          push object 0 to a goal 20-30 px away in the 64x64 image (the paper's Table 1
+                    starts ~26 px away; ~20-30 cm here), 15 MPC steps; final distance and improvement
+  pushing_short:    the first set: goals 6-9 cm (~8 px) away, 10 MPC steps
   multi-objective:  push object 0 to the far side of object 1, which must stay in place (goal =
                     its own start pixel); going around it, the pusher passes in front of it
 
