@@ -84,6 +84,8 @@ def cem_step(model_path: str, states: int, settings: PlanSettings) -> dict:
     for i in range(states):
         task = sample_pushing_task(env, suite_seed(0, i))
         obs, _ = ResetToState(env).reset(options={"state": task.state})
+        reference.set_designated(task.designated)
+        ref_state = reference.observe([obs])  # the fp32 model every path's chosen plan is scored with
         for name, (precision, threads, channels_last) in PATHS.items():
             torch.set_num_threads(threads)
             world = VideoWorldModel(load_video_model(model_path), repeat=settings.repeat, precision=precision,
@@ -100,8 +102,6 @@ def cem_step(model_path: str, states: int, settings: PlanSettings) -> dict:
             record, state = controller.plan(goal)
             times[name].append(time.perf_counter() - start)
             torch.set_num_threads(1)
-            reference.set_designated(task.designated)
-            ref_state = reference.observe([obs])
             costs[name].append(float(controller.cost(reference.rollout(ref_state, record.plan[None]), goal)[0]))
             print(f"state {i} {name}: {times[name][-1]:.2f} s, reference cost {costs[name][-1]:.2f}", flush=True)
     env.close()

@@ -51,9 +51,7 @@ class ForesightWindows:
         for a, e in zip(*data.val_bounds, strict=True):
             for s in range(a, e - length + 1, max(1, self.horizon // 3)):
                 window = slice(s + context - 1, s + length)  # I_0 and the predicted frames
-                moved = np.linalg.norm(points[window][-1, :, :2] - points[window][0, :, :2], axis=-1) > MOVED_M
-                path = np.linalg.norm(np.diff(points[window][:, :, :2], axis=0), axis=-1).sum(0) > MOVED_M
-                moved |= path
+                moved = np.linalg.norm(np.diff(points[window, :, :2], axis=0), axis=-1).sum(0) > MOVED_M  # path [O]
                 for k in range(points.shape[1]):
                     rows.append((s, k, _label(moved[k], None if contacts is None else contacts[window, k])))
         rng = np.random.default_rng(seed)

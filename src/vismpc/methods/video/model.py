@@ -392,11 +392,11 @@ class VideoRecipe:
         metrics = evaluate_video(model, self.data, self.config.eval_windows, device, self.seed)
         log.scalars("val", {f"psnr_step{k + 1}": v for k, v in enumerate(metrics["psnr_per_step"])}, step)
         if self.foresight is not None and len(self.foresight):
-            from vismpc.methods.video.foresight import foresight_error
+            from vismpc.methods.video.foresight import STEPS, foresight_error
 
             metrics["foresight"] = foresight_error(model, self.data, self.foresight, device)
             log.scalars("foresight", {f"{k}_step{t}": v[f"step{t}_px"][0] for k, v in metrics["foresight"].items()
-                                      for t in (5, 10, 15)}, step)
+                                      for t in STEPS}, step)
         ctx_im, rob, act, fut, _ = split_window(self.data.batch(self.data.val[:1], self.config.context, device),
                                                 self.config.context)
         frames = strip(model(ctx_im, rob, act).images, fut)

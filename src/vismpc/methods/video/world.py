@@ -54,7 +54,7 @@ class VideoWorldModel:
     obs_size: (h, w) of the observation images; precision: 'fp32', 'bf16' (autocast: the
     convolutions in bf16, flows, masks, warping and distributions in fp32) or 'auto' (bf16 where
     the hardware has it natively, see `vismpc.device.resolve_precision`); channels_last: run the
-    convolutions in NHWC memory format (faster for wide models on oneDNN, see benchmarks/video_speed.py).
+    convolutions in NHWC memory format (no faster for the cpu preset here: benchmarks/video_speed.py).
     """
 
     def __init__(self, model: VideoPredictor, obs_size: tuple[int, int] = (64, 64), repeat: int = 1,
