@@ -28,7 +28,8 @@ from pathlib import Path
 
 import torch
 
-from vismpc.evaluate.video_push import QUICK, SUITE_PLANS, PlanSettings, run_jobs, suite_jobs, summarize_suite
+from vismpc.evaluate.video_push import (QUICK, SUITE_PLANS, JobCache, PlanSettings, run_jobs, suite_jobs,
+                                       summarize_suite)
 from vismpc.methods.video.foresight import checkpoint_foresight
 from vismpc.methods.video.model import load_video_model
 from vismpc.train import describe_training
@@ -62,7 +63,9 @@ def model_info(path: str) -> dict:
 def markdown(res: dict) -> str:
     m = res["multi_objective"]
     lines = [f"# Video-prediction pushing benchmarks ({res['mode']} mode, seed {res['seed']}, "
-             f"{res['wall_s']:.0f} s on {res['device']})", "",
+             f"{res['wall_s']:.0f} s on {res['device']}"
+             + (f" in this process, {res['resumed_configurations']} configurations from earlier runs' cache"
+                if res.get("resumed_configurations") else "") + ")", "",
              f"CEM: {res['settings']['population']} samples, {res['settings']['iterations']} iterations, "
              f"{res['settings']['blocks']} blocks x {res['settings']['repeat']} steps, "
              "MPC steps per episode as given per table (each executes one block). Distances in pixels "
@@ -154,6 +157,8 @@ def main() -> None:
     ap.add_argument("--workers", type=int, default=1, help="Ray workers for the episodes (1: in this process)")
     ap.add_argument("--ray-address", default=None, help="run the workers on this Ray cluster")
     ap.add_argument("--short", action="store_true", help="also run the first set's short pushes (6-9 cm)")
+    ap.add_argument("--cache", default=None, help="finished configurations, one JSON line each, so a stopped "
+                    "run resumes (default: OUT.jobs.jsonl; keyed on the checkpoints' weights and the settings)")
     args = ap.parse_args()
     settings, n_push, n_multi = MODES[args.mode]
     settings = replace(settings, seed=args.seed)
@@ -165,7 +170,11 @@ def main() -> None:
                        args.seed, gif=args.gifs is not None) for kind, name, model, cost in rows]
     torch.set_num_threads(args.threads)
     start = time.perf_counter()
-    results = run_jobs([j for row in jobs for j in row], args.device, args.workers, args.ray_address)
+    cache = Path(args.cache or f"{args.out}.jobs.jsonl")
+    cached = len(JobCache(cache).results)
+    if cached:
+        print(f"resuming: {cached} finished configurations in {cache}")
+    results = run_jobs([j for row in jobs for j in row], args.device, args.workers, args.ray_address, cache=cache)
     done, k = [], 0
     for (kind, name, *_), row in zip(rows, jobs, strict=True):
         part, k = results[k:k + len(row)], k + len(row)
@@ -173,7 +182,8 @@ def main() -> None:
             write_gif(Path(args.gifs) / f"{kind}_{name}.gif", part[0].frames, fps=4)
         done.append(summarize_suite(kind, part))
     res = {"mode": args.mode, "seed": args.seed, "wall_s": round(time.perf_counter() - start, 1),
-           "device": args.device, "workers": args.workers, "settings": asdict(settings)}
+           "device": args.device, "workers": args.workers, "settings": asdict(settings),
+           "cache": str(cache), "resumed_configurations": cached}
     for kind in suites + ["multi"]:
         section = {name: r for (knd, name, *_), r in zip(rows, done, strict=True) if knd == kind}
         res["multi_objective" if kind == "multi" else kind] = {

@@ -132,3 +132,32 @@ def test_the_benchmark_suite_runs_from_a_checkpoint_and_writes_its_gif(tmp_path)
     assert iio.imread(tmp_path / "m.gif").shape[0] == 2 * 2 * 2  # plans x blocks x repeat panels
     with pytest.raises(ConfigError, match="unknown suite"):
         run_suite("juggling", tmp_path / "sna", 1, settings)
+
+
+def test_a_stopped_benchmark_resumes_from_its_cache_and_a_retrained_model_reruns(tmp_path):
+    """Finished configurations are read back (not rerun), a torn last line is cut off, and a model
+    with other weights does not match the cached results."""
+    from vismpc.checkpoint import save_checkpoint
+    from vismpc.config import to_dict
+    from vismpc.evaluate.video_push import JobCache, job_key, run_jobs, suite_jobs
+
+    torch.manual_seed(0)
+    cfg = VideoConfig(model="dna", height=16, width=16, channels=(2, 4), context=2)
+    save_checkpoint(tmp_path / "dna", VideoPredictor(cfg), {"model": to_dict(cfg)}, kind="video", meta={})
+    settings = PlanSettings(population=8, elites=2, iterations=1, blocks=2, repeat=2, plans=1)
+    jobs = suite_jobs("pushing", tmp_path / "dna", 2, settings)
+    cache = tmp_path / "run.jobs.jsonl"
+    first = run_jobs(jobs, progress=False, cache=cache)
+    with cache.open("a") as f:
+        f.write('{"key": "torn')  # killed mid-write
+    assert set(JobCache(cache).results) == {job_key(j) for j in jobs}
+    assert cache.read_text().endswith("\n")
+    again = run_jobs(jobs, progress=False, cache=cache)
+    assert [r.final_dist_px for r in again] == [r.final_dist_px for r in first]
+    assert len(cache.read_text().splitlines()) == 2  # nothing rerun
+    retrained = VideoPredictor(cfg)
+    with torch.no_grad():
+        next(retrained.parameters()).add_(0.1)
+    save_checkpoint(tmp_path / "dna", retrained, {"model": to_dict(cfg)}, kind="video", meta={})
+    run_jobs(jobs[:1], progress=False, cache=cache)
+    assert len(cache.read_text().splitlines()) == 3  # new weights: rerun

@@ -23,8 +23,10 @@ clicked task, the demo) are in `vismpc.api`.
 
 from __future__ import annotations
 
+import json
+import os
 from collections.abc import Sequence
-from dataclasses import dataclass, replace
+from dataclasses import asdict, dataclass, replace
 from functools import partial
 from pathlib import Path
 
@@ -33,6 +35,7 @@ import torch
 
 from vismpc.actions import ActionSpec
 from vismpc.control import Hook, MPCController, run_episode
+from vismpc.checkpoint import load_checkpoint_meta
 from vismpc.costs import PixelDistanceCost
 from vismpc.envs import TabletopPushEnv, make_env
 from vismpc.envs.cameras import project
@@ -41,7 +44,7 @@ from vismpc.errors import ConfigError
 from vismpc.methods.video.model import load_video_model
 from vismpc.methods.video.viz import VideoPanels
 from vismpc.methods.video.world import DesignatedPixelPropagation, VideoWorldModel
-from vismpc.parallel import gpu_share, parallel_map
+from vismpc.parallel import gpu_share, parallel_imap
 from vismpc.planning import CEMConfig, CEMPlanner
 from vismpc.viz import write_gif
 
@@ -305,12 +308,67 @@ def suite_jobs(kind: str, checkpoint: str | Path, n: int, settings: PlanSettings
     return [(kind, str(checkpoint), settings, seed, i, gif and i == 0) for i in range(n)]
 
 
+def job_key(job: tuple) -> str:
+    """A `suite_jobs` job as a cache key: suite, the checkpoint's weights (SHA-256 from its meta.json,
+    so a retrained model never reuses results), planner settings, suite seed and configuration index."""
+    kind, checkpoint, settings, seed, index, _ = job
+    weights = load_checkpoint_meta(checkpoint).get("files_sha256", {}).get("model.safetensors")
+    if weights is None:
+        raise ConfigError(f"{checkpoint}: meta.json has no weights hash; cannot key cached results on it")
+    return json.dumps([kind, weights, asdict(settings), seed, index], sort_keys=True)
+
+
+class JobCache:
+    """Finished configurations of a long benchmark run, one JSON line each (key, `TaskResult` without
+    frames), appended and fsynced as each finishes, so a stopped run resumes where it was. A torn
+    last line (killed mid-write) is cut off; lines of other keys are kept."""
+
+    def __init__(self, path: str | Path) -> None:
+        self.path = Path(path)
+        self.results: dict[str, TaskResult] = {}
+        lines = self.path.read_text().splitlines() if self.path.is_file() else []
+        for n, line in enumerate(lines, 1):
+            try:
+                row = json.loads(line)
+                self.results[row["key"]] = TaskResult(**row["result"])
+            except (json.JSONDecodeError, KeyError, TypeError) as exc:
+                if n < len(lines):
+                    raise ConfigError(f"{self.path}:{n}: not a cached result ({exc}); "
+                                      f"move the file away to start afresh") from exc
+                with self.path.open("r+") as f:  # the torn last line: cut it so appends stay whole lines
+                    f.truncate(len("".join(x + "\n" for x in lines[:-1]).encode()))
+
+    def add(self, key: str, result: TaskResult) -> None:
+        row = {k: v for k, v in asdict(result).items() if k != "frames"}
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        with self.path.open("a") as f:
+            f.write(json.dumps({"key": key, "result": row}) + "\n")
+            f.flush()
+            os.fsync(f.fileno())
+        self.results[key] = replace(result, frames=None)
+
+
 def run_jobs(jobs: Sequence[tuple], device: str = "cpu", workers: int = 1, ray_address: str | None = None,
-             progress: bool = True) -> list[TaskResult]:
-    """Runs `suite_jobs` (of any suites and checkpoints) on `workers` Ray workers (1: in this process)."""
-    return parallel_map(partial(SuiteRunner, device), jobs, workers, ray_address,
-                        progress="video configurations" if progress else None,
-                        gpus_per_worker=gpu_share(device, workers))
+             progress: bool = True, cache: str | Path | None = None) -> list[TaskResult]:
+    """Runs `suite_jobs` (of any suites and checkpoints) on `workers` Ray workers (1: in this process).
+    cache: a `JobCache` file; configurations found there are not rerun (except those that record a
+    GIF), each finished one is added."""
+    store = JobCache(cache) if cache is not None else None
+    keys = [job_key(j) for j in jobs] if store else [None] * len(jobs)
+    todo = [i for i, (j, k) in enumerate(zip(jobs, keys, strict=True))
+            if store is None or j[5] or k not in store.results]
+    out: list[TaskResult | None] = [None if i in todo else store.results[keys[i]] for i in range(len(jobs))]
+    it = parallel_imap(partial(SuiteRunner, device), [jobs[i] for i in todo], workers, ray_address,
+                       progress="video configurations" if progress else None,
+                       gpus_per_worker=gpu_share(device, workers), done=len(jobs) - len(todo))
+    try:
+        for i, result in zip(todo, it, strict=True):
+            out[i] = result
+            if store is not None:
+                store.add(keys[i], result)
+    finally:
+        it.close()
+    return out
 
 
 def run_suite(kind: str, checkpoint: str | Path, n: int, settings: PlanSettings, seed: int = 0,
