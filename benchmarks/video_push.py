@@ -28,8 +28,7 @@ from pathlib import Path
 
 import torch
 
-from vismpc.evaluate.video_push import (QUICK, SUITE_PLANS, JobCache, PlanSettings, run_jobs, suite_jobs,
-                                       summarize_suite)
+from vismpc.evaluate.video_push import QUICK, SUITE_PLANS, JobCache, PlanSettings, run_jobs, suite_jobs, summarize_suite
 from vismpc.methods.video.foresight import checkpoint_foresight
 from vismpc.methods.video.model import load_video_model
 from vismpc.train import describe_training

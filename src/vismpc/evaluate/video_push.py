@@ -34,8 +34,8 @@ import numpy as np
 import torch
 
 from vismpc.actions import ActionSpec
-from vismpc.control import Hook, MPCController, run_episode
 from vismpc.checkpoint import load_checkpoint_meta
+from vismpc.control import Hook, MPCController, run_episode
 from vismpc.costs import PixelDistanceCost
 from vismpc.envs import TabletopPushEnv, make_env
 from vismpc.envs.cameras import project
