@@ -123,6 +123,12 @@ def _video_cost():
     return PixelDistanceCost(kind="expected")
 
 
+def _train_registration(data, out, cfg, inputs, progress, overwrite):
+    from vismpc.methods.video.registration import train_registration
+
+    return train_registration(data, out, cfg, progress=progress, overwrite=overwrite)
+
+
 def _train_descriptors(data, out, cfg, inputs, progress, overwrite):
     from vismpc.methods.keypoints.descriptors import train_descriptors
 
@@ -178,12 +184,16 @@ def _register_builtin() -> None:
     _DONE["builtin"] = True
     from vismpc.methods.keypoints import descriptors, dynamics
     from vismpc.methods.video import model as video
+    from vismpc.methods.video import registration
 
     for name, summary in (("dna", "Visual Foresight DNA: warps the previous frame by a predicted flow (eq. 1)"),
                           ("sna", "Visual Foresight SNA: composites the warped frame with the context frame (eq. 4)"),
                           ("sna_all", "SNA over the context frame and every previous frame (eq. 3)")):
         register(Method(name, "video", summary, video.PRESETS, "cpu", _train_video, {"model.model": name},
                         world_model_fn=_video_world, default_cost_fn=_video_cost))
+    register(Method("registration", "video", "Visual Foresight's registration network R (§5.3), self-supervised "
+                    "on the same data; re-localises designated pixels in closed loop", registration.PRESETS, "cpu",
+                    _train_registration))
     register(Method("descriptors", "keypoints", "dense correspondence descriptors, self-supervised from two views "
                     "(keypoint paper eqs. 9-14); needed by ds, sds, wds, wsds", descriptors.PRESETS, "small",
                     _train_descriptors))
