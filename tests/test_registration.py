@@ -2,6 +2,7 @@
 of eq. 9, the weights of eq. 10, training through the shared trainer, and the baseline trackers."""
 
 import numpy as np
+import pytest
 import torch
 import torch.nn.functional as F
 
@@ -84,4 +85,71 @@ def test_the_curriculum_grows_the_gap_from_one_to_its_maximum():
     cfg = RegistrationConfig(max_gap=8, curriculum=0.5)
     gaps = [curriculum_gap(s, 100, cfg) for s in range(100)]
     assert gaps[0] == 1 and gaps[25] in (4, 5) and gaps[50] == 8 and gaps[-1] == 8
-    assert all(x <= y for x, y in zip(gaps, gaps[1:]))
+    assert all(x <= y for x, y in zip(gaps, gaps[1:], strict=False))
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    from vismpc.data.collect import collect
+
+    path = tmp_path_factory.mktemp("reg") / "d.zarr"
+    collect("angled", path, episodes=6, length=20, seed=0, progress=False,
+            env_overrides={"height": 32, "width": 32, "depth": False, "objects": "l-shape", "n_objects": 2,
+                           "placement": "contact"})
+    return path
+
+
+def test_a_tiny_r_trained_through_the_shared_trainer_reduces_the_photometric_loss(dataset, tmp_path):
+    """`vismpc train registration`'s path: held-out photometric loss well below that of the identity
+    (no registration), a checkpoint that loads, and the ground-truth registration error reported."""
+    from vismpc.methods.video.registration import PRESETS, load_registration, train_registration
+
+    cfg = PRESETS.make("small", {"train.steps": 300, "train.eval_every": 300, "train.lr": 3e-3,
+                                 "model.max_gap": 4, "train.device": "cpu"})
+    result = train_registration(dataset, tmp_path / "r", cfg, progress=False)
+    m = result.metrics
+    assert m["val_photometric"] < FACTOR * m["val_photometric_identity"], m
+    assert {"val_registration_px", "val_no_motion_px"} <= set(m)
+    net = load_registration(tmp_path / "r")
+    assert (net.config.height, net.config.width) == (32, 32)  # the dataset's size
+
+
+FACTOR = 0.8
+
+
+def _moving_object_frames(env, task, steps: int = 20, step_m=(0.008, 0.004)):
+    """Observations and infos while object 0 is slid across the table (pusher parked in a corner)."""
+    import mujoco
+
+    from vismpc.envs.wrappers import current_observation
+
+    env.set_state(task.state)
+    env.data.qpos[:2] = [0.19, -0.19]
+    adr = env.model.jnt_qposadr[env.model.joint(f"{env.objects[0].name}_joint").id]
+    frames = []
+    for k in range(steps + 1):
+        if k:
+            env.data.qpos[adr:adr + 2] += step_m
+        mujoco.mj_forward(env.model, env.data)
+        frames.append((current_observation(env), {"object_points": env.object_points()}))
+    return frames
+
+
+def test_the_mil_and_oracle_trackers_follow_a_moving_object_in_a_rendered_episode():
+    from vismpc.evaluate.video_push import make_benchmark_env, object_pixels, sample_pushing_task
+    from vismpc.methods.video.tracking import MILTracker, OracleTracker
+
+    env = make_benchmark_env()
+    try:
+        task = sample_pushing_task(env, 3)
+        frames = _moving_object_frames(env, task)
+        truth = lambda info: object_pixels(env, points=info["object_points"].mean(1))[:1]  # noqa: E731
+        start, end = truth(frames[0][1]), truth(frames[-1][1])
+        assert np.linalg.norm(end - start) > 10  # the object really moved
+        for tracker, tolerance in ((MILTracker("angled_south"), 2.0), (OracleTracker(truth), 1e-9)):
+            tracker.start(*frames[0], start, start, np.ones(1))
+            for obs, info in frames[1:]:
+                tracker.step(obs, info)
+            assert np.linalg.norm(tracker.locate().estimate - end) < tolerance, tracker.name
+    finally:
+        env.close()

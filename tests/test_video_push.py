@@ -161,3 +161,39 @@ def test_a_stopped_benchmark_resumes_from_its_cache_and_a_retrained_model_reruns
     save_checkpoint(tmp_path / "dna", retrained, {"model": to_dict(cfg)}, kind="video", meta={})
     run_jobs(jobs[:1], progress=False, cache=cache)
     assert len(cache.read_text().splitlines()) == 3  # new weights: rerun
+
+
+def test_table3_tasks_push_15_and_30_cm_and_come_with_a_goal_image(env):
+    from vismpc.envs.wrappers import current_observation
+
+    for distance, metres in (("15cm", 0.15), ("30cm", 0.30)):
+        task = sample_pushing_task(env, 4, distance=distance, goal_image=True)
+        env.set_state(task.state)
+        start_xy = env.object_points().mean(1)[0, :2].copy()  # the designated pixel's point
+        before = current_observation(env)["rgb"]["angled_south"]
+        env.set_state(task.goal_state)
+        assert abs(np.linalg.norm(env.object_points().mean(1)[0, :2] - start_xy) - metres) < 0.015
+        assert np.linalg.norm(object_pixels(env)[0] - task.goals[0]) < 1.0  # the goal image shows the goal pixel
+        assert np.abs(current_observation(env)["rgb"]["angled_south"].astype(int) - before).max() > 50
+
+
+def test_retrying_relocalises_designated_pixels_before_every_plan(env):
+    """With the oracle tracker the designated pixels come from the real scene before each plan (so
+    the belief at the end is the truth); with registration every designated pixel has a source in
+    the start and in the goal image, weighted by eq. 10."""
+    from vismpc.methods.video.registration import Registration, RegistrationConfig, RegistrationNet
+    from vismpc.methods.video.tracking import OracleTracker, RegistrationTracker
+
+    model = ActionFlow(VideoConfig(model="dna", height=16, width=16, channels=(2, 4), context=1))
+    settings = PlanSettings(population=16, elites=4, iterations=1, blocks=2, repeat=2, plans=3)
+    task = sample_pushing_task(env, 0, distance="15cm", goal_image=True)
+    beliefs, world = Beliefs(None), VideoWorldModel(model, repeat=2)
+    beliefs.world = world
+    oracle = OracleTracker(lambda info: task.tracked_pixels(env, info["object_points"]))
+    result = run_task(env, task, world, settings, hooks=[beliefs], tracker=oracle)
+    assert result.tracking_error_px[0] < 1e-6
+    registration = Registration(RegistrationNet(RegistrationConfig(channels=(2, 4, 4), height=64, width=64)))
+    tracker = RegistrationTracker(registration, "angled_south")
+    result = run_task(env, task, world, settings, record=True, tracker=tracker)
+    assert world.dists.shape[0] == 2  # the start image's and the goal image's estimate of the one pixel
+    assert len(tracker.panels()) == 2 and result.frames.shape[2] == 3 * 64 * (2 + 2 + 2)

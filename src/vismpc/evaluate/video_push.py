@@ -39,9 +39,17 @@ from vismpc.control import Hook, MPCController, run_episode
 from vismpc.costs import PixelDistanceCost
 from vismpc.envs import TabletopPushEnv, make_env
 from vismpc.envs.cameras import project
-from vismpc.envs.wrappers import ResetToState
+from vismpc.envs.wrappers import ResetToState, current_observation
 from vismpc.errors import ConfigError
 from vismpc.methods.video.model import load_video_model
+from vismpc.methods.video.tracking import (
+    TRACKERS,
+    MILTracker,
+    OracleTracker,
+    RegistrationTracker,
+    Relocalisation,
+    Tracker,
+)
 from vismpc.methods.video.viz import VideoPanels
 from vismpc.methods.video.world import DesignatedPixelPropagation, VideoWorldModel
 from vismpc.parallel import gpu_share, parallel_imap
@@ -67,6 +75,8 @@ class PlanSettings:
     cost: str = "expected"     # expected (eq. 5) | goal_point (eq. 6)
     seed: int = 0
     precision: str = "auto"    # model rollouts: auto (bf16 where native) | fp32 | bf16 (VideoWorldModel)
+    tracker: str = "propagation"  # how designated pixels are found before each plan (vismpc.methods.video.tracking)
+    registration: str | None = None  # the registration checkpoint (tracker 'registration')
 
 
 QUICK = PlanSettings(population=64, elites=6, iterations=2, blocks=5, repeat=3)
@@ -84,6 +94,7 @@ class Task:
     objects: tuple[int, ...]
     weights: tuple[float, ...]
     offsets: np.ndarray | None = None  # [P,2] clicked pixel minus its object's projected point
+    goal_state: object = None  # a simulator state showing the goal (the goal image's scene), or None
 
     def tracked_pixels(self, env: TabletopPushEnv, object_points: np.ndarray | None = None) -> np.ndarray:
         """Ground-truth positions `[P,2]` of the designated pixels: each object's projected point
@@ -140,14 +151,19 @@ def _unit(angle: float) -> np.ndarray:
     return np.array([np.cos(angle), np.sin(angle)])
 
 
-PUSH_DISTANCES = {"paper": (20.0, 30.0), "short": None}  # start-to-goal pixels (None: 6-9 cm, today's first set)
+# start-to-goal distance: ("px", lo, hi) of the designated pixel in the 64x64 image, ("m", lo, hi) of the object
+# on the table, or None (6-9 cm, the first set's sequence)
+PUSH_DISTANCES = {"paper": ("px", 20.0, 30.0), "short": None,
+                  "15cm": ("m", 0.14, 0.16), "30cm": ("m", 0.29, 0.31)}  # the last two: VF Table 3's short and long
 PAPER_PLANS = 15  # MPC steps (45 real steps) for a paper-distance push: ~25 cm at 1-2 cm per step plus the approach
 
 
-def sample_pushing_task(env: TabletopPushEnv, seed: int, distance: str = "paper") -> Task:
+def sample_pushing_task(env: TabletopPushEnv, seed: int, distance: str = "paper", goal_image: bool = False) -> Task:
     """Object 0 at a random spot and a goal for it; pusher 2-4 cm from the object's footprint, object 1
-    elsewhere. distance 'paper': the goal 20-30 px from the object's point in the 64x64 image (mean
-    ~25 px, Visual Foresight Table 1's start distance; ~20-30 cm here); 'short': 6-9 cm (~8 px)."""
+    elsewhere, off the straight push path. distance 'paper': the goal 20-30 px from the object's point
+    in the 64x64 image (mean ~25 px, Visual Foresight Table 1's start distance; ~20-30 cm here);
+    'short': 6-9 cm (~8 px); '15cm' / '30cm': the object 15 / 30 cm from its goal (VF Table 3).
+    goal_image: also set `goal_state`, the scene with object 0 at its goal and the pusher elsewhere."""
     if distance not in PUSH_DISTANCES:
         raise ConfigError(f"unknown pushing distance {distance!r}: {' or '.join(PUSH_DISTANCES)}")
     band = PUSH_DISTANCES[distance]
@@ -158,24 +174,53 @@ def sample_pushing_task(env: TabletopPushEnv, seed: int, distance: str = "paper"
         r0, r1 = (env.footprint_radius(o) for o in env.objects)
         top = env.object_points().mean(1)[0] - np.r_[env.object_poses()[0, :2], 0.0]  # top point - origin (x, y)
         for _ in range(1 if band is None else 200):  # short: one draw per scene (the first set's sequence)
-            a = rng.uniform(-0.06, 0.06, 2) if band is None else rng.uniform(-0.12, 0.12, 2)
-            reach = rng.uniform(0.06, 0.09) if band is None else rng.uniform(0.12, 0.34)
-            goal = a + reach * _unit(rng.uniform(-np.pi, np.pi))
+            if band is not None and band[0] == "m":  # a push of a given length: centred on a random midpoint
+                half, u = rng.uniform(band[1], band[2]) / 2, _unit(rng.uniform(-np.pi, np.pi))
+                mid = rng.uniform(-0.04, 0.04, 2)
+                a, goal = mid - half * u - top[:2], mid + half * u  # the object's origin; its mean top point's goal
+            else:
+                a = rng.uniform(-0.06, 0.06, 2) if band is None else rng.uniform(-0.12, 0.12, 2)
+                reach = rng.uniform(0.06, 0.09) if band is None else rng.uniform(0.12, 0.34)
+                goal = a + reach * _unit(rng.uniform(-np.pi, np.pi))
             pusher = a + rng.uniform(r0 + 0.02, r0 + 0.04) * _unit(rng.uniform(-np.pi, np.pi))
             other = rng.uniform(-0.15, 0.15, 2)
-            ok = (np.abs(goal).max() < 0.14 and np.abs(pusher).max() < 0.2
+            ok = (np.abs(goal).max() < 0.14 and np.abs(a).max() < 0.17 and np.abs(pusher).max() < 0.2
                   and np.linalg.norm(other - a) > r0 + r1 + 0.01
                   and min(np.linalg.norm(other - goal), np.linalg.norm(other - pusher)) > r1 + 0.03)
-            if ok and band is not None:  # the designated pixel (top point) and the goal pixel, as `_task` makes them
+            if ok and band is not None and band[0] == "px":  # designated (top point), goal pixel as `_task` has them
                 pix = object_pixels(env, points=np.array([top + np.r_[a, 0.0], np.r_[goal, top[2]]]))
-                ok = (band[0] + 0.5 <= np.linalg.norm(pix[1] - pix[0]) <= band[1] - 0.5
-                      and _segment_clear(a, goal, other, r0 + r1 + 0.01))
+                ok = band[1] + 0.5 <= np.linalg.norm(pix[1] - pix[0]) <= band[2] - 0.5
+            elif ok and band is not None:
+                ok = band[1] <= np.linalg.norm(goal - a - top[:2]) <= band[2]
+            if ok and band is not None:
+                ok = _segment_clear(a, goal, other, r0 + r1 + 0.01)
             if ok:
                 break
         if ok:
             break
+    if band is not None and band[0] == "m" and not ok:
+        raise ConfigError(f"no {distance} push fits the table for seed {seed}")
     arrange(env, env_seed, {0: a, 1: other}, pusher)
-    return _task(env, seed, objects=(0,), goal_world={0: goal}, weights=(1.0,))
+    task = _task(env, seed, objects=(0,), goal_world={0: goal}, weights=(1.0,))
+    if goal_image:
+        origin = goal - top[:2]  # the object's origin where its mean top point (the designated pixel) is on the goal
+        task = replace(task, goal_state=_goal_scene(env, env_seed, task, {0: origin, 1: other}, (r0, r1), seed))
+    return task
+
+
+def _goal_scene(env: TabletopPushEnv, env_seed: int, task: Task, xy: dict[int, np.ndarray], radii, seed: int):
+    """The simulator state of the task's goal image: objects at `xy`, the pusher at a random spot
+    clear of them (its own generator, so the task sequence does not change); the env is left in
+    the task's start state."""
+    rng = np.random.default_rng([seed, 1])
+    for _ in range(200):
+        pusher = rng.uniform(-0.2, 0.2, 2)
+        if all(np.linalg.norm(pusher - p) > r + 0.05 for p, r in zip(xy.values(), radii, strict=True)):
+            break
+    arrange(env, env_seed, xy, pusher)
+    state = env.get_state()
+    env.set_state(task.state)
+    return state
 
 
 def _segment_clear(a: np.ndarray, b: np.ndarray, point: np.ndarray, radius: float) -> bool:
@@ -239,22 +284,35 @@ def make_controller(world: VideoWorldModel, settings: PlanSettings, weights, spe
 
 
 def run_task(env: TabletopPushEnv, task: Task, world: VideoWorldModel, settings: PlanSettings,
-             record: bool = False, hooks: Sequence[Hook] = ()) -> TaskResult:
+             record: bool = False, hooks: Sequence[Hook] = (), tracker: Tracker | None = None) -> TaskResult:
     """One closed-loop episode from `task.state` in the bare benchmark `env`; scores with projected
-    ground truth from the env's info. `record`: keep the `VideoPanels` GIF frames."""
+    ground truth from the env's info. `record`: keep the `VideoPanels` GIF frames. tracker: None
+    for predictor propagation, else a `vismpc.methods.video.tracking.Tracker` that re-localises the
+    designated pixels from the real image before every plan (retrying; given `task.goal_state`'s
+    image as the goal image)."""
     controller = make_controller(world, settings, task.weights, ActionSpec.from_space(env.action_space),
                                  world.device)
     world.set_designated(task.designated)
     goals = world.to_model(task.goals).to(world.device)
-    panels = VideoPanels(world, task.goals) if record else None
-    hooks = [DesignatedPixelPropagation(world), *([panels] if panels else []), *hooks]
+    panels = VideoPanels(world, task.goals, getattr(tracker, "panels", None)) if record else None
+    if tracker is None:
+        belief, goal_fn = DesignatedPixelPropagation(world), None
+    else:
+        goal_obs = None
+        if task.goal_state is not None:
+            env.set_state(task.goal_state)
+            goal_obs = current_observation(env)
+        belief = Relocalisation(world, tracker, controller.cost, task.designated, task.goals, task.weights, goal_obs)
+        goal_fn = belief.goal
+    hooks = [belief, *([panels] if panels else []), *hooks]
     plans = PAPER_PLANS if settings.plans is None else settings.plans
-    episode = run_episode(ResetToState(env), controller, goals, plans * settings.repeat,
-                          repeat=settings.repeat, options={"state": task.state}, hooks=hooks)
+    episode = run_episode(ResetToState(env), controller, goals, plans * settings.repeat, repeat=settings.repeat,
+                          options={"state": task.state}, hooks=hooks, goal_fn=goal_fn)
     start = np.linalg.norm(task.tracked_pixels(env, episode.initial_info["object_points"]) - task.goals, axis=1)
     truth = task.tracked_pixels(env, episode.final_info["object_points"])
     final = np.linalg.norm(truth - task.goals, axis=1)
-    tracking = np.linalg.norm(world.designated_mean().numpy() - truth, axis=1)
+    belief_now = world.designated_mean().numpy() if tracker is None else belief.final
+    tracking = np.linalg.norm(belief_now - truth, axis=1)
     return TaskResult(start.tolist(), final.tolist(), episode.plan_times_s.tolist(), tracking.tolist(),
                       np.stack(panels.frames) if panels else None)
 
@@ -271,8 +329,15 @@ def _mean_std(xs) -> list[float]:
 
 
 SAMPLERS = {"pushing": sample_pushing_task, "pushing_short": partial(sample_pushing_task, distance="short"),
-            "multi": sample_multi_task}
-SUITE_PLANS = {"pushing": PAPER_PLANS, "pushing_short": 10, "multi": 10}  # MPC steps when settings.plans is None
+            "multi": sample_multi_task,
+            # VF Table 3 (retrying): short 15 cm and long 30 cm pushes given by a goal image, and the
+            # appendix's threshold curve: paper-distance pushes with up to 120 real steps
+            "push_15cm": partial(sample_pushing_task, distance="15cm", goal_image=True),
+            "push_30cm": partial(sample_pushing_task, distance="30cm", goal_image=True),
+            "curve": partial(sample_pushing_task, distance="paper", goal_image=True)}
+# MPC steps when settings.plans is None (each executes `repeat` = 3 real steps)
+SUITE_PLANS = {"pushing": PAPER_PLANS, "pushing_short": 10, "multi": 10, "push_15cm": 12, "push_30cm": 20,
+               "curve": 40}
 
 
 def suite_seed(seed: int, index: int) -> int:
@@ -286,7 +351,7 @@ class SuiteRunner:
     suite `kind` run with `seed` (see `run_suite`)."""
 
     def __init__(self, device: str = "cpu") -> None:
-        self.env, self.device, self.worlds = make_benchmark_env(), device, {}
+        self.env, self.device, self.worlds, self.registrations = make_benchmark_env(), device, {}, {}
 
     def __call__(self, job: tuple[str, str, PlanSettings, int, int, bool]) -> TaskResult:
         kind, checkpoint, settings, seed, index, record = job
@@ -295,7 +360,28 @@ class SuiteRunner:
             self.worlds[key] = load_world(checkpoint, settings, self.device)
         torch.manual_seed(settings.seed)
         task = SAMPLERS[kind](self.env, suite_seed(seed, index))
-        return run_task(self.env, task, self.worlds[key], settings, record=record)
+        world = self.worlds[key]
+        return run_task(self.env, task, world, settings, record=record,
+                        tracker=self.tracker(settings, task, world.config.camera))
+
+    def tracker(self, settings: PlanSettings, task: Task, camera: str) -> Tracker | None:
+        """The `settings.tracker` for one task (None: predictor propagation)."""
+        name = settings.tracker
+        if name == "propagation":
+            return None
+        if name == "registration":
+            if settings.registration is None:
+                raise ConfigError("tracker 'registration' needs a registration checkpoint (settings.registration)")
+            if settings.registration not in self.registrations:
+                from vismpc.methods.video.registration import Registration
+
+                self.registrations[settings.registration] = Registration.load(settings.registration, self.device)
+            return RegistrationTracker(self.registrations[settings.registration], camera)
+        if name == "mil":
+            return MILTracker(camera)
+        if name == "oracle":
+            return OracleTracker(lambda info: task.tracked_pixels(self.env, info["object_points"]))
+        raise ConfigError(f"unknown tracker {name!r}: choose one of {', '.join(TRACKERS)}")
 
 
 def suite_jobs(kind: str, checkpoint: str | Path, n: int, settings: PlanSettings, seed: int = 0,
@@ -312,10 +398,22 @@ def job_key(job: tuple) -> str:
     """A `suite_jobs` job as a cache key: suite, the checkpoint's weights (SHA-256 from its meta.json,
     so a retrained model never reuses results), planner settings, suite seed and configuration index."""
     kind, checkpoint, settings, seed, index, _ = job
+    weights = [_weights_digest(checkpoint)]
+    if settings.tracker == "registration" and settings.registration is not None:
+        weights.append(_weights_digest(settings.registration))
+    fields = {k: v for k, v in asdict(settings).items() if k not in _LATER_DEFAULTS or v != _LATER_DEFAULTS[k]}
+    return json.dumps([kind, *weights, fields, seed, index], sort_keys=True)
+
+
+# settings added after caches were written: at their defaults they leave the key as it was
+_LATER_DEFAULTS = {"tracker": "propagation", "registration": None}
+
+
+def _weights_digest(checkpoint) -> str:
     weights = load_checkpoint_meta(checkpoint).get("files_sha256", {}).get("model.safetensors")
     if weights is None:
         raise ConfigError(f"{checkpoint}: meta.json has no weights hash; cannot key cached results on it")
-    return json.dumps([kind, weights, asdict(settings), seed, index], sort_keys=True)
+    return weights
 
 
 class JobCache:

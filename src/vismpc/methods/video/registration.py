@@ -7,7 +7,7 @@ writes eq. 9 with `+`).
 
 Architecture (§5.3): three convolutions each followed by bilinear downsampling (x1/2), three each
 followed by bilinear upsampling (x2), stride 1 throughout, and a 3x3 output convolution to the
-two flow channels (zero-initialised: R starts as the identity). `skips` (default on) concatenates
+two flow channels (initialised small: R starts near the identity). `skips` (default on) concatenates
 each encoder level into the decoder at its size: the paper does not say; with an 8x8 bottleneck
 at 64x64 the flow at object boundaries comes out blurred without them.
 
@@ -59,6 +59,7 @@ class RegistrationConfig:
     max_gap: int = 16                     # largest temporal distance h between the two frames (paper: 8)
     curriculum: float = 1 / 3             # fraction of the steps over which h grows from 1 to max_gap
     smooth_weight: float = 0.1
+    scales: int = 3                       # photometric loss on images blurred 1, 2, 4, ... x (1: full resolution only)
     charbonnier_alpha: float = 0.45       # UnFlow's robust penalty (x^2 + eps^2)^alpha
     charbonnier_eps: float = 1e-3
     val_fraction: float = 0.1
@@ -110,8 +111,9 @@ class RegistrationNet(nn.Module):
         self.encoder = nn.ModuleList([_conv(6, c1, k), _conv(c1, c2, k), _conv(c2, c3, k)])
         self.decoder = nn.ModuleList([_conv(c3, c3, 3), _conv(c3 + s * c3, c2, 3), _conv(c2 + s * c2, c1, 3)])
         self.head = nn.Conv2d(c1 + s * c1, 2, 3, padding=1)
-        nn.init.zeros_(self.head.weight)
-        nn.init.zeros_(self.head.bias)
+        with torch.no_grad():  # small, not zero: a zero head passes no gradient to the layers below it
+            self.head.weight.mul_(0.1)
+            self.head.bias.zero_()
 
     def forward(self, a: Tensor, b: Tensor) -> Tensor:
         x = torch.cat([a, b], 1) - 0.5
@@ -121,7 +123,7 @@ class RegistrationNet(nn.Module):
             skips.append(x)
             x = F.interpolate(x, size=(max(1, x.shape[-2] // 2), max(1, x.shape[-1] // 2)), mode="bilinear",
                               align_corners=False)
-        for conv, skip in zip(self.decoder, reversed(skips), strict=True):  # conv, then bilinear x2 (to the skip's size)
+        for conv, skip in zip(self.decoder, reversed(skips), strict=True):  # conv, bilinear x2 (to the skip's size)
             x = F.interpolate(conv(x), size=skip.shape[-2:], mode="bilinear", align_corners=False)
             if self.config.skips:
                 x = torch.cat([x, skip], 1)
@@ -132,6 +134,15 @@ class RegistrationNet(nn.Module):
 def charbonnier(x: Tensor, alpha: float, eps: float) -> Tensor:
     """UnFlow's robust penalty `(x^2 + eps^2)^alpha`, elementwise."""
     return (x.float() ** 2 + eps**2) ** alpha
+
+
+def blur(images: Tensor, factor: int) -> Tensor:
+    """`images [B,C,H,W]` area-downsampled by `factor` and bilinearly upsampled back (1: unchanged)."""
+    if factor == 1:
+        return images
+    h, w = images.shape[-2:]
+    small = F.adaptive_avg_pool2d(images, (max(1, h // factor), max(1, w // factor)))
+    return F.interpolate(small, size=(h, w), mode="bilinear", align_corners=False)
 
 
 def inside(flow: Tensor) -> Tensor:
@@ -148,10 +159,12 @@ def registration_loss(net: RegistrationNet, a: Tensor, b: Tensor, config: Regist
     + smooth_weight x smoothness (Charbonnier of the flow's x and y differences)."""
     flows = net(torch.cat([a, b]), torch.cat([b, a]))  # [2B,2,H,W]: F_{a<-b}, F_{b<-a}
     target, source = torch.cat([a, b]), torch.cat([b, a])
-    warped = warp(source, flows)
     mask = inside(flows)
-    pen = charbonnier(warped - target, config.charbonnier_alpha, config.charbonnier_eps)  # [2B,3,H,W]
-    photometric = (pen * mask).sum() / (mask.sum() * 3).clamp_min(1.0)
+    photometric = 0.0
+    for k in range(config.scales):  # the source and target blurred 2^k: wider basins for motions of many pixels
+        src, tgt = blur(source, 2**k), blur(target, 2**k)
+        pen = charbonnier(warp(src, flows) - tgt, config.charbonnier_alpha, config.charbonnier_eps)  # [2B,3,H,W]
+        photometric = photometric + (pen * mask).sum() / (mask.sum() * 3).clamp_min(1.0) / config.scales
     dy, dx = flows[..., 1:, :] - flows[..., :-1, :], flows[..., :, 1:] - flows[..., :, :-1]
     alpha, eps = config.charbonnier_alpha, config.charbonnier_eps
     smooth = charbonnier(dy, alpha, eps).mean() + charbonnier(dx, alpha, eps).mean()
@@ -264,7 +277,8 @@ class RegistrationRecipe:
                 for k in range(self.data.points.shape[1]):
                     pa = torch.as_tensor(self.data.points[part[:, 0], k], dtype=torch.float32)
                     pb = self.data.points[part[:, 1], k]
-                    found = torch.stack([locate(f, p[None], self.config.radius)[0] for f, p in zip(flows.cpu(), pa)])
+                    found = torch.stack([locate(f, p[None], self.config.radius)[0]
+                                         for f, p in zip(flows.cpu(), pa, strict=True)])
                     errors.append(np.linalg.norm(found.numpy() - pb, axis=-1))
                     still.append(np.linalg.norm(pa.numpy() - pb, axis=-1))
         model.train(was_training)

@@ -20,7 +20,8 @@ def _heat(dist: np.ndarray, size: tuple[int, int]) -> np.ndarray:
     return upscale(img, size[0] // d.shape[0])
 
 
-def _mark(img: np.ndarray, pts: np.ndarray, colour) -> np.ndarray:
+def mark_pixels(img: np.ndarray, pts: np.ndarray, colour) -> np.ndarray:
+    """A copy of `img [h,w,3]` with a 3x3 square of `colour` at each (row, col) of `pts [P,2]`."""
     img = img.copy()
     for r, c in np.round(pts).astype(int):
         img[max(r - 1, 0):r + 2, max(c - 1, 0):c + 2] = colour
@@ -30,11 +31,13 @@ def _mark(img: np.ndarray, pts: np.ndarray, colour) -> np.ndarray:
 class VideoPanels(Hook):
     """Runner hook keeping GIF frames of each plan: the real image with the designated (white, the
     model's belief) and goal (green) pixels, then per predicted step the predicted image and each
-    designated pixel's heatmap, side by side, 3x upscaled: `frames`, one `[3h,3w(2+P),3]` uint8 image
-    per predicted step of each plan. goals: `[P,2]` (row, col) in the observation image `[h,w]`."""
+    designated pixel's heatmap, side by side, 3x upscaled: `frames`, one `[3h,3w(2+E+P),3]` uint8 image
+    per predicted step of each plan. goals: `[P,2]` (row, col) in the observation image `[h,w]`;
+    extra: a callable returning E more `[h,w,3]` images shown after the real one (e.g.
+    `RegistrationTracker.panels`: the current image warped onto the start and goal images, Fig. 8)."""
 
-    def __init__(self, world: VideoWorldModel, goals: np.ndarray) -> None:
-        self.world, self.goals, self.frames = world, np.asarray(goals), []
+    def __init__(self, world: VideoWorldModel, goals: np.ndarray, extra=None) -> None:
+        self.world, self.goals, self.frames, self.extra = world, np.asarray(goals), [], extra
 
     def on_reset(self, obs, info, goal) -> None:
         self.frames = []
@@ -44,9 +47,10 @@ class VideoPanels(Hook):
         pred = world.rollout(event.state, event.record.plan[None])
         h, w = world.obs_size
         real = np.asarray(event.obs["rgb"][world.config.camera])
-        real = _mark(_mark(real, world.designated_mean().numpy(), (255, 255, 255)), self.goals, (0, 255, 0))
+        real = mark_pixels(mark_pixels(real, world.designated_mean().numpy(), (255, 255, 255)), self.goals, (0, 255, 0))
+        extras = [] if self.extra is None else list(self.extra())  # e.g. the real image registered to I_0, I_g
         for t in range(pred.images.shape[1]):
             img = (pred.images[0, t].permute(1, 2, 0).cpu().numpy() * 255).round().astype(np.uint8)
-            row = [real, upscale(img, h // img.shape[0])]
+            row = [real, *extras, upscale(img, h // img.shape[0])]
             row += [_heat(pred.pixel_dists[0, t, p].cpu().numpy(), (h, w)) for p in range(pred.pixel_dists.shape[2])]
             self.frames.append(upscale(np.concatenate(row, axis=1), 3))

@@ -1,0 +1,178 @@
+"""Visual Foresight with retrying (§5.2, §8.2, Table 3; Appendix A.0.1): how the designated pixel is
+found before each plan decides whether long pushes succeed.
+
+Rows, all through the same closed loop (`vismpc.evaluate.video_push.run_task`, CEM through one SNA
+model, expected-distance cost): `propagation` (the model's own prediction of what was executed,
+prior work [29]), `mil` (OpenCV's MIL tracker on a box around the clicked pixel), `registration`
+(the self-supervised registration network R to the start and the goal image, eq. 10 weights) and
+`oracle` (the simulator's true pixel, the upper bound). Tasks are given as the paper's interface:
+the designated pixel clicked in the start image, its goal in a goal image (the scene with the
+object at its goal; propagation, MIL and the oracle use its goal pixel).
+
+Table 3 in our sim: 15 short (15 cm) and 20 long (30 cm) pushes, 12 / 20 MPC steps (36 / 60 real
+steps); success = the final designated pixel within `SUCCESS_PX` of the goal. The paper's threshold
+is 15 px at 48x64; our image is 64x64 of a camera at ~1 px/cm, so the threshold scaled by the image
+width stays 15 px (~15 cm): the short pushes start about at it, and the curve shows every threshold.
+The simulated curve (Appendix A.0.1): `curve` tasks (paper-distance pushes, 20-30 px) run up to 120
+real steps, the fraction within each distance threshold, for registration, propagation and oracle.
+
+Configurations run on Ray workers and are cached one JSON line each (`--cache`), so a stopped run
+resumes. Writes results/registration_push.{json,md} and results/registration_curve.png.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from dataclasses import asdict, replace
+from pathlib import Path
+
+import numpy as np
+
+from vismpc.evaluate.video_push import QUICK, SUITE_PLANS, PlanSettings, run_jobs, suite_jobs
+
+MODES = {"quick": QUICK, "full": PlanSettings()}
+SUCCESS_PX = 15.0
+TABLE = {"short": ("push_15cm", 15), "long": ("push_30cm", 20)}
+TABLE_ROWS = ("propagation", "mil", "registration", "oracle")
+CURVE_ROWS = ("registration", "propagation", "oracle")
+THRESHOLDS = np.arange(0.0, 30.5, 0.5)
+PAPER = {"short": {"propagation": 0.83, "mil": 0.83, "registration": 0.83},  # Table 3 (real robot)
+         "long": {"propagation": 0.20, "mil": 0.45, "registration": 0.66}}
+
+
+def summarize(results) -> dict:
+    final = np.array([r.final_dist_px[0] for r in results])
+    start = np.array([r.start_dist_px[0] for r in results])
+    track = np.array([r.tracking_error_px[0] for r in results])
+    ms = lambda x: [round(float(np.mean(x)), 3), round(float(np.std(x)), 3)]  # noqa: E731
+    return {"success": round(float(np.mean(final <= SUCCESS_PX)), 3), "final_dist_px": ms(final),
+            "start_dist_px": ms(start), "started_within_threshold": int(np.sum(start <= SUCCESS_PX)),
+            "tracking_error_px": ms(track), "plan_time_s": ms([t for r in results for t in r.plan_times_s]),
+            "final": final.round(3).tolist()}
+
+
+def curve(final: list[float]) -> list[float]:
+    """Fraction of tasks whose final distance is within each of `THRESHOLDS`."""
+    f = np.asarray(final)
+    return [round(float(np.mean(f <= t)), 4) for t in THRESHOLDS]
+
+
+def plot_curve(res: dict, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(5, 3.6), dpi=120)
+    for name, row in res["curve"]["rows"].items():
+        ax.plot(res["curve"]["thresholds_px"], row["fraction_within"], label=name)
+    ax.axvline(SUCCESS_PX, color="0.7", lw=0.8, ls="--")
+    ax.set_xlabel("distance threshold (px, 64x64 image; ~1 cm each)")
+    ax.set_ylabel("fraction of tasks within")
+    ax.set_title(f"Retrying: {res['curve']['n']} pushes, up to {res['curve']['steps']} steps ({res['mode']})")
+    ax.legend()
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def markdown(res: dict) -> str:
+    fmt = lambda ms: f"{ms[0]:.2f} ± {ms[1]:.2f}"  # noqa: E731
+    lines = [f"# Visual Foresight with retrying ({res['mode']} mode, seed {res['seed']}, {res['wall_s']:.0f} s on "
+             f"{res['device']}, {res['workers']} workers)", "",
+             f"Model {res['model']}; registration {res['registration']}. CEM {res['settings']['population']} samples x "
+             f"{res['settings']['iterations']} iterations, {res['settings']['blocks']} blocks x "
+             f"{res['settings']['repeat']} steps. Success: final designated pixel within {SUCCESS_PX:.0f} px of "
+             "the goal (the paper's 15 px at 48x64, scaled by image width to our 64x64; ~1 px/cm here). "
+             "Distances from projected ground truth; unseen seeds (held-out shapes and colours).", ""]
+    for key, title in (("short", "Short pushes (15 cm)"), ("long", "Long pushes (30 cm)")):
+        sec = res[key]
+        lines += [f"## {title}: {sec['n']} tasks, {sec['plans']} MPC steps", "",
+                  "| row | success | final dist. (px) | start dist. (px) | started within | tracking error (px) "
+                  "| paper success |", "| --- | --- | --- | --- | --- | --- | --- |"]
+        for name, r in sec["rows"].items():
+            paper = PAPER[key].get(name)
+            lines.append(f"| {name} | {r['success']:.2f} | {fmt(r['final_dist_px'])} | {fmt(r['start_dist_px'])} "
+                         f"| {r['started_within_threshold']} | {fmt(r['tracking_error_px'])} "
+                         f"| {'-' if paper is None else f'{paper:.2f}'} |")
+        lines.append("")
+    if "curve" in res:
+        c = res["curve"]
+        lines += [f"## Threshold curve (Appendix A.0.1): {c['n']} tasks, up to {c['steps']} real steps", "",
+                  "![curve](registration_curve.png)", "",
+                  "| row | within 5 px | within 10 px | within 15 px | final dist. (px) |",
+                  "| --- | --- | --- | --- | --- |"]
+        idx = {t: int(np.argmin(np.abs(np.array(c["thresholds_px"]) - t))) for t in (5, 10, 15)}
+        for name, r in c["rows"].items():
+            lines.append(f"| {name} | " + " | ".join(f"{r['fraction_within'][idx[t]]:.2f}" for t in (5, 10, 15))
+                         + f" | {fmt(r['final_dist_px'])} |")
+        lines.append("")
+    lines += ["## The paper's claims, tested", ""] + [f"- {c}" for c in res["claims"]]
+    return "\n".join(lines) + "\n"
+
+
+def claims(res: dict) -> list[str]:
+    long, short = res["long"]["rows"], res["short"]["rows"]
+    s = {k: long[k]["success"] for k in long}
+    out = [f"Long pushes: registration > MIL > propagation (paper 0.66 / 0.45 / 0.20): "
+           f"{'holds' if s['registration'] > s['mil'] > s['propagation'] else 'does not hold'} here "
+           f"({s['registration']:.2f} / {s['mil']:.2f} / {s['propagation']:.2f}; oracle {s['oracle']:.2f}).",
+           "Short pushes: all comparable (paper 0.83 each): success "
+           + ", ".join(f"{k} {v['success']:.2f}" for k, v in short.items()) + "."]
+    gap = s["oracle"] - s["registration"]
+    out.append(f"Registration close to the oracle on long pushes: {s['registration']:.2f} vs {s['oracle']:.2f} "
+               f"(gap {gap:+.2f}).")
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--model", default="assets/demo/sna-angled", help="video model checkpoint (SNA)")
+    ap.add_argument("--registration", default="assets/demo/registration-angled", help="registration checkpoint")
+    ap.add_argument("--mode", choices=list(MODES), default="quick")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--device", default="cpu")
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--ray-address", default=None)
+    ap.add_argument("--curve-tasks", type=int, default=50, help="tasks of the threshold curve (0: skip it)")
+    ap.add_argument("--out", default="results/registration_push")
+    ap.add_argument("--cache", default=None, help="finished configurations (default OUT.jobs.jsonl)")
+    args = ap.parse_args()
+    base = replace(MODES[args.mode], seed=args.seed, registration=args.registration)
+    rows = [(key, name) for key in TABLE for name in TABLE_ROWS]
+    rows += [("curve", name) for name in CURVE_ROWS] if args.curve_tasks > 0 else []
+    jobs = [suite_jobs(TABLE[key][0] if key in TABLE else "curve", args.model,
+                       TABLE[key][1] if key in TABLE else args.curve_tasks, replace(base, tracker=name), args.seed)
+            for key, name in rows]
+    cache = Path(args.cache or f"{args.out}.jobs.jsonl")
+    start = time.perf_counter()
+    results = run_jobs([j for row in jobs for j in row], args.device, args.workers, args.ray_address, cache=cache)
+    res = {"mode": args.mode, "seed": args.seed, "device": args.device, "workers": args.workers,
+           "wall_s": round(time.perf_counter() - start, 1), "model": args.model, "registration": args.registration,
+           "settings": asdict(base), "success_px": SUCCESS_PX, "cache": str(cache)}
+    k = 0
+    for (key, name), row in zip(rows, jobs, strict=True):
+        part, k = results[k:k + len(row)], k + len(row)
+        kind = TABLE[key][0] if key in TABLE else "curve"
+        sec = res.setdefault(key, {"n": len(row), "plans": SUITE_PLANS[kind], "rows": {}})
+        summary = summarize(part)
+        if key == "curve":
+            sec.update(steps=SUITE_PLANS[kind] * base.repeat, thresholds_px=THRESHOLDS.tolist())
+            summary["fraction_within"] = curve(summary["final"])
+        sec["rows"][name] = summary
+    res["claims"] = claims(res)
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    if "curve" in res:
+        plot_curve(res, out.parent / "registration_curve.png")
+    out.with_suffix(".json").write_text(json.dumps(res, indent=1) + "\n")
+    out.with_suffix(".md").write_text(markdown(res))
+    print(markdown(res))
+
+
+if __name__ == "__main__":
+    main()
