@@ -141,16 +141,27 @@ def main() -> None:
     ap.add_argument("--curve-tasks", type=int, default=50, help="tasks of the threshold curve (0: skip it)")
     ap.add_argument("--out", default="results/registration_push")
     ap.add_argument("--cache", default=None, help="finished configurations (default OUT.jobs.jsonl)")
+    ap.add_argument("--tasks", type=int, default=None, help="at most this many tasks per section (trying the "
+                    "script; not the benchmark)")
+    ap.add_argument("--plans", type=int, default=None, help="MPC steps per episode instead of the suites' "
+                    "(trying the script; not the benchmark)")
     args = ap.parse_args()
-    base = replace(MODES[args.mode], seed=args.seed, registration=args.registration)
+    base = replace(MODES[args.mode], seed=args.seed, registration=args.registration, plans=args.plans)
     rows = [(key, name) for key in TABLE for name in TABLE_ROWS]
     rows += [("curve", name) for name in CURVE_ROWS] if args.curve_tasks > 0 else []
-    jobs = [suite_jobs(TABLE[key][0] if key in TABLE else "curve", args.model,
-                       TABLE[key][1] if key in TABLE else args.curve_tasks, replace(base, tracker=name), args.seed)
-            for key, name in rows]
+    count = lambda key: min(TABLE[key][1] if key in TABLE else args.curve_tasks, args.tasks or 10**9)  # noqa: E731
+    jobs = [suite_jobs(TABLE[key][0] if key in TABLE else "curve", args.model, count(key),
+                       replace(base, tracker=name), args.seed) for key, name in rows]
     cache = Path(args.cache or f"{args.out}.jobs.jsonl")
     start = time.perf_counter()
-    results = run_jobs([j for row in jobs for j in row], args.device, args.workers, args.ray_address, cache=cache)
+    # run order: long pushes first, then short, then the curve; within each, task by task across the rows,
+    # so a stopped run (resumed from the cache) has compared the rows on the same tasks
+    priority = {"long": 0, "short": 1, "curve": 2}
+    order = sorted(((priority[key], i, r) for r, ((key, _), row) in enumerate(zip(rows, jobs, strict=True))
+                    for i in range(len(row))))
+    flat = run_jobs([jobs[r][i] for _, i, r in order], args.device, args.workers, args.ray_address, cache=cache)
+    by_job = {(r, i): result for (_, i, r), result in zip(order, flat, strict=True)}
+    results = [by_job[(r, i)] for r, row in enumerate(jobs) for i in range(len(row))]
     res = {"mode": args.mode, "seed": args.seed, "device": args.device, "workers": args.workers,
            "wall_s": round(time.perf_counter() - start, 1), "model": args.model, "registration": args.registration,
            "settings": asdict(base), "success_px": SUCCESS_PX, "cache": str(cache)}
@@ -158,10 +169,11 @@ def main() -> None:
     for (key, name), row in zip(rows, jobs, strict=True):
         part, k = results[k:k + len(row)], k + len(row)
         kind = TABLE[key][0] if key in TABLE else "curve"
-        sec = res.setdefault(key, {"n": len(row), "plans": SUITE_PLANS[kind], "rows": {}})
+        plans = base.plans or SUITE_PLANS[kind]
+        sec = res.setdefault(key, {"n": len(row), "plans": plans, "rows": {}})
         summary = summarize(part)
         if key == "curve":
-            sec.update(steps=SUITE_PLANS[kind] * base.repeat, thresholds_px=THRESHOLDS.tolist())
+            sec.update(steps=plans * base.repeat, thresholds_px=THRESHOLDS.tolist())
             summary["fraction_within"] = curve(summary["final"])
         sec["rows"][name] = summary
     res["claims"] = claims(res)

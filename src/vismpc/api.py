@@ -30,25 +30,38 @@ DEMO_SUITE = "pushing"  # the video benchmark suite the demo's configuration com
 # ---- Visual Foresight ---------------------------------------------------------------------------
 def plan_clicked_task(checkpoint: str | Path, start_pixel: tuple[float, float], goal_pixel: tuple[float, float],
                       out_gif: str | Path, seed: int = 0, settings=None, device: str = "auto",
-                      extra_pixels: list[tuple[tuple[float, float], tuple[float, float]]] | None = None) -> dict:
+                      extra_pixels: list[tuple[tuple[float, float], tuple[float, float]]] | None = None,
+                      tracker: str = "propagation", registration: str | Path | None = None,
+                      goal_image: np.ndarray | None = None) -> dict:
     """Runs one task in simulation: the video benchmark's scene of `seed`, the designated pixel
     `start_pixel` moved to `goal_pixel` (row, col in the first camera image); `extra_pixels` adds
     (designated, goal) pairs, e.g. an obstacle with goal = itself. `settings`: a
-    `vismpc.evaluate.video_push.PlanSettings` (default QUICK). Writes a GIF of predictions and
-    heatmaps of each chosen plan. Returns distances to the goals at the start and end, both as
-    tracked by the model's propagation and from ground truth (each clicked pixel follows its nearest
-    object's projected point), the mean planning time per MPC step and the GIF path."""
+    `vismpc.evaluate.video_push.PlanSettings` (default QUICK). tracker: how the designated pixels
+    are found before each plan, 'propagation' (the model's prediction), 'registration' (the
+    registration network `registration` to the start image and, given `goal_image` (uint8 [h,w,3]
+    of the camera, in which `goal_pixel` is clicked), to the goal image), 'mil' or 'oracle' (the
+    simulator's truth). Writes a GIF of predictions and heatmaps of each chosen plan. Returns
+    distances to the goals at the start and end, both as the tracker believes them and from ground
+    truth (each clicked pixel follows its nearest object's projected point), the mean planning time
+    per MPC step and the GIF path."""
     from vismpc.evaluate.video_push import (
         QUICK,
         Task,
         load_world,
         make_benchmark_env,
+        make_tracker,
         nearest_objects,
         object_pixels,
         run_task,
     )
+    from vismpc.methods.video.tracking import TRACKERS
 
-    settings = settings or QUICK
+    if tracker not in TRACKERS:
+        raise ConfigError(f"unknown tracker {tracker!r}: choose one of {', '.join(TRACKERS)}")
+    if tracker == "registration" and registration is None:
+        raise ConfigError("tracker 'registration' needs a registration checkpoint (--registration)")
+    settings = replace(settings or QUICK, tracker=tracker,
+                       registration=None if registration is None else str(registration))
     env = make_benchmark_env()
     try:
         env.reset(seed=seed)
@@ -56,20 +69,30 @@ def plan_clicked_task(checkpoint: str | Path, start_pixel: tuple[float, float], 
         h, w = env.config.height, env.config.width
         if any(not (0 <= p[0] < h and 0 <= p[1] < w) for pair in pairs for p in pair):
             raise ConfigError(f"pixels must lie in the {h}x{w} image as row,col, got {pairs}")
+        goal_obs = None
+        if goal_image is not None:
+            goal_image = np.asarray(goal_image)
+            if goal_image.shape != (h, w, 3) or goal_image.dtype != np.uint8:
+                raise ConfigError(f"the goal image must be a {h}x{w} RGB image of the camera (uint8), got "
+                                  f"{goal_image.dtype} {list(goal_image.shape)}")
         task = Task(seed, env.get_state(), np.array([p[0] for p in pairs], float),
                     np.array([p[1] for p in pairs], float), tuple(range(len(pairs))), (1.0,) * len(pairs))
         world = load_world(checkpoint, settings, device)
+        if goal_image is not None:
+            goal_obs = {"rgb": {world.config.camera: goal_image}}
         world.set_designated(task.designated)
         start = np.linalg.norm(world.designated_mean().numpy() - task.goals, axis=1)
         objects = nearest_objects(env, task)
         task = replace(task, objects=tuple(objects), offsets=task.designated - object_pixels(env)[objects])
-        result = run_task(env, task, world, settings, record=True)
-        final = np.linalg.norm(world.designated_mean().numpy() - task.goals, axis=1)
+        result = run_task(env, task, world, settings, record=True, goal_obs=goal_obs,
+                          tracker=make_tracker(settings, task, env, world.config.camera, world.device))
+        final = np.linalg.norm(np.asarray(result.belief_px) - task.goals, axis=1)
         path = write_gif(out_gif, result.frames, fps=4)
     finally:
         env.close()
-    return {"gif": str(path), "tracked_start_dist_px": start.tolist(), "tracked_final_dist_px": final.tolist(),
-            "true_start_dist_px": result.start_dist_px, "true_final_dist_px": result.final_dist_px,
+    return {"gif": str(path), "tracker": tracker, "tracked_start_dist_px": start.tolist(),
+            "tracked_final_dist_px": final.tolist(), "true_start_dist_px": result.start_dist_px,
+            "true_final_dist_px": result.final_dist_px, "tracking_error_px": result.tracking_error_px,
             "plan_time_s": float(np.mean(result.plan_times_s)), "settings": asdict(settings)}
 
 

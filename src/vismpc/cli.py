@@ -195,15 +195,44 @@ def plan(
     out: Annotated[Path, typer.Option(help="GIF of predictions and designated-pixel heatmaps.")] = Path(
         "runs/plan.gif"),
     seed: Annotated[int, typer.Option(help="Scene seed.")] = 5,
+    tracker: Annotated[str, typer.Option(help="How the designated pixel is found before each plan: propagation "
+                                              "(the model's own prediction), registration (the registration "
+                                              "network, to the start and the goal image: retrying), mil (OpenCV's "
+                                              "tracker) or oracle (the simulator's truth).")] = "propagation",
+    registration: Annotated[Path, typer.Option(help="Registration checkpoint (`vismpc train registration`).")] = Path(
+        "assets/demo/registration-angled"),
+    goal_image: Annotated[Path | None, typer.Option(help="A PNG of the camera's view with the object at its goal; "
+                                                         "--goal-pixel is clicked in it (registration uses "
+                                                         "both images).")] = None,
     device: DeviceOption = "auto",
 ) -> None:
     """Visual Foresight: push a clicked pixel to a clicked goal with CEM through the video model."""
     from vismpc.api import plan_clicked_task
 
+    image = None if goal_image is None else _read_rgb(goal_image, "--goal-image")
     r = plan_clicked_task(model, _pixel(start_pixel, "--start-pixel"), _pixel(goal_pixel, "--goal-pixel"), out, seed,
-                          device=device)
+                          device=device, tracker=tracker, registration=registration if tracker == "registration"
+                          else None, goal_image=image)
     typer.echo(f"designated pixel to goal (ground truth): {r['true_start_dist_px'][0]:.1f} px -> "
-               f"{r['true_final_dist_px'][0]:.1f} px ({1000 * r['plan_time_s']:.0f} ms per plan)\nwrote {r['gif']}")
+               f"{r['true_final_dist_px'][0]:.1f} px; {tracker} believes {r['tracked_final_dist_px'][0]:.1f} px "
+               f"({1000 * r['plan_time_s']:.0f} ms per plan)\nwrote {r['gif']}")
+
+
+def _read_rgb(path: Path, name: str):
+    """An RGB image file as uint8 [h,w,3], or a one-line error."""
+    import imageio.v3 as iio
+    import numpy as np
+
+    if not path.is_file():
+        raise typer.BadParameter(f"{path}: no such file", param_hint=name)
+    try:
+        img = np.asarray(iio.imread(path))
+    except Exception as exc:  # imageio raises several types for unreadable files
+        raise typer.BadParameter(f"{path}: not a readable image ({type(exc).__name__})", param_hint=name) from exc
+    if img.ndim != 3 or img.shape[-1] not in (3, 4) or img.dtype != np.uint8:
+        raise typer.BadParameter(f"{path}: expected an 8-bit RGB image, got {img.dtype} {list(img.shape)}",
+                                 param_hint=name)
+    return img[..., :3]
 
 
 @app.command()

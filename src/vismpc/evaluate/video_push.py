@@ -112,6 +112,7 @@ class TaskResult:
     plan_times_s: list[float]
     tracking_error_px: list[float]  # per designated pixel at the end: model-propagated mean vs ground truth
     frames: np.ndarray | None = None
+    belief_px: list[list[float]] | None = None  # [P,2] where the tracker (or propagation) puts each pixel at the end
 
     @property
     def improvement_px(self) -> list[float]:
@@ -284,12 +285,13 @@ def make_controller(world: VideoWorldModel, settings: PlanSettings, weights, spe
 
 
 def run_task(env: TabletopPushEnv, task: Task, world: VideoWorldModel, settings: PlanSettings,
-             record: bool = False, hooks: Sequence[Hook] = (), tracker: Tracker | None = None) -> TaskResult:
+             record: bool = False, hooks: Sequence[Hook] = (), tracker: Tracker | None = None,
+             goal_obs: dict | None = None) -> TaskResult:
     """One closed-loop episode from `task.state` in the bare benchmark `env`; scores with projected
     ground truth from the env's info. `record`: keep the `VideoPanels` GIF frames. tracker: None
     for predictor propagation, else a `vismpc.methods.video.tracking.Tracker` that re-localises the
-    designated pixels from the real image before every plan (retrying; given `task.goal_state`'s
-    image as the goal image)."""
+    designated pixels from the real image before every plan (retrying), given the goal image
+    `goal_obs` (an observation, e.g. `{"rgb": {camera: [h,w,3] uint8}}`) or else `task.goal_state`'s."""
     controller = make_controller(world, settings, task.weights, ActionSpec.from_space(env.action_space),
                                  world.device)
     world.set_designated(task.designated)
@@ -298,8 +300,7 @@ def run_task(env: TabletopPushEnv, task: Task, world: VideoWorldModel, settings:
     if tracker is None:
         belief, goal_fn = DesignatedPixelPropagation(world), None
     else:
-        goal_obs = None
-        if task.goal_state is not None:
+        if goal_obs is None and task.goal_state is not None:
             env.set_state(task.goal_state)
             goal_obs = current_observation(env)
         belief = Relocalisation(world, tracker, controller.cost, task.designated, task.goals, task.weights, goal_obs)
@@ -314,7 +315,7 @@ def run_task(env: TabletopPushEnv, task: Task, world: VideoWorldModel, settings:
     belief_now = world.designated_mean().numpy() if tracker is None else belief.final
     tracking = np.linalg.norm(belief_now - truth, axis=1)
     return TaskResult(start.tolist(), final.tolist(), episode.plan_times_s.tolist(), tracking.tolist(),
-                      np.stack(panels.frames) if panels else None)
+                      np.stack(panels.frames) if panels else None, np.asarray(belief_now).tolist())
 
 
 def nearest_objects(env: TabletopPushEnv, task: Task) -> list[int]:
@@ -365,23 +366,30 @@ class SuiteRunner:
                         tracker=self.tracker(settings, task, world.config.camera))
 
     def tracker(self, settings: PlanSettings, task: Task, camera: str) -> Tracker | None:
-        """The `settings.tracker` for one task (None: predictor propagation)."""
-        name = settings.tracker
-        if name == "propagation":
-            return None
-        if name == "registration":
-            if settings.registration is None:
-                raise ConfigError("tracker 'registration' needs a registration checkpoint (settings.registration)")
-            if settings.registration not in self.registrations:
-                from vismpc.methods.video.registration import Registration
+        return make_tracker(settings, task, self.env, camera, self.device, self.registrations)
 
-                self.registrations[settings.registration] = Registration.load(settings.registration, self.device)
-            return RegistrationTracker(self.registrations[settings.registration], camera)
-        if name == "mil":
-            return MILTracker(camera)
-        if name == "oracle":
-            return OracleTracker(lambda info: task.tracked_pixels(self.env, info["object_points"]))
-        raise ConfigError(f"unknown tracker {name!r}: choose one of {', '.join(TRACKERS)}")
+
+def make_tracker(settings: PlanSettings, task: Task, env: TabletopPushEnv, camera: str, device="cpu",
+                 loaded: dict | None = None) -> Tracker | None:
+    """The `settings.tracker` for one task in `env` (None: predictor propagation); `loaded` caches
+    registration networks by path between tasks."""
+    name = settings.tracker
+    if name == "propagation":
+        return None
+    if name == "registration":
+        if settings.registration is None:
+            raise ConfigError("tracker 'registration' needs a registration checkpoint (settings.registration)")
+        loaded = {} if loaded is None else loaded
+        if settings.registration not in loaded:
+            from vismpc.methods.video.registration import Registration
+
+            loaded[settings.registration] = Registration.load(settings.registration, device)
+        return RegistrationTracker(loaded[settings.registration], camera)
+    if name == "mil":
+        return MILTracker(camera)
+    if name == "oracle":
+        return OracleTracker(lambda info: task.tracked_pixels(env, info["object_points"]))
+    raise ConfigError(f"unknown tracker {name!r}: choose one of {', '.join(TRACKERS)}")
 
 
 def suite_jobs(kind: str, checkpoint: str | Path, n: int, settings: PlanSettings, seed: int = 0,

@@ -58,7 +58,7 @@ class RegistrationConfig:
     flow_scale: float = 4.0               # output convolution x this = flow in pixels
     max_gap: int = 16                     # largest temporal distance h between the two frames (paper: 8)
     curriculum: float = 1 / 3             # fraction of the steps over which h grows from 1 to max_gap
-    smooth_weight: float = 0.1
+    smooth_weight: float = 0.01            # 0.1 held the flow at zero over 600 steps here
     scales: int = 3                       # photometric loss on images blurred 1, 2, 4, ... x (1: full resolution only)
     charbonnier_alpha: float = 0.45       # UnFlow's robust penalty (x^2 + eps^2)^alpha
     charbonnier_eps: float = 1e-3
