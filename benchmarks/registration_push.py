@@ -111,6 +111,13 @@ def markdown(res: dict) -> str:
             lines.append(f"| {name} | " + " | ".join(f"{r['fraction_within'][idx[t]]:.2f}" for t in (5, 10, 15))
                          + f" | {fmt(r['final_dist_px'])} |")
         lines.append("")
+    q = res.get("registration_quality", {})
+    if "val_registration_px" in q:
+        lines += ["## The registration network", "",
+                  f"{q['checkpoint']}: {q.get('training')}. On held-out pairs of its training data (frames up to "
+                  f"its max gap apart): an object's true point found {q['val_registration_px']:.2f} px from its true "
+                  f"position in the other frame (not registering: {q['val_no_motion_px']:.2f} px); photometric loss "
+                  f"{q['val_photometric']:.4f} (zero flow: {q['val_photometric_identity']:.4f}).", ""]
     lines += ["## The paper's claims, tested", ""] + [f"- {c}" for c in res["claims"]]
     return "\n".join(lines) + "\n"
 
@@ -127,6 +134,21 @@ def claims(res: dict) -> list[str]:
     out.append(f"Registration close to the oracle on long pushes: {s['registration']:.2f} vs {s['oracle']:.2f} "
                f"(gap {gap:+.2f}).")
     return out
+
+
+def registration_quality(path: str) -> dict:
+    """R's held-out figures on its own training data (`checkpoint_registration`), or, where that
+    dataset is not on this machine, the ones its training recorded."""
+    from vismpc.errors import VismpcError
+    from vismpc.methods.video.registration import checkpoint_registration, load_registration
+    from vismpc.train import describe_training
+
+    try:
+        return checkpoint_registration(path)
+    except (VismpcError, OSError):
+        meta = load_registration(path).meta
+        return {"checkpoint": path, "training": describe_training(meta), "recorded_in_training": True,
+                **{k: v for k, v in meta.get("metrics", {}).items() if isinstance(v, (int, float))}}
 
 
 def main() -> None:
@@ -176,6 +198,7 @@ def main() -> None:
             sec.update(steps=plans * base.repeat, thresholds_px=THRESHOLDS.tolist())
             summary["fraction_within"] = curve(summary["final"])
         sec["rows"][name] = summary
+    res["registration_quality"] = registration_quality(args.registration)
     res["claims"] = claims(res)
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)

@@ -261,40 +261,64 @@ class RegistrationRecipe:
         loss, parts = registration_loss(model, *batch, self.config)
         return loss, {**parts, "gap": curriculum_gap(ctx.step, ctx.total_steps, self.config)}
 
-    @torch.no_grad()
     def evaluate(self, model: RegistrationNet, log: Logger, step: int) -> dict:
         device = next(model.parameters()).device
-        was_training = model.training
-        model.eval()
-        photometric, identity, errors, still = [], [], [], []
-        for part in np.array_split(self.val_pairs, max(1, len(self.val_pairs) // 32)):
-            a, b = self.data.batch(part, device)
-            photometric.append(registration_loss(model, a, b, self.config)[1]["photometric"] * len(part))
-            identity.append(float(charbonnier(b - a, self.config.charbonnier_alpha, self.config.charbonnier_eps)
-                                  .mean()) * len(part))
-            if self.data.points is not None:
-                flows = model(a, b)  # F_{a<-b}: true points of a found in b
-                for k in range(self.data.points.shape[1]):
-                    pa = torch.as_tensor(self.data.points[part[:, 0], k], dtype=torch.float32)
-                    pb = self.data.points[part[:, 1], k]
-                    found = torch.stack([locate(f, p[None], self.config.radius)[0]
-                                         for f, p in zip(flows.cpu(), pa, strict=True)])
-                    errors.append(np.linalg.norm(found.numpy() - pb, axis=-1))
-                    still.append(np.linalg.norm(pa.numpy() - pb, axis=-1))
-        model.train(was_training)
-        n = len(self.val_pairs)
-        metrics = {"val_photometric": sum(photometric) / n, "val_photometric_identity": sum(identity) / n}
-        if errors:
-            err, ref = np.concatenate(errors), np.concatenate(still)
-            metrics.update(val_registration_px=float(err.mean()), val_no_motion_px=float(ref.mean()))
+        metrics = registration_metrics(model, self.data, self.val_pairs, device)
         log.scalars("val", metrics, step)
-        a, b = self.data.batch(self.val_pairs[:1], device)
-        panel = torch.cat([a[0], b[0], warp(b, model(a, b))[0]], -1).clamp(0, 1)  # I_a | I_b | I_b warped to I_a
+        with torch.no_grad():
+            a, b = self.data.batch(self.val_pairs[:1], device)
+            panel = torch.cat([a[0], b[0], warp(b, model(a, b))[0]], -1).clamp(0, 1)  # I_a | I_b | I_b warped to I_a
         log.image("val/a_b_warped", (panel.permute(1, 2, 0).cpu().numpy() * 255).astype(np.uint8), step)
         return metrics
 
     def checkpoint_config(self) -> dict:
         return {"model": to_dict(self.config), "dataset": self.dataset}
+
+
+@torch.no_grad()
+def registration_metrics(net: RegistrationNet, data: FramePairs, pairs: np.ndarray, device) -> dict:
+    """On held-out frame pairs `[n,2]`: the photometric term of the loss (`val_photometric`, as
+    trained: both ways, every blur scale) beside the same for no registration (zero flow,
+    `val_photometric_identity`), and where the data has object points the mean error (px) of
+    finding each object's true point of the first frame in the second (eq. 9, `val_registration_px`)
+    beside the true displacement (`val_no_motion_px`)."""
+    config = net.config
+    was_training = net.training
+    net.eval()
+    zero = lambda a, b: torch.zeros(a.shape[0], 2, *a.shape[-2:], device=a.device)  # noqa: E731
+    photometric, identity, errors, still = [], [], [], []
+    for part in np.array_split(pairs, max(1, len(pairs) // 32)):
+        a, b = data.batch(part, device)
+        photometric.append(registration_loss(net, a, b, config)[1]["photometric"] * len(part))
+        identity.append(registration_loss(zero, a, b, config)[1]["photometric"] * len(part))
+        if data.points is not None:
+            flows = net(a, b).cpu()  # F_{a<-b}: true points of a found in b
+            for k in range(data.points.shape[1]):
+                pa = torch.as_tensor(data.points[part[:, 0], k], dtype=torch.float32)
+                found = torch.stack([locate(f, p[None], config.radius)[0] for f, p in zip(flows, pa, strict=True)])
+                errors.append(np.linalg.norm(found.numpy() - data.points[part[:, 1], k], axis=-1))
+                still.append(np.linalg.norm(pa.numpy() - data.points[part[:, 1], k], axis=-1))
+    net.train(was_training)
+    metrics = {"val_photometric": sum(photometric) / len(pairs), "val_photometric_identity": sum(identity) / len(pairs)}
+    if errors:
+        metrics.update(val_registration_px=float(np.concatenate(errors).mean()),
+                       val_no_motion_px=float(np.concatenate(still).mean()))
+    return metrics
+
+
+def checkpoint_registration(path: str | Path, device="cpu", seed: int = 0) -> dict:
+    """`registration_metrics` of a registration checkpoint on its own dataset's held-out episodes
+    (the pairs its training evaluated, for the same `seed`), with its training summary."""
+    import json
+
+    from vismpc.train import describe_training
+
+    net = load_registration(path, device)
+    dataset = json.loads((Path(path) / "config.json").read_text())["dataset"]
+    data = FramePairs(dataset, net.config)
+    pairs = data.pairs(np.random.default_rng(seed), net.config.eval_pairs, net.config.max_gap, True)
+    return {"checkpoint": str(path), "dataset": dataset, "training": describe_training(net.meta),
+            **{k: round(v, 5) for k, v in registration_metrics(net, data, pairs, device).items()}}
 
 
 def train_registration(dataset_path: str | Path, out_dir: str | Path, training: RegistrationTraining | None = None,
