@@ -167,10 +167,18 @@ def main() -> None:
                     "script; not the benchmark)")
     ap.add_argument("--plans", type=int, default=None, help="MPC steps per episode instead of the suites' "
                     "(trying the script; not the benchmark)")
+    ap.add_argument("--rows", default=None, help="comma-separated subset of the rows to run now (the others are "
+                    "read from the cache; e.g. the baselines while R trains)")
     args = ap.parse_args()
     base = replace(MODES[args.mode], seed=args.seed, registration=args.registration, plans=args.plans)
     rows = [(key, name) for key in TABLE for name in TABLE_ROWS]
     rows += [("curve", name) for name in CURVE_ROWS] if args.curve_tasks > 0 else []
+    if args.rows:
+        wanted = set(args.rows.split(","))
+        unknown = wanted - set(TABLE_ROWS)
+        if unknown:
+            ap.error(f"unknown rows {', '.join(sorted(unknown))}: choose from {', '.join(TABLE_ROWS)}")
+        rows = [(key, name) for key, name in rows if name in wanted]
     count = lambda key: min(TABLE[key][1] if key in TABLE else args.curve_tasks, args.tasks or 10**9)  # noqa: E731
     jobs = [suite_jobs(TABLE[key][0] if key in TABLE else "curve", args.model, count(key),
                        replace(base, tracker=name), args.seed) for key, name in rows]
@@ -198,6 +206,12 @@ def main() -> None:
             sec.update(steps=plans * base.repeat, thresholds_px=THRESHOLDS.tolist())
             summary["fraction_within"] = curve(summary["final"])
         sec["rows"][name] = summary
+    if args.rows:  # a part of the benchmark: its rows are cached, the tables need all of them
+        for key in (k for k in ("long", "short", "curve") if k in res):
+            for name, r in res[key]["rows"].items():
+                print(f"{key} {name}: success {r['success']:.2f}, final {r['final_dist_px'][0]:.2f} px")
+        print(f"cached in {cache}; run without --rows to write the tables")
+        return
     res["registration_quality"] = registration_quality(args.registration)
     res["claims"] = claims(res)
     out = Path(args.out)
