@@ -109,3 +109,16 @@ def load_module(path: str | Path, build: Callable[[dict], torch.nn.Module], kind
         raise CheckpointError(f"{path}/model.safetensors: weights do not fit the model in config.json "
                               f"({str(exc).splitlines()[0]})") from exc
     return module, config, meta
+
+
+def load_model(path: str | Path, model_cls: type, config_cls: type, kind: str,
+               device: str | torch.device = "cpu") -> torch.nn.Module:
+    """`model_cls(config)` from a checkpoint whose config.json holds `{"model": config_cls fields}`,
+    weights loaded strictly, in eval mode, the checkpoint's meta as `.meta`."""
+    from vismpc.config import from_dict
+
+    model, _, meta = load_module(path, lambda d: model_cls(from_dict(config_cls, d.get("model", {}),
+                                                                     f"{path}/config.json model")),
+                                 kind=kind, device=device)
+    model.meta = meta
+    return model.eval()

@@ -27,8 +27,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from vismpc.checkpoint import load_module
-from vismpc.config import Presets, from_dict, to_dict
+from vismpc.checkpoint import load_model
+from vismpc.config import Presets, to_dict
 from vismpc.errors import ConfigError, DatasetError
 from vismpc.metrics import psnr, ssim
 from vismpc.nn.convlstm import ConvLSTMCell
@@ -420,8 +420,4 @@ def train_video(dataset_path: str | Path, out_dir: str | Path, training: VideoTr
 
 def load_video_model(path: str | Path, device: str | torch.device = "cpu") -> VideoPredictor:
     """A trained VideoPredictor in eval mode; its config is `.config` and the checkpoint's meta `.meta`."""
-    model, _, meta = load_module(path, lambda d: VideoPredictor(from_dict(VideoConfig, d.get("model", {}),
-                                                                          f"{path}/config.json model")),
-                                 kind="video", device=device)
-    model.meta = meta
-    return model.eval()
+    return load_model(path, VideoPredictor, VideoConfig, "video", device)

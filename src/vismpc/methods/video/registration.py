@@ -37,8 +37,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from vismpc.checkpoint import load_module
-from vismpc.config import Presets, from_dict, to_dict
+from vismpc.checkpoint import load_model
+from vismpc.config import Presets, to_dict
 from vismpc.errors import ConfigError, DatasetError
 from vismpc.nn.warp import pixel_grid, warp
 from vismpc.ops import to_float_images
@@ -331,11 +331,7 @@ def train_registration(dataset_path: str | Path, out_dir: str | Path, training: 
 
 def load_registration(path: str | Path, device: str | torch.device = "cpu") -> RegistrationNet:
     """A trained R in eval mode (`.config`, the checkpoint's `.meta`)."""
-    net, _, meta = load_module(path, lambda d: RegistrationNet(from_dict(RegistrationConfig, d.get("model", {}),
-                                                                         f"{path}/config.json model")),
-                               kind="registration", device=device)
-    net.meta = meta
-    return net.eval()
+    return load_model(path, RegistrationNet, RegistrationConfig, "registration", device)
 
 
 # ---- test time (eqs. 7-10) --------------------------------------------------------------------
