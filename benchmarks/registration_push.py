@@ -31,6 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from vismpc.evaluate.video_push import QUICK, SUITE_PLANS, PlanSettings, run_jobs, suite_jobs
+from vismpc.viz import write_gif
 
 MODES = {"quick": QUICK, "full": PlanSettings()}
 SUCCESS_PX = 15.0
@@ -167,6 +168,8 @@ def main() -> None:
                     "script; not the benchmark)")
     ap.add_argument("--plans", type=int, default=None, help="MPC steps per episode instead of the suites' "
                     "(trying the script; not the benchmark)")
+    ap.add_argument("--gifs", default=None, help="folder for a GIF of each row's first long push (real image | "
+                    "registration: the real image warped onto the start and the goal image | prediction | heatmaps)")
     ap.add_argument("--rows", default=None, help="comma-separated subset of the rows to run now (the others are "
                     "read from the cache; e.g. the baselines while R trains)")
     args = ap.parse_args()
@@ -181,7 +184,8 @@ def main() -> None:
         rows = [(key, name) for key, name in rows if name in wanted]
     count = lambda key: min(TABLE[key][1] if key in TABLE else args.curve_tasks, args.tasks or 10**9)  # noqa: E731
     jobs = [suite_jobs(TABLE[key][0] if key in TABLE else "curve", args.model, count(key),
-                       replace(base, tracker=name), args.seed) for key, name in rows]
+                       replace(base, tracker=name), args.seed, gif=args.gifs is not None and key == "long")
+            for key, name in rows]
     cache = Path(args.cache or f"{args.out}.jobs.jsonl")
     start = time.perf_counter()
     # run order: long pushes first, then short, then the curve; within each, task by task across the rows,
@@ -198,6 +202,8 @@ def main() -> None:
     k = 0
     for (key, name), row in zip(rows, jobs, strict=True):
         part, k = results[k:k + len(row)], k + len(row)
+        if args.gifs and key == "long":
+            write_gif(Path(args.gifs) / f"retrying_long0_{name}.gif", part[0].frames, fps=4)
         kind = TABLE[key][0] if key in TABLE else "curve"
         plans = base.plans or SUITE_PLANS[kind]
         sec = res.setdefault(key, {"n": len(row), "plans": plans, "rows": {}})

@@ -23,6 +23,7 @@ from vismpc.viz import upscale, write_gif
 
 SHIPPED = Path(__file__).resolve().parents[2] / "assets" / "demo" / "top-down-sds"
 SHIPPED_VIDEO = SHIPPED.parent / "sna-angled"  # the "cpu" preset SNA (32x32, 24/48) the video benchmark uses
+SHIPPED_REGISTRATION = SHIPPED.parent / "registration-angled"  # the "cpu" preset registration network R
 DEMO_SEED = 5  # paper-distance pushing configuration 5: the first the shipped SNA halves (22.1 -> 4.5 px)
 DEMO_SUITE = "pushing"  # the video benchmark suite the demo's configuration comes from
 
@@ -97,11 +98,13 @@ def plan_clicked_task(checkpoint: str | Path, start_pixel: tuple[float, float], 
 
 
 def video_demo(checkpoint: str | Path, out_gif: str | Path, seed: int = DEMO_SEED, settings=None,
-               device: str = "auto") -> dict:
+               device: str = "auto", tracker: str = "propagation", registration: str | Path = SHIPPED_REGISTRATION
+               ) -> dict:
     """Demo: pushing configuration `seed` of the video benchmark (default: the first one the shipped
     SNA brings within half its start distance; 9 of 20 go less well, see results/video_push.md); its
     designated and goal pixels are "clicked" at the projected object point, and the model pushes the
-    object there in closed loop. Writes the GIF (real image | prediction of the chosen plan | heatmaps)."""
+    object there in closed loop, the designated pixel found before each plan by `tracker` (see
+    `plan_clicked_task`). Writes the GIF (real image | prediction of the chosen plan | heatmaps)."""
     from vismpc.evaluate.video_push import (
         QUICK,
         SAMPLERS,
@@ -109,14 +112,18 @@ def video_demo(checkpoint: str | Path, out_gif: str | Path, seed: int = DEMO_SEE
         TEST_SEED_OFFSET,
         load_world,
         make_benchmark_env,
+        make_tracker,
         run_task,
     )
 
-    settings = settings or replace(QUICK, plans=SUITE_PLANS[DEMO_SUITE])
+    settings = replace(settings or replace(QUICK, plans=SUITE_PLANS[DEMO_SUITE]), tracker=tracker,
+                       registration=str(registration) if tracker == "registration" else None)
     env = make_benchmark_env()
     try:
         task = SAMPLERS[DEMO_SUITE](env, TEST_SEED_OFFSET + seed)
-        result = run_task(env, task, load_world(checkpoint, settings, device), settings, record=True)
+        world = load_world(checkpoint, settings, device)
+        result = run_task(env, task, world, settings, record=True,
+                          tracker=make_tracker(settings, task, env, world.config.camera, world.device))
     finally:
         env.close()
     path = write_gif(out_gif, result.frames, fps=4)

@@ -285,6 +285,9 @@ def demo(
     models: Annotated[Path | None, typer.Option(help="SDS model folder (default: the shipped one).")] = None,
     retrain: Annotated[bool, typer.Option(help="Train small models instead of using the shipped ones.")] = False,
     method: Annotated[str, typer.Option(help="keypoints, video or both.")] = "both",
+    tracker: Annotated[str, typer.Option(help="Video demo: how the designated pixel is found before each plan "
+                                              "(propagation, registration, mil or oracle; see `vismpc plan`).")
+                       ] = "propagation",
     seed: SeedOption = 0,
 ) -> None:
     """The main job: collect a little data, then push the box to a goal image with SDS keypoints + MPPI."""
@@ -309,8 +312,8 @@ def demo(
                    f"{fc:.1f} cm / {fa:.1f} deg in {steps} steps ({result['plan_ms']:.0f} ms per plan)\n"
                    f"wrote {result['gif']}")
     if method in ("video", "both"):
-        r = video_demo(video_demo_models(out, retrain), out / "video_mpc.gif")
-        typer.echo(f"video MPC (SNA + CEM): designated pixel {r['start_dist_px']:.1f} px -> "
+        r = video_demo(video_demo_models(out, retrain), out / "video_mpc.gif", tracker=tracker)
+        typer.echo(f"video MPC (SNA + CEM, {tracker}): designated pixel {r['start_dist_px']:.1f} px -> "
                    f"{r['final_dist_px']:.1f} px "
                    f"from its goal ({1000 * r['plan_time_s']:.0f} ms per plan)\nwrote {r['gif']}")
 
