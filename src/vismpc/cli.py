@@ -300,6 +300,10 @@ def demo(
 
     if method not in ("keypoints", "video", "both"):
         raise ConfigError(f"unknown demo method {method!r}: keypoints, video or both")
+    from vismpc.methods.video.tracking import TRACKERS
+
+    if tracker not in TRACKERS:
+        raise ConfigError(f"unknown tracker {tracker!r}: choose one of {', '.join(TRACKERS)}")
     out.mkdir(parents=True, exist_ok=True)
     shutil.rmtree(out / "dataset.zarr", ignore_errors=True)  # the demo's own scratch data: always fresh
     store = run_collect("top-down", out / "dataset.zarr", episodes, 40, workers, seed)
