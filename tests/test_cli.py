@@ -38,6 +38,10 @@ def small_dataset(tmp_path_factory):
     (["frobnicate"], "No such command"),
     (["plan", "--start-pixel", "3"], "'3' is not row,col"),
     (["plan", "--start-pixel", "100,3"], "pixels must lie in the 64x64 image"),
+    (["plan", "--tracker", "psychic"], "unknown tracker 'psychic'"),
+    (["plan", "--tracker", "registration", "--registration", "/definitely/missing"], "no such checkpoint folder"),
+    (["plan", "--goal-image", "/definitely/missing.png"], "no such file"),
+    (["demo", "--tracker", "psychic"], "unknown tracker 'psychic'"),
     (["plan", "--model", "/definitely/missing"], "no such checkpoint"),
     (["evaluate", "--suite", "nope"], "unknown suite 'nope'"),
     (["evaluate", "--task", "mugs"], "unknown task 'mugs'"),
@@ -98,3 +102,14 @@ def test_help_everywhere(monkeypatch, capsys):
                  ["plan", "--help"]):
         code, out, _ = run_cli(monkeypatch, capsys, *args)
         assert code == 0 and "Usage" in out
+
+
+def test_a_goal_image_of_the_wrong_size_or_kind_is_one_line(monkeypatch, capsys, tmp_path):
+    import imageio.v3 as iio
+    import numpy as np
+
+    iio.imwrite(tmp_path / "small.png", np.zeros((32, 32, 3), np.uint8))
+    (tmp_path / "text.png").write_text("not an image")
+    for name, message in (("small.png", "must be a 64x64 RGB image"), ("text.png", "not a readable image")):
+        code, _, err = run_cli(monkeypatch, capsys, "plan", "--goal-image", str(tmp_path / name))
+        assert code != 0 and message in err and "Traceback" not in err, err
