@@ -30,7 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
-from vismpc.evaluate.video_push import QUICK, SUITE_PLANS, PlanSettings, run_jobs, suite_jobs
+from vismpc.evaluate.video_push import QUICK, SUITE_PLANS, JobCache, PlanSettings, job_key, run_jobs, suite_jobs
 from vismpc.viz import write_gif
 
 MODES = {"quick": QUICK, "full": PlanSettings()}
@@ -90,7 +90,12 @@ def markdown(res: dict) -> str:
              f"{res['settings']['repeat']} steps. Success: final designated pixel within {SUCCESS_PX:.0f} px of "
              "the goal (the paper's 15 px at 48x64, scaled by image width to our 64x64; ~1 px/cm here). "
              "Distances from projected ground truth; unseen seeds (held-out shapes and colours).", ""]
+    if res.get("partial"):
+        lines += ["**Partial**: written from the cache of a run still in progress; each section covers only the "
+                  "tasks that every row has finished (n below), so the figures will change.", ""]
     for key, title in (("short", "Short pushes (15 cm)"), ("long", "Long pushes (30 cm)")):
+        if key not in res:
+            continue
         sec = res[key]
         lines += [f"## {title}: {sec['n']} tasks, {sec['plans']} MPC steps", "",
                   "| row | success | final dist. (px) | start dist. (px) | started within | tracking error (px) "
@@ -124,6 +129,8 @@ def markdown(res: dict) -> str:
 
 
 def claims(res: dict) -> list[str]:
+    if "long" not in res or "short" not in res:
+        return ["Not tested yet: the long and short sections have no task that every row has finished."]
     long, short = res["long"]["rows"], res["short"]["rows"]
     s = {k: long[k]["success"] for k in long}
     out = [f"Long pushes: registration > MIL > propagation (paper 0.66 / 0.45 / 0.20): "
@@ -135,6 +142,16 @@ def claims(res: dict) -> list[str]:
     out.append(f"Registration close to the oracle on long pushes: {s['registration']:.2f} vs {s['oracle']:.2f} "
                f"(gap {gap:+.2f}).")
     return out
+
+
+def finished_tasks(rows: list[tuple[str, str]], jobs: list[list[tuple]], cache: Path) -> list[list[tuple]]:
+    """The jobs of each section cut to the tasks that every row of it has in the cache."""
+    done = set(JobCache(cache).results)
+    keep = {}
+    for (key, _), row in zip(rows, jobs, strict=True):
+        ok = {i for i, j in enumerate(row) if job_key(j) in done}
+        keep[key] = ok if key not in keep else keep[key] & ok
+    return [[j for i, j in enumerate(row) if i in keep[key]] for (key, _), row in zip(rows, jobs, strict=True)]
 
 
 def registration_quality(path: str) -> dict:
@@ -170,6 +187,8 @@ def main() -> None:
                     "(trying the script; not the benchmark)")
     ap.add_argument("--gifs", default=None, help="folder for a GIF of each row's first long push (real image | "
                     "registration: the real image warped onto the start and the goal image | prediction | heatmaps)")
+    ap.add_argument("--partial", action="store_true", help="run nothing: write the tables from the cache, each "
+                    "section over the tasks that every row has finished (labelled partial)")
     ap.add_argument("--rows", default=None, help="comma-separated subset of the rows to run now (the others are "
                     "read from the cache; e.g. the baselines while R trains)")
     args = ap.parse_args()
@@ -193,16 +212,24 @@ def main() -> None:
     priority = {"long": 0, "short": 1, "curve": 2}
     order = sorted(((priority[key], i, r) for r, ((key, _), row) in enumerate(zip(rows, jobs, strict=True))
                     for i in range(len(row))))
-    flat = run_jobs([jobs[r][i] for _, i, r in order], args.device, args.workers, args.ray_address, cache=cache)
-    by_job = {(r, i): result for (_, i, r), result in zip(order, flat, strict=True)}
-    results = [by_job[(r, i)] for r, row in enumerate(jobs) for i in range(len(row))]
-    res = {"mode": args.mode, "seed": args.seed, "device": args.device, "workers": args.workers,
+    if args.partial:
+        jobs = finished_tasks(rows, jobs, cache)
+        store = JobCache(cache)
+        results = [store.results[job_key(j)] for row in jobs for j in row]
+    else:
+        flat = run_jobs([jobs[r][i] for _, i, r in order], args.device, args.workers, args.ray_address, cache=cache)
+        by_job = {(r, i): result for (_, i, r), result in zip(order, flat, strict=True)}
+        results = [by_job[(r, i)] for r, row in enumerate(jobs) for i in range(len(row))]
+    res = {"mode": args.mode, "partial": args.partial, "seed": args.seed, "device": args.device,
+           "workers": args.workers,
            "wall_s": round(time.perf_counter() - start, 1), "model": args.model, "registration": args.registration,
            "settings": asdict(base), "success_px": SUCCESS_PX, "cache": str(cache)}
     k = 0
     for (key, name), row in zip(rows, jobs, strict=True):
         part, k = results[k:k + len(row)], k + len(row)
-        if args.gifs and key == "long":
+        if not part:
+            continue
+        if args.gifs and key == "long" and not args.partial:
             write_gif(Path(args.gifs) / f"retrying_long0_{name}.gif", part[0].frames, fps=4)
         kind = TABLE[key][0] if key in TABLE else "curve"
         plans = base.plans or SUITE_PLANS[kind]
