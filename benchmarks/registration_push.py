@@ -129,18 +129,22 @@ def markdown(res: dict) -> str:
 
 
 def claims(res: dict) -> list[str]:
-    if "long" not in res or "short" not in res:
-        return ["Not tested yet: the long and short sections have no task that every row has finished."]
-    long, short = res["long"]["rows"], res["short"]["rows"]
+    if "long" not in res:
+        return ["Not tested yet: no long push has been finished by every row."]
+    long = res["long"]["rows"]
     s = {k: long[k]["success"] for k in long}
+    t = {k: long[k]["tracking_error_px"][0] for k in long}
     out = [f"Long pushes: registration > MIL > propagation (paper 0.66 / 0.45 / 0.20): "
            f"{'holds' if s['registration'] > s['mil'] > s['propagation'] else 'does not hold'} here "
-           f"({s['registration']:.2f} / {s['mil']:.2f} / {s['propagation']:.2f}; oracle {s['oracle']:.2f}).",
-           "Short pushes: all comparable (paper 0.83 each): success "
-           + ", ".join(f"{k} {v['success']:.2f}" for k, v in short.items()) + "."]
-    gap = s["oracle"] - s["registration"]
-    out.append(f"Registration close to the oracle on long pushes: {s['registration']:.2f} vs {s['oracle']:.2f} "
-               f"(gap {gap:+.2f}).")
+           f"({s['registration']:.2f} / {s['mil']:.2f} / {s['propagation']:.2f}; oracle {s['oracle']:.2f}; "
+           f"end-of-episode tracking error {t['registration']:.2f} / {t['mil']:.2f} / {t['propagation']:.2f} px).",
+           f"Registration close to the oracle on long pushes: {s['registration']:.2f} vs {s['oracle']:.2f} "
+           f"(gap {s['oracle'] - s['registration']:+.2f})."]
+    if "short" in res:
+        out.append("Short pushes: all comparable (paper 0.83 each): success "
+                   + ", ".join(f"{k} {v['success']:.2f}" for k, v in res["short"]["rows"].items()) + ".")
+    else:
+        out.append("Short pushes: not measured yet.")
     return out
 
 
