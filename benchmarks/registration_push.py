@@ -31,6 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from vismpc.evaluate.video_push import QUICK, SUITE_PLANS, JobCache, PlanSettings, job_key, run_jobs, suite_jobs
+from vismpc.metrics import mean_std
 from vismpc.viz import write_gif
 
 MODES = {"quick": QUICK, "full": PlanSettings()}
@@ -47,10 +48,10 @@ def summarize(results) -> dict:
     final = np.array([r.final_dist_px[0] for r in results])
     start = np.array([r.start_dist_px[0] for r in results])
     track = np.array([r.tracking_error_px[0] for r in results])
-    ms = lambda x: [round(float(np.mean(x)), 3), round(float(np.std(x)), 3)]  # noqa: E731
-    return {"success": round(float(np.mean(final <= SUCCESS_PX)), 3), "final_dist_px": ms(final),
-            "start_dist_px": ms(start), "started_within_threshold": int(np.sum(start <= SUCCESS_PX)),
-            "tracking_error_px": ms(track), "plan_time_s": ms([t for r in results for t in r.plan_times_s]),
+    return {"success": round(float(np.mean(final <= SUCCESS_PX)), 3), "final_dist_px": mean_std(final),
+            "start_dist_px": mean_std(start), "started_within_threshold": int(np.sum(start <= SUCCESS_PX)),
+            "tracking_error_px": mean_std(track),
+            "plan_time_s": mean_std([t for r in results for t in r.plan_times_s]),
             "final": final.round(3).tolist()}
 
 

@@ -1,4 +1,5 @@
-"""Image-quality metrics for video prediction: PSNR and SSIM of images `[...,C,h,w]` -> `[...]`.
+"""Image-quality metrics for video prediction: PSNR and SSIM of images `[...,C,h,w]` -> `[...]`;
+and `mean_std`, how every benchmark reports a set of figures.
 
 Both are pure, differentiable torch functions, batched over any leading dims, and compute in
 float32 (float64 if given float64) whatever the input dtype, so bf16 predictions are scored exactly.
@@ -14,7 +15,7 @@ from torch import Tensor
 
 from vismpc.errors import ConfigError
 
-__all__ = ["SSIM_WINDOW", "psnr", "ssim"]
+__all__ = ["SSIM_WINDOW", "mean_std", "psnr", "ssim"]
 
 SSIM_SIGMA = 1.5
 SSIM_RADIUS = int(3.5 * SSIM_SIGMA + 0.5)  # skimage: truncate=3.5 -> radius 5
@@ -74,3 +75,10 @@ def ssim(pred: Tensor, target: Tensor, data_range: float = 1.0) -> Tensor:
     c1, c2 = (0.01 * data_range) ** 2, (0.03 * data_range) ** 2
     s = ((2 * ux * uy + c1) * (2 * vxy + c2)) / ((ux * ux + uy * uy + c1) * (vx + vy + c2))  # [N*C,h-10,w-10]
     return s.mean((-2, -1)).reshape(*lead, pred.shape[-3]).mean(-1)
+
+
+def mean_std(xs) -> list[float]:
+    """[mean, std] of a set of figures, rounded to 3 decimals (the benchmarks' JSON form)."""
+    import numpy as np
+
+    return [round(float(np.mean(xs)), 3), round(float(np.std(xs)), 3)]

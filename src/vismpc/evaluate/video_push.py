@@ -52,6 +52,7 @@ from vismpc.methods.video.tracking import (
 )
 from vismpc.methods.video.viz import VideoPanels
 from vismpc.methods.video.world import DesignatedPixelPropagation, VideoWorldModel
+from vismpc.metrics import mean_std
 from vismpc.parallel import gpu_share, parallel_imap
 from vismpc.planning import CEMConfig, CEMPlanner
 from vismpc.viz import write_gif
@@ -325,10 +326,6 @@ def nearest_objects(env: TabletopPushEnv, task: Task) -> list[int]:
 
 
 # ---- benchmark suites -------------------------------------------------------------------------
-def _mean_std(xs) -> list[float]:
-    return [round(float(np.mean(xs)), 3), round(float(np.std(xs)), 3)]
-
-
 SAMPLERS = {"pushing": sample_pushing_task, "pushing_short": partial(sample_pushing_task, distance="short"),
             "multi": sample_multi_task,
             # VF Table 3 (retrying): short 15 cm and long 30 cm pushes given by a goal image, and the
@@ -362,11 +359,8 @@ class SuiteRunner:
         torch.manual_seed(settings.seed)
         task = SAMPLERS[kind](self.env, suite_seed(seed, index))
         world = self.worlds[key]
-        return run_task(self.env, task, world, settings, record=record,
-                        tracker=self.tracker(settings, task, world.config.camera))
-
-    def tracker(self, settings: PlanSettings, task: Task, camera: str) -> Tracker | None:
-        return make_tracker(settings, task, self.env, camera, self.device, self.registrations)
+        tracker = make_tracker(settings, task, self.env, world.config.camera, self.device, self.registrations)
+        return run_task(self.env, task, world, settings, record=record, tracker=tracker)
 
 
 def make_tracker(settings: PlanSettings, task: Task, env: TabletopPushEnv, camera: str, device="cpu",
@@ -496,13 +490,13 @@ def summarize_suite(kind: str, results: Sequence[TaskResult]) -> dict:
     final = np.array([r.final_dist_px for r in results])
     times = [t for r in results for t in r.plan_times_s]
     track = np.array([r.tracking_error_px for r in results])
-    out = {"plan_time_s": _mean_std(times),
-           "tracking_error_px": [_mean_std(track[:, p]) for p in range(track.shape[1])],
+    out = {"plan_time_s": mean_std(times),
+           "tracking_error_px": [mean_std(track[:, p]) for p in range(track.shape[1])],
            "tasks": [{"start": r.start_dist_px, "final": r.final_dist_px, "tracking_error": r.tracking_error_px}
                      for r in results]}
     if kind.startswith("pushing"):
-        out.update(start_dist_px=_mean_std(np.array([r.start_dist_px for r in results])[:, 0]),
-                   final_dist_px=_mean_std(final[:, 0]), improvement_px=_mean_std(imp[:, 0]))
+        out.update(start_dist_px=mean_std(np.array([r.start_dist_px for r in results])[:, 0]),
+                   final_dist_px=mean_std(final[:, 0]), improvement_px=mean_std(imp[:, 0]))
     else:
-        out.update(moved_improvement_px=_mean_std(imp[:, 0]), stationary_improvement_px=_mean_std(imp[:, 1]))
+        out.update(moved_improvement_px=mean_std(imp[:, 0]), stationary_improvement_px=mean_std(imp[:, 1]))
     return out

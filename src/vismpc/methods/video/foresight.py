@@ -20,6 +20,7 @@ import numpy as np
 import torch
 
 from vismpc.envs.cameras import project
+from vismpc.metrics import mean_std
 from vismpc.nn.warp import expected_position, point_distribution
 
 STEPS = (5, 10, 15)
@@ -111,8 +112,8 @@ def foresight_error(model, data, windows: ForesightWindows, device, chunk: int =
     for name in CLASSES:
         sel = labels == name if len(labels) else np.zeros(0, bool)
         if sel.any():
-            out[name] = {"n": int(sel.sum()), **{f"step{t}_px": _mean_std(err[sel, t - 1]) for t in STEPS},
-                         **{f"no_motion_step{t}_px": _mean_std(still[sel, t - 1]) for t in STEPS}}
+            out[name] = {"n": int(sel.sum()), **{f"step{t}_px": mean_std(err[sel, t - 1]) for t in STEPS},
+                         **{f"no_motion_step{t}_px": mean_std(still[sel, t - 1]) for t in STEPS}}
     return out
 
 
@@ -129,10 +130,6 @@ def checkpoint_foresight(path, device="cpu", per_class: int = 32, seed: int = 0)
     data = VideoSequences(dataset, model.config)
     windows = ForesightWindows(data, dataset, model.config.camera, model.config.context, per_class, seed)
     return foresight_error(model, data, windows, device)
-
-
-def _mean_std(x: np.ndarray) -> list[float]:
-    return [round(float(np.mean(x)), 3), round(float(np.std(x)), 3)]
 
 
 def describe_foresight(metrics: dict | None) -> str:

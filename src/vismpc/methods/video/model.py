@@ -280,13 +280,9 @@ class VideoSequences:
         self.images = resize_images(torch.from_numpy(rgb), config.height, config.width)  # [N,3,h,w] uint8
         self.actions = torch.from_numpy(np.asarray(store.array("action"), dtype=np.float32))
         self.robot = torch.from_numpy(np.asarray(store.array("robot"), dtype=np.float32))
-        ends = np.asarray(store.episode_ends)
-        starts = np.concatenate([[0], ends[:-1]])
-        n_val = max(1, int(round(config.val_fraction * len(ends)))) if len(ends) > 1 else 0
-        split = len(ends) - n_val
-        self.val_bounds = (starts[split:], ends[split:]) if n_val else (starts, ends)  # held-out episodes
-        self.train = self._windows(starts[:split], ends[:split])
-        self.val = self._windows(starts[split:], ends[split:]) if n_val else self.train
+        train, self.val_bounds = split_episodes(store.episode_ends, config.val_fraction)  # held-out episodes
+        self.train = self._windows(*train)
+        self.val = self._windows(*self.val_bounds) if self.val_bounds is not train else self.train
         if len(self.train) == 0:
             raise DatasetError(f"{dataset_path}: no episode has {self.length} frames for context + horizon")
 
@@ -300,6 +296,19 @@ class VideoSequences:
         idx = torch.from_numpy(starts)[:, None] + torch.arange(length or self.length)
         return {"images": to_float_images(self.images[idx], device, channels_last=False),
                 "actions": self.actions[idx[:, :-1]].to(device), "robot": self.robot[idx].to(device)}
+
+
+def split_episodes(episode_ends, val_fraction: float) -> tuple[tuple[np.ndarray, np.ndarray], ...]:
+    """(train, held-out) episode bounds `(starts [E], ends [E])` from a store's `episode_ends`: the
+    last `val_fraction` of the episodes (at least one) are held out; a one-episode store holds out
+    nothing and returns its bounds as both (the same object)."""
+    ends = np.asarray(episode_ends)
+    starts = np.concatenate([[0], ends[:-1]])
+    if len(ends) <= 1:
+        both = (starts, ends)
+        return both, both
+    split = len(ends) - max(1, int(round(val_fraction * len(ends))))
+    return (starts[:split], ends[:split]), (starts[split:], ends[split:])
 
 
 def resize_images(rgb: Tensor, height: int, width: int) -> Tensor:

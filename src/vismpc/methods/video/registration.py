@@ -189,7 +189,7 @@ class FramePairs:
 
     def __init__(self, dataset_path: str | Path, config: RegistrationConfig):
         from vismpc.data.store import EpisodeStore
-        from vismpc.methods.video.model import resize_images
+        from vismpc.methods.video.model import resize_images, split_episodes
 
         store = EpisodeStore.open(dataset_path)
         if config.camera not in store.camera_names:
@@ -200,12 +200,7 @@ class FramePairs:
         h, w = (config.height, config.width) if config.height else rgb.shape[1:3]
         self.size = (int(h), int(w))
         self.images = resize_images(rgb, *self.size)
-        ends = np.asarray(store.episode_ends)
-        starts = np.concatenate([[0], ends[:-1]])
-        n_val = max(1, int(round(config.val_fraction * len(ends)))) if len(ends) > 1 else 0
-        split = len(ends) - n_val
-        self.train = (starts[:split], ends[:split])
-        self.val = (starts[split:], ends[split:]) if n_val else self.train
+        self.train, self.val = split_episodes(store.episode_ends, config.val_fraction)
         if not len(self.train[0]) or int((self.train[1] - self.train[0]).max()) < 2:
             raise DatasetError(f"{dataset_path}: registration needs episodes of at least two frames")
         self.points = None  # [N,O,2] true projected object points, where the dataset has them

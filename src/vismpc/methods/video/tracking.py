@@ -24,6 +24,7 @@ All pixel coordinates are (row, col) in the observation image of the world model
 
 from __future__ import annotations
 
+from abc import ABC, abstractmethod
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -41,13 +42,12 @@ TRACKERS = ("propagation", "registration", "mil", "oracle")
 class Located:
     """Where the designated pixels are now: `points [N,2]` the sources of the designated
     distributions, `goals [N,2]` their goal pixels, `weights [N]` their cost weights (λ x the
-    user's), `owner [N]` the designated pixel of each source, `estimate [P,2]` each designated
-    pixel's best estimate (its sources' λ-weighted mean) and `lam [N]` (eq. 10; 1 for one source)."""
+    user's), `estimate [P,2]` each designated pixel's best estimate (its sources' λ-weighted mean)
+    and `lam [N]` (eq. 10; 1 for one source). Sources are source-major: N = S x P."""
 
     points: np.ndarray
     goals: np.ndarray
     weights: np.ndarray
-    owner: np.ndarray
     estimate: np.ndarray
     lam: np.ndarray
 
@@ -56,12 +56,12 @@ def single_source(points: np.ndarray, goals: np.ndarray, weights: np.ndarray) ->
     """One source per designated pixel (trackers that give one position each)."""
     p = len(points)
     return Located(np.asarray(points, float), np.asarray(goals, float), np.asarray(weights, float),
-                   np.arange(p), np.asarray(points, float), np.ones(p))
+                   np.asarray(points, float), np.ones(p))
 
 
-class Tracker:
+class Tracker(ABC):
     """`start` with the first observation and the task, `step` after every real step, `locate`
-    before every plan."""
+    before every plan (each tracker defines it)."""
 
     name = "tracker"
 
@@ -74,8 +74,9 @@ class Tracker:
     def step(self, obs: dict, info: dict) -> None:
         self.obs, self.info = obs, info
 
+    @abstractmethod
     def locate(self) -> Located:
-        raise NotImplementedError
+        """Where the designated pixels are in the latest observation."""
 
 
 class RegistrationTracker(Tracker):
@@ -99,10 +100,9 @@ class RegistrationTracker(Tracker):
             errs.append(goal_err)
         lam = registration_weights(torch.stack(errs, 1)).numpy()  # [P,S] eq. 10 over each pixel's sources
         pts = np.concatenate(sources)  # [S*P,2], source-major
-        s, p = lam.shape[1], len(self.designated)
         estimate = np.einsum("ps,spk->pk", lam, np.stack(sources))
-        return Located(pts, np.tile(self.goals, (s, 1)), (lam.T * self.weights).reshape(-1),
-                       np.tile(np.arange(p), s), estimate, lam.T.reshape(-1))
+        return Located(pts, np.tile(self.goals, (lam.shape[1], 1)), (lam.T * self.weights).reshape(-1), estimate,
+                       lam.T.reshape(-1))
 
     def start(self, obs, info, designated, goals, weights, goal_obs=None) -> None:
         super().start(obs, info, designated, goals, weights, goal_obs)
@@ -221,4 +221,4 @@ class Relocalisation(Hook):
         self._apply()
 
     def on_end(self, record) -> None:
-        self.final = self.tracker.locate().estimate
+        self.final = self.located.estimate  # located after the last executed block (on_executed)
