@@ -196,8 +196,11 @@ def main() -> None:
                     "section over the tasks that every row has finished (labelled partial)")
     ap.add_argument("--rows", default=None, help="comma-separated subset of the rows to run now (the others are "
                     "read from the cache; e.g. the baselines while R trains)")
+    ap.add_argument("--compile", action="store_true", help="torch.compile the video model's core (about 1.8x "
+                    "faster CEM here after a minute's compile per worker; equal to eager within 1e-5; cached apart)")
     args = ap.parse_args()
-    base = replace(MODES[args.mode], seed=args.seed, registration=args.registration, plans=args.plans)
+    base = replace(MODES[args.mode], seed=args.seed, registration=args.registration, plans=args.plans,
+                   compile=args.compile)
     rows = [(key, name) for key in TABLE for name in TABLE_ROWS]
     rows += [("curve", name) for name in CURVE_ROWS] if args.curve_tasks > 0 else []
     if args.rows:

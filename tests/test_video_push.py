@@ -1,5 +1,7 @@
 """Benchmark task sampling and a tiny end-to-end closed-loop plan with the video world model."""
 
+import copy
+
 import numpy as np
 import pytest
 import torch
@@ -97,6 +99,22 @@ def test_a_run_is_reproducible_and_starts_from_the_task_state(env):
     assert runs[0].final_dist_px == runs[1].final_dist_px and runs[0].tracking_error_px == runs[1].tracking_error_px
     env.set_state(task.state)
     assert np.allclose(runs[0].start_dist_px, np.linalg.norm(task.tracked_pixels(env) - task.goals, axis=1))
+
+
+def test_a_compiled_world_model_predicts_what_the_eager_one_does():
+    torch.manual_seed(0)
+    model = VideoPredictor(VideoConfig(model="sna", height=16, width=16, channels=(4, 8), context=2))
+    eager, compiled = VideoWorldModel(model, repeat=2), VideoWorldModel(copy.deepcopy(model), repeat=2, compile=True)
+    rgb = np.random.default_rng(0).integers(0, 255, (64, 64, 3), dtype=np.uint8)
+    obs = [{"rgb": {model.config.camera: rgb}, "robot": np.zeros(4, np.float32)}] * 2
+    actions = torch.rand(8, 3, 2) - 0.5
+    preds = []
+    for world in (eager, compiled):
+        world.set_designated([[20.0, 30.0]])
+        preds.append(world.rollout(world.observe(obs), actions))
+    assert torch.allclose(preds[0].images, preds[1].images, atol=1e-4)
+    assert torch.allclose(preds[0].pixel_dists, preds[1].pixel_dists, atol=1e-5)
+    assert not torch.equal(preds[0].images[0], preds[0].images[1])  # the actions matter
 
 
 def test_planning_a_clicked_task_rejects_pixels_outside_the_image(tmp_path):

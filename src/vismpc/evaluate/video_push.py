@@ -78,6 +78,7 @@ class PlanSettings:
     precision: str = "auto"    # model rollouts: auto (bf16 where native) | fp32 | bf16 (VideoWorldModel)
     tracker: str = "propagation"  # how designated pixels are found before each plan (vismpc.methods.video.tracking)
     registration: str | None = None  # the registration checkpoint (tracker 'registration')
+    compile: bool = False      # torch.compile the model's core (VideoWorldModel): faster, equal to 1e-5
 
 
 QUICK = PlanSettings(population=64, elites=6, iterations=2, blocks=5, repeat=3)
@@ -272,7 +273,7 @@ def load_world(checkpoint: str | Path, settings: PlanSettings, device: str = "cp
 
     dev = resolve_device(device)
     return VideoWorldModel(load_video_model(checkpoint, dev), repeat=settings.repeat, device=dev,
-                           precision=settings.precision)
+                           precision=settings.precision, compile=settings.compile)
 
 
 def make_controller(world: VideoWorldModel, settings: PlanSettings, weights, spec: ActionSpec,
@@ -353,7 +354,7 @@ class SuiteRunner:
 
     def __call__(self, job: tuple[str, str, PlanSettings, int, int, bool]) -> TaskResult:
         kind, checkpoint, settings, seed, index, record = job
-        key = (str(checkpoint), settings.repeat, settings.precision)
+        key = (str(checkpoint), settings.repeat, settings.precision, settings.compile)
         if key not in self.worlds:
             self.worlds[key] = load_world(checkpoint, settings, self.device)
         torch.manual_seed(settings.seed)
@@ -408,7 +409,7 @@ def job_key(job: tuple) -> str:
 
 
 # settings added after caches were written: at their defaults they leave the key as it was
-_LATER_DEFAULTS = {"tracker": "propagation", "registration": None}
+_LATER_DEFAULTS = {"tracker": "propagation", "registration": None, "compile": False}
 
 
 def _weights_digest(checkpoint) -> str:

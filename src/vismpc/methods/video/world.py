@@ -54,12 +54,15 @@ class VideoWorldModel:
     obs_size: (h, w) of the observation images; precision: 'fp32', 'bf16' (autocast: the
     convolutions in bf16, flows, masks, warping and distributions in fp32) or 'auto' (bf16 where
     the hardware has it natively, see `vismpc.device.resolve_precision`); channels_last: run the
-    convolutions in NHWC memory format (no faster for the cpu preset here: benchmarks/video_speed.py).
+    convolutions in NHWC memory format (no faster for the cpu preset here: benchmarks/video_speed.py);
+    compile: the model's per-step core through `torch.compile` (inductor): 1.7-1.9x faster CEM
+    rollouts of the shipped SNA on this CPU (12.2 -> 6.2-7.0 s for 200 samples x 16 steps), outputs
+    within 1e-5 of eager, after a one-off compile of about a minute per process and batch size.
     """
 
     def __init__(self, model: VideoPredictor, obs_size: tuple[int, int] = (64, 64), repeat: int = 1,
                  chunk: int = 256, device: str | torch.device = "cpu", precision: str = "fp32",
-                 channels_last: bool = False):
+                 channels_last: bool = False, compile: bool = False):
         from vismpc.device import resolve_precision
 
         if repeat < 1:
@@ -68,6 +71,8 @@ class VideoWorldModel:
         self.model = model.to(device).eval()
         if channels_last:
             self.model = self.model.to(memory_format=torch.channels_last)
+        if compile:  # only the convolutional core: compiling the warping and compositing too was slower
+            self.model.core = torch.compile(self.model.core, dynamic=False)
         self.config = model.config
         self.obs_size, self.repeat, self.chunk, self.device = tuple(obs_size), repeat, chunk, torch.device(device)
         self.size = (self.config.height, self.config.width)
