@@ -28,7 +28,16 @@ from pathlib import Path
 
 import torch
 
-from vismpc.evaluate.video_push import QUICK, SUITE_PLANS, JobCache, PlanSettings, run_jobs, suite_jobs, summarize_suite
+from vismpc.evaluate.video_push import (
+    QUICK,
+    SUITE_PLANS,
+    JobCache,
+    PlanSettings,
+    job_key,
+    run_jobs,
+    suite_jobs,
+    summarize_suite,
+)
 from vismpc.methods.video.foresight import checkpoint_foresight
 from vismpc.methods.video.model import load_video_model
 from vismpc.train import describe_training
@@ -173,10 +182,11 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     start = time.perf_counter()
     cache = Path(args.cache or f"{args.out}.jobs.jsonl")
-    cached = len(JobCache(cache).results)
+    flat = [j for row in jobs for j in row]
+    cached = len({job_key(j) for j in flat} & JobCache(cache).results.keys())
     if cached:
-        print(f"resuming: {cached} finished configurations in {cache}")
-    results = run_jobs([j for row in jobs for j in row], args.device, args.workers, args.ray_address, cache=cache)
+        print(f"resuming: {cached} of {len(flat)} configurations already finished in {cache}")
+    results = run_jobs(flat, args.device, args.workers, args.ray_address, cache=cache)
     done, k = [], 0
     for (kind, name, *_), row in zip(rows, jobs, strict=True):
         part, k = results[k:k + len(row)], k + len(row)
