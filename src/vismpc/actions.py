@@ -58,14 +58,19 @@ class ActionSpec:
 
     @classmethod
     def from_space(cls, space) -> ActionSpec:
-        """Spec of a gymnasium `Box` (continuous) or `Discrete` (values 0..n-1, one dim) space."""
+        """Spec of a gymnasium `Box` (continuous), `Discrete` (values start..start+n-1, one dim) or a
+        `Tuple` of them, flattened in order (e.g. the gripper's (Box [3], Discrete(2)) -> 3 continuous
+        dims and one discrete, as the env's step takes it flat)."""
         import gymnasium
 
         if isinstance(space, gymnasium.spaces.Box):
             return cls.box(space.low.reshape(-1).tolist(), space.high.reshape(-1).tolist())
         if isinstance(space, gymnasium.spaces.Discrete):
             return cls((Discrete(tuple(float(space.start + i) for i in range(space.n))),))
-        raise ConfigError(f"cannot plan over a {type(space).__name__} action space; use Box or Discrete")
+        if isinstance(space, gymnasium.spaces.Tuple):
+            return cls(tuple(d for part in space.spaces for d in cls.from_space(part).dims))
+        raise ConfigError(f"cannot plan over a {type(space).__name__} action space; use Box, Discrete or a "
+                          f"Tuple of them")
 
     @property
     def size(self) -> int:

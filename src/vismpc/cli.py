@@ -60,11 +60,15 @@ def collect(
     ray_address: Annotated[str | None, typer.Option(help="Connect to this Ray cluster instead of a local one.")] = None,
     set_: Annotated[list[str] | None, typer.Option("--set", help="Env option override key=value, e.g. "
                                                                  "height=32.")] = None,
+    grasp_reflex: Annotated[bool | None, typer.Option(
+        "--grasp-reflex/--no-grasp-reflex", help="Gripper envs (grasp): the gripper closes by itself when its "
+        "fingertips come near the table (VF §7; default on). Without it, the close command is random.")] = None,
 ) -> None:
     """Collect random-policy episodes into a crash-safe dataset (re-run the same command to resume)."""
     from vismpc.data.collect import collect as run_collect
 
-    store = run_collect(env, out, episodes, length, workers, seed, ray_address, _parse_overrides(set_))
+    store = run_collect(env, out, episodes, length, workers, seed, ray_address, _parse_overrides(set_),
+                        grasp_reflex=grasp_reflex)
     _print_info(store.info())
 
 
@@ -74,6 +78,8 @@ def _print_info(info: dict) -> None:
                f"steps     {info['steps']} ({info['episode_length']} per episode)\ncameras   {cams}\n"
                f"arrays    " + ", ".join(f"{k} {v}" for k, v in info["arrays"].items()) + "\n"
                f"object moves in {100 * info['object_motion_fraction']:.1f}% of steps\n"
+               + (f"grasps    an object is lifted in {100 * info['grasp_episode_fraction']:.1f}% of episodes\n"
+                  if "grasp_episode_fraction" in info else "") +
                f"disk      {info['disk_mb']} MB")
 
 

@@ -16,12 +16,14 @@ import numpy as np
 
 from vismpc.data.store import EpisodeStore
 from vismpc.envs import TabletopPushEnv, make_env
-from vismpc.envs.policy import RandomPushConfig, RandomPushPolicy
+from vismpc.envs.policy import RandomGraspConfig, RandomPushConfig, RandomPushPolicy, random_policy
 from vismpc.envs.tabletop import variant_config
 from vismpc.errors import ConfigError, DatasetError
 from vismpc.parallel import parallel_imap
 
 DEFAULT_POLICY = RandomPushConfig()
+PolicyConfig = RandomPushConfig | RandomGraspConfig
+__all__ = ["RandomGraspConfig", "RandomPushConfig", "RandomPushPolicy", "collect", "collect_episode"]
 
 
 def episode_seed(seed: int, index: int) -> int:
@@ -30,12 +32,13 @@ def episode_seed(seed: int, index: int) -> int:
 
 
 def collect_episode(env: TabletopPushEnv, seed: int, length: int,
-                    policy: RandomPushConfig = DEFAULT_POLICY) -> dict[str, np.ndarray]:
-    """One episode of `length` frames; returns the store's arrays, each [length,...]."""
+                    policy: PolicyConfig | None = None) -> dict[str, np.ndarray]:
+    """One episode of `length` frames; returns the store's arrays, each [length,...]. policy: the
+    scripted policy's config for the env's robot (None: its defaults; the grasp reflex on)."""
     if length < 2:
         raise ConfigError(f"episode length must be at least 2 frames, got {length}")
     obs, info = env.reset(seed=seed)
-    pol = RandomPushPolicy(policy, np.random.default_rng(seed))
+    pol = random_policy(env, policy, np.random.default_rng(seed))
     frames: dict[str, list] = {}
 
     def record(o, i, action):
@@ -47,13 +50,15 @@ def collect_episode(env: TabletopPushEnv, seed: int, length: int,
         frames.setdefault("object_pose", []).append(i["object_pose"].astype(np.float32))
         frames.setdefault("object_points", []).append(i["object_points"].astype(np.float32))
         frames.setdefault("object_contacts", []).append(i["object_contacts"])
+        if "object_lifted" in i:
+            frames.setdefault("object_lifted", []).append(i["object_lifted"].astype(np.uint8))
         frames.setdefault("action", []).append(action)
 
     for _ in range(length - 1):
         action = pol.act(env)
         record(obs, info, action)
         obs, _, _, _, info = env.step(action)
-    record(obs, info, np.zeros(2, dtype=np.float32))
+    record(obs, info, np.zeros_like(action))
     return {k: np.stack(v) for k, v in frames.items()}
 
 
@@ -65,7 +70,7 @@ class CollectSettings:
     length: int
     seed: int
     env_overrides: tuple[tuple[str, object], ...] = ()
-    policy: RandomPushConfig = RandomPushConfig()
+    policy: PolicyConfig = RandomPushConfig()
 
     def to_attrs(self) -> dict:
         return {"env": self.env, "collection": {"length": self.length, "seed": self.seed,
@@ -87,8 +92,9 @@ def _open_or_create(out: Path, settings: CollectSettings) -> EpisodeStore:
     try:
         env.reset(seed=settings.seed)
         store = EpisodeStore.create(
-            out, cameras=env.camera_params(), action_dim=2, robot_dim=4, n_objects=len(env.objects),
-            depth=config.depth, episode_length=settings.length, attrs={**attrs, "env_config": config.to_dict()})
+            out, cameras=env.camera_params(), action_dim=4 if env.gripper else 2, robot_dim=env.robot_dim,
+            n_objects=len(env.objects), depth=config.depth, episode_length=settings.length, grasp=env.gripper,
+            attrs={**attrs, "env_config": config.to_dict()})
     finally:
         env.close()
     return store
@@ -116,16 +122,26 @@ class EpisodeWorker:
 
 
 def collect(env: str, out: str | Path, episodes: int, length: int = 40, workers: int = 1, seed: int = 0,
-            ray_address: str | None = None, env_overrides: dict | None = None, progress: bool = True) -> EpisodeStore:
+            ray_address: str | None = None, env_overrides: dict | None = None, progress: bool = True,
+            grasp_reflex: bool | None = None) -> EpisodeStore:
     """Collects random-policy episodes into `out`, resuming an interrupted run of the same settings.
+
+    grasp_reflex: for a gripper env, whether the gripper closes by itself near the table (§7;
+    None: on); an error for a pusher env.
 
     Finishes with exactly `episodes` episodes, none duplicated: episode i always has the seed
     `episode_seed(seed, i)`, whichever worker collects it.
     """
     if episodes < 1 or length < 2 or workers < 1:
         raise ConfigError(f"need episodes >= 1, length >= 2, workers >= 1 (got {episodes}, {length}, {workers})")
-    variant_config(env, **(env_overrides or {}))  # fails fast on an unknown env or option
-    settings = CollectSettings(env, length, seed, tuple(sorted((env_overrides or {}).items())))
+    config = variant_config(env, **(env_overrides or {}))  # fails fast on an unknown env or option
+    if config.robot == "gripper":
+        policy = RandomGraspConfig(reflex=True if grasp_reflex is None else grasp_reflex)
+    elif grasp_reflex is not None:
+        raise ConfigError(f"env {env!r} has a pusher, not a gripper: the grasp reflex does not apply")
+    else:
+        policy = RandomPushConfig()
+    settings = CollectSettings(env, length, seed, tuple(sorted((env_overrides or {}).items())), policy)
     out = Path(out)
     store = _open_or_create(out, settings)
     if store.n_episodes > episodes:

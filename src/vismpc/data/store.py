@@ -9,6 +9,8 @@ Layout (N steps in all, E episodes, O objects):
   data/object_points     [N,O,4,3] float32, ground-truth world points on each object: evaluation only
   data/object_contacts   [N,O,2]   uint8, ground truth: object touches (the pusher, another object);
                                    evaluation only, absent from datasets collected before it existed
+  data/object_lifted     [N,O]     uint8, ground truth, gripper scenes only: the object is off the
+                                   table and held by both fingers (a grasp); evaluation only
   meta/episode_ends      [E]       int64, exclusive end step of each episode
   meta/episode_seeds     [E]       int64, seed each episode was collected with
 Root attributes: schema version, env config, camera parameters, collection settings.
@@ -33,7 +35,7 @@ from vismpc.errors import DatasetError
 
 SCHEMA_VERSION = 1
 STORE_KIND = "vismpc-episodes"
-GROUND_TRUTH_KEYS = ("object_pose", "object_points", "object_contacts")
+GROUND_TRUTH_KEYS = ("object_pose", "object_points", "object_contacts", "object_lifted")
 _UNCOMMITTED = -1  # fill value of meta arrays: a slot whose write never finished
 
 
@@ -53,7 +55,7 @@ def _ensure_capacity(arr: zarr.Array, rows: int) -> None:
 
 
 def _array_specs(cameras: list[dict], action_dim: int, robot_dim: int, n_objects: int,
-                 depth: bool) -> dict[str, tuple[tuple[int, ...], str]]:
+                 depth: bool, grasp: bool = False) -> dict[str, tuple[tuple[int, ...], str]]:
     """Per-step array name -> (shape of one step, dtype)."""
     specs = {}
     for cam in cameras:
@@ -65,6 +67,8 @@ def _array_specs(cameras: list[dict], action_dim: int, robot_dim: int, n_objects
     specs["object_pose"] = ((n_objects, 7), "float32")
     specs["object_points"] = ((n_objects, 4, 3), "float32")
     specs["object_contacts"] = ((n_objects, 2), "uint8")
+    if grasp:
+        specs["object_lifted"] = ((n_objects,), "uint8")
     return specs
 
 
@@ -90,7 +94,7 @@ class EpisodeStore:
     # ---- construction ------------------------------------------------------------------------
     @classmethod
     def create(cls, path: str | Path, *, cameras: list[dict], action_dim: int, robot_dim: int, n_objects: int,
-               depth: bool, episode_length: int, attrs: dict) -> EpisodeStore:
+               depth: bool, episode_length: int, attrs: dict, grasp: bool = False) -> EpisodeStore:
         """A new, empty store; `attrs` (JSON-able: env config, collection settings) is kept with it.
 
         Built in a hidden sibling folder and renamed into place, so `path` never holds a half-made store
@@ -98,7 +102,7 @@ class EpisodeStore:
         path = Path(path)
         if path.exists():
             raise DatasetError(f"{path}: already exists; open it to append or choose another path")
-        specs = _array_specs(cameras, action_dim, robot_dim, n_objects, depth)
+        specs = _array_specs(cameras, action_dim, robot_dim, n_objects, depth, grasp)
         building = path.with_name(f".{path.name}.creating-{os.getpid()}")
         shutil.rmtree(building, ignore_errors=True)
         group = zarr.open_group(str(building), mode="w-", zarr_format=3)
@@ -109,7 +113,8 @@ class EpisodeStore:
             group.create_array(f"meta/{name}", shape=(0,), chunks=(4096,), dtype="int64", fill_value=_UNCOMMITTED)
         group.attrs.update({"schema_version": SCHEMA_VERSION, "kind": STORE_KIND, "cameras": cameras,
                             "arrays": {k: [list(s), d] for k, (s, d) in specs.items()},
-                            "episode_length": episode_length, "ground_truth_keys": list(GROUND_TRUTH_KEYS),
+                            "episode_length": episode_length,
+                            "ground_truth_keys": [k for k in GROUND_TRUTH_KEYS if k in specs],
                             **json.loads(json.dumps(attrs))})
         try:
             os.rename(building, path)
@@ -282,6 +287,13 @@ class EpisodeStore:
             total += len(p) - 1
         return moved / total if total else 0.0
 
+    def grasp_episode_fraction(self) -> float:
+        """Fraction of episodes in which an object was lifted while held (gripper datasets; the
+        paper's is about 20% with the reflex, §7)."""
+        lifted = self.array("object_lifted")
+        hits = [bool(lifted[self.episode_slice(k)].any()) for k in range(self.n_episodes)]
+        return float(np.mean(hits)) if hits else 0.0
+
     def info(self) -> dict:
         """A JSON-able summary: episodes, steps, cameras, sizes, object-motion fraction."""
         size = sum(f.stat().st_size for f in self.path.rglob("*") if f.is_file())
@@ -291,4 +303,6 @@ class EpisodeStore:
                 "arrays": {k: [*s] for k, (s, _) in self.specs.items()},
                 "episode_length": self.attrs.get("episode_length"),
                 "object_motion_fraction": round(self.object_motion_fraction(), 4),
+                **({"grasp_episode_fraction": round(self.grasp_episode_fraction(), 4)}
+                   if "object_lifted" in self.specs else {}),
                 "disk_mb": round(size / 2**20, 2)}

@@ -126,3 +126,20 @@ def random_distractor(rng: np.random.Generator, name: str) -> ObjectSpec:
     """A small random cube-like box in a random colour."""
     half = tuple(rng.uniform(0.015, 0.025, size=3))
     return ObjectSpec(name, (BoxPart(half),), random_color(rng), mass=0.15)
+
+
+def random_graspable(rng: np.random.Generator, name: str) -> ObjectSpec:
+    """A small light object a two-finger gripper can lift: a cube, a bar or a short L, 2.4-4.4 cm
+    across the narrow side, in a random colour (the grasp scene's objects)."""
+    kind = rng.integers(3)
+    hz = rng.uniform(0.012, 0.02)
+    if kind == 0:  # cube-like
+        h = rng.uniform(0.012, 0.02)
+        parts = (BoxPart((h, h, hz)),)
+    elif kind == 1:  # bar
+        parts = (BoxPart((rng.uniform(0.025, 0.04), rng.uniform(0.012, 0.018), hz)),)
+    else:  # short L: a bar with a stub
+        w, arm = rng.uniform(0.01, 0.014), rng.uniform(0.025, 0.035)
+        stub = rng.uniform(0.012, 0.02)
+        parts = (BoxPart((arm, w, hz), (0.0, -stub / 2, 0.0)), BoxPart((w, stub, hz), (arm - w, w, 0.0)))
+    return ObjectSpec(name, parts, random_color(rng), mass=float(rng.uniform(0.04, 0.08)), friction=1.0)

@@ -7,7 +7,8 @@ import gymnasium as gym
 from vismpc.envs.tabletop import VARIANTS, TabletopPushEnv
 from vismpc.errors import ConfigError
 
-ENV_IDS = {name: "vismpc/" + "".join(p.capitalize() for p in name.split("-")) + "Push-v0" for name in VARIANTS}
+ENV_IDS = {name: "vismpc/" + "".join(p.capitalize() for p in name.split("-"))
+           + ("" if config.robot == "gripper" else "Push") + "-v0" for name, config in VARIANTS.items()}
 
 
 def register_envs() -> None:

@@ -1,7 +1,9 @@
 """The MuJoCo tabletop pushing scene and its Gymnasium environment.
 
 A cylindrical pusher, commanded by an x-y velocity at 10 Hz (dt = 0.1 s), pushes objects on a
-table and is watched by a list of cameras (RGB and depth). Ground truth (object poses, fixed object
+table and is watched by a list of cameras (RGB and depth). The `grasp` variant replaces the pusher
+by a two-finger gripper (x-y-z velocity plus a discrete open/close command, Visual Foresight §7)
+and small light objects it can lift, seen by a front and a side camera. Ground truth (object poses, fixed object
 points, segmentation) is exposed for evaluation and label generation only, never as an observation.
 
 Gymnasium conventions: the env never truncates by itself; `gym.make` wraps it in a TimeLimit of
@@ -26,7 +28,7 @@ import numpy as np
 
 from vismpc.config import from_dict, override, to_dict
 from vismpc.envs.cameras import CameraSpec, camera_params
-from vismpc.envs.objects import ObjectSpec, random_distractor, random_l_shape, sugar_box
+from vismpc.envs.objects import ObjectSpec, random_distractor, random_graspable, random_l_shape, sugar_box
 from vismpc.envs.tasks import is_success, pose_distance, pose_error
 from vismpc.errors import ConfigError
 
@@ -35,12 +37,24 @@ PUSHER_HALF_HEIGHT = 0.03
 SEG_BACKGROUND, SEG_PUSHER, SEG_FIRST_OBJECT = 0, 1, 2  # segmentation labels: object k is k + 2
 RENDER_MODES = ("rgb_array", "depth_array")  # the first camera's RGB [h,w,3] uint8 / depth [h,w] float32 m
 RESET_OPTIONS = ("task", "goal", "goal_pose", "goal_object")
+ROBOTS = ("pusher", "gripper")
+FINGER_OPEN_HALF_GAP = 0.04   # m: each finger's inner face this far from the gripper's axis when open
+FINGER_TRAVEL = 0.036         # m: how far each finger slides in when closed on nothing
+FINGER_LENGTH = 0.05          # m: the gripper's z coordinate is its fingertips' height above the table
+LIFTED_HEIGHT = 0.01          # m: an object this far above its resting height is off the table
 
 
 def top_down_cameras() -> tuple[CameraSpec, ...]:
     """Two cameras straight above the table, rotated 90 degrees from each other about z."""
     return (CameraSpec("top", (0.0, 0.0, 0.72), up=(0.0, 1.0, 0.0)),
             CameraSpec("top_rot90", (0.0, 0.0, 0.72), up=(-1.0, 0.0, 0.0)))
+
+
+def grasp_cameras() -> tuple[CameraSpec, ...]:
+    """A front camera low over the table (30 degrees) and a side camera at 90 degrees to it, so
+    that a point's height and depth are seen apart (3-D tasks, §7)."""
+    look = (0.0, 0.0, 0.04)
+    return (CameraSpec("front", (0.0, -0.4, 0.27), look), CameraSpec("side", (0.4, 0.0, 0.27), look))
 
 
 def angled_cameras() -> tuple[CameraSpec, ...]:
@@ -58,7 +72,7 @@ class EnvConfig:
     width: int = 64
     cameras: tuple[CameraSpec, ...] = field(default_factory=top_down_cameras)
     depth: bool = True
-    objects: str = "box"            # box | box-on-side | l-shape | multi
+    objects: str = "box"            # box | box-on-side | l-shape | multi | graspable
     n_objects: int = 1              # for l-shape / multi: number of L-shaped objects
     n_distractors: int = 0
     max_speed: float = 0.25         # m/s, per axis
@@ -68,6 +82,8 @@ class EnvConfig:
     dt: float = 0.1                 # control period (10 Hz)
     physics_timestep: float = 0.005
     max_episode_steps: int = 40     # the registered TimeLimit (gym.make); the env itself never truncates
+    robot: str = "pusher"           # pusher (x-y velocity) | gripper (x-y-z velocity + open/close)
+    max_height: float = 0.2         # gripper: highest fingertip height above the table, metres
 
     def to_dict(self) -> dict:
         return to_dict(self)
@@ -84,6 +100,8 @@ VARIANTS: dict[str, EnvConfig] = {
     "occlusions": EnvConfig(variant="occlusions", cameras=angled_cameras(), objects="box-on-side"),
     "multi-object": EnvConfig(variant="multi-object", objects="multi", n_objects=2, n_distractors=2),
     "l-shape": EnvConfig(variant="l-shape", objects="l-shape", n_objects=1),
+    "grasp": EnvConfig(variant="grasp", cameras=grasp_cameras(), depth=False, objects="graspable", n_objects=2,
+                       robot="gripper", object_range=0.07, workspace=0.15, max_speed=0.2, max_height=0.15),
 }
 
 
@@ -105,18 +123,20 @@ def sample_objects(config: EnvConfig, rng: np.random.Generator) -> tuple[ObjectS
         objs = [random_l_shape(rng, f"obj{i}") for i in range(config.n_objects)]
     elif config.objects == "multi":
         objs = [sugar_box("obj0")] + [random_l_shape(rng, f"obj{i + 1}") for i in range(config.n_objects)]
+    elif config.objects == "graspable":
+        objs = [random_graspable(rng, f"obj{i}") for i in range(config.n_objects)]
     else:
-        raise ConfigError(f"unknown objects kind {config.objects!r}: box, box-on-side, l-shape or multi")
+        raise ConfigError(f"unknown objects kind {config.objects!r}: box, box-on-side, l-shape, multi or graspable")
     objs += [random_distractor(rng, f"obj{len(objs) + i}") for i in range(config.n_distractors)]
     return tuple(objs)
 
 
 def scene_xml(config: EnvConfig, objects: tuple[ObjectSpec, ...]) -> str:
     """MJCF of the whole scene. Rendering is tuned for speed: no shadows, no multisampling."""
-    ws = config.workspace
     cams = "".join(f'<camera name="{c.name}" pos="{c.pos[0]} {c.pos[1]} {c.pos[2]}" xyaxes="{c.mjcf_xyaxes()}" '
                    f'fovy="{c.fovy_deg}"/>' for c in config.cameras)
     bodies = "".join(o.mjcf((0.0, 0.0, o.height + 0.3 * i), (1.0, 0.0, 0.0, 0.0)) for i, o in enumerate(objects))
+    robot, actuators = (_gripper_mjcf if config.robot == "gripper" else _pusher_mjcf)(config)
     size = max(config.height, config.width, 64)
     return f"""<mujoco model="vismpc_tabletop">
   <option timestep="{config.physics_timestep}" integrator="implicitfast"/>
@@ -126,20 +146,55 @@ def scene_xml(config: EnvConfig, objects: tuple[ObjectSpec, ...]) -> str:
     <light pos="0.3 -0.3 1.5" dir="-0.2 0.2 -1" directional="true" castshadow="false" diffuse="0.4 0.4 0.4"/>
     <geom name="table" type="plane" size="3 3 0.01" rgba="0.45 0.42 0.4 1" contype="1" conaffinity="1"
           friction="0.5 0.005 0.0001"/>
-    <body name="pusher" pos="0 0 {PUSHER_HALF_HEIGHT + 0.004}">
+    {robot}
+    {bodies}
+    {cams}
+  </worldbody>
+  <actuator>{actuators}</actuator>
+</mujoco>"""
+
+
+def _velocity_actuators(config: EnvConfig, joints: str) -> str:
+    s = config.max_speed
+    return "".join(f'<velocity name="v{a}" joint="{config.robot}_{a}" kv="400" ctrlrange="{-s} {s}" ctrllimited="true"/>'
+                   for a in joints)
+
+
+def _pusher_mjcf(config: EnvConfig) -> tuple[str, str]:
+    """The pusher body (slides in x and y, never touches the table) and its velocity actuators."""
+    ws = config.workspace
+    body = f"""<body name="pusher" pos="0 0 {PUSHER_HALF_HEIGHT + 0.004}">
       <joint name="pusher_x" type="slide" axis="1 0 0" range="{-ws} {ws}" limited="true" damping="0.1"/>
       <joint name="pusher_y" type="slide" axis="0 1 0" range="{-ws} {ws}" limited="true" damping="0.1"/>
       <geom name="pusher" type="cylinder" size="{PUSHER_RADIUS} {PUSHER_HALF_HEIGHT}" mass="2"
             rgba="0.15 0.75 0.2 1" contype="2" conaffinity="2" friction="0.2 0.005 0.0001"/>
-    </body>
-    {bodies}
-    {cams}
-  </worldbody>
-  <actuator>
-    <velocity name="vx" joint="pusher_x" kv="400" ctrlrange="{-config.max_speed} {config.max_speed}" ctrllimited="true"/>
-    <velocity name="vy" joint="pusher_y" kv="400" ctrlrange="{-config.max_speed} {config.max_speed}" ctrllimited="true"/>
-  </actuator>
-</mujoco>"""
+    </body>"""
+    return body, _velocity_actuators(config, "xy")
+
+
+def _gripper_mjcf(config: EnvConfig) -> tuple[str, str]:
+    """A two-finger gripper: a palm on x, y, z slides (gravity compensated; z = the fingertips'
+    height above the table) and two fingers on x slides driven by position actuators, plus its
+    actuators (x, y, z velocity; both fingers to open or closed)."""
+    ws, o, t = config.workspace, FINGER_OPEN_HALF_GAP, 0.006  # finger half thickness
+    fl = FINGER_LENGTH / 2
+    finger = ('<body name="finger_{side}" pos="{x} 0 0" gravcomp="1"><joint name="gripper_finger_{side}" type="slide" '
+              'axis="{axis} 0 0" range="0 {FINGER_TRAVEL}" limited="true" damping="2"/><geom name="finger_{side}" '
+              'type="box" size="{t} 0.014 {fl}" pos="0 0 {fl}" mass="0.05" rgba="0.3 0.3 0.34 1" contype="2" '
+              'conaffinity="2" condim="4" friction="1.5 0.02 0.0001"/></body>')
+    fingers = "".join(finger.format(side=side, x=sign * (o + t), axis=-sign, FINGER_TRAVEL=FINGER_TRAVEL, t=t, fl=fl)
+                      for side, sign in (("left", -1), ("right", 1)))
+    body = f"""<body name="gripper" pos="0 0 0" gravcomp="1">
+      <joint name="gripper_x" type="slide" axis="1 0 0" range="{-ws} {ws}" limited="true" damping="0.1"/>
+      <joint name="gripper_y" type="slide" axis="0 1 0" range="{-ws} {ws}" limited="true" damping="0.1"/>
+      <joint name="gripper_z" type="slide" axis="0 0 1" range="0.002 {config.max_height}" limited="true" damping="0.1"/>
+      <geom name="palm" type="box" size="{o + 2 * t} 0.016 0.01" pos="0 0 {FINGER_LENGTH + 0.01}" mass="1"
+            rgba="0.22 0.22 0.26 1" contype="2" conaffinity="2"/>
+      {fingers}
+    </body>"""
+    fingers_act = "".join(f'<position name="finger_{side}" joint="gripper_finger_{side}" kp="300" '
+                          f'ctrlrange="0 {FINGER_TRAVEL}" ctrllimited="true"/>' for side in ("left", "right"))
+    return body, _velocity_actuators(config, "xyz") + fingers_act
 
 
 @dataclass
@@ -165,11 +220,16 @@ def _yaw_quat(yaw: float) -> np.ndarray:
 class TabletopPushEnv(gym.Env):
     """Pushing on a table, observed by cameras.
 
-    Action: pusher x-y velocity [2] in m/s, within [-max_speed, max_speed].
+    Action: pusher x-y velocity [2] in m/s, within [-max_speed, max_speed]; with the gripper
+    (config.robot 'gripper') a Tuple space (x-y-z velocity Box [3], open 0 / close 1 Discrete(2)),
+    also accepted flat as [4] (the close command >= 0.5 closes; `vismpc.actions.ActionSpec.from_space`).
     Observation: {"rgb": {camera: [h,w,3] uint8}, "depth": {camera: [h,w] float32 metres along the
-    optical axis} (if config.depth), "robot": [4] float32 pusher (x, y, vx, vy)}.
+    optical axis} (if config.depth), "robot": float32 pusher (x, y, vx, vy) [4], or gripper (x, y, z,
+    vx, vy, vz, finger gap in m, close command) [8]}.
     Info: "object_pose" [O,7] (x, y, z, qw, qx, qy, qz), "object_points" [O,4,3] world points,
-    "pusher" [2]; ground truth for evaluation and baselines only. With a goal (`set_goal`) also
+    "pusher" [2] (the robot's x, y); with the gripper also "gripper" [3] (x, y, z) and
+    "object_lifted" [O] bool (off the table and held between both fingers); ground truth for
+    evaluation and baselines only. With a goal (`set_goal`) also
     "goal_pose" [7], "goal_object" (its object index), "pose_error" (cm, degrees) and "success" (bool).
     Reward: -pose_distance(*pose_error) with a goal, else 0. Never terminates or truncates by itself.
     render(): per render_mode, the first camera's RGB [h,w,3] uint8 ("rgb_array"), its depth [h,w]
@@ -186,6 +246,8 @@ class TabletopPushEnv(gym.Env):
             raise ConfigError("an env needs at least one camera")
         if self.config.placement not in ("circle", "contact"):
             raise ConfigError(f"unknown placement {self.config.placement!r}: circle or contact")
+        if self.config.robot not in ROBOTS:
+            raise ConfigError(f"unknown robot {self.config.robot!r}: {' or '.join(ROBOTS)}")
         if render_mode is not None and render_mode not in RENDER_MODES:
             raise ConfigError(f"unknown render_mode {render_mode!r}: None, {' or '.join(map(repr, RENDER_MODES))}")
         self.render_mode = render_mode
@@ -194,9 +256,15 @@ class TabletopPushEnv(gym.Env):
         self.camera_names = [c.name for c in self.config.cameras]
         h, w = self.config.height, self.config.width
         s = self.config.max_speed
-        self.action_space = gym.spaces.Box(-s, s, shape=(2,), dtype=np.float32)
+        self.gripper = self.config.robot == "gripper"
+        if self.gripper:
+            self.action_space = gym.spaces.Tuple((gym.spaces.Box(-s, s, shape=(3,), dtype=np.float32),
+                                                  gym.spaces.Discrete(2)))
+        else:
+            self.action_space = gym.spaces.Box(-s, s, shape=(2,), dtype=np.float32)
+        self.robot_dim = 8 if self.gripper else 4
         spaces = {"rgb": gym.spaces.Dict({n: gym.spaces.Box(0, 255, (h, w, 3), np.uint8) for n in self.camera_names}),
-                  "robot": gym.spaces.Box(-10.0, 10.0, (4,), np.float32)}
+                  "robot": gym.spaces.Box(-10.0, 10.0, (self.robot_dim,), np.float32)}
         if self.config.depth:
             spaces["depth"] = gym.spaces.Dict({n: gym.spaces.Box(0.0, 100.0, (h, w), np.float32)
                                                for n in self.camera_names})
@@ -208,6 +276,7 @@ class TabletopPushEnv(gym.Env):
         self._step = 0
         self._goal: np.ndarray | None = None  # [7] goal pose of object self._goal_obj
         self._goal_obj = 0
+        self._close = 0  # the gripper's current open (0) / close (1) command
         self._build(sample_objects(self.config, np.random.default_rng(0)))
 
     # ---- scene -------------------------------------------------------------------------------
@@ -224,7 +293,8 @@ class TabletopPushEnv(gym.Env):
         self._obj_qvel = [self.model.jnt_dofadr[self.model.joint(f"{o.name}_joint").id] for o in objects]
         self._obj_points = [o.points() for o in objects]
         body_label = np.full(self.model.nbody, SEG_BACKGROUND, dtype=np.int16)
-        body_label[self.model.body("pusher").id] = SEG_PUSHER
+        for body in (("gripper", "finger_left", "finger_right") if self.gripper else ("pusher",)):
+            body_label[self.model.body(body).id] = SEG_PUSHER
         for k, o in enumerate(objects):
             body_label[self.model.body(o.name).id] = SEG_FIRST_OBJECT + k
         self._geom_label = body_label[self.model.geom_bodyid]
@@ -269,15 +339,33 @@ class TabletopPushEnv(gym.Env):
         return self._observation(), self._info()
 
     def step(self, action):
-        action = np.asarray(action, dtype=np.float64).reshape(2)
+        action = self._flat_action(action)
         if not np.all(np.isfinite(action)):
             raise ConfigError(f"action must be finite, got {action.tolist()}")
-        self.data.ctrl[:2] = np.clip(action, -self.config.max_speed, self.config.max_speed)
+        n = 3 if self.gripper else 2
+        self.data.ctrl[:n] = np.clip(action[:n], -self.config.max_speed, self.config.max_speed)
+        if self.gripper:
+            self.set_gripper(action[3] >= 0.5)
         mujoco.mj_step(self.model, self.data, nstep=self._n_substeps)
         self._step += 1
         info = self._info()
         reward = -pose_distance(*info["pose_error"]) if self._goal is not None else 0.0
         return self._observation(), reward, False, False, info
+
+    def _flat_action(self, action) -> np.ndarray:
+        """The action as a flat float vector: [2] (pusher) or [4] (gripper; from a (Box, int) tuple too)."""
+        if self.gripper and isinstance(action, tuple | list) and len(action) == 2 and np.size(action[0]) == 3:
+            action = [*np.asarray(action[0], dtype=np.float64).reshape(3), float(action[1])]
+        size = 4 if self.gripper else 2
+        action = np.asarray(action, dtype=np.float64)
+        if action.size != size:
+            raise ConfigError(f"an action of this env has {size} numbers, got shape {list(action.shape)}")
+        return action.reshape(size)
+
+    def set_gripper(self, close: bool) -> None:
+        """Commands both fingers closed (True) or open (False); they move during the next steps."""
+        self._close = int(bool(close))
+        self.data.ctrl[3:5] = FINGER_TRAVEL if self._close else 0.0
 
     def render(self):
         """Per render_mode: "rgb_array" the first camera's RGB [h,w,3] uint8, "depth_array" its depth
@@ -346,6 +434,7 @@ class TabletopPushEnv(gym.Env):
                            mujoco.mjtState.mjSTATE_INTEGRATION)
         mujoco.mj_forward(self.model, self.data)
         self._step = state.step
+        self._close = int(self.gripper and self.data.ctrl[3] > FINGER_TRAVEL / 2)  # ctrl is part of the state
 
     # ---- sensing -----------------------------------------------------------------------------
     def render_camera(self, camera: str, kind: str = "rgb") -> np.ndarray:
@@ -384,14 +473,37 @@ class TabletopPushEnv(gym.Env):
             rgb[name] = self._render_current("rgb")
             if self.config.depth:
                 depth[name] = self._render_current("depth")
-        obs = {"rgb": rgb, "robot": self.pusher_state().astype(np.float32)}
+        obs = {"rgb": rgb, "robot": self.robot_state().astype(np.float32)}
         if self.config.depth:
             obs["depth"] = depth
         return obs
 
     def pusher_state(self) -> np.ndarray:
-        """[4] pusher x, y, vx, vy."""
+        """[4] pusher (or gripper) x, y, vx, vy."""
         return np.concatenate([self.data.qpos[:2], self.data.qvel[:2]])
+
+    def robot_state(self) -> np.ndarray:
+        """The observation's robot vector: [4] pusher x, y, vx, vy, or [8] gripper x, y, z (fingertips
+        above the table), vx, vy, vz, the gap between the fingers (m) and the close command (0/1)."""
+        if not self.gripper:
+            return self.pusher_state()
+        gap = 2 * FINGER_OPEN_HALF_GAP - self.data.qpos[3] - self.data.qpos[4]
+        return np.concatenate([self.data.qpos[:3], self.data.qvel[:3], [gap, self._close]])
+
+    def object_lifted(self) -> np.ndarray:
+        """[O] bool: the object is off the table (its centre `LIFTED_HEIGHT` above its resting
+        height) while both fingers touch it: a grasp. Ground truth, for evaluation only."""
+        lifted = self.object_poses()[:, 2] > np.array([o.height for o in self.objects]) + LIFTED_HEIGHT
+        if not self.gripper:
+            return np.zeros(len(self.objects), bool)
+        fingers = {self.model.geom("finger_left").id: 0, self.model.geom("finger_right").id: 1}
+        touch = np.zeros((len(self.objects), 2), bool)
+        for g1, g2 in self.data.contact.geom[:self.data.ncon]:
+            for a, b in ((g1, g2), (g2, g1)):
+                k = self._geom_label[b] - SEG_FIRST_OBJECT
+                if a in fingers and k >= 0:
+                    touch[k, fingers[a]] = True
+        return lifted & touch.all(1)
 
     def object_poses(self) -> np.ndarray:
         """[O,7] object position (x, y, z) and orientation quaternion (w, x, y, z)."""
@@ -419,6 +531,8 @@ class TabletopPushEnv(gym.Env):
     def _info(self) -> dict:
         info = {"object_pose": self.object_poses(), "object_points": self.object_points(),
                 "object_contacts": self.object_contacts(), "pusher": self.data.qpos[:2].copy()}
+        if self.gripper:
+            info.update(gripper=self.data.qpos[:3].copy(), object_lifted=self.object_lifted())
         if self._goal is not None:
             err = pose_error(info["object_pose"][self._goal_obj], self._goal)
             info.update(goal_pose=self._goal.copy(), goal_object=self._goal_obj, pose_error=err,
@@ -479,6 +593,10 @@ class TabletopPushEnv(gym.Env):
             if all(np.linalg.norm(xy - c) > r + PUSHER_RADIUS + 0.01 for c, r in centres):
                 break
         self.data.qpos[:2] = xy
+        if self.gripper:  # above the objects, fingers open
+            self.data.qpos[2] = rng.uniform(0.06, self.config.max_height)
+            self.data.qpos[3:5] = 0.0
+            self.set_gripper(False)
 
     def _settle(self, steps: int = 10) -> None:
         """Lets objects come to rest on the table with the pusher held still."""

@@ -1,0 +1,95 @@
+"""The gripper scene (VF §7): the grasp reflex, lifting an object, gripper datasets."""
+
+import numpy as np
+import pytest
+
+from vismpc.actions import ActionSpec, Continuous, Discrete
+from vismpc.data.collect import collect
+from vismpc.data.store import EpisodeStore
+from vismpc.envs import make_env
+from vismpc.envs.policy import RandomGraspConfig, RandomGraspPolicy
+from vismpc.envs.tabletop import FINGER_OPEN_HALF_GAP
+from vismpc.errors import ConfigError
+
+SMALL = {"height": 32, "width": 32}
+
+
+@pytest.fixture(scope="module")
+def env():
+    e = make_env("grasp", **SMALL)
+    yield e
+    e.close()
+
+
+def move_to(env, xyz, close, steps):
+    """Steps a proportional controller towards `xyz` with the close command; returns the last info."""
+    for _ in range(steps):
+        v = np.clip((np.asarray(xyz) - env.robot_state()[:3]) / env.config.dt, -0.2, 0.2)
+        *_, info = env.step(np.r_[v, close])
+    return info
+
+
+def test_the_action_spec_of_the_gripper_has_a_discrete_close_command(env):
+    spec = ActionSpec.from_space(env.action_space)
+    assert [type(d) for d in spec.dims] == [Continuous] * 3 + [Discrete] and spec.dims[3] == Discrete((0.0, 1.0))
+    assert np.allclose(spec.high().numpy(), [0.2, 0.2, 0.2, 1.0])
+    assert env.observation_space["robot"].shape == (8,)
+    env.reset(seed=0)
+    env.step((np.zeros(3, np.float32), 1))  # the Gymnasium tuple form is accepted too
+    assert env.robot_state()[7] == 1.0
+    with pytest.raises(ConfigError, match="4 numbers"):
+        env.step(np.zeros(2))
+
+
+def test_the_reflex_closes_the_gripper_below_its_height_and_not_above(env):
+    cfg = RandomGraspConfig()
+    policy = RandomGraspPolicy(cfg, np.random.default_rng(0))
+    env.reset(seed=1)
+    for height, closes in ((cfg.reflex_height + 0.02, False), (cfg.reflex_height - 0.005, True)):
+        env.data.qpos[2] = height
+        assert policy.reflex(env, 0.0) == float(closes)
+    no_reflex = RandomGraspPolicy(RandomGraspConfig(reflex=False), np.random.default_rng(0))
+    assert no_reflex.reflex(env, 0.0) == 0.0
+    # in the closed loop: a policy step taken low down commands the fingers closed
+    policy.steps_left, policy.target = 5, np.r_[env.robot_state()[:2], 0.0]
+    assert policy.act(env)[3] == 1.0
+
+
+def test_a_scripted_grasp_lifts_an_object_and_the_lifted_flag_says_so(env):
+    _, info = env.reset(seed=3)
+    target = info["object_pose"][0, :2]
+    assert not info["object_lifted"].any()
+    move_to(env, [*target, 0.08], 0, 20)
+    info = move_to(env, [*target, 0.004], 0, 15)
+    assert not info["object_lifted"].any()  # down around it, open: not a grasp
+    move_to(env, [*target, 0.004], 1, 8)
+    assert env.robot_state()[6] < 2 * FINGER_OPEN_HALF_GAP - 0.01  # the fingers closed onto the object
+    info = move_to(env, [*target, 0.12], 1, 20)
+    assert info["object_lifted"][0] and info["object_pose"][0, 2] > 0.08
+    assert not info["object_lifted"][1]
+    info = move_to(env, [*target, 0.12], 0, 15)  # let go: it falls back onto the table
+    assert not info["object_lifted"].any() and info["object_pose"][0, 2] < 0.03
+
+
+def test_a_gripper_state_round_trips_with_its_close_command(env):
+    env.reset(seed=4)
+    move_to(env, [0.0, 0.0, 0.05], 1, 3)
+    state = env.get_state()
+    env.reset(seed=5)
+    env.set_state(state)
+    assert env.robot_state()[7] == 1.0
+
+
+def test_gripper_datasets_record_grasps_and_the_reflex_makes_them_common(tmp_path):
+    fractions = {}
+    for reflex in (True, False):
+        store = collect("grasp", tmp_path / f"{reflex}.zarr", episodes=16, length=30, grasp_reflex=reflex,
+                        env_overrides=SMALL, progress=False)
+        info = store.info()
+        assert info["arrays"]["action"] == [4] and info["arrays"]["robot"] == [8]
+        assert info["arrays"]["object_lifted"] == [2]
+        fractions[reflex] = info["grasp_episode_fraction"]
+    assert fractions[True] > fractions[False] and fractions[True] >= 0.1
+    assert EpisodeStore.open(tmp_path / "True.zarr").attrs["collection"]["policy"]["reflex"] is True
+    with pytest.raises(ConfigError, match="not a gripper"):
+        collect("top-down", tmp_path / "p.zarr", episodes=1, length=3, grasp_reflex=False, progress=False)
