@@ -274,3 +274,58 @@ def test_noise_filter_matrix_is_the_recursion():
 def test_mppi_paper_defaults():
     cfg = MPPIConfig()
     assert (cfg.samples, cfg.iterations, cfg.horizon, cfg.beta) == (1000, 3, 10, 0.7)
+
+
+# ---- mixed continuous + discrete actions in closed loop (VF §6) ------------------------------------
+class GraspLine:
+    """An analytic 1-D pick-or-push world: state (gripper x, object x, held), action (velocity v in
+    [-1,1], close in {0,1}), 0.1 s steps. Closed within 5 cm of the object, the gripper holds it and
+    carries it at full speed; open, it pushes the object ahead of itself but only at half speed."""
+
+    radius, dt = 0.05, 0.1
+
+    def observe(self, obs):
+        return torch.as_tensor(obs[-1], dtype=torch.float32)
+
+    def step(self, s, a):
+        g, o = s[..., 0], s[..., 1]
+        held = (a[..., 1] > 0.5) & ((g - o).abs() <= self.radius + 1e-4)
+        g_new = g + a[..., 0] * self.dt
+        pushing = ~held & (g_new > o - self.radius) & (g < o)
+        g_new = torch.where(pushing, g + 0.5 * a[..., 0] * self.dt, g_new)
+        o_new = torch.where(held, o + (g_new - g), torch.where(pushing, torch.maximum(o, g_new + self.radius), o))
+        return torch.stack([g_new, o_new, held.float()], -1)
+
+    def rollout(self, state, actions):
+        s, out = state.expand(actions.shape[0], -1), []
+        for t in range(actions.shape[1]):
+            s = self.step(s, actions[:, t])
+            out.append(s)
+        return torch.stack(out, 1)  # [B,H,3]
+
+
+def test_mixed_cem_picks_the_cheaper_discrete_branch_and_commits_to_it_under_the_warm_start():
+    from vismpc.control import MPCController
+
+    world, goal = GraspLine(), 0.8  # pushing at half speed gets the object to 0.675 at best in 10 steps
+    spec = ActionSpec((Continuous(-1.0, 1.0), Discrete((0.0, 1.0))))
+    cost = lambda pred, goal: (pred[:, :, 1] - goal).abs().sum(1)  # noqa: E731  summed over the horizon (§6)
+    cfg = CEMConfig(horizon=10, population=300, elites=20, iterations=8)
+    start = torch.tensor([0.0, 0.3, 0.0])
+    plan = CEMPlanner(spec, cfg, seed=0).plan(lambda a: cost(world.rollout(start, a), goal))
+    push_only = ActionSpec((Continuous(-1.0, 1.0), Discrete((0.0,))))
+    pushed = CEMPlanner(push_only, cfg, seed=0).plan(lambda a: cost(world.rollout(start, a), goal))
+    grasp_cost, push_cost = (cost(world.rollout(start, p[None]), goal).item() for p in (plan, pushed))
+    assert grasp_cost < push_cost - 0.5  # carrying beats pushing at half speed
+    assert plan[:, 1].sum() >= 5 and world.rollout(start, plan[None])[0, -1, 2] == 1
+    # closed loop, replanning every step from the warm start: once it holds the object it keeps it
+    controller = MPCController(world, cost, CEMPlanner(spec, cfg, seed=1))
+    state, closes, held = start, [], []
+    for _ in range(10):
+        action = torch.as_tensor(controller.act(state.numpy(), goal))
+        state = world.step(state, action)
+        closes.append(int(action[1])), held.append(int(state[2]))
+        if abs(state[1].item() - goal) < 0.01:
+            break
+    first = held.index(1)  # it grasped, and carried the object to the goal without letting go
+    assert all(held[first:]) and all(closes[first:]) and len(held) <= 8, (closes, held)
