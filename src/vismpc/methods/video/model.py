@@ -9,6 +9,14 @@ compositing masks):
 Designated-pixel distributions go through the same transformations (eq. 2), normalised each step.
 I_0 is the last real context frame: the current camera image, on which designated pixels are given.
 
+Several views (`cameras`, VF §7): one model over all of them. Each view runs through the same
+encoder-decoder (the views ride in the batch, so weights are shared and each view keeps its own
+pixel grid, flows and masks), and the bottleneck LSTM of every view also sees the mean of all
+views' bottleneck features: one recurrent state per view that knows what the others see (an object's
+height in the side view, its depth in the front view). One pass over V views costs V single-view
+passes, like V separate models, but the views train each other's encoder and share the actions.
+Multi-view tensors carry a view axis after time: context `[B,c,V,3,h,w]`, outputs `[B,H,V,...]`.
+
 Shapes: `B` batch, `c` context frames, `H` predicted steps, `A` action and `R` robot-state dims,
 `P` designated pixels, images `[3,h,w]` float in [0,1]. Also here: the training objective
 (L2 + optional gradient difference, scheduled sampling) and held-out PSNR/SSIM as a `Recipe` for
@@ -45,6 +53,7 @@ class VideoConfig:
 
     model: str = "sna"
     camera: str = "angled_south"
+    cameras: tuple[str, ...] = ()          # two or more views, in order (overrides camera; VF §7)
     height: int = 64
     width: int = 64
     context: int = 2
@@ -61,6 +70,8 @@ class VideoConfig:
     val_fraction: float = 0.1
     eval_windows: int = 64
     foresight_windows: int = 32            # held-out windows per class for the foresight metric (0: off)
+    action_from_robot: tuple[int, ...] = (2, 3)  # robot-state entries equal to the previous action
+    #                                        (pusher vx, vy; the gripper's (3, 4, 5, 7): vx, vy, vz, close)
 
     def __post_init__(self) -> None:
         if self.model not in MODELS:
@@ -71,6 +82,17 @@ class VideoConfig:
             raise ConfigError(f"need context >= 1 and horizon >= 1, got {self.context} and {self.horizon}")
         if self.max_sources < 2:
             raise ConfigError(f"max_sources must be at least 2, got {self.max_sources}")
+        if len(self.cameras) == 1 or len(set(self.cameras)) != len(self.cameras):
+            raise ConfigError(f"cameras lists two or more distinct views (one view: camera), got {self.cameras}")
+        if len(self.action_from_robot) != self.action_dim or not all(0 <= i < self.robot_dim
+                                                                     for i in self.action_from_robot):
+            raise ConfigError(f"action_from_robot needs {self.action_dim} robot-state indices below "
+                              f"{self.robot_dim}, got {self.action_from_robot}")
+
+    @property
+    def views(self) -> tuple[str, ...]:
+        """The camera of each view, in order (one: `camera`)."""
+        return self.cameras or (self.camera,)
 
 
 @dataclass(frozen=True)
@@ -91,9 +113,13 @@ _SMALL = {"model.height": 32, "model.width": 32, "model.channels": (12, 24), "mo
 # horizon (10 steps; plans look 15 ahead) and contact-rich data rather than resolution.
 _CPU = {**_SMALL, "model.channels": (24, 48), "model.horizon": 10, "model.eval_windows": 64,
         "train.batch_size": 12, "train.steps": 3000, "train.eval_every": 500, "train.schedule": "cosine"}
+# grasp: the two-view model of the gripper scene (front and side cameras, x-y-z velocity + close command)
+_GRASP = {**_CPU, "model.cameras": ("front", "side"), "model.action_dim": 4, "model.robot_dim": 8,
+          "model.action_from_robot": (3, 4, 5, 7), "model.foresight_windows": 0}
 PRESETS = Presets(VideoTraining(), {
     "small": _SMALL,                                                            # the demo's model, minutes on one core
     "cpu": _CPU,
+    "grasp": _GRASP,                                                            # two views, gripper actions
     "cpu64": {**_SMALL, "model.height": 64, "model.width": 64, "model.max_flow": 3.0},  # the first wave's benchmark
     "gpu": {"model.channels": (32, 64), "model.horizon": 10, "train.batch_size": 32, "train.steps": 20000,
             "model.eval_windows": 256},
@@ -132,7 +158,8 @@ class VideoPredictor(nn.Module):
         self.enc1 = nn.Conv2d(3, c1, 5, stride=2, padding=2)
         self.lstm1 = ConvLSTMCell(c1, c1)
         self.enc2 = nn.Conv2d(c1, c2, 3, stride=2, padding=1)
-        self.lstm2 = ConvLSTMCell(c2 + cond, c2)
+        self.n_views = len(config.views)
+        self.lstm2 = ConvLSTMCell(c2 + (c2 if self.n_views > 1 else 0) + cond, c2)
         self.lstm3 = ConvLSTMCell(c2 + c1, c1)
         self.dec = nn.Conv2d(c1 + 3, c1, 3, padding=1)
         self.head = nn.Conv2d(c1, 2 * self.n_flows + self.n_masks, 3, padding=1)
@@ -154,7 +181,11 @@ class VideoPredictor(nn.Module):
         h1, st[0] = self.lstm1(e1, st[0])
         e2 = F.relu(self.enc2(h1))
         tiled = cond[:, :, None, None].expand(-1, -1, *e2.shape[-2:])
-        h2, st[1] = self.lstm2(torch.cat([e2, tiled], dim=1), st[1])
+        parts = [e2, tiled]
+        if self.n_views > 1:  # every view also sees the mean of all views' bottleneck features
+            v = self.n_views
+            parts.insert(1, e2.unflatten(0, (-1, v)).mean(1).repeat_interleave(v, dim=0))
+        h2, st[1] = self.lstm2(torch.cat(parts, dim=1), st[1])
         h3, st[2] = self.lstm3(torch.cat([F.interpolate(h2, scale_factor=2.0), h1], dim=1), st[2])
         d = F.relu(self.dec(torch.cat([F.interpolate(h3, scale_factor=2.0), x], dim=1)))
         out = self.head(d).float()  # flows and mask logits in fp32 under bf16 autocast
@@ -206,7 +237,26 @@ class VideoPredictor(nn.Module):
         dists `[B,P,h,w]`: designated-pixel distributions on the last context frame (I_0).
         truth: ground-truth future (images `[B,H,3,h,w]`, robot `[B,H,R]`) fed instead of the
         model's own predictions with probability `teacher_prob` per sample and step (training).
+        With V > 1 views: context `[B,c,V,3,h,w]`, dists `[B,V,P,h,w]`, truth images `[B,H,V,3,h,w]`;
+        outputs images `[B,H,V,3,h,w]`, masks `[B,H,V,S,h,w]`, pixel_dists `[B,H,V,P,h,w]`.
         """
+        v = self.n_views
+        if v > 1:
+            if context.dim() != 6 or context.shape[2] != v:
+                raise ConfigError(f"a {v}-view model needs context [B,c,{v},3,h,w], got {list(context.shape)}")
+            views = lambda x: None if x is None else x.repeat_interleave(v, dim=0)  # noqa: E731
+            out = self._forward(context.transpose(1, 2).flatten(0, 1), views(robot), views(actions),
+                                None if dists is None else dists.flatten(0, 1),
+                                None if truth is None else (truth[0].transpose(1, 2).flatten(0, 1), views(truth[1])),
+                                teacher_prob, generator)
+            unview = lambda x: None if x is None else x.unflatten(0, (-1, v)).transpose(1, 2)  # noqa: E731
+            return VideoOutput(unview(out.images), out.robot[::v], unview(out.masks), unview(out.pixel_dists))
+        return self._forward(context, robot, actions, dists, truth, teacher_prob, generator)
+
+    def _forward(self, context: Tensor, robot: Tensor, actions: Tensor, dists: Tensor | None,
+                 truth: tuple[Tensor, Tensor] | None, teacher_prob: float,
+                 generator: torch.Generator | None) -> VideoOutput:
+        """The rollout over `B` sequences (`B*V` with views, each view's items consecutive)."""
         b, c = context.shape[:2]
         horizon = actions.shape[1] - (c - 1)
         if horizon < 1 or robot.shape[1] != c:
@@ -219,7 +269,8 @@ class VideoPredictor(nn.Module):
             if t < c:
                 x, r = context[:, t], robot[:, t]
             elif truth is not None and teacher_prob > 0:
-                use = torch.rand(b, device=x.device, generator=generator) < teacher_prob
+                v = self.n_views  # one draw per sequence, shared by its views
+                use = (torch.rand(b // v, device=x.device, generator=generator) < teacher_prob).repeat_interleave(v)
                 x = torch.where(use[:, None, None, None], truth[0][:, t - c], x)
                 r = torch.where(use[:, None], truth[1][:, t - c], r)
             flows, logits, r_next, state = self.core(x, actions[:, t], r, state)
@@ -272,14 +323,20 @@ class VideoSequences:
         from vismpc.data.store import EpisodeStore
 
         store = EpisodeStore.open(dataset_path)
-        if config.camera not in store.camera_names:
-            raise DatasetError(f"{dataset_path}: no camera {config.camera!r} (has {', '.join(store.camera_names)})")
+        missing = [c for c in config.views if c not in store.camera_names]
+        if missing:
+            raise DatasetError(f"{dataset_path}: no camera {missing[0]!r} (has {', '.join(store.camera_names)})")
         self.fingerprint = store.fingerprint()
         self.length = config.context + config.horizon
-        rgb = np.asarray(store.array(f"rgb/{config.camera}"))
-        self.images = resize_images(torch.from_numpy(rgb), config.height, config.width)  # [N,3,h,w] uint8
+        views = [resize_images(torch.from_numpy(np.asarray(store.array(f"rgb/{cam}"))), config.height, config.width)
+                 for cam in config.views]
+        self.images = views[0] if len(views) == 1 else torch.stack(views, 1)  # [N,3,h,w] or [N,V,3,h,w] uint8
         self.actions = torch.from_numpy(np.asarray(store.array("action"), dtype=np.float32))
         self.robot = torch.from_numpy(np.asarray(store.array("robot"), dtype=np.float32))
+        for name, arr, dim in (("action", self.actions, config.action_dim), ("robot", self.robot, config.robot_dim)):
+            if arr.shape[1] != dim:
+                raise DatasetError(f"{dataset_path}: {name} has {arr.shape[1]} dims, the model {dim} "
+                                   f"(set model.{name}_dim; the grasp scene: action 4, robot 8)")
         train, self.val_bounds = split_episodes(store.episode_ends, config.val_fraction)  # held-out episodes
         self.train = self._windows(*train)
         self.val = self._windows(*self.val_bounds) if self.val_bounds is not train else self.train
@@ -292,7 +349,7 @@ class VideoSequences:
 
     def batch(self, starts: np.ndarray, context: int, device, length: int | None = None) -> dict[str, Tensor]:
         """Windows of `length` (default context + horizon) frames starting at `starts [B]`: images
-        `[B,T,3,h,w]` float, actions `[B,T-1,A]`, robot `[B,T,R]`."""
+        `[B,T,3,h,w]` (views: `[B,T,V,3,h,w]`) float, actions `[B,T-1,A]`, robot `[B,T,R]`."""
         idx = torch.from_numpy(starts)[:, None] + torch.arange(length or self.length)
         return {"images": to_float_images(self.images[idx], device, channels_last=False),
                 "actions": self.actions[idx[:, :-1]].to(device), "robot": self.robot[idx].to(device)}
@@ -337,18 +394,26 @@ def evaluate_video(model: VideoPredictor, data: VideoSequences, n: int, device, 
     ps, ss, l2 = [], [], []
     for chunk in np.array_split(starts, max(1, len(starts) // 32)):
         ctx, rob, act, fut, _ = split_window(data.batch(chunk, model.config.context, device), model.config.context)
-        out = model(ctx, rob, act)
-        ps.append(psnr(out.images, fut))
-        ss.append(ssim(out.images, fut))
-        l2.append(((out.images - fut) ** 2).mean((2, 3, 4)))
+        pred, fut = by_view(model(ctx, rob, act).images), by_view(fut)
+        ps.append(psnr(pred, fut))
+        ss.append(ssim(pred, fut))
+        l2.append(((pred - fut) ** 2).mean((2, 3, 4)))
     model.train()
     p, s = torch.cat(ps).mean(0), torch.cat(ss).mean(0)
     return {"psnr_per_step": [round(float(v), 3) for v in p], "ssim_per_step": [round(float(v), 4) for v in s],
             "val_l2": float(torch.cat(l2).mean()), "val_windows": int(len(starts))}
 
 
+def by_view(images: Tensor) -> Tensor:
+    """`[B,H,V,3,h,w]` -> `[B*V,H,3,h,w]` (views as sequences); single-view `[B,H,3,h,w]` as it is."""
+    return images.transpose(1, 2).flatten(0, 1) if images.dim() == 6 else images
+
+
 def strip(out_images: Tensor, truth: Tensor) -> np.ndarray:
-    """GIF frames `[H,2h,w,3]` uint8: truth on top, prediction below, for the first sequence."""
+    """GIF frames `[H,2h,V*w,3]` uint8: truth on top, prediction below, for the first sequence
+    (views side by side)."""
+    if out_images.dim() == 6:
+        out_images, truth = (torch.cat(x.unbind(2), dim=-1) for x in (out_images, truth))
     both = torch.cat([truth[0], out_images[0]], dim=-2).clamp(0, 1)  # [H,3,2h,w]
     return (both.permute(0, 2, 3, 1).cpu().numpy() * 255).round().astype(np.uint8)
 
@@ -371,7 +436,7 @@ class VideoRecipe:
         self.data = VideoSequences(dataset_path, config)
         self.fingerprint = self.data.fingerprint
         self.foresight = None
-        if config.foresight_windows > 0:
+        if config.foresight_windows > 0 and len(config.views) == 1:  # (one view: its camera's projections)
             from vismpc.methods.video.foresight import ForesightWindows
 
             self.foresight = ForesightWindows(self.data, dataset_path, config.camera, config.context,

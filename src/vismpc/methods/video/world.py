@@ -6,6 +6,11 @@ Pixel coordinates given to and returned from this adapter are in the observation
 the two. Designated pixels are tracked between real steps by "predictor propagation": after an
 executed action the distribution becomes the model's one-step-ahead prediction of it (§8.2); in
 closed loop the `DesignatedPixelPropagation` hook does this after each plan's actions ran.
+
+With a multi-view model (VF §7) designated pixels are given per view, `[V,P,2]`, and every view's
+pixels become designated pixels of one flat list of `V*P` (view-major): predictions carry
+`pixel_dists [B,H,V*P,h,w]`, so the pixel costs, their goals `[V*P,2]` and weights `[V*P]` (equal,
+or the eq. 10 registration weights per view) combine the views unchanged.
 """
 
 from __future__ import annotations
@@ -27,8 +32,9 @@ from vismpc.train import autocast
 
 @dataclass
 class VideoState:
-    """Context for a rollout: images `[1,c,3,h,w]`, robot `[1,c,R]`, the `c-1` actions between the
-    context frames `[1,c-1,A]` and the designated-pixel distributions on the last frame `[1,P,h,w]`."""
+    """Context for a rollout: images `[1,c,3,h,w]` (views: `[1,c,V,3,h,w]`), robot `[1,c,R]`, the
+    `c-1` actions between the context frames `[1,c-1,A]` and the designated-pixel distributions on
+    the last frame `[1,P,h,w]` (views: `[1,V*P,h,w]`)."""
 
     context: Tensor
     robot: Tensor
@@ -38,7 +44,8 @@ class VideoState:
 
 @dataclass
 class VideoPrediction:
-    """images `[B,H,3,h,w]`, pixel_dists `[B,H,P,h,w]`, robot `[B,H,R]`, masks `[B,H,S,h,w]` or None."""
+    """images `[B,H,3,h,w]`, pixel_dists `[B,H,P,h,w]`, robot `[B,H,R]`, masks `[B,H,S,h,w]` or None;
+    with V views images `[B,H,V,3,h,w]`, pixel_dists `[B,H,V*P,h,w]`, masks `[B,H,V,S,h,w]`."""
 
     images: Tensor
     pixel_dists: Tensor
@@ -92,8 +99,13 @@ class VideoWorldModel:
         return (pixels.float().cpu() + 0.5) / self._scale() - 0.5
 
     def set_designated(self, pixels) -> None:
-        """Designated pixels `[P,2]` (row, col) in the current observation image."""
+        """Designated pixels `[P,2]` (row, col) in the current observation image; with V views
+        `[V,P,2]`, one set per view (or `[V*P,2]`, view-major)."""
         pts = self.to_model(pixels).reshape(-1, 2)
+        v = len(self.config.views)
+        if len(pts) % v:
+            raise ConfigError(f"a {v}-view model needs the same number of designated pixels in every view, "
+                              f"got {len(pts)} in all")
         self.dists = point_distribution(pts, *self.size).to(self.device)
 
     def designated_mean(self) -> Tensor:
@@ -103,17 +115,20 @@ class VideoWorldModel:
     # ---- WorldModel --------------------------------------------------------------------------
     def observe(self, obs: Sequence[dict]) -> VideoState:
         """State from the latest real observations (oldest first; the first is repeated when fewer
-        than `context`). The actions between context frames are read from the pusher velocity of
-        the later frame (velocity control tracks its command within one step)."""
+        than `context`). The actions between context frames are read from the later frame's robot
+        state, its `action_from_robot` entries (velocity control tracks its command within a step)."""
         if self.dists is None:
             raise ConfigError("set designated pixels (set_designated) before observing")
         c = self.config.context
         obs = list(obs)[-c:]
         obs = [obs[0]] * (c - len(obs)) + obs
-        rgb = torch.from_numpy(np.stack([o["rgb"][self.config.camera] for o in obs]))
-        images = to_float_images(resize_images(rgb, *self.size), self.device, channels_last=False)[None]
+        views = []
+        for cam in self.config.views:
+            rgb = torch.from_numpy(np.stack([o["rgb"][cam] for o in obs]))
+            views.append(to_float_images(resize_images(rgb, *self.size), self.device, channels_last=False))
+        images = (views[0] if len(views) == 1 else torch.stack(views, 1))[None]
         robot = torch.from_numpy(np.stack([o["robot"] for o in obs]).astype(np.float32))[None].to(self.device)
-        past = robot[:, 1:, 2:2 + self.config.action_dim]
+        past = robot[:, 1:, list(self.config.action_from_robot)]
         self.last_state = VideoState(images, robot, past, self.dists[None])
         return self.last_state
 
@@ -129,10 +144,14 @@ class VideoWorldModel:
         for part in future.split(self.chunk):
             b = part.shape[0]
             acts = torch.cat([state.past_actions.expand(b, -1, -1), part], dim=1)
+            v = len(self.config.views)
+            dists = state.dists if v == 1 else state.dists.unflatten(1, (v, -1))  # [1,V,P,h,w]
             with autocast(self.precision, self.device):
-                out = self.model(state.context.expand(b, -1, -1, -1, -1), state.robot.expand(b, -1, -1), acts,
-                                 dists=state.dists.expand(b, -1, -1, -1))
+                out = self.model(state.context.expand(b, *state.context.shape[1:]), state.robot.expand(b, -1, -1),
+                                 acts, dists=dists.expand(b, *dists.shape[1:]))
             out.images, out.robot = out.images.float(), out.robot.float()
+            if v > 1:
+                out.pixel_dists = out.pixel_dists.flatten(2, 3)  # [B,H,V*P,h,w]
             outs.append(out)
         fields = ("images", "pixel_dists", "robot", "masks")
         return VideoPrediction(*(_cat([getattr(o, k) for o in outs]) for k in fields))
