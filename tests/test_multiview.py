@@ -72,17 +72,25 @@ def test_a_two_view_cost_with_one_views_weight_near_zero_follows_the_other_view(
     assert side_led[2] < -3.0 and side_led[1] < -1.5   # down and left: the side view's goal
 
 
-def test_a_two_view_model_trains_on_grasp_data_and_plans_through_the_world_model(tmp_path):
-    data = collect("grasp", tmp_path / "g.zarr", episodes=6, length=12, env_overrides={"height": 32, "width": 32},
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    """A tiny two-view SNA trained a few steps on a few grasp episodes: (folder, dataset, train result)."""
+    tmp = tmp_path_factory.mktemp("two_view")
+    data = collect("grasp", tmp / "g.zarr", episodes=6, length=12, env_overrides={"height": 32, "width": 32},
                    progress=False)
     cfg = two_view(horizon=3, eval_windows=4, foresight_windows=0)
+    res = train_video(data.path, tmp / "m", VideoTraining(cfg, TrainConfig(steps=6, batch_size=4, eval_every=6,
+                                                                         lr=3e-3, threads=1)), progress=False)
+    return tmp / "m", data.path, res
+
+
+def test_a_two_view_model_trains_on_grasp_data_and_plans_through_the_world_model(trained, tmp_path):
+    folder, data, res = trained
     with pytest.raises(DatasetError, match="action has 4 dims, the model 2"):
-        train_video(data.path, tmp_path / "bad", VideoTraining(VideoConfig(camera="front"), TrainConfig(steps=1)),
+        train_video(data, tmp_path / "bad", VideoTraining(VideoConfig(camera="front"), TrainConfig(steps=1)),
                     progress=False)
-    res = train_video(data.path, tmp_path / "m", VideoTraining(cfg, TrainConfig(steps=6, batch_size=4, eval_every=6,
-                                                                               lr=3e-3, threads=1)), progress=False)
     assert np.isfinite(res.metrics["val_l2"]) and len(res.metrics["psnr_per_step"]) == 3
-    model = load_video_model(tmp_path / "m")
+    model = load_video_model(folder)
     assert model.config.views == ("front", "side")
     env = make_env("grasp", height=32, width=32)
     obs, _ = env.reset(seed=0)
@@ -93,3 +101,23 @@ def test_a_two_view_model_trains_on_grasp_data_and_plans_through_the_world_model
     assert world.designated_mean().shape == (2, 2)
     with pytest.raises(ConfigError, match="same number of designated pixels"):
         world.set_designated([[1.0, 2.0], [3.0, 4.0], [5.0, 6.0]])
+
+
+def test_relocate_and_lift_tasks_run_through_the_benchmark_loop_and_are_scored_in_cm(trained, tmp_path):
+    from vismpc.evaluate.grasp_tasks import LIFT_HEIGHT, sample_lift_task
+    from vismpc.evaluate.video_push import PlanSettings, run_jobs, suite_jobs
+
+    env = make_env("grasp")
+    task = sample_lift_task(env, 3)
+    assert task.designated.shape == (2, 2) and task.views == (0, 1)
+    assert np.all(task.goals[:, 0] < task.designated[:, 0] - 5)  # the goal is higher up in both views
+    assert np.isclose(task.goal_point[2] - env.object_poses()[0, 2], LIFT_HEIGHT)
+    settings = PlanSettings(population=8, elites=2, iterations=1, blocks=2, repeat=2, plans=2)
+    jobs = [*suite_jobs("relocate", trained[0], 1, settings, gif=True),
+            *suite_jobs("lift", trained[0], 1, PlanSettings(planner="random", blocks=2, repeat=2, plans=2))]
+    results = run_jobs(jobs, progress=False, cache=tmp_path / "c.jsonl")
+    for r in results:
+        assert len(r.final_dist_px) == 2 and r.final_dist_cm > 0 and r.grasped in (True, False)
+    assert results[0].frames.shape[1] == 2 * 3 * 64  # one row per view in the GIF
+    with pytest.raises(ConfigError, match="unknown planner"):
+        run_jobs(suite_jobs("lift", trained[0], 1, PlanSettings(planner="mppi", plans=1)), progress=False)

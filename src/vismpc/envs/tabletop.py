@@ -528,6 +528,15 @@ class TabletopPushEnv(gym.Env):
             out[a[obj & (b >= SEG_FIRST_OBJECT) & (b != a)] - SEG_FIRST_OBJECT, 1] = 1
         return out
 
+    def ground_truth(self) -> dict:
+        """The simulator's ground truth for the current state: the info entries without the goal's
+        (object_pose, object_points, object_contacts, pusher; gripper, object_lifted with a gripper)."""
+        goal, self._goal = self._goal, None
+        try:
+            return self._info()
+        finally:
+            self._goal = goal
+
     def _info(self) -> dict:
         info = {"object_pose": self.object_poses(), "object_points": self.object_points(),
                 "object_contacts": self.object_contacts(), "pusher": self.data.qpos[:2].copy()}

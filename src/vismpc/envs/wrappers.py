@@ -20,7 +20,7 @@ def current_observation(env) -> dict:
     public sensing API, so it is right after `set_state` too."""
     base = env.unwrapped
     obs = {"rgb": {c: base.render_camera(c, "rgb") for c in base.camera_names},
-           "robot": base.pusher_state().astype(np.float32)}
+           "robot": base.robot_state().astype(np.float32)}
     if "depth" in base.observation_space.spaces:
         obs["depth"] = {c: base.render_camera(c, "depth") for c in base.camera_names}
     return obs
@@ -30,7 +30,7 @@ class ResetToState(gym.Wrapper):
     """`reset(options={"state": s})` starts the episode at the exact simulator state `s` (an
     `EnvState`, e.g. `PushTask.init_state`; its step count restarts at 0). An ordinary reset runs
     first with the other options, so every inner wrapper starts a new episode; the info returned is
-    the ground truth of the restored state (object_pose, object_points, pusher)."""
+    the ground truth of the restored state (the env's info for it, goal entries aside)."""
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         options = dict(options or {})
@@ -40,9 +40,7 @@ class ResetToState(gym.Wrapper):
             return obs, info
         base = self.env.unwrapped
         base.set_state(dataclasses.replace(state, step=0) if dataclasses.is_dataclass(state) else state)
-        info = {"object_pose": base.object_poses(), "object_points": base.object_points(),
-                "pusher": base.pusher_state()[:2].copy()}
-        return current_observation(base), info
+        return current_observation(base), base.ground_truth()
 
 
 class GroundTruthPoints(gym.ObservationWrapper):

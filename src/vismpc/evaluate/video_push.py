@@ -79,6 +79,7 @@ class PlanSettings:
     tracker: str = "propagation"  # how designated pixels are found before each plan (vismpc.methods.video.tracking)
     registration: str | None = None  # the registration checkpoint (tracker 'registration')
     compile: bool = False      # torch.compile the model's core (VideoWorldModel): faster, equal to 1e-5
+    planner: str = "cem"       # cem | random (uniformly random actions: the floor of a table)
 
 
 QUICK = PlanSettings(population=64, elites=6, iterations=2, blocks=5, repeat=3)
@@ -97,13 +98,15 @@ class Task:
     weights: tuple[float, ...]
     offsets: np.ndarray | None = None  # [P,2] clicked pixel minus its object's projected point
     goal_state: object = None  # a simulator state showing the goal (the goal image's scene), or None
+    views: tuple[int, ...] = (0,)  # cameras; with several, designated pixels and goals are view-major [V*P,2]
+    goal_point: np.ndarray | None = None  # [3] world target of object objects[0]'s centre (scored in cm)
 
     def tracked_pixels(self, env: TabletopPushEnv, object_points: np.ndarray | None = None) -> np.ndarray:
         """Ground-truth positions `[P,2]` of the designated pixels: each object's projected point
         plus the click offset (which ignores the object's rotation), now or for the simulator's
         `object_points [O,4,3]` (e.g. from an env info)."""
         pts = None if object_points is None else np.asarray(object_points).mean(1)
-        pix = object_pixels(env, points=pts)[list(self.objects)]
+        pix = np.concatenate([object_pixels(env, v, pts)[list(self.objects)] for v in self.views])
         return pix if self.offsets is None else pix + self.offsets
 
 
@@ -115,6 +118,9 @@ class TaskResult:
     tracking_error_px: list[float]  # per designated pixel at the end: model-propagated mean vs ground truth
     frames: np.ndarray | None = None
     belief_px: list[list[float]] | None = None  # [P,2] where the tracker (or propagation) puts each pixel at the end
+    final_dist_cm: float | None = None  # tasks with a goal_point: the object's centre to it at the end
+    grasped: bool | None = None         # gripper tasks: the object was lifted while held at some step
+    lift_cm: float | None = None        # gripper tasks: the object's final height above its start
 
     @property
     def improvement_px(self) -> list[float]:
@@ -279,6 +285,15 @@ def load_world(checkpoint: str | Path, settings: PlanSettings, device: str = "cp
 def make_controller(world: VideoWorldModel, settings: PlanSettings, weights, spec: ActionSpec,
                     device="cpu") -> MPCController:
     """CEM over `blocks` actions within the action bounds `spec` (the env's), with the §6 warm start."""
+    if settings.planner == "random":  # one uniform sample per plan: random actions
+        from vismpc.planning import RandomShootingConfig, RandomShootingPlanner
+
+        planner = RandomShootingPlanner(spec, RandomShootingConfig(horizon=settings.blocks, samples=1), device=device,
+                                        seed=settings.seed)
+        return MPCController(world, PixelDistanceCost(weights=list(weights)), planner, context=world.config.context,
+                             warm_start=False)
+    if settings.planner != "cem":
+        raise ConfigError(f"unknown planner {settings.planner!r}: cem or random")
     cfg = CEMConfig(horizon=settings.blocks, population=settings.population, elites=settings.elites,
                     iterations=settings.iterations)
     planner = CEMPlanner(spec, cfg, device=device, seed=settings.seed)
@@ -316,8 +331,15 @@ def run_task(env: TabletopPushEnv, task: Task, world: VideoWorldModel, settings:
     final = np.linalg.norm(truth - task.goals, axis=1)
     belief_now = world.designated_mean().numpy() if tracker is None else belief.final
     tracking = np.linalg.norm(belief_now - truth, axis=1)
-    return TaskResult(start.tolist(), final.tolist(), episode.plan_times_s.tolist(), tracking.tolist(),
-                      np.stack(panels.frames) if panels else None, np.asarray(belief_now).tolist())
+    result = TaskResult(start.tolist(), final.tolist(), episode.plan_times_s.tolist(), tracking.tolist(),
+                        np.stack(panels.frames) if panels else None, np.asarray(belief_now).tolist())
+    if task.goal_point is None:
+        return result
+    k = task.objects[0]
+    centre, first = (np.asarray(i["object_pose"])[k, :3] for i in (episode.final_info, episode.initial_info))
+    lifted = any(bool(np.asarray(s.info.get("object_lifted", [False] * (k + 1)))[k]) for s in episode.steps)
+    return replace(result, final_dist_cm=float(100 * np.linalg.norm(centre - task.goal_point)), grasped=lifted,
+                   lift_cm=float(100 * (centre[2] - first[2])))
 
 
 def nearest_objects(env: TabletopPushEnv, task: Task) -> list[int]:
@@ -334,9 +356,22 @@ SAMPLERS = {"pushing": sample_pushing_task, "pushing_short": partial(sample_push
             "push_15cm": partial(sample_pushing_task, distance="15cm", goal_image=True),
             "push_30cm": partial(sample_pushing_task, distance="30cm", goal_image=True),
             "curve": partial(sample_pushing_task, distance="paper", goal_image=True)}
+# the gripper scene's suites (VF §8.2.2, `vismpc.evaluate.grasp_tasks`): object relocation, 3-D lifts
+SCENES = {"relocate": "grasp", "lift": "grasp"}
 # MPC steps when settings.plans is None (each executes `repeat` = 3 real steps)
 SUITE_PLANS = {"pushing": PAPER_PLANS, "pushing_short": 10, "multi": 10, "push_15cm": 12, "push_30cm": 20,
-               "curve": 40}
+               "curve": 40, "relocate": 10, "lift": 6}
+
+
+def sampler(kind: str):
+    """The task sampler `(env, seed) -> Task` of suite `kind`."""
+    if kind in SCENES:
+        from vismpc.evaluate.grasp_tasks import GRASP_SAMPLERS
+
+        return GRASP_SAMPLERS[kind]
+    if kind not in SAMPLERS:
+        raise ConfigError(f"unknown suite {kind!r}: {', '.join([*SAMPLERS, *SCENES])}")
+    return SAMPLERS[kind]
 
 
 def suite_seed(seed: int, index: int) -> int:
@@ -350,7 +385,7 @@ class SuiteRunner:
     suite `kind` run with `seed` (see `run_suite`)."""
 
     def __init__(self, device: str = "cpu") -> None:
-        self.env, self.device, self.worlds, self.registrations = make_benchmark_env(), device, {}, {}
+        self.device, self.worlds, self.registrations, self.envs = device, {}, {}, {}
 
     def __call__(self, job: tuple[str, str, PlanSettings, int, int, bool]) -> TaskResult:
         kind, checkpoint, settings, seed, index, record = job
@@ -358,10 +393,14 @@ class SuiteRunner:
         if key not in self.worlds:
             self.worlds[key] = load_world(checkpoint, settings, self.device)
         torch.manual_seed(settings.seed)
-        task = SAMPLERS[kind](self.env, suite_seed(seed, index))
+        scene = SCENES.get(kind, ENV_NAME)
+        if scene not in self.envs:
+            self.envs[scene] = make_benchmark_env() if scene == ENV_NAME else make_env(scene)
+        env = self.envs[scene]
+        task = sampler(kind)(env, suite_seed(seed, index))
         world = self.worlds[key]
-        tracker = make_tracker(settings, task, self.env, world.config.camera, self.device, self.registrations)
-        return run_task(self.env, task, world, settings, record=record, tracker=tracker)
+        tracker = make_tracker(settings, task, env, world.config.camera, self.device, self.registrations)
+        return run_task(env, task, world, settings, record=record, tracker=tracker)
 
 
 def make_tracker(settings: PlanSettings, task: Task, env: TabletopPushEnv, camera: str, device="cpu",
@@ -390,8 +429,7 @@ def make_tracker(settings: PlanSettings, task: Task, env: TabletopPushEnv, camer
 def suite_jobs(kind: str, checkpoint: str | Path, n: int, settings: PlanSettings, seed: int = 0,
                gif: bool = False) -> list[tuple]:
     """The `SuiteRunner` jobs of `n` configurations of suite `kind` (`gif`: record the first)."""
-    if kind not in SAMPLERS:
-        raise ConfigError(f"unknown suite {kind!r}: {', '.join(SAMPLERS)}")
+    sampler(kind)  # fails on an unknown suite
     if settings.plans is None:
         settings = replace(settings, plans=SUITE_PLANS[kind])
     return [(kind, str(checkpoint), settings, seed, i, gif and i == 0) for i in range(n)]
@@ -409,7 +447,7 @@ def job_key(job: tuple) -> str:
 
 
 # settings added after caches were written: at their defaults they leave the key as it was
-_LATER_DEFAULTS = {"tracker": "propagation", "registration": None, "compile": False}
+_LATER_DEFAULTS = {"tracker": "propagation", "registration": None, "compile": False, "planner": "cem"}
 
 
 def _weights_digest(checkpoint) -> str:

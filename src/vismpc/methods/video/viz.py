@@ -31,8 +31,9 @@ def mark_pixels(img: np.ndarray, pts: np.ndarray, colour) -> np.ndarray:
 class VideoPanels(Hook):
     """Runner hook keeping GIF frames of each plan: the real image with the designated (white, the
     model's belief) and goal (green) pixels, then per predicted step the predicted image and each
-    designated pixel's heatmap, side by side, 3x upscaled: `frames`, one `[3h,3w(2+E+P),3]` uint8 image
-    per predicted step of each plan. goals: `[P,2]` (row, col) in the observation image `[h,w]`;
+    designated pixel's heatmap, side by side, 3x upscaled: `frames`, one `[3Vh,3w(2+E+P),3]` uint8 image
+    per predicted step of each plan, one row per camera view (V). goals: `[V*P,2]` (row, col) in the
+    observation image `[h,w]`, view-major;
     extra: a callable returning E more `[h,w,3]` images shown after the real one (e.g.
     `RegistrationTracker.panels`: the current image warped onto the start and goal images, Fig. 8)."""
 
@@ -46,11 +47,19 @@ class VideoPanels(Hook):
         world = self.world
         pred = world.rollout(event.state, event.record.plan[None])
         h, w = world.obs_size
-        real = np.asarray(event.obs["rgb"][world.config.camera])
-        real = mark_pixels(mark_pixels(real, world.designated_mean().numpy(), (255, 255, 255)), self.goals, (0, 255, 0))
+        views = world.config.views
+        beliefs = world.designated_mean().numpy().reshape(len(views), -1, 2)
+        goals, p = self.goals.reshape(len(views), -1, 2), beliefs.shape[1]
         extras = [] if self.extra is None else list(self.extra())  # e.g. the real image registered to I_0, I_g
+        reals = [mark_pixels(mark_pixels(np.asarray(event.obs["rgb"][cam]), beliefs[v], (255, 255, 255)), goals[v],
+                             (0, 255, 0)) for v, cam in enumerate(views)]
         for t in range(pred.images.shape[1]):
-            img = (pred.images[0, t].permute(1, 2, 0).cpu().numpy() * 255).round().astype(np.uint8)
-            row = [real, *extras, upscale(img, h // img.shape[0])]
-            row += [_heat(pred.pixel_dists[0, t, p].cpu().numpy(), (h, w)) for p in range(pred.pixel_dists.shape[2])]
-            self.frames.append(upscale(np.concatenate(row, axis=1), 3))
+            rows = []
+            for v in range(len(views)):  # one row per camera view
+                image = pred.images[0, t] if len(views) == 1 else pred.images[0, t, v]
+                img = (image.permute(1, 2, 0).cpu().numpy() * 255).round().astype(np.uint8)
+                row = [reals[v], *(extras if v == 0 else [np.zeros_like(reals[v])] * len(extras)),
+                       upscale(img, h // img.shape[0])]
+                row += [_heat(pred.pixel_dists[0, t, v * p + k].cpu().numpy(), (h, w)) for k in range(p)]
+                rows.append(np.concatenate(row, axis=1))
+            self.frames.append(upscale(np.concatenate(rows, axis=0), 3))

@@ -1,0 +1,140 @@
+"""Grasping and multi-view Visual Foresight (§7, §8.2.2) in the gripper scene: object relocation and
+3-D lifts given by pixels in two camera views.
+
+Rows, all through the one closed loop (`vismpc.evaluate.video_push.run_task`: mixed continuous +
+discrete CEM over x-y-z velocity and the close command, with the §6 warm start, through one
+two-view SNA; expected-distance cost over both views, equal weights):
+  reflex     the model trained on data collected with the grasp reflex (~25% of episodes grasp)
+  no_reflex  the model trained on data without it (random close commands; ~5% grasp)
+  random     uniformly random actions on the same tasks: the floor
+Sections: `relocate`, 20 tasks moving object 0 to a target 10-18 cm away on the table (success:
+its centre within 5 cm; how often the plan grasps vs pushes: `grasp_fraction`, the fraction of
+episodes in which the object was lifted while held), and `lift`, raising object 0 by 10 cm where
+it stands (success: 8 cm or more; a task the front view alone cannot tell from "push it away").
+Distances from the simulator: cm in the world and px per view (64x64).
+
+Run (after collecting data and training the two models, see the README's "Grasping" section):
+    python benchmarks/grasp_relocate.py --reflex runs/video/sna-grasp --no-reflex runs/video/sna-grasp-noreflex \
+        --mode quick --workers 2
+Configurations run on Ray workers and are cached one JSON line each (`--cache`), so a stopped run
+resumes. Writes results/grasp_relocate.{json,md}.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from dataclasses import asdict, replace
+from pathlib import Path
+
+import numpy as np
+
+from vismpc.evaluate.grasp_tasks import LIFT_SUCCESS_CM, RELOCATE_SUCCESS_CM, success
+from vismpc.evaluate.video_push import QUICK, SUITE_PLANS, PlanSettings, run_jobs, suite_jobs
+from vismpc.metrics import mean_std
+from vismpc.viz import write_gif
+
+MODES = {"quick": (QUICK, 20, 10), "full": (PlanSettings(), 20, 10)}  # settings, relocate / lift tasks
+SECTIONS = {"relocate": ("reflex", "no_reflex", "random"), "lift": ("reflex", "random")}
+
+
+def summarize(kind: str, results) -> dict:
+    cm = np.array([r.final_dist_cm for r in results])
+    lift = np.array([r.lift_cm for r in results])
+    px = np.array([r.final_dist_px for r in results])  # [n,V]
+    ok = [success(kind, c, h) for c, h in zip(cm, lift, strict=True)]
+    return {"success": round(float(np.mean(ok)), 3), "final_dist_cm": mean_std(cm), "lift_cm": mean_std(lift),
+            "final_dist_px": [mean_std(px[:, v]) for v in range(px.shape[1])],
+            "start_dist_px": [mean_std(np.array([r.start_dist_px for r in results])[:, v]) for v in range(px.shape[1])],
+            "grasp_fraction": round(float(np.mean([bool(r.grasped) for r in results])), 3),
+            "plan_time_s": mean_std([t for r in results for t in r.plan_times_s]),
+            "final_cm": cm.round(2).tolist()}
+
+
+def grasp_fraction(model: str) -> float | None:
+    """The grasp episode fraction of the dataset `model` was trained on, where it is on this machine."""
+    from vismpc.data.store import EpisodeStore
+    from vismpc.errors import VismpcError
+
+    try:
+        dataset = json.loads((Path(model) / "config.json").read_text())["dataset"]
+        return round(EpisodeStore.open(dataset).grasp_episode_fraction(), 4)
+    except (VismpcError, OSError, KeyError, ValueError):
+        return None
+
+
+def markdown(res: dict) -> str:
+    fmt = lambda ms: f"{ms[0]:.2f} ± {ms[1]:.2f}"  # noqa: E731
+    s = res["settings"]
+    lines = [f"# Grasping and two-view Visual Foresight ({res['mode']} mode, seed {res['seed']}, "
+             f"{res['wall_s']:.0f} s, {res['workers']} workers)", "",
+             f"Models: reflex {res['models']['reflex']} (trained on data whose episodes grasp "
+             f"{res['grasp_episode_fraction']}), no reflex {res['models']['no_reflex']} "
+             f"({res['grasp_episode_fraction_no_reflex']}). CEM {s['population']} samples x {s['iterations']} "
+             f"iterations over x-y-z velocity and the close command, {s['blocks']} blocks x {s['repeat']} steps; "
+             "expected-distance cost in both views, equal weights. Unseen seeds.", ""]
+    for kind, title, crit in (("relocate", "Object relocation", f"centre within {RELOCATE_SUCCESS_CM:.0f} cm"),
+                              ("lift", "Lift by 10 cm", f"raised {LIFT_SUCCESS_CM:.0f} cm or more")):
+        sec = res[kind]
+        lines += [f"## {title}: {sec['n']} tasks, {sec['plans']} MPC steps (success: {crit})", "",
+                  "| row | success | final dist. (cm) | lift (cm) | final px front / side | start px front / side "
+                  "| grasped |", "| --- | --- | --- | --- | --- | --- | --- |"]
+        for name, r in sec["rows"].items():
+            lines.append(f"| {name} | {r['success']:.2f} | {fmt(r['final_dist_cm'])} | {fmt(r['lift_cm'])} | "
+                         + " / ".join(fmt(v) for v in r["final_dist_px"]) + " | "
+                         + " / ".join(fmt(v) for v in r["start_dist_px"]) + f" | {r['grasp_fraction']:.2f} |")
+        lines.append("")
+    return "\n".join(lines) + "\n"
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--reflex", required=True, help="two-view video model trained on data with the grasp reflex")
+    ap.add_argument("--no-reflex", required=True, help="the same model trained on data without the reflex")
+    ap.add_argument("--mode", choices=list(MODES), default="quick")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--device", default="cpu")
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--ray-address", default=None)
+    ap.add_argument("--out", default="results/grasp_relocate")
+    ap.add_argument("--cache", default=None, help="finished configurations (default OUT.jobs.jsonl)")
+    ap.add_argument("--tasks", type=int, default=None, help="at most this many tasks per section (trying the "
+                    "script; not the benchmark)")
+    ap.add_argument("--plans", type=int, default=None, help="MPC steps per episode instead of the suites' "
+                    "(trying the script; not the benchmark)")
+    ap.add_argument("--gifs", default=None, help="folder for a GIF of each row's first task (both views)")
+    ap.add_argument("--compile", action="store_true", help="torch.compile the video model's core (faster after "
+                    "a minute's compile per worker; equal to eager within 1e-5; cached apart)")
+    args = ap.parse_args()
+    base, n_relocate, n_lift = MODES[args.mode]
+    base = replace(base, seed=args.seed, plans=args.plans, compile=args.compile)
+    models = {"reflex": args.reflex, "no_reflex": args.no_reflex, "random": args.reflex}
+    counts = {"relocate": n_relocate, "lift": n_lift}
+    rows = [(kind, name) for kind, names in SECTIONS.items() for name in names]
+    jobs = [suite_jobs(kind, models[name], min(counts[kind], args.tasks or 10**9),
+                       replace(base, planner="random" if name == "random" else "cem"), args.seed,
+                       gif=args.gifs is not None) for kind, name in rows]
+    cache = Path(args.cache or f"{args.out}.jobs.jsonl")
+    start = time.perf_counter()
+    results = run_jobs([j for row in jobs for j in row], args.device, args.workers, args.ray_address, cache=cache)
+    res = {"mode": args.mode, "seed": args.seed, "wall_s": round(time.perf_counter() - start, 1),
+           "workers": args.workers, "settings": asdict(base), "cache": str(cache),
+           "grasp_episode_fraction": grasp_fraction(args.reflex),
+           "grasp_episode_fraction_no_reflex": grasp_fraction(args.no_reflex), "models": models}
+    k = 0
+    for (kind, name), row in zip(rows, jobs, strict=True):
+        part, k = results[k:k + len(row)], k + len(row)
+        if args.gifs:
+            write_gif(Path(args.gifs) / f"{kind}_{name}.gif", part[0].frames, fps=4)
+        sec = res.setdefault(kind, {"n": len(row), "plans": base.plans or SUITE_PLANS[kind], "rows": {}})
+        sec["rows"][name] = summarize(kind, part)
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.with_suffix(".json").write_text(json.dumps(res, indent=1) + "\n")
+    out.with_suffix(".md").write_text(markdown(res))
+    print(markdown(res))
+
+
+if __name__ == "__main__":
+    main()
