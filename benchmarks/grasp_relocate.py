@@ -31,6 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from vismpc.evaluate.grasp_tasks import LIFT_SUCCESS_CM, RELOCATE_SUCCESS_CM, success
+from vismpc.evaluate.report import write_report
 from vismpc.evaluate.video_push import QUICK, SUITE_PLANS, PlanSettings, run_jobs, suite_jobs
 from vismpc.metrics import mean_std
 from vismpc.viz import write_gif
@@ -129,11 +130,7 @@ def main() -> None:
             write_gif(Path(args.gifs) / f"{kind}_{name}.gif", part[0].frames, fps=4)
         sec = res.setdefault(kind, {"n": len(row), "plans": base.plans or SUITE_PLANS[kind], "rows": {}})
         sec["rows"][name] = summarize(kind, part)
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.with_suffix(".json").write_text(json.dumps(res, indent=1) + "\n")
-    out.with_suffix(".md").write_text(markdown(res))
-    print(markdown(res))
+    write_report(args.out, res, markdown(res))
 
 
 if __name__ == "__main__":

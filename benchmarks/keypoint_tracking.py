@@ -14,7 +14,6 @@ distance, in cm, from a fixed point of the object (simulator pose, for evaluatio
 from __future__ import annotations
 
 import argparse
-import json
 import time
 from pathlib import Path
 
@@ -24,6 +23,7 @@ import torch
 from vismpc.data.store import EpisodeStore
 from vismpc.errors import ConfigError
 from vismpc.evaluate.keypoints_push import tracking_error_cm
+from vismpc.evaluate.report import write_report
 from vismpc.methods.keypoints.descriptors import load_descriptor_net
 from vismpc.methods.keypoints.keypoint_sets import (
     KeypointSetConfig,
@@ -80,10 +80,7 @@ def main() -> None:
     for task in a.task or ["top-down"]:
         result["tasks"][task], result["frames"][task] = task_tracking(task, a.stride)
     result["wall_s"] = time.perf_counter() - start
-    a.out.parent.mkdir(parents=True, exist_ok=True)
-    a.out.with_suffix(".json").write_text(json.dumps(result, indent=2) + "\n")
-    a.out.with_suffix(".md").write_text(markdown(result))
-    print(markdown(result))
+    write_report(a.out, result, markdown(result))
 
 
 if __name__ == "__main__":

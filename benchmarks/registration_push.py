@@ -23,13 +23,13 @@ resumes. Writes results/registration_push.{json,md} and results/registration_cur
 from __future__ import annotations
 
 import argparse
-import json
 import time
 from dataclasses import asdict, replace
 from pathlib import Path
 
 import numpy as np
 
+from vismpc.evaluate.report import write_report
 from vismpc.evaluate.video_push import QUICK, SUITE_PLANS, JobCache, PlanSettings, job_key, run_jobs, suite_jobs
 from vismpc.metrics import mean_std
 from vismpc.viz import write_gif
@@ -259,9 +259,7 @@ def main() -> None:
     out.parent.mkdir(parents=True, exist_ok=True)
     if "curve" in res:
         plot_curve(res, out.parent / "registration_curve.png")
-    out.with_suffix(".json").write_text(json.dumps(res, indent=1) + "\n")
-    out.with_suffix(".md").write_text(markdown(res))
-    print(markdown(res))
+    write_report(out, res, markdown(res))
 
 
 if __name__ == "__main__":

@@ -28,6 +28,7 @@ from pathlib import Path
 
 import torch
 
+from vismpc.evaluate.report import write_report
 from vismpc.evaluate.video_push import (
     QUICK,
     SUITE_PLANS,
@@ -202,11 +203,7 @@ def main() -> None:
             "n": n_multi if kind == "multi" else n_push, "plans": settings.plans or SUITE_PLANS[kind], "rows": section}
     res.update({
            "models": {k: model_info(v) for k, v in ckpt.items()}})
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.with_suffix(".json").write_text(json.dumps(res, indent=1) + "\n")
-    out.with_suffix(".md").write_text(markdown(res))
-    print(markdown(res))
+    write_report(args.out, res, markdown(res))
 
 
 if __name__ == "__main__":

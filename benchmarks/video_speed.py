@@ -15,7 +15,6 @@ path chose and that of today's path's plan (0: the same quality). Writes results
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
 import tempfile
@@ -29,6 +28,7 @@ import torch
 from vismpc.config import from_dict, override
 from vismpc.device import cpu_has_native_bf16, resolve_precision
 from vismpc.envs.wrappers import ResetToState
+from vismpc.evaluate.report import write_report
 from vismpc.evaluate.video_push import (
     PlanSettings,
     make_benchmark_env,
@@ -164,10 +164,7 @@ def main() -> None:
     res.update(training_speed(a.model, a.data, a.train_steps, a.rounds))
     res.update(cem_step(a.model, a.states, PlanSettings()))
     res["wall_s"] = round(time.perf_counter() - start, 1)
-    a.out.parent.mkdir(parents=True, exist_ok=True)
-    a.out.with_suffix(".json").write_text(json.dumps(res, indent=2) + "\n")
-    a.out.with_suffix(".md").write_text(markdown(res))
-    print(markdown(res))
+    write_report(a.out, res, markdown(res))
 
 
 if __name__ == "__main__":

@@ -25,6 +25,7 @@ from vismpc.envs import make_env
 from vismpc.envs.tasks import TASK_STARTS, PushTask, check_task_start, sample_task
 from vismpc.errors import ConfigError
 from vismpc.evaluate.keypoints_push import KeypointModelFactory, evaluate_method, gt3d_factory
+from vismpc.evaluate.report import write_report
 from vismpc.methods.keypoints.keypoint_sets import KeypointSetConfig
 from vismpc.methods.keypoints.training import KEYPOINT_METHODS as ALL_METHODS
 from vismpc.methods.keypoints.training import train_keypoint_method
@@ -242,7 +243,5 @@ def write_reports(reports: list[dict], out: str | Path, merge: bool = False) -> 
         by_task.update({r["task"]: r for r in reports})  # replaced tasks keep their place
         reports = list(by_task.values())
     result = {**reports[0], "tasks": reports[1:]} if len(reports) > 1 else reports[0]
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.with_suffix(".json").write_text(json.dumps(result, indent=2) + "\n")
-    out.with_suffix(".md").write_text("\n".join(markdown_table(r) for r in reports))
+    write_report(out, result, "\n".join(markdown_table(r) for r in reports), echo=False)
     return result
