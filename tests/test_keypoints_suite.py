@@ -120,3 +120,57 @@ def test_tracking_error_is_zero_for_object_points_and_large_for_a_jumping_keypoi
     err = tracking_error_cm(world, pose)
     assert err[0] < 1e-6 and err[1] < 1e-6
     assert err[2] > 5.0  # the corners are 16 cm apart; half the frames sit there
+
+
+# ---- faults (issue 18): caches keyed on what they depend on; keypoints and dynamics stay a pair ------
+def test_the_keypoint_cache_is_rebuilt_for_another_descriptor_network(tiny_models, monkeypatch):
+    import copy
+
+    import torch
+
+    from vismpc.methods.keypoints import training
+
+    store, net, eta, kp_cfg = (tiny_models[k] for k in ("store", "net", "eta", "kp_cfg"))
+    calls = []
+    real = training.build_reference_descriptors
+    monkeypatch.setattr(training, "build_reference_descriptors", lambda *a, **k: calls.append(1) or real(*a, **k))
+    selected_keypoints(store, net, "SDS", eta, kp_cfg, None, tiny_models["models"])
+    assert calls == []  # same dataset, network and settings: the cache
+    other = copy.deepcopy(net)
+    with torch.no_grad():
+        next(other.parameters()).add_(0.01)
+    cache = tmp = tiny_models["models"].parent / "cache-test"
+    selected_keypoints(store, net, "SDS", eta, kp_cfg, None, tmp)
+    selected_keypoints(store, other, "SDS", eta, kp_cfg, None, cache)
+    selected_keypoints(store, other, "SDS", eta + 0.5, kp_cfg, None, cache)
+    assert len(calls) == 3  # a new network, then a new eta: each rebuilt, never the stale selection
+
+
+def test_dynamics_trained_on_other_keypoints_is_refused_and_a_refused_run_keeps_the_pair(tiny_models, tmp_path):
+    import shutil
+
+    from vismpc.checkpoint import weights_digest
+    from vismpc.envs import make_env
+    from vismpc.errors import CheckpointError, ConfigError
+    from vismpc.methods.keypoints.keypoint_sets import ReferenceDescriptors
+
+    folder = tmp_path / "SDS"
+    shutil.copytree(tiny_models["paths"]["SDS"]["dynamics"].parent, folder)
+    before = weights_digest(folder / "keypoints")
+    # a run of another configuration into the finished folder is refused and leaves both parts alone
+    dyn = DynamicsTraining(DynamicsConfig(hidden=(64, 64), horizon=5), TrainConfig(epochs=2, device="cpu"))
+    with pytest.raises(ConfigError, match="another configuration"):
+        train_keypoint_method(tiny_models["store"], "SDS", folder, dyn, tiny_models["net"], tiny_models["eta"],
+                              tiny_models["kp_cfg"], progress=False)
+    assert weights_digest(folder / "keypoints") == before
+    suite = KeypointsPushSuite(precision="fp32")
+    world_model_factory(suite, "SDS", {"dynamics": folder / "dynamics", "keypoints": folder / "keypoints"},
+                        tiny_models["descriptors"])(make_env("top-down", **SMALL))
+    # keypoints swapped under the dynamics (e.g. a stop between the two writes): a clear error at load
+    ref = ReferenceDescriptors.load(folder / "keypoints")
+    ReferenceDescriptors(ref.descriptors.flip(0), ref.pixels.flip(0), ref.camera, ref.eta, ref.method).save(
+        folder / "keypoints")
+    factory = world_model_factory(suite, "SDS", {"dynamics": folder / "dynamics", "keypoints": folder / "keypoints"},
+                                  tiny_models["descriptors"])
+    with pytest.raises(CheckpointError, match="trained on other keypoints"):
+        factory(make_env("top-down", **SMALL))

@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from vismpc.errors import ConfigError
+from vismpc.errors import CheckpointError, ConfigError
 from vismpc.viz import upscale, write_gif
 
 SHIPPED = Path(__file__).resolve().parents[2] / "assets" / "demo" / "top-down-sds"
@@ -147,9 +147,25 @@ def video_demo_models(out: Path, retrain: bool = False, progress: bool = True) -
 
 
 # ---- Keypoints into the Future ------------------------------------------------------------------
+KEYPOINT_PARTS = ("descriptors", "keypoints", "dynamics")
+
+
+def missing_keypoint_models(folder: Path) -> list[str]:
+    """The parts (descriptors, keypoints, dynamics checkpoints) that `folder` lacks."""
+    return [p for p in KEYPOINT_PARTS if not (Path(folder) / p / "model.safetensors").exists()]
+
+
+def check_keypoint_models(models: Path | None) -> None:
+    """A user's keypoint model folder must be complete: it is never trained into (None: the shipped one)."""
+    missing = [] if models is None else missing_keypoint_models(models)
+    if missing:
+        raise CheckpointError(f"{models}: not a keypoint model folder (no {', '.join(missing)} checkpoint); give "
+                              f"one made by `vismpc train sds`, or drop --models to use the shipped one or --retrain")
+
+
 def has_keypoint_models(folder: Path) -> bool:
     """Whether `folder` holds descriptors, keypoints and dynamics checkpoints."""
-    return all((folder / p / "model.safetensors").exists() for p in ("descriptors", "keypoints", "dynamics"))
+    return not missing_keypoint_models(folder)
 
 
 def train_small_sds(folder: Path, data: Path, progress: bool = True) -> Path:
@@ -187,6 +203,7 @@ def keypoint_demo(out: Path, models: Path | None = None, seed: int = 0, steps: i
     from vismpc.methods.keypoints.viz import KeypointOverlay
     from vismpc.planning import MPPIConfig, MPPIPlanner
 
+    check_keypoint_models(models)
     folder = models or (SHIPPED if has_keypoint_models(SHIPPED) and not retrain else out / "models")
     if not has_keypoint_models(folder):
         train_small_sds(folder, out / "train_data.zarr", progress)

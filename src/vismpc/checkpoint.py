@@ -29,10 +29,19 @@ def _sha256(path: Path) -> str:
     return hashlib.sha256(path.read_bytes()).hexdigest()
 
 
+def _umask_mode() -> int:
+    """The mode a plainly created file gets under the process's umask (e.g. 0644), which mkstemp's
+    private 0600 would otherwise replace: checkpoints are meant to be shared."""
+    mask = os.umask(0)
+    os.umask(mask)
+    return 0o666 & ~mask
+
+
 def _write_json(path: Path, data: dict) -> None:
     fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".partial")
     with os.fdopen(fd, "w") as f:
         json.dump(data, f, indent=2)
+    os.chmod(tmp, _umask_mode())
     os.replace(tmp, path)
 
 
@@ -47,6 +56,7 @@ def save_checkpoint(path: str | Path, tensors: dict[str, torch.Tensor] | torch.n
     fd, tmp = tempfile.mkstemp(dir=path, suffix=".partial")
     os.close(fd)
     save_file(tensors, tmp)
+    os.chmod(tmp, _umask_mode())
     os.replace(tmp, path / "model.safetensors")
     _write_json(path / "config.json", json.loads(json.dumps(config)))
     files = {name: _sha256(path / name) for name in ("model.safetensors", "config.json")}
@@ -78,6 +88,21 @@ def load_checkpoint_meta(path: str | Path, kind: str | None = None) -> dict:
     return meta
 
 
+def weights_digest(path: str | Path) -> str | None:
+    """The SHA-256 of a checkpoint's weights, from its meta.json (None if it records none)."""
+    return load_checkpoint_meta(path).get("files_sha256", {}).get("model.safetensors")
+
+
+def module_digest(module: torch.nn.Module) -> str:
+    """A SHA-256 of a module's parameters and buffers (names, shapes, values): keys caches on a network."""
+    h = hashlib.sha256()
+    for name, t in sorted(module.state_dict().items()):
+        h.update(name.encode())
+        h.update(str(tuple(t.shape)).encode())
+        h.update(t.detach().to("cpu", torch.float32).contiguous().numpy().tobytes())
+    return h.hexdigest()
+
+
 def load_checkpoint(path: str | Path, kind: str | None = None,
                     device: str | torch.device = "cpu") -> tuple[dict[str, torch.Tensor], dict, dict]:
     """Returns (tensors, config, meta); checks schema version, the kind (if given) and file hashes."""
@@ -100,8 +125,19 @@ def load_checkpoint(path: str | Path, kind: str | None = None,
 
 def load_module(path: str | Path, build: Callable[[dict], torch.nn.Module], kind: str | None = None,
                 device: str | torch.device = "cpu") -> tuple[torch.nn.Module, dict, dict]:
-    """Builds a module from the checkpoint's config with `build(config)` and loads its weights strictly."""
+    """Builds a module from the checkpoint's config with `build(config)` and loads its weights
+    strictly. The config is first built on the meta device (no memory) and its parameter shapes
+    checked against the weights, so a config that does not fit them (e.g. huge widths) fails
+    before anything is allocated."""
     tensors, config, meta = load_checkpoint(path, kind, device)
+    with torch.device("meta"):
+        shapes = {k: tuple(v.shape) for k, v in build(config).state_dict().items()}
+    stored = {k: tuple(v.shape) for k, v in tensors.items()}
+    if shapes != stored:
+        diff = sorted(set(shapes) ^ set(stored)) or [k for k in shapes if shapes[k] != stored[k]]
+        k = diff[0]
+        raise CheckpointError(f"{path}: the weights in model.safetensors do not fit config.json ({k}: model "
+                              f"{shapes.get(k, 'absent')}, weights {stored.get(k, 'absent')})")
     module = build(config).to(device)
     try:
         module.load_state_dict(tensors, strict=True)

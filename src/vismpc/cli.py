@@ -299,7 +299,7 @@ def demo(
     """The main job: collect a little data, then push the box to a goal image with SDS keypoints + MPPI."""
     import shutil
 
-    from vismpc.api import keypoint_demo, video_demo, video_demo_models
+    from vismpc.api import check_keypoint_models, keypoint_demo, video_demo, video_demo_models
     from vismpc.data.collect import collect as run_collect
     from vismpc.errors import ConfigError
     from vismpc.viz import tile_episode, write_gif
@@ -310,6 +310,8 @@ def demo(
 
     if tracker not in TRACKERS:
         raise ConfigError(f"unknown tracker {tracker!r}: choose one of {', '.join(TRACKERS)}")
+    if method in ("keypoints", "both"):
+        check_keypoint_models(models)  # before any work: a user's folder is never trained into
     out.mkdir(parents=True, exist_ok=True)
     shutil.rmtree(out / "dataset.zarr", ignore_errors=True)  # the demo's own scratch data: always fresh
     store = run_collect("top-down", out / "dataset.zarr", episodes, 40, workers, seed)
@@ -351,3 +353,17 @@ def main() -> None:
     except KeyboardInterrupt:
         print("vismpc: interrupted", file=sys.stderr)
         sys.exit(130)
+    except OSError as exc:  # disk full, permissions, a path under a file: what the system said, about which path
+        if _DEBUG["on"]:
+            raise
+        where = f"{exc.filename}: " if getattr(exc, "filename", None) else ""
+        print(f"vismpc: error: {where}{exc.strerror or exc} (finished work so far is kept; "
+              f"rerun with --debug for the traceback)", file=sys.stderr)
+        sys.exit(1)
+    except Exception as exc:  # the last resort: never a traceback without --debug
+        if _DEBUG["on"]:
+            raise
+        command = next((a for a in sys.argv[1:] if not a.startswith("-")), "vismpc")
+        print(f"vismpc: error: {command} failed unexpectedly: {type(exc).__name__}: {exc} "
+              f"(rerun with --debug for the traceback)", file=sys.stderr)
+        sys.exit(1)

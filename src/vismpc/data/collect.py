@@ -17,6 +17,7 @@ import numpy as np
 from vismpc.data.store import EpisodeStore
 from vismpc.envs import TabletopPushEnv, make_env
 from vismpc.envs.policy import RandomGraspConfig, RandomPushConfig, RandomPushPolicy, random_policy
+from vismpc.envs.registration import variant_name
 from vismpc.envs.tabletop import variant_config
 from vismpc.errors import ConfigError, DatasetError
 from vismpc.parallel import parallel_imap
@@ -134,6 +135,7 @@ def collect(env: str, out: str | Path, episodes: int, length: int = 40, workers:
     """
     if episodes < 1 or length < 2 or workers < 1:
         raise ConfigError(f"need episodes >= 1, length >= 2, workers >= 1 (got {episodes}, {length}, {workers})")
+    env = variant_name(env)  # a Gymnasium id names its variant
     config = variant_config(env, **(env_overrides or {}))  # fails fast on an unknown env or option
     if config.robot == "gripper":
         policy = RandomGraspConfig(reflex=True if grasp_reflex is None else grasp_reflex)

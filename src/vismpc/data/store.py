@@ -16,9 +16,13 @@ Layout (N steps in all, E episodes, O objects):
 Root attributes: schema version, env config, camera parameters, collection settings.
 
 Durability: an append writes every data array first and `episode_ends` last, with chunks of one
-episode; zarr writes each file atomically. Arrays grow by doubling, so they usually hold more rows
-than are committed; rows past the last committed end (and meta slots holding the fill value -1) are
-invisible on read and overwritten by the next append, so a crash loses at most the episode in flight.
+episode; zarr writes each file atomically. Integrity: every chunk is zstd-compressed with zstd's
+content checksum (a flipped byte fails to read) and written even when it holds only the fill
+value, so a chunk file missing from committed rows is detected and never read as zeros (datasets
+made before this, without the `integrity` attribute, are read as they are). Arrays grow by
+doubling, so they usually hold more rows than are committed; rows past the last committed end
+(and meta slots holding the fill value -1) are invisible on read and overwritten by the next
+append, so a crash loses at most the episode in flight.
 """
 
 from __future__ import annotations
@@ -37,6 +41,7 @@ SCHEMA_VERSION = 1
 STORE_KIND = "vismpc-episodes"
 GROUND_TRUTH_KEYS = ("object_pose", "object_points", "object_contacts", "object_lifted")
 _UNCOMMITTED = -1  # fill value of meta arrays: a slot whose write never finished
+INTEGRITY = 1  # attribute `integrity`: chunks checksummed and always written (see the module docstring)
 
 
 def split_episodes(n_episodes: int, val_fraction: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
@@ -106,15 +111,19 @@ class EpisodeStore:
         building = path.with_name(f".{path.name}.creating-{os.getpid()}")
         shutil.rmtree(building, ignore_errors=True)
         group = zarr.open_group(str(building), mode="w-", zarr_format=3)
+        codec = {"compressors": zarr.codecs.ZstdCodec(level=3, checksum=True), "config": {"write_empty_chunks": True}}
+        # (the config is not stored with the array: `_node` sets it again whenever the store is opened)
         for name, (shape, dtype) in specs.items():
             group.create_array(f"data/{name}", shape=(0, *shape), chunks=(episode_length, *shape), dtype=dtype,
-                               fill_value=0)
-        for name in ("episode_ends", "episode_seeds"):
-            group.create_array(f"meta/{name}", shape=(0,), chunks=(4096,), dtype="int64", fill_value=_UNCOMMITTED)
+                               fill_value=0, **codec)
+        for name in ("episode_ends", "episode_seeds"):  # the first chunk written at once: its loss is detectable
+            meta = group.create_array(f"meta/{name}", shape=(4096,), chunks=(4096,), dtype="int64",
+                                      fill_value=_UNCOMMITTED, **codec)
+            meta[:] = np.full(4096, _UNCOMMITTED, dtype=np.int64)
         group.attrs.update({"schema_version": SCHEMA_VERSION, "kind": STORE_KIND, "cameras": cameras,
                             "arrays": {k: [list(s), d] for k, (s, d) in specs.items()},
                             "episode_length": episode_length,
-                            "ground_truth_keys": [k for k in GROUND_TRUTH_KEYS if k in specs],
+                            "ground_truth_keys": [k for k in GROUND_TRUTH_KEYS if k in specs], "integrity": INTEGRITY,
                             **json.loads(json.dumps(attrs))})
         try:
             os.rename(building, path)
@@ -150,7 +159,8 @@ class EpisodeStore:
 
     def _node(self, name: str) -> zarr.Array:
         try:
-            return self._group[name]
+            with zarr.config.set({"array.write_empty_chunks": True}):  # the array keeps it for its writes
+                return self._group[name]
         except Exception as exc:
             raise DatasetError(f"{self.path}/{name}: missing or unreadable ({type(exc).__name__}: {exc})") from exc
 
@@ -167,6 +177,7 @@ class EpisodeStore:
 
     def _committed_ends(self) -> np.ndarray:
         """The committed episode ends: the prefix before the first unwritten (fill value) slot."""
+        self._check_meta_chunks(self._ends, "meta/episode_ends")
         ends = self._read(self._ends, slice(None), "meta/episode_ends")
         seeds = self._read(self._seeds, slice(None), "meta/episode_seeds")
         unwritten = np.flatnonzero(ends == _UNCOMMITTED)
@@ -190,7 +201,32 @@ class EpisodeStore:
             if arr.shape[0] > e:
                 arr[e:] = np.full(arr.shape[0] - e, _UNCOMMITTED, dtype=np.int64)
 
+    def _check_chunks(self, arr: zarr.Array, name: str, rows: slice) -> None:
+        """With the integrity attribute: every chunk file holding `rows` exists (a missing one is
+        corruption, not zeros). Chunk files live at `<name>/c/<i>/0/...` (zarr v3's default keys)."""
+        if self.attrs.get("integrity") != INTEGRITY or rows.stop <= rows.start:
+            return
+        size = arr.chunks[0]
+        for i in range(rows.start // size, (rows.stop - 1) // size + 1):
+            if not self.path.joinpath(name, "c", str(i), *["0"] * (arr.ndim - 1)).is_file():
+                raise DatasetError(f"{self.path}/{name}: chunk {i} (rows {i * size}-{(i + 1) * size - 1}) is "
+                                   f"missing; the dataset is damaged")
+
+    def _check_meta_chunks(self, arr: zarr.Array, name: str) -> None:
+        """With the integrity attribute: a meta array's first chunk (written at creation) and every
+        chunk before the last one present exist (a later one may be missing after a crash mid-grow)."""
+        if self.attrs.get("integrity") != INTEGRITY or arr.shape[0] == 0:
+            return
+        n = -(-arr.shape[0] // arr.chunks[0])
+        present = [self.path.joinpath(name, "c", str(i)).is_file() for i in range(n)]
+        last = max((i for i, p in enumerate(present) if p), default=-1)
+        missing = [i for i in range(max(last, 0) + 1) if not present[i]]
+        if missing:
+            raise DatasetError(f"{self.path}/{name}: chunk {missing[0]} is missing; the dataset is damaged")
+
     def _read(self, arr: zarr.Array, sel, name: str) -> np.ndarray:
+        if isinstance(sel, slice) and sel.start is not None:
+            self._check_chunks(arr, name, slice(sel.start, min(sel.stop, arr.shape[0])))
         try:
             return np.asarray(arr[sel])
         except Exception as exc:
@@ -242,7 +278,9 @@ class EpisodeStore:
         return h.hexdigest()[:16]
 
     def verify(self) -> None:
-        """Reads every committed chunk: raises DatasetError naming the first corrupt one."""
+        """Reads every committed chunk: raises DatasetError naming the first missing, truncated or
+        altered one (altered: zstd's checksum, datasets with the integrity attribute)."""
+        self._check_meta_chunks(self._seeds, "meta/episode_seeds")
         for k in range(self.n_episodes):
             self.episode(k)
 

@@ -21,14 +21,19 @@ def register_envs() -> None:
                          kwargs={"config": name}, max_episode_steps=VARIANTS[name].max_episode_steps)
 
 
+def variant_name(name: str) -> str:
+    """The variant of a variant name ('top-down') or Gymnasium id ('vismpc/TopDownPush-v0')."""
+    variant = {v: k for k, v in ENV_IDS.items()}.get(name, name)
+    if variant not in VARIANTS:
+        raise ConfigError(f"unknown env {name!r}: choose one of {', '.join(VARIANTS)} "
+                          f"(or ids {', '.join(ENV_IDS.values())})")
+    return variant
+
+
 def make_env(name: str, **overrides) -> TabletopPushEnv:
     """A variant by name ('top-down') or Gymnasium id ('vismpc/TopDownPush-v0'), with config overrides.
 
     The bare env, no wrappers: it never truncates (callers step it as long as they like and use its
     methods directly); `gym.make(ENV_IDS[name], ...)` gives the Gymnasium-wrapped one with a TimeLimit.
     """
-    variant = {v: k for k, v in ENV_IDS.items()}.get(name, name)
-    if variant not in VARIANTS:
-        raise ConfigError(f"unknown env {name!r}: choose one of {', '.join(VARIANTS)} "
-                          f"(or ids {', '.join(ENV_IDS.values())})")
-    return TabletopPushEnv(variant, **overrides)
+    return TabletopPushEnv(variant_name(name), **overrides)

@@ -85,6 +85,21 @@ class EnvConfig:
     robot: str = "pusher"           # pusher (x-y velocity) | gripper (x-y-z velocity + open/close)
     max_height: float = 0.2         # gripper: highest fingertip height above the table, metres
 
+    def __post_init__(self) -> None:
+        """Ranges checked before a scene is built: one clear line for a value that cannot work."""
+        checks = [("height", 8 <= self.height <= 1024, "8..1024"), ("width", 8 <= self.width <= 1024, "8..1024"),
+                  ("n_objects", 1 <= self.n_objects <= 8, "1..8"), ("n_distractors", 0 <= self.n_distractors <= 8, "0..8"),
+                  ("max_speed", 0 < self.max_speed <= 10, "in (0, 10] m/s"),
+                  ("workspace", 0.05 <= self.workspace <= 1.0, "0.05..1 m"),
+                  ("object_range", 0 < self.object_range < self.workspace, "in (0, workspace) m"),
+                  ("dt", 0 < self.dt <= 1, "in (0, 1] s"),
+                  ("physics_timestep", 0 < self.physics_timestep <= self.dt, "in (0, dt] s"),
+                  ("max_episode_steps", self.max_episode_steps >= 1, ">= 1"),
+                  ("max_height", 0.02 <= self.max_height <= 1, "0.02..1 m")]
+        bad = [f"{name} must be {rule}, got {getattr(self, name)!r}" for name, ok, rule in checks if not ok]
+        if bad:
+            raise ConfigError(f"env {self.variant!r}: " + "; ".join(bad))
+
     def to_dict(self) -> dict:
         return to_dict(self)
 

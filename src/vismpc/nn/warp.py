@@ -40,10 +40,11 @@ def warp(x: Tensor, flow: Tensor, padding: str = "border") -> Tensor:
 
 
 def normalise(dists: Tensor, eps: float = 1e-8) -> Tensor:
-    """Distributions `[...,h,w]` rescaled to sum to 1 over (h, w); an all-zero map becomes uniform."""
+    """Distributions `[...,h,w]` rescaled to sum to 1 over (h, w); an all-zero map becomes uniform,
+    a map holding NaN or inf stays non-finite (so a broken model's costs are NaN, never plausible)."""
     total = dists.sum((-2, -1), keepdim=True)
     uniform = torch.full_like(dists, 1.0 / (dists.shape[-1] * dists.shape[-2]))
-    return torch.where(total > eps, dists / total.clamp_min(eps), uniform)
+    return torch.where((total > eps) | ~torch.isfinite(total), dists / total.clamp_min(eps), uniform)
 
 
 def propagate(dists: Tensor, flow: Tensor) -> Tensor:

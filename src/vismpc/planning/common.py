@@ -60,6 +60,8 @@ class PlannerBase:
         shape = (self.horizon, self.spec.size)
         if tuple(warm_start.shape) != shape:
             raise ConfigError(f"warm start must have shape {list(shape)}, got {list(warm_start.shape)}")
+        if not bool(torch.isfinite(warm_start).all()):
+            raise PlanningError("the warm start holds NaN or infinite actions")
         return self.spec.clip(warm_start.to(self.device, torch.float32))
 
     def assemble(self, cont: Tensor, disc_idx: Tensor | None) -> Tensor:
@@ -110,13 +112,14 @@ class PlannerBase:
         self._best_plan = self.centre.expand(self.horizon, -1).clone()
 
     def evaluate(self, objective: Objective, actions: Tensor) -> Tensor:
-        """Costs `[N]` float32 of `actions [N,H,A]`; NaN/inf become +inf (such samples never win).
-        Updates the best sequence seen."""
+        """Costs `[N]` float32 of `actions [N,H,A]`; NaN/inf costs, and sequences holding a NaN or
+        inf action, become +inf (such samples never win). Updates the best sequence seen."""
         costs = objective(actions)
         if costs.shape != (actions.shape[0],):
             raise PlanningError(f"objective must return costs of shape [{actions.shape[0]}], got {list(costs.shape)}")
         costs = costs.detach().float()
-        costs = torch.where(torch.isfinite(costs), costs, torch.full_like(costs, float("inf")))
+        ok = torch.isfinite(costs) & torch.isfinite(actions.detach()).flatten(1).all(1)
+        costs = torch.where(ok, costs, torch.full_like(costs, float("inf")))
         self.track(costs, actions)
         return costs
 

@@ -8,10 +8,13 @@ dynamics (with eq. 3's latent map for WDS/WSDS). Everything trains through the s
 from __future__ import annotations
 
 import json
+import os
+from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
 
+from vismpc.checkpoint import module_digest, weights_digest
 from vismpc.data.store import EpisodeStore
 from vismpc.errors import ConfigError
 from vismpc.methods.keypoints.dynamics import DynamicsTraining, TrajectoryArrays, gt3d_arrays, train_dynamics
@@ -32,15 +35,22 @@ def selected_keypoints(store: EpisodeStore, net, method: str, eta: float, config
     """Reference descriptors and dataset keypoints `[N,K,3]` of a method's selection. DS/WDS and
     SDS/WSDS share a selection (same seed), so each is computed once and cached in cache_dir."""
     folder = Path(cache_dir) / f"keypoints-{METHODS[method][0]}"
+    # everything the selection depends on: another dataset, descriptor network, eta, selection
+    # config or camera is a cache miss (the cache is rebuilt), never a stale hit
+    key = {"dataset": store.fingerprint(), "descriptors": module_digest(net), "eta": float(eta),
+           "config": json.loads(json.dumps(asdict(config))), "camera": camera}
     if (folder / "model.safetensors").exists() and (folder / "keypoints.npy").exists():
         meta = json.loads((folder / "meta.json").read_text())
-        if meta.get("dataset") == store.fingerprint():
+        if meta.get("cache_key") == key:
             return ReferenceDescriptors.load(folder), np.load(folder / "keypoints.npy", allow_pickle=False)
     ref = build_reference_descriptors(net, store, camera or store.camera_names[0], method, eta, config,
                                       progress=progress)
     kp, _ = dataset_keypoints(net, store, ref, progress=progress)
-    ref.save(folder, meta={"dataset": store.fingerprint()})
-    np.save(folder / "keypoints.npy", kp.astype(np.float32), allow_pickle=False)
+    folder.mkdir(parents=True, exist_ok=True)
+    tmp = folder / ".keypoints.npy.partial.npy"
+    np.save(tmp, kp.astype(np.float32), allow_pickle=False)
+    os.replace(tmp, folder / "keypoints.npy")
+    ref.save(folder, meta={"dataset": store.fingerprint(), "cache_key": key})  # the meta last: the commit
     return ref, kp
 
 
@@ -50,11 +60,14 @@ def train_keypoint_method(store: EpisodeStore, method: str, folder: str | Path, 
                           descriptors: str | Path | None = None) -> dict:
     """Picks a method's reference descriptors (not GT-3D), localises them in every frame, trains the
     dynamics and saves both under `folder` (`folder/keypoints`, `folder/dynamics`); returns the paths.
+    The keypoints are staged and moved into place only when the dynamics trained on them has
+    finished, and the dynamics records their digest (checked at load: `KeypointModelFactory`).
     `descriptors` (the network's checkpoint path) is recorded so the folder rebuilds its world model."""
     if method not in KEYPOINT_METHODS:
         raise ConfigError(f"unknown method {method!r}: choose from {', '.join(KEYPOINT_METHODS)}")
     folder = Path(folder)
     paths = {"dynamics": folder / "dynamics", "keypoints": folder / "keypoints"}
+    link = {}  # learned keypoints: the dynamics records which keypoints it was trained on
     if method == "GT-3D":
         data, latent_map = gt3d_arrays(store), "identity"
     else:
@@ -62,11 +75,28 @@ def train_keypoint_method(store: EpisodeStore, method: str, folder: str | Path, 
             raise ConfigError(f"method {method} needs a descriptor network (--descriptors)")
         ref, kp = selected_keypoints(store, net, method, eta, keypoints or KeypointSetConfig(), camera, folder.parent,
                                      progress)
-        ref.save(paths["keypoints"], meta={"dataset": store.fingerprint()})
+        staged = folder / ".keypoints.staged"  # moved to keypoints/ once the dynamics has finished on it
+        ref.save(staged, meta={"dataset": store.fingerprint()})
+        link = {"keypoints_sha256": weights_digest(staged)}
         data = TrajectoryArrays(kp.astype(np.float32), store.array("robot")[:, :2].astype(np.float32),
                                 store.array("action").astype(np.float32), np.asarray(store.episode_ends),
                                 store.fingerprint())
         latent_map = METHODS[method][1]
     train_dynamics(data, paths["dynamics"], training, latent_map, progress=progress, overwrite=overwrite,
-                   extra_config={"method": method, **({"descriptors": str(descriptors)} if descriptors else {})})
+                   extra_config={"method": method, **({"descriptors": str(descriptors)} if descriptors else {}),
+                                 **link})
+    if link:  # a stop before this point leaves the old pair (or none) in place: never new keypoints, old dynamics
+        _replace_folder(folder / ".keypoints.staged", paths["keypoints"])
     return paths
+
+
+def _replace_folder(new: Path, dest: Path) -> None:
+    """Puts folder `new` at `dest`, replacing what is there (old one moved aside, then removed)."""
+    import shutil
+
+    old = dest.with_name(f".{dest.name}.old")
+    shutil.rmtree(old, ignore_errors=True)
+    if dest.exists():
+        os.replace(dest, old)
+    os.replace(new, dest)
+    shutil.rmtree(old, ignore_errors=True)

@@ -179,6 +179,22 @@ class KeypointModelFactory:
     def ground_truth(self) -> bool:
         return self.descriptors is None
 
+    def check_pair(self) -> None:
+        """The dynamics must have been trained on these keypoints (its config names their weights'
+        digest; checkpoints from before this check name none and pass)."""
+        import json
+
+        from vismpc.checkpoint import weights_digest
+        from vismpc.errors import CheckpointError
+
+        try:
+            trained_on = json.loads((Path(self.dynamics) / "config.json").read_text()).get("keypoints_sha256")
+        except (OSError, ValueError, AttributeError):
+            return  # loading the dynamics reports a missing or corrupt config in its own words
+        if trained_on is not None and trained_on != weights_digest(self.keypoints):
+            raise CheckpointError(f"{self.dynamics} was trained on other keypoints than {self.keypoints} (an "
+                                  f"interrupted or mixed training); retrain the method into a fresh folder")
+
     def __call__(self, env) -> KeypointWorldModel:
         if self.ground_truth:
             encoder = GroundTruthPointsEncoder()
@@ -186,6 +202,7 @@ class KeypointModelFactory:
             from vismpc.methods.keypoints.descriptors import load_descriptor_net
             from vismpc.methods.keypoints.keypoint_sets import DescriptorKeypointEncoder, ReferenceDescriptors
 
+            self.check_pair()
             net, _ = load_descriptor_net(self.descriptors, self.device)
             encoder = DescriptorKeypointEncoder(net, ReferenceDescriptors.load(self.keypoints),
                                                 env.unwrapped.camera_params())
