@@ -26,6 +26,24 @@ def gpu_share(device: str, workers: int) -> float:
     return 1.0 / workers if str(device).startswith("cuda") else 0.0
 
 
+def check_reachable(address: str, timeout_s: float = 5.0) -> None:
+    """A Ray address `host:port` (or `ray://host:port`) that accepts a TCP connection within
+    `timeout_s`; else one clear error (Ray itself would wait minutes for an unreachable cluster)."""
+    import socket
+
+    from vismpc.errors import ConfigError
+
+    host, _, port = address.removeprefix("ray://").rpartition(":")
+    if not host or not port.isdigit():
+        raise ConfigError(f"--ray-address {address!r} is not host:port (e.g. 10.0.0.5:6379)")
+    try:
+        with socket.create_connection((host, int(port)), timeout=timeout_s):
+            pass
+    except OSError as exc:
+        raise ConfigError(f"cannot reach the Ray cluster at {address} ({exc.strerror or exc}); check the address "
+                          f"or leave --ray-address out to run locally") from exc
+
+
 def init_ray(workers: int, address: str | None = None) -> None:
     """Starts Ray (`workers` CPUs, no dashboard) or connects to the cluster at `address`, unless it
     is running already. Actors get one OpenMP/llvmpipe thread and this process's GL backend."""
@@ -36,6 +54,8 @@ def init_ray(workers: int, address: str | None = None) -> None:
     env_vars = {"MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"), "LP_NUM_THREADS": "1", "OMP_NUM_THREADS": "1"}
     if "PYOPENGL_PLATFORM" in os.environ:
         env_vars["PYOPENGL_PLATFORM"] = os.environ["PYOPENGL_PLATFORM"]
+    if address and address != "auto":
+        check_reachable(address)
     kwargs = {"address": address} if address else {"num_cpus": workers, "include_dashboard": False}
     ray.init(**kwargs, log_to_driver=False, configure_logging=False, runtime_env={"env_vars": env_vars})
 

@@ -20,7 +20,7 @@ from vismpc.envs.policy import RandomGraspConfig, RandomPushConfig, RandomPushPo
 from vismpc.envs.registration import variant_name
 from vismpc.envs.tabletop import variant_config
 from vismpc.errors import ConfigError, DatasetError
-from vismpc.parallel import parallel_imap
+from vismpc.parallel import check_reachable, parallel_imap
 
 DEFAULT_POLICY = RandomPushConfig()
 PolicyConfig = RandomPushConfig | RandomGraspConfig
@@ -144,6 +144,8 @@ def collect(env: str, out: str | Path, episodes: int, length: int = 40, workers:
     else:
         policy = RandomPushConfig()
     settings = CollectSettings(env, length, seed, tuple(sorted((env_overrides or {}).items())), policy)
+    if ray_address:  # before anything is written
+        check_reachable(ray_address)
     out = Path(out)
     store = _open_or_create(out, settings)
     if store.n_episodes > episodes:

@@ -80,6 +80,28 @@ def _array_specs(cameras: list[dict], action_dim: int, robot_dim: int, n_objects
 _HEADER_KEYS = ("arrays", "cameras", "episode_length")  # written with kind and schema_version at creation
 
 
+def _header_specs(path: Path, attrs: dict) -> dict[str, tuple[tuple[int, ...], str]]:
+    """The per-step array specs of a store's header, after checking that the header's arrays,
+    cameras and episode length are well formed and agree (one line naming what is wrong)."""
+    bad = f"{path}/zarr.json: malformed dataset header"
+    arrays, cameras, length = attrs["arrays"], attrs["cameras"], attrs["episode_length"]
+    ok = isinstance(arrays, dict) and all(
+        isinstance(v, list) and len(v) == 2 and isinstance(v[0], list) and isinstance(v[1], str)
+        and all(isinstance(d, int) and d > 0 for d in v[0]) for v in arrays.values())
+    if not ok:
+        raise DatasetError(f"{bad}: 'arrays' must map names to [shape, dtype]")
+    if not isinstance(length, int) or length < 1:
+        raise DatasetError(f"{bad}: 'episode_length' must be a positive integer, got {length!r}")
+    if not isinstance(cameras, list) or not all(isinstance(c, dict) and isinstance(c.get("name"), str)
+                                                for c in cameras):
+        raise DatasetError(f"{bad}: 'cameras' must be a list of camera records with names")
+    missing = [c["name"] for c in cameras if f"rgb/{c['name']}" not in arrays]
+    if missing or not {"action", "robot"} <= set(arrays):
+        what = f"camera {missing[0]!r} has no rgb array" if missing else "no action or robot array"
+        raise DatasetError(f"{bad}: {what}")
+    return {k: (tuple(v[0]), v[1]) for k, v in arrays.items()}
+
+
 class EpisodeStore:
     """A dataset of episodes on disk. Create with `create`, open with `open`; append with `append`."""
 
@@ -89,7 +111,7 @@ class EpisodeStore:
         missing = [k for k in _HEADER_KEYS if k not in self.attrs]
         if missing:
             raise DatasetError(f"{path}/zarr.json: incomplete dataset header (no {', '.join(missing)})")
-        self.specs = {k: (tuple(v[0]), v[1]) for k, v in self.attrs["arrays"].items()}
+        self.specs = _header_specs(path, self.attrs)
         self._arrays = {k: self._node(f"data/{k}") for k in self.specs}
         self._ends = self._node("meta/episode_ends")
         self._seeds = self._node("meta/episode_seeds")
