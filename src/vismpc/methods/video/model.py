@@ -76,6 +76,10 @@ class VideoConfig:
     def __post_init__(self) -> None:
         if self.model not in MODELS:
             raise ConfigError(f"unknown video model {self.model!r}: choose one of {', '.join(MODELS)}")
+        if min(self.height, self.width) < 8 or min(self.channels) < 1 or min(self.action_dim, self.robot_dim) < 1:
+            raise ConfigError(f"video model needs height, width >= 8, channels >= 1 and action_dim, robot_dim >= 1, "
+                              f"got {self.height}x{self.width}, {list(self.channels)}, {self.action_dim}, "
+                              f"{self.robot_dim}")
         if self.height % 4 or self.width % 4:
             raise ConfigError(f"video model image size must be divisible by 4, got {self.height}x{self.width}")
         if self.context < 1 or self.horizon < 1:

@@ -1,0 +1,411 @@
+"""Faults a user can cause, run against the CLI: bad option values, bad paths, corrupted datasets
+and checkpoints, and runs that must not touch existing data (issue 18's case families).
+
+Every case runs `vismpc ...` in this process (as `vismpc.cli.main`, the console entry point) and is
+classified:
+  clean_error   exit code != 0 with exactly one `vismpc: error:` line and no traceback
+  ok            a valid input that succeeded (cases that must succeed)
+  unexpected_error  one line, but from the CLI's last-resort handler (no check caught it first)
+  traceback     an exception escaped, or a traceback was printed
+  silent_wrong  exit code 0 on input that must fail (or a failure on input that must succeed)
+  data_lost     existing data or a finished checkpoint changed or became unreadable
+Writes results/faults.json (`{"cases", "clean_error", "ok", "traceback", "silent_wrong",
+"data_lost"}` plus each case) and results/faults.md (the case list).
+
+Run: `python benchmarks/faults.py` (a few minutes on one core; data is made in a temporary folder).
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import hashlib
+import io
+import json
+import shutil
+import sys
+import tempfile
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from vismpc.evaluate.report import write_report
+
+ROOT = Path(__file__).resolve().parents[1]
+SNA = ROOT / "assets" / "demo" / "sna-angled"
+REG = ROOT / "assets" / "demo" / "registration-angled"
+KEYPOINTS = ROOT / "assets" / "demo" / "top-down-sds"
+SMALL = ["--set", "height=16", "--set", "width=16"]
+
+
+@dataclass
+class Case:
+    family: str
+    name: str
+    args: list[str]
+    setup: Callable[[Path], None] | None = None   # prepares files under the case folder
+    must_fail: bool = True
+    guarded: list[str] = field(default_factory=list)  # paths (relative) whose contents must not change
+
+
+def run_cli(args: list[str]) -> tuple[int, str, bool]:
+    """(exit code, stdout + stderr, whether an exception escaped main)."""
+    from vismpc.cli import main
+
+    out, err = io.StringIO(), io.StringIO()
+    old = sys.argv
+    sys.argv = ["vismpc", *args]
+    code, escaped = 0, False
+    try:
+        with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+            main()
+    except SystemExit as exc:
+        code = exc.code if isinstance(exc.code, int) else (0 if exc.code is None else 1)
+    except BaseException as exc:  # noqa: BLE001 - exactly what the benchmark counts
+        code, escaped = 1, True
+        err.write(f"Traceback (escaped): {type(exc).__name__}: {exc}\n")
+    finally:
+        sys.argv = old
+    return code, out.getvalue() + err.getvalue(), escaped
+
+
+def digest(path: Path) -> str:
+    """A digest of a file or of every file below a folder (names and bytes)."""
+    h = hashlib.sha256()
+    files = [path] if path.is_file() else sorted(p for p in path.rglob("*") if p.is_file())
+    for p in files:
+        h.update(p.relative_to(path.parent).as_posix().encode())
+        h.update(p.read_bytes())
+    return h.hexdigest()
+
+
+def classify(case: Case, code: int, output: str, escaped: bool, changed: bool) -> str:
+    errors = [ln for ln in output.replace("\r", "\n").splitlines() if ln.startswith("vismpc: error:")]
+    if changed:
+        return "data_lost"
+    if escaped or "Traceback" in output:
+        return "traceback"
+    if case.must_fail and code != 0 and len(errors) == 1 and "failed unexpectedly" in errors[0]:
+        return "unexpected_error"  # one line, but from the last-resort handler: a check is missing
+    if case.must_fail:
+        return "clean_error" if code != 0 and len(errors) == 1 else "silent_wrong"
+    return "ok" if code == 0 else "silent_wrong"
+
+
+# ---- shared inputs -------------------------------------------------------------------------------
+def make_dataset(path: Path) -> None:
+    from vismpc.data.collect import collect
+
+    collect("top-down", path, 2, 6, env_overrides={"height": 16, "width": 16}, progress=False)
+
+
+def copy_from(src: Path, name: str) -> Callable[[Path], None]:
+    return lambda d: shutil.copytree(src, d / name)
+
+
+def corrupt_chunk(base: Path, array: str, how: str) -> Callable[[Path], None]:
+    def setup(d: Path) -> None:
+        shutil.copytree(base, d / "d.zarr")
+        chunk = sorted(p for p in (d / "d.zarr" / array / "c").rglob("*") if p.is_file())[-1]
+        raw = bytearray(chunk.read_bytes())
+        if how == "delete":
+            chunk.unlink()
+        elif how == "flip":
+            raw[len(raw) // 2] ^= 0xFF
+            chunk.write_bytes(bytes(raw))
+        else:  # truncate
+            chunk.write_bytes(bytes(raw[: len(raw) // 2]))
+    return setup
+
+
+def edit_json(base: Path, name: str, file: str, edit: Callable[[dict], None], fix_digest: bool = False):
+    def setup(d: Path) -> None:
+        shutil.copytree(base, d / name)
+        path = d / name / file
+        data = json.loads(path.read_text())
+        edit(data)
+        path.write_text(json.dumps(data))
+        if fix_digest:
+            meta = json.loads((d / name / "meta.json").read_text())
+            meta["files_sha256"][file] = hashlib.sha256(path.read_bytes()).hexdigest()
+            (d / name / "meta.json").write_text(json.dumps(meta))
+    return setup
+
+
+def write_file(name: str, content: bytes | str = "x") -> Callable[[Path], None]:
+    def setup(d: Path) -> None:
+        p = d / name
+        p.parent.mkdir(parents=True, exist_ok=True)
+        p.write_bytes(content if isinstance(content, bytes) else content.encode())
+    return setup
+
+
+def chain(*setups: Callable[[Path], None]) -> Callable[[Path], None]:
+    def setup(d: Path) -> None:
+        for s in setups:
+            s(d)
+    return setup
+
+
+# ---- the cases ---------------------------------------------------------------------------------
+ENV_BAD = {  # option -> values that must be refused
+    "height": ["abc", "2.5", "4", "100000", "[1]", "nan"], "width": ["abc", "0", "-3", "1e9", "true"],
+    "n_objects": ["-1", "0", "500", "x"], "n_distractors": ["-1", "99", "1.5"],
+    "max_speed": ["0", "-1", "nan", "inf", "fast"], "workspace": ["0", "-0.2", "5", "wide"],
+    "object_range": ["0", "-1", "1", "[0.1]"], "dt": ["0", "-0.1", "10", "nan"],
+    "physics_timestep": ["0", "1", "-1e-3", "small"], "max_episode_steps": ["0", "-5", "1.5", "forever"],
+    "max_height": ["0", "-1", "3", "high"], "depth": ["maybe", "2", "[true]"],
+    "objects": ["nonsense", "7", "[box]"], "placement": ["anywhere", "3"], "robot": ["arm", "1"],
+    "colour": ["red"], "cameras": ["top", "[1, 2]"],
+}
+
+
+def cases(tmp: Path) -> list[Case]:
+    dataset = tmp / "shared" / "d.zarr"
+    make_dataset(dataset)
+    out = []
+    collect = ["collect", "--episodes", "1", "--length", "3"]
+    for key, bad in ENV_BAD.items():
+        for v in bad:
+            out.append(Case("env option", f"--set {key}={v}", [*collect, "--out", "{d}/x.zarr", "--set", f"{key}={v}"]))
+    options = [
+        ("collect", ["--episodes", "0"]), ("collect", ["--episodes", "-3"]), ("collect", ["--episodes", "many"]),
+        ("collect", ["--length", "1"]), ("collect", ["--length", "x"]), ("collect", ["--workers", "0"]),
+        ("collect", ["--seed", "x"]), ("collect", ["--env", "nope"]), ("collect", ["--bogus"]),
+        ("collect", ["--set", "height"]), ("collect", ["--set", "=3"]), ("collect", ["--set", "height=[1"]),
+        ("collect", ["--env", "top-down", "--grasp-reflex"]), ("collect", ["--ray-address", "nonsense"]),
+        ("collect", ["--ray-address", "127.0.0.1:1", "--workers", "2"]),
+        ("train sna", ["--data", str(dataset), "--out", "{d}/m", "--steps", "0"]),
+        ("train sna", ["--data", str(dataset), "--out", "{d}/m", "--epochs", "0"]),
+        ("train sna", ["--data", str(dataset), "--out", "{d}/m", "--preset", "huge"]),
+        ("train sna", ["--data", str(dataset), "--out", "{d}/m", "--precision", "fp8"]),
+        ("train sna", ["--data", str(dataset), "--out", "{d}/m", "--device", "tpu"]),
+        ("train sna", ["--data", str(dataset), "--out", "{d}/m", "--set", "train.stepz=3"]),
+        ("train sna", ["--data", str(dataset), "--out", "{d}/m", "--set", "model.height=abc"]),
+        ("train sna", ["--data", str(dataset), "--out", "{d}/m", "--set", "model.channels=[0,0]"]),
+        ("train sna", ["--data", str(dataset), "--out", "{d}/m", "--set", "model.model=dna"]),
+        ("train sna", ["--data", str(dataset), "--out", "{d}/m"]),  # the dataset's camera is not angled_south
+        ("train sds", ["--data", str(dataset), "--out", "{d}/m"]),
+        ("train telepathy", ["--data", str(dataset), "--out", "{d}/m"]),
+        ("plan", ["--start-pixel", "3"]), ("plan", ["--start-pixel", "a,b"]), ("plan", ["--start-pixel", "100,3"]),
+        ("plan", ["--start-pixel", "-1,3"]), ("plan", ["--goal-pixel", "1,2,3"]), ("plan", ["--goal-pixel", ""]),
+        ("plan", ["--tracker", "psychic"]), ("plan", ["--device", "tpu"]), ("plan", ["--seed", "x"]),
+        ("evaluate", ["--suite", "nope"]), ("evaluate", ["--task", "mugs"]), ("evaluate", ["--pairs", "0"]),
+        ("evaluate", ["--task-start", "nowhere"]), ("evaluate", ["--methods", "XYZ"]),
+        ("dataset view", [str(dataset), "--episode", "-1", "--out", "{d}/v.gif"]),
+        ("dataset view", [str(dataset), "--episode", "99", "--out", "{d}/v.gif"]),
+        ("dataset view", [str(dataset), "--scale", "0", "--out", "{d}/v.gif"]),
+        ("demo", ["--method", "telepathy"]), ("demo", ["--tracker", "psychic"]), ("demo", ["--episodes", "0"]),
+        ("frobnicate", []), ("dataset frobnicate", []),
+    ]
+    for command, args in options:
+        out.append(Case("option value", f"{command} {' '.join(args)}", [*command.split(), *args]))
+    paths = [
+        ("dataset info", ["{d}/missing.zarr"], None), ("dataset view", ["{d}/missing.zarr"], None),
+        ("dataset info", ["{d}/afile"], write_file("afile")), ("dataset info", ["{d}"], None),
+        ("dataset info", ["{d}/m"], copy_from(SNA, "m")),
+        ("train sna", ["--data", "{d}/missing.zarr", "--out", "{d}/m"], None),
+        ("train sna", ["--data", "{d}/afile", "--out", "{d}/m"], write_file("afile")),
+        ("train sna", ["--data", str(dataset), "--out", "{d}/afile/m"], write_file("afile")),
+        ("collect", [*collect[1:], "--out", "{d}/afile/x.zarr"], write_file("afile")),
+        ("collect", [*collect[1:], "--out", "{d}/afile"], write_file("afile")),
+        ("plan", ["--model", "{d}/missing"], None), ("plan", ["--model", "{d}/afile"], write_file("afile")),
+        ("plan", ["--model", str(dataset)], None),
+        ("plan", ["--tracker", "registration", "--registration", "{d}/missing"], None),
+        ("plan", ["--goal-image", "{d}/missing.png"], None),
+        ("plan", ["--goal-image", "{d}/bad.png"], write_file("bad.png", b"\x89PNG garbage")),
+        ("plan", ["--out", "{d}/afile/p.gif", "--model", "{d}/missing"], write_file("afile")),
+        ("demo", ["--method", "keypoints", "--models", "{d}/missing"], None),
+        ("demo", ["--method", "keypoints", "--models", "{d}/empty"], lambda d: (d / "empty").mkdir()),
+        ("train sds", ["--data", str(dataset), "--out", "{d}/m", "--descriptors", "{d}/missing"], None),
+    ]
+    for command, args, setup in paths:
+        out.append(Case("path", f"{command} {' '.join(args)}", [*command.split(), *args], setup))
+    arrays = ["data/action", "data/robot", "data/object_pose", "data/object_points", "data/object_contacts",
+              "data/rgb/top", "data/rgb/top_rot90", "data/depth/top", "data/depth/top_rot90",
+              "meta/episode_ends", "meta/episode_seeds"]
+    for array in arrays:
+        for how in ("delete", "flip", "truncate"):
+            out.append(Case("dataset corruption", f"{how} a chunk of {array}",
+                            ["dataset", "info", "{d}/d.zarr", "--verify"], corrupt_chunk(dataset, array, how)))
+    headers = {
+        "zarr.json deleted": lambda d: (shutil.copytree(dataset, d / "d.zarr"), (d / "d.zarr" / "zarr.json").unlink()),
+        "zarr.json garbage": chain(copy_from(dataset, "d.zarr"), write_file("d.zarr/zarr.json", "{nope")),
+        "arrays garbage": edit_json(dataset, "d.zarr", "zarr.json", lambda m: m["attributes"].update(arrays=5)),
+        "extra camera": edit_json(dataset, "d.zarr", "zarr.json", lambda m: m["attributes"]["cameras"].append(
+            dict(m["attributes"]["cameras"][0], name="ghost"))),
+        "wrong kind": edit_json(dataset, "d.zarr", "zarr.json", lambda m: m["attributes"].update(kind="other")),
+        "future schema": edit_json(dataset, "d.zarr", "zarr.json",
+                                   lambda m: m["attributes"].update(schema_version=99)),
+        "episode_length text": edit_json(dataset, "d.zarr", "zarr.json",
+                                         lambda m: m["attributes"].update(episode_length="long")),
+        "array zarr.json deleted": lambda d: (shutil.copytree(dataset, d / "d.zarr"),
+                                              (d / "d.zarr" / "data" / "action" / "zarr.json").unlink()),
+    }
+    for name, setup in headers.items():
+        for command in (["dataset", "info", "{d}/d.zarr"], ["dataset", "view", "{d}/d.zarr", "--out", "{d}/v.gif"]):
+            out.append(Case("dataset header", f"{name} ({command[1]})", command, setup))
+    model = ["plan", "--model", "{d}/m", "--out", "{d}/p.gif", "--device", "cpu"]
+    ckpt = {
+        "weights deleted": lambda d: (shutil.copytree(SNA, d / "m"), (d / "m" / "model.safetensors").unlink()),
+        "weights truncated": lambda d: (shutil.copytree(SNA, d / "m"), (d / "m" / "model.safetensors").write_bytes(
+            (SNA / "model.safetensors").read_bytes()[:1000])),
+        "weights byte flipped": lambda d: (shutil.copytree(SNA, d / "m"), _flip(d / "m" / "model.safetensors")),
+        "config deleted": lambda d: (shutil.copytree(SNA, d / "m"), (d / "m" / "config.json").unlink()),
+        "config garbage": chain(copy_from(SNA, "m"), write_file("m/config.json", "{nope")),
+        "meta deleted": lambda d: (shutil.copytree(SNA, d / "m"), (d / "m" / "meta.json").unlink()),
+        "config edited": edit_json(SNA, "m", "config.json", lambda c: c["model"].update(height=64)),
+        "schema from the future": edit_json(SNA, "m", "meta.json", lambda m: m.update(schema_version=99)),
+        "wrong kind": edit_json(SNA, "m", "meta.json", lambda m: m.update(kind="dynamics")),
+        "huge widths (digest fixed)": edit_json(SNA, "m", "config.json",
+                                                lambda c: c["model"].update(channels=[6000, 6000]), fix_digest=True),
+        "wrong type (digest fixed)": edit_json(SNA, "m", "config.json", lambda c: c["model"].update(context="two"),
+                                               fix_digest=True),
+        "unknown key (digest fixed)": edit_json(SNA, "m", "config.json", lambda c: c["model"].update(wings=2),
+                                                fix_digest=True),
+        "NaN weights": _nan_model,
+    }
+    for name, setup in ckpt.items():
+        out.append(Case("checkpoint corruption", name, model, setup))
+    registration = ["plan", "--tracker", "registration", "--registration", "{d}/m", "--out", "{d}/p.gif",
+                    "--device", "cpu"]
+    for name in ("weights deleted", "weights byte flipped", "config garbage"):
+        out.append(Case("checkpoint corruption", f"registration: {name}", registration, _on(REG, name)))
+    out.append(Case("checkpoint corruption", "registration: wrong kind", registration,
+                    edit_json(REG, "m", "meta.json", lambda m: m.update(kind="video"))))
+    demo = ["demo", "--method", "keypoints", "--models", "{d}/k", "--out", "{d}/demo", "--steps", "2"]
+    for part in ("descriptors", "keypoints", "dynamics"):
+        for how in ("deleted", "flipped", "truncated"):
+            out.append(Case("checkpoint corruption", f"keypoint models: {part} weights {how}", demo,
+                            _keypoint_part(part, how)))
+    # a valid base (the dataset's camera, tiny budget): each case's one bad value is the only fault
+    train = ["train", "sna", "--data", str(dataset), "--out", "{d}/m", "--steps", "1", "--set", "model.camera=top",
+             "--set", "model.height=16", "--set", "model.width=16", "--set", "model.horizon=2"]
+    video_bad = {"model.height": ["abc", "30", "0"], "model.width": ["18"], "model.context": ["0", "x"],
+                 "model.horizon": ["0"], "model.channels": ["[0,0]", "x", "[8]"], "model.max_sources": ["1"],
+                 "model.cameras": ["[top]", "[top,top]"], "model.action_from_robot": ["[9,9]", "[0]"],
+                 "model.action_dim": ["0"], "model.max_flow": ["fast"], "model.camera": ["nowhere"],
+                 "model.foresight_windows": ["-1x"],
+                 "train.lr": ["x"], "train.batch_size": ["0"], "train.precision": ["fp4"], "train.schedule": ["zigzag"]}
+    out.append(Case("train option", "the valid base trains (control case)", train, must_fail=False))
+    for key, bad in video_bad.items():
+        for v in bad:
+            out.append(Case("train option", f"--set {key}={v}", [*train, "--set", f"{key}={v}"]))
+    # runs that must leave existing data alone
+    out.append(Case("data safety", "collect into a dataset of other settings",
+                    ["collect", "--episodes", "3", "--length", "6", "--out", "{d}/d.zarr", "--set", "height=32",
+                     "--set", "width=32"], copy_from(dataset, "d.zarr"), guarded=["d.zarr"]))
+    out.append(Case("data safety", "collect fewer episodes than the dataset holds",
+                    ["collect", "--episodes", "1", "--length", "6", "--out", "{d}/d.zarr", *SMALL],
+                    copy_from(dataset, "d.zarr"), guarded=["d.zarr"]))
+    out.append(Case("data safety", "resume a dataset with the same settings (nothing to do)",
+                    ["collect", "--episodes", "2", "--length", "6", "--out", "{d}/d.zarr", *SMALL],
+                    copy_from(dataset, "d.zarr"), must_fail=False, guarded=["d.zarr"]))
+    out.append(Case("data safety", "resume after a killed append (leftover .partial files)",
+                    ["collect", "--episodes", "3", "--length", "6", "--out", "{d}/d.zarr", *SMALL],
+                    chain(copy_from(dataset, "d.zarr"), write_file("d.zarr/data/action/c/9.partial", "torn")),
+                    must_fail=False))
+    out.append(Case("data safety", "demo --models into an incomplete folder",
+                    ["demo", "--method", "keypoints", "--models", "{d}/models", "--out", "{d}/demo"],
+                    write_file("models/descriptors/config.json", "{}"), guarded=["models"]))
+    return out
+
+
+def _on(base: Path, how: str) -> Callable[[Path], None]:
+    """Copy `base` to `m`, then: weights deleted / weights byte flipped / config garbage."""
+    def setup(d: Path) -> None:
+        shutil.copytree(base, d / "m")
+        if how == "weights deleted":
+            (d / "m" / "model.safetensors").unlink()
+        elif how == "weights byte flipped":
+            _flip(d / "m" / "model.safetensors")
+        else:
+            (d / "m" / "config.json").write_text("{nope")
+    return setup
+
+
+def _keypoint_part(part: str, how: str) -> Callable[[Path], None]:
+    def setup(d: Path) -> None:
+        shutil.copytree(KEYPOINTS, d / "k")
+        weights = d / "k" / part / "model.safetensors"
+        if how == "deleted":
+            weights.unlink()
+        elif how == "flipped":
+            _flip(weights)
+        else:
+            weights.write_bytes(weights.read_bytes()[:100])
+    return setup
+
+
+def _flip(path: Path) -> None:
+    raw = bytearray(path.read_bytes())
+    raw[len(raw) // 2] ^= 0xFF
+    path.write_bytes(bytes(raw))
+
+
+def _nan_model(d: Path) -> None:
+    import torch
+
+    from vismpc.checkpoint import save_checkpoint
+    from vismpc.methods.video.model import load_video_model
+
+    model = load_video_model(SNA)
+    with torch.no_grad():
+        for p in model.parameters():
+            p.fill_(float("nan"))
+    save_checkpoint(d / "m", model, json.loads((SNA / "config.json").read_text()), kind="video")
+
+
+def run_case(case: Case, folder: Path) -> dict:
+    folder.mkdir(parents=True)
+    if case.setup is not None:
+        case.setup(folder)
+    before = {g: digest(folder / g) for g in case.guarded}
+    args = [a.replace("{d}", str(folder)) for a in case.args]
+    start = time.perf_counter()
+    code, output, escaped = run_cli(args)
+    changed = any(digest(folder / g) != h for g, h in before.items())
+    kind = classify(case, code, output, escaped, changed)
+    last = next((ln for ln in reversed(output.replace("\r", "\n").splitlines()) if ln.strip()), "")
+    return {"family": case.family, "case": case.name, "outcome": kind, "exit": code,
+            "seconds": round(time.perf_counter() - start, 2), "last_line": last[:300]}
+
+
+def markdown(res: dict) -> str:
+    lines = ["# Faults a user can cause: the CLI's answers", "",
+             f"{res['cases']} cases in {len(res['families'])} families, {res['wall_s']:.0f} s: clean error "
+             f"{res['clean_error']}, ok {res['ok']}, unexpected error (last-resort line) {res['unexpected_error']}, "
+             f"traceback {res['traceback']}, silent wrong "
+             f"{res['silent_wrong']}, data lost {res['data_lost']}. Command: `python benchmarks/faults.py`.", "",
+             "| family | case | outcome | what the user sees (last line) |", "| --- | --- | --- | --- |"]
+    for r in res["results"]:
+        text = r["last_line"].replace("|", "\\|")
+        lines.append(f"| {r['family']} | `{r['case']}` | {r['outcome']} | {text} |")
+    return "\n".join(lines) + "\n"
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--out", default="results/faults")
+    ap.add_argument("--only", default=None, help="run only the cases whose family or name contains this text")
+    args = ap.parse_args()
+    from tqdm import tqdm
+
+    start = time.perf_counter()
+    with tempfile.TemporaryDirectory() as tmp:
+        todo = [c for c in cases(Path(tmp)) if args.only is None or args.only in c.family + c.name]
+        results = [run_case(c, Path(tmp) / f"case{i:03d}") for i, c in enumerate(tqdm(todo, desc="fault cases"))]
+    counts = {k: sum(r["outcome"] == k for r in results)
+              for k in ("clean_error", "ok", "unexpected_error", "traceback", "silent_wrong", "data_lost")}
+    res = {"cases": len(results), **counts, "families": sorted({r["family"] for r in results}),
+           "wall_s": round(time.perf_counter() - start, 1), "results": results}
+    write_report(args.out, res, markdown(res), echo=False)
+    print(json.dumps({k: res[k] for k in ("cases", *counts)}))
+    bad = [r for r in results if r["outcome"] not in ("clean_error", "ok")]
+    for r in bad:
+        print(f"{r['outcome']:13s} {r['family']}: {r['case']} -> {r['last_line']}")
+
+
+if __name__ == "__main__":
+    main()
