@@ -219,6 +219,10 @@ def cases(tmp: Path) -> list[Case]:
         ("demo", ["--method", "keypoints", "--models", "{d}/missing"], None),
         ("demo", ["--method", "keypoints", "--models", "{d}/empty"], lambda d: (d / "empty").mkdir()),
         ("train sds", ["--data", str(dataset), "--out", "{d}/m", "--descriptors", "{d}/missing"], None),
+        ("dataset view", [str(dataset), "--out", "{d}/noext"], None),
+        ("dataset view", [str(dataset), "--out", "{d}/v.txt"], None),
+        ("dataset view", [str(dataset), "--out", "{d}/folder.gif"], lambda d: (d / "folder.gif").mkdir()),
+        ("plan", ["--out", "{d}/plan", "--model", str(SNA)], None),
     ]
     for command, args, setup in paths:
         out.append(Case("path", f"{command} {' '.join(args)}", [*command.split(), *args], setup))
@@ -306,6 +310,10 @@ def cases(tmp: Path) -> list[Case]:
                     ["collect", "--episodes", "3", "--length", "6", "--out", "{d}/d.zarr", *SMALL],
                     chain(copy_from(dataset, "d.zarr"), write_file("d.zarr/data/action/c/9.partial", "torn")),
                     must_fail=False))
+    out.append(Case("data safety", "train into a folder holding a finished model of another configuration",
+                    train, copy_from(SNA, "m"), guarded=["m"]))
+    out.append(Case("option value", "train sna --time-limit -5 (the old wall-clock budget)",
+                    ["train", "sna", "--data", str(dataset), "--out", "{d}/m", "--time-limit", "-5"]))
     out.append(Case("data safety", "demo --models into an incomplete folder",
                     ["demo", "--method", "keypoints", "--models", "{d}/models", "--out", "{d}/demo"],
                     write_file("models/descriptors/config.json", "{}"), guarded=["models"]))

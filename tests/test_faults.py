@@ -256,3 +256,37 @@ def test_a_malformed_dataset_header_is_one_line(monkeypatch, capsys, dataset, ed
     (dataset / "zarr.json").write_text(json.dumps(meta))
     for command in ("info", "view"):
         one_error_line(*run_cli(monkeypatch, capsys, "dataset", command, str(dataset)), message)
+
+
+@pytest.mark.parametrize("out, message", [("noext", "must end in .gif"), ("out.txt", "must end in .gif"),
+                                          ("folder.gif", "is a folder")])
+def test_gif_outputs_without_a_gif_name_are_one_line_before_any_work(monkeypatch, capsys, dataset, tmp_path, out,
+                                                                     message):
+    (tmp_path / "folder.gif").mkdir()
+    for args in (["dataset", "view", str(dataset), "--out", str(tmp_path / out)],
+                 ["plan", "--out", str(tmp_path / out), "--model", "/definitely/missing"]):
+        one_error_line(*run_cli(monkeypatch, capsys, *args), message)
+
+
+@pytest.mark.parametrize("part, edit, message", [
+    ("dynamics", lambda c: c["model"].update(wings=3), "unknown key"),
+    ("dynamics", lambda c: c["model"].update(hidden="wide"), "expected a list"),
+    ("descriptors", lambda c: c["loss"].update(eta="x"), "expected a number"),
+])
+def test_edited_keypoint_checkpoint_configs_are_one_clear_error(tmp_path, part, edit, message):
+    import hashlib
+
+    from vismpc.errors import VismpcError
+    from vismpc.methods.keypoints.descriptors import load_descriptor_net
+    from vismpc.methods.keypoints.dynamics import load_dynamics
+
+    folder = tmp_path / part
+    shutil.copytree(SHIPPED_SNA.parent / "top-down-sds" / part, folder)
+    config = json.loads((folder / "config.json").read_text())
+    edit(config)
+    (folder / "config.json").write_text(json.dumps(config))
+    meta = load_checkpoint_meta(folder)  # as if both files were edited: the digest no longer guards it
+    meta["files_sha256"]["config.json"] = hashlib.sha256((folder / "config.json").read_bytes()).hexdigest()
+    (folder / "meta.json").write_text(json.dumps(meta))
+    with pytest.raises(VismpcError, match=message):
+        (load_dynamics if part == "dynamics" else load_descriptor_net)(folder)

@@ -108,8 +108,10 @@ def dataset_view(
 ) -> None:
     """Write a GIF of one episode: every camera side by side, RGB above depth."""
     from vismpc.data.store import EpisodeStore
-    from vismpc.viz import tile_episode, write_gif
+    from vismpc.viz import check_gif_path, tile_episode, write_gif
 
+    if out is not None:
+        check_gif_path(out)
     store = EpisodeStore.open(path)
     frames = tile_episode(store.episode(episode), store.camera_names, scale)
     out = out or Path("runs/view") / f"{path.name.removesuffix('.zarr')}_ep{episode}.gif"
@@ -214,7 +216,9 @@ def plan(
 ) -> None:
     """Visual Foresight: push a clicked pixel to a clicked goal with CEM through the video model."""
     from vismpc.api import plan_clicked_task
+    from vismpc.viz import check_gif_path
 
+    check_gif_path(out)  # before the episode runs
     image = None if goal_image is None else _read_rgb(goal_image, "--goal-image")
     r = plan_clicked_task(model, _pixel(start_pixel, "--start-pixel"), _pixel(goal_pixel, "--goal-pixel"), out, seed,
                           device=device, tracker=tracker, registration=registration if tracker == "registration"

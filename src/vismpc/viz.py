@@ -38,12 +38,27 @@ def tile_episode(episode: dict[str, np.ndarray], cameras: list[str], scale: int 
     return upscale(tiled, scale)
 
 
+def check_gif_path(path: str | Path, option: str = "--out") -> Path:
+    """`path` if it can take a GIF: ends in .gif and is not a folder (checked before long work)."""
+    path = Path(path)
+    if path.suffix.lower() != ".gif":
+        raise ConfigError(f"{option} {path}: a GIF path must end in .gif")
+    if path.is_dir():
+        raise ConfigError(f"{option} {path}: is a folder; give a file name ending in .gif")
+    return path
+
+
 def write_gif(path: str | Path, frames: np.ndarray, fps: float = 10.0) -> Path:
-    """Writes frames [T,H,W,3] uint8 as a looping GIF; creates the parent folder."""
+    """Writes frames [T,H,W,3] uint8 as a looping GIF (to a temporary file renamed into place, so a
+    stop never leaves a torn GIF); creates the parent folder."""
+    import os
+
     frames = np.asarray(frames)
     if frames.ndim != 4 or frames.shape[-1] != 3 or frames.dtype != np.uint8:
         raise ConfigError(f"GIF frames must be [T,H,W,3] uint8, got {list(frames.shape)} {frames.dtype}")
-    path = Path(path)
+    path = check_gif_path(path, "GIF")
     path.parent.mkdir(parents=True, exist_ok=True)
-    iio.imwrite(path, frames, duration=1000.0 / fps, loop=0)
+    tmp = path.with_name(f".{path.stem}.partial-{os.getpid()}.gif")
+    iio.imwrite(tmp, frames, duration=1000.0 / fps, loop=0)
+    os.replace(tmp, path)
     return path

@@ -438,6 +438,7 @@ def load_descriptor_net(path: str | Path, device: str | torch.device = "cpu") ->
     """(network in eval mode, config dict {"net": ..., "loss": ...}) of a descriptors checkpoint;
     `config["loss"]["eta"]` is the heatmap temperature its keypoints are localised with."""
     net, config, _ = load_module(path, build_descriptor_net, kind=KIND, device=resolve_device(str(device)))
+    from_dict(DescriptorLossConfig, config.get("loss", {}), f"{path}/config.json loss")  # eta etc. typed too
     return net.eval(), config
 
 
