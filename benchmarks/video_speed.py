@@ -41,11 +41,13 @@ from vismpc.methods.video.world import VideoWorldModel
 from vismpc.train import TrainConfig, train
 
 ROOT = Path(__file__).resolve().parents[1]
-PATHS = {  # name -> (precision, threads, channels_last)
-    "today_fp32_1thread": ("fp32", 1, False),
-    "auto_1thread_cl": ("auto", 1, True),
-    "new_auto_2threads_cl": ("auto", 2, True),
-    "bf16_2threads_cl": ("bf16", 2, True),
+PATHS = {  # name -> (precision, threads, channels_last, torch.compile of the model's core)
+    "today_fp32_1thread": ("fp32", 1, False, False),
+    "auto_1thread_cl": ("auto", 1, True, False),
+    "new_auto_2threads_cl": ("auto", 2, True, False),
+    "bf16_2threads_cl": ("bf16", 2, True, False),
+    "compiled_fp32_1thread": ("fp32", 1, False, True),   # the warm-up plan pays the compile
+    "compiled_auto_2threads": ("auto", 2, False, True),
 }
 
 
@@ -86,10 +88,10 @@ def cem_step(model_path: str, states: int, settings: PlanSettings) -> dict:
         obs, _ = ResetToState(env).reset(options={"state": task.state})
         reference.set_designated(task.designated)
         ref_state = reference.observe([obs])  # the fp32 model every path's chosen plan is scored with
-        for name, (precision, threads, channels_last) in PATHS.items():
+        for name, (precision, threads, channels_last, compiled) in PATHS.items():
             torch.set_num_threads(threads)
             world = VideoWorldModel(load_video_model(model_path), repeat=settings.repeat, precision=precision,
-                                    channels_last=channels_last)
+                                    channels_last=channels_last, compile=compiled)
             controller = make_controller(world, replace(settings, precision=precision), task.weights,
                                          _spec(env))
             world.set_designated(task.designated)
