@@ -4,15 +4,14 @@ traceback, a silent wrong result or lost data."""
 import json
 import os
 import shutil
-import sys
 from pathlib import Path
 
 import pytest
 import torch
 
+from test_cli import run_cli  # the CLI run in this process, (code, stdout, stderr)
 from vismpc.actions import ActionSpec
 from vismpc.checkpoint import load_checkpoint_meta, save_checkpoint
-from vismpc.cli import main
 from vismpc.data.collect import collect
 from vismpc.data.store import EpisodeStore
 from vismpc.errors import CheckpointError, DatasetError, PlanningError
@@ -20,17 +19,6 @@ from vismpc.planning import CEMConfig, CEMPlanner, MPPIConfig, MPPIPlanner, Rand
 
 SHIPPED_SNA = Path(__file__).resolve().parents[1] / "assets" / "demo" / "sna-angled"
 SMALL = {"height": 16, "width": 16}
-
-
-def run_cli(monkeypatch, capsys, *args):
-    monkeypatch.setattr(sys, "argv", ["vismpc", *args])
-    code = 0
-    try:
-        main()
-    except SystemExit as exc:
-        code = exc.code or 0
-    out, err = capsys.readouterr()
-    return code, out, err
 
 
 def one_error_line(code, out, err, *fragments):
