@@ -119,7 +119,7 @@ def test_bad_env_inputs():
         make_env("nope")
     with pytest.raises(ConfigError, match="unknown env option"):
         make_env("top-down", colour="red")
-    with pytest.raises(ConfigError, match="too small"):
+    with pytest.raises(ConfigError, match="height must be 8..1024, got 2; width must be 8..1024"):
         make_env("top-down", height=2, width=2)
     with pytest.raises(ConfigError, match="unknown placement 'touching'"):
         make_env("angled", placement="touching")

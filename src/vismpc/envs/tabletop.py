@@ -255,8 +255,6 @@ class TabletopPushEnv(gym.Env):
 
     def __init__(self, config: EnvConfig | str = "top-down", render_mode: str | None = None, **overrides):
         self.config = variant_config(config, **overrides) if isinstance(config, str) else override(config, overrides)
-        if self.config.height < 8 or self.config.width < 8:
-            raise ConfigError(f"image size {self.config.height}x{self.config.width} is too small (at least 8x8)")
         if not self.config.cameras:
             raise ConfigError("an env needs at least one camera")
         if self.config.placement not in ("circle", "contact"):
