@@ -90,6 +90,7 @@ def test_nan_distributions_stay_nan_and_zero_ones_become_uniform():
     (["physics_timestep=0.5"], "physics_timestep must be"),
     (["depth=maybe"], "expected true or false"),
     (["height=abc"], "expected an integer"),
+    (["height=32.5"], "expected an integer"),
 ])
 def test_env_options_out_of_range_are_one_line_and_write_nothing(monkeypatch, capsys, tmp_path, sets, message):
     args = ["collect", "--episodes", "1", "--length", "3", "--out", str(tmp_path / "d.zarr")]
@@ -278,3 +279,17 @@ def test_edited_keypoint_checkpoint_configs_are_one_clear_error(tmp_path, part, 
     (folder / "meta.json").write_text(json.dumps(meta))
     with pytest.raises(VismpcError, match=message):
         (load_dynamics if part == "dynamics" else load_descriptor_net)(folder)
+
+
+def test_training_again_into_a_finished_model_of_another_configuration_is_refused_and_keeps_it(monkeypatch, capsys,
+                                                                                             dataset, tmp_path):
+    from vismpc.checkpoint import weights_digest
+
+    shutil.copytree(SHIPPED_SNA, tmp_path / "m")
+    before = weights_digest(tmp_path / "m")
+    args = ["train", "sna", "--data", str(dataset), "--out", str(tmp_path / "m"), "--steps", "1", "--set",
+            "model.camera=top", "--set", "model.height=16", "--set", "model.width=16", "--set", "model.horizon=2"]
+    one_error_line(*run_cli(monkeypatch, capsys, *args), "holds a finished video checkpoint of another configuration")
+    assert weights_digest(tmp_path / "m") == before
+    one_error_line(*run_cli(monkeypatch, capsys, "train", "sna", "--data", str(dataset), "--out", str(tmp_path / "x"),
+                            "--time-limit", "-5"), "--time-limit` was renamed")
