@@ -16,7 +16,7 @@ import numpy as np
 
 from vismpc.envs.tabletop import TabletopPushEnv
 from vismpc.errors import ConfigError
-from vismpc.evaluate.video_push import Task, object_pixels
+from vismpc.evaluate.visual_tasks import Task, object_pixels
 
 RELOCATE_RANGE = (0.10, 0.18)  # m between object 0's start and its target
 LIFT_HEIGHT = 0.10             # m the lift goal raises the object

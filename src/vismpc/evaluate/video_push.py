@@ -38,9 +38,10 @@ from vismpc.checkpoint import load_checkpoint_meta
 from vismpc.control import Hook, MPCController, run_episode
 from vismpc.costs import PixelDistanceCost
 from vismpc.envs import TabletopPushEnv, make_env
-from vismpc.envs.cameras import project
 from vismpc.envs.wrappers import ResetToState, current_observation
 from vismpc.errors import ConfigError
+from vismpc.evaluate.grasp_tasks import GRASP_SAMPLERS
+from vismpc.evaluate.visual_tasks import Task, object_pixels
 from vismpc.methods.video.model import load_video_model
 from vismpc.methods.video.tracking import (
     TRACKERS,
@@ -86,31 +87,6 @@ QUICK = PlanSettings(population=64, elites=6, iterations=2, blocks=5, repeat=3)
 
 
 @dataclass
-class Task:
-    """A configuration: exact simulator state, designated and goal pixels `[P,2]` (row, col) in the
-    first camera image, weights `[P]`, and the object index of each designated pixel."""
-
-    seed: int
-    state: object
-    designated: np.ndarray
-    goals: np.ndarray
-    objects: tuple[int, ...]
-    weights: tuple[float, ...]
-    offsets: np.ndarray | None = None  # [P,2] clicked pixel minus its object's projected point
-    goal_state: object = None  # a simulator state showing the goal (the goal image's scene), or None
-    views: tuple[int, ...] = (0,)  # cameras; with several, designated pixels and goals are view-major [V*P,2]
-    goal_point: np.ndarray | None = None  # [3] world target of object objects[0]'s centre (scored in cm)
-
-    def tracked_pixels(self, env: TabletopPushEnv, object_points: np.ndarray | None = None) -> np.ndarray:
-        """Ground-truth positions `[P,2]` of the designated pixels: each object's projected point
-        plus the click offset (which ignores the object's rotation), now or for the simulator's
-        `object_points [O,4,3]` (e.g. from an env info)."""
-        pts = None if object_points is None else np.asarray(object_points).mean(1)
-        pix = np.concatenate([object_pixels(env, v, pts)[list(self.objects)] for v in self.views])
-        return pix if self.offsets is None else pix + self.offsets
-
-
-@dataclass
 class TaskResult:
     start_dist_px: list[float]     # per designated pixel, ground truth
     final_dist_px: list[float]
@@ -131,13 +107,6 @@ class TaskResult:
 def make_benchmark_env(**overrides) -> TabletopPushEnv:
     """The benchmark scene (same distribution as the training data)."""
     return make_env(ENV_NAME, **{**ENV_OVERRIDES, **overrides})
-
-
-def object_pixels(env: TabletopPushEnv, camera: int = 0, points: np.ndarray | None = None) -> np.ndarray:
-    """Projected (row, col) `[O,2]` of each object's mean top point (or of world `points [O,3]`)."""
-    cam = env.camera_params()[camera]
-    pts = env.object_points().mean(1) if points is None else points
-    return project(pts, np.array(cam["K"]), np.array(cam["world_from_camera"]))[..., :2]
 
 
 def arrange(env: TabletopPushEnv, seed: int, xy: dict[int, np.ndarray], pusher: np.ndarray) -> None:
@@ -355,7 +324,8 @@ SAMPLERS = {"pushing": sample_pushing_task, "pushing_short": partial(sample_push
             # appendix's threshold curve: paper-distance pushes with up to 120 real steps
             "push_15cm": partial(sample_pushing_task, distance="15cm", goal_image=True),
             "push_30cm": partial(sample_pushing_task, distance="30cm", goal_image=True),
-            "curve": partial(sample_pushing_task, distance="paper", goal_image=True)}
+            "curve": partial(sample_pushing_task, distance="paper", goal_image=True),
+            **GRASP_SAMPLERS}  # the gripper scene's (SCENES)
 # the gripper scene's suites (VF §8.2.2, `vismpc.evaluate.grasp_tasks`): object relocation, 3-D lifts
 SCENES = {"relocate": "grasp", "lift": "grasp"}
 # MPC steps when settings.plans is None (each executes `repeat` = 3 real steps)
@@ -365,12 +335,8 @@ SUITE_PLANS = {"pushing": PAPER_PLANS, "pushing_short": 10, "multi": 10, "push_1
 
 def sampler(kind: str):
     """The task sampler `(env, seed) -> Task` of suite `kind`."""
-    if kind in SCENES:
-        from vismpc.evaluate.grasp_tasks import GRASP_SAMPLERS
-
-        return GRASP_SAMPLERS[kind]
     if kind not in SAMPLERS:
-        raise ConfigError(f"unknown suite {kind!r}: {', '.join([*SAMPLERS, *SCENES])}")
+        raise ConfigError(f"unknown suite {kind!r}: {', '.join(SAMPLERS)}")
     return SAMPLERS[kind]
 
 
