@@ -44,10 +44,11 @@ def summarize(kind: str, results) -> dict:
     cm = np.array([r.final_dist_cm for r in results])
     lift = np.array([r.lift_cm for r in results])
     px = np.array([r.final_dist_px for r in results])  # [n,V]
+    start = np.array([r.start_dist_px for r in results])
     ok = [success(kind, c, h) for c, h in zip(cm, lift, strict=True)]
     return {"success": round(float(np.mean(ok)), 3), "final_dist_cm": mean_std(cm), "lift_cm": mean_std(lift),
             "final_dist_px": [mean_std(px[:, v]) for v in range(px.shape[1])],
-            "start_dist_px": [mean_std(np.array([r.start_dist_px for r in results])[:, v]) for v in range(px.shape[1])],
+            "start_dist_px": [mean_std(start[:, v]) for v in range(px.shape[1])],
             "grasp_fraction": round(float(np.mean([bool(r.grasped) for r in results])), 3),
             "plan_time_s": mean_std([t for r in results for t in r.plan_times_s]),
             "final_cm": cm.round(2).tolist()}

@@ -139,8 +139,8 @@ def test_the_keypoint_cache_is_rebuilt_for_another_descriptor_network(tiny_model
     other = copy.deepcopy(net)
     with torch.no_grad():
         next(other.parameters()).add_(0.01)
-    cache = tmp = tiny_models["models"].parent / "cache-test"
-    selected_keypoints(store, net, "SDS", eta, kp_cfg, None, tmp)
+    cache = tiny_models["models"].parent / "cache-test"
+    selected_keypoints(store, net, "SDS", eta, kp_cfg, None, cache)
     selected_keypoints(store, other, "SDS", eta, kp_cfg, None, cache)
     selected_keypoints(store, other, "SDS", eta + 0.5, kp_cfg, None, cache)
     assert len(calls) == 3  # a new network, then a new eta: each rebuilt, never the stale selection

@@ -13,6 +13,8 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from vismpc.errors import ConfigError
+
 if TYPE_CHECKING:
     from vismpc.envs.tabletop import TabletopPushEnv
 
@@ -165,8 +167,6 @@ class RandomGraspPolicy:
 
 def random_policy(env, config: RandomPushConfig | RandomGraspConfig | None, rng: np.random.Generator):
     """The scripted policy for `env`'s robot (a pusher or a gripper) with `config` (None: defaults)."""
-    from vismpc.errors import ConfigError
-
     want = RandomGraspConfig if env.gripper else RandomPushConfig
     config = want() if config is None else config
     if not isinstance(config, want):

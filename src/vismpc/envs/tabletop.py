@@ -311,6 +311,8 @@ class TabletopPushEnv(gym.Env):
         for k, o in enumerate(objects):
             body_label[self.model.body(o.name).id] = SEG_FIRST_OBJECT + k
         self._geom_label = body_label[self.model.geom_bodyid]
+        self._finger_geoms = ({self.model.geom("finger_left").id: 0, self.model.geom("finger_right").id: 1}
+                              if self.gripper else {})
 
     @property
     def renderer(self) -> mujoco.Renderer:
@@ -506,10 +508,10 @@ class TabletopPushEnv(gym.Env):
     def object_lifted(self) -> np.ndarray:
         """[O] bool: the object is off the table (its centre `LIFTED_HEIGHT` above its resting
         height) while both fingers touch it: a grasp. Ground truth, for evaluation only."""
-        lifted = self.object_poses()[:, 2] > np.array([o.height for o in self.objects]) + LIFTED_HEIGHT
         if not self.gripper:
             return np.zeros(len(self.objects), bool)
-        fingers = {self.model.geom("finger_left").id: 0, self.model.geom("finger_right").id: 1}
+        lifted = self.object_poses()[:, 2] > np.array([o.height for o in self.objects]) + LIFTED_HEIGHT
+        fingers = self._finger_geoms
         touch = np.zeros((len(self.objects), 2), bool)
         for g1, g2 in self.data.contact.geom[:self.data.ncon]:
             for a, b in ((g1, g2), (g2, g1)):
@@ -544,18 +546,14 @@ class TabletopPushEnv(gym.Env):
     def ground_truth(self) -> dict:
         """The simulator's ground truth for the current state: the info entries without the goal's
         (object_pose, object_points, object_contacts, pusher; gripper, object_lifted with a gripper)."""
-        goal, self._goal = self._goal, None
-        try:
-            return self._info()
-        finally:
-            self._goal = goal
+        return self._info(with_goal=False)
 
-    def _info(self) -> dict:
+    def _info(self, with_goal: bool = True) -> dict:
         info = {"object_pose": self.object_poses(), "object_points": self.object_points(),
                 "object_contacts": self.object_contacts(), "pusher": self.data.qpos[:2].copy()}
         if self.gripper:
             info.update(gripper=self.data.qpos[:3].copy(), object_lifted=self.object_lifted())
-        if self._goal is not None:
+        if with_goal and self._goal is not None:
             err = pose_error(info["object_pose"][self._goal_obj], self._goal)
             info.update(goal_pose=self._goal.copy(), goal_object=self._goal_obj, pose_error=err,
                         success=is_success(*err))

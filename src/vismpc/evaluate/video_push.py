@@ -306,7 +306,7 @@ def run_task(env: TabletopPushEnv, task: Task, world: VideoWorldModel, settings:
         return result
     k = task.objects[0]
     centre, first = (np.asarray(i["object_pose"])[k, :3] for i in (episode.final_info, episode.initial_info))
-    lifted = any(bool(np.asarray(s.info.get("object_lifted", [False] * (k + 1)))[k]) for s in episode.steps)
+    lifted = any(bool(s.info["object_lifted"][k]) for s in episode.steps if "object_lifted" in s.info)
     return replace(result, final_dist_cm=float(100 * np.linalg.norm(centre - task.goal_point)), grasped=lifted,
                    lift_cm=float(100 * (centre[2] - first[2])))
 

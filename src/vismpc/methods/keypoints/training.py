@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 from dataclasses import asdict
 from pathlib import Path
 
@@ -92,8 +93,6 @@ def train_keypoint_method(store: EpisodeStore, method: str, folder: str | Path, 
 
 def _replace_folder(new: Path, dest: Path) -> None:
     """Puts folder `new` at `dest`, replacing what is there (old one moved aside, then removed)."""
-    import shutil
-
     old = dest.with_name(f".{dest.name}.old")
     shutil.rmtree(old, ignore_errors=True)
     if dest.exists():
