@@ -8,7 +8,7 @@ Planners sample continuous dimensions from Gaussians and discrete ones from cate
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import torch
 from torch import Tensor
@@ -41,9 +41,12 @@ class Discrete:
 
 @dataclass(frozen=True)
 class ActionSpec:
-    """The action space: one entry per action dimension, in order."""
+    """The action space: one entry per action dimension, in order. absolute: the actions are
+    position targets rather than velocities or forces, so "no new command" means holding the last
+    target (the warm start pads with it) rather than the centre of the range."""
 
     dims: tuple[Continuous | Discrete, ...]
+    absolute: bool = False
 
     def __post_init__(self) -> None:
         if len(self.dims) == 0:
@@ -57,18 +60,22 @@ class ActionSpec:
         return cls(tuple(Continuous(float(lo), float(hi)) for lo, hi in zip(low, high, strict=False)))
 
     @classmethod
-    def from_space(cls, space) -> ActionSpec:
+    def from_space(cls, space, absolute: bool = False) -> ActionSpec:
         """Spec of a gymnasium `Box` (continuous), `Discrete` (values start..start+n-1, one dim) or a
         `Tuple` of them, flattened in order (e.g. the gripper's (Box [3], Discrete(2)) -> 3 continuous
-        dims and one discrete, as the env's step takes it flat)."""
+        dims and one discrete, as the env's step takes it flat). A Box must be bounded."""
         import gymnasium
+        import numpy as np
 
         if isinstance(space, gymnasium.spaces.Box):
-            return cls.box(space.low.reshape(-1).tolist(), space.high.reshape(-1).tolist())
+            if not (np.isfinite(space.low).all() and np.isfinite(space.high).all()):
+                raise ConfigError(f"cannot plan over an unbounded Box action space {space}: the planners sample "
+                                  f"within bounds (wrap the env to clip its actions to a finite range)")
+            return replace(cls.box(space.low.reshape(-1).tolist(), space.high.reshape(-1).tolist()), absolute=absolute)
         if isinstance(space, gymnasium.spaces.Discrete):
-            return cls((Discrete(tuple(float(space.start + i) for i in range(space.n))),))
+            return cls((Discrete(tuple(float(space.start + i) for i in range(space.n))),), absolute)
         if isinstance(space, gymnasium.spaces.Tuple):
-            return cls(tuple(d for part in space.spaces for d in cls.from_space(part).dims))
+            return cls(tuple(d for part in space.spaces for d in cls.from_space(part).dims), absolute)
         raise ConfigError(f"cannot plan over a {type(space).__name__} action space; use Box, Discrete or a "
                           f"Tuple of them")
 

@@ -4,13 +4,15 @@ Layout (N steps in all, E episodes, O objects):
   data/rgb/<camera>      [N,h,w,3] uint8
   data/depth/<camera>    [N,h,w]   float16, metres along the optical axis
   data/action            [N,A]     float32, action[t] is taken after frame t (0 on an episode's last frame)
-  data/robot             [N,R]     float32, pusher (x, y, vx, vy)
+  data/robot             [N,R]     float32, pusher (x, y, vx, vy); an external env's proprioceptive vector
   data/object_pose       [N,O,7]   float32, ground truth (x, y, z, qw, qx, qy, qz): evaluation only
   data/object_points     [N,O,4,3] float32, ground-truth world points on each object: evaluation only
   data/object_contacts   [N,O,2]   uint8, ground truth: object touches (the pusher, another object);
                                    evaluation only, absent from datasets collected before it existed
   data/object_lifted     [N,O]     uint8, ground truth, gripper scenes only: the object is off the
                                    table and held by both fingers (a grasp); evaluation only
+  (the object_* arrays are optional: a store of an external env without simulator ground truth,
+  `n_objects=0`, has none; `ground_truth_keys` lists those present)
   meta/episode_ends      [E]       int64, exclusive end step of each episode
   meta/episode_seeds     [E]       int64, seed each episode was collected with
 Root attributes: schema version, env config, camera parameters, collection settings.
@@ -69,11 +71,12 @@ def _array_specs(cameras: list[dict], action_dim: int, robot_dim: int, n_objects
             specs[f"depth/{cam['name']}"] = ((cam["height"], cam["width"]), "float16")
     specs["action"] = ((action_dim,), "float32")
     specs["robot"] = ((robot_dim,), "float32")
-    specs["object_pose"] = ((n_objects, 7), "float32")
-    specs["object_points"] = ((n_objects, 4, 3), "float32")
-    specs["object_contacts"] = ((n_objects, 2), "uint8")
-    if grasp:
-        specs["object_lifted"] = ((n_objects,), "uint8")
+    if n_objects > 0:  # simulator ground truth: absent for external envs without it
+        specs["object_pose"] = ((n_objects, 7), "float32")
+        specs["object_points"] = ((n_objects, 4, 3), "float32")
+        specs["object_contacts"] = ((n_objects, 2), "uint8")
+        if grasp:
+            specs["object_lifted"] = ((n_objects,), "uint8")
     return specs
 
 
@@ -347,6 +350,19 @@ class EpisodeStore:
             total += len(p) - 1
         return moved / total if total else 0.0
 
+    def image_motion_fraction(self, camera: str | None = None, level: int = 12, area: float = 0.002) -> float:
+        """Fraction of transitions in which more than `area` of the pixels of `camera` (default the
+        first) changed by more than `level` (of 255) in some channel: motion in image space, for
+        stores without metric ground truth. It counts the robot's own motion too."""
+        name = f"rgb/{camera or self.camera_names[0]}"
+        moved, total = 0, 0
+        for k in range(self.n_episodes):
+            rgb = self.episode(k, [name])[name].astype(np.int16)
+            changed = (np.abs(np.diff(rgb, axis=0)) > level).any(-1).mean((1, 2))  # [T-1]
+            moved += int(np.sum(changed > area))
+            total += len(rgb) - 1
+        return moved / total if total else 0.0
+
     def grasp_episode_fraction(self) -> float:
         """Fraction of episodes in which an object was lifted while held (gripper datasets; the
         paper's is about 20% with the reflex, §7)."""
@@ -355,14 +371,16 @@ class EpisodeStore:
         return float(np.mean(hits)) if hits else 0.0
 
     def info(self) -> dict:
-        """A JSON-able summary: episodes, steps, cameras, sizes, object-motion fraction."""
+        """A JSON-able summary: episodes, steps, cameras, sizes, the object-motion fraction (image
+        motion when the store has no ground truth)."""
         size = sum(f.stat().st_size for f in self.path.rglob("*") if f.is_file())
         return {"path": str(self.path), "episodes": self.n_episodes, "steps": self.n_steps,
                 "env": self.attrs.get("env"), "cameras": [
                     {"name": c["name"], "height": c["height"], "width": c["width"]} for c in self.attrs["cameras"]],
                 "arrays": {k: [*s] for k, (s, _) in self.specs.items()},
                 "episode_length": self.attrs.get("episode_length"),
-                "object_motion_fraction": round(self.object_motion_fraction(), 4),
+                **({"object_motion_fraction": round(self.object_motion_fraction(), 4)} if "object_pose" in self.specs
+                   else {"image_motion_fraction": round(self.image_motion_fraction(), 4)}),
                 **({"grasp_episode_fraction": round(self.grasp_episode_fraction(), 4)}
                    if "object_lifted" in self.specs else {}),
                 "disk_mb": round(size / 2**20, 2)}

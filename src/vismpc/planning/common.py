@@ -25,8 +25,10 @@ def make_generator(device: torch.device, seed: int) -> torch.Generator:
 
 def shift_plan(plan: Tensor, spec: ActionSpec) -> Tensor:
     """Warm start from the previous best plan `[H,A]`: drop the executed first action, append the
-    spec's neutral action as the new last step (it gets full exploration in the planners)."""
-    return torch.cat([plan[1:], spec.centre(plan.device, plan.dtype)[None]], dim=0)
+    spec's neutral action as the new last step (it gets full exploration in the planners): the
+    centre of the range, or for position-target actions (`spec.absolute`) the plan's last target."""
+    pad = plan[-1] if spec.absolute else spec.centre(plan.device, plan.dtype)
+    return torch.cat([plan[1:], pad[None]], dim=0)
 
 
 class PlannerBase:
