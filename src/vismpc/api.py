@@ -97,6 +97,55 @@ def plan_clicked_task(checkpoint: str | Path, start_pixel: tuple[float, float], 
             "plan_time_s": float(np.mean(result.plan_times_s)), "settings": asdict(settings)}
 
 
+def plan_in_env(checkpoint: str | Path, env, designated, goals, out_gif: str | Path | None = None, seed: int = 0,
+                settings=None, device: str = "auto", weights=None, hooks=()) -> dict:
+    """Visual Foresight in any env with image observations (`vismpc.envs.adapters.PixelEnv`, e.g.
+    `GymEnvSpec("Pusher-v5", ...).make()`): after `env.reset(seed)`, designated pixels `[P,2]`
+    (row, col in the model camera's image, or `(obs, info) -> [P,2]`) are pushed towards `goals
+    [P,2]` with CEM through the DNA/SNA `checkpoint` in closed loop (predictor propagation), for
+    `settings.plans` MPC steps (default 15) of `settings.repeat` real steps. Writes a GIF of the
+    predictions and heatmaps when `out_gif` is given. Returns the episode's record, the believed
+    final distances (px), the env's distance measure (info "distance") after the first and last
+    steps, its success flag and the mean planning time."""
+    from vismpc.control import run_episode
+    from vismpc.envs.adapters import env_action_spec, find_pixel_env
+    from vismpc.evaluate.video_push import QUICK, load_world, make_controller
+    from vismpc.methods.video.viz import VideoPanels
+    from vismpc.methods.video.world import DesignatedPixelPropagation
+
+    settings = settings or QUICK
+    pixel = find_pixel_env(env)
+    if pixel is None:
+        raise ConfigError("plan_in_env needs an env with image observations in vismpc's schema: wrap it in "
+                          "vismpc.envs.adapters.PixelEnv")
+    env.reset(seed=seed)  # the sizes of its images
+    world = load_world(checkpoint, settings, device)
+    camera = world.config.camera
+    if camera not in pixel.sizes:
+        raise ConfigError(f"the model sees camera {camera!r}; the env has {', '.join(pixel.sizes)}")
+    world.obs_size = tuple(pixel.sizes[camera])
+    goals = np.asarray(goals, float).reshape(-1, 2)
+    weights = (1.0,) * len(goals) if weights is None else tuple(weights)
+    h, w = world.obs_size
+    if not callable(designated) and np.asarray(designated).shape != goals.shape:
+        raise ConfigError(f"give one goal pixel per designated pixel, got {np.shape(designated)} and {goals.shape}")
+    if any(not (0 <= r < h and 0 <= c < w) for r, c in goals):
+        raise ConfigError(f"goal pixels must lie in the {h}x{w} image as row,col, got {goals.tolist()}")
+    controller = make_controller(world, settings, weights, env_action_spec(env), world.device)
+    panels = VideoPanels(world, goals) if out_gif is not None else None
+    hooks = [DesignatedPixelPropagation(world, designated), *([panels] if panels else []), *hooks]
+    plans = 15 if settings.plans is None else settings.plans
+    episode = run_episode(env, controller, world.to_model(goals).to(world.device), plans * settings.repeat,
+                          repeat=settings.repeat, hooks=hooks, seed=seed)
+    belief = world.designated_mean().numpy()
+    out = {"episode": episode, "believed_final_dist_px": np.linalg.norm(belief - goals, axis=1).tolist(),
+           "distance": [episode.steps[0].info.get("distance"), episode.final_info.get("distance")],
+           "success": episode.success, "plan_time_s": float(np.mean(episode.plan_times_s))}
+    if panels is not None:
+        out["gif"] = str(write_gif(out_gif, np.stack(panels.frames), fps=4))
+    return out
+
+
 def video_demo(checkpoint: str | Path, out_gif: str | Path, seed: int = DEMO_SEED, settings=None,
                device: str = "auto", tracker: str = "propagation", registration: str | Path = SHIPPED_REGISTRATION
                ) -> dict:

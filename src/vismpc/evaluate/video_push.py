@@ -242,12 +242,14 @@ def _task(env: TabletopPushEnv, seed: int, objects: tuple[int, ...], goal_world:
 
 
 # ---- closed loop ------------------------------------------------------------------------------
-def load_world(checkpoint: str | Path, settings: PlanSettings, device: str = "cpu") -> VideoWorldModel:
-    """The video world model of a DNA/SNA checkpoint, each planned action held `settings.repeat` steps."""
+def load_world(checkpoint: str | Path, settings: PlanSettings, device: str = "cpu",
+               obs_size: tuple[int, int] = (64, 64)) -> VideoWorldModel:
+    """The video world model of a DNA/SNA checkpoint, each planned action held `settings.repeat`
+    steps, for observation images of `obs_size` (the benchmark scene's 64x64 by default)."""
     from vismpc.device import resolve_device
 
     dev = resolve_device(device)
-    return VideoWorldModel(load_video_model(checkpoint, dev), repeat=settings.repeat, device=dev,
+    return VideoWorldModel(load_video_model(checkpoint, dev), obs_size=obs_size, repeat=settings.repeat, device=dev,
                            precision=settings.precision, compile=settings.compile)
 
 

@@ -52,15 +52,21 @@ class VideoConfig:
     """Model, data and objective settings (training budget and optimiser: `VideoTraining.train`)."""
 
     model: str = "sna"
-    camera: str = "angled_south"
+    camera: str = "angled_south"           # '': the dataset's first camera
     cameras: tuple[str, ...] = ()          # two or more views, in order (overrides camera; VF §7)
     height: int = 64
     width: int = 64
     context: int = 2
     channels: tuple[int, int] = (32, 64)   # ConvLSTM widths at 1/2 and 1/4 resolution
-    action_dim: int = 2
-    robot_dim: int = 4
-    action_scale: float = 4.0              # actions (m/s) and robot state (m, m/s) are multiplied by this
+    action_dim: int = 2                    # 0: from the dataset (set when training starts)
+    robot_dim: int = 4                     # 0: from the dataset
+    action_scale: float = 4.0              # normalise 'scale': actions (m/s) and robot state (m, m/s) times this
+    normalise: str = "scale"               # 'scale' (action_scale) | 'data': per-dimension (x - mean) / std of the
+    #                                        training data's actions and robot states, set when training starts
+    action_mean: tuple[float, ...] = ()    # normalise 'data': the statistics (from the dataset's training episodes)
+    action_std: tuple[float, ...] = ()
+    robot_mean: tuple[float, ...] = ()
+    robot_std: tuple[float, ...] = ()
     max_flow: float = 3.0                  # largest flow component, pixels per step at model resolution
     max_sources: int = 8                   # sna_all: I_0 plus the latest max_sources - 1 images
     horizon: int = 8                       # predicted steps per training sequence
@@ -71,13 +77,14 @@ class VideoConfig:
     eval_windows: int = 64
     foresight_windows: int = 32            # held-out windows per class for the foresight metric (0: off)
     action_from_robot: tuple[int, ...] = (2, 3)  # robot-state entries equal to the previous action
-    #                                        (pusher vx, vy; the gripper's (3, 4, 5, 7): vx, vy, vz, close)
+    #                                        (pusher vx, vy; the gripper's (3, 4, 5, 7): vx, vy, vz, close);
+    #                                        (): read it from the observation's "last_action" (external envs)
 
     def __post_init__(self) -> None:
         if self.model not in MODELS:
             raise ConfigError(f"unknown video model {self.model!r}: choose one of {', '.join(MODELS)}")
-        if min(self.height, self.width) < 8 or min(self.channels) < 1 or min(self.action_dim, self.robot_dim) < 1:
-            raise ConfigError(f"video model needs height, width >= 8, channels >= 1 and action_dim, robot_dim >= 1, "
+        if min(self.height, self.width) < 8 or min(self.channels) < 1 or min(self.action_dim, self.robot_dim) < 0:
+            raise ConfigError(f"video model needs height, width >= 8, channels >= 1 and action_dim, robot_dim >= 0, "
                               f"got {self.height}x{self.width}, {list(self.channels)}, {self.action_dim}, "
                               f"{self.robot_dim}")
         if self.height % 4 or self.width % 4:
@@ -88,10 +95,35 @@ class VideoConfig:
             raise ConfigError(f"max_sources must be at least 2, got {self.max_sources}")
         if len(self.cameras) == 1 or len(set(self.cameras)) != len(self.cameras):
             raise ConfigError(f"cameras lists two or more distinct views (one view: camera), got {self.cameras}")
-        if len(self.action_from_robot) != self.action_dim or not all(0 <= i < self.robot_dim
-                                                                     for i in self.action_from_robot):
-            raise ConfigError(f"action_from_robot needs {self.action_dim} robot-state indices below "
-                              f"{self.robot_dim}, got {self.action_from_robot}")
+        if self.action_from_robot and self.resolved and (
+                len(self.action_from_robot) != self.action_dim
+                or not all(0 <= i < self.robot_dim for i in self.action_from_robot)):
+            raise ConfigError(f"action_from_robot needs {self.action_dim} robot-state indices below {self.robot_dim} "
+                              f"(or none: the observation's last_action), got {self.action_from_robot}")
+        if self.normalise not in ("scale", "data"):
+            raise ConfigError(f"normalise must be 'scale' or 'data', got {self.normalise!r}")
+        stats = (self.action_mean, self.action_std, self.robot_mean, self.robot_std)
+        if self.normalise == "data" and any(stats) and (
+                [len(x) for x in stats] != [self.action_dim] * 2 + [self.robot_dim] * 2
+                or min(self.action_std + self.robot_std) <= 0):
+            raise ConfigError(f"normalise 'data' needs action_mean/std of {self.action_dim} and robot_mean/std of "
+                              f"{self.robot_dim} values (std > 0), got {[len(x) for x in stats]}")
+
+    @property
+    def resolved(self) -> bool:
+        """Whether nothing is left to read from the dataset (dims and, for 'data', the statistics)."""
+        return min(self.action_dim, self.robot_dim) > 0 and (self.normalise == "scale" or bool(self.action_std))
+
+    def normaliser(self) -> tuple[Tensor, Tensor]:
+        """(offset `[A+R]`, scale `[A+R]`): the model conditions on `(cat[action, robot] - offset) * scale`."""
+        if not self.resolved:
+            raise ConfigError("the video config still has dims or statistics to read from a dataset "
+                              "(`resolve_from_data`)")
+        if self.normalise == "scale":
+            n = self.action_dim + self.robot_dim
+            return torch.zeros(n), torch.full((n,), float(self.action_scale))
+        std = torch.tensor(self.action_std + self.robot_std, dtype=torch.float32)
+        return torch.tensor(self.action_mean + self.robot_mean, dtype=torch.float32), 1.0 / std
 
     @property
     def views(self) -> tuple[str, ...]:
@@ -120,10 +152,15 @@ _CPU = {**_SMALL, "model.channels": (24, 48), "model.horizon": 10, "model.eval_w
 # grasp: the two-view model of the gripper scene (front and side cameras, x-y-z velocity + close command)
 _GRASP = {**_CPU, "model.cameras": ("front", "side"), "model.action_dim": 4, "model.robot_dim": 8,
           "model.action_from_robot": (3, 4, 5, 7), "model.foresight_windows": 0}
+# external: any env's dataset (vismpc.envs.adapters): the cpu preset's size, its first camera, dims and
+# per-dimension normalisation from the data, the previous action from observations' last_action
+_EXTERNAL = {**_CPU, "model.camera": "", "model.action_dim": 0, "model.robot_dim": 0, "model.normalise": "data",
+             "model.action_from_robot": (), "model.foresight_windows": 0}
 PRESETS = Presets(VideoTraining(), {
     "small": _SMALL,                                                            # the demo's model, minutes on one core
     "cpu": _CPU,
     "grasp": _GRASP,                                                            # two views, gripper actions
+    "external": _EXTERNAL,                                                      # any Gymnasium env's data
     "cpu64": {**_SMALL, "model.height": 64, "model.width": 64, "model.max_flow": 3.0},  # the first wave's benchmark
     "gpu": {"model.channels": (32, 64), "model.horizon": 10, "train.batch_size": 32, "train.steps": 20000,
             "model.eval_windows": 256},
@@ -168,6 +205,9 @@ class VideoPredictor(nn.Module):
         self.dec = nn.Conv2d(c1 + 3, c1, 3, padding=1)
         self.head = nn.Conv2d(c1, 2 * self.n_flows + self.n_masks, 3, padding=1)
         self.robot_step = nn.Linear(cond, config.robot_dim)
+        offset, scale = config.normaliser()  # from the config, so not stored with the weights
+        self.register_buffer("cond_offset", offset, persistent=False)
+        self.register_buffer("cond_scale", scale, persistent=False)
         with torch.no_grad():  # start near the identity flow; SNA starts favouring the warped image
             self.head.weight.mul_(0.1)
             self.head.bias.zero_()
@@ -178,8 +218,7 @@ class VideoPredictor(nn.Module):
     def core(self, x: Tensor, action: Tensor, robot: Tensor, state: list | None):
         """Flows `[B,n_flows,2,h,w]` (pixels), mask logits `[B,n_masks,h,w]`, next robot `[B,R]`
         and the new recurrent state, from image `x [B,3,h,w]`, action `[B,A]`, robot `[B,R]`."""
-        s = self.config.action_scale
-        cond = torch.cat([action, robot], dim=1) * s
+        cond = (torch.cat([action, robot], dim=1) - self.cond_offset) * self.cond_scale
         st = state or [None, None, None]
         e1 = F.relu(self.enc1(x))
         h1, st[0] = self.lstm1(e1, st[0])
@@ -195,7 +234,7 @@ class VideoPredictor(nn.Module):
         out = self.head(d).float()  # flows and mask logits in fp32 under bf16 autocast
         nf = 2 * self.n_flows
         flows = self.config.max_flow * torch.tanh(out[:, :nf]).unflatten(1, (self.n_flows, 2))
-        next_robot = robot + self.robot_step(cond) / s
+        next_robot = robot + self.robot_step(cond) / self.cond_scale[self.config.action_dim:]
         return flows, out[:, nf:], next_robot, st
 
     def compose(self, x: Tensor, dist: Tensor | None, flows: Tensor, logits: Tensor,
@@ -308,9 +347,10 @@ def gradient_difference(pred: Tensor, target: Tensor) -> Tensor:
 
 
 def video_loss(out: VideoOutput, images: Tensor, robot: Tensor, config: VideoConfig) -> tuple[Tensor, dict]:
-    """L2 over predicted frames `[B,H,3,h,w]` (+ gdl, + robot-state L2); returns (loss, parts)."""
+    """L2 over predicted frames `[B,H,3,h,w]` (+ gdl, + robot-state L2 in normalised units); returns (loss, parts)."""
     l2 = F.mse_loss(out.images, images)
-    parts = {"l2": l2, "robot": F.mse_loss(out.robot * config.action_scale, robot * config.action_scale)}
+    scale = config.normaliser()[1][config.action_dim:].to(robot.device)
+    parts = {"l2": l2, "robot": F.mse_loss(out.robot * scale, robot * scale)}
     loss = l2 + config.robot_weight * parts["robot"]
     if config.gdl_weight > 0:
         parts["gdl"] = gradient_difference(out.images, images)
@@ -327,9 +367,15 @@ class VideoSequences:
         from vismpc.data.store import EpisodeStore
 
         store = EpisodeStore.open(dataset_path)
+        if not config.cameras and not config.camera:  # '': the dataset's first camera
+            from dataclasses import replace
+
+            config = replace(config, camera=store.camera_names[0])
+        self.ground_truth = "object_points" in store.specs  # simulator truth for the foresight metric
         missing = [c for c in config.views if c not in store.camera_names]
         if missing:
-            raise DatasetError(f"{dataset_path}: no camera {missing[0]!r} (has {', '.join(store.camera_names)})")
+            raise DatasetError(f"{dataset_path}: no camera {missing[0]!r} (has {', '.join(store.camera_names)}; "
+                               f"choose one with --camera)")
         self.fingerprint = store.fingerprint()
         self.length = config.context + config.horizon
         views = [resize_images(torch.from_numpy(np.asarray(store.array(f"rgb/{cam}"))), config.height, config.width)
@@ -337,11 +383,12 @@ class VideoSequences:
         self.images = views[0] if len(views) == 1 else torch.stack(views, 1)  # [N,3,h,w] or [N,V,3,h,w] uint8
         self.actions = torch.from_numpy(np.asarray(store.array("action"), dtype=np.float32))
         self.robot = torch.from_numpy(np.asarray(store.array("robot"), dtype=np.float32))
+        train, self.val_bounds = split_episodes(store.episode_ends, config.val_fraction)  # held-out episodes
+        self.config = config = resolve_from_data(config, self.actions, self.robot, int(train[1][-1]))
         for name, arr, dim in (("action", self.actions, config.action_dim), ("robot", self.robot, config.robot_dim)):
             if arr.shape[1] != dim:
                 raise DatasetError(f"{dataset_path}: {name} has {arr.shape[1]} dims, the model {dim} "
-                                   f"(set model.{name}_dim; the grasp scene: action 4, robot 8)")
-        train, self.val_bounds = split_episodes(store.episode_ends, config.val_fraction)  # held-out episodes
+                                   f"(set model.{name}_dim, 0 for the dataset's; the grasp scene: action 4, robot 8)")
         self.train = self._windows(*train)
         self.val = self._windows(*self.val_bounds) if self.val_bounds is not train else self.train
         if len(self.train) == 0:
@@ -357,6 +404,27 @@ class VideoSequences:
         idx = torch.from_numpy(starts)[:, None] + torch.arange(length or self.length)
         return {"images": to_float_images(self.images[idx], device, channels_last=False),
                 "actions": self.actions[idx[:, :-1]].to(device), "robot": self.robot[idx].to(device)}
+
+
+def resolve_from_data(config: VideoConfig, actions: Tensor, robot: Tensor, n_train: int) -> VideoConfig:
+    """`config` with what it leaves to the dataset filled in from actions `[N,A]` and robot states
+    `[N,R]`, of which the first `n_train` rows are the training episodes': dims given as 0, and for
+    normalise 'data' the per-dimension mean and std (a constant dimension gets std 1)."""
+    updates = {}
+    if config.action_dim == 0:
+        updates["action_dim"] = int(actions.shape[1])
+    if config.robot_dim == 0:
+        updates["robot_dim"] = int(robot.shape[1])
+    if config.normalise == "data" and not config.action_std:
+        for name, x in (("action", actions[:n_train]), ("robot", robot[:n_train])):
+            if not torch.isfinite(x).all():
+                raise DatasetError(f"the dataset's {name} array holds NaN or infinite values")
+            mean, std = x.double().mean(0), x.double().std(0)
+            std = torch.where(std > 1e-6 * (1 + mean.abs()), std, torch.ones_like(std))
+            updates[f"{name}_mean"], updates[f"{name}_std"] = tuple(mean.tolist()), tuple(std.tolist())
+    from dataclasses import replace
+
+    return replace(config, **updates) if updates else config
 
 
 def split_episodes(episode_ends, val_fraction: float) -> tuple[tuple[np.ndarray, np.ndarray], ...]:
@@ -436,11 +504,12 @@ class VideoRecipe:
     select = "val_l2"
 
     def __init__(self, dataset_path: str | Path, config: VideoConfig, seed: int = 0):
-        self.config, self.seed, self.dataset = config, seed, str(dataset_path)
+        self.seed, self.dataset = seed, str(dataset_path)
         self.data = VideoSequences(dataset_path, config)
+        self.config = config = self.data.config  # dims and statistics the dataset gave
         self.fingerprint = self.data.fingerprint
         self.foresight = None
-        if config.foresight_windows > 0 and len(config.views) == 1:  # (one view: its camera's projections)
+        if config.foresight_windows > 0 and len(config.views) == 1 and self.data.ground_truth:  # (one view)
             from vismpc.methods.video.foresight import ForesightWindows
 
             self.foresight = ForesightWindows(self.data, dataset_path, config.camera, config.context,

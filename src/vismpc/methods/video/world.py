@@ -116,7 +116,9 @@ class VideoWorldModel:
     def observe(self, obs: Sequence[dict]) -> VideoState:
         """State from the latest real observations (oldest first; the first is repeated when fewer
         than `context`). The actions between context frames are read from the later frame's robot
-        state, its `action_from_robot` entries (velocity control tracks its command within a step)."""
+        state, its `action_from_robot` entries (velocity control tracks its command within a step),
+        or from the observations' "last_action" (`vismpc.envs.adapters.PixelEnv`). Images must have
+        the size `obs_size` (resized to the model's size here; a different size is an error)."""
         if self.dists is None:
             raise ConfigError("set designated pixels (set_designated) before observing")
         c = self.config.context
@@ -124,11 +126,24 @@ class VideoWorldModel:
         obs = [obs[0]] * (c - len(obs)) + obs
         views = []
         for cam in self.config.views:
+            if cam not in obs[-1]["rgb"]:
+                raise ConfigError(f"the model sees camera {cam!r}, the observation has {', '.join(obs[-1]['rgb'])}")
             rgb = torch.from_numpy(np.stack([o["rgb"][cam] for o in obs]))
+            if tuple(rgb.shape[1:3]) != self.obs_size:
+                raise ConfigError(f"camera {cam!r} gives {rgb.shape[1]}x{rgb.shape[2]} images, but the designated "
+                                  f"pixels are in a {self.obs_size[0]}x{self.obs_size[1]} image (obs_size): "
+                                  f"make the env render that size or give obs_size")
             views.append(to_float_images(resize_images(rgb, *self.size), self.device, channels_last=False))
         images = (views[0] if len(views) == 1 else torch.stack(views, 1))[None]
         robot = torch.from_numpy(np.stack([o["robot"] for o in obs]).astype(np.float32))[None].to(self.device)
-        past = robot[:, 1:, list(self.config.action_from_robot)]
+        if self.config.action_from_robot:
+            past = robot[:, 1:, list(self.config.action_from_robot)]
+        elif all("last_action" in o for o in obs):
+            past = torch.from_numpy(np.stack([o["last_action"] for o in obs]).astype(np.float32)[1:]
+                                    )[None].to(self.device)
+        else:
+            raise ConfigError("this model reads the previous action from observations' last_action "
+                              "(vismpc.envs.adapters.PixelEnv adds it), which these observations lack")
         self.last_state = VideoState(images, robot, past, self.dists[None])
         return self.last_state
 
@@ -171,10 +186,18 @@ class VideoWorldModel:
 class DesignatedPixelPropagation(Hook):
     """Runner hook (`vismpc.control.run_episode`): after each plan's actions ran on the real system,
     moves the world model's designated-pixel distributions by its prediction of those actions from
-    the state the plan was made from (`VideoWorldModel.advance`), before the next plan observes."""
+    the state the plan was made from (`VideoWorldModel.advance`), before the next plan observes.
 
-    def __init__(self, world: VideoWorldModel) -> None:
-        self.world = world
+    designated: the designated pixels `[P,2]` to set after each reset (or `(obs, info) -> [P,2]`,
+    e.g. a click on the first image); None: the caller set them before the episode."""
+
+    def __init__(self, world: VideoWorldModel, designated=None) -> None:
+        self.world, self.designated = world, designated
+
+    def on_reset(self, obs, info, goal) -> None:
+        if self.designated is not None:
+            d = self.designated(obs, info) if callable(self.designated) else self.designated
+            self.world.set_designated(d)
 
     def on_executed(self, event: PlanEvent) -> None:
         self.world.advance(torch.as_tensor(event.record.executed), event.state)
