@@ -48,9 +48,55 @@ def envs() -> None:
         typer.echo(f"{name:14s} {ENV_IDS[name]:28s} objects={cfg.objects:12s} cameras={cams}")
 
 
+_EXTERNAL = "External Gymnasium envs (--env gym:<id>)"
+
+
+def _gym_options(env: str, env_kwargs: str | None, image: str, proprio: str | None, success_key: str | None,
+                 distance_key: str | None, ground_truth_bodies: str | None, absolute_actions: bool):
+    """A `GymEnvSpec` for `--env gym:<id>` and its options (None for vismpc's own scenes, where
+    the options must be left at their defaults)."""
+    from vismpc.envs.adapters import GymEnvSpec, is_gym_name
+    from vismpc.errors import ConfigError
+
+    given = [n for n, v in (("--env-kwargs", env_kwargs), ("--proprio", proprio), ("--distance-key", distance_key),
+                            ("--ground-truth-bodies", ground_truth_bodies)) if v]
+    if not is_gym_name(env):
+        if given or image != "render" or absolute_actions:
+            raise ConfigError(f"{', '.join(given) or 'the external-env options'}: only for --env gym:<id>")
+        return None
+    try:
+        kwargs = json.loads(env_kwargs) if env_kwargs else {}
+    except json.JSONDecodeError as exc:
+        raise ConfigError(f"--env-kwargs is not JSON ({exc.msg} at character {exc.pos}): {env_kwargs!r}") from exc
+    if not isinstance(kwargs, dict):
+        raise ConfigError(f"--env-kwargs must be a JSON object, got {env_kwargs!r}")
+    split = lambda text: tuple(t for t in (text or "").split(",") if t)  # noqa: E731
+    return GymEnvSpec.parse(env, kwargs=kwargs, images=split(image), proprio=proprio, success_key=success_key or None,
+                            distance_key=distance_key, ground_truth_bodies=split(ground_truth_bodies),
+                            absolute_actions=absolute_actions)
+
+
+EnvKwargsOption = Annotated[str | None, typer.Option(rich_help_panel=_EXTERNAL, help="gym.make keyword arguments as "
+                            "JSON, e.g. '{\"width\": 64, \"height\": 64}'.")]
+ImageOption = Annotated[str, typer.Option(rich_help_panel=_EXTERNAL, help="Where images come from: render "
+                        "(env.render() in rgb_array mode) or comma-separated keys of a Dict observation (one camera "
+                        "each).")]
+ProprioOption = Annotated[str | None, typer.Option(rich_help_panel=_EXTERNAL, help="Proprioceptive vector: a slice of "
+                          "a Box observation (0:14), a Dict key (qpos) or both (state[0:7]); default: the last "
+                          "action.")]
+SuccessKeyOption = Annotated[str, typer.Option(rich_help_panel=_EXTERNAL, help="The env's info key of success.")]
+DistanceKeyOption = Annotated[str | None, typer.Option(rich_help_panel=_EXTERNAL, help="The env's info key of its "
+                              "distance to the goal; a leading - negates (Pusher: -reward_dist).")]
+BodiesOption = Annotated[str | None, typer.Option(rich_help_panel=_EXTERNAL, help="MuJoCo envs: comma-separated "
+                         "bodies whose positions are ground truth for scoring (metres), e.g. object,goal.")]
+AbsoluteOption = Annotated[bool, typer.Option(rich_help_panel=_EXTERNAL, help="Actions are position targets (the "
+                           "planner's warm start holds the last target).")]
+
+
 @app.command()
 def collect(
-    env: Annotated[str, typer.Option(help="Env variant (see `vismpc envs`) or Gymnasium id.")] = "top-down",
+    env: Annotated[str, typer.Option(help="Env variant (see `vismpc envs`), its Gymnasium id, or gym:<id> for any "
+                                          "Gymnasium env with image observations.")] = "top-down",
     episodes: Annotated[int, typer.Option(min=1, help="Total episodes the dataset should hold.")] = 500,
     length: Annotated[int, typer.Option(min=2, help="Frames per episode (10 Hz).")] = 40,
     out: Annotated[Path, typer.Option(help="Dataset folder (zarr v3); an existing one is resumed.")] = Path(
@@ -63,11 +109,23 @@ def collect(
     grasp_reflex: Annotated[bool | None, typer.Option(
         "--grasp-reflex/--no-grasp-reflex", help="Gripper envs (grasp): the gripper closes by itself when its "
         "fingertips come near the table (VF §7; default on). Without it, the close command is random.")] = None,
+    env_kwargs: EnvKwargsOption = None,
+    image: ImageOption = "render",
+    proprio: ProprioOption = None,
+    success_key: SuccessKeyOption = "success",
+    distance_key: DistanceKeyOption = None,
+    ground_truth_bodies: BodiesOption = None,
+    absolute_actions: AbsoluteOption = False,
 ) -> None:
-    """Collect random-policy episodes into a crash-safe dataset (re-run the same command to resume)."""
+    """Collect random-policy episodes into a crash-safe dataset (re-run the same command to resume).
+
+    vismpc's scenes use their scripted random pusher or gripper; an external env (gym:<id>) gets
+    temporally correlated random actions."""
     from vismpc.data.collect import collect as run_collect
 
-    store = run_collect(env, out, episodes, length, workers, seed, ray_address, _parse_overrides(set_),
+    spec = _gym_options(env, env_kwargs, image, proprio, success_key, distance_key, ground_truth_bodies,
+                        absolute_actions)
+    store = run_collect(spec or env, out, episodes, length, workers, seed, ray_address, _parse_overrides(set_),
                         grasp_reflex=grasp_reflex)
     _print_info(store.info())
 
@@ -77,7 +135,10 @@ def _print_info(info: dict) -> None:
     typer.echo(f"dataset   {info['path']}\nenv       {info['env']}\nepisodes  {info['episodes']}\n"
                f"steps     {info['steps']} ({info['episode_length']} per episode)\ncameras   {cams}\n"
                f"arrays    " + ", ".join(f"{k} {v}" for k, v in info["arrays"].items()) + "\n"
-               f"object moves in {100 * info['object_motion_fraction']:.1f}% of steps\n"
+               + (f"motion    an object moves in {100 * info['object_motion_fraction']:.1f}% of steps\n"
+                  if "object_motion_fraction" in info else
+                  f"motion    the image changes in {100 * info['image_motion_fraction']:.1f}% of steps (no ground "
+                  f"truth: the robot's own motion counts)\n")
                + (f"grasps    an object is lifted in {100 * info['grasp_episode_fraction']:.1f}% of episodes\n"
                   if "grasp_episode_fraction" in info else "") +
                f"disk      {info['disk_mb']} MB")
@@ -97,6 +158,47 @@ def dataset_info(
         store.verify()
     info = store.info()
     typer.echo(json.dumps(info, indent=2)) if as_json else _print_info(info)
+
+
+def _lerobot():
+    """The LeRobot converter module, or one line on how to install its dependency."""
+    try:
+        from vismpc.data import lerobot
+    except ImportError as exc:
+        from vismpc.errors import ConfigError
+
+        raise ConfigError(f"LeRobot datasets need pyarrow ({exc.name} is missing): "
+                          f"pip install 'vismpc[lerobot]'") from exc
+    return lerobot
+
+
+@dataset_app.command("export")
+def dataset_export(
+    path: Annotated[Path, typer.Argument(help="Dataset folder written by `vismpc collect`.")],
+    out: Annotated[Path, typer.Option(help="The new LeRobot dataset folder (must not exist).")],
+    format_: Annotated[str, typer.Option("--format", help="Export format: lerobot (LeRobotDataset v3.0, images as "
+                                                          "PNG in parquet).")] = "lerobot",
+    fps: Annotated[int, typer.Option(min=1, help="Frames per second recorded in the dataset (vismpc's scenes: "
+                                                 "10).")] = 10,
+    task: Annotated[str, typer.Option(help="The task description every episode gets.")] =
+        "push the objects to their goal positions",
+) -> None:
+    """Export an episode store as a LeRobot dataset (simulator ground truth and depth are not exported)."""
+    from vismpc.errors import ConfigError
+
+    if format_ != "lerobot":
+        raise ConfigError(f"unknown export format {format_!r}: lerobot")
+    typer.echo(f"wrote {_lerobot().export_lerobot(path, out, fps=fps, task=task)}")
+
+
+@dataset_app.command("import")
+def dataset_import(
+    source: Annotated[Path, typer.Argument(help="A LeRobot dataset folder (v3.0, camera frames as images).")],
+    out: Annotated[Path, typer.Option(help="The new episode store folder (must not exist).")],
+) -> None:
+    """Import a LeRobot dataset into an episode store (cameras, observation.state as robot, action)."""
+    store = _lerobot().import_lerobot(source, out)
+    _print_info(store.info())
 
 
 @dataset_app.command("view")
@@ -143,6 +245,8 @@ def train_cmd(
     precision: Annotated[str | None, typer.Option(help="auto (bf16 where the hardware has it natively: AMX, "
                                                        "AVX512-BF16, CUDA; else fp32), fp32 or bf16.")] = None,
     descriptors: Annotated[Path | None, typer.Option(help="Descriptor checkpoint (ds, sds, wds, wsds).")] = None,
+    camera: Annotated[str | None, typer.Option(help="The camera a video model sees (= --set model.camera; the "
+                                                    "dataset's cameras: `vismpc dataset info`).")] = None,
     overwrite: Annotated[bool, typer.Option(help="Replace a finished checkpoint of another configuration in --out "
                                                  "(kept until the new run finishes).")] = False,
     device: DeviceOption = "auto",
@@ -173,6 +277,10 @@ def train_cmd(
         overrides.update({"train.epochs": epochs, "train.steps": 0})
     if precision is not None:
         overrides["train.precision"] = precision
+    if camera is not None:
+        if method not in ("dna", "sna", "sna_all"):
+            raise ConfigError(f"--camera is for the video models (dna, sna, sna_all), not {method}")
+        overrides["model.camera"] = camera
     from vismpc.api import train_method
 
     result = train_method(method, data, out, preset, overrides, descriptors, overwrite=overwrite)
@@ -197,9 +305,10 @@ def _pixel(text: str, name: str) -> tuple[float, float]:
 @app.command()
 def plan(
     model: Annotated[Path, typer.Option(help="Video model checkpoint (DNA or SNA).")] = Path("assets/demo/sna-angled"),
-    start_pixel: Annotated[str, typer.Option(help="Designated pixel row,col in the first camera's 64x64 "
-                                                  "image.")] = "30,40",
-    goal_pixel: Annotated[str, typer.Option(help="Where that pixel should go, row,col.")] = "24,44",
+    start_pixel: Annotated[str | None, typer.Option(help="Designated pixel row,col in the model camera's image "
+                                                         "(default for vismpc's scene: 30,40).")] = None,
+    goal_pixel: Annotated[str | None, typer.Option(help="Where that pixel should go, row,col (default for vismpc's "
+                                                        "scene: 24,44).")] = None,
     out: Annotated[Path, typer.Option(help="GIF of predictions and designated-pixel heatmaps.")] = Path(
         "runs/plan.gif"),
     seed: Annotated[int, typer.Option(help="Scene seed.")] = 5,
@@ -212,17 +321,49 @@ def plan(
     goal_image: Annotated[Path | None, typer.Option(help="A PNG of the camera's view with the object at its goal; "
                                                          "--goal-pixel is clicked in it (registration uses "
                                                          "both images).")] = None,
+    env: Annotated[str, typer.Option(help="vismpc's benchmark scene (angled), or gym:<id> for any Gymnasium env "
+                                          "with image observations (give the options it was collected with).")
+                   ] = "angled",
+    plans: Annotated[int | None, typer.Option(min=1, help="MPC steps (each runs the plan's first action for 3 real "
+                                                          "steps); default: the task's.")] = None,
+    env_kwargs: EnvKwargsOption = None,
+    image: ImageOption = "render",
+    proprio: ProprioOption = None,
+    success_key: SuccessKeyOption = "success",
+    distance_key: DistanceKeyOption = None,
+    absolute_actions: AbsoluteOption = False,
     device: DeviceOption = "auto",
 ) -> None:
     """Visual Foresight: push a clicked pixel to a clicked goal with CEM through the video model."""
-    from vismpc.api import plan_clicked_task
+    from dataclasses import replace
+
+    from vismpc.api import plan_clicked_task, plan_in_env
+    from vismpc.errors import ConfigError
+    from vismpc.evaluate.video_push import QUICK
     from vismpc.viz import check_gif_path
 
     check_gif_path(out)  # before the episode runs
-    image = None if goal_image is None else _read_rgb(goal_image, "--goal-image")
-    r = plan_clicked_task(model, _pixel(start_pixel, "--start-pixel"), _pixel(goal_pixel, "--goal-pixel"), out, seed,
+    spec = _gym_options(env, env_kwargs, image, proprio, success_key, distance_key, None, absolute_actions)
+    settings = replace(QUICK, plans=plans)
+    if spec is not None:
+        if start_pixel is None or goal_pixel is None or tracker != "propagation" or goal_image is not None:
+            raise ConfigError("an external env needs --start-pixel and --goal-pixel (row,col in its camera image) "
+                              "and plans with predictor propagation (no --tracker, --goal-image)")
+        start, goal = _pixel(start_pixel, "--start-pixel"), _pixel(goal_pixel, "--goal-pixel")
+        r = plan_in_env(model, spec.make(), [start], [goal], out, seed, settings, device)
+        d0, d1 = r["distance"]
+        measure = "" if d1 is None else f"; the env's distance {d0:.3f} -> {d1:.3f}"
+        typer.echo(f"{spec.name}: the model believes the designated pixel ends {r['believed_final_dist_px'][0]:.1f} px "
+                   f"from its goal{measure}; success {r['success']} ({1000 * r['plan_time_s']:.0f} ms per plan)\n"
+                   f"wrote {r['gif']}")
+        return
+    if env != "angled":
+        raise ConfigError(f"--env {env!r}: plan runs vismpc's benchmark scene (angled) or gym:<id>")
+    image_arr = None if goal_image is None else _read_rgb(goal_image, "--goal-image")
+    r = plan_clicked_task(model, _pixel(start_pixel or "30,40", "--start-pixel"),
+                          _pixel(goal_pixel or "24,44", "--goal-pixel"), out, seed, settings=settings,
                           device=device, tracker=tracker, registration=registration if tracker == "registration"
-                          else None, goal_image=image)
+                          else None, goal_image=image_arr)
     typer.echo(f"designated pixel to goal (ground truth): {r['true_start_dist_px'][0]:.1f} px -> "
                f"{r['true_final_dist_px'][0]:.1f} px; {tracker} believes {r['tracked_final_dist_px'][0]:.1f} px "
                f"({1000 * r['plan_time_s']:.0f} ms per plan)\nwrote {r['gif']}")
