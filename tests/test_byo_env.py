@@ -1,0 +1,190 @@
+"""Bring your own env: Gymnasium's MuJoCo Pusher-v5 rendered to pixels and a fake Dict-image env
+with position-target actions go through collection, training and the closed-loop runner."""
+
+from dataclasses import replace
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+
+from vismpc.actions import ActionSpec
+from vismpc.data.collect import collect
+from vismpc.data.store import EpisodeStore
+from vismpc.envs.adapters import (
+    CorrelatedNoiseConfig,
+    CorrelatedNoisePolicy,
+    GymEnvSpec,
+    PixelEnv,
+    env_action_spec,
+    parse_proprio,
+    unflatten_action,
+)
+from vismpc.envs.cameras import project
+from vismpc.errors import ConfigError
+from vismpc.evaluate.video_push import QUICK
+from vismpc.planning import shift_plan
+
+TOP_DOWN = {"distance": 1.4, "elevation": -89.0, "azimuth": 90.0, "lookat": [0.25, -0.25, -0.3]}
+PUSHER = GymEnvSpec("Pusher-v5", kwargs={"width": 32, "height": 32, "default_camera_config": TOP_DOWN},
+                    proprio="0:14", distance_key="-reward_dist", ground_truth_bodies=("object", "goal"))
+TINY = {"model.channels": (4, 8), "model.horizon": 2, "model.eval_windows": 4, "train.batch_size": 2,
+        "train.eval_every": 3, "train.steps": 3}
+
+
+class DotTarget(gym.Env):
+    """A dot in a 16x16 image; the action is the position it heads for (a position target in
+    [-1,1]^2), a Dict observation holds the image and the dot's position, info 'reached' is success."""
+
+    metadata = {"render_modes": []}
+
+    def __init__(self):
+        self.observation_space = gym.spaces.Dict({"image": gym.spaces.Box(0, 255, (16, 16, 3), np.uint8),
+                                                  "pos": gym.spaces.Box(-1, 1, (2,), np.float32)})
+        self.action_space = gym.spaces.Box(-1, 1, (2,), np.float32)
+        self.goal = np.array([0.5, -0.5])
+
+    def _obs(self):
+        img = np.zeros((16, 16, 3), np.uint8)
+        r, c = np.round((self.pos + 1) / 2 * 15).astype(int)
+        img[max(r - 1, 0):r + 2, max(c - 1, 0):c + 2] = 255
+        return {"image": img, "pos": self.pos.astype(np.float32)}
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self.pos = self.np_random.uniform(-0.8, 0.8, 2)
+        return self._obs(), {}
+
+    def step(self, action):
+        self.pos = self.pos + 0.3 * (np.clip(action, -1, 1) - self.pos)
+        return self._obs(), 0.0, False, False, {"reached": bool(np.linalg.norm(self.pos - self.goal) < 0.1)}
+
+
+if "vismpc-test/DotTarget-v0" not in gym.registry:
+    gym.register("vismpc-test/DotTarget-v0", entry_point=DotTarget)
+DOT = GymEnvSpec("vismpc-test/DotTarget-v0", images=("image",), proprio="pos", success_key="reached",
+                 absolute_actions=True)
+
+
+def _train(data, out):
+    from vismpc.api import train_method
+
+    return train_method("sna", data, out, "external", TINY, progress=False)
+
+
+def test_pusher_collects_trains_and_plans_through_the_runner(tmp_path):
+    from vismpc.api import plan_in_env
+
+    store = collect(PUSHER, tmp_path / "pusher.zarr", episodes=3, length=8, progress=False)
+    info = store.info()
+    assert info["env"] == "gym:Pusher-v5" and info["arrays"]["robot"] == [14] and info["arrays"]["action"] == [7]
+    assert "object_pose" not in info["arrays"] and 0 < info["image_motion_fraction"] <= 1
+    result = _train(tmp_path / "pusher.zarr", tmp_path / "sna")
+    assert np.isfinite(result.metrics["val_l2"])
+    settings = replace(QUICK, population=8, elites=2, iterations=1, blocks=2, repeat=2, plans=2)
+    out = plan_in_env(tmp_path / "sna", PUSHER.make(), [[16, 16]], [[10, 12]], tmp_path / "p.gif", settings=settings,
+                      device="cpu")
+    episode = out["episode"]
+    assert len(episode.steps) == 4 and len(episode.plans) == 2
+    assert np.isfinite(episode.predicted_costs).all() and out["distance"][1] > 0
+    assert (tmp_path / "p.gif").stat().st_size > 0
+
+
+def test_mujoco_free_camera_projects_the_goal_onto_its_red_disc():
+    env = replace(PUSHER, kwargs={**PUSHER.kwargs, "width": 64, "height": 64}).make()
+    obs, info = env.reset(seed=1)
+    cam = env.camera_params()[0]
+    r, c, _ = project(info["ground_truth"]["goal"], np.array(cam["K"]), np.array(cam["world_from_camera"]))
+    pixel = obs["rgb"]["render"][int(round(r)), int(round(c))].astype(int)
+    assert pixel[0] > 150 and pixel[0] > pixel[1] + 80  # the goal marker is red
+    env.close()
+
+
+def test_dict_image_env_with_position_targets_goes_through_the_same_path(tmp_path):
+    from vismpc.api import plan_in_env
+
+    store = collect(DOT, tmp_path / "dot.zarr", episodes=3, length=10, progress=False)
+    assert store.camera_names == ["image"] and store.specs["robot"][0] == (2,)
+    _train(tmp_path / "dot.zarr", tmp_path / "sna")
+    env = DOT.make()
+    spec = env_action_spec(env)
+    assert spec.absolute
+    plan = torch.tensor([[0.1, 0.2], [0.3, 0.4]])
+    assert torch.equal(shift_plan(plan, spec)[-1], plan[-1])  # the warm start holds the last target
+    settings = replace(QUICK, population=8, elites=2, iterations=1, blocks=2, repeat=1, plans=3)
+    out = plan_in_env(tmp_path / "sna", env, lambda obs, info: [[8.0, 8.0]], [[12, 4]], settings=settings,
+                      device="cpu")
+    assert len(out["episode"].steps) == 3 and isinstance(out["success"], bool)
+
+
+def test_a_wrong_image_size_is_an_error_never_a_resize(tmp_path):
+    from vismpc.evaluate.video_push import load_world
+
+    collect(DOT, tmp_path / "dot.zarr", episodes=2, length=6, progress=False)
+    _train(tmp_path / "dot.zarr", tmp_path / "sna")
+    world = load_world(tmp_path / "sna", QUICK, obs_size=(64, 64))  # the env gives 16x16
+    world.set_designated([[8.0, 8.0]])
+    obs, _ = DOT.make().reset(seed=0)
+    with pytest.raises(ConfigError, match="16x16 images"):
+        world.observe([obs])
+
+
+def test_bad_envs_and_options_are_one_line_errors():
+    with pytest.raises(ConfigError, match="render_mode='rgb_array'"):
+        PixelEnv(gym.make("Pusher-v5"))
+    with pytest.raises(ConfigError, match="cannot make Gymnasium env"):
+        GymEnvSpec("NoSuchEnv-v0").make()
+    with pytest.raises(ConfigError, match="no image key 'pixels'"):
+        replace(DOT, images=("pixels",)).make().reset(seed=0)
+    with pytest.raises(ConfigError, match="unbounded Box"):
+        ActionSpec.from_space(gym.spaces.Box(-np.inf, np.inf, (2,)))
+    with pytest.raises(ConfigError, match="proprio"):
+        parse_proprio("1:2:3")
+    with pytest.raises(ConfigError, match="external env"):
+        collect("gym:Pusher-v5", "/nonexistent/x.zarr", 1, 4, grasp_reflex=True)
+
+
+def test_actions_unflatten_to_the_space_structure_and_proprio_parses():
+    space = gym.spaces.Tuple((gym.spaces.Box(-1, 1, (3,)), gym.spaces.Discrete(3, start=1)))
+    box, disc = unflatten_action(space, np.array([0.1, -0.2, 0.3, 2.2]))
+    assert np.allclose(box, [0.1, -0.2, 0.3]) and disc == 2
+    assert parse_proprio("0:14") == (None, slice(0, 14))
+    assert parse_proprio("state[2:5]") == ("state", slice(2, 5))
+    assert parse_proprio("qpos") == ("qpos", None)
+
+
+def test_correlated_noise_policy_stays_in_bounds_and_is_temporally_correlated():
+    spec = ActionSpec.from_space(gym.spaces.Box(np.array([-2.0, 0.0], np.float32), np.array([2.0, 1.0], np.float32)))
+    policy = CorrelatedNoisePolicy(spec, CorrelatedNoiseConfig(), np.random.default_rng(0))
+    a = np.stack([policy(None, None) for _ in range(2000)])
+    assert (a >= spec.low().numpy() - 1e-6).all() and (a <= spec.high().numpy() + 1e-6).all()
+    lag1 = np.corrcoef(a[1:, 0], a[:-1, 0])[0, 1]
+    assert lag1 > 0.5  # n_t = beta u_t + (1 - beta) n_{t-1}, beta 0.3: lag-1 correlation 0.7
+
+
+def test_data_normalisation_is_per_dimension_from_the_training_episodes(tmp_path):
+    from vismpc.methods.video.model import VideoConfig, resolve_from_data
+
+    actions = torch.tensor([[0.0, 10.0], [2.0, 10.0], [4.0, 10.0]])
+    robot = torch.tensor([[1.0], [3.0], [100.0]])
+    cfg = resolve_from_data(VideoConfig(action_dim=0, robot_dim=0, normalise="data", action_from_robot=()),
+                            actions, robot, n_train=2)
+    assert (cfg.action_dim, cfg.robot_dim) == (2, 1)
+    assert np.allclose(cfg.action_mean, [1.0, 10.0]) and np.allclose(cfg.action_std, [np.sqrt(2), 1.0])
+    assert np.allclose(cfg.robot_mean, [2.0])  # the held-out row (100) is not used
+    offset, scale = cfg.normaliser()
+    assert torch.allclose(offset, torch.tensor([1.0, 10.0, 2.0])) and torch.allclose(scale[1], torch.tensor(1.0))
+    with pytest.raises(ConfigError, match="normalise"):
+        VideoConfig(normalise="minmax")
+
+
+def test_external_store_exports_to_lerobot_and_back(tmp_path):
+    pytest.importorskip("pyarrow")
+    from vismpc.data.lerobot import export_lerobot, import_lerobot
+
+    store = collect(DOT, tmp_path / "dot.zarr", episodes=2, length=5, progress=False)
+    export_lerobot(tmp_path / "dot.zarr", tmp_path / "lr", progress=False)
+    back = import_lerobot(tmp_path / "lr", tmp_path / "back.zarr", progress=False)
+    assert isinstance(back, EpisodeStore) and back.n_episodes == 2
+    assert np.array_equal(back.array("rgb/image"), store.array("rgb/image"))
+    assert np.array_equal(back.array("action"), store.array("action"))
