@@ -1,0 +1,156 @@
+"""Bring your own env: Visual Foresight on Gymnasium's MuJoCo `Pusher-v5`, rendered to pixels through
+`vismpc.envs.adapters`, from random data to closed-loop control, against random actions.
+
+What it does, all through the user-facing path (`collect`, `train_method("sna", preset="external")`,
+`vismpc.api.plan_in_env`):
+  1. collects `--episodes` random episodes (temporally correlated noise on the 7 joint torques,
+     `--length` frames each) of Pusher-v5 rendered from a top-down free camera at 64x64, with the
+     arm's joint positions and velocities (observation[0:14]) as the proprioceptive vector;
+  2. trains an SNA with the `external` preset (the `cpu` preset's size, dims and per-dimension
+     normalisation from the data) for `--steps` optimiser steps;
+  3. on `--tasks` held-out seeds, clicks the designated pixel on the object and the goal pixel on
+     the goal marker (both projected from the simulator with the camera's parameters: the adapter
+     computes them for MuJoCo's free camera) and runs the quick CEM (64 samples, 2 iterations, 5
+     blocks of 3 steps) for 15 MPC steps (45 env steps) with predictor propagation; the `random`
+     row runs uniformly random actions on the same tasks.
+Scores are the env's own distance measure, -info["reward_dist"] (metres, object to goal, 3-D
+between body origins, so it never goes below the 4.8 cm height offset of the two bodies), at the
+end of the episode; success: that distance below 0.10 m (fixed before any run). The
+`keypoints_2d` row needs the depth-free keypoint variant and is left out when `--keypoints` is not
+given.
+
+Run:  python benchmarks/byo_env.py [--episodes 200 --steps 1000 --tasks 10]
+Resumable: the dataset and the training resume, and each finished task is one cached JSON line
+(`results/byo_env.jobs.jsonl`). Writes results/byo_env.{json,md} and docs/byo_pusher.gif.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from dataclasses import asdict, replace
+from pathlib import Path
+
+import numpy as np
+
+from vismpc.data.collect import collect
+from vismpc.envs.adapters import GymEnvSpec
+from vismpc.envs.cameras import project
+from vismpc.evaluate.report import write_report
+from vismpc.evaluate.video_push import QUICK, _weights_digest
+from vismpc.metrics import mean_std
+
+CAMERA = {"distance": 1.4, "elevation": -89.0, "azimuth": 90.0, "lookat": [0.25, -0.25, -0.3]}
+PUSHER = GymEnvSpec("Pusher-v5", kwargs={"width": 64, "height": 64, "default_camera_config": CAMERA},
+                    proprio="0:14", distance_key="-reward_dist", ground_truth_bodies=("object", "goal"))
+SUCCESS_M = 0.10
+TASK_SEED = 50_000  # far from the collector's episode seeds
+
+
+def task_pixels(env, seed: int) -> tuple[np.ndarray, np.ndarray, float]:
+    """(designated [1,2], goal [1,2]) pixels of the object and the goal marker after `reset(seed)`,
+    and the start distance (m, the env's measure)."""
+    _, info = env.reset(seed=seed)
+    cam = env.camera_params()[0]
+    gt = info["ground_truth"]
+    pix = project(np.stack([gt["object"], gt["goal"]]), np.array(cam["K"]), np.array(cam["world_from_camera"]))
+    return pix[:1, :2], pix[1:, :2], float(np.linalg.norm(gt["object"] - gt["goal"]))
+
+
+def run_row(row: str, model: Path, seed: int, gif: Path | None) -> dict:
+    from vismpc.api import plan_in_env
+
+    env = PUSHER.make()
+    designated, goal, start = task_pixels(env, seed)
+    settings = replace(QUICK, plans=15, planner="random" if row == "random" else "cem")
+    out = plan_in_env(model, env, designated, goal, gif, seed=seed, settings=settings, device="cpu")
+    env.close()
+    final = out["distance"][1]
+    return {"start_dist": start, "final_dist": final, "success": bool(final < SUCCESS_M),
+            "plan_s": out["plan_time_s"], "believed_final_px": out["believed_final_dist_px"][0]}
+
+
+def summarize(results: list[dict]) -> dict:
+    return {"final_dist": mean_std([r["final_dist"] for r in results]),
+            "start_dist": mean_std([r["start_dist"] for r in results]),
+            "improvement": mean_std([r["start_dist"] - r["final_dist"] for r in results]),
+            "success_rate": round(float(np.mean([r["success"] for r in results])), 3),
+            "plan_s": mean_std([r["plan_s"] for r in results]), "n": len(results)}
+
+
+def markdown(result: dict) -> str:
+    lines = [f"# Bring your own env: {result['env']}\n",
+             f"Visual Foresight (SNA, `external` preset) trained on {result['episodes']} random episodes of "
+             f"{result['length']} frames ({result['train_steps']} steps, {result['train_s'] / 60:.1f} min of training; "
+             f"collection {result['collect_s'] / 60:.1f} min) on this machine: {result['machine']}. "
+             f"{result['n_tasks']} held-out tasks (seeds {TASK_SEED}+), 15 MPC steps of 3 env steps, quick CEM. "
+             f"Distances: the env's own measure, -reward_dist, in metres (object to goal; 0.048 m at best). "
+             f"Success: final distance < {SUCCESS_M} m.\n",
+             "| row | start (m) | final (m) | improvement (m) | success | plan time (s) |",
+             "| --- | --- | --- | --- | --- | --- |"]
+    for name, r in result["rows"].items():
+        if "final_dist" not in r:
+            lines.append(f"| {name} | {r.get('note', 'not run')} | | | | |")
+            continue
+        f = lambda ms: f"{ms[0]:.3f} ± {ms[1]:.3f}"  # noqa: E731
+        lines.append(f"| {name} | {f(r['start_dist'])} | {f(r['final_dist'])} | {f(r['improvement'])} | "
+                     f"{r['success_rate']:.2f} | {r['plan_s'][0]:.2f} |")
+    lines.append(f"\nRerun: `{result['command']}`\n")
+    return "\n".join(lines)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--episodes", type=int, default=200)
+    ap.add_argument("--length", type=int, default=30)
+    ap.add_argument("--steps", type=int, default=1000, help="training steps of the SNA")
+    ap.add_argument("--tasks", type=int, default=10)
+    ap.add_argument("--workers", type=int, default=1, help="collection workers")
+    ap.add_argument("--work", type=Path, default=Path("runs/byo"), help="dataset and model folder")
+    ap.add_argument("--out", type=Path, default=Path("results/byo_env"))
+    ap.add_argument("--gif", type=Path, default=Path("docs/byo_pusher.gif"))
+    args = ap.parse_args()
+    import os
+    import platform
+
+    from vismpc.api import train_method
+
+    t0 = time.perf_counter()
+    store = collect(PUSHER, args.work / "pusher.zarr", args.episodes, args.length, workers=args.workers)
+    collect_s = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    trained = train_method("sna", store.path, args.work / "sna", "external", {"train.steps": args.steps})
+    train_s = float(trained.meta["training"].get("train_time_s", time.perf_counter() - t0))
+    cache = args.out.with_suffix(".jobs.jsonl")
+    done = {}
+    if cache.exists():
+        for line in cache.read_text().splitlines():
+            d = json.loads(line)
+            done[d["key"]] = d["result"]
+    from tqdm import tqdm
+
+    jobs = [(row, i) for i in range(args.tasks) for row in ("video", "random")]
+    digest = _weights_digest(args.work / "sna")
+    for row, i in tqdm(jobs, desc="byo tasks"):
+        key = json.dumps([row, i, digest, asdict(QUICK)])
+        if key in done:
+            continue
+        gif = args.gif if (row, i) == ("video", 0) else None
+        done[key] = run_row(row, args.work / "sna", TASK_SEED + i, gif)
+        with cache.open("a") as f:
+            f.write(json.dumps({"key": key, "result": done[key]}) + "\n")
+    rows = {row: summarize([done[json.dumps([row, i, digest, asdict(QUICK)])] for i in range(args.tasks)])
+            for row in ("video", "random")}
+    rows["keypoints_2d"] = {"note": "not run (depth-free keypoint variant: see the README)"}
+    result = {"env": "Pusher-v5", "episodes": store.n_episodes, "length": args.length, "train_steps": args.steps,
+              "train_s": round(train_s, 1), "collect_s": round(collect_s, 1), "n_tasks": args.tasks,
+              "distance_unit": "m", "success_below": SUCCESS_M, "rows": rows,
+              "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores",
+              "command": f"python benchmarks/byo_env.py --episodes {args.episodes} --steps {args.steps} "
+                         f"--tasks {args.tasks}"}
+    write_report(args.out, result, markdown(result))
+
+
+if __name__ == "__main__":
+    main()
