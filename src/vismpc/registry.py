@@ -205,3 +205,11 @@ def _register_builtin() -> None:
         register(Method(name, "keypoints", summary, dynamics.PRESETS, "cpu", _keypoint_trainer(label),
                         inputs=() if name == "gt3d" else ("descriptors",), world_model_fn=_keypoint_world(label),
                         default_cost_fn=_keypoint_cost))
+    # variants of the paper's method without depth: one camera, image-plane keypoints
+    register(Method("descriptors2d", "keypoints", "variant: descriptors from synthetic warps (homography, crop, colour "
+                    "jitter) of one camera's frames, no depth (--set camera=NAME); for sds2d", descriptors.WARP_PRESETS,
+                    "small", _train_descriptors))
+    register(Method("sds2d", "keypoints", "variant: SDS in the image plane, 2-D keypoints [K,2] without depth or "
+                    "cameras + dynamics (no SE(2) augmentation)", dynamics.PRESETS, "cpu", _keypoint_trainer("SDS-2D"),
+                    {"model.augment": False, "model.relative": False}, inputs=("descriptors",),
+                    world_model_fn=_keypoint_world("SDS-2D"), default_cost_fn=_keypoint_cost))

@@ -7,6 +7,9 @@ removed using the robot's own recorded position (proprioception, not object grou
 
 Cameras are the dataset's dicts {"name", "height", "width", "K" [3][3], "world_from_camera" [4][4]};
 pixels are continuous (row, col), the convention of vismpc.ops.
+
+One camera, no depth (`sample_warp_pairs`): matches between an image and a synthetic warp of it
+with a known homography (vismpc.nn.homography), drawn on a colour foreground region.
 """
 
 from __future__ import annotations
@@ -136,5 +139,63 @@ def sample_training_pairs(depth_a: np.ndarray, cam_a: dict, depth_b: np.ndarray,
     off_b, off_valid = _nonmatches(match_b[na[n_on:]], np.argwhere(~mask_b), n_nonmatches - n_on,
                                    min_nonmatch_distance, rng)
     return PairLabels(match_a=match_a, match_b=match_b, match_depth_b=match_depth_b, match_valid=match_valid,
+                      nonmatch_a=match_a[na], nonmatch_b=np.concatenate([on_b, off_b]),
+                      nonmatch_valid=match_valid[na] & np.concatenate([on_valid, off_valid]))
+
+
+# ---- one camera, no depth: labels from known synthetic warps ---------------------------------------
+def colour_foreground_mask(rgb: np.ndarray, threshold: float = 0.15) -> np.ndarray:
+    """Pixels whose colour differs from their image's median colour (the table, in a tabletop
+    image) by more than `threshold` in some channel (colours in [0, 1]); depth- and pose-free, so
+    it keeps the pusher. rgb `[...,h,w,3]` uint8 -> bool `[...,h,w]`."""
+    x = np.asarray(rgb, dtype=np.float32) / 255.0
+    median = np.median(x.reshape(*x.shape[:-3], -1, 3), axis=-2)[..., None, None, :]
+    return np.abs(x - median).max(axis=-1) > threshold
+
+
+def sample_warp_pairs(homography: np.ndarray, shape: tuple[int, int], rng: np.random.Generator, n_matches: int = 64,
+                      n_nonmatches: int = 64, region_a: np.ndarray | None = None,
+                      min_nonmatch_distance: float = 3.0) -> PairLabels:
+    """Labels of an image a and its warp b(q) = a(H^-1 q) (`vismpc.nn.homography.warp_image`).
+
+    homography `[3,3]` maps (row, col) of a to b; shape (h, w) of both; region_a `[h,w]` bool: where
+    matches are drawn (None, or no pixel of it landing in b: anywhere in a). Matches: pixels p of a
+    with H p inside b (the others left the image and are dropped). Non-matches as for two views:
+    a match's a-pixel with a b-pixel at least min_nonmatch_distance px from its true match, half on
+    the warped region in b, half off it. match_depth_b is 0 (there is no depth)."""
+    import torch
+
+    from vismpc.nn.homography import warp_points
+
+    h, w = shape
+    H = np.asarray(homography, dtype=np.float64)
+
+    def inside(p: np.ndarray) -> np.ndarray:
+        return (p[:, 0] >= 0) & (p[:, 0] <= h - 1) & (p[:, 1] >= 0) & (p[:, 1] <= w - 1)
+
+    def warp(M: np.ndarray, p: np.ndarray) -> np.ndarray:
+        return warp_points(torch.from_numpy(M), torch.from_numpy(p)).numpy()
+
+    grid = np.argwhere(np.ones((h, w), dtype=bool)).astype(np.float64)
+    region = np.ones((h, w), dtype=bool) if region_a is None else np.asarray(region_a, dtype=bool)
+    pix_a = np.argwhere(region).astype(np.float64)
+    pix_b = warp(H, pix_a)
+    keep = np.flatnonzero(inside(pix_b))
+    if len(keep) == 0 and region_a is not None:  # the region left the image: anywhere instead
+        region = np.ones((h, w), dtype=bool)
+        pix_a, pix_b = grid, warp(H, grid)
+        keep = np.flatnonzero(inside(pix_b))
+    idx = keep[rng.integers(0, len(keep), size=n_matches)] if len(keep) else np.zeros(n_matches, dtype=np.int64)
+    match_valid = np.full(n_matches, len(keep) > 0)
+    match_a = pix_a[idx] if len(keep) else np.zeros((n_matches, 2))
+    match_b = pix_b[idx] if len(keep) else np.zeros((n_matches, 2))
+    src, inside_src = _nearest(region.astype(np.float64), warp(np.linalg.inv(H), grid))  # b's region: H(region_a)
+    mask_b = ((src > 0) & inside_src).reshape(h, w)
+    na = rng.integers(0, n_matches, size=n_nonmatches)
+    n_on = n_nonmatches // 2
+    on_b, on_valid = _nonmatches(match_b[na[:n_on]], np.argwhere(mask_b), n_on, min_nonmatch_distance, rng)
+    off_b, off_valid = _nonmatches(match_b[na[n_on:]], np.argwhere(~mask_b), n_nonmatches - n_on,
+                                   min_nonmatch_distance, rng)
+    return PairLabels(match_a=match_a, match_b=match_b, match_depth_b=np.zeros(n_matches), match_valid=match_valid,
                       nonmatch_a=match_a[na], nonmatch_b=np.concatenate([on_b, off_b]),
                       nonmatch_valid=match_valid[na] & np.concatenate([on_valid, off_valid]))

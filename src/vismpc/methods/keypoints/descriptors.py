@@ -7,6 +7,11 @@ camera views of the same time step, with matches from depth and the known camera
 alternatively, the pixelwise contrastive loss of Dense Object Nets. Training goes through the
 shared trainer (`vismpc.train`) with `DescriptorRecipe`; sizes are `PRESETS` ('small' for CPU,
 'large' for GPU).
+
+A variant without depth or a second camera (`WarpDescriptorTraining`, `vismpc train descriptors2d`):
+the pairs are one camera's frame and a synthetic warp of it (random homography, crop, colour
+jitter: vismpc.nn.homography) with matches from the known warp (`WarpPairSampler`); the same
+network and losses, eq. 14 without its depth term (eq. 13) by default.
 """
 
 from __future__ import annotations
@@ -21,11 +26,12 @@ from torch import Tensor, nn
 
 from vismpc.checkpoint import load_module
 from vismpc.config import Presets, from_dict, to_dict
-from vismpc.data.correspondence import sample_training_pairs
+from vismpc.data.correspondence import PairLabels, colour_foreground_mask, sample_training_pairs, sample_warp_pairs
 from vismpc.data.store import EpisodeStore
 from vismpc.data.store import split_episodes as store_split_episodes
 from vismpc.device import resolve_device
 from vismpc.errors import ConfigError, DatasetError
+from vismpc.nn.homography import WarpConfig, jitter_colours, sample_homography, sample_jitter, warp_image
 from vismpc.ops import (
     bilinear_sample,
     descriptor_distance_sq,
@@ -220,11 +226,30 @@ class DescriptorTraining:
                                                                    log_every=20))
 
 
+_LARGE = {"net.stem_width": 64, "net.widths": (64, 128, 256, 256), "net.blocks": (2, 2, 2, 2),
+          "net.dilations": (1, 2, 4, 8), "net.stride": 1, "train.steps": 3000}  # no striding, as the paper (GPU)
 PRESETS = Presets(DescriptorTraining(), {
     "small": {},   # half-resolution stages: 1400 steps take about 10 min at 64x64 on two CPU cores
-    "large": {"net.stem_width": 64, "net.widths": (64, 128, 256, 256), "net.blocks": (2, 2, 2, 2),
-              "net.dilations": (1, 2, 4, 8), "net.stride": 1, "train.steps": 3000},  # no striding, as the paper (GPU)
+    "large": _LARGE,
 })
+
+
+@dataclass(frozen=True)
+class WarpDescriptorTraining:
+    """What `vismpc train descriptors2d` runs: descriptors from synthetic warps of one camera's
+    frames (`camera`; None: the dataset's first), no depth and no second camera. The network and
+    trainer settings are `DescriptorTraining`'s; the loss is eq. 14 without eq. 13 (depth_weight 0);
+    `foreground`: matches on the pixels whose colour differs from the table's (else anywhere)."""
+
+    net: DescriptorNetConfig = field(default_factory=lambda: DescriptorTraining().net)
+    loss: DescriptorLossConfig = field(default_factory=lambda: DescriptorLossConfig(depth_weight=0.0))
+    warp: WarpConfig = field(default_factory=WarpConfig)
+    camera: str | None = None
+    foreground: bool = True
+    train: TrainConfig = field(default_factory=lambda: DescriptorTraining().train)
+
+
+WARP_PRESETS = Presets(WarpDescriptorTraining(), {"small": {}, "large": _LARGE})
 
 
 def correspondence_logits(desc_a: Tensor, desc_b: Tensor, points_a: Tensor, eta: float) -> Tensor:
@@ -270,8 +295,28 @@ def match_pixel_errors(desc_a: Tensor, desc_b: Tensor, batch: PairBatch, eta: fl
 
 
 # ---- data ----------------------------------------------------------------------------------------
+def _episode_steps(store: EpisodeStore, episodes: np.ndarray) -> np.ndarray:
+    """Frame indices `[T]` of the chosen episodes."""
+    return np.concatenate([np.arange(store.episode_slice(int(k)).start, store.episode_slice(int(k)).stop)
+                           for k in episodes])
+
+
+def _pair_batch(labels: list[PairLabels], rgb_a: Tensor, rgb_b: Tensor, depth_b: Tensor) -> PairBatch:
+    """A PairBatch of images `[B,3,h,w]`, depth `[B,h,w]` and B pairs' labels."""
+    def stack(name: str, dtype=torch.float32) -> Tensor:
+        return torch.from_numpy(np.stack([getattr(lab, name) for lab in labels])).to(dtype)
+
+    return PairBatch(rgb_a=rgb_a, rgb_b=rgb_b, depth_b=depth_b, match_a=stack("match_a"), match_b=stack("match_b"),
+                     match_depth_b=stack("match_depth_b"), match_valid=stack("match_valid", torch.bool),
+                     nonmatch_a=stack("nonmatch_a"), nonmatch_b=stack("nonmatch_b"),
+                     nonmatch_valid=stack("nonmatch_valid", torch.bool))
+
+
 class PairSampler:
     """Draws pairs of different cameras at one time step from chosen episodes, with their labels."""
+
+    no_matches = ("no correspondences in the validation episodes: no object seen above the table by two cameras "
+                  "(check the depth images and camera parameters)")
 
     def __init__(self, store: EpisodeStore, episodes: np.ndarray, cfg: DescriptorLossConfig):
         self.cams = store.attrs["cameras"]
@@ -281,8 +326,7 @@ class PairSampler:
         missing = [n for n in names if f"depth/{n}" not in store.specs]
         if missing:
             raise DatasetError(f"{store.path}: descriptor training needs depth images; none for cameras {missing}")
-        self.steps = np.concatenate([np.arange(store.episode_slice(int(k)).start, store.episode_slice(int(k)).stop)
-                                     for k in episodes])
+        self.steps = _episode_steps(store, episodes)
         self.rgb = np.stack([store.array(f"rgb/{n}")[self.steps] for n in names])      # [C,T,h,w,3]
         self.depth = np.stack([store.array(f"depth/{n}")[self.steps] for n in names])  # [C,T,h,w]
         self.robot = store.array("robot")[self.steps, :2]
@@ -294,23 +338,61 @@ class PairSampler:
         cams = np.stack([rng.choice(len(self.cams), size=2, replace=False) for _ in range(n)])
         return self.batch(steps, cams[:, 0], cams[:, 1], rng)
 
+    def validation_batch(self, n: int, rng: np.random.Generator) -> PairBatch:
+        """n pairs with every camera first in turn, each with another camera."""
+        steps = rng.integers(0, len(self.steps), size=n)
+        cam_a = np.arange(n) % len(self.cams)
+        cam_b = (cam_a + 1 + rng.integers(0, len(self.cams) - 1, size=n)) % len(self.cams)
+        return self.batch(steps, cam_a, cam_b, rng)
+
     def batch(self, steps: np.ndarray, cam_a: np.ndarray, cam_b: np.ndarray, rng: np.random.Generator) -> PairBatch:
         labels = [sample_training_pairs(self.depth[a, t], self.cams[a], self.depth[b, t], self.cams[b], rng,
                                         self.cfg.n_matches, self.cfg.n_nonmatches, pusher_a=self.robot[t],
                                         pusher_b=self.robot[t], tolerance=self.cfg.depth_tolerance)
                   for t, a, b in zip(steps, cam_a, cam_b, strict=False)]
+        return _pair_batch(labels, to_float_images(self.rgb[cam_a, steps]), to_float_images(self.rgb[cam_b, steps]),
+                           torch.from_numpy(self.depth[cam_b, steps].astype(np.float32)))
 
-        def stack(name: str, dtype=torch.float32) -> Tensor:
-            return torch.from_numpy(np.stack([getattr(lab, name) for lab in labels])).to(dtype)
 
-        def images(cam: np.ndarray) -> Tensor:
-            return to_float_images(self.rgb[cam, steps])
+class WarpPairSampler:
+    """Draws one camera's frames from chosen episodes and pairs each with a random warp of itself
+    (homography and crop, then independent colour jitter of both images), labelled by the known
+    warp (`sample_warp_pairs`): no depth, no camera parameters. The depth of PairBatch is a unit
+    depth everywhere, so eq. 13 is identically zero."""
 
-        return PairBatch(rgb_a=images(cam_a), rgb_b=images(cam_b),
-                         depth_b=torch.from_numpy(self.depth[cam_b, steps].astype(np.float32)),
-                         match_a=stack("match_a"), match_b=stack("match_b"), match_depth_b=stack("match_depth_b"),
-                         match_valid=stack("match_valid", torch.bool), nonmatch_a=stack("nonmatch_a"),
-                         nonmatch_b=stack("nonmatch_b"), nonmatch_valid=stack("nonmatch_valid", torch.bool))
+    no_matches = "no correspondences in the validation frames: every sampled warp moved the image out of view"
+
+    def __init__(self, store: EpisodeStore, episodes: np.ndarray, cfg: DescriptorLossConfig,
+                 warp: WarpConfig | None = None, camera: str | None = None, foreground: bool = True):
+        names = store.camera_names
+        self.camera = camera or names[0]
+        if self.camera not in names:
+            raise ConfigError(f"{store.path}: no camera {self.camera!r}; it has {', '.join(names)}")
+        self.steps = _episode_steps(store, episodes)
+        self.rgb = store.array(f"rgb/{self.camera}")[self.steps]  # [T,h,w,3]
+        self.masks = colour_foreground_mask(self.rgb) if foreground else None  # [T,h,w]
+        self.cfg, self.warp = cfg, warp or WarpConfig()
+
+    def sample(self, n: int, rng: np.random.Generator) -> PairBatch:
+        """n random frames, each with a random warp, with labels."""
+        return self.batch(rng.integers(0, len(self.steps), size=n), rng)
+
+    def validation_batch(self, n: int, rng: np.random.Generator) -> PairBatch:
+        return self.sample(n, rng)
+
+    def batch(self, steps: np.ndarray, rng: np.random.Generator) -> PairBatch:
+        h, w = self.rgb.shape[1:3]
+        homographies = np.stack([sample_homography(rng, h, w, self.warp) for _ in steps])  # [B,3,3]
+        labels = [sample_warp_pairs(H, (h, w), rng, self.cfg.n_matches, self.cfg.n_nonmatches,
+                                    None if self.masks is None else self.masks[t])
+                  for H, t in zip(homographies, steps, strict=False)]
+        images = to_float_images(self.rgb[steps])
+        warped, _ = warp_image(images, torch.from_numpy(homographies))
+        rgb_a = jitter_colours(images, **sample_jitter(rng, len(steps), self.warp))
+        rgb_b = jitter_colours(warped, **sample_jitter(rng, len(steps), self.warp))
+        batch = _pair_batch(labels, rgb_a, rgb_b, torch.ones(len(steps), h, w))
+        batch.match_depth_b = torch.ones_like(batch.match_depth_b)
+        return batch
 
 
 def split_episodes(n_episodes: int, val_fraction: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
@@ -342,16 +424,11 @@ def heatmap_overlay(rgb: Tensor, heatmap: Tensor, target: Tensor) -> Tensor:
 class _Validator:
     """A fixed validation set of labelled pairs, evaluated in chunks: loss and match pixel errors."""
 
-    def __init__(self, sampler: PairSampler, cfg: DescriptorLossConfig, seed: int, chunk: int = 16):
-        rng = np.random.default_rng([seed, 1])
-        n = cfg.val_pairs
-        steps = rng.integers(0, len(sampler.steps), size=n)
-        cam_a = np.arange(n) % len(sampler.cams)
-        cam_b = (cam_a + 1 + rng.integers(0, len(sampler.cams) - 1, size=n)) % len(sampler.cams)
-        self.batch = sampler.batch(steps, cam_a, cam_b, rng)
+    def __init__(self, sampler: PairSampler | WarpPairSampler, cfg: DescriptorLossConfig, seed: int,
+                 chunk: int = 16):
+        self.batch = sampler.validation_batch(cfg.val_pairs, np.random.default_rng([seed, 1]))
         if not self.batch.match_valid.any():
-            raise DatasetError("no correspondences in the validation episodes: no object seen above the table by "
-                               "two cameras (check the depth images and camera parameters)")
+            raise DatasetError(sampler.no_matches)
         self.cfg, self.chunk = cfg, chunk
 
     @torch.no_grad()
@@ -387,20 +464,28 @@ class _Validator:
 class DescriptorRecipe:
     """The trainer's recipe: two-view pairs with labels from depth and cameras, eq. 14 (or the
     contrastive loss); selected on the held-out median match error in pixels. The losses run in
-    fp32 (the heatmaps of eq. 7 exponentiate descriptor distances); only the network autocasts."""
+    fp32 (the heatmaps of eq. 7 exponentiate descriptor distances); only the network autocasts.
+    With `warp`: pairs of one camera's frame (`camera`, default the first) and a synthetic warp of
+    it (`WarpPairSampler`) instead, no depth; `foreground` draws their matches on the colour
+    foreground."""
 
     kind = KIND
     select = "val_median_px"
 
-    def __init__(self, dataset_path: str | Path, net: DescriptorNetConfig, loss: DescriptorLossConfig, seed: int = 0):
+    def __init__(self, dataset_path: str | Path, net: DescriptorNetConfig, loss: DescriptorLossConfig, seed: int = 0,
+                 warp: WarpConfig | None = None, camera: str | None = None, foreground: bool = True):
         net.validate()
         loss.validate()
-        self.net_config, self.cfg = net, loss
+        self.net_config, self.cfg, self.warp, self.foreground = net, loss, warp, foreground
         store = EpisodeStore.open(dataset_path)
         self.fingerprint = store.fingerprint()
         train_eps, val_eps = split_episodes(store.n_episodes, loss.val_fraction, seed)
-        self.train_data = PairSampler(store, train_eps, loss)
-        self.validator = _Validator(PairSampler(store, val_eps, loss), loss, seed)
+        if warp is None:
+            self.train_data, val = PairSampler(store, train_eps, loss), PairSampler(store, val_eps, loss)
+        else:
+            self.train_data, val = (WarpPairSampler(store, eps, loss, warp, camera, foreground)
+                                    for eps in (train_eps, val_eps))
+        self.validator = _Validator(val, loss, seed)
 
     def build(self) -> DescriptorNet:
         return DescriptorNet(self.net_config)
@@ -426,7 +511,10 @@ class DescriptorRecipe:
         return metrics
 
     def checkpoint_config(self) -> dict:
-        return {"net": to_dict(self.net_config), "loss": to_dict(self.cfg)}
+        if self.warp is None:
+            return {"net": to_dict(self.net_config), "loss": to_dict(self.cfg)}
+        return {"net": to_dict(self.net_config), "loss": to_dict(self.cfg), "warp": to_dict(self.warp),
+                "camera": self.train_data.camera, "foreground": self.foreground}
 
 
 def build_descriptor_net(config: dict) -> DescriptorNet:
@@ -436,16 +524,23 @@ def build_descriptor_net(config: dict) -> DescriptorNet:
 
 def load_descriptor_net(path: str | Path, device: str | torch.device = "cpu") -> tuple[DescriptorNet, dict]:
     """(network in eval mode, config dict {"net": ..., "loss": ...}) of a descriptors checkpoint;
-    `config["loss"]["eta"]` is the heatmap temperature its keypoints are localised with."""
+    `config["loss"]["eta"]` is the heatmap temperature its keypoints are localised with, and a
+    warp-trained one (descriptors2d) also names its `camera`."""
     net, config, _ = load_module(path, build_descriptor_net, kind=KIND, device=resolve_device(str(device)))
     from_dict(DescriptorLossConfig, config.get("loss", {}), f"{path}/config.json loss")  # eta etc. typed too
     return net.eval(), config
 
 
-def train_descriptors(dataset_path: str | Path, out_dir: str | Path, training: DescriptorTraining | None = None,
+def train_descriptors(dataset_path: str | Path, out_dir: str | Path,
+                      training: DescriptorTraining | WarpDescriptorTraining | None = None,
                       progress: bool = True, overwrite: bool = False) -> TrainResult:
-    """Trains a descriptor network on two-view pairs of a dataset through the shared trainer; the
-    checkpoint (kind 'descriptors') holds the best-on-validation weights."""
+    """Trains a descriptor network through the shared trainer on two-view pairs of a dataset, or,
+    for a `WarpDescriptorTraining`, on synthetic warps of one camera's frames; the checkpoint
+    (kind 'descriptors') holds the best-on-validation weights."""
     training = training or DescriptorTraining()
-    recipe = DescriptorRecipe(dataset_path, training.net, training.loss, training.train.seed)
+    if isinstance(training, WarpDescriptorTraining):
+        recipe = DescriptorRecipe(dataset_path, training.net, training.loss, training.train.seed, training.warp,
+                                  training.camera, training.foreground)
+    else:
+        recipe = DescriptorRecipe(dataset_path, training.net, training.loss, training.train.seed)
     return train(recipe, out_dir, training.train, progress=progress, overwrite=overwrite)

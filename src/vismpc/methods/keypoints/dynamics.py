@@ -8,6 +8,11 @@ of eq. 1 over a horizon H, with SE(2) trajectory augmentation (§7.1) and, for W
 learnable convex combination of the keypoints (eq. 3) trained jointly. The same code trains the
 ground-truth 3-D baseline (4 fixed object points from the simulator instead of learned keypoints).
 
+Image-plane keypoints (SDS-2D, a variant without depth): `dims = 2`, keypoints `[K,2]` normalised
+image coordinates, `dz = 2K + 2` (the pusher stays the robot's own x-y). The SE(2) augmentation of
+§7.1 needs physically grounded world keypoints (the image-to-table map is unknown without camera
+matrices), and so does `relative`: both are refused for `dims = 2`.
+
 Shapes: `N` frames, `E` episodes, `W` windows, `T` window length, `K` raw keypoints, `K'` latent
 keypoints, `dz` latent size, `A` action size, `H` loss horizon, `l` history.
 """
@@ -78,8 +83,8 @@ PRESETS = Presets(DynamicsTraining(), {
 class WeightedKeypoints(nn.Module):
     """Eq. 3: ỹ_k = Σ_i softmax(α_k)_i y_i, a learnable convex combination of keypoints.
 
-    `y [...,K,3] -> ỹ [...,K',3]`. α `[K',K]` starts near the identity (row k puts `init_weight`
-    on keypoint k), so WDS starts as DS.
+    `y [...,K,B] -> ỹ [...,K',B]` (B = 3, or 2 for image keypoints). α `[K',K]` starts near the
+    identity (row k puts `init_weight` on keypoint k), so WDS starts as DS.
     """
 
     def __init__(self, n_in: int, n_out: int | None = None, init_weight: float = 0.9) -> None:
@@ -129,14 +134,14 @@ def latent_map_kind(latent_map: nn.Module) -> str:
 
 
 def make_latent(keypoints: Tensor, pusher: Tensor) -> Tensor:
-    """z = (flattened keypoints, pusher): `[...,K,3]`, `[...,2]` -> `[...,3K+2]`."""
+    """z = (flattened keypoints, pusher): `[...,K,B]`, `[...,2]` -> `[...,BK+2]` (B = 3, or 2 in the image)."""
     return torch.cat([keypoints.flatten(-2), pusher], dim=-1)
 
 
-def split_latent(z: Tensor) -> tuple[Tensor, Tensor]:
-    """Inverse of make_latent: `[...,dz]` -> keypoints `[...,K,3]`, pusher `[...,2]`."""
+def split_latent(z: Tensor, dims: int = 3) -> tuple[Tensor, Tensor]:
+    """Inverse of make_latent: `[...,dz]` -> keypoints `[...,K,dims]`, pusher `[...,2]`."""
     kp = z[..., :-PUSHER_DIM]
-    return kp.unflatten(-1, (kp.shape[-1] // 3, 3)), z[..., -PUSHER_DIM:]
+    return kp.unflatten(-1, (kp.shape[-1] // dims, dims)), z[..., -PUSHER_DIM:]
 
 
 # ---- SE(2) augmentation (§7.1) ------------------------------------------------------------------
@@ -177,11 +182,11 @@ def _mlp(sizes: list[int]) -> nn.Sequential:
     return nn.Sequential(*layers)
 
 
-def _block_stats(x: Tensor, n_keypoints: int, floor: float) -> tuple[Tensor, Tensor]:
+def _block_stats(x: Tensor, n_keypoints: int, floor: float, dims: int = 3) -> tuple[Tensor, Tensor]:
     """Mean and std `[dz]` of latents `x [M,dz]`, pooled per axis over keypoints (so that they do
     not depend on which keypoint is which) and per axis for the pusher; std floored."""
-    kp, pu = split_latent(x)
-    kp_mean, kp_std = kp.mean((0, 1)), kp.std((0, 1))  # [3]
+    kp, pu = split_latent(x, dims)
+    kp_mean, kp_std = kp.mean((0, 1)), kp.std((0, 1))  # [dims]
     pu_mean, pu_std = pu.mean(0), pu.std(0)  # [2]
     mean = torch.cat([kp_mean.repeat(n_keypoints), pu_mean])
     std = torch.cat([kp_std.repeat(n_keypoints), pu_std]).clamp_min(floor)
@@ -201,14 +206,19 @@ class KeypointDynamics(nn.Module):
     `forward(history [...,l+1,dz] (oldest first), action [...,A]) -> z_{t+1} [...,dz]`. With
     `relative`, c centres the current latent on the pusher (the dynamics do not depend on where
     on the table the push happens); otherwise c is the identity. Normalisation statistics are
-    buffers (saved with the weights); set them with `fit_normalization`.
+    buffers (saved with the weights); set them with `fit_normalization`. `dims`: 3 (world
+    keypoints) or 2 (image keypoints, not `relative`).
     """
 
     def __init__(self, n_keypoints: int, hidden: tuple[int, ...] = (500, 500), history: int = 1,
-                 action_dim: int = ACTION_DIM, relative: bool = False) -> None:
+                 action_dim: int = ACTION_DIM, relative: bool = False, dims: int = 3) -> None:
         super().__init__()
+        if dims not in (2, 3) or (relative and dims != 3):
+            raise ConfigError(f"keypoint dynamics: dims must be 3, or 2 without `relative` (image keypoints and the "
+                              f"pusher's x-y are in different frames); got dims={dims}, relative={relative}")
         self.n_keypoints, self.history, self.action_dim, self.relative = n_keypoints, history, action_dim, relative
-        self.latent_dim = 3 * n_keypoints + PUSHER_DIM
+        self.dims = dims
+        self.latent_dim = dims * n_keypoints + PUSHER_DIM
         dz = self.latent_dim
         self.net = _mlp([dz * (history + 1) + action_dim, *hidden, dz])
         for name, size in (("z_mean", dz), ("z_std", dz), ("delta_std", dz), ("action_mean", action_dim),
@@ -219,8 +229,8 @@ class KeypointDynamics(nn.Module):
     def fit_normalization(self, z: Tensor, actions: Tensor, floor: float = 1e-3) -> None:
         """Statistics from latent windows `z [W,T,dz]` and their actions `[W,T-1,A]`."""
         z = z.float()
-        mean, std = _block_stats(self.centre(z).flatten(0, 1), self.n_keypoints, floor)
-        _, dstd = _block_stats((z[:, 1:] - z[:, :-1]).flatten(0, 1), self.n_keypoints, floor)
+        mean, std = _block_stats(self.centre(z).flatten(0, 1), self.n_keypoints, floor, self.dims)
+        _, dstd = _block_stats((z[:, 1:] - z[:, :-1]).flatten(0, 1), self.n_keypoints, floor, self.dims)
         a = actions.float().flatten(0, 1)
         self.z_mean.copy_(mean), self.z_std.copy_(std), self.delta_std.copy_(dstd)
         self.action_mean.copy_(a.mean(0)), self.action_std.copy_(a.std(0).clamp_min(1e-6))
@@ -251,18 +261,19 @@ class KeypointDynamics(nn.Module):
 
 
 def keypoint_spread(keypoints: Tensor) -> Tensor:
-    """Mean squared distance of keypoints `[...,K,3]` from their per-frame centroid (a scalar)."""
+    """Mean squared distance of keypoints `[...,K,B]` from their per-frame centroid (a scalar)."""
     return (keypoints - keypoints.mean(-2, keepdim=True)).pow(2).sum(-1).mean()
 
 
 def spread_factor(latent_map: nn.Module, keypoints: Tensor, z: Tensor, config: DynamicsConfig) -> Tensor | float:
-    """max(1, spread(y) / spread(ỹ)) for a WeightedKeypoints map, else 1; `keypoints [B,T,K,3]`,
+    """max(1, spread(y) / spread(ỹ)) for a WeightedKeypoints map, else 1; `keypoints [B,T,K,dims]`,
     z `[B,T,dz]` its latents. Eq. 3's convexity alone lets W drift to the keypoints' centroid,
     which is smoother to predict but carries no orientation; scaling eq. 1 by this factor makes
     shrinking the object cost as much as it saves, while W can still drop unreliable keypoints."""
     if not (config.keep_spread and isinstance(latent_map, WeightedKeypoints)):
         return 1.0
-    return (keypoint_spread(keypoints) / keypoint_spread(split_latent(z)[0]).clamp_min(1e-12)).clamp_min(1.0)
+    mapped = split_latent(z, keypoints.shape[-1])[0]
+    return (keypoint_spread(keypoints) / keypoint_spread(mapped).clamp_min(1e-12)).clamp_min(1.0)
 
 
 def multi_step_loss(model: KeypointDynamics, z: Tensor, actions: Tensor, unit: float = 1.0) -> Tensor:
@@ -292,7 +303,7 @@ def window_starts(episode_ends: np.ndarray, length: int, episodes: np.ndarray | 
 
 def gather_windows(keypoints: Tensor, pusher: Tensor, actions: Tensor, starts: np.ndarray,
                    length: int) -> tuple[Tensor, Tensor, Tensor]:
-    """Windows `[W,T,K,3]`, `[W,T,2]`, `[W,T,A]` (T = length) from per-frame arrays."""
+    """Windows `[W,T,K,dims]`, `[W,T,2]`, `[W,T,A]` (T = length) from per-frame arrays."""
     idx = torch.as_tensor(starts, dtype=torch.long)[:, None] + torch.arange(length)
     return keypoints[idx], pusher[idx], actions[idx]
 
@@ -300,7 +311,7 @@ def gather_windows(keypoints: Tensor, pusher: Tensor, actions: Tensor, starts: n
 # ---- training -----------------------------------------------------------------------------------
 @dataclass
 class _Windows:
-    keypoints: Tensor  # [W,T,K,3]
+    keypoints: Tensor  # [W,T,K,dims]
     pusher: Tensor  # [W,T,2]
     actions: Tensor  # [W,T,A]
 
@@ -327,10 +338,10 @@ def _augmented(w: _Windows, config: DynamicsConfig, generator: torch.Generator) 
                                  config.augment_yaw))
 
 
-def _check_inputs(keypoints: Tensor, pusher: Tensor, actions: Tensor, episode_ends: np.ndarray) -> None:
+def _check_inputs(keypoints: Tensor, pusher: Tensor, actions: Tensor, episode_ends: np.ndarray, dims: int = 3) -> None:
     n = keypoints.shape[0]
-    if keypoints.dim() != 3 or keypoints.shape[-1] != 3:
-        raise DatasetError(f"keypoints must be [N,K,3], got {list(keypoints.shape)}")
+    if keypoints.dim() != 3 or keypoints.shape[-1] != dims:
+        raise DatasetError(f"keypoints must be [N,K,{dims}], got {list(keypoints.shape)}")
     if pusher.shape != (n, PUSHER_DIM) or actions.shape[0] != n or actions.dim() != 2:
         raise DatasetError(f"pusher must be [N,2] and actions [N,A] with N={n}, got {list(pusher.shape)} "
                            f"and {list(actions.shape)}")
@@ -343,9 +354,11 @@ def _check_inputs(keypoints: Tensor, pusher: Tensor, actions: Tensor, episode_en
 
 
 def _evaluate(model: KeypointDynamics, latent_map: nn.Module, data: _Windows, config: DynamicsConfig) -> dict:
-    """Validation loss (eq. 1) and mean one-step / H-step latent errors in cm."""
+    """Validation loss (eq. 1) and mean one-step / H-step latent errors in cm (world keypoints) or
+    in percent of the image size (`_pct`: image keypoints)."""
+    unit = "cm" if model.dims == 3 else "pct"
     if len(data) == 0:
-        return {"loss": float("nan"), "err1_cm": float("nan"), "errH_cm": float("nan")}
+        return {"loss": float("nan"), f"err1_{unit}": float("nan"), f"errH_{unit}": float("nan")}
     total, err1, errh = 0.0, 0.0, 0.0
     with torch.no_grad():
         for i in range(0, len(data), 4096):
@@ -355,11 +368,11 @@ def _evaluate(model: KeypointDynamics, latent_map: nn.Module, data: _Windows, co
             pred = model.rollout(z[:, :ctx], a)
             err = ((pred - z[:, ctx:]) / config.loss_unit).pow(2)
             total += float(err.mean(-1).sum(-1).sum() * spread_factor(latent_map, w.keypoints, z, config))
-            dist = torch.linalg.vector_norm(split_latent(pred - z[:, ctx:])[0], dim=-1).mean(-1) * 100  # [B,H]
+            dist = torch.linalg.vector_norm(split_latent(pred - z[:, ctx:], model.dims)[0], dim=-1).mean(-1) * 100
             err1 += float(dist[:, 0].sum())
             errh += float(dist[:, -1].sum())
     n = len(data)
-    return {"loss": total / n, "err1_cm": err1 / n, "errH_cm": errh / n}
+    return {"loss": total / n, f"err1_{unit}": err1 / n, f"errH_{unit}": errh / n}
 
 
 def _normalization_sample(train: _Windows, latent_map: nn.Module, config: DynamicsConfig,
@@ -382,7 +395,8 @@ class DynamicsBundle(nn.Module):
 def _build_bundle(cfg: dict) -> DynamicsBundle:
     try:
         model = from_dict(DynamicsConfig, cfg["model"], "dynamics config.json model")
-        dyn = KeypointDynamics(cfg["n_keypoints"], model.hidden, model.history, cfg["action_dim"], model.relative)
+        dyn = KeypointDynamics(cfg["n_keypoints"], model.hidden, model.history, cfg["action_dim"], model.relative,
+                               int(cfg.get("dims", 3)))
         return DynamicsBundle(dyn, make_latent_map(cfg["latent_map"], cfg["n_keypoints_in"], cfg["n_keypoints"]))
     except KeyError as exc:
         raise ConfigError(f"dynamics checkpoint config lacks {exc.args[0]!r}") from exc
@@ -398,19 +412,23 @@ def _array_fingerprint(*arrays: np.ndarray) -> str:
 class DynamicsRecipe:
     """The trainer's recipe: windows of l+1+H frames, SE(2)-augmented (§7.1), eq. 1 through the
     latent map (eq. 3 for WDS/WSDS, trained jointly); one evaluation per epoch, selected on the
-    held-out eq. 1 loss. Epoch order and augmentation come from the trainer's seeded context."""
+    held-out eq. 1 loss. Epoch order and augmentation come from the trainer's seeded context.
+    `dims`: 3 for world keypoints `[N,K,3]`, 2 for image keypoints `[N,K,2]` (no augmentation)."""
 
     kind = "dynamics"
     select = "val_loss"
 
     def __init__(self, data: TrajectoryArrays, config: DynamicsConfig, latent_map: str = "identity",
                  n_keypoints: int | None = None, seed: int = 0, device: str | torch.device = "cpu",
-                 extra_meta: dict | None = None):
+                 extra_meta: dict | None = None, dims: int = 3):
         kp, pu, act = (torch.as_tensor(np.asarray(x), dtype=torch.float32)
                        for x in (data.keypoints, data.pusher, data.actions))
         ends = np.asarray(data.episode_ends, dtype=np.int64)
-        _check_inputs(kp, pu, act, ends)
-        self.config, self.seed, self.latent_kind = config, seed, latent_map
+        _check_inputs(kp, pu, act, ends, dims)
+        if dims != 3 and (config.augment or config.relative):
+            raise ConfigError("image keypoints (dims 2): set model.augment=false and model.relative=false (SE(2) "
+                              "augmentation and pusher-relative inputs need world keypoints)")
+        self.config, self.seed, self.latent_kind, self.dims = config, seed, latent_map, dims
         self.n_in, self.n_out, self.action_dim = kp.shape[1], n_keypoints or kp.shape[1], act.shape[1]
         self.fingerprint = data.fingerprint or _array_fingerprint(kp.numpy(), pu.numpy(), act.numpy(), ends)
         self.extra_meta = dict(extra_meta or {})
@@ -426,7 +444,7 @@ class DynamicsRecipe:
     def build(self) -> DynamicsBundle:
         latent_map = make_latent_map(self.latent_kind, self.n_in, self.n_out)
         model = KeypointDynamics(self.n_out, self.config.hidden, self.config.history, self.action_dim,
-                                 self.config.relative)
+                                 self.config.relative, self.dims)
         generator = torch.Generator().manual_seed(self.seed)
         with torch.no_grad():
             train_cpu = self.train_w.to(torch.device("cpu"))
@@ -452,20 +470,21 @@ class DynamicsRecipe:
         return {f"val_{k}": v for k, v in scores.items()}
 
     def checkpoint_config(self) -> dict:
+        dims = {} if self.dims == 3 else {"dims": self.dims}
         return {"model": to_dict(self.config), "n_keypoints_in": self.n_in, "n_keypoints": self.n_out,
-                "latent_map": self.latent_kind, "action_dim": self.action_dim, **self.extra_meta}
+                "latent_map": self.latent_kind, "action_dim": self.action_dim, **dims, **self.extra_meta}
 
 
 def train_dynamics(data: TrajectoryArrays, out_dir: str | Path, training: DynamicsTraining | None = None,
                    latent_map: str = "identity", progress: bool = True, overwrite: bool = False,
-                   extra_config: dict | None = None) -> TrainResult:
+                   extra_config: dict | None = None, dims: int = 3) -> TrainResult:
     """Trains the dynamics (and the latent map's α for 'weighted') on per-frame arrays through the
     shared trainer; the checkpoint folder `out_dir` (kind 'dynamics') holds both. `extra_config`
-    (e.g. {"method": "SDS"}) is stored in config.json."""
+    (e.g. {"method": "SDS"}) is stored in config.json; `dims` 2 for image keypoints `[N,K,2]`."""
     training = training or DynamicsTraining()
     recipe = DynamicsRecipe(data, training.model, latent_map, seed=training.train.seed,
                             device=local_device(training.train.device),
-                            extra_meta=extra_config)
+                            extra_meta=extra_config, dims=dims)
     return train(recipe, out_dir, training.train, progress=progress, overwrite=overwrite)
 
 
@@ -480,7 +499,8 @@ def load_dynamics(path: str | Path, device: str | torch.device = "cpu"
 # ---- datasets -----------------------------------------------------------------------------------
 @dataclass
 class TrajectoryArrays:
-    """Per-frame training arrays: keypoints `[N,K,3]`, pusher `[N,2]`, actions `[N,A]`, ends `[E]`."""
+    """Per-frame training arrays: keypoints `[N,K,3]` (or `[N,K,2]` image keypoints), pusher `[N,2]`,
+    actions `[N,A]`, ends `[E]`."""
 
     keypoints: np.ndarray
     pusher: np.ndarray

@@ -12,6 +12,12 @@
 The object region comes from depth (above the table, pusher removed by its recorded position),
 never from ground-truth poses or segmentation. Keypoints are localised in the world frame with
 depth and the camera's extrinsics.
+
+- **SDS-2D** (a variant, not the paper's): SDS in the image plane only. Keypoints are the spatial
+  expectations of eq. 10, `[K,2]` (row, col) normalised to [0, 1] by (h-1, w-1) (`image_keypoints`),
+  without depth or camera matrices; the object region is the colour foreground
+  (`colour_foreground_mask`, which keeps the pusher: the rigidity filter drops its candidates,
+  which move against the box's), and rigidity is measured in the image plane.
 """
 
 from __future__ import annotations
@@ -25,14 +31,26 @@ from torch import Tensor, nn
 from tqdm import tqdm
 
 from vismpc.checkpoint import load_checkpoint, save_checkpoint
-from vismpc.data.correspondence import object_mask_from_depth
+from vismpc.data.correspondence import colour_foreground_mask, object_mask_from_depth
 from vismpc.data.store import EpisodeStore
 from vismpc.errors import ConfigError, DatasetError
 from vismpc.ops import localize, to_float_images
 
 KIND = "keypoints"
 METHODS = {"DS": ("random", "identity"), "SDS": ("spatial", "identity"),
-           "WDS": ("random", "weighted"), "WSDS": ("spatial", "weighted")}  # method -> (selection, latent map)
+           "WDS": ("random", "weighted"), "WSDS": ("spatial", "weighted"),
+           "SDS-2D": ("spatial", "identity")}  # method -> (selection, latent map)
+DIMS = {"SDS-2D": 2}  # methods with image-plane keypoints [K,2]; the others are world points [K,3]
+
+
+def keypoint_dims(method: str) -> int:
+    """2 for image-plane keypoints (SDS-2D), 3 for world keypoints."""
+    return DIMS.get(method, 3)
+
+
+def image_keypoints(pixels: Tensor, h: int, w: int) -> Tensor:
+    """(row, col) pixels `[...,2]` of an h x w image -> normalised (row/(h-1), col/(w-1)) in [0, 1]."""
+    return pixels / pixels.new_tensor([max(h - 1, 1), max(w - 1, 1)])
 
 
 @dataclass
@@ -51,7 +69,8 @@ class KeypointSetConfig:
 @dataclass
 class ReferenceDescriptors:
     """Reference descriptors `[K,D]`, their pixels `[K,2]` (row, col) in the reference image, the
-    camera they are localised in, the heatmap temperature and (SDS) the mean confidences `[K]`."""
+    camera they are localised in, the heatmap temperature, (SDS) the mean confidences `[K]` and
+    `dims`: 3 (world keypoints, with depth) or 2 (normalised image keypoints, no depth)."""
 
     descriptors: Tensor
     pixels: Tensor
@@ -59,19 +78,21 @@ class ReferenceDescriptors:
     eta: float
     method: str
     confidence: Tensor | None = None
+    dims: int = 3
 
     def save(self, path: str | Path, meta: dict | None = None) -> Path:
         tensors = {"descriptors": self.descriptors, "pixels": self.pixels}
         if self.confidence is not None:
             tensors["confidence"] = self.confidence
-        return save_checkpoint(path, tensors, {"camera": self.camera, "eta": self.eta, "method": self.method},
+        config = {"camera": self.camera, "eta": self.eta, "method": self.method}
+        return save_checkpoint(path, tensors, config if self.dims == 3 else {**config, "dims": self.dims},
                                kind=KIND, meta=meta)
 
     @staticmethod
     def load(path: str | Path) -> ReferenceDescriptors:
         t, cfg, _ = load_checkpoint(path, kind=KIND)
         return ReferenceDescriptors(t["descriptors"], t["pixels"], cfg["camera"], cfg["eta"], cfg["method"],
-                                    t.get("confidence"))
+                                    t.get("confidence"), int(cfg.get("dims", 3)))
 
 
 def camera_dict(store: EpisodeStore, camera: str) -> dict:
@@ -92,53 +113,71 @@ def _cam_tensors(cam: dict, device: torch.device) -> tuple[Tensor, Tensor]:
             torch.tensor(cam["world_from_camera"], dtype=torch.float32, device=device)[None])
 
 
+def _locate(desc: Tensor, ref: ReferenceDescriptors, depth: Tensor | None, cam: dict | None):
+    """(keypoints `[B,K,dims]`, confidences `[B,K]`, pixels `[B,K,2]`) of descriptor images `[B,D,h,w]`:
+    world points from depth `[B,h,w]` and `cam` (dims 3), or normalised image points (dims 2)."""
+    refs = ref.descriptors.to(desc.device)[None]
+    if ref.dims == 2:
+        loc = localize(desc, refs, ref.eta)
+        return image_keypoints(loc.pixels, *desc.shape[-2:]), loc.confidence, loc.pixels
+    K, T = _cam_tensors(cam, desc.device)
+    loc = localize(desc, refs, ref.eta, depth=depth, K=K, world_from_camera=T)
+    return loc.world, loc.confidence, loc.pixels
+
+
 @torch.inference_mode()
-def localize_frames(net: nn.Module, ref: ReferenceDescriptors, rgb: np.ndarray, depth: np.ndarray, cam: dict,
-                    batch_size: int = 256, progress: bool = False) -> tuple[np.ndarray, np.ndarray]:
-    """World keypoints `[N,K,3]` and confidences `[N,K]` of frames rgb `[N,h,w,3]`, depth `[N,h,w]`."""
+def localize_frames(net: nn.Module, ref: ReferenceDescriptors, rgb: np.ndarray, depth: np.ndarray | None,
+                    cam: dict | None, batch_size: int = 256, progress: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """Keypoints `[N,K,3]` (world, from depth `[N,h,w]` and cam) or, for `ref.dims == 2`, `[N,K,2]`
+    (normalised image coordinates; depth and cam unused), and confidences `[N,K]`, of frames rgb `[N,h,w,3]`."""
     device = next(net.parameters()).device
-    K, T = _cam_tensors(cam, device)
-    refs = ref.descriptors.to(device)[None]
-    world, conf = [], []
+    points, conf = [], []
     for start in tqdm(range(0, len(rgb), batch_size), desc="keypoints", disable=not progress, unit="batch"):
         desc = net(_images(rgb[start:start + batch_size], device))
-        d = torch.from_numpy(np.asarray(depth[start:start + batch_size], dtype=np.float32)).to(device)
-        loc = localize(desc, refs, ref.eta, depth=d, K=K, world_from_camera=T)
-        world.append(loc.world.cpu().numpy())
-        conf.append(loc.confidence.cpu().numpy())
-    return np.concatenate(world), np.concatenate(conf)
+        d = None if ref.dims == 2 else torch.from_numpy(np.asarray(depth[start:start + batch_size],
+                                                                   dtype=np.float32)).to(device)
+        kp, c, _ = _locate(desc, ref, d, cam)
+        points.append(kp.cpu().numpy())
+        conf.append(c.cpu().numpy())
+    return np.concatenate(points), np.concatenate(conf)
 
 
-def reference_frame(store: EpisodeStore, camera: str, min_pixels: int = 20) -> tuple[int, np.ndarray]:
-    """The first frame whose depth shows at least `min_pixels` object pixels: (index, mask [h,w])."""
+def reference_frame(store: EpisodeStore, camera: str, min_pixels: int = 20, dims: int = 3) -> tuple[int, np.ndarray]:
+    """The first frame (of an episode) showing at least `min_pixels` object pixels: (index, mask [h,w]).
+    The object region comes from depth (dims 3) or the colour foreground (dims 2)."""
     cam = camera_dict(store, camera)
     K, T = np.array(cam["K"]), np.array(cam["world_from_camera"])
     robot = store.array("robot")
     for k in range(store.n_episodes):
         i = store.episode_slice(k).start
-        depth = store.episode(k, [f"depth/{camera}"])[f"depth/{camera}"][0].astype(np.float32)
-        mask = object_mask_from_depth(depth, K, T, pusher_xy=robot[i, :2])
+        if dims == 2:
+            mask = colour_foreground_mask(store.episode(k, [f"rgb/{camera}"])[f"rgb/{camera}"][0])
+        else:
+            depth = store.episode(k, [f"depth/{camera}"])[f"depth/{camera}"][0].astype(np.float32)
+            mask = object_mask_from_depth(depth, K, T, pusher_xy=robot[i, :2])
         if mask.sum() >= min_pixels:
             return i, mask
-    raise DatasetError(f"{store.path}: no frame of camera {camera!r} shows an object in its depth image")
+    image = "colour foreground" if dims == 2 else "depth image"
+    raise DatasetError(f"{store.path}: no frame of camera {camera!r} shows an object in its {image}")
 
 
 @torch.inference_mode()
 def sample_reference_descriptors(net: nn.Module, store: EpisodeStore, camera: str, k: int, eta: float,
-                                 rng: np.random.Generator) -> ReferenceDescriptors:
+                                 rng: np.random.Generator, dims: int = 3) -> ReferenceDescriptors:
     """k descriptors at distinct random object pixels of the reference frame (DS)."""
-    index, mask = reference_frame(store, camera)
+    index, mask = reference_frame(store, camera, dims=dims)
     pixels = np.argwhere(mask)
     chosen = pixels[rng.choice(len(pixels), size=k, replace=len(pixels) < k)]
     device = next(net.parameters()).device
     desc = net(_images(store.array(f"rgb/{camera}")[index:index + 1], device))[0]  # [D,h,w]
     rows, cols = torch.from_numpy(chosen[:, 0]), torch.from_numpy(chosen[:, 1])
     return ReferenceDescriptors(desc[:, rows, cols].T.cpu().contiguous(), torch.from_numpy(chosen).float(),
-                                camera, eta, "DS")
+                                camera, eta, "DS", dims=dims)
 
 
 def rigidity(world: np.ndarray) -> np.ndarray:
-    """How much each keypoint breaks rigidity, `[C]` metres, from world keypoints `[N,C,3]` of one
+    """How much each keypoint breaks rigidity, `[C]` metres, from world keypoints `[N,C,3]` (or, in
+    their units, image keypoints `[N,C,2]` of a top-down view) of one
     rigid object over N frames: the median over the other keypoints of the std over frames of the
     distance between the two. A keypoint that tracks a fixed object point scores ~0; one that
     jumps between look-alike points scores high. Self-supervised: no object pose is needed."""
@@ -163,19 +202,21 @@ def select_spatial(pixels: np.ndarray, confidence: np.ndarray, k: int, min_separ
 def build_reference_descriptors(net: nn.Module, store: EpisodeStore, camera: str, method: str, eta: float,
                                 config: KeypointSetConfig | None = None, progress: bool = False
                                 ) -> ReferenceDescriptors:
-    """Reference descriptors of a method (DS, SDS, WDS, WSDS) from a training dataset."""
+    """Reference descriptors of a method (DS, SDS, WDS, WSDS, SDS-2D) from a training dataset."""
     config = config or KeypointSetConfig()
     if method not in METHODS:
         raise ConfigError(f"unknown keypoint method {method!r}: choose one of {', '.join(METHODS)}")
     rng = np.random.default_rng(config.seed)
     selection, _ = METHODS[method]
+    dims = keypoint_dims(method)
     if selection == "random":
-        ref = sample_reference_descriptors(net, store, camera, config.n_random, eta, rng)
+        ref = sample_reference_descriptors(net, store, camera, config.n_random, eta, rng, dims)
         ref.method = method
         return ref
-    cands = sample_reference_descriptors(net, store, camera, config.n_candidates, eta, rng)
+    cands = sample_reference_descriptors(net, store, camera, config.n_candidates, eta, rng, dims)
     frames = np.sort(rng.choice(store.n_steps, size=min(config.confidence_images, store.n_steps), replace=False))
-    rgb, depth = store.array(f"rgb/{camera}")[frames], store.array(f"depth/{camera}")[frames]
+    rgb = store.array(f"rgb/{camera}")[frames]
+    depth = store.array(f"depth/{camera}")[frames] if dims == 3 else None
     world, conf = localize_frames(net, cands, rgb, depth, camera_dict(store, camera), progress=progress)
     mean_conf = conf.mean(axis=0)
     n_rigid = max(config.n_spatial, int(round(config.rigid_fraction * len(mean_conf))))
@@ -183,20 +224,21 @@ def build_reference_descriptors(net: nn.Module, store: EpisodeStore, camera: str
     keep = rigid[select_spatial(cands.pixels.numpy()[rigid], mean_conf[rigid], config.n_spatial,
                                 config.min_separation_px)]
     return ReferenceDescriptors(cands.descriptors[keep].contiguous(), cands.pixels[keep].contiguous(), camera, eta,
-                                method, torch.from_numpy(mean_conf[keep]).float())
+                                method, torch.from_numpy(mean_conf[keep]).float(), dims)
 
 
 def dataset_keypoints(net: nn.Module, store: EpisodeStore, ref: ReferenceDescriptors, progress: bool = True
                       ) -> tuple[np.ndarray, np.ndarray]:
-    """Keypoints `[N,K,3]` and confidences `[N,K]` of every committed frame of the dataset."""
+    """Keypoints `[N,K,3]` (or `[N,K,2]`, `ref.dims == 2`) and confidences `[N,K]` of every committed frame."""
     cam = camera_dict(store, ref.camera)
-    return localize_frames(net, ref, store.array(f"rgb/{ref.camera}"), store.array(f"depth/{ref.camera}"), cam,
-                           progress=progress)
+    depth = store.array(f"depth/{ref.camera}") if ref.dims == 3 else None
+    return localize_frames(net, ref, store.array(f"rgb/{ref.camera}"), depth, cam, progress=progress)
 
 
 class DescriptorKeypointEncoder:
     """KeypointEncoder: observation -> world keypoints `[K,3]` through the descriptor network,
-    using one camera's RGB and depth (`obs["rgb"][cam]`, `obs["depth"][cam]`) and its parameters."""
+    using one camera's RGB and depth (`obs["rgb"][cam]`, `obs["depth"][cam]`) and its parameters;
+    for 2-D references (`ref.dims == 2`) normalised image keypoints `[K,2]` from the RGB alone."""
 
     def __init__(self, net: nn.Module, ref: ReferenceDescriptors, camera_params: list[dict]):
         self.net, self.ref = net, ref
@@ -210,10 +252,10 @@ class DescriptorKeypointEncoder:
     def __call__(self, obs: dict) -> Tensor:
         device = next(self.net.parameters()).device
         rgb = np.asarray(obs["rgb"][self.ref.camera])[None]
-        depth = torch.from_numpy(np.asarray(obs["depth"][self.ref.camera], dtype=np.float32))[None].to(device)
-        K, T = _cam_tensors(self.cam, device)
-        loc = localize(self.net(_images(rgb, device)), self.ref.descriptors.to(device)[None], self.ref.eta,
-                       depth=depth, K=K, world_from_camera=T)
-        self.last_confidence = loc.confidence[0].cpu().numpy()
-        self.last_pixels = loc.pixels[0].cpu()
-        return loc.world[0].float().cpu()
+        depth = None
+        if self.ref.dims == 3:
+            depth = torch.from_numpy(np.asarray(obs["depth"][self.ref.camera], dtype=np.float32))[None].to(device)
+        kp, conf, pixels = _locate(self.net(_images(rgb, device)), self.ref, depth, self.cam)
+        self.last_confidence = conf[0].cpu().numpy()
+        self.last_pixels = pixels[0].cpu()
+        return kp[0].float().cpu()

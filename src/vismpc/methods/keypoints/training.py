@@ -1,8 +1,10 @@
-"""Training one keypoint method (GT-3D, DS, SDS, WDS, WSDS) from an episode store.
+"""Training one keypoint method (GT-3D, DS, SDS, WDS, WSDS, SDS-2D) from an episode store.
 
 GT-3D: the simulator's 4 fixed object points -> dynamics. The others: reference descriptors chosen
 by the method (keypoint_sets.py), localised in every frame with the descriptor network, then the
-dynamics (with eq. 3's latent map for WDS/WSDS). Everything trains through the shared trainer.
+dynamics (with eq. 3's latent map for WDS/WSDS). SDS-2D localises them in the image plane only
+(`[K,2]`, no depth) and trains the same dynamics with dims 2, without SE(2) augmentation.
+Everything trains through the shared trainer.
 """
 
 from __future__ import annotations
@@ -25,17 +27,19 @@ from vismpc.methods.keypoints.keypoint_sets import (
     ReferenceDescriptors,
     build_reference_descriptors,
     dataset_keypoints,
+    keypoint_dims,
 )
 
-KEYPOINT_METHODS = ("GT-3D", "DS", "SDS", "WDS", "WSDS")
+KEYPOINT_METHODS = ("GT-3D", "DS", "SDS", "WDS", "WSDS", "SDS-2D")
 
 
 def selected_keypoints(store: EpisodeStore, net, method: str, eta: float, config: KeypointSetConfig,
                        camera: str | None, cache_dir: Path, progress: bool = True
                        ) -> tuple[ReferenceDescriptors, np.ndarray]:
-    """Reference descriptors and dataset keypoints `[N,K,3]` of a method's selection. DS/WDS and
-    SDS/WSDS share a selection (same seed), so each is computed once and cached in cache_dir."""
-    folder = Path(cache_dir) / f"keypoints-{METHODS[method][0]}"
+    """Reference descriptors and dataset keypoints `[N,K,3]` (`[N,K,2]` for SDS-2D) of a method's
+    selection. DS/WDS and SDS/WSDS share a selection (same seed), so each is computed once and
+    cached in cache_dir."""
+    folder = Path(cache_dir) / f"keypoints-{METHODS[method][0]}{'' if keypoint_dims(method) == 3 else '-2d'}"
     # everything the selection depends on: another dataset, descriptor network, eta, selection
     # config or camera is a cache miss (the cache is rebuilt), never a stale hit
     key = {"dataset": store.fingerprint(), "descriptors": module_digest(net), "eta": float(eta),
@@ -63,7 +67,8 @@ def train_keypoint_method(store: EpisodeStore, method: str, folder: str | Path, 
     dynamics and saves both under `folder` (`folder/keypoints`, `folder/dynamics`); returns the paths.
     The keypoints are staged and moved into place only when the dynamics trained on them has
     finished, and the dynamics records their digest (checked at load: `KeypointModelFactory`).
-    `descriptors` (the network's checkpoint path) is recorded so the folder rebuilds its world model."""
+    `descriptors` (the network's checkpoint path) is recorded so the folder rebuilds its world model;
+    without a `camera`, the one a warp-trained network (descriptors2d) was trained on, else the first."""
     if method not in KEYPOINT_METHODS:
         raise ConfigError(f"unknown method {method!r}: choose from {', '.join(KEYPOINT_METHODS)}")
     folder = Path(folder)
@@ -74,6 +79,8 @@ def train_keypoint_method(store: EpisodeStore, method: str, folder: str | Path, 
     else:
         if net is None:
             raise ConfigError(f"method {method} needs a descriptor network (--descriptors)")
+        if camera is None and descriptors is not None and (Path(descriptors) / "config.json").exists():
+            camera = json.loads((Path(descriptors) / "config.json").read_text()).get("camera")
         ref, kp = selected_keypoints(store, net, method, eta, keypoints or KeypointSetConfig(), camera, folder.parent,
                                      progress)
         staged = folder / ".keypoints.staged"  # moved to keypoints/ once the dynamics has finished on it
@@ -85,7 +92,7 @@ def train_keypoint_method(store: EpisodeStore, method: str, folder: str | Path, 
         latent_map = METHODS[method][1]
     train_dynamics(data, paths["dynamics"], training, latent_map, progress=progress, overwrite=overwrite,
                    extra_config={"method": method, **({"descriptors": str(descriptors)} if descriptors else {}),
-                                 **link})
+                                 **link}, dims=keypoint_dims(method))
     if link:  # a stop before this point leaves the old pair (or none) in place: never new keypoints, old dynamics
         _replace_folder(folder / ".keypoints.staged", paths["keypoints"])
     return paths

@@ -36,11 +36,16 @@ def draw_marks(img: np.ndarray, pixels: np.ndarray, color: tuple[int, int, int],
             patch[:] = color
 
 
-def latent_pixels(latents: torch.Tensor, cam: dict, pusher_z: float = 0.034) -> tuple[np.ndarray, np.ndarray]:
-    """Image pixels of latents [...,dz]: keypoints [...,K',2] and pusher [...,2] (row, col)."""
-    kp, pusher = split_latent(latents.float().cpu())
+def latent_pixels(latents: torch.Tensor, cam: dict, pusher_z: float = 0.034, dims: int = 3
+                  ) -> tuple[np.ndarray, np.ndarray]:
+    """Image pixels of latents [...,dz]: keypoints [...,K',2] and pusher [...,2] (row, col). World
+    keypoints (dims 3) are projected; image keypoints (dims 2, normalised) are scaled to pixels."""
+    kp, pusher = split_latent(latents.float().cpu(), dims)
     K, T = np.array(cam["K"]), np.array(cam["world_from_camera"])
-    kp_px = project(kp.numpy(), K, T)[..., :2]
+    if dims == 2:
+        kp_px = kp.numpy() * np.array([cam["height"] - 1, cam["width"] - 1], dtype=np.float64)
+    else:
+        kp_px = project(kp.numpy(), K, T)[..., :2]
     p3 = np.concatenate([pusher.numpy(), np.full((*pusher.shape[:-1], 1), pusher_z)], -1)
     return kp_px, project(p3, K, T)[..., :2]
 
@@ -56,6 +61,7 @@ class KeypointOverlay(Hook):
 
     def __init__(self, model, camera: dict, scale: int = 4) -> None:
         self.model, self.cam, self.scale = model, camera, scale
+        self.dims = getattr(getattr(model, "dynamics", None), "dims", 3)
         self._frames: list[np.ndarray] = []
 
     @property
@@ -64,11 +70,11 @@ class KeypointOverlay(Hook):
 
     def on_reset(self, obs, info, goal) -> None:
         self._frames, self._last = [], obs
-        self.goal_px, _ = latent_pixels(goal, self.cam)
+        self.goal_px, _ = latent_pixels(goal, self.cam, dims=self.dims)
 
     def on_plan(self, event: PlanEvent) -> None:
         pred = self.model.rollout(event.state, event.record.plan[None])
-        _, plan_px = latent_pixels(pred.latents[0], self.cam)
+        _, plan_px = latent_pixels(pred.latents[0], self.cam, dims=self.dims)
         self._frames.append(self.frame(event.obs, event.state.history[-1], plan_px))
 
     def on_step(self, event: StepEvent) -> None:
@@ -79,7 +85,7 @@ class KeypointOverlay(Hook):
 
     def frame(self, obs: dict, latent: torch.Tensor, plan_px: np.ndarray | None = None) -> np.ndarray:
         img = upscale(np.asarray(obs["rgb"][self.cam["name"]]), self.scale).copy()
-        cur_kp, _ = latent_pixels(latent, self.cam)
+        cur_kp, _ = latent_pixels(latent, self.cam, dims=self.dims)
         draw_marks(img, self.goal_px, GOAL, self.scale, radius=2, ring=True)
         draw_marks(img, cur_kp, CURRENT, self.scale, radius=1)
         if plan_px is not None:

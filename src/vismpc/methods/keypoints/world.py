@@ -7,6 +7,7 @@ all samples at once. The ground-truth 3-D encoder (the GT-3D baseline) reads the
 object points from `obs["ground_truth"]["object_points"]`, which only the
 `vismpc.envs.wrappers.GroundTruthPoints` wrapper adds; no other encoder gets that wrapper.
 `KeypointWorldModel` is a `vismpc.control.GoalConditionedWorldModel` (goal images, latent L2).
+The same classes serve image-plane keypoints (SDS-2D: `[K,2]`, the dynamics' `dims` = 2).
 """
 
 from __future__ import annotations
@@ -28,7 +29,7 @@ from vismpc.methods.keypoints.dynamics import PUSHER_DIM, KeypointDynamics, load
 
 class KeypointEncoder(Protocol):
     def __call__(self, obs: dict) -> Tensor:
-        """Raw keypoints y `[K,3]` (world frame) of one observation."""
+        """Raw keypoints y `[K,3]` (world frame), or `[K,2]` (normalised image coordinates), of one observation."""
 
 
 @dataclass
@@ -56,18 +57,19 @@ class KeypointState:
 
 @dataclass
 class KeypointPrediction:
-    """Predicted latents `[B,H,dz]` after each action, split into keypoints `[B,H,K',3]` and the
+    """Predicted latents `[B,H,dz]` after each action, split into keypoints `[B,H,K',dims]` and the
     pusher `[B,H,2]`."""
 
     latents: Tensor
+    dims: int = 3
 
     @property
     def keypoints(self) -> Tensor:
-        return split_latent(self.latents)[0]
+        return split_latent(self.latents, self.dims)[0]
 
     @property
     def pusher(self) -> Tensor:
-        return split_latent(self.latents)[1]
+        return split_latent(self.latents, self.dims)[1]
 
 
 @dataclass
@@ -98,8 +100,8 @@ class KeypointLatentCost:
 class KeypointWorldModel:
     """WorldModel over z = (latent_map(encoder(obs)), pusher x-y).
 
-    dynamics: a trained KeypointDynamics; latent_map: its `[...,K,3] -> [...,K',3]` map;
-    encoder: observation -> keypoints `[K,3]`; precision: 'fp32' | 'bf16' (the MLP runs in that
+    dynamics: a trained KeypointDynamics; latent_map: its `[...,K,B] -> [...,K',B]` map;
+    encoder: observation -> keypoints `[K,B]` (B = dynamics.dims); precision: 'fp32' | 'bf16' (the MLP runs in that
     dtype, latents accumulate in fp32).
     """
 
@@ -160,7 +162,7 @@ class KeypointWorldModel:
         acts = actions.to(self.device, torch.float32)
         with torch.autocast(self.device.type, dtype=self.dtype, enabled=self.dtype != torch.float32):
             latents = self.dynamics.rollout(hist, acts)
-        return KeypointPrediction(latents.float())
+        return KeypointPrediction(latents.float(), self.dynamics.dims)
 
 
 @dataclass(frozen=True)
