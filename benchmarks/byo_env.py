@@ -16,8 +16,10 @@ What it does, all through the user-facing path (`collect`, `train_method("sna", 
 Scores are the env's own distance measure, -info["reward_dist"] (metres, object to goal, 3-D
 between body origins, so it never goes below the 4.8 cm height offset of the two bodies), at the
 end of the episode; success: that distance below 0.10 m (fixed before any run). The
-`keypoints_2d` row needs the depth-free keypoint variant and is left out when `--keypoints` is not
-given.
+`keypoints_2d` row (with `--keypoints`) is the depth-free keypoint variant: `descriptors2d`
+(descriptors from synthetic warps of the one camera) and `sds2d` (image-plane keypoints + the
+dynamics MLP) with MPPI towards a goal image of the same scene with the object moved onto the goal
+(set through the simulator: Pusher's object slide joints), latent L2 cost, 45 steps.
 
 Run:  python benchmarks/byo_env.py [--episodes 200 --steps 1000 --tasks 10]
 Resumable: the dataset and the training resume, and each finished task is one cached JSON line
@@ -71,6 +73,42 @@ def run_row(row: str, model: Path, seed: int, gif: Path | None) -> dict:
             "plan_s": out["plan_time_s"], "believed_final_px": out["believed_final_dist_px"][0]}
 
 
+def goal_observation(env, seed: int) -> dict:
+    """The observation after `reset(seed)` with Pusher's object moved onto the goal (its two slide
+    joints, qpos[-4:-2]; the arm where it starts): the goal image of the keypoint row."""
+    import mujoco
+
+    env.reset(seed=seed)
+    base = env.unwrapped
+    qpos, qvel = base.data.qpos.copy(), base.data.qvel.copy()
+    origin = base.data.body("object").xpos[:2] - qpos[-4:-2]  # the object body's frame origin
+    qpos[-4:-2] = base.data.body("goal").xpos[:2] - origin
+    base.set_state(qpos, qvel)
+    mujoco.mj_forward(base.model, base.data)
+    return env.observation(base._get_obs())
+
+
+def run_keypoints(folder: Path, seed: int) -> dict:
+    """The keypoints_2d row on one task: sds2d + MPPI to the goal image, 45 env steps."""
+    from vismpc.control import MPCController, run_episode
+    from vismpc.envs.adapters import env_action_spec
+    from vismpc.planning import MPPIConfig, MPPIPlanner
+    from vismpc.registry import get_method
+
+    env = PUSHER.make()
+    goal_obs = goal_observation(env, seed)
+    _, _, start = task_pixels(env, seed)
+    method = get_method("sds2d")
+    model = method.world_model(folder, env, "cpu")
+    planner = MPPIPlanner(env_action_spec(env), MPPIConfig(), seed=0)
+    controller = MPCController(model, model.default_cost(), planner, context=model.context)
+    episode = run_episode(env, controller, model.encode_goal(goal_obs), 45, seed=seed)
+    env.close()
+    final = episode.final_info["distance"]
+    return {"start_dist": start, "final_dist": final, "success": bool(final < SUCCESS_M),
+            "plan_s": float(np.mean(episode.plan_times_s))}
+
+
 def summarize(results: list[dict]) -> dict:
     return {"final_dist": mean_std([r["final_dist"] for r in results]),
             "start_dist": mean_std([r["start_dist"] for r in results]),
@@ -107,6 +145,10 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=1000, help="training steps of the SNA")
     ap.add_argument("--tasks", type=int, default=10)
     ap.add_argument("--workers", type=int, default=1, help="collection workers")
+    ap.add_argument("--keypoints", action="store_true", help="also the depth-free keypoint row (descriptors2d + "
+                    "sds2d + MPPI)")
+    ap.add_argument("--descriptor-steps", type=int, default=500)
+    ap.add_argument("--dynamics-epochs", type=int, default=120)
     ap.add_argument("--work", type=Path, default=Path("runs/byo"), help="dataset and model folder")
     ap.add_argument("--out", type=Path, default=Path("results/byo_env"))
     ap.add_argument("--gif", type=Path, default=Path("docs/byo_pusher.gif"))
@@ -130,25 +172,43 @@ def main() -> None:
             done[d["key"]] = d["result"]
     from tqdm import tqdm
 
-    jobs = [(row, i) for i in range(args.tasks) for row in ("video", "random")]
-    digest = _weights_digest(args.work / "sna")
+    row_names = ["video", "random"]
+    digests = {"video": _weights_digest(args.work / "sna")}
+    digests["random"] = digests["video"]
+    kp_s = None
+    if args.keypoints:
+        t0 = time.perf_counter()
+        train_method("descriptors2d", store.path, args.work / "kp2d" / "descriptors", None,
+                     {"train.steps": args.descriptor_steps})
+        train_method("sds2d", store.path, args.work / "kp2d", None, {"train.epochs": args.dynamics_epochs},
+                     descriptors=args.work / "kp2d" / "descriptors")
+        kp_s = round(time.perf_counter() - t0, 1)
+        row_names.append("keypoints_2d")
+        digests["keypoints_2d"] = _weights_digest(args.work / "kp2d" / "dynamics")
+    key_of = lambda row, i: json.dumps([row, i, digests[row], asdict(QUICK)])  # noqa: E731
+    jobs = [(row, i) for i in range(args.tasks) for row in row_names]
     for row, i in tqdm(jobs, desc="byo tasks"):
-        key = json.dumps([row, i, digest, asdict(QUICK)])
+        key = key_of(row, i)
         if key in done:
             continue
-        gif = args.gif if (row, i) == ("video", 0) else None
-        done[key] = run_row(row, args.work / "sna", TASK_SEED + i, gif)
+        if row == "keypoints_2d":
+            done[key] = run_keypoints(args.work / "kp2d", TASK_SEED + i)
+        else:
+            done[key] = run_row(row, args.work / "sna", TASK_SEED + i, args.gif if (row, i) == ("video", 0) else None)
         with cache.open("a") as f:
             f.write(json.dumps({"key": key, "result": done[key]}) + "\n")
-    rows = {row: summarize([done[json.dumps([row, i, digest, asdict(QUICK)])] for i in range(args.tasks)])
-            for row in ("video", "random")}
-    rows["keypoints_2d"] = {"note": "not run (depth-free keypoint variant: see the README)"}
+    rows = {row: summarize([done[key_of(row, i)] for i in range(args.tasks)]) for row in row_names}
+    if not args.keypoints:
+        rows["keypoints_2d"] = {"note": "not run (--keypoints)"}
+    kp_flags = (f" --keypoints --descriptor-steps {args.descriptor_steps} --dynamics-epochs {args.dynamics_epochs}"
+                if args.keypoints else "")
     result = {"env": "Pusher-v5", "episodes": store.n_episodes, "length": args.length, "train_steps": args.steps,
-              "train_s": round(train_s, 1), "collect_s": round(collect_s, 1), "n_tasks": args.tasks,
+              "train_s": round(train_s, 1), "collect_s": round(collect_s, 1), "keypoints_train_s": kp_s,
+              "n_tasks": args.tasks,
               "distance_unit": "m", "success_below": SUCCESS_M, "rows": rows,
               "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores",
               "command": f"python benchmarks/byo_env.py --episodes {args.episodes} --steps {args.steps} "
-                         f"--tasks {args.tasks}"}
+                         f"--tasks {args.tasks}" + kp_flags}
     write_report(args.out, result, markdown(result))
 
 

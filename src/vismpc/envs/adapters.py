@@ -222,6 +222,11 @@ class PixelEnv(gym.Wrapper):
         self._last_action = flat
         return self._convert(obs), reward, terminated, truncated, self._info(info)
 
+    def observation(self, raw) -> dict:
+        """The schema observation of the env's raw observation `raw` as things stand now (images
+        rendered now, the last action kept): e.g. of a goal scene set up through the simulator."""
+        return self._convert(raw)
+
     def camera_params(self) -> list[dict]:
         """Per camera: name, height, width (and K, world_from_camera where known). Needs a reset first."""
         if self.sizes is None:

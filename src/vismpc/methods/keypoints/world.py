@@ -206,6 +206,9 @@ class KeypointModelFactory:
 
             self.check_pair()
             net, _ = load_descriptor_net(self.descriptors, self.device)
-            encoder = DescriptorKeypointEncoder(net, ReferenceDescriptors.load(self.keypoints),
-                                                env.unwrapped.camera_params())
+            from vismpc.envs.adapters import find_pixel_env
+
+            pixel = find_pixel_env(env)  # an external env's cameras (after a reset), else the scene's
+            cameras = pixel.camera_params() if pixel is not None else env.unwrapped.camera_params()
+            encoder = DescriptorKeypointEncoder(net, ReferenceDescriptors.load(self.keypoints), cameras)
         return KeypointWorldModel.from_checkpoint(self.dynamics, encoder, self.precision, self.device)
