@@ -188,3 +188,4 @@ def test_external_store_exports_to_lerobot_and_back(tmp_path):
     assert isinstance(back, EpisodeStore) and back.n_episodes == 2
     assert np.array_equal(back.array("rgb/image"), store.array("rgb/image"))
     assert np.array_equal(back.array("action"), store.array("action"))
+

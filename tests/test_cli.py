@@ -113,3 +113,17 @@ def test_a_goal_image_of_the_wrong_size_or_kind_is_one_line(monkeypatch, capsys,
     for name, message in (("small.png", "must be a 64x64 RGB image"), ("text.png", "not a readable image")):
         code, _, err = run_cli(monkeypatch, capsys, "plan", "--goal-image", str(tmp_path / name))
         assert code != 0 and message in err and "Traceback" not in err, err
+
+
+def test_plan_show_writes_a_grid_image_and_off_object_pixels_are_found(tmp_path, monkeypatch, capsys):
+    from vismpc.api import pixels_off_objects
+    from vismpc.evaluate.video_push import make_benchmark_env
+    from vismpc.evaluate.visual_tasks import object_pixels
+
+    code, out, _ = run_cli(monkeypatch, capsys, "plan", "--show", "--seed", "1", "--out", str(tmp_path / "p.gif"))
+    assert code == 0 and "give --start-pixel" in out and (tmp_path / "p.png").stat().st_size > 1000
+    env = make_benchmark_env()
+    env.reset(seed=1)
+    on_object = object_pixels(env)[0]
+    assert pixels_off_objects(env, [[0.0, 0.0], on_object]) == [(0.0, 0.0)]  # a corner of the table, an object
+    env.close()

@@ -70,6 +70,9 @@ def plan_clicked_task(checkpoint: str | Path, start_pixel: tuple[float, float], 
         h, w = env.config.height, env.config.width
         if any(not (0 <= p[0] < h and 0 <= p[1] < w) for pair in pairs for p in pair):
             raise ConfigError(f"pixels must lie in the {h}x{w} image as row,col, got {pairs}")
+        off = pixels_off_objects(env, [p[0] for p in pairs])
+        warnings = [f"designated pixel {r:g},{c:g} lies on no object in scene seed {seed} (nothing there to "
+                    f"push; see `vismpc plan --show --seed {seed}`)" for r, c in off]
         goal_obs = None
         if goal_image is not None:
             goal_image = np.asarray(goal_image)
@@ -94,7 +97,37 @@ def plan_clicked_task(checkpoint: str | Path, start_pixel: tuple[float, float], 
     return {"gif": str(path), "tracker": tracker, "tracked_start_dist_px": start.tolist(),
             "tracked_final_dist_px": final.tolist(), "true_start_dist_px": result.start_dist_px,
             "true_final_dist_px": result.final_dist_px, "tracking_error_px": result.tracking_error_px,
-            "plan_time_s": float(np.mean(result.plan_times_s)), "settings": asdict(settings)}
+            "plan_time_s": float(np.mean(result.plan_times_s)), "settings": asdict(settings), "warnings": warnings}
+
+
+def show_scene(out_png: str | Path, seed: int = 0, env=None) -> dict:
+    """Writes the first camera image of the video benchmark's scene of `seed` (or of `env`, a
+    `PixelEnv`, after `reset(seed)`) with a (row, col) grid, for picking the pixels to give `vismpc
+    plan`. Returns the PNG path, the camera and the image size."""
+    from vismpc.evaluate.video_push import make_benchmark_env
+    from vismpc.viz import write_grid_image
+
+    scene = make_benchmark_env() if env is None else env
+    try:
+        obs, _ = scene.reset(seed=seed)
+        camera = next(iter(obs["rgb"]))
+        image = np.asarray(obs["rgb"][camera])
+        path = write_grid_image(out_png, image, f"seed {seed}, camera {camera}: (row, col) pixels")
+    finally:
+        scene.close()
+    return {"png": str(path), "camera": camera, "size": list(image.shape[:2])}
+
+
+def pixels_off_objects(env, pixels) -> list[tuple[float, float]]:
+    """The pixels `[P,2]` (row, col in the first camera) of a vismpc scene that lie on no object
+    (the table or the pusher, by the segmentation render): a designated pixel there has nothing to move."""
+    seg = env.render_camera(env.camera_names[0], "segmentation")
+    h, w = seg.shape
+    off = []
+    for r, c in np.asarray(pixels, float).reshape(-1, 2):
+        if seg[int(np.clip(round(r), 0, h - 1)), int(np.clip(round(c), 0, w - 1))] < 2:  # 0 table, 1 pusher
+            off.append((float(r), float(c)))
+    return off
 
 
 def plan_in_env(checkpoint: str | Path, env, designated, goals, out_gif: str | Path | None = None, seed: int = 0,

@@ -332,6 +332,9 @@ def plan(
     success_key: SuccessKeyOption = "success",
     distance_key: DistanceKeyOption = None,
     absolute_actions: AbsoluteOption = False,
+    show: Annotated[bool, typer.Option(help="Only write the first camera image of the scene (--seed) with a "
+                                            "(row, col) grid to pick pixels from, as --out with .png, and exit.")
+                    ] = False,
     device: DeviceOption = "auto",
 ) -> None:
     """Visual Foresight: push a clicked pixel to a clicked goal with CEM through the video model."""
@@ -344,6 +347,13 @@ def plan(
 
     check_gif_path(out)  # before the episode runs
     spec = _gym_options(env, env_kwargs, image, proprio, success_key, distance_key, None, absolute_actions)
+    if show:
+        from vismpc.api import show_scene
+
+        r = show_scene(out.with_suffix(".png"), seed, None if spec is None else spec.make())
+        typer.echo(f"wrote {r['png']} (camera {r['camera']}, {r['size'][0]}x{r['size'][1]}: give --start-pixel and "
+                   f"--goal-pixel as row,col in it)")
+        return
     settings = replace(QUICK, plans=plans)
     if spec is not None:
         if start_pixel is None or goal_pixel is None or tracker != "propagation" or goal_image is not None:
@@ -364,6 +374,8 @@ def plan(
                           _pixel(goal_pixel or "24,44", "--goal-pixel"), out, seed, settings=settings,
                           device=device, tracker=tracker, registration=registration if tracker == "registration"
                           else None, goal_image=image_arr)
+    for warning in r["warnings"]:
+        typer.echo(f"vismpc: warning: {warning}", err=True)
     typer.echo(f"designated pixel to goal (ground truth): {r['true_start_dist_px'][0]:.1f} px -> "
                f"{r['true_final_dist_px'][0]:.1f} px; {tracker} believes {r['tracked_final_dist_px'][0]:.1f} px "
                f"({1000 * r['plan_time_s']:.0f} ms per plan)\nwrote {r['gif']}")
