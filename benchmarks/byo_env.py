@@ -66,7 +66,7 @@ def run_row(row: str, model: Path, seed: int, gif: Path | None) -> dict:
     env = PUSHER.make()
     designated, goal, start = task_pixels(env, seed)
     settings = replace(QUICK, plans=15, planner="random" if row == "random" else "cem")
-    out = plan_in_env(model, env, designated, goal, gif, seed=seed, settings=settings, device="cpu")
+    out = plan_in_env(model, env, designated, goal, gif, seed=seed, settings=settings, device="cpu", gif_steps=1)
     env.close()
     final = out["distance"][1]
     return {"start_dist": start, "final_dist": final, "success": bool(final < SUCCESS_M),
@@ -109,6 +109,30 @@ def run_keypoints(folder: Path, seed: int) -> dict:
             "plan_s": float(np.mean(episode.plan_times_s))}
 
 
+def data_check(n: int, length: int) -> dict:
+    """What the random data can teach: over `n` episodes of the collection policy (same seeds as
+    the dataset's first `n`, rendered at 16x16 only for speed), the fraction in which the object
+    moved more than 1 cm and the median closest fingertip-object distance (m), from the simulator."""
+    from vismpc.data.collect import episode_seed, make_policy
+
+    env = replace(PUSHER, kwargs={**PUSHER.kwargs, "width": 16, "height": 16}).make()
+    moved, closest = [], []
+    for k in range(n):
+        seed = episode_seed(0, k)
+        obs, info = env.reset(seed=seed)
+        act = make_policy(env, None, np.random.default_rng(seed))
+        data = env.unwrapped.data
+        start, near = data.body("object").xpos[:2].copy(), np.inf
+        for _ in range(length - 1):
+            obs, _, _, _, info = env.step(act(obs, info))
+            near = min(near, float(np.linalg.norm(data.body("tips_arm").xpos[:2] - data.body("object").xpos[:2])))
+        moved.append(float(np.linalg.norm(data.body("object").xpos[:2] - start)) > 0.01)
+        closest.append(near)
+    env.close()
+    return {"episodes": n, "object_moved_fraction": round(float(np.mean(moved)), 3),
+            "median_closest_tip_object_m": round(float(np.median(closest)), 3)}
+
+
 def summarize(results: list[dict]) -> dict:
     return {"final_dist": mean_std([r["final_dist"] for r in results]),
             "start_dist": mean_std([r["start_dist"] for r in results]),
@@ -134,6 +158,11 @@ def markdown(result: dict) -> str:
         f = lambda ms: f"{ms[0]:.3f} ± {ms[1]:.3f}"  # noqa: E731
         lines.append(f"| {name} | {f(r['start_dist'])} | {f(r['final_dist'])} | {f(r['improvement'])} | "
                      f"{r['success_rate']:.2f} | {r['plan_s'][0]:.2f} |")
+    c = result["data_check"]
+    moved, near = 100 * c["object_moved_fraction"], c["median_closest_tip_object_m"]
+    lines.append(f"\nWhat the random data holds (the collection policy replayed in the simulator, first "
+                 f"{c['episodes']} episodes): the object moved more than 1 cm in {moved:.0f}% of them; the "
+                 f"fingertip came no closer to it than {near:.2f} m (median).")
     lines.append(f"\nRerun: `{result['command']}`\n")
     return "\n".join(lines)
 
@@ -172,6 +201,7 @@ def main() -> None:
             done[d["key"]] = d["result"]
     from tqdm import tqdm
 
+    check = data_check(min(50, args.episodes), args.length)
     row_names = ["video", "random"]
     digests = {"video": _weights_digest(args.work / "sna")}
     digests["random"] = digests["video"]
@@ -206,6 +236,7 @@ def main() -> None:
               "train_s": round(train_s, 1), "collect_s": round(collect_s, 1), "keypoints_train_s": kp_s,
               "n_tasks": args.tasks,
               "distance_unit": "m", "success_below": SUCCESS_M, "rows": rows,
+              "data_check": check,
               "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores",
               "command": f"python benchmarks/byo_env.py --episodes {args.episodes} --steps {args.steps} "
                          f"--tasks {args.tasks}" + kp_flags}

@@ -131,7 +131,7 @@ def pixels_off_objects(env, pixels) -> list[tuple[float, float]]:
 
 
 def plan_in_env(checkpoint: str | Path, env, designated, goals, out_gif: str | Path | None = None, seed: int = 0,
-                settings=None, device: str = "auto", weights=None, hooks=()) -> dict:
+                settings=None, device: str = "auto", weights=None, hooks=(), gif_steps: int | None = None) -> dict:
     """Visual Foresight in any env with image observations (`vismpc.envs.adapters.PixelEnv`, e.g.
     `GymEnvSpec("Pusher-v5", ...).make()`): after `env.reset(seed)`, designated pixels `[P,2]`
     (row, col in the model camera's image, or `(obs, info) -> [P,2]`) are pushed towards `goals
@@ -139,7 +139,8 @@ def plan_in_env(checkpoint: str | Path, env, designated, goals, out_gif: str | P
     `settings.plans` MPC steps (default 15) of `settings.repeat` real steps. Writes a GIF of the
     predictions and heatmaps when `out_gif` is given. Returns the episode's record, the believed
     final distances (px), the env's distance measure (info "distance") after the first and last
-    steps, its success flag and the mean planning time."""
+    steps, its success flag and the mean planning time. gif_steps: predicted steps of each plan shown
+    in the GIF (None: all; 1: one frame per plan, a small GIF)."""
     from vismpc.control import run_episode
     from vismpc.envs.adapters import env_action_spec, find_pixel_env
     from vismpc.evaluate.video_push import QUICK, load_world, make_controller
@@ -175,7 +176,9 @@ def plan_in_env(checkpoint: str | Path, env, designated, goals, out_gif: str | P
            "distance": [episode.steps[0].info.get("distance"), episode.final_info.get("distance")],
            "success": episode.success, "plan_time_s": float(np.mean(episode.plan_times_s))}
     if panels is not None:
-        out["gif"] = str(write_gif(out_gif, np.stack(panels.frames), fps=4))
+        per_plan = settings.blocks * settings.repeat  # frames VideoPanels draws per plan
+        frames = [f for i, f in enumerate(panels.frames) if gif_steps is None or i % per_plan < gif_steps]
+        out["gif"] = str(write_gif(out_gif, np.stack(frames), fps=4 if gif_steps is None else 2))
     return out
 
 
