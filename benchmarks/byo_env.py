@@ -37,6 +37,7 @@ from pathlib import Path
 import numpy as np
 
 from vismpc.data.collect import collect
+from vismpc.data.store import EpisodeStore
 from vismpc.envs.adapters import GymEnvSpec
 from vismpc.envs.cameras import project
 from vismpc.evaluate.report import write_report
@@ -145,10 +146,12 @@ def markdown(result: dict) -> str:
     lines = [f"# Bring your own env: {result['env']}\n",
              f"Visual Foresight (SNA, `external` preset) trained on {result['episodes']} random episodes of "
              f"{result['length']} frames ({result['train_steps']} steps, {result['train_s'] / 60:.1f} min of training; "
-             f"collection {result['collect_s'] / 60:.1f} min) on this machine: {result['machine']}. "
+             f"collection {(result['collect_s'] or float('nan')) / 60:.1f} min) on this machine: {result['machine']}. "
              f"{result['n_tasks']} held-out tasks (seeds {TASK_SEED}+), 15 MPC steps of 3 env steps, quick CEM. "
              f"Distances: the env's own measure, -reward_dist, in metres (object to goal; 0.048 m at best). "
-             f"Success: final distance < {SUCCESS_M} m.\n",
+             f"Success: final distance < {SUCCESS_M} m."
+             + (f" keypoints_2d: descriptors2d + sds2d trained in {result['keypoints_train_s'] / 60:.1f} min, MPPI "
+                f"to a goal image, 45 steps." if result.get("keypoints_train_s") else "") + "\n",
              "| row | start (m) | final (m) | improvement (m) | success | plan time (s) |",
              "| --- | --- | --- | --- | --- | --- |"]
     for name, r in result["rows"].items():
@@ -187,9 +190,11 @@ def main() -> None:
 
     from vismpc.api import train_method
 
+    previous = json.loads(args.out.with_suffix(".json").read_text()) if args.out.with_suffix(".json").exists() else {}
+    had = EpisodeStore.open(args.work / "pusher.zarr").n_episodes if (args.work / "pusher.zarr").exists() else 0
     t0 = time.perf_counter()
     store = collect(PUSHER, args.work / "pusher.zarr", args.episodes, args.length, workers=args.workers)
-    collect_s = time.perf_counter() - t0
+    collect_s = time.perf_counter() - t0 if had == 0 else previous.get("collect_s")  # a resumed run: the first's
     t0 = time.perf_counter()
     trained = train_method("sna", store.path, args.work / "sna", "external", {"train.steps": args.steps})
     train_s = float(trained.meta["training"].get("train_time_s", time.perf_counter() - t0))
@@ -207,12 +212,12 @@ def main() -> None:
     digests["random"] = digests["video"]
     kp_s = None
     if args.keypoints:
-        t0 = time.perf_counter()
         train_method("descriptors2d", store.path, args.work / "kp2d" / "descriptors", None,
                      {"train.steps": args.descriptor_steps})
         train_method("sds2d", store.path, args.work / "kp2d", None, {"train.epochs": args.dynamics_epochs},
                      descriptors=args.work / "kp2d" / "descriptors")
-        kp_s = round(time.perf_counter() - t0, 1)
+        kp_s = round(sum(json.loads((args.work / "kp2d" / part / "meta.json").read_text())["training"]["train_time_s"]
+                         for part in ("descriptors", "dynamics")), 1)  # as trained, also when resumed
         row_names.append("keypoints_2d")
         digests["keypoints_2d"] = _weights_digest(args.work / "kp2d" / "dynamics")
     key_of = lambda row, i: json.dumps([row, i, digests[row], asdict(QUICK)])  # noqa: E731
@@ -233,7 +238,8 @@ def main() -> None:
     kp_flags = (f" --keypoints --descriptor-steps {args.descriptor_steps} --dynamics-epochs {args.dynamics_epochs}"
                 if args.keypoints else "")
     result = {"env": "Pusher-v5", "episodes": store.n_episodes, "length": args.length, "train_steps": args.steps,
-              "train_s": round(train_s, 1), "collect_s": round(collect_s, 1), "keypoints_train_s": kp_s,
+              "train_s": round(train_s, 1), "keypoints_train_s": kp_s,
+              "collect_s": None if collect_s is None else round(collect_s, 1),
               "n_tasks": args.tasks,
               "distance_unit": "m", "success_below": SUCCESS_M, "rows": rows,
               "data_check": check,
