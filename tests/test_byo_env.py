@@ -189,3 +189,16 @@ def test_external_store_exports_to_lerobot_and_back(tmp_path):
     assert np.array_equal(back.array("rgb/image"), store.array("rgb/image"))
     assert np.array_equal(back.array("action"), store.array("action"))
 
+
+
+def test_gymnasium_render_observation_wrappers_are_read_as_cameras():
+    base = lambda: gym.make("Pusher-v5", render_mode="rgb_array", width=16, height=16)  # noqa: E731
+    image_only = PixelEnv(gym.wrappers.AddRenderObservation(base(), render_only=True), images=("observation",))
+    obs, _ = image_only.reset(seed=0)
+    assert obs["rgb"]["observation"].shape == (16, 16, 3) and obs["robot"].shape == (7,)  # no proprio: last action
+    both = PixelEnv(gym.wrappers.AddRenderObservation(base(), render_only=False), images=("pixels",),
+                    proprio="state[0:14]")
+    obs, _ = both.reset(seed=0)
+    assert obs["rgb"]["pixels"].shape == (16, 16, 3) and obs["robot"].shape == (14,)
+    obs, *_ = both.step(np.zeros(7, np.float32))
+    assert obs["last_action"].shape == (7,)

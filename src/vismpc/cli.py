@@ -79,8 +79,8 @@ def _gym_options(env: str, env_kwargs: str | None, image: str, proprio: str | No
 EnvKwargsOption = Annotated[str | None, typer.Option(rich_help_panel=_EXTERNAL, help="gym.make keyword arguments as "
                             "JSON, e.g. '{\"width\": 64, \"height\": 64}'.")]
 ImageOption = Annotated[str, typer.Option(rich_help_panel=_EXTERNAL, help="Where images come from: render "
-                        "(env.render() in rgb_array mode) or comma-separated keys of a Dict observation (one camera "
-                        "each).")]
+                        "(env.render() in rgb_array mode), observation (the observation is the image) or "
+                        "comma-separated keys of a Dict observation (one camera each).")]
 ProprioOption = Annotated[str | None, typer.Option(rich_help_panel=_EXTERNAL, help="Proprioceptive vector: a slice of "
                           "a Box observation (0:14), a Dict key (qpos) or both (state[0:7]); default: the last "
                           "action.")]

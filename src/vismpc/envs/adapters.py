@@ -5,9 +5,11 @@
     {"rgb": {camera: [h,w,3] uint8}, "robot": [R] float32, "last_action": [A] float32}
     (+ "depth": {camera: [h,w] float32} where the env has depth)
 
-- images come from `env.render()` in `rgb_array` mode (camera "render") or from image entries of a
-  Dict observation (each key a camera); names and sizes are read from the first observation and
-  must not change (a different size later is an error, never a resize);
+- images come from `env.render()` in `rgb_array` mode (camera "render"), from the observation itself
+  when it is an image (camera "observation", e.g. Gymnasium's `AddRenderObservation(env,
+  render_only=True)`), or from image entries of a Dict observation (each key a camera); names and
+  sizes are read from the first observation and must not change (a different size later is an
+  error, never a resize);
 - "robot" is the proprioceptive vector (`proprio`: a slice of a Box observation such as "0:14", a
   Dict key, or "key[0:7]"); without one it is the last action, so the video model still sees its
   own command;
@@ -40,6 +42,7 @@ from vismpc.errors import ConfigError
 
 GYM_PREFIX = "gym:"
 RENDER = "render"  # the camera name of images from env.render()
+OBSERVATION = "observation"  # the camera name of an observation that is itself the image (a Box [h,w,3])
 
 
 def parse_proprio(text: str | None) -> tuple[str | None, slice | None]:
@@ -96,7 +99,8 @@ def _image(x, where: str) -> np.ndarray:
 class PixelEnv(gym.Wrapper):
     """An env with image observations in vismpc's schema (see the module docstring).
 
-    images: "render" or the Dict observation keys holding images (each a camera); proprio: see
+    images: "render", "observation" (the observation is the image) or the Dict observation keys
+    holding images (each a camera); proprio: see
     `parse_proprio` (None: the last action); depth: Dict keys of depth images, one per image key
     (optional); success_key / distance_key: info entries (a leading "-" negates); ground_truth:
     `env -> {name: array}` for evaluation, units in ground_truth_units; camera_params: `env ->
@@ -144,6 +148,8 @@ class PixelEnv(gym.Wrapper):
                 except gym.error.Error as exc:  # e.g. a renderer's missing dependency
                     raise ConfigError(f"env.render() failed: {exc}") from exc
                 rgb[key] = _image(frame, "env.render()")
+            elif key == OBSERVATION and not isinstance(obs, dict):
+                rgb[key] = _image(obs, "the observation")
             else:
                 if not isinstance(obs, dict) or key not in obs:
                     have = list(obs) if isinstance(obs, dict) else type(obs).__name__
