@@ -202,3 +202,37 @@ def test_gymnasium_render_observation_wrappers_are_read_as_cameras():
     assert obs["rgb"]["pixels"].shape == (16, 16, 3) and obs["robot"].shape == (14,)
     obs, *_ = both.step(np.zeros(7, np.float32))
     assert obs["last_action"].shape == (7,)
+
+
+class DotSteps(DotTarget):
+    """DotTarget with a Discrete(5) action: stay, or step up, down, left or right by 0.2."""
+
+    MOVES = np.array([[0, 0], [-0.2, 0], [0.2, 0], [0, -0.2], [0, 0.2]])
+
+    def __init__(self):
+        super().__init__()
+        self.action_space = gym.spaces.Discrete(5)
+
+    def step(self, action):
+        self.pos = np.clip(self.pos + self.MOVES[int(action)], -1, 1)
+        return self._obs(), 0.0, False, False, {"reached": bool(np.linalg.norm(self.pos - self.goal) < 0.1)}
+
+
+if "vismpc-test/DotSteps-v0" not in gym.registry:
+    gym.register("vismpc-test/DotSteps-v0", entry_point=DotSteps)
+
+
+def test_a_discrete_action_env_collects_trains_and_plans_with_discrete_cem(tmp_path):
+    from vismpc.api import plan_in_env
+
+    spec = replace(DOT, id="vismpc-test/DotSteps-v0", absolute_actions=False)
+    store = collect(spec, tmp_path / "steps.zarr", episodes=3, length=10, progress=False)
+    actions = store.array("action")
+    assert set(np.unique(actions[:, 0])) <= {0.0, 1.0, 2.0, 3.0, 4.0} and len(np.unique(actions)) > 1
+    _train(tmp_path / "steps.zarr", tmp_path / "sna")
+    env = spec.make()
+    assert env_action_spec(env).discrete_index == [0]
+    settings = replace(QUICK, population=8, elites=2, iterations=1, blocks=2, repeat=1, plans=3)
+    out = plan_in_env(tmp_path / "sna", env, [[8.0, 8.0]], [[4, 12]], settings=settings, device="cpu")
+    executed = out["episode"].actions
+    assert executed.shape == (3, 1) and set(executed[:, 0]) <= {0.0, 1.0, 2.0, 3.0, 4.0}
