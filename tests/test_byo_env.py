@@ -106,6 +106,10 @@ def test_dict_image_env_with_position_targets_goes_through_the_same_path(tmp_pat
     store = collect(DOT, tmp_path / "dot.zarr", episodes=3, length=10, progress=False)
     assert store.camera_names == ["image"] and store.specs["robot"][0] == (2,)
     _train(tmp_path / "dot.zarr", tmp_path / "sna")
+    from vismpc.envs.adapters import dataset_env_spec
+
+    assert dataset_env_spec(tmp_path / "sna", DOT.name) == DOT  # `plan --env gym:<id>` reuses the collection options
+    assert dataset_env_spec(tmp_path / "sna", "gym:Pusher-v5") is None
     env = DOT.make()
     spec = env_action_spec(env)
     assert spec.absolute

@@ -322,7 +322,8 @@ def plan(
                                                          "--goal-pixel is clicked in it (registration uses "
                                                          "both images).")] = None,
     env: Annotated[str, typer.Option(help="vismpc's benchmark scene (angled), or gym:<id> for any Gymnasium env "
-                                          "with image observations (give the options it was collected with).")
+                                          "with image observations (without options: those the model's dataset "
+                                          "was collected with, when it is still on disk).")
                    ] = "angled",
     plans: Annotated[int | None, typer.Option(min=1, help="MPC steps (each runs the plan's first action for 3 real "
                                                           "steps); default: the task's.")] = None,
@@ -347,6 +348,13 @@ def plan(
 
     check_gif_path(out)  # before the episode runs
     spec = _gym_options(env, env_kwargs, image, proprio, success_key, distance_key, None, absolute_actions)
+    if spec is not None and not (env_kwargs or proprio or distance_key or absolute_actions) and image == "render":
+        from vismpc.envs.adapters import dataset_env_spec
+
+        recorded = dataset_env_spec(model, env)  # no options given: the env as the model's data was collected
+        if recorded is not None:
+            spec = recorded
+            typer.echo(f"{spec.name}: the options the model's dataset was collected with ({spec.to_dict()})")
     if show:
         from vismpc.api import show_scene
 
