@@ -98,7 +98,8 @@ def collect(
     env: Annotated[str, typer.Option(help="Env variant (see `vismpc envs`), its Gymnasium id, or gym:<id> for any "
                                           "Gymnasium env with image observations.")] = "top-down",
     episodes: Annotated[int, typer.Option(min=1, help="Total episodes the dataset should hold.")] = 500,
-    length: Annotated[int, typer.Option(min=2, help="Frames per episode (10 Hz).")] = 40,
+    length: Annotated[int, typer.Option(min=2, help="Frames per episode (10 Hz in vismpc's scenes; an external "
+                                                    "env's own rate).")] = 40,
     out: Annotated[Path, typer.Option(help="Dataset folder (zarr v3); an existing one is resumed.")] = Path(
         "runs/data/top-down.zarr"),
     workers: Annotated[int, typer.Option(min=1, help="Parallel workers (Ray actors when > 1).")] = 1,
