@@ -240,3 +240,12 @@ def test_a_discrete_action_env_collects_trains_and_plans_with_discrete_cem(tmp_p
     out = plan_in_env(tmp_path / "sna", env, [[8.0, 8.0]], [[4, 12]], settings=settings, device="cpu")
     executed = out["episode"].actions
     assert executed.shape == (3, 1) and set(executed[:, 0]) <= {0.0, 1.0, 2.0, 3.0, 4.0}
+
+
+def test_the_free_camera_does_not_depend_on_which_episode_a_process_renders_first():
+    """Gymnasium aims a MuJoCo env's free camera at its first rendered scene (unless the camera
+    config fixes lookat); the adapter renders a fixed scene first, so workers see alike."""
+    spec = GymEnvSpec("Pusher-v5", kwargs={"width": 16, "height": 16}, proprio="0:14")
+    a, b = spec.make(), spec.make()
+    b.reset(seed=7)
+    assert np.array_equal(a.reset(seed=5)[0]["rgb"]["render"], b.reset(seed=5)[0]["rgb"]["render"])

@@ -344,8 +344,14 @@ class GymEnvSpec:
         except TypeError as exc:
             raise ConfigError(f"Gymnasium env {self.id!r} rejected its kwargs {kwargs}: {exc}") from exc
         gt = mujoco_body_positions(*self.ground_truth_bodies) if self.ground_truth_bodies else None
-        return PixelEnv(env, self.images, self.proprio, self.depth, self.success_key, self.distance_key, gt,
-                        {b: "m" for b in self.ground_truth_bodies}, absolute_actions=self.absolute_actions)
+        wrapped = PixelEnv(env, self.images, self.proprio, self.depth, self.success_key, self.distance_key, gt,
+                           {b: "m" for b in self.ground_truth_bodies}, absolute_actions=self.absolute_actions)
+        if RENDER in self.images:
+            # Gymnasium's MuJoCo renderer aims its free camera (where default_camera_config leaves it open)
+            # at the scene of the first render: render a fixed scene first, so that every process (1 or
+            # N collection workers, a later `plan`) sees through the same camera
+            wrapped.reset(seed=0)
+        return wrapped
 
     def to_dict(self) -> dict:
         return json.loads(json.dumps(asdict(self)))
