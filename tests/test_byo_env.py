@@ -249,3 +249,11 @@ def test_the_free_camera_does_not_depend_on_which_episode_a_process_renders_firs
     a, b = spec.make(), spec.make()
     b.reset(seed=7)
     assert np.array_equal(a.reset(seed=5)[0]["rgb"]["render"], b.reset(seed=5)[0]["rgb"]["render"])
+
+
+def test_collecting_large_renders_warns_once_with_the_fix(tmp_path):
+    from vismpc.errors import VismpcWarning
+
+    with pytest.warns(VismpcWarning, match="render 300x300.*width"):
+        collect(GymEnvSpec("Pusher-v5", kwargs={"width": 300, "height": 300}), tmp_path / "big.zarr", 1, 2,
+                progress=False)

@@ -496,8 +496,22 @@ def demo(
                    f"from its goal ({1000 * r['plan_time_s']:.0f} ms per plan)\nwrote {r['gif']}")
 
 
+def _show_warning(message, category, filename, lineno, file=None, line=None, _default=None) -> None:
+    """vismpc's own warnings as one line on stderr; others as Python prints them."""
+    from vismpc.errors import VismpcWarning
+
+    if issubclass(category, VismpcWarning):
+        print(f"vismpc: warning: {message}", file=sys.stderr)
+    else:
+        _default(message, category, filename, lineno, file, line)
+
+
 def main() -> None:
     """Entry point: runs the app, turning user errors into one line on stderr and a non-zero exit."""
+    import functools
+    import warnings
+
+    warnings.showwarning = functools.partial(_show_warning, _default=warnings.showwarning)
     try:
         app(standalone_mode=False)
     except Exit as exc:

@@ -23,3 +23,8 @@ class PlanningError(VismpcError):
 
 class TrainingError(VismpcError):
     """Training cannot go on (e.g. the loss became NaN or infinite)."""
+
+
+class VismpcWarning(UserWarning):
+    """Something a user should know that does not stop the work (e.g. images far larger than the
+    models use); the CLI prints it as one line, `vismpc: warning: ...`."""

@@ -136,6 +136,16 @@ def _open_or_create(out: Path, settings: CollectSettings) -> EpisodeStore:
     try:
         obs, _ = env.reset(seed=settings.seed)
         if isinstance(env, PixelEnv):  # an external env: sizes from its first observation, no ground truth
+            big = {k: v for k, v in env.sizes.items() if max(v) > 256}
+            if big:
+                import warnings
+
+                from vismpc.errors import VismpcWarning
+
+                sizes = ", ".join(f"{k} {h}x{w}" for k, (h, w) in big.items())
+                warnings.warn(VismpcWarning(f"{settings.env_name} renders {sizes}: "
+                              f"vismpc's models run at 32-64 px and every frame is stored at full size; render "
+                              f"small, e.g. --env-kwargs '{{\"width\": 64, \"height\": 64}}'"), stacklevel=2)
             return EpisodeStore.create(out, cameras=env.camera_params(), action_dim=env.spec_actions.size,
                                        robot_dim=int(np.size(obs["robot"])), n_objects=0, depth="depth" in obs,
                                        episode_length=settings.length, attrs=attrs)
