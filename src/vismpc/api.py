@@ -18,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
+from vismpc.control import Hook
 from vismpc.errors import CheckpointError, ConfigError
 from vismpc.viz import upscale, write_gif
 
@@ -33,7 +34,7 @@ def plan_clicked_task(checkpoint: str | Path, start_pixel: tuple[float, float], 
                       out_gif: str | Path, seed: int = 0, settings=None, device: str = "auto",
                       extra_pixels: list[tuple[tuple[float, float], tuple[float, float]]] | None = None,
                       tracker: str = "propagation", registration: str | Path | None = None,
-                      goal_image: np.ndarray | None = None) -> dict:
+                      goal_image: np.ndarray | None = None, hooks=(), record: str | Path | None = None) -> dict:
     """Runs one task in simulation: the video benchmark's scene of `seed`, the designated pixel
     `start_pixel` moved to `goal_pixel` (row, col in the first camera image); `extra_pixels` adds
     (designated, goal) pairs, e.g. an obstacle with goal = itself. `settings`: a
@@ -41,7 +42,9 @@ def plan_clicked_task(checkpoint: str | Path, start_pixel: tuple[float, float], 
     are found before each plan, 'propagation' (the model's prediction), 'registration' (the
     registration network `registration` to the start image and, given `goal_image` (uint8 [h,w,3]
     of the camera, in which `goal_pixel` is clicked), to the goal image), 'mil' or 'oracle' (the
-    simulator's truth). Writes a GIF of predictions and heatmaps of each chosen plan. Returns
+    simulator's truth). hooks: more runner hooks, or functions `(world, task, env) -> Hook` for
+    hooks that need the loaded model (the browser page's live view). record: a `.rrd` file for the
+    episode's Rerun recording. Writes a GIF of predictions and heatmaps of each chosen plan. Returns
     distances to the goals at the start and end, both as the tracker believes them and from ground
     truth (each clicked pixel follows its nearest object's projected point), the mean planning time
     per MPC step and the GIF path."""
@@ -88,7 +91,10 @@ def plan_clicked_task(checkpoint: str | Path, start_pixel: tuple[float, float], 
         start = np.linalg.norm(world.designated_mean().numpy() - task.goals, axis=1)
         objects = nearest_objects(env, task)
         task = replace(task, objects=tuple(objects), offsets=task.designated - object_pixels(env)[objects])
-        result = run_task(env, task, world, settings, record=True, goal_obs=goal_obs,
+        extra = [h if isinstance(h, Hook) else h(world, task, env) for h in hooks]
+        if record is not None:
+            extra.append(video_recorder(record, world, task, env))
+        result = run_task(env, task, world, settings, record=True, goal_obs=goal_obs, hooks=extra,
                           tracker=make_tracker(settings, task, env, world.config.camera, world.device))
         final = np.linalg.norm(np.asarray(result.belief_px) - task.goals, axis=1)
         path = write_gif(out_gif, result.frames, fps=4)
@@ -97,7 +103,27 @@ def plan_clicked_task(checkpoint: str | Path, start_pixel: tuple[float, float], 
     return {"gif": str(path), "tracker": tracker, "tracked_start_dist_px": start.tolist(),
             "tracked_final_dist_px": final.tolist(), "true_start_dist_px": result.start_dist_px,
             "true_final_dist_px": result.final_dist_px, "tracking_error_px": result.tracking_error_px,
-            "plan_time_s": float(np.mean(result.plan_times_s)), "settings": asdict(settings), "warnings": warnings}
+            "plan_time_s": float(np.mean(result.plan_times_s)), "settings": asdict(settings), "warnings": warnings,
+            **({"recording": str(record)} if record is not None else {})}
+
+
+def video_recorder(path: str | Path, world, task, env):
+    """A `RerunRecorder` of a Visual Foresight task in a vismpc scene: the method's views (predicted
+    images, heatmaps, believed and goal pixels) and, as ground truth, the designated pixels' true
+    positions and the objects' centres (m)."""
+    from vismpc.methods.video.viz import record_views
+    from vismpc.recording import RerunRecorder
+
+    camera = world.config.camera
+
+    def truth(info: dict) -> dict:
+        if "object_points" not in info:
+            return {}
+        points = np.asarray(info["object_points"])
+        return {f"camera/{camera}/true_designated": ("points2d", task.tracked_pixels(env, points)),
+                "world/true_objects": ("points3d", points.mean(1))}
+
+    return RerunRecorder(path, record_views(world, task.goals), truth, app_id="vismpc-plan")
 
 
 def show_scene(out_png: str | Path, seed: int = 0, env=None) -> dict:
@@ -278,31 +304,60 @@ def train_method(method: str, data: str | Path, out: str | Path, preset: str | N
 
 def keypoint_demo(out: Path, models: Path | None = None, seed: int = 0, steps: int = 30, retrain: bool = False,
                   progress: bool = True) -> dict:
-    """Runs one init/goal task with MPPI on SDS keypoints; writes keypoints_mpc.gif (annotated frames
-    beside the goal image); returns the initial and final pose errors and the planning time."""
-    from vismpc.actions import ActionSpec
-    from vismpc.control import MPCController
-    from vismpc.envs import make_env
-    from vismpc.envs.tasks import sample_task
-    from vismpc.evaluate.keypoints_push import KeypointModelFactory, run_task, wrap_env
-    from vismpc.methods.keypoints.viz import KeypointOverlay
-    from vismpc.planning import MPPIConfig, MPPIPlanner
-
+    """Runs one init/goal task with MPPI on SDS keypoints (`plan_keypoint_task` with the shipped
+    models, or small ones trained under `out`); writes keypoints_mpc.gif."""
     check_keypoint_models(models)
     folder = models or (SHIPPED if has_keypoint_models(SHIPPED) and not retrain else out / "models")
     if not has_keypoint_models(folder):
         train_small_sds(folder, out / "train_data.zarr", progress)
+    return plan_keypoint_task(folder, out / "keypoints_mpc.gif", seed, steps)
+
+
+def keypoint_goal_task(seed: int):
+    """The top-down scene and the init/goal task of keypoint task `seed` (a short push, the demo's):
+    `(env, task)`; `task.goal_obs` is the goal image the keypoints are compared with."""
+    from vismpc.envs import make_env
+    from vismpc.envs.tasks import sample_task
+
     env = make_env("top-down")
-    model = KeypointModelFactory(folder / "dynamics", folder / "keypoints", folder / "descriptors", "bf16")(env)
-    task = sample_task(env, seed=20_000 + seed, start="reset")  # a short push: the demo's 30 steps
-    planner = MPPIPlanner(ActionSpec.from_space(env.action_space), MPPIConfig(), seed=seed)
-    controller = MPCController(model, model.default_cost(), planner, context=model.context)
-    overlay = KeypointOverlay(model, env.camera_params()[0])
-    result = run_task(wrap_env(env), controller, model, task, steps, hooks=[overlay])
-    frames = overlay.frames
-    goal = upscale(np.asarray(task.goal_obs["rgb"][env.camera_names[0]]), frames.shape[1] // env.config.height)
+    return env, sample_task(env, seed=20_000 + seed, start="reset")
+
+
+def plan_keypoint_task(models: str | Path, out_gif: str | Path, seed: int = 0, steps: int = 30, hooks=(),
+                       record: str | Path | None = None, device: str = "cpu") -> dict:
+    """Keypoints into the Future in closed loop: the keypoint model folder `models` (descriptors,
+    keypoints, dynamics) and MPPI push the box of `keypoint_goal_task(seed)` to its goal image for
+    `steps` real steps. hooks: more runner hooks, or functions `(model, task, env) -> Hook`; record:
+    a `.rrd` Rerun recording. Writes the GIF (annotated frames beside the goal image); returns the
+    initial and final pose errors, the planning time and the step count."""
+    from vismpc.actions import ActionSpec
+    from vismpc.control import MPCController
+    from vismpc.evaluate.keypoints_push import KeypointModelFactory, run_task, wrap_env
+    from vismpc.methods.keypoints.viz import KeypointOverlay
+    from vismpc.planning import MPPIConfig, MPPIPlanner
+
+    folder = Path(models)
+    check_keypoint_models(folder)
+    env, task = keypoint_goal_task(seed)
+    try:
+        model = KeypointModelFactory(folder / "dynamics", folder / "keypoints", folder / "descriptors", "bf16")(env)
+        planner = MPPIPlanner(ActionSpec.from_space(env.action_space), MPPIConfig(), seed=seed, device=device)
+        controller = MPCController(model, model.default_cost(), planner, context=model.context)
+        camera = env.camera_params()[0]
+        overlay = KeypointOverlay(model, camera)
+        extra = [h if isinstance(h, Hook) else h(model, task, env) for h in hooks]
+        if record is not None:
+            from vismpc.methods.keypoints.viz import record_views
+            from vismpc.recording import RerunRecorder
+
+            extra.append(RerunRecorder(record, record_views(model, camera), app_id="vismpc-keypoints"))
+        result = run_task(wrap_env(env), controller, model, task, steps, hooks=[overlay, *extra])
+        frames = overlay.frames
+        goal = upscale(np.asarray(task.goal_obs["rgb"][env.camera_names[0]]), frames.shape[1] // env.config.height)
+    finally:
+        env.close()
     gap = np.full((frames.shape[1], 4, 3), 255, np.uint8)
-    gif = write_gif(out / "keypoints_mpc.gif", np.stack([np.concatenate([f, gap, goal], axis=1) for f in frames]))
-    env.close()
+    gif = write_gif(out_gif, np.stack([np.concatenate([f, gap, goal], axis=1) for f in frames]))
     return {"gif": str(gif), "models": str(folder), "initial_error": result.init_error,
-            "final_error": result.final_error, "plan_ms": 1000 * result.plan_time_s}
+            "final_error": result.final_error, "plan_ms": 1000 * result.plan_time_s,
+            **({"recording": str(record)} if record is not None else {})}

@@ -93,13 +93,14 @@ class StepRecord:
 @dataclass
 class EpisodeRecord:
     """A closed-loop episode: its plans, its real steps, `success` (the last info's 'success', else
-    termination) and the infos after reset and after the last step."""
+    termination), the infos after reset and after the last step, and whether a hook stopped it."""
 
     plans: list[PlanRecord]
     steps: list[StepRecord]
     success: bool
     initial_info: dict
     final_info: dict
+    stopped: bool = False
 
     @property
     def plan_sequences(self) -> Tensor:
@@ -166,6 +167,11 @@ class Hook:
 
     def on_end(self, record: EpisodeRecord) -> None:
         """After the last step."""
+
+    def wants_stop(self) -> bool:
+        """Asked after every real step: True ends the episode there (a stop button); the record
+        says `stopped`."""
+        return False
 
 
 # ---- controller --------------------------------------------------------------------------------
@@ -246,7 +252,7 @@ def run_episode(env, controller: MPCController, goal: Goal | None = None, steps:
     steps (Visual Foresight's action blocks; the planner's horizon counts blocks), and every
     observation in between joins the controller's context. The goal is `goal`, or `goal_fn(t)` for
     the plan made after `t` real steps (e.g. a tracking reference window). Hooks see every plan and
-    every step (see `Hook`).
+    every step (see `Hook`); any hook's `wants_stop()` ends the episode after the current step.
     """
     if repeat < 1 or steps < 1:
         raise ConfigError(f"run_episode needs steps >= 1 and repeat >= 1, got {steps} and {repeat}")
@@ -259,7 +265,7 @@ def run_episode(env, controller: MPCController, goal: Goal | None = None, steps:
         h.on_reset(obs, initial_info, goal_at(0))
     plans: list[PlanRecord] = []
     records: list[StepRecord] = []
-    success, done = bool(info.get("success", False)), False
+    success, done, stopped = bool(info.get("success", False)), False, False
     while len(records) < steps and not done:
         g = goal_at(len(records))
         controller.observe(obs)
@@ -279,13 +285,14 @@ def run_episode(env, controller: MPCController, goal: Goal | None = None, steps:
             for h in hooks:
                 h.on_step(StepEvent(len(records) - 1, step, obs))
             success = bool(info.get("success", terminated))
-            if terminated or truncated:
+            stopped = any(h.wants_stop() for h in hooks)
+            if terminated or truncated or stopped:
                 done = True
                 break
         plan.executed = np.stack(executed)
         for h in hooks:
             h.on_executed(event)
-    record = EpisodeRecord(plans, records, success, initial_info, dict(info))
+    record = EpisodeRecord(plans, records, success, initial_info, dict(info), stopped)
     for h in hooks:
         h.on_end(record)
     return record

@@ -13,6 +13,7 @@ from vismpc.methods.keypoints.dynamics import split_latent
 from vismpc.viz import upscale
 
 GOAL, CURRENT, PLAN = (255, 60, 60), (40, 120, 255), (255, 230, 0)
+PUSHER_Z = 0.034  # the pusher tip's height above the table (m), where its planned path is drawn
 
 
 def draw_marks(img: np.ndarray, pixels: np.ndarray, color: tuple[int, int, int], scale: int,
@@ -36,7 +37,7 @@ def draw_marks(img: np.ndarray, pixels: np.ndarray, color: tuple[int, int, int],
             patch[:] = color
 
 
-def latent_pixels(latents: torch.Tensor, cam: dict, pusher_z: float = 0.034, dims: int = 3
+def latent_pixels(latents: torch.Tensor, cam: dict, pusher_z: float = PUSHER_Z, dims: int = 3
                   ) -> tuple[np.ndarray, np.ndarray]:
     """Image pixels of latents [...,dz]: keypoints [...,K',2] and pusher [...,2] (row, col). World
     keypoints (dims 3) are projected; image keypoints (dims 2, normalised) are scaled to pixels."""
@@ -91,3 +92,30 @@ class KeypointOverlay(Hook):
         if plan_px is not None:
             draw_marks(img, plan_px, PLAN, self.scale, radius=0)
         return img
+
+
+def record_views(model, camera: dict):
+    """`PlanEvent -> {entity: (kind, array)}` for `vismpc.recording.RerunRecorder`: the current and
+    goal keypoints and the planned pusher path, in the camera image (row, col) and, for world-frame
+    keypoints, in 3-D (metres)."""
+    dims = getattr(getattr(model, "dynamics", None), "dims", 3)
+    cam = camera["name"]
+
+    def views(event: PlanEvent) -> dict:
+        goal = event.goal
+        goal_px, _ = latent_pixels(goal, camera, dims=dims)
+        pred = model.rollout(event.state, event.record.plan[None])
+        current = event.state.history[-1]
+        cur_px, _ = latent_pixels(current, camera, dims=dims)
+        _, plan_px = latent_pixels(pred.latents[0], camera, dims=dims)
+        out = {f"camera/{cam}/keypoints": ("points2d", cur_px), f"camera/{cam}/goal_keypoints": ("points2d", goal_px),
+               f"camera/{cam}/plan": ("strip2d", plan_px)}
+        if dims == 3:
+            kp, _ = split_latent(current.float().cpu(), dims)
+            goal_kp, _ = split_latent(goal.float().cpu(), dims)
+            _, path = split_latent(pred.latents[0].float().cpu(), dims)
+            out |= {"world/keypoints": ("points3d", kp.numpy()), "world/goal_keypoints": ("points3d", goal_kp.numpy()),
+                    "world/plan": ("strip3d", np.concatenate([path.numpy(), np.full((len(path), 1), PUSHER_Z)], 1))}
+        return out
+
+    return views

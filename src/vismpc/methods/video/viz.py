@@ -63,3 +63,32 @@ class VideoPanels(Hook):
                 row += [_heat(pred.pixel_dists[0, t, v * p + k].cpu().numpy(), (h, w)) for k in range(p)]
                 rows.append(np.concatenate(row, axis=1))
             self.frames.append(upscale(np.concatenate(rows, axis=0), 3))
+
+
+def record_views(world: VideoWorldModel, goals: np.ndarray):
+    """`PlanEvent -> {entity: (kind, array)}` for `vismpc.recording.RerunRecorder`: per camera view
+    the believed designated and the goal pixels `[P,2]` on the real image, and per predicted step k
+    of the chosen plan the predicted image (`prediction/<cam>/h<k>`) and each designated pixel's
+    distribution as a heatmap (`heatmap/<cam>/p<i>/h<k>`), at the observation image's size."""
+    goals = np.asarray(goals, float)
+
+    def views(event: PlanEvent) -> dict:
+        pred = world.rollout(event.state, event.record.plan[None])
+        names = world.config.views
+        beliefs = world.designated_mean().numpy().reshape(len(names), -1, 2)
+        goal_px, p = goals.reshape(len(names), -1, 2), beliefs.shape[1]
+        h, w = world.obs_size
+        out = {}
+        for v, cam in enumerate(names):
+            out[f"camera/{cam}/designated"] = ("points2d", beliefs[v])
+            out[f"camera/{cam}/goal"] = ("points2d", goal_px[v])
+            for t in range(pred.images.shape[1]):
+                image = pred.images[0, t] if len(names) == 1 else pred.images[0, t, v]
+                img = (image.permute(1, 2, 0).float().cpu().numpy() * 255).round().astype(np.uint8)
+                out[f"prediction/{cam}/h{t}"] = ("image", upscale(img, h // img.shape[0]))
+                for k in range(p):
+                    out[f"heatmap/{cam}/p{k}/h{t}"] = ("image", _heat(pred.pixel_dists[0, t, v * p + k].float()
+                                                                      .cpu().numpy(), (h, w)))
+        return out
+
+    return views
