@@ -157,7 +157,8 @@ def pixels_off_objects(env, pixels) -> list[tuple[float, float]]:
 
 
 def plan_in_env(checkpoint: str | Path, env, designated, goals, out_gif: str | Path | None = None, seed: int = 0,
-                settings=None, device: str = "auto", weights=None, hooks=(), gif_steps: int | None = None) -> dict:
+                settings=None, device: str = "auto", weights=None, hooks=(), gif_steps: int | None = None,
+                record: str | Path | None = None) -> dict:
     """Visual Foresight in any env with image observations (`vismpc.envs.adapters.PixelEnv`, e.g.
     `GymEnvSpec("Pusher-v5", ...).make()`): after `env.reset(seed)`, designated pixels `[P,2]`
     (row, col in the model camera's image, or `(obs, info) -> [P,2]`) are pushed towards `goals
@@ -166,7 +167,7 @@ def plan_in_env(checkpoint: str | Path, env, designated, goals, out_gif: str | P
     predictions and heatmaps when `out_gif` is given. Returns the episode's record, the believed
     final distances (px), the env's distance measure (info "distance") after the first and last
     steps, its success flag and the mean planning time. gif_steps: predicted steps of each plan shown
-    in the GIF (None: all; 1: one frame per plan, a small GIF)."""
+    in the GIF (None: all; 1: one frame per plan, a small GIF); record: a `.rrd` Rerun recording."""
     from vismpc.control import run_episode
     from vismpc.envs.adapters import env_action_spec, find_pixel_env
     from vismpc.evaluate.video_push import QUICK, load_world, make_controller
@@ -194,6 +195,11 @@ def plan_in_env(checkpoint: str | Path, env, designated, goals, out_gif: str | P
     controller = make_controller(world, settings, weights, env_action_spec(env), world.device)
     panels = VideoPanels(world, goals) if out_gif is not None else None
     hooks = [DesignatedPixelPropagation(world, designated), *([panels] if panels else []), *hooks]
+    if record is not None:
+        from vismpc.methods.video.viz import record_views
+        from vismpc.recording import RerunRecorder
+
+        hooks.append(RerunRecorder(record, record_views(world, goals), app_id="vismpc-plan"))
     plans = 15 if settings.plans is None else settings.plans
     episode = run_episode(env, controller, world.to_model(goals).to(world.device), plans * settings.repeat,
                           repeat=settings.repeat, hooks=hooks, seed=seed)
@@ -324,7 +330,7 @@ def keypoint_goal_task(seed: int):
 
 
 def plan_keypoint_task(models: str | Path, out_gif: str | Path, seed: int = 0, steps: int = 30, hooks=(),
-                       record: str | Path | None = None, device: str = "cpu") -> dict:
+                       record: str | Path | None = None) -> dict:
     """Keypoints into the Future in closed loop: the keypoint model folder `models` (descriptors,
     keypoints, dynamics) and MPPI push the box of `keypoint_goal_task(seed)` to its goal image for
     `steps` real steps. hooks: more runner hooks, or functions `(model, task, env) -> Hook`; record:
@@ -341,7 +347,7 @@ def plan_keypoint_task(models: str | Path, out_gif: str | Path, seed: int = 0, s
     env, task = keypoint_goal_task(seed)
     try:
         model = KeypointModelFactory(folder / "dynamics", folder / "keypoints", folder / "descriptors", "bf16")(env)
-        planner = MPPIPlanner(ActionSpec.from_space(env.action_space), MPPIConfig(), seed=seed, device=device)
+        planner = MPPIPlanner(ActionSpec.from_space(env.action_space), MPPIConfig(), seed=seed)
         controller = MPCController(model, model.default_cost(), planner, context=model.context)
         camera = env.camera_params()[0]
         overlay = KeypointOverlay(model, camera)

@@ -24,6 +24,10 @@ app.add_typer(dataset_app, name="dataset")
 _DEBUG = {"on": False}
 DeviceOption = Annotated[str, typer.Option(help="auto (CUDA when present), cpu, cuda or cuda:N.")]
 SeedOption = Annotated[int, typer.Option(help="Seed (runs are reproducible on CPU).")]
+RecordOption = Annotated[Path | None, typer.Option(help="Also write the episode as a Rerun recording (FILE.rrd: camera "
+                                                       "images, predictions, heatmaps or keypoints, plans and costs "
+                                                       "on a timeline; pip install 'vismpc[record]'; open it with "
+                                                       "`rerun FILE.rrd`).")]
 
 
 @app.callback()
@@ -337,6 +341,7 @@ def plan(
     show: Annotated[bool, typer.Option(help="Only write the first camera image of the scene (--seed) with a "
                                             "(row, col) grid to pick pixels from, as --out with .png, and exit.")
                     ] = False,
+    record: RecordOption = None,
     device: DeviceOption = "auto",
 ) -> None:
     """Visual Foresight: push a clicked pixel to a clicked goal with CEM through the video model."""
@@ -348,6 +353,7 @@ def plan(
     from vismpc.viz import check_gif_path
 
     check_gif_path(out)  # before the episode runs
+    _check_record(record)
     spec = _gym_options(env, env_kwargs, image, proprio, success_key, distance_key, None, absolute_actions)
     if spec is not None and not (env_kwargs or proprio or distance_key or absolute_actions) and image == "render":
         from vismpc.envs.adapters import dataset_env_spec
@@ -369,7 +375,7 @@ def plan(
             raise ConfigError("an external env needs --start-pixel and --goal-pixel (row,col in its camera image) "
                               "and plans with predictor propagation (no --tracker, --goal-image)")
         start, goal = _pixel(start_pixel, "--start-pixel"), _pixel(goal_pixel, "--goal-pixel")
-        r = plan_in_env(model, spec.make(), [start], [goal], out, seed, settings, device)
+        r = plan_in_env(model, spec.make(), [start], [goal], out, seed, settings, device, record=record)
         d0, d1 = r["distance"]
         measure = "" if d1 is None else f"; the env's distance {d0:.3f} -> {d1:.3f}"
         typer.echo(f"{spec.name}: the model believes the designated pixel ends {r['believed_final_dist_px'][0]:.1f} px "
@@ -382,12 +388,26 @@ def plan(
     r = plan_clicked_task(model, _pixel(start_pixel or "30,40", "--start-pixel"),
                           _pixel(goal_pixel or "24,44", "--goal-pixel"), out, seed, settings=settings,
                           device=device, tracker=tracker, registration=registration if tracker == "registration"
-                          else None, goal_image=image_arr)
+                          else None, goal_image=image_arr, record=record)
     for warning in r["warnings"]:
         typer.echo(f"vismpc: warning: {warning}", err=True)
     typer.echo(f"designated pixel to goal (ground truth): {r['true_start_dist_px'][0]:.1f} px -> "
                f"{r['true_final_dist_px'][0]:.1f} px; {tracker} believes {r['tracked_final_dist_px'][0]:.1f} px "
                f"({1000 * r['plan_time_s']:.0f} ms per plan)\nwrote {r['gif']}")
+    if record is not None:
+        typer.echo(f"wrote {record} (open it with `rerun {record}`)")
+
+
+def _check_record(record: Path | None) -> None:
+    """A recording path ends in .rrd and the Rerun SDK is installed: checked before any work."""
+    if record is None:
+        return
+    if record.suffix != ".rrd":
+        raise typer.BadParameter(f"{record}: a recording file ends in .rrd", param_hint="--record")
+    from vismpc.serve.app import recording_available
+
+    if not recording_available():
+        raise typer.BadParameter("recordings need the Rerun SDK: pip install 'vismpc[record]'", param_hint="--record")
 
 
 def _read_rgb(path: Path, name: str):
@@ -427,6 +447,9 @@ def evaluate(
     workers: Annotated[int, typer.Option(min=1, help="Ray workers for collection and the closed-loop episodes "
                                          "(1: in this process); results do not depend on it.")] = 2,
     ray_address: Annotated[str | None, typer.Option(help="Run the workers on this Ray cluster.")] = None,
+    record: Annotated[Path | None, typer.Option(help="Rerun recordings of pair 0 of each method: FILE.rrd becomes "
+                                                     "FILE_<method>.rrd (keypoints in 2-D and 3-D, the planned "
+                                                     "pusher path, costs; pip install 'vismpc[record]').")] = None,
     device: DeviceOption = "auto",
     seed: SeedOption = 0,
 ) -> None:
@@ -440,10 +463,12 @@ def evaluate(
         raise ConfigError(f"unknown task {task!r} for keypoints-push: top-down, angled or occlusions")
     if precision not in ("auto", "fp32", "bf16"):
         raise ConfigError(f"unknown precision {precision!r}: auto, fp32 or bf16")
+    _check_record(record)
     cfg = KeypointsPushSuite(task=task, n_pairs=pairs, mpc_steps=steps, task_start=task_start,
                              methods=tuple(methods.split(",")),
                              models_dir=str(models) if models else None, precision=precision, device=device,
-                             seed=seed, workers=workers, ray_address=ray_address)
+                             seed=seed, workers=workers, ray_address=ray_address,
+                             record=None if record is None else str(record))
     write_reports([run_suite(cfg, out.parent / f"{out.name}_{task}")], out, merge=merge)
     typer.echo(out.with_suffix(".md").read_text())
 
@@ -494,6 +519,34 @@ def demo(
         typer.echo(f"video MPC (SNA + CEM, {tracker}): designated pixel {r['start_dist_px']:.1f} px -> "
                    f"{r['final_dist_px']:.1f} px "
                    f"from its goal ({1000 * r['plan_time_s']:.0f} ms per plan)\nwrote {r['gif']}")
+
+
+@app.command()
+def serve(
+    port: Annotated[int, typer.Option(min=1, max=65535, help="Port of the page.")] = 8765,
+    host: Annotated[str, typer.Option(help="Address to bind: 127.0.0.1 (this machine only). Another address "
+                                           "serves the page to the network: only on a network you trust.")
+                    ] = "127.0.0.1",
+    models: Annotated[list[Path] | None, typer.Option(help="Folders searched for models (repeatable; default: the "
+                                                           "project's assets/ and runs/). The page reaches no other "
+                                                           "files.")] = None,
+    out: Annotated[Path, typer.Option(help="Where each run writes episode.gif, episode.json (and episode.rrd).")
+                   ] = Path("runs/serve"),
+    record: Annotated[bool, typer.Option(help="Tick 'record a Rerun file' by default (needs vismpc[record]).")
+                      ] = True,
+    device: DeviceOption = "auto",
+) -> None:
+    """A browser page: pick a scene, click designated and goal pixels (or pick a keypoint goal image),
+    press run and watch the plans, predictions and distances live; download the GIF, JSON and recording."""
+    from vismpc.serve import serve as run_server
+
+    for folder in models or []:
+        if not folder.is_dir():
+            raise typer.BadParameter(f"{folder}: no such folder", param_hint="--models")
+    if host not in ("127.0.0.1", "localhost", "::1"):
+        typer.echo(f"vismpc: warning: serving on {host}: anyone who reaches it can run episodes", err=True)
+    typer.echo(f"vismpc serve: open http://{'127.0.0.1' if host == '0.0.0.0' else host}:{port}/ (Ctrl-C stops)")
+    run_server(host, port, [m.resolve() for m in models] if models else None, out.resolve(), device, record)
 
 
 def _show_warning(message, category, filename, lineno, file=None, line=None, _default=None) -> None:

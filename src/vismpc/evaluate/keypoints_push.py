@@ -102,14 +102,14 @@ class TaskRunner:
 
     def __init__(self, env_name: str, factory: WorldModelFactory, mpc_steps: int, planner_config: MPPIConfig,
                  seed: int, cost: Cost | None, record_frames: bool, env_overrides: dict, device: str,
-                 task_start: str, gifs: int) -> None:
+                 task_start: str, gifs: int, record: str | None = None) -> None:
         self.base = make_env(env_name, **env_overrides)
         self.env = wrap_env(self.base, factory.ground_truth)
         self.model = factory(self.base)
         self.cost = cost or self.model.default_cost()
         self.spec = ActionSpec.from_space(self.env.action_space)
         self.mpc_steps, self.planner_config, self.seed, self.device = mpc_steps, planner_config, seed, device
-        self.record_frames, self.task_start, self.gifs = record_frames, task_start, gifs
+        self.record_frames, self.task_start, self.gifs, self.record = record_frames, task_start, gifs, record
 
     def __call__(self, job: tuple[int, int | PushTask]) -> TaskResult:
         from vismpc.methods.keypoints.viz import KeypointOverlay
@@ -119,8 +119,14 @@ class TaskRunner:
         planner = MPPIPlanner(self.spec, self.planner_config, device=self.device, seed=self.seed + i)
         controller = MPCController(self.model, self.cost, planner, context=self.model.context)
         overlay = KeypointOverlay(self.model, self.base.camera_params()[0]) if i < self.gifs else None
-        result = run_task(self.env, controller, self.model, task, self.mpc_steps, [overlay] if overlay else [],
-                          self.record_frames)
+        hooks = [overlay] if overlay else []
+        if self.record is not None and i == 0:
+            from vismpc.methods.keypoints.viz import record_views
+            from vismpc.recording import RerunRecorder
+
+            hooks.append(RerunRecorder(self.record, record_views(self.model, self.base.camera_params()[0]),
+                                       app_id="vismpc-evaluate"))
+        result = run_task(self.env, controller, self.model, task, self.mpc_steps, hooks, self.record_frames)
         result.overlay = overlay.frames if overlay else None
         return result
 
@@ -129,16 +135,18 @@ def evaluate_method(env_name: str, world_model_factory: WorldModelFactory, tasks
                     mpc_steps: int = 30, planner_config: MPPIConfig | None = None, seed: int = 0,
                     cost: Cost | None = None, record_frames: bool = False, env_overrides: dict | None = None,
                     device: str | torch.device = "cpu", progress: bool = False, task_start: str = "contact",
-                    gifs: int = 0, workers: int = 1, ray_address: str | None = None) -> list[TaskResult]:
+                    gifs: int = 0, workers: int = 1, ray_address: str | None = None,
+                    record: str | None = None) -> list[TaskResult]:
     """Closed-loop MPPI on each task (a `sample_task` seed, sampled with `task_start`, or a PushTask)
     with the model's default cost (or `cost`); task i's planner is seeded with `seed + i`.
 
     world_model_factory(env) -> a GoalConditionedWorldModel (see `WorldModelFactory`); `workers` > 1
     or a `ray_address` runs the tasks on Ray workers, each building its own env and model. `gifs`:
-    the first that many tasks also return annotated frames (`TaskResult.overlay`).
+    the first that many tasks also return annotated frames (`TaskResult.overlay`); `record`: a `.rrd`
+    file for the Rerun recording of task 0.
     """
     make_runner = partial(TaskRunner, env_name, world_model_factory, mpc_steps, planner_config or MPPIConfig(), seed,
-                          cost, record_frames, dict(env_overrides or {}), str(device), task_start, gifs)
+                          cost, record_frames, dict(env_overrides or {}), str(device), task_start, gifs, record)
     return parallel_map(make_runner, list(enumerate(tasks)), workers, ray_address,
                         progress=f"mpc {env_name}" if progress else None, gpus_per_worker=gpu_share(device, workers))
 

@@ -57,6 +57,7 @@ class KeypointsPushSuite:
     keypoints: KeypointSetConfig = field(default_factory=KeypointSetConfig)
     gifs: int = 3
     device: str = "auto"
+    record: str | None = None          # a .rrd path: pair 0 of each method recorded to <stem>_<method>.rrd (Rerun)
 
     def __post_init__(self) -> None:
         unknown = [m for m in self.methods if m not in ALL_METHODS]
@@ -65,6 +66,9 @@ class KeypointsPushSuite:
         if self.n_pairs < 1 or self.mpc_steps < 1:
             raise ConfigError("need n_pairs >= 1 and mpc_steps >= 1")
         check_task_start(self.task_start)  # before any collection or training
+
+        if self.record is not None and not str(self.record).endswith(".rrd"):
+            raise ConfigError(f"{self.record}: a recording file ends in .rrd")
 
     @property
     def torch_device(self) -> str:
@@ -185,6 +189,14 @@ def markdown_table(report: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
+def method_recording(record: str | None, method: str) -> str | None:
+    """Where pair 0 of `method` is recorded: `<stem>_<method>.rrd` beside `record` (absolute, for workers)."""
+    if record is None:
+        return None
+    path = Path(record).resolve()
+    return str(path.with_name(f"{path.stem}_{method}.rrd"))
+
+
 def run_suite(suite: KeypointsPushSuite, out_dir: str | Path, progress: bool = True) -> dict:
     """Runs the whole benchmark; writes report JSON/Markdown and GIFs to out_dir and returns the report."""
     import platform
@@ -212,7 +224,8 @@ def run_suite(suite: KeypointsPushSuite, out_dir: str | Path, progress: bool = T
         factory = world_model_factory(suite, method, paths[method])
         results = evaluate_method(suite.task, factory, tasks, suite.mpc_steps, MPPIConfig(), suite.seed,
                                   device=suite.torch_device, progress=progress, gifs=suite.gifs,
-                                  workers=suite.workers, ray_address=suite.ray_address)
+                                  workers=suite.workers, ray_address=suite.ray_address,
+                                  record=method_recording(suite.record, method))
         report["methods"][method] = _row(results)
         per_task[method] = [r.to_dict() for r in results]
         for k, r in enumerate(results[:suite.gifs]):  # drawn while the evaluation ran (KeypointOverlay)

@@ -1,0 +1,440 @@
+"""`vismpc serve`: the browser page over the one episode runner (Starlette + uvicorn).
+
+Why Starlette and a small hand-written page rather than Gradio: the page needs exact pixel clicks on
+a camera image, a live stream of frames per plan and step, and a stop button; with Starlette those
+are a `<canvas>` click handler, server-sent events (a plain streaming response) and one POST, in
+about 600 lines we control, on two small well-kept packages (starlette, uvicorn) instead of Gradio's
+~40 (pandas, pydantic, fastapi, huggingface-hub...), and a real-browser test can drive it by
+element ids.
+
+Security: bound to 127.0.0.1 unless `--host` says otherwise; the page reaches only the models found
+under the `--models` folders (chosen by name, never by path) and each run's own output folder under
+`--out`; goal-image uploads are size-, type- and shape-checked and kept in memory; no shell.
+
+Routes:
+    GET  /                          the page          GET  /api/catalogue        models, trackers, defaults
+    GET  /api/scene?method&seed     camera image(s)   POST /api/goal-image        raw PNG/JPEG body -> id
+    POST /api/run (JSON)            start an episode  GET  /api/runs/{id}/events  server-sent events
+    POST /api/runs/{id}/stop                          GET  /api/runs/{id}/{episode.gif|json|rrd}
+"""
+
+from __future__ import annotations
+
+import functools
+import io
+import json
+import secrets
+from collections import OrderedDict
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+
+from vismpc.errors import ConfigError
+from vismpc.serve.runs import LiveView, Run, png_data_url
+
+STATIC = Path(__file__).parent / "static"
+PROJECT = Path(__file__).resolve().parents[3]
+MAX_UPLOAD_BYTES = 2 * 1024 * 1024
+IMAGE_MAGIC = {"image/png": b"\x89PNG\r\n\x1a\n", "image/jpeg": b"\xff\xd8\xff"}
+DOWNLOADS = {"episode.gif": "image/gif", "episode.json": "application/json", "episode.rrd": "application/octet-stream"}
+LIMITS = {"seed": (0, 1_000_000), "population": (4, 1000), "iterations": (1, 10), "plans": (1, 50),
+          "steps": (1, 100), "pixels": (1, 4)}
+
+
+def default_model_roots() -> list[Path]:
+    """The shipped models (assets/) and the project's trained ones (runs/)."""
+    return [PROJECT / "assets", PROJECT / "runs"]
+
+
+# ---- the models the page may use ---------------------------------------------------------------
+def find_models(roots: list[Path]) -> dict[str, dict]:
+    """Models under `roots`, by name (their path below the root): video checkpoints (DNA/SNA) of
+    vismpc's benchmark scene, registration networks and keypoint folders (descriptors + keypoints +
+    dynamics). `{name: {"kind": "video"|"registration"|"keypoints", "path": Path, ...}}`."""
+    from vismpc.api import has_keypoint_models
+
+    cameras = set(benchmark_scene()[0])
+    found: dict[str, dict] = {}
+    for root in roots:
+        if not root.is_dir():
+            continue
+        for meta in sorted(root.rglob("meta.json")):
+            folder = meta.parent
+            if not (folder / "model.safetensors").is_file() or folder.parent.name == "keypoints":
+                continue
+            try:
+                kind = json.loads(meta.read_text()).get("kind")
+                config = json.loads((folder / "config.json").read_text()).get("model", {})
+            except (OSError, ValueError):
+                continue
+            name = f"{root.name}/{folder.relative_to(root)}"
+            if kind == "video" and config.get("model") in ("dna", "sna") and config.get("camera") in cameras:
+                found[name] = {"kind": "video", "path": folder, "model": config["model"], "camera": config["camera"]}
+            elif kind == "registration":
+                found[name] = {"kind": "registration", "path": folder}
+        for dyn in sorted(root.rglob("dynamics/model.safetensors")):
+            folder = dyn.parent.parent
+            if has_keypoint_models(folder):
+                found[f"{root.name}/{folder.relative_to(root)}"] = {"kind": "keypoints", "path": folder}
+    return found
+
+
+# ---- input checks: one clear line for the page ------------------------------------------------
+def _int(body: dict, key: str, default: int) -> int:
+    value = body.get(key, default)
+    lo, hi = LIMITS[key]
+    if isinstance(value, bool) or not isinstance(value, int | float) or int(value) != value or not lo <= value <= hi:
+        raise ConfigError(f"{key} must be a whole number from {lo} to {hi}, got {value!r}")
+    return int(value)
+
+
+def _pixels(body: dict, key: str, size: tuple[int, int]) -> list[tuple[float, float]]:
+    pts = body.get(key) or []
+    lo, hi = LIMITS["pixels"]
+    if not isinstance(pts, list) or not lo <= len(pts) <= hi:
+        raise ConfigError(f"click {lo} to {hi} {key.replace('_', ' ')} on the image (got {len(pts)})")
+    out = []
+    for p in pts:
+        if not (isinstance(p, list) and len(p) == 2 and all(isinstance(v, int | float) for v in p)):
+            raise ConfigError(f"{key}: each pixel is [row, col], got {p!r}")
+        r, c = float(p[0]), float(p[1])
+        if not (0 <= r <= size[0] - 1 and 0 <= c <= size[1] - 1):
+            raise ConfigError(f"pixel {r:g},{c:g} lies outside the {size[0]}x{size[1]} image: click inside the image")
+        out.append((r, c))
+    return out
+
+
+def decode_upload(data: bytes, content_type: str, size: tuple[int, int]) -> np.ndarray:
+    """A goal-image upload -> uint8 `[h,w,3]`, or a one-line ConfigError (too large, not a PNG or
+    JPEG, unreadable, wrong size)."""
+    import imageio.v3 as iio
+
+    if len(data) > MAX_UPLOAD_BYTES:
+        raise ConfigError(f"the goal image is {len(data) / 1e6:.1f} MB: the limit is {MAX_UPLOAD_BYTES // 2**20} MB")
+    kind = content_type.split(";")[0].strip().lower()
+    if kind not in IMAGE_MAGIC or not data.startswith(IMAGE_MAGIC[kind]):
+        raise ConfigError("the goal image must be a PNG or JPEG file")
+    try:
+        img = np.asarray(iio.imread(io.BytesIO(data)))
+    except Exception as exc:  # decoders raise several types for broken files
+        raise ConfigError(f"the goal image could not be read ({type(exc).__name__})") from exc
+    if img.dtype != np.uint8 or img.ndim != 3 or img.shape[-1] not in (3, 4):
+        raise ConfigError(f"the goal image must be an 8-bit RGB image, got {img.dtype} {list(img.shape)}")
+    if img.shape[:2] != tuple(size):
+        raise ConfigError(f"the goal image must be the camera's {size[0]}x{size[1]} view, got "
+                          f"{img.shape[0]}x{img.shape[1]}")
+    return np.ascontiguousarray(img[..., :3])
+
+
+# ---- scenes ------------------------------------------------------------------------------------
+def scene_images(method: str, seed: int) -> dict:
+    """The page's view of a scene: Visual Foresight, the benchmark scene of `seed` (its first
+    camera); keypoints, the start and goal images of keypoint task `seed`."""
+    from vismpc.api import keypoint_goal_task
+    from vismpc.envs.wrappers import current_observation
+    from vismpc.evaluate.video_push import make_benchmark_env
+
+    if method == "video":
+        env = make_benchmark_env()
+        try:
+            obs, _ = env.reset(seed=seed)
+        finally:
+            env.close()
+        camera = next(iter(obs["rgb"]))
+        image, goal = obs["rgb"][camera], None
+    elif method == "keypoints":
+        env, task = keypoint_goal_task(seed)
+        try:
+            env.set_state(task.init_state)
+            camera = env.camera_names[0]
+            image, goal = current_observation(env)["rgb"][camera], task.goal_obs["rgb"][camera]
+        finally:
+            env.close()
+    else:
+        raise ConfigError(f"unknown method {method!r}: video or keypoints")
+    return {"method": method, "seed": seed, "camera": camera, "height": int(image.shape[0]),
+            "width": int(image.shape[1]), "image": png_data_url(image),
+            "goal_image": None if goal is None else png_data_url(goal)}
+
+
+# ---- episodes ----------------------------------------------------------------------------------
+def video_job(model: Path, seed: int, designated, goals, settings, tracker: str, registration: Path | None,
+              goal_image: np.ndarray | None, record: bool, device: str):
+    """`Run -> summary`: Visual Foresight on the clicked task (`vismpc.api.plan_clicked_task`)."""
+    from vismpc.api import plan_clicked_task
+    from vismpc.methods.video.viz import VideoPanels
+
+    def job(run: Run) -> dict:
+        def live(world, task, env):
+            panels = VideoPanels(world, task.goals)
+
+            def distance(info: dict):
+                if "object_points" not in info:
+                    return None
+                truth = task.tracked_pixels(env, info["object_points"])
+                return float(np.linalg.norm(truth - task.goals, axis=1).mean())
+
+            return LiveView(run, panels, lambda: panels.frames, world.config.camera, distance)
+
+        run.emit(type="progress", message="loading the model and planning the first step")
+        r = plan_clicked_task(model, designated[0], goals[0], run.folder / "episode.gif", seed, settings, device,
+                              extra_pixels=list(zip(designated[1:], goals[1:], strict=True)), tracker=tracker,
+                              registration=registration, goal_image=goal_image, hooks=[live],
+                              record=run.folder / "episode.rrd" if record else None)
+        for w in r["warnings"]:
+            run.emit(type="progress", message=f"warning: {w}")
+        steps = sum(e["type"] == "step" for e in run.events)
+        return {"method": "video", "steps": steps, "unit": "px",
+                "start_distance": float(np.mean(r["true_start_dist_px"])),
+                "final_distance": float(np.mean(r["true_final_dist_px"])),
+                "believed_final_distance": float(np.mean(r["tracked_final_dist_px"])),
+                "plan_time_s": r["plan_time_s"], "tracker": tracker, "warnings": r["warnings"],
+                "designated": designated, "goals": goals, "seed": seed, "settings": r["settings"]}
+
+    return job
+
+
+def keypoint_job(models: Path, seed: int, steps: int, record: bool):
+    """`Run -> summary`: Keypoints into the Future on keypoint task `seed` (`plan_keypoint_task`, on the CPU)."""
+    from vismpc.api import plan_keypoint_task
+    from vismpc.envs.tasks import pose_error
+    from vismpc.methods.keypoints.viz import KeypointOverlay
+
+    def job(run: Run) -> dict:
+        def live(model, task, env):
+            overlay = KeypointOverlay(model, env.camera_params()[0])
+            distance = lambda info: pose_error(info["object_pose"][task.obj], task.goal_pose[task.obj])[0] \
+                if "object_pose" in info else None
+            return LiveView(run, overlay, lambda: overlay.frames, env.camera_names[0], distance)
+
+        run.emit(type="progress", message="loading the keypoint models and planning the first step")
+        r = plan_keypoint_task(models, run.folder / "episode.gif", seed, steps, hooks=[live],
+                               record=run.folder / "episode.rrd" if record else None)
+        n = sum(e["type"] == "step" for e in run.events)
+        return {"method": "keypoints", "steps": n, "unit": "cm", "start_distance": r["initial_error"][0],
+                "final_distance": r["final_error"][0], "final_angle_deg": r["final_error"][1],
+                "plan_time_s": r["plan_ms"] / 1000, "seed": seed}
+
+    return job
+
+
+@dataclass
+class Server:
+    """The page's state: the model catalogue, the goal-image uploads (the last 16, in memory) and
+    the runs (one at a time: the CPU has two cores)."""
+
+    roots: list[Path]
+    out: Path
+    device: str = "auto"
+    record: bool = True
+    models: dict = field(default_factory=dict)
+    uploads: OrderedDict = field(default_factory=OrderedDict)
+    runs: dict = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        self.models = find_models(self.roots)
+
+    def model(self, name, kind: str) -> Path:
+        entry = self.models.get(name) if isinstance(name, str) else None
+        if entry is None or entry["kind"] != kind:
+            names = [n for n, m in self.models.items() if m["kind"] == kind]
+            raise ConfigError(f"no {kind} model {name!r}: choose one of {', '.join(names) or '(none found)'}")
+        return entry["path"]
+
+    def busy(self) -> bool:
+        return any(not r.done for r in self.runs.values())
+
+    def start(self, body: dict) -> Run:
+        """Validates a run request (the page's form as JSON) and starts it."""
+        from vismpc.evaluate.video_push import QUICK
+        from vismpc.methods.video.tracking import TRACKERS
+
+        if self.busy():
+            raise ConfigError("a run is in progress: stop it first")
+        method, seed = body.get("method"), _int(body, "seed", 0)
+        record = bool(body.get("record", self.record)) and recording_available()
+        run = Run(self.out / "runs" / secrets.token_hex(8))
+        run.id = run.folder.name
+        if method == "video":
+            model = self.model(body.get("model"), "video")
+            size = scene_size()
+            designated, goals = _pixels(body, "designated", size), _pixels(body, "goals", size)
+            if len(designated) != len(goals):
+                raise ConfigError(f"click one goal per designated pixel ({len(designated)} designated, "
+                                  f"{len(goals)} goals)")
+            tracker = body.get("tracker", "propagation")
+            if tracker not in TRACKERS:
+                raise ConfigError(f"unknown tracker {tracker!r}: {', '.join(TRACKERS)}")
+            registration = self.model(body.get("registration"), "registration") if tracker == "registration" else None
+            goal_image = None
+            if body.get("goal_image"):
+                if body["goal_image"] not in self.uploads:
+                    raise ConfigError("the goal image is no longer on the server: upload it again")
+                goal_image = self.uploads[body["goal_image"]]
+            settings = replace(QUICK, population=_int(body, "population", QUICK.population),
+                               elites=max(2, min(QUICK.elites, _int(body, "population", QUICK.population) // 4)),
+                               iterations=_int(body, "iterations", QUICK.iterations), plans=_int(body, "plans", 6))
+            job = video_job(model, seed, designated, goals, settings, tracker, registration, goal_image, record,
+                            self.device)
+        elif method == "keypoints":
+            job = keypoint_job(self.model(body.get("model"), "keypoints"), seed, _int(body, "steps", 20), record)
+        else:
+            raise ConfigError(f"unknown method {method!r}: video or keypoints")
+        self.runs[run.id] = run
+        run.start(job)
+        return run
+
+    def upload(self, data: bytes, content_type: str) -> dict:
+        image = decode_upload(data, content_type, scene_size())
+        key = secrets.token_hex(8)
+        self.uploads[key] = image
+        while len(self.uploads) > 16:
+            self.uploads.popitem(last=False)
+        return {"id": key, "image": png_data_url(image), "height": image.shape[0], "width": image.shape[1]}
+
+
+@functools.cache
+def benchmark_scene() -> tuple[tuple[str, ...], tuple[int, int]]:
+    """The Visual Foresight benchmark scene's camera names and image size (h, w)."""
+    from vismpc.evaluate.video_push import make_benchmark_env
+
+    env = make_benchmark_env()
+    try:
+        return tuple(env.camera_names), (env.config.height, env.config.width)
+    finally:
+        env.close()
+
+
+def scene_size() -> tuple[int, int]:
+    """(h, w) of the benchmark scene's camera images."""
+    return benchmark_scene()[1]
+
+
+def recording_available() -> bool:
+    try:
+        import rerun  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+# ---- the web app -------------------------------------------------------------------------------
+def make_app(server: Server):
+    """The Starlette app serving `server`."""
+    import anyio
+    from starlette.applications import Starlette
+    from starlette.requests import Request
+    from starlette.responses import FileResponse, HTMLResponse, JSONResponse, StreamingResponse
+    from starlette.routing import Mount, Route
+    from starlette.staticfiles import StaticFiles
+
+    def error(message: str, status: int = 400) -> JSONResponse:
+        return JSONResponse({"error": message}, status_code=status)
+
+    def guarded(handler):
+        async def wrapped(request: Request):
+            try:
+                return await handler(request)
+            except ConfigError as e:
+                return error(str(e), 409 if "in progress" in str(e) else 400)
+        return wrapped
+
+    async def page(request: Request):
+        return HTMLResponse((STATIC / "index.html").read_text())
+
+    async def catalogue(request: Request):
+        from vismpc.api import SHIPPED, SHIPPED_VIDEO
+        from vismpc.evaluate.video_push import QUICK
+        from vismpc.methods.video.tracking import TRACKERS
+
+        models = [{"name": n, "kind": m["kind"], **({"model": m["model"]} if "model" in m else {})}
+                  for n, m in server.models.items()]
+        shipped = {"video": SHIPPED_VIDEO, "keypoints": SHIPPED}  # the demo's models first, when listed
+        preferred = {k: n for n, m in server.models.items() for k, p in shipped.items() if m["path"] == p}
+        return JSONResponse({"models": models, "trackers": list(TRACKERS), "record": server.record and
+                             recording_available(), "defaults": {"population": QUICK.population,
+                                                                 "iterations": QUICK.iterations, "plans": 6,
+                                                                 "steps": 20, "seed": 5, "models": preferred}})
+
+    async def scene(request: Request):
+        q = request.query_params
+        seed = _int({"seed": int(q["seed"]) if q.get("seed", "").isdigit() else q.get("seed")}, "seed", 0)
+        return JSONResponse(await anyio.to_thread.run_sync(scene_images, q.get("method", "video"), seed))
+
+    async def goal_image(request: Request):
+        declared = request.headers.get("content-length")
+        if declared is not None and declared.isdigit() and int(declared) > MAX_UPLOAD_BYTES:
+            raise ConfigError(f"the goal image is {int(declared) / 1e6:.1f} MB: the limit is "
+                              f"{MAX_UPLOAD_BYTES // 2**20} MB")
+        data = bytearray()
+        async for part in request.stream():
+            data += part
+            if len(data) > MAX_UPLOAD_BYTES:
+                raise ConfigError(f"the goal image is over the {MAX_UPLOAD_BYTES // 2**20} MB limit")
+        return JSONResponse(server.upload(bytes(data), request.headers.get("content-type", "")))
+
+    async def start_run(request: Request):
+        try:
+            body = await request.json()
+        except ValueError:
+            raise ConfigError("the run request is not JSON") from None
+        if not isinstance(body, dict):
+            raise ConfigError("the run request must be a JSON object")
+        run = server.start(body)
+        return JSONResponse({"run": run.id})
+
+    def find_run(request: Request) -> Run:
+        run = server.runs.get(request.path_params["run"])
+        if run is None:
+            raise ConfigError("no such run")
+        return run
+
+    async def events(request: Request):
+        run = find_run(request)
+
+        async def stream():
+            n = 0
+            while True:
+                new = await anyio.to_thread.run_sync(run.events_after, n, 0.5)
+                for e in new:
+                    yield f"data: {json.dumps(e, default=float)}\n\n"
+                n += len(new)
+                if run.done and n >= len(run.events):
+                    return
+                if await request.is_disconnected():
+                    return
+
+        return StreamingResponse(stream(), media_type="text/event-stream", headers={"Cache-Control": "no-cache"})
+
+    async def stop(request: Request):
+        find_run(request).stop_requested.set()
+        return JSONResponse({"stopping": True})
+
+    async def download(request: Request):
+        run, name = find_run(request), request.path_params["name"]
+        path = run.folder / name
+        if name not in DOWNLOADS or not path.is_file():
+            return error(f"{name}: not available for this run", 404)
+        return FileResponse(path, media_type=DOWNLOADS[name], filename=name)
+
+    routes = [Route("/", page), Route("/api/catalogue", guarded(catalogue)), Route("/api/scene", guarded(scene)),
+              Route("/api/goal-image", guarded(goal_image), methods=["POST"]),
+              Route("/api/run", guarded(start_run), methods=["POST"]),
+              Route("/api/runs/{run}/events", guarded(events)),
+              Route("/api/runs/{run}/stop", guarded(stop), methods=["POST"]),
+              Route("/api/runs/{run}/{name}", guarded(download)),
+              Mount("/static", StaticFiles(directory=STATIC), name="static")]
+    return Starlette(routes=routes)
+
+
+def serve(host: str = "127.0.0.1", port: int = 8765, models: list[Path] | None = None,
+          out: Path = Path("runs/serve"), device: str = "auto", record: bool = True,
+          log_level: str = "warning") -> None:
+    """Runs the page until interrupted."""
+    import uvicorn
+
+    server = Server(models or default_model_roots(), Path(out), device, record)
+    if not server.models:
+        raise ConfigError(f"no models under {', '.join(map(str, server.roots))}: give --models DIR with checkpoints")
+    uvicorn.run(make_app(server), host=host, port=port, log_level=log_level)
