@@ -1,8 +1,9 @@
 #!/usr/bin/env bash
 # Installs the Debian packages MuJoCo's headless renderer needs (EGL through Mesa, OSMesa as fallback)
-# and the C++ compiler torch.compile's CPU backend builds its kernels with (g++), when they are missing. The machines run as root; elsewhere it uses sudo if it can.
+# the C++ compiler torch.compile's CPU backend builds its kernels with (g++) and the browser the page's
+# tests drive (chromium, through Playwright), when they are missing. The machines run as root; elsewhere it uses sudo if it can.
 set -euo pipefail
-pkgs=(libegl1 libegl-mesa0 libgl1-mesa-dri libopengl0 libosmesa6 g++)
+pkgs=(libegl1 libegl-mesa0 libgl1-mesa-dri libopengl0 libosmesa6 g++ chromium)
 missing=()
 for p in "${pkgs[@]}"; do
   dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q "install ok installed" || missing+=("$p")

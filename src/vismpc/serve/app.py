@@ -432,7 +432,11 @@ def serve(host: str = "127.0.0.1", port: int = 8765, models: list[Path] | None =
           out: Path = Path("runs/serve"), device: str = "auto", record: bool = True,
           log_level: str = "warning") -> None:
     """Runs the page until interrupted."""
-    import uvicorn
+    try:
+        import starlette  # noqa: F401
+        import uvicorn
+    except ImportError as e:
+        raise ConfigError("the page needs its packages: pip install 'vismpc[serve]' (starlette, uvicorn)") from e
 
     server = Server(models or default_model_roots(), Path(out), device, record)
     if not server.models:

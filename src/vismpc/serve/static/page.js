@@ -97,12 +97,12 @@ function onMethod() {
   loadScene();
 }
 
-function pixelAt(event, canvas) {
+function pixelAt(event, canvas) {  // the (row, col) of the camera pixel under the cursor (pixel centres at integers)
   const rect = canvas.getBoundingClientRect();
   const x = event.clientX - rect.left, y = event.clientY - rect.top;
   if (x < 0 || y < 0 || x >= rect.width || y >= rect.height) return null;
-  const r = (y * canvas.height / rect.height) / SCALE - 0.5, c = (x * canvas.width / rect.width) / SCALE - 0.5;
-  return [Math.round(Math.max(r, 0) * 10) / 10, Math.round(Math.max(c, 0) * 10) / 10];
+  const rows = canvas.height / SCALE, cols = canvas.width / SCALE;
+  return [Math.min(rows - 1, Math.floor(y / rect.height * rows)), Math.min(cols - 1, Math.floor(x / rect.width * cols))];
 }
 
 function onStageClick(event, isGoalImage) {
