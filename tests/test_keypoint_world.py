@@ -165,10 +165,16 @@ def test_gt3d_end_to_end_reduces_pose_error(tmp_path):
     path = result.path
     planner = MPPIConfig(samples=200, iterations=2, horizon=5)
     results = evaluate_method("top-down", gt3d_factory(path), [2], 15, planner, seed=0, env_overrides=small,
-                              record_frames=True, task_start="reset")  # an easy task: a short push
+                              record_frames=True, task_start="reset",  # an easy task: a short push
+                              record=str(tmp_path / "e.rrd"))
     (r,) = results
     assert r.final_error[0] < 0.7 * r.init_error[0], (r.init_error, r.final_error)
     assert len(r.step_errors) == 15 and len(r.frames) == 16 and r.frames[0].shape == (16, 16, 3)
+    from vismpc.recording import read_recording
+
+    rows = read_recording(tmp_path / "e.rrd")  # the episode as Rerun holds it: images, keypoints, plans
+    assert rows["/camera/top"] == 16 and rows["/plan/cost"] == 15 and rows["/action/0"] == 15
+    assert rows["/world/keypoints"] == rows["/camera/top/keypoints"] == rows["/world/plan"] == 15
     assert summarize(results)["final_cm"] == r.final_error[0]
 
 

@@ -137,27 +137,36 @@ async function onUpload() {
   }
 }
 
-function drawPlot() {
-  const canvas = $("plot"), ctx = canvas.getContext("2d"), W = canvas.width, H = canvas.height, pad = 28;
+function drawPlot() {  // each series scaled to its own range; the distance axis is labelled (top, bottom)
+  const canvas = $("plot"), ctx = canvas.getContext("2d"), W = canvas.width, H = canvas.height, pad = 40;
   ctx.clearRect(0, 0, W, H);
-  ctx.strokeStyle = "#999"; ctx.lineWidth = 1; ctx.strokeRect(pad, 6, W - pad - 6, H - pad - 6);
+  ctx.strokeStyle = "#999"; ctx.lineWidth = 1; ctx.strokeRect(pad, 6, W - pad - 6, H - 30);
   const maxStep = Math.max(1, ...state.distances.map((d) => d[0]), ...state.costs.map((d) => d[0]));
   const line = (points, colour) => {
-    if (!points.length) return;
-    const vals = points.map((p) => p[1]), lo = Math.min(0, ...vals), hi = Math.max(...vals, lo + 1e-6);
+    if (!points.length) return null;
+    const vals = points.map((p) => p[1]);
+    let lo = Math.min(...vals), hi = Math.max(...vals);
+    const margin = Math.max((hi - lo) * 0.1, Math.abs(hi) * 0.02, 1e-3);
+    lo -= margin; hi += margin;
     ctx.strokeStyle = colour; ctx.lineWidth = 2; ctx.beginPath();
     points.forEach(([s, v], i) => {
-      const x = pad + (W - pad - 6) * s / maxStep, y = 6 + (H - pad - 12) * (1 - (v - lo) / (hi - lo));
+      const x = pad + (W - pad - 6) * s / maxStep, y = 6 + (H - 30) * (1 - (v - lo) / (hi - lo));
       i ? ctx.lineTo(x, y) : ctx.moveTo(x, y);
     });
     ctx.stroke();
-    return hi;
+    return [lo, hi];
   };
-  const top = line(state.distances, "#2a6fdb");
+  const range = line(state.distances, "#2a6fdb");
   line(state.costs, "#e07b00");
   ctx.fillStyle = "#333"; ctx.font = "11px sans-serif";
-  ctx.fillText(`${maxStep} steps`, W - 60, H - 8);
-  if (top !== undefined) ctx.fillText(`${top.toFixed(1)} ${state.unit || ""}`, 2, 14);
+  ctx.fillText("step 0", pad, H - 10);
+  ctx.fillText(`step ${maxStep}`, W - 50, H - 10);
+  if (range) {
+    ctx.fillStyle = "#2a6fdb";
+    ctx.fillText(`${range[1].toFixed(1)}`, 2, 16);
+    ctx.fillText(`${range[0].toFixed(1)}`, 2, H - 26);
+    ctx.fillText(state.unit || "", 2, H / 2);
+  }
 }
 
 function setRunning(running) {
