@@ -150,10 +150,13 @@ def page(page_url):
     with sync_playwright() as p:
         browser = p.chromium.launch(executable_path=CHROMIUM, args=["--no-sandbox"])
         tab = browser.new_page(viewport={"width": 1400, "height": 900})
+        errors = []
+        tab.on("pageerror", lambda exc: errors.append(str(exc)))
         tab.goto(page_url)
         tab.wait_for_function("document.getElementById('camera-name').textContent.length > 0")
         yield tab
         browser.close()
+        assert not errors, f"the page's script failed: {errors}"
 
 
 def click_pixel(page, selector, row, col, scale=5):

@@ -116,7 +116,7 @@ def decode_upload(data: bytes, content_type: str, size: tuple[int, int]) -> np.n
     if kind not in IMAGE_MAGIC or not data.startswith(IMAGE_MAGIC[kind]):
         raise ConfigError("the goal image must be a PNG or JPEG file")
     try:
-        img = np.asarray(iio.imread(io.BytesIO(data)))
+        img = np.asarray(iio.imread(io.BytesIO(data), extension=".png" if kind == "image/png" else ".jpg"))
     except Exception as exc:  # decoders raise several types for broken files
         raise ConfigError(f"the goal image could not be read ({type(exc).__name__})") from exc
     if img.dtype != np.uint8 or img.ndim != 3 or img.shape[-1] not in (3, 4):
