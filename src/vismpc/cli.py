@@ -206,6 +206,28 @@ def dataset_import(
     _print_info(store.info())
 
 
+@dataset_app.command("goals")
+def dataset_goals(
+    out: Annotated[Path, typer.Option(help="The .npz file to write (atomically).")],
+    split: Annotated[str, typer.Option(help="train (the classifier's meta-training objects) or eval (novel "
+                                            "shapes and colours).")] = "train",
+    pairs: Annotated[int, typer.Option(min=1, help="Object pairs (ordered; 10 objects per split).")] = 40,
+    scenes: Annotated[int, typer.Option(min=1, help="Random placements rendered per pair.")] = 150,
+    seed: SeedOption = 0,
+) -> None:
+    """Goal examples for the few-shot goal classifier (VF §8.3.1): object pairs placed in many relative
+    arrangements, the pusher anywhere, distractors in a third of the images, labelled from the simulator."""
+    from vismpc.methods.classifier.goals import RELATIONS, make_goal_examples
+
+    if out.suffix != ".npz":
+        raise typer.BadParameter(f"{out}: goal examples are written as .npz", param_hint="--out")
+    examples = make_goal_examples(split, pairs, scenes, seed)
+    path = examples.save(out)
+    counts = ", ".join(f"{r} {int((examples.labels[:, i] == 1).sum())}" for i, r in enumerate(RELATIONS))
+    typer.echo(f"wrote {path}: {len(examples.images)} images of {pairs} pairs ({examples.distractors.mean():.0%} with "
+               f"distractors); positives per relation: {counts}")
+
+
 @dataset_app.command("view")
 def dataset_view(
     path: Annotated[Path, typer.Argument(help="Dataset folder.")],
@@ -239,7 +261,8 @@ def _methods_help() -> str:
 @app.command("train", help=_methods_help(), no_args_is_help=True)
 def train_cmd(
     method: Annotated[str, typer.Argument(help="Method name (see above), e.g. sna, descriptors, sds.")],
-    data: Annotated[Path, typer.Option(help="Dataset folder written by `vismpc collect`.")],
+    data: Annotated[Path, typer.Option(help="Dataset folder written by `vismpc collect` (classifier: the .npz of "
+                                            "`vismpc dataset goals`).")],
     out: Annotated[Path, typer.Option(help="Checkpoint folder (keypoint methods: a folder with keypoints/ and "
                                            "dynamics/).")],
     preset: Annotated[str | None, typer.Option(help="Size/budget preset (default: the method's CPU one).")] = None,

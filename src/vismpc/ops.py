@@ -65,6 +65,17 @@ def spatial_expectation(prob: Tensor) -> Tensor:
     return torch.einsum("bkhw,hwc->bkc", prob, grid)
 
 
+def spatial_soft_argmax(features: Tensor) -> Tensor:
+    """Feature points of feature maps (the goal classifier's, VF §5.4.3): a softmax over each
+    channel's pixels, then the expected (row, col), scaled to [-1, 1] (-1: the first row/column).
+    features [B,C,h,w] -> [B,C,2]."""
+    b, c, h, w = features.shape
+    prob = torch.softmax(features.float().reshape(b, c, h * w), -1).reshape(b, c, h, w)
+    rc = spatial_expectation(prob)
+    scale = torch.tensor([max(h - 1, 1), max(w - 1, 1)], dtype=rc.dtype, device=rc.device)
+    return 2 * rc / scale - 1
+
+
 def expected_depth(prob: Tensor, depth: Tensor, valid: Tensor | None = None, eps: float = 1e-12) -> Tensor:
     """Expected depth over the pixels with valid depth only (eq. 11), renormalising the mass there.
 

@@ -129,6 +129,12 @@ def _train_registration(data, out, cfg, inputs, progress, overwrite):
     return train_registration(data, out, cfg, progress=progress, overwrite=overwrite)
 
 
+def _train_classifier(data, out, cfg, inputs, progress, overwrite):
+    from vismpc.methods.classifier.model import train_classifier
+
+    return train_classifier(data, out, cfg, progress=progress, overwrite=overwrite)
+
+
 def _train_descriptors(data, out, cfg, inputs, progress, overwrite):
     from vismpc.methods.keypoints.descriptors import train_descriptors
 
@@ -182,6 +188,7 @@ def _register_builtin() -> None:
     if _DONE["builtin"]:
         return
     _DONE["builtin"] = True
+    from vismpc.methods.classifier import model as classifier
     from vismpc.methods.keypoints import descriptors, dynamics
     from vismpc.methods.video import model as video
     from vismpc.methods.video import registration
@@ -194,6 +201,9 @@ def _register_builtin() -> None:
     register(Method("registration", "video", "Visual Foresight's registration network R (§5.3), self-supervised "
                     "on the same data; re-localises designated pixels in closed loop", registration.PRESETS, "cpu",
                     _train_registration))
+    register(Method("classifier", "video", "Visual Foresight's few-shot goal classifier (§5.4), meta-learned with "
+                    "CAML on goal examples (`vismpc dataset goals`); a cost from ~5 goal images",
+                    classifier.PRESETS, "cpu", _train_classifier))
     register(Method("descriptors", "keypoints", "dense correspondence descriptors, self-supervised from two views "
                     "(keypoint paper eqs. 9-14); needed by ds, sds, wds, wsds", descriptors.PRESETS, "small",
                     _train_descriptors))

@@ -590,6 +590,30 @@ class TabletopPushEnv(gym.Env):
             self.data.qpos[a:a + 3] = (xy[0], xy[1], obj.height + 0.0005)
             self.data.qpos[a + 3:a + 7] = _yaw_quat(rng.uniform(-np.pi, np.pi) if yaw is None else yaw)
 
+    def arrange(self, objects: tuple[ObjectSpec, ...], poses: np.ndarray, rng: np.random.Generator,
+                pusher: np.ndarray | None = None, gap: float = 0.01) -> bool:
+        """A scene by hand: `objects` (the scene is rebuilt when they differ from the current ones) at
+        x-y-yaw `poses [O,3]` (m, rad), the pusher at `pusher [2]` or a random clear spot from `rng`,
+        then settled. Returns False, with nothing simulated, when two objects would come within `gap` m."""
+        objects = tuple(objects)
+        poses = np.asarray(poses, dtype=np.float64).reshape(len(objects), 3)
+        if objects != self.objects:
+            self._build(objects)
+        mujoco.mj_resetData(self.model, self.data)
+        for k, (obj, (x, y, yaw)) in enumerate(zip(objects, poses, strict=True)):
+            a = self._obj_qpos[k]
+            self.data.qpos[a:a + 7] = (x, y, obj.height + 0.0005, *_yaw_quat(yaw))
+            if self._touches_earlier_object(k, gap):
+                return False
+        if pusher is None:
+            self._place_pusher(rng)
+        else:
+            self.data.qpos[:2] = pusher
+        mujoco.mj_forward(self.model, self.data)
+        self._settle()
+        self._step, self._goal = 0, None
+        return True
+
     def _touches_earlier_object(self, k: int, gap: float = 0.01) -> bool:
         """Whether object k's geometry comes within `gap` metres of objects 0..k-1 (qpos as set)."""
         margin = self.model.geom_margin.copy()

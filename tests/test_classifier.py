@@ -1,0 +1,180 @@
+"""The few-shot goal classifier (VF §5.4): spatial soft-argmax, the CAML inner step, meta-learning on
+a toy two-relation problem, the baselines, goal examples from the simulator and the planning cost."""
+
+import numpy as np
+import pytest
+import torch
+import torch.nn.functional as F
+
+from vismpc.errors import ConfigError, DatasetError
+from vismpc.methods.classifier.goals import RELATIONS, GoalExamples, object_catalogue, relation_labels
+from vismpc.methods.classifier.model import (
+    ClassifierConfig,
+    DistanceScorer,
+    GoalClassifier,
+    PredictedFrameCost,
+    TaskSampler,
+    adapt,
+    adapt_params,
+    caml_loss,
+    train_from_scratch,
+)
+from vismpc.ops import spatial_soft_argmax
+
+
+def test_spatial_soft_argmax_finds_a_single_bright_spot():
+    maps = torch.zeros(1, 2, 9, 13)
+    maps[0, 0, 2, 10] = 50.0
+    maps[0, 1, 8, 0] = 50.0
+    pts = spatial_soft_argmax(maps)[0]
+    assert torch.allclose(pts[0], torch.tensor([2 / 8 * 2 - 1, 10 / 12 * 2 - 1]), atol=1e-3)
+    assert torch.allclose(pts[1], torch.tensor([1.0, -1.0]), atol=1e-3)
+
+
+def test_the_inner_step_follows_the_positives_gradient():
+    torch.manual_seed(0)
+    cfg = ClassifierConfig(height=8, width=8, channels=(2, 2, 2), hidden=(), inner_lr=0.3)
+    net = GoalClassifier(cfg)
+    positives = torch.rand(3, 3, 8, 8)
+    adapted = adapt_params(net, positives)
+    with torch.no_grad():  # hand-computed for the output bias: d/db sum_k -log sigmoid(z_k) = sum_k (sigmoid(z_k) - 1)
+        z = net(positives)
+        expected_bias = net.head[-1].bias - 0.3 * (torch.sigmoid(z) - 1).sum()
+    assert torch.allclose(adapted["head.0.bias"], expected_bias, atol=1e-6)
+    loss = F.binary_cross_entropy_with_logits(net(positives), torch.ones(3), reduction="sum")
+    grads = torch.autograd.grad(loss, list(net.parameters()))
+    for (name, p), g in zip(net.named_parameters(), grads, strict=True):
+        assert torch.allclose(adapted[name], p - 0.3 * g, atol=1e-6), name
+    from torch.func import functional_call
+
+    assert (functional_call(net, adapted, (positives,)) > z).all()  # the positives' scores rise
+
+
+def blobs(rows: np.ndarray, cols: np.ndarray, colours, size: int = 16) -> np.ndarray:
+    """Images [N,size,size,3] with a 3x3 blob of each colour at (rows[:,k], cols[:,k]) on grey."""
+    img = np.full((len(rows), size, size, 3), 90, np.uint8)
+    for n in range(len(rows)):
+        for k, colour in enumerate(colours):
+            r, c = rows[n, k], cols[n, k]
+            img[n, r - 1:r + 2, c - 1:c + 2] = colour
+    return img
+
+
+def toy_examples(n_pairs: int, per_pair: int, seed: int) -> GoalExamples:
+    """Pairs of coloured blobs; relation 0: the first left of the second, 1: right of (others unlabelled)."""
+    rng = np.random.default_rng(seed)
+    images, pairs, labels = [], [], []
+    for p in range(n_pairs):
+        colours = rng.integers(0, 256, (2, 3))
+        rows, cols = rng.integers(2, 14, (per_pair, 2)), rng.integers(2, 14, (per_pair, 2))
+        images.append(blobs(rows, cols, colours))
+        lab = np.full((per_pair, len(RELATIONS)), -1, np.int8)
+        d = cols[:, 0] - cols[:, 1]
+        lab[:, 0] = np.where(d <= -3, 1, np.where(d >= 1, 0, -1))
+        lab[:, 1] = np.where(d >= 3, 1, np.where(d <= -1, 0, -1))
+        labels.append(lab)
+        pairs.append(np.full(per_pair, p))
+    n = n_pairs * per_pair
+    return GoalExamples(np.concatenate(images), np.concatenate(pairs), np.zeros((n_pairs, 2), np.int32),
+                        np.zeros((n, 2, 3)), np.zeros(n, bool), np.concatenate(labels), "toy")
+
+
+def few_shot_accuracy(net, examples, cfg, seed=1, n=24) -> float:
+    sampler = TaskSampler(examples, cfg, np.arange(len(examples.pair_list)))
+    support, query, labels = sampler.sample(np.random.default_rng(seed), n, "cpu")
+    return float(caml_loss(net, support, query, labels, first_order=True)[1])
+
+
+def test_meta_training_on_a_toy_two_relation_problem_raises_held_out_few_shot_accuracy():
+    torch.manual_seed(0)
+    cfg = ClassifierConfig(height=16, width=16, channels=(8, 8, 8), hidden=(16,), k=5, query=5, inner_lr=0.05)
+    train, held_out = toy_examples(12, 60, seed=0), toy_examples(6, 60, seed=1)
+    net = GoalClassifier(cfg)
+    before = few_shot_accuracy(net, held_out, cfg)
+    sampler = TaskSampler(train, cfg, np.arange(12))
+    opt = torch.optim.Adam(net.parameters(), lr=3e-3)
+    rng = np.random.default_rng(0)
+    for _ in range(300):
+        loss, _ = caml_loss(net, *sampler.sample(rng, 4, "cpu"))
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    after = few_shot_accuracy(net, held_out, cfg)
+    assert before < 0.65 and after > 0.72 and after > before + 0.15, (before, after)  # measured 0.50 -> 0.80
+    # the adapted classifier a user gets from 5 goal images scores that task's positives above its negatives
+    pos, neg = held_out.task_indices(0, 0)
+    scorer = adapt(net, held_out.images[pos[:5]])
+    x = lambda idx: torch.as_tensor(held_out.images[idx]).permute(0, 3, 1, 2).float() / 255
+    assert scorer.prob(x(pos[5:])).mean() > scorer.prob(x(neg)).mean() + 0.2
+
+
+def test_the_baselines_score_their_goal_examples_as_success():
+    examples = toy_examples(1, 80, seed=3)
+    pos, neg = examples.task_indices(0, 0)
+    goals = examples.images[pos[:5]]
+    x = lambda idx: torch.as_tensor(examples.images[idx]).permute(0, 3, 1, 2).float() / 255
+    distance = DistanceScorer(goals, (16, 16))
+    assert (distance.prob(x(pos[:5])) == 1).all() and distance.threshold > 0
+    assert (distance.cost(x(pos[:5])) == 0).all() and (distance.cost(x(neg)) > 0).all()
+    with pytest.raises(ConfigError, match="at least two goal examples"):
+        DistanceScorer(goals[:1], (16, 16))
+    cfg = ClassifierConfig(height=16, width=16, channels=(8, 8, 8), hidden=(16,))
+    scratch = train_from_scratch(cfg, goals, examples.images[neg[:20]])  # fits its own training images
+    assert scratch.prob(x(pos[:5])).mean() > scratch.prob(x(neg[:20])).mean() + 0.3
+
+
+def test_a_planning_cost_scores_the_last_predicted_frame():
+    class Scorer(DistanceScorer):
+        def __init__(self):
+            self.size = (4, 4)
+
+        def cost(self, images):
+            return images.mean((-3, -2, -1))
+
+    class Pred:
+        images = torch.zeros(3, 5, 3, 4, 4)
+
+    Pred.images[1, -1] = 1.0
+    Pred.images[2, 0] = 1.0  # only the last frame counts
+    assert PredictedFrameCost(Scorer())(Pred).tolist() == [0.0, 1.0, 0.0]
+
+
+def test_relations_are_labelled_from_poses_with_an_ambiguous_margin():
+    def poses(dx, dy):
+        return np.array([[[dx, dy, 0.0], [0.0, 0.0, 0.0]]])
+
+    left, right, behind, front, near, far = range(6)
+    lab = relation_labels(poses(-0.12, 0.0))[0]
+    assert lab[left] == 1 and lab[right] == 0 and lab[behind] == 0 and lab[near] == 1 and lab[far] == 0
+    assert relation_labels(poses(-0.15, 0.0))[0][near] == -1  # between near's 13 and not-near's 17 cm
+    assert relation_labels(poses(0.0, 0.25))[0][[behind, far, left]].tolist() == [1, 1, 0]
+    assert relation_labels(poses(0.0, -0.10))[0][[front, near]].tolist() == [1, 1]
+    assert relation_labels(poses(-0.1, 0.1))[0][left] == -1  # 45 degrees off: neither
+    assert relation_labels(poses(-0.04, 0.0))[0][left] == 0  # too close to be "left of"
+
+
+def test_training_and_evaluation_objects_differ_in_shape_and_colour():
+    import colorsys
+
+    train, held = object_catalogue("train"), object_catalogue("eval")
+    assert max(o.parts[0].half[0] for o in train) < min(o.parts[0].half[0] for o in held)
+    hue = lambda o: colorsys.rgb_to_hsv(*o.rgba[:3])[0]
+    assert max(hue(o) for o in train) < 0.5 <= min(hue(o) for o in held)
+
+
+def test_goal_examples_from_the_simulator_round_trip_and_bad_files_fail_clearly(tmp_path):
+    from vismpc.methods.classifier.goals import make_goal_examples
+
+    ex = make_goal_examples("eval", 2, 12, size=32, progress=False)
+    assert ex.images.shape[1:] == (32, 32, 3) and len(ex.images) >= 20 and ex.labels.shape[1] == len(RELATIONS)
+    assert np.array_equal(ex.labels, relation_labels(ex.poses)) and 0 < ex.distractors.mean() < 1
+    again = GoalExamples.load(ex.save(tmp_path / "g.npz"))
+    assert np.array_equal(again.images, ex.images) and again.split == "eval"
+    (tmp_path / "bad.npz").write_bytes(b"not a zip")
+    with pytest.raises(DatasetError, match="not a readable goal-example file"):
+        GoalExamples.load(tmp_path / "bad.npz")
+    with pytest.raises(DatasetError, match="no goal-example file"):
+        GoalExamples.load(tmp_path / "missing.npz")
+    np.savez(tmp_path / "other.npz", images=np.zeros((2, 4, 4, 3), np.uint8))
+    with pytest.raises(DatasetError, match="missing"):
+        GoalExamples.load(tmp_path / "other.npz")
