@@ -178,3 +178,54 @@ def test_goal_examples_from_the_simulator_round_trip_and_bad_files_fail_clearly(
     np.savez(tmp_path / "other.npz", images=np.zeros((2, 4, 4, 3), np.uint8))
     with pytest.raises(DatasetError, match="missing"):
         GoalExamples.load(tmp_path / "other.npz")
+
+
+def test_a_goal_sequence_moves_to_the_next_task_when_its_scorer_says_done():
+    from vismpc.control import StepEvent, StepRecord
+    from vismpc.methods.classifier.sequence import GoalSequence, GoalSequenceCost
+
+    class Bright(DistanceScorer):  # success: the image is brighter (task 0) / darker (task 1) than `level`
+        def __init__(self, level, brighter):
+            self.size, self.level, self.brighter = (4, 4), level, brighter
+
+        def prob(self, images):
+            m = images.mean((-3, -2, -1))
+            return ((m > self.level) if self.brighter else (m < self.level)).float()
+
+        def cost(self, images):
+            return -self.prob(images)
+
+    seq = GoalSequence([Bright(0.5, True), Bright(0.2, False)], "top")
+    obs = lambda v: {"rgb": {"top": np.full((8, 8, 3), v, np.uint8)}}
+    seq.on_reset(obs(0), {}, None)
+    for i, v in enumerate([10, 200, 200, 20, 20]):
+        seq.on_step(StepEvent(i, StepRecord(np.zeros(2)), obs(v)))
+        if i == 1:
+            assert seq.goal(2) == 1 and not seq.wants_stop()
+    assert seq.done_at == [2, 4] and seq.wants_stop() and seq.goal(9) == 1
+    single = GoalSequence([Bright(0.5, True)], "top")
+    single.on_step(StepEvent(0, StepRecord(np.zeros(2)), obs(200)))
+    assert single.done_at == [1] and not single.wants_stop()  # one task: the budget runs out, nothing follows
+
+    class Pred:
+        images = torch.stack([torch.zeros(2, 3, 4, 4), torch.ones(2, 3, 4, 4)])  # [B=2,H=2,3,4,4]
+
+    cost = GoalSequenceCost([Bright(0.5, True), Bright(0.2, False)])
+    assert cost(Pred, 0).tolist() == [-0.0, -1.0] and cost(Pred, 1).tolist() == [-1.0, -0.0]
+
+
+def test_planning_towards_goal_images_runs_the_video_model_with_the_scorers_cost(tmp_path):
+    from vismpc.api import SHIPPED_VIDEO, goal_scorer, plan_with_goal_images, random_scene_images
+    from vismpc.evaluate.video_push import PlanSettings
+
+    goals = random_scene_images(3, seed=4)
+    scorers = [goal_scorer("distance", goals), goal_scorer("distance", goals[::-1])]
+    settings = PlanSettings(population=8, elites=2, iterations=1, blocks=2, repeat=2, plans=3)
+    r = plan_with_goal_images(SHIPPED_VIDEO, scorers, tmp_path / "g.gif", seed=3, settings=settings, device="cpu")
+    steps = len(r["episode"].steps)
+    assert 1 <= steps <= 6 and len(r["probs"]) == steps and len(r["done_at"]) == 2
+    assert (tmp_path / "g.gif").stat().st_size > 1000
+    with pytest.raises(ConfigError, match="unknown goal scorer"):
+        goal_scorer("telepathy", goals)
+    with pytest.raises(ConfigError, match="needs a classifier checkpoint"):
+        goal_scorer("caml", goals)

@@ -126,6 +126,83 @@ def video_recorder(path: str | Path, world, task, env):
     return RerunRecorder(path, record_views(world, task.goals), truth, app_id="vismpc-plan")
 
 
+GOAL_SCORERS = ("caml", "scratch", "distance")
+
+
+def goal_scorer(kind: str, goal_images: np.ndarray, classifier: str | Path | None = None, negatives=None,
+                size: tuple[int, int] = (32, 32), device: str = "cpu", seed: int = 0):
+    """A `GoalScorer` from K goal images (uint8 `[K,h,w,3]`): 'caml' (the meta-learned classifier
+    `classifier` adapted to them, VF §5.4.2), 'scratch' (the same network trained from a random
+    start on them plus `negatives`, random scene images) or 'distance' (pixel distance, §8.3's
+    baseline)."""
+    from vismpc.methods.classifier.model import DistanceScorer, adapt, load_classifier
+    from vismpc.methods.classifier.model import train_from_scratch as scratch
+
+    if kind not in GOAL_SCORERS:
+        raise ConfigError(f"unknown goal scorer {kind!r}: {', '.join(GOAL_SCORERS)}")
+    if kind == "distance":
+        return DistanceScorer(goal_images, size, device)
+    if classifier is None:
+        raise ConfigError(f"goal scorer {kind!r} needs a classifier checkpoint (`vismpc train classifier`)")
+    net = load_classifier(classifier, device)
+    if kind == "caml":
+        return adapt(net, goal_images, device)
+    if negatives is None or len(negatives) == 0:
+        raise ConfigError("the from-scratch classifier needs negative images (random scenes)")
+    return scratch(net.config, goal_images, negatives, seed=seed, device=device)
+
+
+def random_scene_images(n: int, seed: int = 0) -> np.ndarray:
+    """Camera images `[n,h,w,3]` of `n` random benchmark scenes (the from-scratch baseline's negatives)."""
+    from vismpc.evaluate.video_push import make_benchmark_env
+
+    env = make_benchmark_env()
+    try:
+        return np.stack([env.reset(seed=seed * 100_000 + i)[0]["rgb"][env.camera_names[0]] for i in range(n)])
+    finally:
+        env.close()
+
+
+def plan_with_goal_images(checkpoint: str | Path, scorers, out_gif: str | Path | None = None, seed: int = 0,
+                          settings=None, device: str = "auto", env=None, state=None, hooks=()) -> dict:
+    """Visual Foresight towards goals given by example images (§5.4, §8.3.1): CEM through the
+    DNA/SNA `checkpoint` with the cost of `scorers` (`goal_scorer`s, one per task, done one after
+    another: MPC on a task until its scorer says the real image shows success) for at most
+    `settings.plans` MPC steps in all. The scene: `env` (default: the video benchmark's) at
+    `state` (an EnvState) or else reset with `seed`. Returns the step at which each task was done
+    (None: not reached), the per-step success probabilities, the episode record and the GIF path
+    (the camera image at every real step)."""
+    from vismpc.actions import ActionSpec
+    from vismpc.control import FrameRecorder, run_episode
+    from vismpc.envs.wrappers import ResetToState
+    from vismpc.evaluate.video_push import QUICK, load_world, make_benchmark_env, make_controller
+    from vismpc.methods.classifier.sequence import GoalSequence, GoalSequenceCost
+
+    settings = settings or QUICK
+    own = env is None
+    env = make_benchmark_env() if own else env
+    try:
+        world = load_world(checkpoint, settings, device)
+        world.set_designated(np.zeros((0, 2)))  # no designated pixels: the cost reads the predicted images only
+        camera = world.config.camera
+        controller = make_controller(world, settings, (), ActionSpec.from_space(env.action_space), world.device,
+                                     cost=GoalSequenceCost(list(scorers)))
+        sequence = GoalSequence(scorers, camera)
+        frames = FrameRecorder(lambda obs: np.asarray(obs["rgb"][camera]))
+        plans = 10 if settings.plans is None else settings.plans
+        episode = run_episode(ResetToState(env), controller, None, plans * settings.repeat, repeat=settings.repeat,
+                              hooks=[sequence, frames, *hooks], seed=seed,
+                              options=None if state is None else {"state": state}, goal_fn=sequence.goal)
+    finally:
+        if own:
+            env.close()
+    out = {"done_at": sequence.done_at, "probs": sequence.probs, "episode": episode,
+           "plan_time_s": float(np.mean(episode.plan_times_s))}
+    if out_gif is not None:
+        out["gif"] = str(write_gif(out_gif, upscale(np.stack(frames.frames), 3), fps=4))
+    return out
+
+
 def show_scene(out_png: str | Path, seed: int = 0, env=None) -> dict:
     """Writes the first camera image of the video benchmark's scene of `seed` (or of `env`, a
     `PixelEnv`, after `reset(seed)`) with a (row, col) grid, for picking the pixels to give `vismpc

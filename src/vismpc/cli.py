@@ -364,6 +364,15 @@ def plan(
     show: Annotated[bool, typer.Option(help="Only write the first camera image of the scene (--seed) with a "
                                             "(row, col) grid to pick pixels from, as --out with .png, and exit.")
                     ] = False,
+    goal_images: Annotated[list[Path] | None, typer.Option(help="A folder of ~5 PNG/JPEG images of the camera "
+                                                               "showing success (VF §5.4): plan with the goal "
+                                                               "classifier instead of pixels; repeat for tasks done "
+                                                               "one after another.")] = None,
+    classifier: Annotated[Path, typer.Option(help="Goal classifier checkpoint (`vismpc train classifier`).")] = Path(
+        "runs/goals/classifier"),
+    goal_scorer: Annotated[str, typer.Option(help="With --goal-images: caml (the meta-learned classifier, "
+                                                  "adapted), scratch (trained from scratch on them) or distance "
+                                                  "(pixel distance).")] = "caml",
     record: RecordOption = None,
     device: DeviceOption = "auto",
 ) -> None:
@@ -393,6 +402,9 @@ def plan(
                    f"--goal-pixel as row,col in it)")
         return
     settings = replace(QUICK, plans=plans)
+    if goal_images:
+        _plan_with_goal_images(model, goal_images, classifier, goal_scorer, out, seed, settings, device)
+        return
     if spec is not None:
         if start_pixel is None or goal_pixel is None or tracker != "propagation" or goal_image is not None:
             raise ConfigError("an external env needs --start-pixel and --goal-pixel (row,col in its camera image) "
@@ -419,6 +431,36 @@ def plan(
                f"({1000 * r['plan_time_s']:.0f} ms per plan)\nwrote {r['gif']}")
     if record is not None:
         typer.echo(f"wrote {record} (open it with `rerun {record}`)")
+
+
+def _read_goal_folder(folder: Path):
+    """The images of a --goal-images folder as uint8 [K,h,w,3] (sorted by name), or a one-line error."""
+    import numpy as np
+
+    if not folder.is_dir():
+        raise typer.BadParameter(f"{folder}: no such folder", param_hint="--goal-images")
+    files = sorted(p for p in folder.iterdir() if p.suffix.lower() in (".png", ".jpg", ".jpeg"))
+    if not files:
+        raise typer.BadParameter(f"{folder}: no PNG or JPEG images", param_hint="--goal-images")
+    images = [_read_rgb(p, "--goal-images") for p in files]
+    if len({im.shape for im in images}) > 1:
+        raise typer.BadParameter(f"{folder}: the goal images differ in size", param_hint="--goal-images")
+    return np.stack(images)
+
+
+def _plan_with_goal_images(model, folders, classifier, kind, out, seed, settings, device) -> None:
+    from vismpc.api import GOAL_SCORERS, goal_scorer, plan_with_goal_images, random_scene_images
+
+    if kind not in GOAL_SCORERS:
+        raise typer.BadParameter(f"unknown goal scorer {kind!r}: {', '.join(GOAL_SCORERS)}", param_hint="--goal-scorer")
+    sets = [_read_goal_folder(f) for f in folders]
+    negatives = random_scene_images(20, seed + 1) if kind == "scratch" else None
+    scorers = [goal_scorer(kind, images, classifier, negatives) for images in sets]
+    r = plan_with_goal_images(model, scorers, out, seed, settings, device)
+    for k, (folder, step) in enumerate(zip(folders, r["done_at"], strict=True)):
+        status = f"done at real step {step}" if step is not None else "not reached"
+        typer.echo(f"task {k + 1} ({folder}): {status}")
+    typer.echo(f"{len(r['episode'].steps)} real steps ({1000 * r['plan_time_s']:.0f} ms per plan)\nwrote {r['gif']}")
 
 
 def _check_record(record: Path | None) -> None:

@@ -254,21 +254,23 @@ def load_world(checkpoint: str | Path, settings: PlanSettings, device: str = "cp
 
 
 def make_controller(world: VideoWorldModel, settings: PlanSettings, weights, spec: ActionSpec,
-                    device="cpu") -> MPCController:
-    """CEM over `blocks` actions within the action bounds `spec` (the env's), with the §6 warm start."""
+                    device="cpu", cost=None) -> MPCController:
+    """CEM over `blocks` actions within the action bounds `spec` (the env's), with the §6 warm start;
+    the cost is the designated pixels' (`settings.cost`, `weights`) unless `cost` is given (e.g. a
+    goal classifier's)."""
     if settings.planner == "random":  # one uniform sample per plan: random actions
         from vismpc.planning import RandomShootingConfig, RandomShootingPlanner
 
         planner = RandomShootingPlanner(spec, RandomShootingConfig(horizon=settings.blocks, samples=1), device=device,
                                         seed=settings.seed)
-        return MPCController(world, PixelDistanceCost(weights=list(weights)), planner, context=world.config.context,
-                             warm_start=False)
+        return MPCController(world, cost or PixelDistanceCost(weights=list(weights)), planner,
+                             context=world.config.context, warm_start=False)
     if settings.planner != "cem":
         raise ConfigError(f"unknown planner {settings.planner!r}: cem or random")
     cfg = CEMConfig(horizon=settings.blocks, population=settings.population, elites=settings.elites,
                     iterations=settings.iterations)
     planner = CEMPlanner(spec, cfg, device=device, seed=settings.seed)
-    cost = PixelDistanceCost(weights=list(weights), kind=settings.cost)
+    cost = cost or PixelDistanceCost(weights=list(weights), kind=settings.cost)
     return MPCController(world, cost, planner, context=world.config.context, warm_start=True)
 
 

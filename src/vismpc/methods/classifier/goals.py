@@ -116,11 +116,16 @@ def random_placement(env, objects, rng: np.random.Generator, spread: float = 0.1
     return None
 
 
-def pair_poses(env) -> np.ndarray:
-    """x, y, yaw `[2,3]` of objects 0 and 1 now."""
-    poses = env.object_poses()[:2]
+def planar_poses(object_pose: np.ndarray) -> np.ndarray:
+    """x, y, yaw `[O,3]` of object poses `[O,7]` (position, quaternion w x y z)."""
+    poses = np.asarray(object_pose)
     w, x, y, z = poses[:, 3:7].T
     return np.stack([poses[:, 0], poses[:, 1], np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))], 1)
+
+
+def pair_poses(env) -> np.ndarray:
+    """x, y, yaw `[2,3]` of objects 0 and 1 now."""
+    return planar_poses(env.object_poses()[:2])
 
 
 @dataclass

@@ -138,7 +138,7 @@ def to_input(images, size: tuple[int, int], device="cpu") -> Tensor:
     """uint8 `[N,h,w,3]` -> float `[N,3,H,W]` in [0,1] at the classifier's size (area averaging)."""
     from vismpc.methods.video.model import resize_images
 
-    x = resize_images(torch.as_tensor(np.asarray(images)), *size).float() / 255.0
+    x = resize_images(torch.as_tensor(np.ascontiguousarray(images)), *size).float() / 255.0
     return x.to(device)
 
 

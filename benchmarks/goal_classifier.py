@@ -1,0 +1,154 @@
+"""Goals from a few example images (Visual Foresight §5.4, §8.3): the meta-learned few-shot goal
+classifier against a classifier trained from scratch and a pixel-distance metric.
+
+1. Goal examples (`vismpc dataset goals`): 40 training pairs of training objects, and 10 pairs of
+   novel objects (shapes and colours held out) for evaluation, 150 random placements each.
+2. CAML meta-training (`vismpc train classifier`, the `cpu` preset: 2000 meta-batches of 8 tasks).
+3. Few-shot accuracy on every held-out task (pair x relation) with enough examples: adapted from
+   K = 5 positives, tested on 10 other positives and 10 negatives.
+4. MPC with CEM through the shipped SNA, the cost from each method, over `--tasks` tasks (full: 20
+   = the 10 novel pairs x 2) in the three settings (plain, distractors, sequential); success from
+   the simulator's poses. Episodes run on Ray workers and are cached one JSON line each
+   (results/goal_classifier.jobs.jsonl), so a stopped run resumes.
+
+    .venv/bin/python benchmarks/goal_classifier.py [--mode quick|full] [--workers 2]
+
+Writes results/goal_classifier.{json,md} and docs/goal_classifier.png (K goal images of a task).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+from vismpc.evaluate.goal_tasks import METHODS, SETTINGS, GoalTaskRunner, few_shot_accuracy, mpc_task
+from vismpc.evaluate.report import write_report
+from vismpc.evaluate.video_push import QUICK
+from vismpc.methods.classifier.goals import RELATIONS, GoalExamples, make_goal_examples
+from vismpc.parallel import parallel_imap
+
+ROOT = Path(__file__).resolve().parents[1]
+MODES = {"quick": {"tasks": 6, "plans": 8}, "full": {"tasks": 20, "plans": 10}}
+
+
+def ensure_examples(path: Path, split: str, pairs: int, scenes: int) -> GoalExamples:
+    if not path.is_file():
+        make_goal_examples(split, pairs, scenes).save(path)
+    return GoalExamples.load(path)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--mode", choices=MODES, default="quick")
+    parser.add_argument("--sna", default=str(ROOT / "assets" / "demo" / "sna-angled"))
+    parser.add_argument("--data", type=Path, default=ROOT / "runs" / "goals")
+    parser.add_argument("--classifier", type=Path, default=None, help="default: <data>/classifier")
+    parser.add_argument("--tasks", type=int, default=None)
+    parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--skip-mpc", action="store_true", help="only the few-shot accuracy")
+    parser.add_argument("--out", type=Path, default=ROOT / "results" / "goal_classifier")
+    args = parser.parse_args()
+    start = time.time()
+    mode = MODES[args.mode]
+    n_tasks = args.tasks or mode["tasks"]
+    train_path, eval_path = args.data / "train.npz", args.data / "eval.npz"
+    ensure_examples(train_path, "train", 40, 150)
+    evaluation = ensure_examples(eval_path, "eval", 10, 150)
+    classifier = args.classifier or args.data / "classifier"
+    if not (classifier / "model.safetensors").is_file():
+        from vismpc.api import train_method
+
+        train_method("classifier", train_path, classifier)
+    meta = json.loads((classifier / "meta.json").read_text())
+    accuracy = few_shot_accuracy(evaluation, classifier, seed=args.seed)
+    report = {"mode": args.mode, "seed": args.seed, "k": 5, "few_shot_accuracy": accuracy,
+              "classifier": {"path": str(classifier), "training": meta.get("training", {}).get("summary"),
+                             "metrics": meta.get("metrics")},
+              "machine": f"{os.cpu_count()}-core CPU", "mpc": {}}
+    if not args.skip_mpc:
+        settings = replace(QUICK, plans=mode["plans"])
+        cache_path = args.out.with_suffix(".jobs.jsonl")
+        cache = {}
+        if cache_path.is_file():
+            for line in cache_path.read_text().splitlines():
+                try:
+                    row = json.loads(line)
+                    cache[row["key"]] = row["result"]
+                except (json.JSONDecodeError, KeyError):
+                    pass  # a torn last line
+        key = lambda job: f"{args.mode}/{job[0]}/{job[1]}/{job[2]}/seed{job[3]}"
+        jobs = [(s, m, i, args.seed) for s in SETTINGS for m in METHODS for i in range(n_tasks)]
+        todo = [j for j in jobs if key(j) not in cache]
+        make = lambda: GoalTaskRunner(str(eval_path), args.sna, str(classifier), settings)
+        it = parallel_imap(make, todo, args.workers, progress="goal-classifier episodes")
+        try:
+            for job, result in zip(todo, it, strict=True):
+                cache[key(job)] = result
+                with cache_path.open("a") as f:
+                    f.write(json.dumps({"key": key(job), "result": result}) + "\n")
+                    f.flush()
+                    os.fsync(f.fileno())
+        finally:
+            it.close()
+        for s in SETTINGS:
+            report["mpc"][s] = {}
+            for m in METHODS:
+                rows = [cache[key((s, m, i, args.seed))] for i in range(n_tasks)]
+                report["mpc"][s][m] = {"success": float(np.mean([r["success"] for r in rows])), "tasks": len(rows),
+                                       "scorer_said_done": float(np.mean([r["scorer_done_at"][-1] is not None
+                                                                          for r in rows]))}
+        report["tasks"] = [vars(mpc_task(i, "sequential", len(evaluation.pair_list))) for i in range(n_tasks)]
+        beats = all(report["mpc"][s]["caml"]["success"] > max(report["mpc"][s][m]["success"] for m in METHODS[1:])
+                    for s in SETTINGS)
+        report["claim"] = {"text": "the meta-learned classifier beats both baselines in every setting",
+                           "holds": bool(beats)}
+    report["wall_s"] = round(time.time() - start, 1)
+    write_report(args.out, report, markdown(report))
+    draw_goal_images(evaluation, ROOT / "docs" / "goal_classifier.png")
+
+
+def markdown(report: dict) -> str:
+    acc = report["few_shot_accuracy"]
+    lines = [f"# Few-shot goal classifier (VF §5.4, §8.3), {report['mode']} mode", "",
+             f"K = {report['k']} positives per task; {acc['tasks']} held-out tasks of novel objects "
+             "(shape and colour held out); query: 10 positives + 10 negatives each.", "",
+             "| method | few-shot accuracy | " + " | ".join(f"MPC success, {s}" for s in report["mpc"]) + " |",
+             "| --- | --- | " + " | ".join("---" for _ in report["mpc"]) + " |"]
+    for m in METHODS:
+        cells = [f"{report['mpc'][s][m]['success']:.2f}" for s in report["mpc"]]
+        lines.append(f"| {m} | {acc[m]:.3f} | " + " | ".join(cells) + " |")
+    lines += ["", "Per relation (few-shot accuracy): " + "; ".join(
+        f"{r}: " + ", ".join(f"{m} {v:.2f}" for m, v in row.items()) for r, row in acc["per_relation"].items())]
+    if "claim" in report:
+        lines += ["", f"Claim ({report['claim']['text']}): **{'holds' if report['claim']['holds'] else 'fails'}**."]
+    lines += ["", f"Wall time {report['wall_s']} s on {report['machine']}; rerun with "
+              f"`.venv/bin/python benchmarks/goal_classifier.py --mode {report['mode']}`."]
+    return "\n".join(lines) + "\n"
+
+
+def draw_goal_images(examples: GoalExamples, path: Path, k: int = 5) -> None:
+    """The K goal images of the first held-out task of each directional relation, one row each."""
+    import imageio.v3 as iio
+
+    from vismpc.viz import upscale
+
+    rows = []
+    for r in range(4):
+        pos, _ = examples.task_indices(0, r)
+        if len(pos) >= k:
+            rows.append(np.concatenate(list(examples.images[pos[:k]]), 1))
+    if rows:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        iio.imwrite(path, upscale(np.concatenate(rows, 0), 2))
+        print(f"wrote {path} (rows: {', '.join(RELATIONS[:len(rows)])} of held-out pair 0)")
+
+
+if __name__ == "__main__":
+    main()

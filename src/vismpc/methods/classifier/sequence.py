@@ -1,0 +1,69 @@
+"""Planning towards goals given as example images (Visual Foresight §5.4.2, §8.3.1): the cost of a
+video model's predictions under a goal scorer, and the sequential setting — MPC on task one until
+its classifier says the real image shows success, then task two, and so on.
+
+`GoalSequence` is a runner hook: after every real step it scores the camera image with the
+current task's scorer and moves to the next task when the success probability reaches
+`threshold`; with two or more tasks the episode stops once every task is done (a single task runs
+the whole budget: nothing comes after it). Its `goal(t)` is the runner's `goal_fn`,
+so the plan made after t real steps is for the task current then; `GoalSequenceCost` scores the
+last predicted frame of each candidate with that task's scorer (cost = -probability, or the
+distance baseline's distance).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from torch import Tensor
+
+from vismpc.control import Hook, StepEvent
+from vismpc.methods.classifier.model import GoalScorer, to_input
+
+
+@dataclass
+class GoalSequenceCost:
+    """`(pred, goal) -> [B]`: `scorers[goal].cost` of the last predicted frame `pred.images[:, -1]`."""
+
+    scorers: Sequence[GoalScorer]
+
+    def __call__(self, pred, goal) -> Tensor:
+        return self.scorers[int(goal)].cost(pred.images[:, -1].float())
+
+
+class GoalSequence(Hook):
+    """Tracks which task is current: task k is done at the first real step whose camera image
+    `scorers[k]` scores at least `threshold` (the real images of `camera`, scored at the scorer's
+    size). `done_at[k]` is that step (None: not reached); `probs` every step's probability of the
+    task current then."""
+
+    def __init__(self, scorers: Sequence[GoalScorer], camera: str, threshold: float = 0.5) -> None:
+        self.scorers, self.camera, self.threshold = list(scorers), camera, threshold
+        self.reset()
+
+    def reset(self) -> None:
+        self.current, self.done_at, self.probs = 0, [None] * len(self.scorers), []
+
+    def goal(self, t: int) -> int:
+        return min(self.current, len(self.scorers) - 1)
+
+    def _score(self, obs, step: int) -> None:
+        if self.current >= len(self.scorers):
+            return
+        scorer = self.scorers[self.current]
+        p = float(scorer.prob(to_input(np.asarray(obs["rgb"][self.camera])[None], scorer.size))[0])
+        self.probs.append(p)
+        if p >= self.threshold:
+            self.done_at[self.current] = step
+            self.current += 1
+
+    def on_reset(self, obs, info, goal) -> None:
+        self.reset()
+
+    def on_step(self, event: StepEvent) -> None:
+        self._score(event.obs, event.index + 1)
+
+    def wants_stop(self) -> bool:
+        return len(self.scorers) > 1 and self.current >= len(self.scorers)
