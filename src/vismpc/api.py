@@ -256,7 +256,8 @@ def plan_in_env(checkpoint: str | Path, env, designated, goals, out_gif: str | P
     if pixel is None:
         raise ConfigError("plan_in_env needs an env with image observations in vismpc's schema: wrap it in "
                           "vismpc.envs.adapters.PixelEnv")
-    env.reset(seed=seed)  # the sizes of its images
+    if pixel.sizes is None:
+        env.reset(seed=seed)  # the sizes of its images come from its first observation
     world = load_world(checkpoint, settings, device)
     camera = world.config.camera
     if camera not in pixel.sizes:

@@ -58,26 +58,29 @@ def parse_proprio(text: str | None) -> tuple[str | None, slice | None]:
     return key, sl
 
 
-def flat_action_space(space: gym.Space) -> gym.spaces.Box:
-    """The flat Box vismpc plans in for `space` (Box, Discrete or a Tuple of them; `ActionSpec.from_space`)."""
-    spec = ActionSpec.from_space(space)
+def flat_action_space(spec: ActionSpec) -> gym.spaces.Box:
+    """The flat Box vismpc plans in for an action spec (`ActionSpec.from_space` of the env's space)."""
     return gym.spaces.Box(spec.low().numpy(), spec.high().numpy(), dtype=np.float32)
 
 
-def unflatten_action(space: gym.Space, flat: np.ndarray):
-    """A flat action `[A]` in the structure `space.step` takes (Discrete: an int; Tuple: a tuple)."""
+def part_sizes(space: gym.Space) -> tuple[int, ...]:
+    """Flat sizes of a Tuple space's parts (a Box or Discrete space: its own size), for `unflatten_action`."""
+    parts = space.spaces if isinstance(space, gym.spaces.Tuple) else (space,)
+    return tuple(ActionSpec.from_space(p).size for p in parts)
+
+
+def unflatten_action(space: gym.Space, flat: np.ndarray, sizes: tuple[int, ...] | None = None):
+    """A flat action `[A]` in the structure `space.step` takes (Discrete: an int; Tuple: a tuple);
+    `sizes`: `part_sizes(space)`, computed once by a caller that steps often."""
     flat = np.asarray(flat, dtype=np.float64).reshape(-1)
     if isinstance(space, gym.spaces.Box):
         return flat.reshape(space.shape).astype(space.dtype)
     if isinstance(space, gym.spaces.Discrete):
         return int(np.clip(np.rint(flat[0]), space.start, space.start + space.n - 1))
     if isinstance(space, gym.spaces.Tuple):
-        out, i = [], 0
-        for part in space.spaces:
-            n = ActionSpec.from_space(part).size
-            out.append(unflatten_action(part, flat[i:i + n]))
-            i += n
-        return tuple(out)
+        bounds = np.cumsum((0, *(sizes or part_sizes(space))))
+        return tuple(unflatten_action(part, flat[a:b]) for part, a, b in zip(space.spaces, bounds[:-1], bounds[1:],
+                                                                              strict=True))
     raise ConfigError(f"cannot act in a {type(space).__name__} action space; use Box, Discrete or a Tuple of them")
 
 
@@ -129,7 +132,8 @@ class PixelEnv(gym.Wrapper):
         self.inner_action_space = env.action_space
         self.spec_actions = ActionSpec.from_space(env.action_space, absolute=absolute_actions)
         self.absolute_actions = absolute_actions
-        self.action_space = flat_action_space(env.action_space)
+        self.action_space = flat_action_space(self.spec_actions)
+        self._part_sizes = part_sizes(env.action_space)
         self._last_action = np.zeros(self.spec_actions.size, np.float32)
         self.sizes: dict[str, tuple[int, int]] | None = None
         self.observation_space = None  # known after the first reset (sizes come from the first observation)
@@ -224,7 +228,8 @@ class PixelEnv(gym.Wrapper):
         flat = np.asarray(action, np.float32).reshape(-1)
         if flat.shape != (self.spec_actions.size,) or not np.isfinite(flat).all():
             raise ConfigError(f"action must be {self.spec_actions.size} finite numbers, got {flat.tolist()}")
-        obs, reward, terminated, truncated, info = self.env.step(unflatten_action(self.inner_action_space, flat))
+        inner = unflatten_action(self.inner_action_space, flat, self._part_sizes)
+        obs, reward, terminated, truncated, info = self.env.step(inner)
         self._last_action = flat
         return self._convert(obs), reward, terminated, truncated, self._info(info)
 
