@@ -112,6 +112,11 @@ def main() -> None:
     report["wall_s"] = round(time.time() - start, 1)
     write_report(args.out, report, markdown(report))
     draw_goal_images(evaluation, ROOT / "docs" / "goal_classifier.png")
+    if not args.skip_mpc:  # the README's GIF: sequential task 0 with the meta-learned classifier
+        gif = ROOT / "docs" / "goal_classifier_run.gif"
+        row = GoalTaskRunner(str(eval_path), args.sna, str(classifier), settings).run(
+            ("sequential", "caml", 0, args.seed), out_gif=gif)
+        print(f"wrote {gif} ({row['relations']}: success {row['success']})")
 
 
 def markdown(report: dict) -> str:

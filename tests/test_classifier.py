@@ -221,7 +221,8 @@ def test_planning_towards_goal_images_runs_the_video_model_with_the_scorers_cost
     goals = random_scene_images(3, seed=4)
     scorers = [goal_scorer("distance", goals), goal_scorer("distance", goals[::-1])]
     settings = PlanSettings(population=8, elites=2, iterations=1, blocks=2, repeat=2, plans=3)
-    r = plan_with_goal_images(SHIPPED_VIDEO, scorers, tmp_path / "g.gif", seed=3, settings=settings, device="cpu")
+    r = plan_with_goal_images(SHIPPED_VIDEO, scorers, tmp_path / "g.gif", seed=3, settings=settings, device="cpu",
+                              goal_images=[goals, goals[::-1]])
     steps = len(r["episode"].steps)
     assert 1 <= steps <= 6 and len(r["probs"]) == steps and len(r["done_at"]) == 2
     assert (tmp_path / "g.gif").stat().st_size > 1000

@@ -164,14 +164,16 @@ def random_scene_images(n: int, seed: int = 0) -> np.ndarray:
 
 
 def plan_with_goal_images(checkpoint: str | Path, scorers, out_gif: str | Path | None = None, seed: int = 0,
-                          settings=None, device: str = "auto", env=None, state=None, hooks=()) -> dict:
+                          settings=None, device: str = "auto", env=None, state=None, hooks=(),
+                          goal_images=None) -> dict:
     """Visual Foresight towards goals given by example images (§5.4, §8.3.1): CEM through the
     DNA/SNA `checkpoint` with the cost of `scorers` (`goal_scorer`s, one per task, done one after
     another: MPC on a task until its scorer says the real image shows success) for at most
     `settings.plans` MPC steps in all. The scene: `env` (default: the video benchmark's) at
     `state` (an EnvState) or else reset with `seed`. Returns the step at which each task was done
     (None: not reached), the per-step success probabilities, the episode record and the GIF path
-    (the camera image at every real step)."""
+    (the camera image at every real step, beside the current task's `goal_images` when given: one
+    uint8 `[K,h,w,3]` array per task)."""
     from vismpc.actions import ActionSpec
     from vismpc.control import FrameRecorder, run_episode
     from vismpc.envs.wrappers import ResetToState
@@ -199,7 +201,16 @@ def plan_with_goal_images(checkpoint: str | Path, scorers, out_gif: str | Path |
     out = {"done_at": sequence.done_at, "probs": sequence.probs, "episode": episode,
            "plan_time_s": float(np.mean(episode.plan_times_s))}
     if out_gif is not None:
-        out["gif"] = str(write_gif(out_gif, upscale(np.stack(frames.frames), 3), fps=4))
+        shots = upscale(np.stack(frames.frames), 3)
+        if goal_images is not None:  # the current task's goal images in a column beside each frame
+            done = [d if d is not None else len(shots) for d in sequence.done_at]
+            columns = [np.concatenate(list(np.asarray(g)[:3]), 0) for g in goal_images]
+            h = shots.shape[1]
+            columns = [upscale(c, max(1, h // c.shape[0])) for c in columns]
+            pad = lambda c: np.pad(c, ((0, max(0, h - c.shape[0])), (4, 0), (0, 0)), constant_values=255)[:h]
+            shots = np.stack([np.concatenate([f, pad(columns[min(sum(t >= d for d in done), len(columns) - 1)])], 1)
+                              for t, f in enumerate(shots)])
+        out["gif"] = str(write_gif(out_gif, shots, fps=4))
     return out
 
 

@@ -110,6 +110,10 @@ class GoalTaskRunner:
         raise RuntimeError(f"no start state for task {task}")
 
     def __call__(self, job: tuple[str, str, int, int]) -> dict:
+        return self.run(job)
+
+    def run(self, job: tuple[str, str, int, int], out_gif: str | Path | None = None) -> dict:
+        """The episode of `job` (setting, method, task index, seed); `out_gif`: also its GIF."""
         from vismpc.api import goal_scorer, plan_with_goal_images
 
         setting, method, index, seed = job
@@ -126,7 +130,8 @@ class GoalTaskRunner:
             negatives = self.examples.images[rng.choice(pool, 20, replace=False)]
         scorers = [goal_scorer(method, g, self.classifier, negatives, seed=seed) for g in goal_sets]
         env, state = self.start_state(task, seed)
-        result = plan_with_goal_images(self.sna, scorers, None, seed, self.settings, self.device, env=env, state=state)
+        result = plan_with_goal_images(self.sna, scorers, out_gif, seed, self.settings, self.device, env=env,
+                                       state=state, goal_images=goal_sets)
         truth = np.stack([relation_labels(planar_poses(np.asarray(s.info["object_pose"])[:2]))
                           for s in result["episode"].steps])  # [T,R] from the simulator
         true_done = [next((t + 1 for t in range(len(truth)) if truth[t, r] == 1), None) for r in task.relations]
