@@ -9,7 +9,7 @@ dynamics checkpoint, `vismpc train gt3d`), the ground-truth 3-D point baseline. 
 workers. Writes results/trajectory_tracking.{json,md} and docs/trajectory_tracking.png (Fig. 7's
 scatter plots: x and y offsets against the yaw offset, coloured by cost = Δpos/3 + Δangle/30).
 
-    .venv/bin/python benchmarks/trajectory_tracking.py [--trials 16] [--workers 2] [--gt3d runs/models/top-down/GT-3D/dynamics]
+    .venv/bin/python benchmarks/trajectory_tracking.py [--trials 16] [--workers 2] [--gt3d GT3D_DYNAMICS_DIR]
 """
 
 from __future__ import annotations
