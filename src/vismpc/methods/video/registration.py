@@ -39,7 +39,8 @@ from torch import Tensor, nn
 
 from vismpc.checkpoint import load_model
 from vismpc.config import Presets, to_dict
-from vismpc.errors import ConfigError, DatasetError
+from vismpc.data.frame_pairs import FramePairs
+from vismpc.errors import ConfigError
 from vismpc.nn.warp import pixel_grid, warp
 from vismpc.ops import to_float_images
 from vismpc.train import Logger, StepContext, TrainConfig, TrainResult, train
@@ -182,51 +183,6 @@ def curriculum_gap(step: int, total: int, config: RegistrationConfig) -> int:
 
 
 # ---- data -------------------------------------------------------------------------------------
-class FramePairs:
-    """Frames of one camera from an episode store (uint8 `[N,3,h,w]`, resized once when R's size is
-    set), split by episode into train and held-out like the video model's data (the last
-    `val_fraction` of episodes); `pairs(rng, n, gap, held_out)` draws (t, t+h) index pairs."""
-
-    def __init__(self, dataset_path: str | Path, config: RegistrationConfig):
-        from vismpc.data.store import EpisodeStore
-        from vismpc.methods.video.model import resize_images, split_episodes
-
-        store = EpisodeStore.open(dataset_path)
-        if config.camera not in store.camera_names:
-            raise DatasetError(f"{dataset_path}: no camera {config.camera!r} (has {', '.join(store.camera_names)})")
-        self.fingerprint = store.fingerprint()
-        self.camera = next(c for c in store.attrs["cameras"] if c["name"] == config.camera)
-        rgb = torch.from_numpy(np.asarray(store.array(f"rgb/{config.camera}")))
-        h, w = (config.height, config.width) if config.height else rgb.shape[1:3]
-        self.size = (int(h), int(w))
-        self.images = resize_images(rgb, *self.size)
-        self.train, self.val = split_episodes(store.episode_ends, config.val_fraction)
-        if not len(self.train[0]) or int((self.train[1] - self.train[0]).max()) < 2:
-            raise DatasetError(f"{dataset_path}: registration needs episodes of at least two frames")
-        self.points = None  # [N,O,2] true projected object points, where the dataset has them
-        if "object_points" in store.specs:
-            from vismpc.envs.cameras import project
-
-            pts = np.asarray(store.array("object_points"), dtype=np.float64).mean(2)
-            pix = project(pts, np.array(self.camera["K"]), np.array(self.camera["world_from_camera"]))[..., :2]
-            scale = np.array([self.size[0] / self.camera["height"], self.size[1] / self.camera["width"]])
-            self.points = (pix + 0.5) * scale - 0.5
-
-    def pairs(self, rng: np.random.Generator, n: int, gap: int, held_out: bool = False) -> np.ndarray:
-        """`[n,2]` frame indices (t, t+h), h uniform in 1..gap (shorter in short episodes)."""
-        starts, ends = self.val if held_out else self.train
-        ep = rng.integers(len(starts), size=n)
-        length = ends[ep] - starts[ep]
-        h = np.minimum(rng.integers(1, gap + 1, size=n), length - 1)
-        t = starts[ep] + (rng.random(n) * (length - h)).astype(np.int64)
-        return np.stack([t, t + h], 1)
-
-    def batch(self, idx: np.ndarray, device) -> tuple[Tensor, Tensor]:
-        """Float images `[B,3,h,w]` of the pairs' first and second frames."""
-        ims = to_float_images(self.images[torch.from_numpy(idx)], device, channels_last=False)
-        return ims[:, 0], ims[:, 1]
-
-
 class RegistrationRecipe:
     """The trainer's recipe for R: curriculum pairs, eq. 11 both ways; selected on held-out photometric loss."""
 
@@ -235,7 +191,7 @@ class RegistrationRecipe:
 
     def __init__(self, dataset_path: str | Path, config: RegistrationConfig, seed: int = 0):
         self.dataset, self.seed = str(dataset_path), seed
-        self.data = FramePairs(dataset_path, config)
+        self.data = FramePairs(dataset_path, config.camera, (config.height, config.width), config.val_fraction)
         self.config = RegistrationConfig(**{**to_dict(config), "height": self.data.size[0],
                                             "width": self.data.size[1]})
         self.fingerprint = self.data.fingerprint
@@ -310,7 +266,7 @@ def checkpoint_registration(path: str | Path, device="cpu", seed: int = 0) -> di
 
     net = load_registration(path, device)
     dataset = json.loads((Path(path) / "config.json").read_text())["dataset"]
-    data = FramePairs(dataset, net.config)
+    data = FramePairs(dataset, net.config.camera, (net.config.height, net.config.width), net.config.val_fraction)
     pairs = data.pairs(np.random.default_rng(seed), net.config.eval_pairs, net.config.max_gap, True)
     return {"checkpoint": str(path), "dataset": dataset, "training": describe_training(net.meta),
             **{k: round(v, 5) for k, v in registration_metrics(net, data, pairs, device).items()}}
