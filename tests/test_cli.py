@@ -134,3 +134,17 @@ def test_plan_show_writes_a_grid_image_and_off_object_pixels_are_found(tmp_path,
     on_object = object_pixels(env)[0]
     assert pixels_off_objects(env, [[0.0, 0.0], on_object]) == [(0.0, 0.0)]  # a corner of the table, an object
     env.close()
+
+
+def test_train_transporter_through_the_shared_trainer(tmp_path, monkeypatch, capsys, small_dataset):
+    import torch
+
+    from vismpc.methods.transporter.model import load_transporter
+
+    code, out, err = run_cli(monkeypatch, capsys, "train", "transporter", "--data", str(small_dataset), "--out",
+                             str(tmp_path / "tr"), "--preset", "small", "--steps", "3", "--set", "model.keypoints=2",
+                             "--set", "model.max_gap=2", "--set", "model.eval_pairs=4", "--device", "cpu")
+    assert code == 0, err
+    net = load_transporter(tmp_path / "tr")
+    kp = net.keypoints(torch.rand(2, 3, 16, 16))
+    assert kp.shape == (2, 2, 2) and (kp >= 0).all() and (kp <= 1).all()

@@ -135,6 +135,12 @@ def _train_classifier(data, out, cfg, inputs, progress, overwrite):
     return train_classifier(data, out, cfg, progress=progress, overwrite=overwrite)
 
 
+def _train_transporter(data, out, cfg, inputs, progress, overwrite):
+    from vismpc.methods.transporter.model import train_transporter
+
+    return train_transporter(data, out, cfg, progress=progress, overwrite=overwrite)
+
+
 def _train_descriptors(data, out, cfg, inputs, progress, overwrite):
     from vismpc.methods.keypoints.descriptors import train_descriptors
 
@@ -190,6 +196,7 @@ def _register_builtin() -> None:
     _DONE["builtin"] = True
     from vismpc.methods.classifier import model as classifier
     from vismpc.methods.keypoints import descriptors, dynamics
+    from vismpc.methods.transporter import model as transporter
     from vismpc.methods.video import model as video
     from vismpc.methods.video import registration
 
@@ -204,6 +211,9 @@ def _register_builtin() -> None:
     register(Method("classifier", "video", "Visual Foresight's few-shot goal classifier (§5.4), meta-learned with "
                     "CAML on goal examples (`vismpc dataset goals`); a cost from ~5 goal images",
                     classifier.PRESETS, "cpu", _train_classifier))
+    register(Method("transporter", "keypoints", "the Transporter keypoint autoencoder (Kulkarni et al.), the keypoint "
+                    "paper's baseline: unsupervised image keypoints from frame pairs", transporter.PRESETS, "cpu",
+                    _train_transporter))
     register(Method("descriptors", "keypoints", "dense correspondence descriptors, self-supervised from two views "
                     "(keypoint paper eqs. 9-14); needed by ds, sds, wds, wsds", descriptors.PRESETS, "small",
                     _train_descriptors))
