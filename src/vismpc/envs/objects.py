@@ -1,7 +1,7 @@
-"""Pushable objects: the sugar box, random L-shapes and small distractors, as MJCF bodies.
+"""Pushable objects: the sugar box, random L-shapes, small distractors and procedural mugs, as MJCF bodies.
 
-An object is a rigid union of boxes (`parts`), plus thin visual-only marker patches that break the
-box's symmetry so that its orientation can be seen. Each object also has 4 fixed `points` on its
+An object is a rigid union of boxes and cylinders (`parts`), plus thin visual-only marker patches
+that break the object's symmetry so that its orientation can be seen. Each object also has 4 fixed `points` on its
 top surface (object frame), used for evaluation and the ground-truth 3-D baseline only.
 """
 
@@ -16,10 +16,15 @@ SUGAR_BOX_HALF = (0.0875, 0.045, 0.0225)  # YCB sugar box, lying flat: 17.5 x 9 
 
 @dataclass(frozen=True)
 class BoxPart:
-    """One box of an object: half extents and centre offset in the object frame (metres)."""
+    """One box of an object: half extents and centre offset in the object frame (metres); with
+    `shape` "cylinder" an upright cylinder of radius half[0] (= half[1]) and half height half[2]."""
 
     half: tuple[float, float, float]
     offset: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    shape: str = "box"
+
+    def mjcf_size(self) -> str:
+        return _fmt((self.half[0], self.half[2])) if self.shape == "cylinder" else _fmt(self.half)
 
 
 @dataclass(frozen=True)
@@ -32,6 +37,14 @@ class ObjectSpec:
     mass: float = 0.3
     friction: float = 0.5
     markers: tuple[tuple[BoxPart, tuple[float, float, float, float]], ...] = field(default_factory=tuple)
+    mass_by_volume: bool = False  # spread `mass` over the parts by volume (mugs); else equally (boxes, L-shapes)
+
+    def part_masses(self) -> list[float]:
+        if not self.mass_by_volume:
+            return [self.mass / len(self.parts)] * len(self.parts)
+        vol = [np.pi * p.half[0] ** 2 * 2 * p.half[2] if p.shape == "cylinder" else 8 * np.prod(p.half)
+               for p in self.parts]
+        return [self.mass * v / sum(vol) for v in vol]
 
     @property
     def height(self) -> float:
@@ -40,13 +53,15 @@ class ObjectSpec:
 
     def points(self) -> np.ndarray:
         """[4,3] fixed points on the top surface (object frame): the footprint corners at 70% for one
-        part, or two points along the long axis of each of the first two parts."""
+        part (a cylinder first part, a mug: at 50%, inside its rim), else two points along the long
+        axis of each of the first two parts."""
         def top(part: BoxPart, x: float, y: float) -> list[float]:
             return [part.offset[0] + x * part.half[0], part.offset[1] + y * part.half[1],
                     part.offset[2] + part.half[2]]
 
-        if len(self.parts) == 1:
-            return np.asarray([top(self.parts[0], sx, sy) for sx, sy in ((.7, .7), (.7, -.7), (-.7, -.7), (-.7, .7))])
+        if len(self.parts) == 1 or self.parts[0].shape == "cylinder":
+            f = 0.5 if self.parts[0].shape == "cylinder" else 0.7  # inside the rim: 0.71 of the radius
+            return np.asarray([top(self.parts[0], sx * f, sy * f) for sx, sy in ((1, 1), (1, -1), (-1, -1), (-1, 1))])
         pts = []
         for part in self.parts[:2]:
             along_x = part.half[0] >= part.half[1]
@@ -59,13 +74,13 @@ class ObjectSpec:
     def mjcf(self, pos: tuple[float, float, float], quat: tuple[float, float, float, float]) -> str:
         """The object's MJCF <body> with a free joint, colliding parts and visual-only markers."""
         geoms = [
-            f'<geom name="{self.name}_part{i}" type="box" size="{_fmt(p.half)}" pos="{_fmt(p.offset)}" '
-            f'rgba="{_fmt(self.rgba)}" mass="{self.mass / len(self.parts):.6f}" '
+            f'<geom name="{self.name}_part{i}" type="{p.shape}" size="{p.mjcf_size()}" pos="{_fmt(p.offset)}" '
+            f'rgba="{_fmt(self.rgba)}" mass="{m:.6f}" '
             f'friction="{self.friction} 0.005 0.0001" contype="3" conaffinity="3" condim="4"/>'
-            for i, p in enumerate(self.parts)
+            for i, (p, m) in enumerate(zip(self.parts, self.part_masses(), strict=True))
         ]
         geoms += [
-            f'<geom name="{self.name}_marker{i}" type="box" size="{_fmt(m.half)}" pos="{_fmt(m.offset)}" '
+            f'<geom name="{self.name}_marker{i}" type="{m.shape}" size="{m.mjcf_size()}" pos="{_fmt(m.offset)}" '
             f'rgba="{_fmt(rgba)}" contype="0" conaffinity="0" mass="0" group="1"/>'
             for i, (m, rgba) in enumerate(self.markers)
         ]
@@ -143,3 +158,30 @@ def random_graspable(rng: np.random.Generator, name: str) -> ObjectSpec:
         stub = rng.uniform(0.012, 0.02)
         parts = (BoxPart((arm, w, hz), (0.0, -stub / 2, 0.0)), BoxPart((w, stub, hz), (arm - w, w, 0.0)))
     return ObjectSpec(name, parts, random_color(rng), mass=float(rng.uniform(0.04, 0.08)), friction=1.0)
+
+
+MUG_MODELS = 10  # the category task's mugs: models 0-6 train, 7-9 held out (keypoint paper §4, "mugs")
+
+
+def mug(model: int, rng: np.random.Generator, name: str) -> ObjectSpec:
+    """Mug `model` (0..9) of the category task: its shape (body radius 3.5-5 cm and height 7-11 cm,
+    the handle's height, reach, thickness and vertical placement) is fixed per model; its colour and
+    a coloured band around the body (the texture) are drawn from `rng` every episode. The handle
+    points along +x of the object frame."""
+    if not 0 <= model < MUG_MODELS:
+        raise ValueError(f"mug model must be in 0..{MUG_MODELS - 1}, got {model}")
+    shape = np.random.default_rng([21, model])
+    radius, half_h = shape.uniform(0.035, 0.05), shape.uniform(0.035, 0.055)
+    handle_h, reach, thick = shape.uniform(0.4, 0.8) * half_h, shape.uniform(0.02, 0.035), shape.uniform(0.005, 0.009)
+    centre_z = shape.uniform(-0.25, 0.25) * (half_h - handle_h)
+    x_out = radius + reach
+    handle = (BoxPart((thick, thick * 1.5, handle_h), (x_out, 0.0, centre_z)),               # the grip
+              BoxPart((reach / 2, thick * 1.5, thick), (radius + reach / 2, 0.0, centre_z + handle_h)),  # top arm
+              BoxPart((reach / 2, thick * 1.5, thick), (radius + reach / 2, 0.0, centre_z - handle_h)))  # bottom arm
+    body = BoxPart((radius, radius, half_h), shape="cylinder")
+    colour, band = random_color(rng), random_color(rng)
+    band_z = rng.uniform(-0.5, 0.5) * half_h
+    markers = ((BoxPart((radius + 0.0008, radius + 0.0008, 0.006), (0.0, 0.0, band_z), "cylinder"), band),
+               (BoxPart((0.3 * radius, 0.15 * radius, 0.0008), (-0.5 * radius, 0.0, half_h + 0.0008)),
+                (0.1, 0.1, 0.1, 1.0)))  # a dark patch on the top, off-centre, opposite the handle
+    return ObjectSpec(name, (body, *handle), colour, mass=0.25, friction=0.6, markers=markers, mass_by_volume=True)

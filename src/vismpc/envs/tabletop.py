@@ -28,7 +28,7 @@ import numpy as np
 
 from vismpc.config import from_dict, override, to_dict
 from vismpc.envs.cameras import CameraSpec, camera_params
-from vismpc.envs.objects import ObjectSpec, random_distractor, random_graspable, random_l_shape, sugar_box
+from vismpc.envs.objects import ObjectSpec, mug, random_distractor, random_graspable, random_l_shape, sugar_box
 from vismpc.envs.tasks import is_success, pose_distance, pose_error
 from vismpc.errors import ConfigError
 
@@ -72,7 +72,8 @@ class EnvConfig:
     width: int = 64
     cameras: tuple[CameraSpec, ...] = field(default_factory=top_down_cameras)
     depth: bool = True
-    objects: str = "box"            # box | box-on-side | l-shape | multi | graspable
+    objects: str = "box"            # box | box-on-side | l-shape | multi | graspable | mug
+    mug_models: tuple[int, ...] = (0, 1, 2, 3, 4, 5, 6)  # objects "mug": the models drawn from (7-9: held out)
     n_objects: int = 1              # for l-shape / multi: number of L-shaped objects
     n_distractors: int = 0
     max_speed: float = 0.25         # m/s, per axis
@@ -95,7 +96,9 @@ class EnvConfig:
                   ("dt", 0 < self.dt <= 1, "in (0, 1] s"),
                   ("physics_timestep", 0 < self.physics_timestep <= self.dt, "in (0, dt] s"),
                   ("max_episode_steps", self.max_episode_steps >= 1, ">= 1"),
-                  ("max_height", 0.02 <= self.max_height <= 1, "0.02..1 m")]
+                  ("max_height", 0.02 <= self.max_height <= 1, "0.02..1 m"),
+                  ("mug_models", bool(self.mug_models) and all(0 <= m < 10 for m in self.mug_models),
+                   "a non-empty tuple of models 0..9")]
         bad = [f"{name} must be {rule}, got {getattr(self, name)!r}" for name, ok, rule in checks if not ok]
         if bad:
             raise ConfigError(f"env {self.variant!r}: " + "; ".join(bad))
@@ -115,6 +118,7 @@ VARIANTS: dict[str, EnvConfig] = {
     "occlusions": EnvConfig(variant="occlusions", cameras=angled_cameras(), objects="box-on-side"),
     "multi-object": EnvConfig(variant="multi-object", objects="multi", n_objects=2, n_distractors=2),
     "l-shape": EnvConfig(variant="l-shape", objects="l-shape", n_objects=1),
+    "mugs": EnvConfig(variant="mugs", objects="mug", n_objects=1),  # the category task: top-down, models 0-6
     "grasp": EnvConfig(variant="grasp", cameras=grasp_cameras(), depth=False, objects="graspable", n_objects=2,
                        robot="gripper", object_range=0.07, workspace=0.15, max_speed=0.2, max_height=0.15),
 }
@@ -138,10 +142,13 @@ def sample_objects(config: EnvConfig, rng: np.random.Generator) -> tuple[ObjectS
         objs = [random_l_shape(rng, f"obj{i}") for i in range(config.n_objects)]
     elif config.objects == "multi":
         objs = [sugar_box("obj0")] + [random_l_shape(rng, f"obj{i + 1}") for i in range(config.n_objects)]
+    elif config.objects == "mug":
+        objs = [mug(int(rng.choice(config.mug_models)), rng, f"obj{i}") for i in range(config.n_objects)]
     elif config.objects == "graspable":
         objs = [random_graspable(rng, f"obj{i}") for i in range(config.n_objects)]
     else:
-        raise ConfigError(f"unknown objects kind {config.objects!r}: box, box-on-side, l-shape, multi or graspable")
+        raise ConfigError(f"unknown objects kind {config.objects!r}: box, box-on-side, l-shape, multi, graspable "
+                          f"or mug")
     objs += [random_distractor(rng, f"obj{len(objs) + i}") for i in range(config.n_distractors)]
     return tuple(objs)
 
