@@ -230,3 +230,19 @@ def test_planning_towards_goal_images_runs_the_video_model_with_the_scorers_cost
         goal_scorer("telepathy", goals)
     with pytest.raises(ConfigError, match="needs a classifier checkpoint"):
         goal_scorer("caml", goals)
+
+
+def test_meta_training_runs_through_the_shared_trainer_and_a_user_adapts_the_checkpoint(tmp_path):
+    from vismpc.api import train_method
+    from vismpc.methods.classifier.goals import make_goal_examples
+    from vismpc.methods.classifier.model import load_classifier
+
+    path = make_goal_examples("train", 5, 30, size=32, progress=False).save(tmp_path / "g.npz")
+    result = train_method("classifier", path, tmp_path / "clf", "small",
+                          {"train.steps": 4, "model.k": 2, "model.query": 2, "model.eval_tasks": 4,
+                           "model.height": 16, "model.width": 16, "train.device": "cpu"}, progress=False)
+    assert {"val_loss", "val_accuracy"} <= set(result.metrics)
+    net = load_classifier(tmp_path / "clf")
+    goals = GoalExamples.load(path)
+    scorer = adapt(net, goals.images[:3])
+    assert scorer.prob(torch.rand(4, 3, 16, 16)).shape == (4,)

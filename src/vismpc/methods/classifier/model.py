@@ -205,7 +205,7 @@ class ClassifierRecipe:
 
     def loss(self, model: GoalClassifier, batch, ctx: StepContext) -> tuple[Tensor, dict]:
         loss, acc = caml_loss(model, *batch, first_order=self.config.first_order)
-        return loss, {"outer_loss": float(loss), "query_accuracy": float(acc)}
+        return loss, {"outer_loss": loss.item(), "query_accuracy": acc.item()}
 
     def evaluate(self, model: GoalClassifier, log: Logger, step: int) -> dict:
         device = next(model.parameters()).device

@@ -161,7 +161,7 @@ class TransporterRecipe:
 
     def loss(self, model: Transporter, batch, ctx: StepContext) -> tuple[Tensor, dict]:
         loss = transporter_loss(model, *batch)
-        return loss, {"reconstruction": float(loss)}
+        return loss, {"reconstruction": loss.item()}
 
     @torch.no_grad()
     def evaluate(self, model: Transporter, log: Logger, step: int) -> dict:
