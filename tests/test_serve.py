@@ -220,3 +220,28 @@ def test_the_page_shows_a_message_for_bad_uploads_and_clicks_and_stops_a_run(pag
     page.wait_for_selector("#downloads a", timeout=120_000)
     assert page.inner_text("#message").startswith("stopped: ")
     assert int(page.inner_text("#step-count")) < 40 * 3
+
+
+@pytest.mark.browser
+def test_planning_towards_uploaded_goal_images_from_the_page(page, page_url, tmp_path):
+    from vismpc.api import random_scene_images
+
+    files = []
+    for i, image in enumerate(random_scene_images(3, seed=7)):
+        files.append(tmp_path / f"goal{i}.png")
+        files[-1].write_bytes(png_bytes(image))
+    page.select_option("#method", "goals")
+    page.wait_for_selector("#goals-options:not([hidden])")
+    page.set_input_files("#goal-set-upload", [str(f) for f in files])
+    page.wait_for_function("document.querySelectorAll('#goal-thumbs img').length === 3")
+    page.select_option("#scorer", "distance")
+    page.fill("#population", "8")
+    page.fill("#iterations", "1")
+    page.fill("#plans", "2")
+    page.click("#run")
+    page.wait_for_selector("#downloads a", timeout=180_000)
+    href = page.locator("#downloads a", has_text="episode.json").get_attribute("href")
+    summary = json.load(urllib.request.urlopen(page_url + href))["summary"]
+    assert summary["method"] == "goals" and summary["goal_images"] == 3 and summary["scorer"] == "distance"
+    assert page.inner_text("#step-count") == str(summary["steps"]) == "6"
+    assert page.get_attribute("#prediction", "src").startswith("data:image/png;base64,")

@@ -170,7 +170,9 @@ def plan_with_goal_images(checkpoint: str | Path, scorers, out_gif: str | Path |
     DNA/SNA `checkpoint` with the cost of `scorers` (`goal_scorer`s, one per task, done one after
     another: MPC on a task until its scorer says the real image shows success) for at most
     `settings.plans` MPC steps in all. The scene: `env` (default: the video benchmark's) at
-    `state` (an EnvState) or else reset with `seed`. Returns the step at which each task was done
+    `state` (an EnvState) or else reset with `seed`. hooks: more runner hooks, or functions
+    `(world, sequence) -> Hook` for hooks that need the loaded model or the task sequence (the
+    browser page's live view). Returns the step at which each task was done
     (None: not reached), the per-step success probabilities, the episode record and the GIF path
     (the camera image at every real step, beside the current task's `goal_images` when given: one
     uint8 `[K,h,w,3]` array per task)."""
@@ -191,9 +193,10 @@ def plan_with_goal_images(checkpoint: str | Path, scorers, out_gif: str | Path |
                                      cost=GoalSequenceCost(list(scorers)))
         sequence = GoalSequence(scorers, camera)
         frames = FrameRecorder(lambda obs: np.asarray(obs["rgb"][camera]))
+        extra = [h if isinstance(h, Hook) else h(world, sequence) for h in hooks]
         plans = 10 if settings.plans is None else settings.plans
         episode = run_episode(ResetToState(env), controller, None, plans * settings.repeat, repeat=settings.repeat,
-                              hooks=[sequence, frames, *hooks], seed=seed,
+                              hooks=[sequence, frames, *extra], seed=seed,
                               options=None if state is None else {"state": state}, goal_fn=sequence.goal)
     finally:
         if own:

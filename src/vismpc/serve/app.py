@@ -71,8 +71,8 @@ def find_models(roots: list[Path]) -> dict[str, dict]:
             name = f"{root.name}/{folder.relative_to(root)}"
             if kind == "video" and config.get("model") in ("dna", "sna") and config.get("camera") in cameras:
                 found[name] = {"kind": "video", "path": folder, "model": config["model"], "camera": config["camera"]}
-            elif kind == "registration":
-                found[name] = {"kind": "registration", "path": folder}
+            elif kind in ("registration", "classifier"):
+                found[name] = {"kind": kind, "path": folder}
         for dyn in sorted(root.rglob("dynamics/model.safetensors")):
             folder = dyn.parent.parent
             if has_keypoint_models(folder):
@@ -135,7 +135,7 @@ def scene_images(method: str, seed: int) -> dict:
     from vismpc.envs.wrappers import current_observation
     from vismpc.evaluate.video_push import make_benchmark_env
 
-    if method == "video":
+    if method in ("video", "goals"):
         env = make_benchmark_env()
         try:
             obs, _ = env.reset(seed=seed)
@@ -152,7 +152,7 @@ def scene_images(method: str, seed: int) -> dict:
         finally:
             env.close()
     else:
-        raise ConfigError(f"unknown method {method!r}: video or keypoints")
+        raise ConfigError(f"unknown method {method!r}: video, goals or keypoints")
     return {"method": method, "seed": seed, "camera": camera, "height": int(image.shape[0]),
             "width": int(image.shape[1]), "image": png_data_url(image),
             "goal_image": None if goal is None else png_data_url(goal)}
@@ -191,6 +191,33 @@ def video_job(model: Path, seed: int, designated, goals, settings, tracker: str,
                 "believed_final_distance": float(np.mean(r["tracked_final_dist_px"])),
                 "plan_time_s": r["plan_time_s"], "tracker": tracker, "warnings": r["warnings"],
                 "designated": designated, "goals": goals, "seed": seed, "settings": r["settings"]}
+
+    return job
+
+
+def goals_job(model: Path, classifier: Path | None, scorer: str, goal_images: np.ndarray, seed: int, settings,
+              device: str):
+    """`Run -> summary`: Visual Foresight towards K goal images (`vismpc.api.plan_with_goal_images`)."""
+    from vismpc.api import goal_scorer, plan_with_goal_images, random_scene_images
+    from vismpc.methods.classifier.sequence import GoalPanels
+
+    def job(run: Run) -> dict:
+        run.emit(type="progress", message=f"adapting the {scorer} goal scorer to {len(goal_images)} goal images")
+        negatives = random_scene_images(20, seed + 1) if scorer == "scratch" else None
+        scorers = [goal_scorer(scorer, goal_images, classifier, negatives)]
+
+        def live(world, sequence):
+            panels = GoalPanels(world, world.config.camera)
+            probability = lambda info: sequence.probs[-1] if sequence.probs else None
+            return LiveView(run, panels, lambda: panels.frames, world.config.camera, probability)
+
+        run.emit(type="progress", message="loading the model and planning the first step")
+        r = plan_with_goal_images(model, scorers, run.folder / "episode.gif", seed, settings, device, hooks=[live],
+                                  goal_images=[goal_images])
+        probs = r["probs"] or [None]
+        return {"method": "goals", "steps": len(r["episode"].steps), "unit": "p(success)",
+                "start_distance": probs[0], "final_distance": probs[-1], "done_at": r["done_at"][0],
+                "scorer": scorer, "goal_images": len(goal_images), "plan_time_s": r["plan_time_s"], "seed": seed}
 
     return job
 
@@ -247,7 +274,6 @@ class Server:
 
     def start(self, body: dict) -> Run:
         """Validates a run request (the page's form as JSON) and starts it."""
-        from vismpc.evaluate.video_push import QUICK
         from vismpc.methods.video.tracking import TRACKERS
 
         if self.busy():
@@ -272,15 +298,28 @@ class Server:
                 if body["goal_image"] not in self.uploads:
                     raise ConfigError("the goal image is no longer on the server: upload it again")
                 goal_image = self.uploads[body["goal_image"]]
-            settings = replace(QUICK, population=_int(body, "population", QUICK.population),
-                               elites=max(2, min(QUICK.elites, _int(body, "population", QUICK.population) // 4)),
-                               iterations=_int(body, "iterations", QUICK.iterations), plans=_int(body, "plans", 6))
+            settings = cem_settings(body)
             job = video_job(model, seed, designated, goals, settings, tracker, registration, goal_image, record,
                             self.device)
+        elif method == "goals":
+            from vismpc.api import GOAL_SCORERS
+
+            scorer = body.get("scorer", "caml")
+            if scorer not in GOAL_SCORERS:
+                raise ConfigError(f"unknown goal scorer {scorer!r}: {', '.join(GOAL_SCORERS)}")
+            ids = body.get("goal_images") or []
+            if not isinstance(ids, list) or not 2 <= len(ids) <= 10:
+                raise ConfigError("upload 2 to 10 goal images (the paper uses 5)")
+            if any(i not in self.uploads for i in ids):
+                raise ConfigError("a goal image is no longer on the server: upload them again")
+            classifier = None if scorer == "distance" else self.model(body.get("classifier"), "classifier")
+            settings = cem_settings(body)
+            job = goals_job(self.model(body.get("model"), "video"), classifier, scorer,
+                            np.stack([self.uploads[i] for i in ids]), seed, settings, self.device)
         elif method == "keypoints":
             job = keypoint_job(self.model(body.get("model"), "keypoints"), seed, _int(body, "steps", 20), record)
         else:
-            raise ConfigError(f"unknown method {method!r}: video or keypoints")
+            raise ConfigError(f"unknown method {method!r}: video, goals or keypoints")
         self.runs[run.id] = run
         run.start(job)
         return run
@@ -292,6 +331,15 @@ class Server:
         while len(self.uploads) > 16:
             self.uploads.popitem(last=False)
         return {"id": key, "image": png_data_url(image), "height": image.shape[0], "width": image.shape[1]}
+
+
+def cem_settings(body: dict):
+    """The page's CEM settings (quick CEM by default): samples, iterations and MPC steps."""
+    from vismpc.evaluate.video_push import QUICK
+
+    population = _int(body, "population", QUICK.population)
+    return replace(QUICK, population=population, elites=max(2, min(QUICK.elites, population // 4)),
+                   iterations=_int(body, "iterations", QUICK.iterations), plans=_int(body, "plans", 6))
 
 
 @functools.cache

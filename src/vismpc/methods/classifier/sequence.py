@@ -67,3 +67,23 @@ class GoalSequence(Hook):
 
     def wants_stop(self) -> bool:
         return len(self.scorers) > 1 and self.current >= len(self.scorers)
+
+
+class GoalPanels(Hook):
+    """Runner hook keeping one picture per plan: the camera image | the last predicted frame of the
+    chosen plan (the frame the goal scorer judges), both 3x upscaled: `frames`."""
+
+    def __init__(self, world, camera: str) -> None:
+        self.world, self.camera, self.frames = world, camera, []
+
+    def on_reset(self, obs, info, goal) -> None:
+        self.frames = []
+
+    def on_plan(self, event) -> None:
+        from vismpc.viz import upscale
+
+        pred = self.world.rollout(event.state, event.record.plan[None])
+        last = (pred.images[0, -1].permute(1, 2, 0).float().cpu().numpy() * 255).round().astype(np.uint8)
+        real = np.asarray(event.obs["rgb"][self.camera])
+        last = upscale(last, max(1, real.shape[0] // last.shape[0]))
+        self.frames.append(upscale(np.concatenate([real, last], 1), 3))

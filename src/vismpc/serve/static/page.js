@@ -2,7 +2,7 @@
 "use strict";
 const $ = (id) => document.getElementById(id);
 const SCALE = 5;  // camera pixels -> screen pixels
-const state = { catalogue: null, scene: null, designated: [], goals: [], goalImage: null, goalImageId: null,
+const state = { goalSet: [], catalogue: null, scene: null, designated: [], goals: [], goalImage: null, goalImageId: null,
                 run: null, source: null, distances: [], costs: [], lastImage: null, steps: 0 };
 
 function message(text, kind = "error") {
@@ -56,7 +56,7 @@ function drawScene() {
 
 function methodModels() {
   const method = $("method").value;
-  return state.catalogue.models.filter((m) => m.kind === (method === "video" ? "video" : "keypoints"));
+  return state.catalogue.models.filter((m) => m.kind === (method === "keypoints" ? "keypoints" : "video"));
 }
 
 function fillSelect(select, names) {
@@ -81,16 +81,22 @@ async function loadScene() {
   } catch (e) { message(e.message); }
 }
 
+const HINTS = {
+  video: ["Click the object pixel to move (white), then where it should go (green). Up to four pairs.",
+          "The real image with the designated (white) and goal (green) pixels | the predicted image at the end of " +
+          "the chosen plan | each designated pixel's predicted distribution."],
+  goals: ["Goal images: the robot plans towards whatever its goal scorer sees as success; nothing to click.",
+          "The camera image | the predicted image at the end of the chosen plan (what the scorer judges). " +
+          "The plot's blue line is the scorer's success probability on the real image."],
+  keypoints: ["Keypoints: the goal is the goal image below (change the seed for another task); nothing to click.",
+              "The camera image with the current (blue) and goal (red) keypoints and the planned pusher path (yellow)."],
+};
+
 function onMethod() {
-  const video = $("method").value === "video";
-  $("video-options").hidden = !video; $("keypoint-options").hidden = video;
-  $("click-hint").textContent = video
-    ? "Click the object pixel to move (white), then where it should go (green). Up to four pairs."
-    : "Keypoints: the goal is the goal image below (change the seed for another task); nothing to click.";
-  $("prediction-hint").textContent = video
-    ? "The real image with the designated (white) and goal (green) pixels | the predicted image at the end of " +
-      "the chosen plan | each designated pixel's predicted distribution."
-    : "The camera image with the current (blue) and goal (red) keypoints and the planned pusher path (yellow).";
+  const method = $("method").value;
+  $("pixel-options").hidden = method !== "video"; $("goals-options").hidden = method !== "goals";
+  $("cem-options").hidden = method === "keypoints"; $("keypoint-options").hidden = method !== "keypoints";
+  [$("click-hint").textContent, $("prediction-hint").textContent] = HINTS[method];
   fillSelect($("model"), methodModels().map((m) => m.name));
   const preferred = state.catalogue.defaults.models[$("method").value];
   if (preferred) $("model").value = preferred;
@@ -107,7 +113,7 @@ function pixelAt(event, canvas) {  // the (row, col) of the camera pixel under t
 
 function onStageClick(event, isGoalImage) {
   if (!state.scene) return;
-  if ($("method").value !== "video") { message("keypoints plan towards the goal image: there is nothing to click", "info"); return; }
+  if ($("method").value !== "video") { message(HINTS[$("method").value][0], "info"); return; }
   const p = pixelAt(event, isGoalImage ? $("goal-canvas") : $("scene-canvas"));
   if (!p) { message("click inside the image"); return; }
   const wantsGoal = state.designated.length > state.goals.length;
@@ -119,6 +125,21 @@ function onStageClick(event, isGoalImage) {
   (wantsGoal ? state.goals : state.designated).push(p);
   message(wantsGoal ? `goal ${p[0]},${p[1]}` : `designated pixel ${p[0]},${p[1]}: now click its goal`, "info");
   drawScene();
+}
+
+async function onGoalSet() {
+  state.goalSet = []; $("goal-thumbs").innerHTML = "";
+  const files = Array.from($("goal-set-upload").files);
+  if (files.length < 2 || files.length > 10) { message("choose 2 to 10 goal images"); return; }
+  try {
+    for (const file of files) {
+      const body = await api("/api/goal-image", { method: "POST", body: file,
+                                                  headers: { "Content-Type": file.type || "application/octet-stream" } });
+      state.goalSet.push(body.id);
+      const img = document.createElement("img"); img.src = body.image; $("goal-thumbs").appendChild(img);
+    }
+    message(`${files.length} goal images loaded`, "info");
+  } catch (e) { state.goalSet = []; $("goal-thumbs").innerHTML = ""; message(e.message); }
 }
 
 async function onUpload() {
@@ -184,10 +205,16 @@ async function onRun() {
                           registration: $("registration").value, goal_image: state.goalImageId,
                           population: Number($("population").value), iterations: Number($("iterations").value),
                           plans: Number($("plans").value) });
+  } else if (method === "goals") {
+    if (state.goalSet.length < 2) { message("upload 2 to 10 goal images first"); return; }
+    Object.assign(body, { goal_images: state.goalSet, scorer: $("scorer").value, classifier: $("classifier").value,
+                          population: Number($("population").value), iterations: Number($("iterations").value),
+                          plans: Number($("plans").value) });
   } else {
     body.steps = Number($("steps").value);
   }
-  state.distances = []; state.costs = []; state.steps = 0; state.unit = method === "video" ? "px" : "cm";
+  state.distances = []; state.costs = []; state.steps = 0;
+  state.unit = { video: "px", goals: "p", keypoints: "cm" }[method];
   $("step-count").textContent = "0"; $("distance").textContent = "-"; $("final-distance").textContent = "-";
   $("downloads").innerHTML = ""; $("prediction").removeAttribute("src");
   try {
@@ -233,8 +260,9 @@ async function handle(e, run, source) {
     const last = state.distances[state.distances.length - 1];
     $("final-distance").textContent = last ? `${last[1].toFixed(2)} ${state.unit}` : "-";
     const s = e.summary;
-    message(`${s.stopped ? "stopped" : "done"}: ${s.steps} steps, ${s.start_distance.toFixed(2)} -> ` +
-            `${s.final_distance.toFixed(2)} ${s.unit}`, "info");
+    const f = (v) => (v === null || v === undefined ? "-" : v.toFixed(2));
+    message(`${s.stopped ? "stopped" : "done"}: ${s.steps} steps, ${f(s.start_distance)} -> ` +
+            `${f(s.final_distance)} ${s.unit}`, "info");
     const links = ["episode.gif", "episode.json"].concat(s.recorded ? ["episode.rrd"] : []);
     $("downloads").innerHTML = links.map((n) => `<a href="/api/runs/${run}/${n}" download="${n}">${n}</a>`).join("");
   }
@@ -256,6 +284,8 @@ async function init() {
   $("record").checked = state.catalogue.record; $("record").disabled = !state.catalogue.record;
   fillSelect($("tracker"), state.catalogue.trackers);
   fillSelect($("registration"), state.catalogue.models.filter((m) => m.kind === "registration").map((m) => m.name));
+  fillSelect($("classifier"), state.catalogue.models.filter((m) => m.kind === "classifier").map((m) => m.name));
+  $("goal-set-upload").onchange = onGoalSet;
   $("method").onchange = onMethod; $("load").onclick = loadScene;
   $("clear").onclick = () => { state.designated = []; state.goals = []; drawScene(); message(""); };
   $("stage").onclick = (e) => onStageClick(e, false);
