@@ -245,3 +245,18 @@ def test_planning_towards_uploaded_goal_images_from_the_page(page, page_url, tmp
     assert summary["method"] == "goals" and summary["goal_images"] == 3 and summary["scorer"] == "distance"
     assert page.inner_text("#step-count") == str(summary["steps"]) == "6"
     assert page.get_attribute("#prediction", "src").startswith("data:image/png;base64,")
+
+
+def test_goal_image_requests_are_checked(tmp_path):
+    server = Server([ROOT / "assets"], tmp_path)
+    base = {"method": "goals", "model": SNA, "scorer": "distance"}
+    with pytest.raises(ConfigError, match="upload 2 to 10 goal images"):
+        server.start({**base, "goal_images": ["a"]})
+    with pytest.raises(ConfigError, match="no longer on the server"):
+        server.start({**base, "goal_images": [["not", "an", "id"], "b"]})
+    with pytest.raises(ConfigError, match="unknown goal scorer"):
+        server.start({**base, "scorer": "vibes"})
+    with pytest.raises(ConfigError, match="no longer on the server"):
+        server.start({"method": "video", "model": SNA, "designated": [[30, 40]], "goals": [[24, 44]],
+                      "goal_image": {"x": 1}})
+    assert not server.runs

@@ -274,55 +274,58 @@ class Server:
 
     def start(self, body: dict) -> Run:
         """Validates a run request (the page's form as JSON) and starts it."""
-        from vismpc.methods.video.tracking import TRACKERS
-
         if self.busy():
             raise ConfigError("a run is in progress: stop it first")
         method, seed = body.get("method"), _int(body, "seed", 0)
         record = bool(body.get("record", self.record)) and recording_available()
+        builders = {"video": self._video, "goals": self._goals, "keypoints": self._keypoints}
+        if method not in builders:
+            raise ConfigError(f"unknown method {method!r}: video, goals or keypoints")
+        job = builders[method](body, seed, record)
         run = Run(self.out / "runs" / secrets.token_hex(8))
         run.id = run.folder.name
-        if method == "video":
-            model = self.model(body.get("model"), "video")
-            size = scene_size()
-            designated, goals = _pixels(body, "designated", size), _pixels(body, "goals", size)
-            if len(designated) != len(goals):
-                raise ConfigError(f"click one goal per designated pixel ({len(designated)} designated, "
-                                  f"{len(goals)} goals)")
-            tracker = body.get("tracker", "propagation")
-            if tracker not in TRACKERS:
-                raise ConfigError(f"unknown tracker {tracker!r}: {', '.join(TRACKERS)}")
-            registration = self.model(body.get("registration"), "registration") if tracker == "registration" else None
-            goal_image = None
-            if body.get("goal_image"):
-                if body["goal_image"] not in self.uploads:
-                    raise ConfigError("the goal image is no longer on the server: upload it again")
-                goal_image = self.uploads[body["goal_image"]]
-            settings = cem_settings(body)
-            job = video_job(model, seed, designated, goals, settings, tracker, registration, goal_image, record,
-                            self.device)
-        elif method == "goals":
-            from vismpc.api import GOAL_SCORERS
-
-            scorer = body.get("scorer", "caml")
-            if scorer not in GOAL_SCORERS:
-                raise ConfigError(f"unknown goal scorer {scorer!r}: {', '.join(GOAL_SCORERS)}")
-            ids = body.get("goal_images") or []
-            if not isinstance(ids, list) or not 2 <= len(ids) <= 10:
-                raise ConfigError("upload 2 to 10 goal images (the paper uses 5)")
-            if any(i not in self.uploads for i in ids):
-                raise ConfigError("a goal image is no longer on the server: upload them again")
-            classifier = None if scorer == "distance" else self.model(body.get("classifier"), "classifier")
-            settings = cem_settings(body)
-            job = goals_job(self.model(body.get("model"), "video"), classifier, scorer,
-                            np.stack([self.uploads[i] for i in ids]), seed, settings, self.device)
-        elif method == "keypoints":
-            job = keypoint_job(self.model(body.get("model"), "keypoints"), seed, _int(body, "steps", 20), record)
-        else:
-            raise ConfigError(f"unknown method {method!r}: video, goals or keypoints")
         self.runs[run.id] = run
         run.start(job)
         return run
+
+    def _upload(self, key) -> np.ndarray:
+        if not isinstance(key, str) or key not in self.uploads:
+            raise ConfigError("a goal image is no longer on the server: upload it again")
+        return self.uploads[key]
+
+    def _video(self, body: dict, seed: int, record: bool):
+        from vismpc.methods.video.tracking import TRACKERS
+
+        model = self.model(body.get("model"), "video")
+        size = scene_size()
+        designated, goals = _pixels(body, "designated", size), _pixels(body, "goals", size)
+        if len(designated) != len(goals):
+            raise ConfigError(f"click one goal per designated pixel ({len(designated)} designated, "
+                              f"{len(goals)} goals)")
+        tracker = body.get("tracker", "propagation")
+        if tracker not in TRACKERS:
+            raise ConfigError(f"unknown tracker {tracker!r}: {', '.join(TRACKERS)}")
+        registration = self.model(body.get("registration"), "registration") if tracker == "registration" else None
+        goal_image = self._upload(body["goal_image"]) if body.get("goal_image") else None
+        return video_job(model, seed, designated, goals, cem_settings(body), tracker, registration, goal_image,
+                         record, self.device)
+
+    def _goals(self, body: dict, seed: int, record: bool):
+        from vismpc.api import GOAL_SCORERS
+
+        scorer = body.get("scorer", "caml")
+        if scorer not in GOAL_SCORERS:
+            raise ConfigError(f"unknown goal scorer {scorer!r}: {', '.join(GOAL_SCORERS)}")
+        ids = body.get("goal_images") or []
+        if not isinstance(ids, list) or not 2 <= len(ids) <= 10:
+            raise ConfigError("upload 2 to 10 goal images (the paper uses 5)")
+        images = np.stack([self._upload(i) for i in ids])
+        classifier = None if scorer == "distance" else self.model(body.get("classifier"), "classifier")
+        return goals_job(self.model(body.get("model"), "video"), classifier, scorer, images, seed,
+                         cem_settings(body), self.device)
+
+    def _keypoints(self, body: dict, seed: int, record: bool):
+        return keypoint_job(self.model(body.get("model"), "keypoints"), seed, _int(body, "steps", 20), record)
 
     def upload(self, data: bytes, content_type: str) -> dict:
         image = decode_upload(data, content_type, scene_size())
