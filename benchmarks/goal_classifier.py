@@ -67,7 +67,7 @@ def main() -> None:
 
         train_method("classifier", train_path, classifier)
     meta = json.loads((classifier / "meta.json").read_text())
-    accuracy = few_shot_accuracy(evaluation, classifier, seed=args.seed)
+    accuracy = cached_accuracy(args.out.with_suffix(".fewshot.json"), evaluation, eval_path, classifier, args.seed)
     report = {"mode": args.mode, "seed": args.seed, "k": 5, "few_shot_accuracy": accuracy,
               "classifier": {"path": str(classifier), "training": meta.get("training", {}).get("summary"),
                              "metrics": meta.get("metrics")},
@@ -117,6 +117,24 @@ def main() -> None:
         row = GoalTaskRunner(str(eval_path), args.sna, str(classifier), settings).run(
             ("sequential", "caml", 0, args.seed), out_gif=gif)
         print(f"wrote {gif} ({row['relations']}: success {row['success']})")
+
+
+def cached_accuracy(path: Path, evaluation: GoalExamples, eval_path: Path, classifier: Path, seed: int) -> dict:
+    """`few_shot_accuracy`, reused from `path` when it was computed for the same classifier weights,
+    goal-example file and seed (it takes ~13 min here: the from-scratch baseline trains per task)."""
+    import hashlib
+
+    from vismpc.checkpoint import weights_digest
+
+    key = {"classifier": weights_digest(classifier), "seed": seed,
+           "examples": hashlib.sha256(eval_path.read_bytes()).hexdigest()[:16]}
+    if path.is_file():
+        cached = json.loads(path.read_text())
+        if cached.get("key") == key:
+            return cached["accuracy"]
+    accuracy = few_shot_accuracy(evaluation, classifier, seed=seed)
+    path.write_text(json.dumps({"key": key, "accuracy": accuracy}, indent=1) + "\n")
+    return accuracy
 
 
 def markdown(report: dict) -> str:
