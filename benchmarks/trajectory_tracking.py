@@ -103,8 +103,9 @@ def markdown(report: dict) -> str:
         for name, row in m["references"].items():
             lines.append(f"| {method} | {name} | {row['success_rate']:.2f} | {fmt(row['pos_cm'])} | "
                          f"{fmt(row['angle_deg'])} |")
-    lines += ["", f"Wall time {report['wall_s']} s; rerun with `.venv/bin/python benchmarks/trajectory_tracking.py "
-              f"--trials {report['trials']}`."]
+    lines += ["", f"Wall time {report['wall_s']} s (2-core CPU shared with another benchmark); rerun with "
+              f"`.venv/bin/python benchmarks/trajectory_tracking.py --trials {report['trials']} "
+              f"--samples {report['mppi_samples']}`."]
     return "\n".join(lines) + "\n"
 
 
@@ -116,8 +117,8 @@ def scatter(report: dict, path: Path) -> None:
     import matplotlib.pyplot as plt
 
     methods = list(report["methods"])
-    fig, axes = plt.subplots(2 * len(methods), len(REFERENCES), figsize=(3 * len(REFERENCES), 5.2 * len(methods)),
-                             squeeze=False)
+    fig, axes = plt.subplots(2 * len(methods), len(REFERENCES), figsize=(3.2 * len(REFERENCES), 5.6 * len(methods)),
+                             squeeze=False, constrained_layout=True)
     for i, method in enumerate(methods):
         for j, name in enumerate(REFERENCES):
             trials = report["methods"][method]["references"][name]["trials_detail"]
