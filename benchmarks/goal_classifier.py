@@ -83,7 +83,10 @@ def main() -> None:
                     cache[row["key"]] = row["result"]
                 except (json.JSONDecodeError, KeyError):
                     pass  # a torn last line
-        key = lambda job: f"{args.mode}/{job[0]}/{job[1]}/{job[2]}/seed{job[3]}"
+        from vismpc.checkpoint import weights_digest
+
+        digest = (weights_digest(classifier) or "none")[:12]  # episodes of another classifier are not reused
+        key = lambda job: f"{args.mode}/{job[0]}/{job[1]}/{job[2]}/seed{job[3]}/clf{digest}"
         jobs = [(s, m, i, args.seed) for s in SETTINGS for m in METHODS for i in range(n_tasks)]
         todo = [j for j in jobs if key(j) not in cache]
         make = lambda: GoalTaskRunner(str(eval_path), args.sna, str(classifier), settings)

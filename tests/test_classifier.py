@@ -246,3 +246,16 @@ def test_meta_training_runs_through_the_shared_trainer_and_a_user_adapts_the_che
     goals = GoalExamples.load(path)
     scorer = adapt(net, goals.images[:3])
     assert scorer.prob(torch.rand(4, 3, 16, 16)).shape == (4,)
+
+
+def test_colour_augmentation_permutes_channels_alike_within_a_task():
+    ex = toy_examples(3, 40, seed=5)
+    ex.images[:] = np.array([10, 120, 240], np.uint8)  # every pixel the same colour: its channel order is visible
+    cfg = ClassifierConfig(height=16, width=16, k=3, query=3)
+    sampler = TaskSampler(ex, cfg, np.arange(3))
+    support, query, _ = sampler.sample(np.random.default_rng(0), 24, "cpu", augment=True)
+    s, q = support[:, :, :, 0, 0], query[:, :, :, 0, 0]  # [T,m,3] colour of each image
+    assert torch.allclose(s, s[:, :1].expand_as(s)) and torch.allclose(q, s[:, :1].expand_as(q))  # one order per task
+    assert len({tuple(c.tolist()) for c in s[:, 0]}) > 1  # but not the same order for every task
+    plain, _, _ = sampler.sample(np.random.default_rng(0), 4, "cpu")
+    assert torch.allclose(plain[:, :, :, 0, 0], torch.tensor([10, 120, 240]) / 255)

@@ -51,6 +51,7 @@ class ClassifierConfig:
     first_order: bool = False
     k: int = 5                            # positives a task is adapted from (the paper's 5)
     query: int = 5                        # held-out positives and as many negatives per task (outer loss)
+    augment: bool = True                  # a random colour-channel permutation per task (support and query alike)
     val_fraction: float = 0.2             # pairs of the training file held out for validation
     eval_tasks: int = 48
 
@@ -155,17 +156,22 @@ class TaskSampler:
                               f"make more scenes per pair")
         self.images = to_input(examples.images, (config.height, config.width))
 
-    def sample(self, rng: np.random.Generator, n: int, device) -> tuple[Tensor, Tensor, Tensor]:
+    def sample(self, rng: np.random.Generator, n: int, device, augment: bool = False
+               ) -> tuple[Tensor, Tensor, Tensor]:
+        """n tasks: support `[n,K,3,h,w]`, query `[n,2Q,3,h,w]`, labels `[n,2Q]`; `augment`: each task's
+        images get one random permutation of the colour channels (objects of unseen colours)."""
         cfg = self.config
-        support, query, labels = [], [], []
+        support, query, labels, perms = [], [], [], []
         for i in rng.integers(len(self.tasks), size=n):
             pos, neg = self.examples.task_indices(*self.tasks[i])
             pos, neg = rng.permutation(pos), rng.permutation(neg)
             support.append(pos[:cfg.k])
             query.append(np.concatenate([pos[cfg.k:cfg.k + cfg.query], neg[:cfg.query]]))
             labels.append(np.r_[np.ones(cfg.query), np.zeros(cfg.query)])
+            perms.append(rng.permutation(3) if augment else np.arange(3))
         s, q = np.stack(support), np.stack(query)
-        return (self.images[s].to(device), self.images[q].to(device),
+        colours = lambda x: torch.stack([x[i][:, p] for i, p in enumerate(perms)])  # [n,m,3,h,w], channels permuted
+        return (colours(self.images[s]).to(device), colours(self.images[q]).to(device),
                 torch.as_tensor(np.stack(labels), dtype=torch.float32, device=device))
 
 
@@ -201,7 +207,7 @@ class ClassifierRecipe:
         return max(1, len(self.train_tasks.tasks) // batch_size)
 
     def batch(self, ctx: StepContext):
-        return self.train_tasks.sample(ctx.rng, ctx.batch_size, ctx.device)
+        return self.train_tasks.sample(ctx.rng, ctx.batch_size, ctx.device, augment=self.config.augment)
 
     def loss(self, model: GoalClassifier, batch, ctx: StepContext) -> tuple[Tensor, dict]:
         loss, acc = caml_loss(model, *batch, first_order=self.config.first_order)
