@@ -21,6 +21,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import sys
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -71,7 +72,8 @@ def main() -> None:
     report = {"mode": args.mode, "seed": args.seed, "k": 5, "few_shot_accuracy": accuracy,
               "classifier": {"path": str(classifier), "training": meta.get("training", {}).get("summary"),
                              "metrics": meta.get("metrics")},
-              "machine": f"{os.cpu_count()}-core CPU", "mpc": {}}
+              "machine": f"{os.cpu_count()}-core CPU", "mpc": {},
+              "command": ".venv/bin/python benchmarks/goal_classifier.py " + " ".join(sys.argv[1:])}
     if not args.skip_mpc:
         settings = replace(QUICK, plans=mode["plans"])
         cache_path = args.out.with_suffix(".jobs.jsonl")
@@ -145,17 +147,17 @@ def markdown(report: dict) -> str:
     lines = [f"# Few-shot goal classifier (VF §5.4, §8.3), {report['mode']} mode", "",
              f"K = {report['k']} positives per task; {acc['tasks']} held-out tasks of novel objects "
              "(shape and colour held out); query: 10 positives + 10 negatives each.", "",
-             "| method | few-shot accuracy | " + " | ".join(f"MPC success, {s}" for s in report["mpc"]) + " |",
-             "| --- | --- | " + " | ".join("---" for _ in report["mpc"]) + " |"]
+             "| method | few-shot accuracy |" + "".join(f" MPC success, {s} |" for s in report["mpc"]),
+             "| --- | --- |" + "".join(" --- |" for _ in report["mpc"])]
     for m in METHODS:
-        cells = [f"{report['mpc'][s][m]['success']:.2f}" for s in report["mpc"]]
-        lines.append(f"| {m} | {acc[m]:.3f} | " + " | ".join(cells) + " |")
+        cells = "".join(f" {report['mpc'][s][m]['success']:.2f} |" for s in report["mpc"])
+        lines.append(f"| {m} | {acc[m]:.3f} |" + cells)
     lines += ["", "Per relation (few-shot accuracy): " + "; ".join(
         f"{r}: " + ", ".join(f"{m} {v:.2f}" for m, v in row.items()) for r, row in acc["per_relation"].items())]
     if "claim" in report:
         lines += ["", f"Claim ({report['claim']['text']}): **{'holds' if report['claim']['holds'] else 'fails'}**."]
-    lines += ["", f"Wall time {report['wall_s']} s on {report['machine']}; rerun with "
-              f"`.venv/bin/python benchmarks/goal_classifier.py --mode {report['mode']}`."]
+    lines += ["", f"Wall time {report['wall_s']} s on {report['machine']} (few-shot accuracy cached between runs); "
+              f"rerun with `{report['command']}`."]
     return "\n".join(lines) + "\n"
 
 
