@@ -57,7 +57,7 @@ def small_dataset(tmp_path_factory):
      "no such checkpoint folder"),
     (["train", "gt3d", "--data", "/definitely/missing.zarr", "--out", "/tmp/x"], "no such dataset"),
     (["train", "sds", "--data", "/definitely/missing.zarr", "--out", "/tmp/x"], "sds needs --descriptors"),
-    (["train", "transporter", "--data", "/definitely/missing.zarr", "--out", "/tmp/x"], "unknown method"),
+    (["train", "frobnicator", "--data", "/definitely/missing.zarr", "--out", "/tmp/x"], "unknown method"),
     (["train", "sna", "--data", "/definitely/missing.zarr", "--out", "/tmp/x", "--set", "train.stepz=3"],
      "unknown key(s) stepz"),
     (["train", "sna", "--data", "/definitely/missing.zarr", "--out", "/tmp/x", "--set", "model.model=dna"],

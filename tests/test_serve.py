@@ -8,7 +8,6 @@ import socket
 import subprocess
 import sys
 import time
-import urllib.error
 import urllib.request
 from pathlib import Path
 
@@ -132,9 +131,9 @@ def page_url(tmp_path_factory):
     url = f"http://127.0.0.1:{port}"
     for _ in range(240):
         try:
-            urllib.request.urlopen(url + "/api/catalogue", timeout=1)
+            urllib.request.urlopen(url + "/api/catalogue", timeout=10)  # its first answer imports the models' code
             break
-        except (urllib.error.URLError, ConnectionError):
+        except OSError:  # refused, reset or timed out while the server starts
             if proc.poll() is not None:
                 pytest.fail(f"vismpc serve exited: {proc.stdout.read().decode()[-2000:]}")
             time.sleep(0.25)
@@ -150,6 +149,7 @@ def page(page_url):
     with sync_playwright() as p:
         browser = p.chromium.launch(executable_path=CHROMIUM, args=["--no-sandbox"])
         tab = browser.new_page(viewport={"width": 1400, "height": 900})
+        tab.set_default_timeout(120_000)  # a loaded 2-core CI machine answers slowly
         errors = []
         tab.on("pageerror", lambda exc: errors.append(str(exc)))
         tab.goto(page_url)
