@@ -19,6 +19,7 @@ All three are `GoalScorer`s: `prob(images) -> [N]` success probability, `cost(im
 
 from __future__ import annotations
 
+from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -240,13 +241,14 @@ def load_classifier(path: str | Path, device: str | torch.device = "cpu") -> Goa
 
 
 # ---- scorers: what the planning cost calls ------------------------------------------------------
-class GoalScorer:
+class GoalScorer(ABC):
     """`prob(images [N,3,h,w] in [0,1]) -> [N]` success probability; `cost = -prob` (§5.4.2)."""
 
     size: tuple[int, int]
 
+    @abstractmethod
     def prob(self, images: Tensor) -> Tensor:
-        raise NotImplementedError
+        """Success probability `[...]` of images `[...,3,h,w]`."""
 
     def cost(self, images: Tensor) -> Tensor:
         return classifier_cost(self.prob(images))
