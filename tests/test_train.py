@@ -203,3 +203,47 @@ def test_auto_precision_is_bf16_only_where_the_hardware_has_it(monkeypatch):
         device.resolve_precision("fp16")
     with pytest.raises(ConfigError, match="auto, fp32 or bf16"):
         TrainConfig(steps=1, precision="fp16")
+
+
+class _LineRecipe:
+    """y = 2x + 1 by a one-unit linear model: the smallest recipe the trainer takes."""
+
+    kind, select, fingerprint = "line", "loss", "in-memory"
+
+    def __init__(self):
+        self.x = torch.linspace(-1, 1, 16)[:, None]
+        self.y = 2 * self.x + 1
+
+    def build(self):
+        return torch.nn.Linear(1, 1)
+
+    def steps_per_epoch(self, batch_size):
+        return 1
+
+    def batch(self, ctx):
+        return self.x, self.y
+
+    def loss(self, model, batch, ctx):
+        return torch.nn.functional.mse_loss(model(batch[0]), batch[1]), {}
+
+    def evaluate(self, model, log, step):
+        return {"loss": float(self.loss(model, (self.x, self.y), None)[0])}
+
+    def checkpoint_config(self):
+        return {}
+
+
+def test_in_memory_training_fits_writes_nothing_and_leaves_the_global_rng(tmp_path, monkeypatch):
+    from vismpc.train import train
+
+    monkeypatch.chdir(tmp_path)
+    torch.manual_seed(123)
+    before = torch.get_rng_state()
+    result = train(_LineRecipe(), None, TrainConfig(steps=300, batch_size=16, lr=0.05, device="cpu"), progress=False)
+    assert torch.equal(torch.get_rng_state(), before)
+    assert result.path is None and list(tmp_path.iterdir()) == []
+    assert result.meta["training"]["steps"] == 300
+    w, b = result.model.weight.item(), result.model.bias.item()
+    assert abs(w - 2) < 0.05 and abs(b - 1) < 0.05, (w, b)
+    again = train(_LineRecipe(), None, TrainConfig(steps=300, batch_size=16, lr=0.05, device="cpu"), progress=False)
+    assert torch.equal(again.model.weight, result.model.weight)  # same seed, same fit

@@ -14,6 +14,11 @@ CPU, to an uninterrupted run. The finished checkpoint (`model.safetensors`, `con
 `meta.json`, best-on-validation weights) is written only when the budget is done, so a finished
 checkpoint is never replaced by an unfinished or killed run. Same command again: nothing to do.
 
+In memory: `out_dir=None` trains without writing anything (no checkpoint, resume state or
+TensorBoard; one process; torch's global RNG is left as it was) and returns the trained model in
+`TrainResult.model` — for small fits made at use time, e.g. the goal classifier trained from scratch
+on a user's few examples.
+
 Data parallel: under `torchrun --nproc_per_node N` (gloo on CPU, NCCL on CUDA) each process takes
 its `ctx.shard` of the same global batch and gradients are averaged, so N processes train the
 model that one process would with the same global batch (up to float summation order).
@@ -151,10 +156,12 @@ class Recipe(Protocol):
 
 @dataclass
 class TrainResult:
-    """The finished checkpoint folder and its meta.json content."""
+    """The finished checkpoint folder (None for an in-memory run) and its meta.json content; `model`,
+    the trained model with the best-on-validation weights, only for an in-memory run."""
 
-    path: Path
+    path: Path | None
     meta: dict
+    model: nn.Module | None = None
 
     @property
     def metrics(self) -> dict:
@@ -321,28 +328,35 @@ def finished_meta(out: Path) -> dict | None:
     return meta if meta.get("training", {}).get("finished") else None
 
 
-def train(recipe: Recipe, out_dir: str | Path, config: TrainConfig, progress: bool = True,
+def train(recipe: Recipe, out_dir: str | Path | None, config: TrainConfig, progress: bool = True,
           overwrite: bool = False) -> TrainResult:
     """Trains `recipe` for `config`'s budget into the checkpoint folder `out_dir` (see the module
     docstring); returns the finished checkpoint. `overwrite` lets a run of another configuration
-    replace a finished checkpoint there (the old one stays until the new one finishes)."""
+    replace a finished checkpoint there (the old one stays until the new one finishes).
+    `out_dir=None`: in memory, the model comes back in `TrainResult.model`."""
+    if out_dir is None:
+        with torch.random.fork_rng(devices=[]):
+            return _train(recipe, None, config, progress, overwrite)
+    return _train(recipe, Path(out_dir), config, progress, overwrite)
+
+
+def _train(recipe: Recipe, out: Path | None, config: TrainConfig, progress: bool, overwrite: bool) -> TrainResult:
     from tqdm import tqdm
 
-    out = Path(out_dir)
     device = local_device(config.device)
     if config.threads:
         torch.set_num_threads(config.threads)
-    procs = _Processes.start(device)
+    procs = _Processes.start(device) if out is not None else _Processes()
     if config.batch_size % procs.world:
         raise ConfigError(f"train.batch_size {config.batch_size} must divide by the {procs.world} processes")
     key = run_key(recipe, config)
-    finished = finished_meta(out)
+    finished = finished_meta(out) if out is not None else None
     if finished is not None and not overwrite:
         if finished["training"].get("run_key") == key:
             return TrainResult(out, finished)
         raise ConfigError(f"{out} holds a finished {finished.get('kind')} checkpoint of another configuration: "
                           f"choose another --out, or --overwrite (the old one is kept until the new run finishes)")
-    state_path = out / STATE_FILE
+    state_path = out / STATE_FILE if out is not None else None
 
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(config.seed)
@@ -356,7 +370,7 @@ def train(recipe: Recipe, out_dir: str | Path, config: TrainConfig, progress: bo
     ckpt_every = config.checkpoint_every or eval_every
 
     step, best, history, elapsed, best_tensors = 0, None, [], 0.0, None
-    if state_path.exists():
+    if state_path is not None and state_path.exists():
         tensors, info = _read_state(state_path)
         if info.get("run_key") != key:
             raise ConfigError(f"{state_path} belongs to an unfinished run of another configuration or dataset: "
@@ -370,7 +384,7 @@ def train(recipe: Recipe, out_dir: str | Path, config: TrainConfig, progress: bo
         torch.manual_seed(config.seed + 7919 * procs.rank)
 
     main = procs.rank == 0
-    if main:
+    if main and out is not None:
         out.mkdir(parents=True, exist_ok=True)
     log = Logger(out if main else None, purge_step=step + 1 if step else None)
     bar = tqdm(total=total, initial=step, desc=f"train {recipe.kind}", disable=not (progress and main),
@@ -378,7 +392,7 @@ def train(recipe: Recipe, out_dir: str | Path, config: TrainConfig, progress: bo
     start, cut_short, parts = time.perf_counter() - elapsed, None, {}
 
     def save_state() -> None:
-        if not main:
+        if not main or state_path is None:
             return
         tensors = {f"model.{k}": v for k, v in model.state_dict().items()}
         opt_tensors, opt_info = _optimizer_state(opt)
@@ -400,8 +414,9 @@ def train(recipe: Recipe, out_dir: str | Path, config: TrainConfig, progress: bo
             with autocast(config.precision, device):
                 loss, parts = recipe.loss(model, batch, ctx)
             if not torch.isfinite(loss.detach()):
-                raise TrainingError(f"{recipe.kind}: the loss became {float(loss)} at step {step + 1}; the last resume "
-                                    f"state in {out} is kept (try a lower train.lr, or train.precision=fp32)")
+                kept = f"; the last resume state in {out} is kept" if out is not None else ""
+                raise TrainingError(f"{recipe.kind}: the loss became {float(loss)} at step {step + 1}{kept} "
+                                    f"(try a lower train.lr, or train.precision=fp32)")
             opt.zero_grad(set_to_none=True)
             loss.backward()
             procs.average_gradients(params)
@@ -443,6 +458,10 @@ def train(recipe: Recipe, out_dir: str | Path, config: TrainConfig, progress: bo
                          "best_step": best["step"] if best else None, "select": recipe.select,
                          "cut_short": cut_short, "train_time_s": round(train_s, 1), "processes": procs.world,
                          "precision": resolve_precision(config.precision, device), "history": history}}
+    if out is None:
+        if best_tensors is not None:
+            model.load_state_dict(best_tensors)
+        return TrainResult(None, {"kind": recipe.kind, **meta}, model.eval())
     if main:
         save_checkpoint(out, best_tensors if best_tensors is not None else model.state_dict(),
                         recipe.checkpoint_config(), kind=recipe.kind, meta=meta)

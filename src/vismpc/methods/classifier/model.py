@@ -283,23 +283,53 @@ def adapt(model: GoalClassifier, goal_images, device="cpu") -> AdaptedClassifier
     return AdaptedClassifier(model, params)
 
 
+class ScratchRecipe:
+    """The trainer's recipe for the from-scratch baseline: the K goal images (label 1) and the
+    negatives (label 0) as one full batch, binary cross entropy with the positives weighted up so
+    both labels count alike; `loss` on that same batch selects (there is nothing held out)."""
+
+    kind = "classifier-scratch"
+    select = "loss"
+    fingerprint = "in-memory"
+
+    def __init__(self, config: ClassifierConfig, images: Tensor, labels: Tensor):
+        self.config, self.images, self.labels = config, images, labels
+        n_pos = float(labels.sum())
+        self.weight = torch.where(labels > 0.5, (len(labels) - n_pos) / max(n_pos, 1.0), 1.0)
+
+    def build(self) -> GoalClassifier:
+        return GoalClassifier(self.config)
+
+    def steps_per_epoch(self, batch_size: int) -> int:
+        return 1
+
+    def batch(self, ctx: StepContext):
+        return self.images, self.labels, self.weight
+
+    def loss(self, model: GoalClassifier, batch, ctx: StepContext) -> tuple[Tensor, dict]:
+        x, y, w = batch
+        return F.binary_cross_entropy_with_logits(model(x), y, weight=w), {}
+
+    def evaluate(self, model: GoalClassifier, log: Logger, step: int) -> dict:
+        loss, _ = self.loss(model, self.batch(None), None)
+        return {"loss": float(loss)}
+
+    def checkpoint_config(self) -> dict:
+        return {"model": to_dict(self.config)}
+
+
 def train_from_scratch(config: ClassifierConfig, goal_images, negatives, steps: int = 300, lr: float = 3e-3,
                        seed: int = 0, device="cpu") -> AdaptedClassifier:
-    """Baseline: the same network from a random initialisation, trained with Adam on the K goal
-    images (label 1) and random scene images `negatives` (uint8 `[M,h,w,3]`, label 0)."""
-    torch.manual_seed(seed)
-    model = GoalClassifier(config).to(device)
+    """Baseline: the same network from a random initialisation, trained in memory through the shared
+    trainer (Adam, `steps` full-batch steps) on the K goal images (uint8 `[K,h,w,3]`, label 1) and
+    random scene images `negatives` (uint8 `[M,h,w,3]`, label 0)."""
     size = (config.height, config.width)
     x = torch.cat([to_input(goal_images, size, device), to_input(negatives, size, device)])
     y = torch.cat([torch.ones(len(goal_images)), torch.zeros(len(negatives))]).to(device)
-    opt = torch.optim.Adam(model.parameters(), lr=lr)
-    weight = torch.where(y > 0.5, len(negatives) / max(len(goal_images), 1), 1.0)  # balance the two labels
-    with torch.enable_grad():
-        for _ in range(steps):
-            opt.zero_grad()
-            F.binary_cross_entropy_with_logits(model(x), y, weight=weight).backward()
-            opt.step()
-    return AdaptedClassifier(model.eval(), params_of(model))
+    result = train(ScratchRecipe(config, x, y), None,
+                   TrainConfig(steps=steps, batch_size=len(x), lr=lr, eval_every=steps, seed=seed,
+                               device=str(device)), progress=False)
+    return AdaptedClassifier(result.model, params_of(result.model))
 
 
 class DistanceScorer(GoalScorer):
