@@ -11,7 +11,7 @@ classifier against a classifier trained from scratch and a pixel-distance metric
    the simulator's poses. Episodes run on Ray workers and are cached one JSON line each
    (results/goal_classifier.jobs.jsonl), so a stopped run resumes.
 
-    .venv/bin/python benchmarks/goal_classifier.py [--mode quick|full] [--workers 2]
+    .venv/bin/python benchmarks/goal_classifier.py [--mode quick|full] [--workers 2] [--compile]
 
 Writes results/goal_classifier.{json,md} and docs/goal_classifier.png (K goal images of a task).
 """
@@ -53,6 +53,8 @@ def main() -> None:
     parser.add_argument("--tasks", type=int, default=None)
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--compile", action="store_true",
+                        help="torch.compile the SNA's core (~2x faster CEM, equal to 1e-5; a minute's compile per worker)")
     parser.add_argument("--skip-mpc", action="store_true", help="only the few-shot accuracy")
     parser.add_argument("--out", type=Path, default=ROOT / "results" / "goal_classifier")
     args = parser.parse_args()
@@ -75,7 +77,7 @@ def main() -> None:
               "machine": f"{os.cpu_count()}-core CPU", "mpc": {},
               "command": ".venv/bin/python benchmarks/goal_classifier.py " + " ".join(sys.argv[1:])}
     if not args.skip_mpc:
-        settings = replace(QUICK, plans=mode["plans"])
+        settings = replace(QUICK, plans=mode["plans"], compile=args.compile)
         cache_path = args.out.with_suffix(".jobs.jsonl")
         cache = {}
         if cache_path.is_file():
@@ -88,7 +90,8 @@ def main() -> None:
         from vismpc.checkpoint import weights_digest
 
         digest = (weights_digest(classifier) or "none")[:12]  # episodes of another classifier are not reused
-        key = lambda job: f"{args.mode}/{job[0]}/{job[1]}/{job[2]}/seed{job[3]}/clf{digest}"
+        compiled = "/compiled" if args.compile else ""  # eager and compiled episodes are kept apart
+        key = lambda job: f"{args.mode}/{job[0]}/{job[1]}/{job[2]}/seed{job[3]}/clf{digest}{compiled}"
         jobs = [(s, m, i, args.seed) for s in SETTINGS for m in METHODS for i in range(n_tasks)]
         todo = [j for j in jobs if key(j) not in cache]
         make = lambda: GoalTaskRunner(str(eval_path), args.sna, str(classifier), settings)

@@ -160,6 +160,13 @@ def test_training_and_evaluation_objects_differ_in_shape_and_colour():
     assert max(o.parts[0].half[0] for o in train) < min(o.parts[0].half[0] for o in held)
     hue = lambda o: colorsys.rgb_to_hsv(*o.rgba[:3])[0]
     assert max(hue(o) for o in train) < 0.5 <= min(hue(o) for o in held)
+    from vismpc.methods.classifier.goals import MIN_HUE_GAP, object_pairs
+
+    for split, objects, n in (("train", train, 40), ("eval", held, 10)):  # a task's two objects look different
+        pairs = object_pairs(split, n)
+        assert len({frozenset(p) for p in pairs}) == n
+        gaps = [abs(hue(objects[a]) - hue(objects[b])) for a, b in pairs]
+        assert min(min(g, 1 - g) for g in gaps) >= MIN_HUE_GAP - 1e-3
 
 
 def test_goal_examples_from_the_simulator_round_trip_and_bad_files_fail_clearly(tmp_path):

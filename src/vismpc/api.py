@@ -167,7 +167,7 @@ def plan_with_goal_images(checkpoint: str | Path, scorers, out_gif: str | Path |
                           settings=None, device: str = "auto", env=None, state=None, hooks=(),
                           goal_images=None) -> dict:
     """Visual Foresight towards goals given by example images (§5.4, §8.3.1): CEM through the
-    DNA/SNA `checkpoint` with the cost of `scorers` (`goal_scorer`s, one per task, done one after
+    DNA/SNA `checkpoint` (a path, or a `VideoWorldModel` loaded once for many episodes) with the cost of `scorers` (`goal_scorer`s, one per task, done one after
     another: MPC on a task until its scorer says the real image shows success) for at most
     `settings.plans` MPC steps in all. The scene: `env` (default: the video benchmark's) at
     `state` (an EnvState) or else reset with `seed`. hooks: more runner hooks, or functions
@@ -181,12 +181,13 @@ def plan_with_goal_images(checkpoint: str | Path, scorers, out_gif: str | Path |
     from vismpc.envs.wrappers import ResetToState
     from vismpc.evaluate.video_push import QUICK, load_world, make_benchmark_env, make_controller
     from vismpc.methods.classifier.sequence import GoalSequence, GoalSequenceCost
+    from vismpc.methods.video.world import VideoWorldModel
 
     settings = settings or QUICK
     own = env is None
     env = make_benchmark_env() if own else env
     try:
-        world = load_world(checkpoint, settings, device)
+        world = checkpoint if isinstance(checkpoint, VideoWorldModel) else load_world(checkpoint, settings, device)
         world.set_designated(np.zeros((0, 2)))  # no designated pixels: the cost reads the predicted images only
         camera = world.config.camera
         controller = make_controller(world, settings, (), ActionSpec.from_space(env.action_space), world.device,

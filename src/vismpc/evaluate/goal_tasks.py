@@ -96,6 +96,7 @@ class GoalTaskRunner:
         self.sna, self.classifier, self.settings, self.k, self.device = sna, classifier, settings, k, device
         self.objects = object_catalogue(self.examples.split)
         self.envs = {d: TabletopPushEnv("angled", **{**SCENE, "n_distractors": d}) for d in (0, 2)}
+        self.world = None  # the SNA's world model, loaded (and compiled) once for all this worker's episodes
 
     def start_state(self, task: GoalTask, seed: int):
         """A random placement of the task's pair where none of its relations holds yet."""
@@ -130,7 +131,11 @@ class GoalTaskRunner:
             negatives = self.examples.images[rng.choice(pool, 20, replace=False)]
         scorers = [goal_scorer(method, g, self.classifier, negatives, seed=seed) for g in goal_sets]
         env, state = self.start_state(task, seed)
-        result = plan_with_goal_images(self.sna, scorers, out_gif, seed, self.settings, self.device, env=env,
+        if self.world is None:
+            from vismpc.evaluate.video_push import load_world
+
+            self.world = load_world(self.sna, self.settings, self.device)
+        result = plan_with_goal_images(self.world, scorers, out_gif, seed, self.settings, self.device, env=env,
                                        state=state, goal_images=goal_sets)
         truth = np.stack([relation_labels(planar_poses(np.asarray(s.info["object_pose"])[:2]))
                           for s in result["episode"].steps])  # [T,R] from the simulator

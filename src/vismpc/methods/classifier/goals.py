@@ -5,7 +5,8 @@ positives and negatives are images of that pair in many relative placements, lab
 simulator's poses. As in the paper the pusher stands at a random spot in each image (it must not
 decide success) and about a third of the images hold distractor objects. Training and evaluation
 objects are disjoint in shape and colour (`object_catalogue`): L-shapes whose long arm is 5-6.5 cm
-and hue in [0, 0.5) for training; long arm 6.5-8 cm and hue in [0.5, 1) for evaluation.
+and hue in [0, 0.5) for training; long arm 6.5-8 cm and hue in [0.5, 1) for evaluation; 16 and 10
+objects, their hues evenly spaced in the band, and the two objects of a pair at least `MIN_HUE_GAP` apart in hue.
 
 Relations of object a to object b, by their centres `d = p_a - p_b` on the table (world x right and
 y away from the `angled_south` camera, so "left"/"behind" are as that camera sees them):
@@ -32,10 +33,11 @@ from vismpc.errors import DatasetError
 
 RELATIONS = ("left_of", "right_of", "behind", "in_front_of", "near", "far")
 DIRECTIONS = {"left_of": np.pi, "right_of": 0.0, "behind": np.pi / 2, "in_front_of": -np.pi / 2}
-SPLITS = {"train": {"arm": (0.05, 0.065), "hue": (0.0, 0.5), "seed": 0},
-          "eval": {"arm": (0.065, 0.08), "hue": (0.5, 1.0), "seed": 1}}
+SPLITS = {"train": {"arm": (0.05, 0.065), "hue": (0.0, 0.5), "seed": 0, "objects": 16},
+          "eval": {"arm": (0.065, 0.08), "hue": (0.5, 1.0), "seed": 1, "objects": 10}}
 SCENE = {"variant": "angled", "objects": "l-shape", "n_objects": 2, "depth": False}
 CAMERA = "angled_south"
+MIN_HUE_GAP = 0.075  # the two objects of a pair differ in hue by at least this (27 degrees)
 
 
 def relation_labels(poses: np.ndarray) -> np.ndarray:
@@ -63,8 +65,19 @@ def _hsv(h: float, s: float, v: float) -> tuple[float, float, float, float]:
     return (*[(v, t, p), (q, v, p), (p, v, t), (p, q, v), (t, p, v), (v, p, q)][i], 1.0)
 
 
-def object_catalogue(split: str, n: int = 10):
-    """`n` L-shaped objects (ObjectSpec) of a split: shapes and colours disjoint between splits."""
+def catalogue_hues(split: str, n: int | None = None) -> np.ndarray:
+    """The hues `[n]` of a split's catalogue (default size: the split's): the split's hue band cut
+    into `n` equal slots, one object at each slot's centre, in a fixed shuffled order (so no two
+    objects share a colour)."""
+    band = SPLITS[split]
+    n = n or band["objects"]
+    lo, hi = band["hue"]
+    return np.random.default_rng([band["seed"], 9]).permutation(lo + (np.arange(n) + 0.5) / n * (hi - lo))
+
+
+def object_catalogue(split: str, n: int | None = None):
+    """`n` L-shaped objects (ObjectSpec) of a split (default: 16 for training, 10 for evaluation):
+    shapes and colours disjoint between splits."""
     from vismpc.envs.objects import random_l_shape
 
     if split not in SPLITS:
@@ -72,21 +85,29 @@ def object_catalogue(split: str, n: int = 10):
     band = SPLITS[split]
     rng = np.random.default_rng([band["seed"], 7])
     objects = []
-    while len(objects) < n:
+    for hue in catalogue_hues(split, n):
         obj = random_l_shape(rng, "obj")
-        if band["arm"][0] <= obj.parts[0].half[0] < band["arm"][1]:
-            hue = rng.uniform(*band["hue"])
-            objects.append(replace(obj, rgba=_hsv(hue, rng.uniform(0.65, 1.0), rng.uniform(0.7, 1.0))))
+        while not band["arm"][0] <= obj.parts[0].half[0] < band["arm"][1]:
+            obj = random_l_shape(rng, "obj")
+        objects.append(replace(obj, rgba=_hsv(hue, rng.uniform(0.65, 1.0), rng.uniform(0.7, 1.0))))
     return objects
 
 
-def object_pairs(split: str, n_pairs: int, n_objects: int = 10) -> list[tuple[int, int]]:
-    """`n_pairs` distinct ordered pairs (a, b), a != b, of a split's catalogue (fixed per split)."""
+def object_pairs(split: str, n_pairs: int, n_objects: int | None = None) -> list[tuple[int, int]]:
+    """`n_pairs` pairs (a, b) of a split's catalogue, no two of the same objects (fixed per split),
+    in a random order each, whose hues differ by at least `MIN_HUE_GAP`, so the two objects of a task look different."""
+    if split not in SPLITS:
+        raise DatasetError(f"unknown split {split!r}: {', '.join(SPLITS)}")
+    n_objects = n_objects or SPLITS[split]["objects"]
+    hues = catalogue_hues(split, n_objects)
     rng = np.random.default_rng([SPLITS[split]["seed"], 8])
-    all_pairs = [(a, b) for a in range(n_objects) for b in range(n_objects) if a != b]
+    gap = lambda a, b: min(abs(hues[a] - hues[b]), 1 - abs(hues[a] - hues[b]))
+    all_pairs = [(a, b) for a in range(n_objects) for b in range(a + 1, n_objects) if gap(a, b) >= MIN_HUE_GAP]
     if n_pairs > len(all_pairs):
-        raise DatasetError(f"{split}: at most {len(all_pairs)} pairs of {n_objects} objects, asked for {n_pairs}")
-    return [all_pairs[i] for i in rng.permutation(len(all_pairs))[:n_pairs]]
+        raise DatasetError(f"{split}: at most {len(all_pairs)} pairs of {n_objects} objects with distinct colours, "
+                           f"asked for {n_pairs}")
+    chosen = [all_pairs[i] for i in rng.permutation(len(all_pairs))[:n_pairs]]
+    return [(a, b) if flip else (b, a) for (a, b), flip in zip(chosen, rng.uniform(size=n_pairs) < 0.5, strict=True)]
 
 
 def scene_objects(pair_objects, distractors: int, rng: np.random.Generator):
