@@ -86,7 +86,7 @@ def register(method: Method) -> Method:
 def get_method(name: str) -> Method:
     """The registered method `name` (case-insensitive; 'GT-3D' is 'gt3d'), else a one-line error."""
     _register_builtin()
-    key = name.lower().replace("-", "")
+    key = name.lower().replace("-", "").replace(" ", "")
     if key in RENAMED:
         raise ConfigError(f"`{name}` is no longer a method name: train one of {RENAMED[key]} "
                           f"(e.g. `vismpc train {RENAMED[key].split(',')[0]} --data ... --out ...`)")
@@ -159,7 +159,8 @@ def _keypoint_trainer(method: str) -> TrainFn:
             net, dcfg = load_descriptor_net(inputs["descriptors"], "cpu")
             eta = float(dcfg["loss"]["eta"])
         train_keypoint_method(EpisodeStore.open(data), method, out, cfg, net, eta, progress=progress,
-                              overwrite=overwrite, descriptors=inputs.get("descriptors"))
+                              overwrite=overwrite, descriptors=inputs.get("descriptors"),
+                              transporter=getattr(cfg, "transporter", None) or None)
         return TrainResult(out / "dynamics", finished_meta(out / "dynamics") or {})
     return train_fn
 
@@ -173,11 +174,15 @@ def _keypoint_world(method: str) -> WorldModelFn:
 
         from vismpc.methods.keypoints.world import KeypointModelFactory
 
-        descriptors = None
-        if method != "GT-3D":
+        descriptors, transporter = None, None
+        if method.startswith("Transporter"):  # the frozen Transporter its dynamics config names
+            config = json.loads((folder / "dynamics" / "config.json").read_text())
+            transporter = Path(config.get("transporter") or folder / "transporter")
+        elif method != "GT-3D":
             config = json.loads((folder / "dynamics" / "config.json").read_text())
             descriptors = Path(config.get("descriptors") or folder / "descriptors")
-        return KeypointModelFactory(folder / "dynamics", folder / "keypoints", descriptors, precision, str(device))(env)
+        return KeypointModelFactory(folder / "dynamics", folder / "keypoints", descriptors, precision, str(device),
+                                    transporter)(env)
     return world_fn
 
 
@@ -195,7 +200,7 @@ def _register_builtin() -> None:
         return
     _DONE["builtin"] = True
     from vismpc.methods.classifier import model as classifier
-    from vismpc.methods.keypoints import descriptors, dynamics
+    from vismpc.methods.keypoints import descriptors, dynamics, training
     from vismpc.methods.transporter import model as transporter
     from vismpc.methods.video import model as video
     from vismpc.methods.video import registration
@@ -233,3 +238,11 @@ def _register_builtin() -> None:
                     "cameras + dynamics (no SE(2) augmentation)", dynamics.PRESETS, "cpu", _keypoint_trainer("SDS-2D"),
                     {"model.augment": False, "model.relative": False}, inputs=("descriptors",),
                     world_model_fn=_keypoint_world("SDS-2D"), default_cost_fn=_keypoint_cost))
+    # the keypoint paper's latent-state baselines (Appendix 9.3, Table 2)
+    for name, label, dims in (("transporter2d", "Transporter 2D", 2), ("transporter3d", "Transporter 3D", 3)):
+        where = "image points [6,2]" if dims == 2 else "world points [6,3] lifted with depth"
+        fixed = {"model.augment": False, "model.relative": False} if dims == 2 else {}
+        register(Method(name, "keypoints", f"baseline: a frozen Transporter's keypoints as {where} + dynamics "
+                        "(--set transporter=FOLDER of `vismpc train transporter`)", training.TRANSPORTER_PRESETS,
+                        "cpu", _keypoint_trainer(label), fixed, world_model_fn=_keypoint_world(label),
+                        default_cost_fn=_keypoint_cost))

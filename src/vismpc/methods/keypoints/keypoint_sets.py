@@ -13,6 +13,11 @@ The object region comes from depth (above the table, pusher removed by its recor
 never from ground-truth poses or segmentation. Keypoints are localised in the world frame with
 depth and the camera's extrinsics.
 
+- **Transporter 2D / 3D** (the paper's baseline, Appendix 9.3): the 6 keypoints of a frozen
+  Transporter (`vismpc.methods.transporter`), normalised image points `[6,2]`, or lifted to world
+  points `[6,3]` with depth and the camera exactly as the descriptor keypoints are (eqs. 10-11 and
+  the unprojection of `ops.localize`: `world_keypoints`).
+
 - **SDS-2D** (a variant, not the paper's): SDS in the image plane only. Keypoints are the spatial
   expectations of eq. 10, `[K,2]` (row, col) normalised to [0, 1] by (h-1, w-1) (`image_keypoints`),
   without depth or camera matrices; the object region is the colour foreground
@@ -34,7 +39,7 @@ from vismpc.checkpoint import load_checkpoint, save_checkpoint
 from vismpc.data.correspondence import colour_foreground_mask, object_mask_from_depth
 from vismpc.data.store import EpisodeStore
 from vismpc.errors import ConfigError, DatasetError
-from vismpc.ops import localize, to_float_images
+from vismpc.ops import expected_depth, localize, spatial_expectation, to_float_images, unproject_points
 
 KIND = "keypoints"
 METHODS = {"DS": ("random", "identity"), "SDS": ("spatial", "identity"),
@@ -123,6 +128,17 @@ def _locate(desc: Tensor, ref: ReferenceDescriptors, depth: Tensor | None, cam: 
     K, T = _cam_tensors(cam, desc.device)
     loc = localize(desc, refs, ref.eta, depth=depth, K=K, world_from_camera=T)
     return loc.world, loc.confidence, loc.pixels
+
+
+def world_keypoints(prob: Tensor, depth: Tensor, cam: dict) -> Tensor:
+    """World points `[B,K,3]` of pixel distributions `prob [B,K,h,w]` with depth `[B,h,w]` and a
+    camera dict: the spatial expectation (eq. 10), the expected depth over valid pixels (eq. 11)
+    and the unprojection, the ops `ops.localize` lifts descriptor keypoints with."""
+    if depth.shape[-2:] != prob.shape[-2:]:
+        raise ConfigError(f"depth images are {list(depth.shape[-2:])}, the keypoint maps {list(prob.shape[-2:])}: "
+                          f"they must have the same size")
+    K, T = _cam_tensors(cam, prob.device)
+    return unproject_points(spatial_expectation(prob), expected_depth(prob, depth), K, T)
 
 
 @torch.inference_mode()
@@ -259,3 +275,63 @@ class DescriptorKeypointEncoder:
         self.last_confidence = conf[0].cpu().numpy()
         self.last_pixels = pixels[0].cpu()
         return kp[0].float().cpu()
+
+
+# ---- Transporter keypoints (the paper's Transporter 2D / 3D baselines) ------------------------------
+@torch.inference_mode()
+def transporter_keypoints(model: nn.Module, rgb: np.ndarray, depth: np.ndarray | None, cam: dict, dims: int,
+                          batch_size: int = 256, progress: bool = False) -> np.ndarray:
+    """Keypoints of a frozen Transporter for frames rgb `[N,h,w,3]` uint8 of camera `cam`: normalised
+    image points `[N,K,2]` (dims 2) or world points `[N,K,3]` from depth `[N,h,w]` (dims 3,
+    `world_keypoints`). The frames are resized to the Transporter's input size for dims 2; world
+    points need the camera's own size (the depth pixels must be the keypoint maps' pixels)."""
+    from vismpc.methods.video.model import resize_images
+
+    if dims not in (2, 3):
+        raise ConfigError(f"Transporter keypoints are 2-D or 3-D, not dims={dims}")
+    size = (model.config.height, model.config.width)
+    if rgb.ndim != 4 or rgb.shape[-1] != 3:
+        raise DatasetError(f"Transporter keypoints need RGB frames [N,h,w,3], got {list(rgb.shape)}")
+    if dims == 3 and tuple(rgb.shape[1:3]) != size:
+        raise ConfigError(f"Transporter 3D: camera {cam['name']!r} gives {rgb.shape[1]}x{rgb.shape[2]} images, the "
+                          f"Transporter was trained on {size[0]}x{size[1]}; train it at the camera's size "
+                          f"(model.height=0)")
+    device = next(model.parameters()).device
+    out = []
+    for start in tqdm(range(0, len(rgb), batch_size), desc="transporter keypoints", disable=not progress,
+                      unit="batch"):
+        frames = resize_images(torch.as_tensor(np.ascontiguousarray(rgb[start:start + batch_size])), *size)
+        images = to_float_images(frames, device, channels_last=False)
+        if dims == 2:
+            out.append(model.keypoints(images).float().cpu().numpy())
+            continue
+        d = torch.from_numpy(np.asarray(depth[start:start + batch_size], dtype=np.float32)).to(device)
+        out.append(world_keypoints(model.image_distribution(images), d, cam).cpu().numpy())
+    return np.concatenate(out) if out else np.zeros((0, model.config.keypoints, dims), np.float32)
+
+
+def dataset_transporter_keypoints(model: nn.Module, store: EpisodeStore, dims: int, progress: bool = True
+                                  ) -> np.ndarray:
+    """`transporter_keypoints` of every committed frame of the camera the Transporter was trained on."""
+    camera = model.config.camera
+    cam = camera_dict(store, camera)
+    depth = store.array(f"depth/{camera}") if dims == 3 else None
+    return transporter_keypoints(model, store.array(f"rgb/{camera}"), depth, cam, dims, progress=progress)
+
+
+class TransporterKeypointEncoder:
+    """KeypointEncoder of the Transporter baselines: observation -> the frozen Transporter's
+    keypoints in its camera, normalised image points `[K,2]` (dims 2) or world points `[K,3]` from
+    `obs["depth"][cam]` (dims 3)."""
+
+    def __init__(self, model: nn.Module, camera_params: list[dict], dims: int):
+        self.model, self.dims = model.eval(), dims
+        self.cam = next((c for c in camera_params if c["name"] == model.config.camera), None)
+        if self.cam is None:
+            raise ConfigError(f"the env has no camera {model.config.camera!r} that the Transporter was trained on")
+
+    def __call__(self, obs: dict) -> Tensor:
+        name = self.cam["name"]
+        depth = np.asarray(obs["depth"][name])[None] if self.dims == 3 else None
+        return torch.from_numpy(transporter_keypoints(self.model, np.asarray(obs["rgb"][name])[None], depth,
+                                                      self.cam, self.dims)[0])

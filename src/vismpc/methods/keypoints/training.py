@@ -1,10 +1,14 @@
-"""Training one keypoint method (GT-3D, DS, SDS, WDS, WSDS, SDS-2D) from an episode store.
+"""Training one keypoint method (GT-3D, DS, SDS, WDS, WSDS, SDS-2D, Transporter 2D / 3D) from an
+episode store.
 
-GT-3D: the simulator's 4 fixed object points -> dynamics. The others: reference descriptors chosen
-by the method (keypoint_sets.py), localised in every frame with the descriptor network, then the
-dynamics (with eq. 3's latent map for WDS/WSDS). SDS-2D localises them in the image plane only
-(`[K,2]`, no depth) and trains the same dynamics with dims 2, without SE(2) augmentation.
-Everything trains through the shared trainer.
+GT-3D: the simulator's 4 fixed object points -> dynamics. The descriptor methods: reference
+descriptors chosen by the method (keypoint_sets.py), localised in every frame with the descriptor
+network, then the dynamics (with eq. 3's latent map for WDS/WSDS). SDS-2D localises them in the
+image plane only (`[K,2]`, no depth) and trains the same dynamics with dims 2, without SE(2)
+augmentation. Transporter 2D / 3D (the paper's baseline, Appendix 9.3): a frozen, trained
+Transporter's 6 keypoints in every frame, image points `[6,2]` (as SDS-2D) or lifted to world
+points `[6,3]` with depth (as DS), then the same dynamics. Everything trains through the shared
+trainer.
 """
 
 from __future__ import annotations
@@ -12,25 +16,46 @@ from __future__ import annotations
 import json
 import os
 import shutil
-from dataclasses import asdict
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
 
 from vismpc.checkpoint import module_digest, weights_digest
+from vismpc.config import Presets
 from vismpc.data.store import EpisodeStore
 from vismpc.errors import ConfigError
-from vismpc.methods.keypoints.dynamics import DynamicsTraining, TrajectoryArrays, gt3d_arrays, train_dynamics
+from vismpc.methods.keypoints.dynamics import (
+    PRESETS,
+    DynamicsTraining,
+    TrajectoryArrays,
+    gt3d_arrays,
+    train_dynamics,
+)
 from vismpc.methods.keypoints.keypoint_sets import (
     METHODS,
     KeypointSetConfig,
     ReferenceDescriptors,
     build_reference_descriptors,
     dataset_keypoints,
+    dataset_transporter_keypoints,
     keypoint_dims,
 )
 
-KEYPOINT_METHODS = ("GT-3D", "DS", "SDS", "WDS", "WSDS", "SDS-2D")
+TRANSPORTER_METHODS = {"Transporter 2D": 2, "Transporter 3D": 3}  # method -> keypoint dims
+KEYPOINT_METHODS = ("GT-3D", "DS", "SDS", "WDS", "WSDS", "SDS-2D", *TRANSPORTER_METHODS)
+
+
+@dataclass(frozen=True)
+class TransporterDynamicsTraining(DynamicsTraining):
+    """What `vismpc train transporter2d|transporter3d` runs: the dynamics and trainer settings of the
+    keypoint methods plus the frozen Transporter's checkpoint folder (`vismpc train transporter`;
+    `--set transporter=PATH`)."""
+
+    transporter: str = ""
+
+
+TRANSPORTER_PRESETS = Presets(TransporterDynamicsTraining(), PRESETS.presets)
 
 
 def selected_keypoints(store: EpisodeStore, net, method: str, eta: float, config: KeypointSetConfig,
@@ -59,21 +84,49 @@ def selected_keypoints(store: EpisodeStore, net, method: str, eta: float, config
     return ref, kp
 
 
+def transporter_arrays(store: EpisodeStore, transporter: str | Path, dims: int, progress: bool = True
+                       ) -> TrajectoryArrays:
+    """The Transporter baselines' data: the frozen Transporter at `transporter` localises its
+    keypoints in every frame (`[N,K,2]` image points for dims 2, `[N,K,3]` world points for dims 3),
+    with the pusher x-y and the actions."""
+    from vismpc.methods.transporter.model import load_transporter
+
+    if not (Path(transporter) / "model.safetensors").exists():
+        raise ConfigError(f"{transporter}: no trained Transporter there (`vismpc train transporter --data ... "
+                          f"--out {transporter}`)")
+    kp = dataset_transporter_keypoints(load_transporter(transporter), store, dims, progress)
+    return TrajectoryArrays(kp.astype(np.float32), store.array("robot")[:, :2].astype(np.float32),
+                            store.array("action").astype(np.float32), np.asarray(store.episode_ends),
+                            store.fingerprint())
+
+
 def train_keypoint_method(store: EpisodeStore, method: str, folder: str | Path, training: DynamicsTraining,
                           net=None, eta: float = 1.0, keypoints: KeypointSetConfig | None = None,
                           camera: str | None = None, progress: bool = True, overwrite: bool = False,
-                          descriptors: str | Path | None = None) -> dict:
+                          descriptors: str | Path | None = None, transporter: str | Path | None = None) -> dict:
     """Picks a method's reference descriptors (not GT-3D), localises them in every frame, trains the
     dynamics and saves both under `folder` (`folder/keypoints`, `folder/dynamics`); returns the paths.
     The keypoints are staged and moved into place only when the dynamics trained on them has
     finished, and the dynamics records their digest (checked at load: `KeypointModelFactory`).
     `descriptors` (the network's checkpoint path) is recorded so the folder rebuilds its world model;
-    without a `camera`, the one a warp-trained network (descriptors2d) was trained on, else the first."""
+    without a `camera`, the one a warp-trained network (descriptors2d) was trained on, else the first.
+    Transporter 2D / 3D need `transporter` (a trained Transporter's folder) instead of a descriptor
+    network; the dynamics records its path and weights' digest (no `keypoints` folder)."""
     if method not in KEYPOINT_METHODS:
         raise ConfigError(f"unknown method {method!r}: choose from {', '.join(KEYPOINT_METHODS)}")
     folder = Path(folder)
     paths = {"dynamics": folder / "dynamics", "keypoints": folder / "keypoints"}
     link = {}  # learned keypoints: the dynamics records which keypoints it was trained on
+    if method in TRANSPORTER_METHODS:
+        if not transporter:
+            raise ConfigError(f"method {method} needs a trained Transporter (`vismpc train transporter`, then "
+                              f"--set transporter=PATH)")
+        dims = TRANSPORTER_METHODS[method]
+        data = transporter_arrays(store, transporter, dims, progress)
+        train_dynamics(data, paths["dynamics"], training, "identity", progress=progress, overwrite=overwrite,
+                       extra_config={"method": method, "transporter": str(transporter),
+                                     "transporter_sha256": weights_digest(transporter)}, dims=dims)
+        return {"dynamics": paths["dynamics"], "transporter": Path(transporter)}
     if method == "GT-3D":
         data, latent_map = gt3d_arrays(store), "identity"
     else:

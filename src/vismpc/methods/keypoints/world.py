@@ -7,7 +7,8 @@ all samples at once. The ground-truth 3-D encoder (the GT-3D baseline) reads the
 object points from `obs["ground_truth"]["object_points"]`, which only the
 `vismpc.envs.wrappers.GroundTruthPoints` wrapper adds; no other encoder gets that wrapper.
 `KeypointWorldModel` is a `vismpc.control.GoalConditionedWorldModel` (goal images, latent L2).
-The same classes serve image-plane keypoints (SDS-2D: `[K,2]`, the dynamics' `dims` = 2).
+The same classes serve image-plane keypoints (SDS-2D, Transporter 2D: `[K,2]`, the dynamics' `dims`
+= 2).
 """
 
 from __future__ import annotations
@@ -169,17 +170,19 @@ class KeypointWorldModel:
 class KeypointModelFactory:
     """A keypoint method's `KeypointWorldModel` from checkpoint folders: the dynamics and, for
     learned keypoints, the reference descriptors (`keypoints`) and the descriptor network
-    (`descriptors`). Without descriptors it is GT-3D: the simulator's object points."""
+    (`descriptors`), or the frozen Transporter (`transporter`, Transporter 2D / 3D: its keypoints'
+    dims are the dynamics'). Without either it is GT-3D: the simulator's object points."""
 
     dynamics: Path
     keypoints: Path | None = None
     descriptors: Path | None = None
     precision: str = "fp32"
     device: str = "cpu"
+    transporter: Path | None = None
 
     @property
     def ground_truth(self) -> bool:
-        return self.descriptors is None
+        return self.descriptors is None and self.transporter is None
 
     def check_pair(self) -> None:
         """The dynamics must have been trained on these keypoints (its config names their weights'
@@ -189,17 +192,31 @@ class KeypointModelFactory:
         from vismpc.checkpoint import weights_digest
         from vismpc.errors import CheckpointError
 
+        key, source = ("transporter_sha256", self.transporter) if self.transporter else ("keypoints_sha256",
+                                                                                          self.keypoints)
         try:
-            trained_on = json.loads((Path(self.dynamics) / "config.json").read_text()).get("keypoints_sha256")
+            trained_on = json.loads((Path(self.dynamics) / "config.json").read_text()).get(key)
         except (OSError, ValueError, AttributeError):
             return  # loading the dynamics reports a missing or corrupt config in its own words
-        if trained_on is not None and trained_on != weights_digest(self.keypoints):
-            raise CheckpointError(f"{self.dynamics} was trained on other keypoints than {self.keypoints} (an "
+        if trained_on is not None and trained_on != weights_digest(source):
+            raise CheckpointError(f"{self.dynamics} was trained on other keypoints than {source} (an "
                                   f"interrupted or mixed training); retrain the method into a fresh folder")
 
     def __call__(self, env) -> KeypointWorldModel:
         if self.ground_truth:
             encoder = GroundTruthPointsEncoder()
+        elif self.transporter is not None:
+            from vismpc.envs.adapters import find_pixel_env
+            from vismpc.methods.keypoints.keypoint_sets import TransporterKeypointEncoder
+            from vismpc.methods.transporter.model import load_transporter
+
+            self.check_pair()
+            dynamics, latent_map, _, _ = load_dynamics(self.dynamics, self.device)
+            pixel = find_pixel_env(env)
+            cameras = pixel.camera_params() if pixel is not None else env.unwrapped.camera_params()
+            encoder = TransporterKeypointEncoder(load_transporter(self.transporter, self.device), cameras,
+                                                 dynamics.dims)
+            return KeypointWorldModel(dynamics, latent_map, encoder, self.precision, self.device)
         else:
             from vismpc.methods.keypoints.descriptors import load_descriptor_net
             from vismpc.methods.keypoints.keypoint_sets import DescriptorKeypointEncoder, ReferenceDescriptors

@@ -109,14 +109,23 @@ class Transporter(nn.Module):
         points = spatial_expectation(prob)
         return points, gaussian_maps(points, h, w, self.config.sigma)
 
+    def image_distribution(self, images: Tensor) -> Tensor:
+        """Each keypoint's spatial softmax spread over the image pixels, `[B,K,H,W]` (sums to one):
+        feature pixel p's mass shared evenly by the stride x stride image pixels it covers, so its
+        spatial expectation (eq. 10 of the keypoint paper) is the keypoint at image resolution and
+        its expected depth (eq. 11) lifts it to 3-D (Transporter 3D)."""
+        logits = self.keypointer(images)
+        b, k, h, w = logits.shape
+        (H, W) = images.shape[-2:]
+        prob = torch.softmax(logits.float().flatten(2), -1).reshape(b, k, h, w)
+        return F.interpolate(prob, size=(H, W), mode="nearest") * (h * w / (H * W))
+
     def keypoints(self, images: Tensor) -> Tensor:
         """Keypoints `[B,K,2]` (row, col) normalised to [0, 1] over the image (0: the first pixel's
         centre, 1: the last's); feature pixel p covers image pixels around (p + 0.5) * stride - 0.5."""
-        points, maps = self.keypoint_maps(images)
-        (h, w), (H, W) = maps.shape[-2:], images.shape[-2:]
-        stride = torch.tensor([H / h, W / w], dtype=points.dtype, device=points.device)
-        pixels = (points + 0.5) * stride - 0.5
-        return pixels / torch.tensor([max(H - 1, 1), max(W - 1, 1)], dtype=points.dtype, device=points.device)
+        pixels = spatial_expectation(self.image_distribution(images))
+        H, W = images.shape[-2:]
+        return pixels / torch.tensor([max(H - 1, 1), max(W - 1, 1)], dtype=pixels.dtype, device=pixels.device)
 
     def forward(self, source: Tensor, target: Tensor) -> Tensor:
         fs, ft = self.features(source), self.features(target)
