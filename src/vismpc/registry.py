@@ -186,6 +186,18 @@ def _keypoint_world(method: str) -> WorldModelFn:
     return world_fn
 
 
+def _train_autoencoder(data, out, cfg, inputs, progress, overwrite):
+    from vismpc.methods.autoencoder.model import train_autoencoder
+
+    return train_autoencoder(data, out, cfg, progress=progress, overwrite=overwrite)
+
+
+def _autoencoder_world(checkpoint, env, device, precision):
+    from vismpc.methods.autoencoder.model import AutoencoderModelFactory
+
+    return AutoencoderModelFactory(checkpoint, precision, str(device))(env)
+
+
 def _keypoint_cost():
     from vismpc.methods.keypoints.world import KeypointLatentCost
 
@@ -199,6 +211,7 @@ def _register_builtin() -> None:
     if _DONE["builtin"]:
         return
     _DONE["builtin"] = True
+    from vismpc.methods.autoencoder import model as autoencoder
     from vismpc.methods.classifier import model as classifier
     from vismpc.methods.keypoints import descriptors, dynamics, training
     from vismpc.methods.transporter import model as transporter
@@ -246,3 +259,6 @@ def _register_builtin() -> None:
                         "(--set transporter=FOLDER of `vismpc train transporter`)", training.TRANSPORTER_PRESETS,
                         "cpu", _keypoint_trainer(label), fixed, world_model_fn=_keypoint_world(label),
                         default_cost_fn=_keypoint_cost))
+    register(Method("autoencoder", "keypoints", "baseline: a convolutional autoencoder trained jointly with the "
+                    "dynamics on its 64-d latent (eq. 1 + image reconstruction)", autoencoder.PRESETS, "cpu",
+                    _train_autoencoder, world_model_fn=_autoencoder_world, default_cost_fn=_keypoint_cost))

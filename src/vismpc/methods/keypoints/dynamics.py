@@ -8,8 +8,9 @@ of eq. 1 over a horizon H, with SE(2) trajectory augmentation (§7.1) and, for W
 learnable convex combination of the keypoints (eq. 3) trained jointly. The same code trains the
 ground-truth 3-D baseline (4 fixed object points from the simulator instead of learned keypoints).
 
-Image-plane keypoints (SDS-2D, a variant without depth): `dims = 2`, keypoints `[K,2]` normalised
-image coordinates, `dz = 2K + 2` (the pusher stays the robot's own x-y). The SE(2) augmentation of
+Image-plane keypoints (SDS-2D, a variant without depth, and Transporter 2D): `dims = 2`, keypoints
+`[K,2]` normalised image coordinates, `dz = 2K + 2` (the pusher stays the robot's own x-y). The
+Autoencoder baseline's learnt latent `[K]` is `dims = 1` (`dz = K + 2`). The SE(2) augmentation of
 §7.1 needs physically grounded world keypoints (the image-to-table map is unknown without camera
 matrices), and so does `relative`: both are refused for `dims = 2`.
 
@@ -207,15 +208,17 @@ class KeypointDynamics(nn.Module):
     `relative`, c centres the current latent on the pusher (the dynamics do not depend on where
     on the table the push happens); otherwise c is the identity. Normalisation statistics are
     buffers (saved with the weights); set them with `fit_normalization`. `dims`: 3 (world
-    keypoints) or 2 (image keypoints, not `relative`).
+    keypoints), 2 (image keypoints, not `relative`) or 1 (a learnt latent vector `[K]` seen as K
+    one-dimensional "keypoints": the Autoencoder baseline, `vismpc.methods.autoencoder`).
     """
 
     def __init__(self, n_keypoints: int, hidden: tuple[int, ...] = (500, 500), history: int = 1,
                  action_dim: int = ACTION_DIM, relative: bool = False, dims: int = 3) -> None:
         super().__init__()
-        if dims not in (2, 3) or (relative and dims != 3):
-            raise ConfigError(f"keypoint dynamics: dims must be 3, or 2 without `relative` (image keypoints and the "
-                              f"pusher's x-y are in different frames); got dims={dims}, relative={relative}")
+        if dims not in (1, 2, 3) or (relative and dims != 3):
+            raise ConfigError(f"keypoint dynamics: dims must be 3, or 2 or 1 without `relative` (image keypoints, a "
+                              f"learnt latent and the pusher's x-y are in different frames); got dims={dims}, "
+                              f"relative={relative}")
         self.n_keypoints, self.history, self.action_dim, self.relative = n_keypoints, history, action_dim, relative
         self.dims = dims
         self.latent_dim = dims * n_keypoints + PUSHER_DIM
@@ -279,7 +282,7 @@ def spread_factor(latent_map: nn.Module, keypoints: Tensor, z: Tensor, config: D
 def multi_step_loss(model: KeypointDynamics, z: Tensor, actions: Tensor, unit: float = 1.0) -> Tensor:
     """Eq. 1: Σ_{h=1}^H ||ẑ_{t+h} - z_{t+h}||² / dz with ẑ_t = z_t, rolled out on the model's own
     predictions; z `[B,l+1+H,dz]` (latent-map outputs), actions `[B,H,A]` (a_t..a_{t+H-1}),
-    errors in units of `unit`. Mean over the batch."""
+    errors in units of `unit` (a float, or per latent dimension `[dz]`). Mean over the batch."""
     ctx = model.history + 1
     pred = model.rollout(z[:, :ctx], actions)
     err = (pred - z[:, ctx:]) / unit

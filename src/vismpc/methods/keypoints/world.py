@@ -8,7 +8,7 @@ object points from `obs["ground_truth"]["object_points"]`, which only the
 `vismpc.envs.wrappers.GroundTruthPoints` wrapper adds; no other encoder gets that wrapper.
 `KeypointWorldModel` is a `vismpc.control.GoalConditionedWorldModel` (goal images, latent L2).
 The same classes serve image-plane keypoints (SDS-2D, Transporter 2D: `[K,2]`, the dynamics' `dims`
-= 2).
+= 2) and the Autoencoder baseline's learnt latent (`[K,1]`, `dims` = 1; `vismpc.methods.autoencoder`).
 """
 
 from __future__ import annotations
