@@ -5,6 +5,7 @@ import pytest
 
 from vismpc.data.collect import collect
 from vismpc.envs.tabletop import quat_to_mat
+from vismpc.errors import ConfigError
 from vismpc.evaluate.keypoints_push import evaluate_method, tracking_error_cm
 from vismpc.evaluate.keypoints_suite import (
     ALL_METHODS,
@@ -151,7 +152,7 @@ def test_dynamics_trained_on_other_keypoints_is_refused_and_a_refused_run_keeps_
 
     from vismpc.checkpoint import weights_digest
     from vismpc.envs import make_env
-    from vismpc.errors import CheckpointError, ConfigError
+    from vismpc.errors import CheckpointError
     from vismpc.methods.keypoints.keypoint_sets import ReferenceDescriptors
 
     folder = tmp_path / "SDS"
@@ -174,3 +175,27 @@ def test_dynamics_trained_on_other_keypoints_is_refused_and_a_refused_run_keeps_
                                   tiny_models["descriptors"])
     with pytest.raises(CheckpointError, match="trained on other keypoints"):
         factory(make_env("top-down", **SMALL))
+
+
+# ---- the paper's Table 2 baselines in the suite ----------------------------------------------------------
+def test_the_transporter_and_autoencoder_baselines_run_in_the_suite(tmp_path):
+    """collect -> Transporter (frozen) -> Transporter 2D / 3D dynamics, and the jointly trained
+    Autoencoder -> closed-loop MPPI: one row each, GIFs where there are keypoints to draw."""
+    from vismpc.evaluate.keypoints_suite import BASELINES, SUITE_METHODS, run_suite
+
+    assert set(BASELINES) == {"Transporter 2D", "Transporter 3D", "Autoencoder"} and not set(BASELINES) & set(
+        ALL_METHODS) and set(SUITE_METHODS) == set(ALL_METHODS) | set(BASELINES)
+    suite = KeypointsPushSuite(data=str(tmp_path / "d.zarr"), models_dir=str(tmp_path / "models"), episodes=3,
+                               length=13, workers=1, n_pairs=1, mpc_steps=1, methods=BASELINES, precision="fp32",
+                               dynamics_epochs=1, transporter_steps=4, autoencoder_steps=4, gifs=1, device="cpu",
+                               task_start="reset")
+    report = run_suite(suite, tmp_path / "out", progress=False)
+    assert list(report["methods"]) == list(BASELINES)
+    assert all(np.isfinite(row["pos_cm"]) for row in report["methods"].values())
+    assert set(report["training"]) == {*BASELINES, "transporter"}  # no descriptor network was trained
+    assert not (tmp_path / "models" / "descriptors").exists()
+    gifs = sorted(p.name for p in (tmp_path / "out" / "gifs").iterdir())
+    assert gifs == ["top-down_Transporter 2D_pair0.gif", "top-down_Transporter 3D_pair0.gif"]
+    assert "Transporter 3D 2.01 / 15.95" in markdown_table(report)
+    with pytest.raises(ConfigError, match="unknown method"):
+        KeypointsPushSuite(methods=("Transporter",))

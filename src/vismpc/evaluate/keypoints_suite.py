@@ -4,6 +4,10 @@ collect (random policy) -> train descriptors (self-supervised, two views) -> pic
 descriptors per method -> localise keypoints in every frame -> train the dynamics per method ->
 closed-loop MPPI + latent L2 on the same init/goal pairs for every method -> table, JSON, GIFs.
 Every stage is cached under `models_dir` and reused when present.
+
+The paper's latent-state baselines (Table 2) run on request (`methods`): Transporter 2D / 3D (a
+Transporter trained on the same dataset, `models_dir/transporter`, frozen; its 6 keypoints ->
+the same dynamics) and the Autoencoder (trained jointly with the dynamics, `models_dir/Autoencoder`).
 """
 
 from __future__ import annotations
@@ -26,13 +30,16 @@ from vismpc.envs.tasks import TASK_STARTS, PushTask, check_task_start, sample_ta
 from vismpc.errors import ConfigError
 from vismpc.evaluate.keypoints_push import KeypointModelFactory, evaluate_method, gt3d_factory
 from vismpc.evaluate.report import write_report
-from vismpc.methods.keypoints.keypoint_sets import KeypointSetConfig
-from vismpc.methods.keypoints.training import KEYPOINT_METHODS as ALL_METHODS
-from vismpc.methods.keypoints.training import train_keypoint_method
+from vismpc.methods.keypoints.keypoint_sets import KeypointSetConfig, keypoint_dims
+from vismpc.methods.keypoints.training import KEYPOINT_METHODS, TRANSPORTER_METHODS, train_keypoint_method
 from vismpc.planning import MPPIConfig
 from vismpc.train import describe_training
 
 SUCCESS_CM, SUCCESS_DEG = 3.0, 30.0  # the paper's hardware success criterion
+AUTOENCODER = "Autoencoder"
+BASELINES = (*TRANSPORTER_METHODS, AUTOENCODER)  # the paper's Table 2 baselines, run when asked for
+ALL_METHODS = tuple(m for m in KEYPOINT_METHODS if m not in BASELINES)  # run by default
+SUITE_METHODS = (*ALL_METHODS, *BASELINES)
 
 
 @dataclass
@@ -54,15 +61,17 @@ class KeypointsPushSuite:
     precision: str = "auto"            # MPPI rollouts: bf16 where native (plans match fp32 within 0.1%), else fp32
     descriptor_steps: int = 1400       # ~10 min on the quiet 2-core CPU (the first wave's 600 s cap stopped near 1300)
     dynamics_epochs: int = 120         # ~9 min per method for SDS on one quiet core (the first wave's cap: 86-196)
+    transporter_steps: int = 3000      # Transporter 2D / 3D: the Transporter's budget (its `cpu` preset)
+    autoencoder_steps: int = 3000      # Autoencoder: the joint budget (its `cpu` preset)
     keypoints: KeypointSetConfig = field(default_factory=KeypointSetConfig)
     gifs: int = 3
     device: str = "auto"
     record: str | None = None          # a .rrd path: pair 0 of each method recorded to <stem>_<method>.rrd (Rerun)
 
     def __post_init__(self) -> None:
-        unknown = [m for m in self.methods if m not in ALL_METHODS]
+        unknown = [m for m in self.methods if m not in SUITE_METHODS]
         if unknown:
-            raise ConfigError(f"unknown method(s) {unknown}: choose from {', '.join(ALL_METHODS)}")
+            raise ConfigError(f"unknown method(s) {unknown}: choose from {', '.join(SUITE_METHODS)}")
         if self.n_pairs < 1 or self.mpc_steps < 1:
             raise ConfigError("need n_pairs >= 1 and mpc_steps >= 1")
         check_task_start(self.task_start)  # before any collection or training
@@ -107,28 +116,69 @@ def ensure_descriptors(suite: KeypointsPushSuite, progress: bool = True):
     return load_descriptor_net(path, suite.torch_device)
 
 
-def dynamics_training(suite: KeypointsPushSuite):
-    """The suite's dynamics budget: the `cpu` preset with `dynamics_epochs` epochs."""
+def needs_descriptors(method: str) -> bool:
+    """Whether a method localises descriptor keypoints (all but GT-3D and the baselines)."""
+    return method != "GT-3D" and method not in BASELINES
+
+
+def ensure_transporter(suite: KeypointsPushSuite, store: EpisodeStore, progress: bool = True) -> Path:
+    """The Transporter of Transporter 2D / 3D (`models_dir/transporter`): its `cpu` preset with
+    `transporter_steps` steps on the dataset's first camera at its image size, unless finished."""
+    from vismpc.methods.transporter.model import PRESETS, train_transporter
+
+    path = suite.models_path / "transporter"
+    training = PRESETS.make("cpu", {"train.steps": suite.transporter_steps, "train.seed": suite.seed,
+                                    "train.device": suite.torch_device, "model.camera": store.camera_names[0]})
+    train_transporter(suite.data_path, path, training, progress=progress)
+    return path
+
+
+def ensure_autoencoder(suite: KeypointsPushSuite, store: EpisodeStore, progress: bool = True) -> dict:
+    """The Autoencoder baseline (`models_dir/Autoencoder`: autoencoder and dynamics in one
+    checkpoint), its `cpu` preset with `autoencoder_steps` steps on the first camera, unless finished."""
+    from vismpc.methods.autoencoder.model import PRESETS, train_autoencoder
+
+    path = suite.models_path / AUTOENCODER
+    training = PRESETS.make("cpu", {"train.steps": suite.autoencoder_steps, "train.seed": suite.seed,
+                                    "train.device": suite.torch_device, "model.camera": store.camera_names[0]})
+    train_autoencoder(suite.data_path, path, training, progress=progress)
+    return {"dynamics": path}  # the joint checkpoint holds the dynamics (and its training record)
+
+
+def dynamics_training(suite: KeypointsPushSuite, method: str | None = None):
+    """The suite's dynamics budget: the `cpu` preset with `dynamics_epochs` epochs (for image
+    keypoints, SDS-2D and Transporter 2D, without SE(2) augmentation)."""
     from vismpc.methods.keypoints.dynamics import PRESETS
 
+    image = method is not None and TRANSPORTER_METHODS.get(method, keypoint_dims(method)) == 2
     return PRESETS.make("cpu", {"train.epochs": suite.dynamics_epochs, "train.seed": suite.seed,
-                                "train.device": suite.torch_device})
+                                "train.device": suite.torch_device, **({"model.augment": False} if image else {})})
 
 
 def ensure_method(suite: KeypointsPushSuite, method: str, store: EpisodeStore, net=None, eta: float = 1.0,
-                  progress: bool = True) -> dict:
-    """One method's models under models_dir/<method>, trained unless already finished."""
-    return train_keypoint_method(store, method, suite.models_path / method, dynamics_training(suite), net, eta,
-                                 suite.keypoints, progress=progress)
+                  progress: bool = True, transporter: Path | None = None) -> dict:
+    """One method's models under models_dir/<method>, trained unless already finished (Transporter
+    2D / 3D on the frozen Transporter at `transporter`; the Autoencoder: `ensure_autoencoder`)."""
+    if method == AUTOENCODER:
+        return ensure_autoencoder(suite, store, progress)
+    return train_keypoint_method(store, method, suite.models_path / method, dynamics_training(suite, method), net, eta,
+                                 suite.keypoints, progress=progress, transporter=transporter)
 
 
-def world_model_factory(suite: KeypointsPushSuite, method: str, paths: dict, descriptors: str | Path | None = None
-                        ) -> KeypointModelFactory:
+def world_model_factory(suite: KeypointsPushSuite, method: str, paths: dict, descriptors: str | Path | None = None):
     """The factory of `method`'s world model from its checkpoint folders (GT-3D reads simulator
     points; the rest see pixels through the descriptor network at `descriptors`, by default
-    `models_dir/descriptors`). Each evaluation worker loads the models from these paths."""
+    `models_dir/descriptors`, through the Transporter at `paths["transporter"]`, or through the
+    autoencoder). Each evaluation worker loads the models from these paths."""
     if method == "GT-3D":
         return gt3d_factory(paths["dynamics"], suite.precision, suite.torch_device)
+    if method == AUTOENCODER:
+        from vismpc.methods.autoencoder.model import AutoencoderModelFactory
+
+        return AutoencoderModelFactory(Path(paths["dynamics"]), suite.precision, suite.torch_device)
+    if method in TRANSPORTER_METHODS:
+        return KeypointModelFactory(Path(paths["dynamics"]), precision=suite.precision, device=suite.torch_device,
+                                    transporter=Path(paths["transporter"]))
     return KeypointModelFactory(Path(paths["dynamics"]), Path(paths["keypoints"]),
                                 Path(descriptors or suite.models_path / "descriptors"), suite.precision,
                                 suite.torch_device)
@@ -153,11 +203,14 @@ def _row(results) -> dict:
 
 # Table 1 of the paper (pos cm, angle deg; 200 pairs). Its extracted text has three of the four
 # task columns: top-down, angled and mugs; the occlusions column is missing.
+# The baselines' figures are Table 2's (the same 200 pairs).
 PAPER_TABLE1 = {
     "top-down": {"avg. trajectory": (11.32, 32.05), "GT-3D": (1.14, 4.01), "SDS": (1.19, 3.88), "WDS": (1.16, 4.43),
-                 "DS": (1.12, 4.07), "WSDS": (1.19, 4.00)},
+                 "DS": (1.12, 4.07), "WSDS": (1.19, 4.00), "Transporter 3D": (2.01, 15.95),
+                 "Transporter 2D": (2.08, 13.59), "Autoencoder": (2.18, 14.79)},
     "angled": {"avg. trajectory": (11.32, 32.05), "GT-3D": (1.14, 4.01), "SDS": (1.10, 3.97), "WDS": (1.30, 5.12),
-               "DS": (1.45, 5.50), "WSDS": (1.18, 4.86)},
+               "DS": (1.45, 5.50), "WSDS": (1.18, 4.86), "Transporter 3D": (4.36, 25.14),
+               "Transporter 2D": (3.60, 23.60), "Autoencoder": (2.85, 13.79)},
 }
 
 
@@ -206,9 +259,11 @@ def run_suite(suite: KeypointsPushSuite, out_dir: str | Path, progress: bool = T
     start = time.perf_counter()
     out_dir = Path(out_dir)
     store = ensure_dataset(suite, progress)
-    net, net_cfg = (ensure_descriptors(suite, progress) if any(m != "GT-3D" for m in suite.methods) else (None, {}))
+    net, net_cfg = (ensure_descriptors(suite, progress) if any(map(needs_descriptors, suite.methods)) else (None, {}))
     eta = float(net_cfg.get("loss", {}).get("eta", 1.0))
-    paths = {m: ensure_method(suite, m, store, net, eta, progress) for m in suite.methods}
+    transporter = (ensure_transporter(suite, store, progress) if any(m in TRANSPORTER_METHODS for m in suite.methods)
+                   else None)
+    paths = {m: ensure_method(suite, m, store, net, eta, progress, transporter) for m in suite.methods}
     train_s = time.perf_counter() - start
     tasks = sample_tasks(suite)
     disp = np.array([t.displacement() for t in tasks])
@@ -222,17 +277,20 @@ def run_suite(suite: KeypointsPushSuite, out_dir: str | Path, progress: bool = T
     per_task = {}
     for method in tqdm(suite.methods, desc="methods", disable=not progress):
         factory = world_model_factory(suite, method, paths[method])
+        drawn = method != AUTOENCODER  # an abstract latent has no keypoints to draw into GIFs or recordings
         results = evaluate_method(suite.task, factory, tasks, suite.mpc_steps, MPPIConfig(), suite.seed,
-                                  device=suite.torch_device, progress=progress, gifs=suite.gifs,
+                                  device=suite.torch_device, progress=progress, gifs=suite.gifs if drawn else 0,
                                   workers=suite.workers, ray_address=suite.ray_address,
-                                  record=method_recording(suite.record, method))
+                                  record=method_recording(suite.record, method) if drawn else None)
         report["methods"][method] = _row(results)
         per_task[method] = [r.to_dict() for r in results]
-        for k, r in enumerate(results[:suite.gifs]):  # drawn while the evaluation ran (KeypointOverlay)
+        for k, r in enumerate(results[:suite.gifs if drawn else 0]):  # drawn while it ran (KeypointOverlay)
             write_gif(out_dir / "gifs" / f"{suite.task}_{method}_pair{k}.gif", r.overlay)
     report["training"] = {m: describe_training(load_checkpoint_meta(paths[m]["dynamics"])) for m in suite.methods}
     if net is not None:
         report["training"]["descriptors"] = describe_training(load_checkpoint_meta(suite.models_path / "descriptors"))
+    if transporter is not None:
+        report["training"]["transporter"] = describe_training(load_checkpoint_meta(transporter))
     report["train_s"] = train_s
     report["wall_s"] = time.perf_counter() - start
     out_dir.mkdir(parents=True, exist_ok=True)
