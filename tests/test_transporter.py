@@ -146,3 +146,30 @@ def test_transporter_methods_train_the_dynamics_and_plan_with_mppi(tiny_transpor
     pred = model.rollout(model.observe([goal_obs]), torch.zeros(4, 2, 2))
     assert pred.keypoints.shape == (4, 2, 6, dims)
     env.close()
+
+
+def test_transporter_dynamics_refuse_another_transporter(tiny_transporter):
+    """The dynamics record the Transporter's weights digest: a retrained one under them is a clear error."""
+    from vismpc.checkpoint import load_checkpoint, save_checkpoint
+    from vismpc.envs import make_env
+    from vismpc.errors import CheckpointError
+    from vismpc.methods.keypoints.dynamics import DynamicsConfig, DynamicsTraining
+    from vismpc.methods.keypoints.training import train_keypoint_method
+    from vismpc.methods.keypoints.world import KeypointModelFactory
+    from vismpc.train import TrainConfig
+
+    store, path, tmp = tiny_transporter
+    training = DynamicsTraining(DynamicsConfig(hidden=(32, 32), horizon=2, val_fraction=0.34),
+                                TrainConfig(epochs=1, batch_size=8, device="cpu"))
+    paths = train_keypoint_method(store, "Transporter 3D", tmp / "t3d-pair", training, transporter=path,
+                                  progress=False)
+    assert paths["transporter"] == path and not (tmp / "t3d-pair" / "keypoints").exists()
+    env = make_env("top-down", **SMALL)
+    assert not KeypointModelFactory(paths["dynamics"], transporter=path).ground_truth
+    KeypointModelFactory(paths["dynamics"], transporter=path)(env)
+    tensors, config, _ = load_checkpoint(path)
+    other = save_checkpoint(tmp / "other", {k: v + 0.01 if v.is_floating_point() else v for k, v in tensors.items()},
+                            config, kind="transporter")
+    with pytest.raises(CheckpointError, match="trained on other keypoints"):
+        KeypointModelFactory(paths["dynamics"], transporter=other)(env)
+    env.close()

@@ -61,8 +61,8 @@ class KeypointsPushSuite:
     precision: str = "auto"            # MPPI rollouts: bf16 where native (plans match fp32 within 0.1%), else fp32
     descriptor_steps: int = 1400       # ~10 min on the quiet 2-core CPU (the first wave's 600 s cap stopped near 1300)
     dynamics_epochs: int = 120         # ~9 min per method for SDS on one quiet core (the first wave's cap: 86-196)
-    transporter_steps: int = 3000      # Transporter 2D / 3D: the Transporter's budget (its `cpu` preset)
-    autoencoder_steps: int = 3000      # Autoencoder: the joint budget (its `cpu` preset)
+    transporter_steps: int = 1500      # Transporter 2D / 3D: the Transporter's (1.3 s a step on one busy core)
+    autoencoder_steps: int = 1500      # Autoencoder, jointly with its dynamics (its `cpu` preset's budget)
     keypoints: KeypointSetConfig = field(default_factory=KeypointSetConfig)
     gifs: int = 3
     device: str = "auto"

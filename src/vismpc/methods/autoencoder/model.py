@@ -86,10 +86,11 @@ class AutoencoderTraining:
 
 PRESETS = Presets(AutoencoderTraining(), {
     "paper": {},
-    # narrower filters and a step budget for a CPU core (every window encodes and decodes 12 frames)
-    "cpu": {"model.filters": (16, 16, 16, 32, 64, 64), "model.dynamics.hidden": (256, 256), "train.epochs": 0,
-            "train.steps": 3000, "train.batch_size": 16, "train.lr": 1e-3, "train.schedule": "cosine",
-            "train.eval_every": 500, "train.threads": 1},
+    # narrower filters and a step budget for a CPU core: every window encodes and decodes its 12
+    # frames; 1.6 s a step (batch 8) on one busy core of this 2-core machine (the paper's widths: ~60 s)
+    "cpu": {"model.filters": (16, 16, 16, 32, 64, 64), "train.epochs": 0, "train.steps": 1500,
+            "train.batch_size": 8, "train.lr": 1e-3, "train.schedule": "cosine", "train.eval_every": 250,
+            "train.threads": 1},
 })
 
 
