@@ -94,8 +94,12 @@ def transporter_arrays(store: EpisodeStore, transporter: str | Path, dims: int, 
     if not (Path(transporter) / "model.safetensors").exists():
         raise ConfigError(f"{transporter}: no trained Transporter there (`vismpc train transporter --data ... "
                           f"--out {transporter}`)")
-    kp = dataset_transporter_keypoints(load_transporter(transporter), store, dims, progress)
-    return TrajectoryArrays(kp.astype(np.float32), store.array("robot")[:, :2].astype(np.float32),
+    return keypoint_arrays(store, dataset_transporter_keypoints(load_transporter(transporter), store, dims, progress))
+
+
+def keypoint_arrays(store: EpisodeStore, keypoints: np.ndarray) -> TrajectoryArrays:
+    """The dynamics' data: per-frame keypoints `[N,K,dims]` of `store` with its pusher x-y and actions."""
+    return TrajectoryArrays(keypoints.astype(np.float32), store.array("robot")[:, :2].astype(np.float32),
                             store.array("action").astype(np.float32), np.asarray(store.episode_ends),
                             store.fingerprint())
 
@@ -139,9 +143,7 @@ def train_keypoint_method(store: EpisodeStore, method: str, folder: str | Path, 
         staged = folder / ".keypoints.staged"  # moved to keypoints/ once the dynamics has finished on it
         ref.save(staged, meta={"dataset": store.fingerprint()})
         link = {"keypoints_sha256": weights_digest(staged)}
-        data = TrajectoryArrays(kp.astype(np.float32), store.array("robot")[:, :2].astype(np.float32),
-                                store.array("action").astype(np.float32), np.asarray(store.episode_ends),
-                                store.fingerprint())
+        data = keypoint_arrays(store, kp)
         latent_map = METHODS[method][1]
     train_dynamics(data, paths["dynamics"], training, latent_map, progress=progress, overwrite=overwrite,
                    extra_config={"method": method, **({"descriptors": str(descriptors)} if descriptors else {}),
