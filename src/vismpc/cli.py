@@ -500,7 +500,8 @@ def evaluate(
     steps: Annotated[int, typer.Option(min=1, help="MPC steps per pair.")] = 30,
     task_start: Annotated[str, typer.Option(help="Init states: contact (once the random pusher reaches the object, "
                                             "the paper's displacement) or reset.")] = "contact",
-    methods: Annotated[str, typer.Option(help="Comma-separated subset of GT-3D,DS,SDS,WDS,WSDS.")] = \
+    methods: Annotated[str, typer.Option(help="Comma-separated subset of GT-3D,DS,SDS,WDS,WSDS,SDS-2D and "
+                                              "the baselines Transporter 2D,Transporter 3D,Autoencoder (quoted).")] = \
         "GT-3D,DS,SDS,WDS,WSDS",
     models: Annotated[Path | None, typer.Option(help="Model cache (default runs/models/<task>).")] = None,
     out: Annotated[Path, typer.Option(help="Report prefix: writes <out>.json and <out>.md.")] = Path(
