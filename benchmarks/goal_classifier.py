@@ -54,7 +54,9 @@ def main() -> None:
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--compile", action="store_true",
-                        help="torch.compile the SNA's core (~2x faster CEM, equal to 1e-5; a minute's compile per worker)")
+                        help="torch.compile the SNA's core: ~2x faster CEM, equal to 1e-5, a minute to compile")
+    parser.add_argument("--partial", action="store_true",
+                        help="write the tables from the finished episodes only (the first tasks done in every row)")
     parser.add_argument("--skip-mpc", action="store_true", help="only the few-shot accuracy")
     parser.add_argument("--out", type=Path, default=ROOT / "results" / "goal_classifier")
     args = parser.parse_args()
@@ -92,8 +94,9 @@ def main() -> None:
         digest = (weights_digest(classifier) or "none")[:12]  # episodes of another classifier are not reused
         compiled = "/compiled" if args.compile else ""  # eager and compiled episodes are kept apart
         key = lambda job: f"{args.mode}/{job[0]}/{job[1]}/{job[2]}/seed{job[3]}/clf{digest}{compiled}"
-        jobs = [(s, m, i, args.seed) for s in SETTINGS for m in METHODS for i in range(n_tasks)]
-        todo = [j for j in jobs if key(j) not in cache]
+        # task-major order, so a stopped run has finished the same tasks in every setting and row
+        jobs = [(s, m, i, args.seed) for i in range(n_tasks) for s in SETTINGS for m in METHODS]
+        todo = [] if args.partial else [j for j in jobs if key(j) not in cache]
         make = lambda: GoalTaskRunner(str(eval_path), args.sna, str(classifier), settings)
         it = parallel_imap(make, todo, args.workers, progress="goal-classifier episodes")
         try:
@@ -105,6 +108,12 @@ def main() -> None:
                     os.fsync(f.fileno())
         finally:
             it.close()
+        if args.partial:  # the first tasks that every setting and row has finished
+            n_tasks = next((i for i in range(n_tasks) if any(key((s, m, i, args.seed)) not in cache
+                                                             for s in SETTINGS for m in METHODS)), n_tasks)
+            report["partial"] = f"{n_tasks} of {args.tasks or mode['tasks']} tasks"
+            if n_tasks == 0:
+                raise SystemExit("--partial: no task has finished in every setting and row yet")
         for s in SETTINGS:
             report["mpc"][s] = {}
             for m in METHODS:
@@ -120,7 +129,7 @@ def main() -> None:
     report["wall_s"] = round(time.time() - start, 1)
     write_report(args.out, report, markdown(report))
     draw_goal_images(evaluation, ROOT / "docs" / "goal_classifier.png")
-    if not args.skip_mpc:  # the README's GIF: sequential task 0 with the meta-learned classifier
+    if not args.skip_mpc and not args.partial:  # the README's GIF: sequential task 0 with the meta-learned classifier
         gif = ROOT / "docs" / "goal_classifier_run.gif"
         row = GoalTaskRunner(str(eval_path), args.sna, str(classifier), settings).run(
             ("sequential", "caml", 0, args.seed), out_gif=gif)
@@ -149,7 +158,10 @@ def markdown(report: dict) -> str:
     acc = report["few_shot_accuracy"]
     lines = [f"# Few-shot goal classifier (VF §5.4, §8.3), {report['mode']} mode", "",
              f"K = {report['k']} positives per task; {acc['tasks']} held-out tasks of novel objects "
-             "(shape and colour held out); query: 10 positives + 10 negatives each.", "",
+             "(shape and colour held out); query: 10 positives + 10 negatives each."
+             + (f" MPC: {len(report['tasks'])} tasks per setting, success from the simulator's poses."
+                if report["mpc"] else "")
+             + (f" **Partial run: {report['partial']}.**" if "partial" in report else ""), "",
              "| method | few-shot accuracy |" + "".join(f" MPC success, {s} |" for s in report["mpc"]),
              "| --- | --- |" + "".join(" --- |" for _ in report["mpc"])]
     for m in METHODS:
