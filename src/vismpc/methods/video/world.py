@@ -79,6 +79,10 @@ class VideoWorldModel:
         if channels_last:
             self.model = self.model.to(memory_format=torch.channels_last)
         if compile:  # only the convolutional core: compiling the warping and compositing too was slower
+            # every model instance (DNA and SNA in one worker) and batch size is one more compiled
+            # variant of the same code; past dynamo's default limit of 8 the rest silently ran eager
+            dynamo = torch._dynamo.config
+            dynamo.recompile_limit = max(dynamo.recompile_limit, 64)
             self.model.core = torch.compile(self.model.core, dynamic=False)
         self.config = model.config
         self.obs_size, self.repeat, self.chunk, self.device = tuple(obs_size), repeat, chunk, torch.device(device)
