@@ -167,8 +167,9 @@ def plan_with_goal_images(checkpoint: str | Path, scorers, out_gif: str | Path |
                           settings=None, device: str = "auto", env=None, state=None, hooks=(),
                           goal_images=None) -> dict:
     """Visual Foresight towards goals given by example images (§5.4, §8.3.1): CEM through the
-    DNA/SNA `checkpoint` (a path, or a `VideoWorldModel` loaded once for many episodes) with the cost of `scorers` (`goal_scorer`s, one per task, done one after
-    another: MPC on a task until its scorer says the real image shows success) for at most
+    DNA/SNA `checkpoint` (a path, or a `VideoWorldModel` loaded once for many episodes) with the
+    cost of `scorers` (`goal_scorer`s, one per task, done one after another: MPC on a task until
+    its scorer says the real image shows success) for at most
     `settings.plans` MPC steps in all. The scene: `env` (default: the video benchmark's) at
     `state` (an EnvState) or else reset with `seed`. hooks: more runner hooks, or functions
     `(world, sequence) -> Hook` for hooks that need the loaded model or the task sequence (the
