@@ -28,6 +28,7 @@ from pathlib import Path
 
 import torch
 
+from vismpc.errors import DatasetError
 from vismpc.evaluate.report import write_report
 from vismpc.evaluate.video_push import (
     QUICK,
@@ -66,7 +67,17 @@ def model_info(path: str) -> dict:
             "dataset": meta.get("dataset") or json.loads((Path(path) / "config.json").read_text()).get("dataset"),
             "dataset_fingerprint": meta.get("dataset_fingerprint"),
             "psnr_per_step": meta["metrics"]["psnr_per_step"], "ssim_per_step": meta["metrics"]["ssim_per_step"],
-            "foresight": checkpoint_foresight(path)}
+            "foresight": foresight_of(path, meta)}
+
+
+def foresight_of(path: str, meta: dict) -> dict:
+    """The foresight metric on the checkpoint's held-out episodes; without its dataset on this
+    machine, the figures its training wrote to the checkpoint (same windows, no no-motion column)."""
+    try:
+        return checkpoint_foresight(path)
+    except DatasetError as e:
+        print(f"video_push: {e}; the foresight figures come from the checkpoint's meta.json")
+        return meta["metrics"].get("foresight", {})
 
 
 def markdown(res: dict) -> str:
@@ -122,7 +133,8 @@ def markdown(res: dict) -> str:
               "| model | class | n | 5 steps | 10 steps | 15 steps |", "| --- | --- | --- | --- | --- | --- |"]
     for k, info in res["models"].items():
         for name, f in (info.get("foresight") or {}).items():
-            cells = [f"{fmt(f[f'step{t}_px'])} ({f[f'no_motion_step{t}_px'][0]:.2f})" for t in (5, 10, 15)]
+            cells = [fmt(f[f"step{t}_px"]) + (f" ({f[f'no_motion_step{t}_px'][0]:.2f})" if f"no_motion_step{t}_px" in f
+                                              else "") for t in (5, 10, 15)]
             lines.append(f"| {k} | {name} | {f['n']} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 

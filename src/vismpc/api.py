@@ -312,7 +312,7 @@ def video_demo(checkpoint: str | Path, out_gif: str | Path, seed: int = DEMO_SEE
                device: str = "auto", tracker: str = "propagation", registration: str | Path = SHIPPED_REGISTRATION
                ) -> dict:
     """Demo: pushing configuration `seed` of the video benchmark (default: the first one the shipped
-    SNA brings within half its start distance; 9 of 20 go less well, see results/video_push.md); its
+    SNA brings within half its start distance in quick mode; 9 of 20 go less well, see results/video_push_quick.md); its
     designated and goal pixels are "clicked" at the projected object point, and the model pushes the
     object there in closed loop, the designated pixel found before each plan by `tracker` (see
     `plan_clicked_task`). Writes the GIF (real image | prediction of the chosen plan | heatmaps)."""
