@@ -3,7 +3,6 @@
 hook and a `.rrd` recording read back with the SDK's reader."""
 
 import json
-import os
 import shutil
 import socket
 import subprocess
@@ -122,11 +121,9 @@ def free_port() -> int:
 @pytest.fixture(scope="module")
 def page_url(tmp_path_factory):
     """`vismpc serve` as a user starts it, on a free port, until the module's tests end."""
-    if CHROMIUM is None:
-        if os.environ.get("CI"):  # CI's set-up installs it: a missing browser there is a failure, not a skip
-            pytest.fail("no chromium although CI's set-up (scripts/install_system_deps.sh) installs it")
-        pytest.skip("no chromium: `make test` installs Debian's chromium (scripts/install_system_deps.sh)")
-    pytest.importorskip("playwright")
+    if CHROMIUM is None:  # `make test` installs it: a missing browser is a failure, never a skip
+        pytest.fail("no chromium: run `make test`, which installs Debian's chromium (scripts/install_system_deps.sh)")
+    import playwright  # noqa: F401  (a dev dependency: `make setup` installs it)
     out, port = tmp_path_factory.mktemp("serve"), free_port()
     proc = subprocess.Popen([sys.executable, "-m", "vismpc", "serve", "--port", str(port), "--out", str(out),
                              "--models", str(ROOT / "assets"), "--device", "cpu"],
