@@ -25,6 +25,7 @@ from vismpc.viz import upscale, write_gif
 SHIPPED = Path(__file__).resolve().parents[2] / "assets" / "demo" / "top-down-sds"
 SHIPPED_VIDEO = SHIPPED.parent / "sna-angled"  # the "cpu" preset SNA (32x32, 24/48) the video benchmark uses
 SHIPPED_REGISTRATION = SHIPPED.parent / "registration-angled"  # the "cpu" preset registration network R
+SHIPPED_CLASSIFIER = SHIPPED.parents[1] / "benchmark" / "goals" / "classifier"  # CAML, the goal benchmark's
 DEMO_SEED = 5  # paper-distance pushing configuration 5: the first the shipped SNA halves (22.1 -> 4.5 px)
 DEMO_SUITE = "pushing"  # the video benchmark suite the demo's configuration comes from
 
@@ -129,7 +130,7 @@ def video_recorder(path: str | Path, world, task, env):
 GOAL_SCORERS = ("caml", "scratch", "distance")
 
 
-def goal_scorer(kind: str, goal_images: np.ndarray, classifier: str | Path | None = None, negatives=None,
+def goal_scorer(kind: str, goal_images: np.ndarray, classifier: str | Path | None = SHIPPED_CLASSIFIER, negatives=None,
                 size: tuple[int, int] = (32, 32), device: str = "cpu", seed: int = 0):
     """A `GoalScorer` from K goal images (uint8 `[K,h,w,3]`): 'caml' (the meta-learned classifier
     `classifier` adapted to them, VF §5.4.2), 'scratch' (the same network trained from a random

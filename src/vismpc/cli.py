@@ -368,8 +368,9 @@ def plan(
                                                                "showing success (VF §5.4): plan with the goal "
                                                                "classifier instead of pixels; repeat for tasks done "
                                                                "one after another.")] = None,
-    classifier: Annotated[Path, typer.Option(help="Goal classifier checkpoint (`vismpc train classifier`).")] = Path(
-        "runs/goals/classifier"),
+    classifier: Annotated[Path, typer.Option(help="Goal classifier checkpoint (`vismpc train classifier`; default: "
+                                                 "the shipped one, meta-trained on the benchmark's goal data).")
+                          ] = Path("assets/benchmark/goals/classifier"),
     goal_scorer: Annotated[str, typer.Option(help="With --goal-images: caml (the meta-learned classifier, "
                                                   "adapted), scratch (trained from scratch on them) or distance "
                                                   "(pixel distance).")] = "caml",
