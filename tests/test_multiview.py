@@ -121,3 +121,33 @@ def test_relocate_and_lift_tasks_run_through_the_benchmark_loop_and_are_scored_i
     assert results[0].frames.shape[1] == 2 * 3 * 64  # one row per view in the GIF
     with pytest.raises(ConfigError, match="unknown planner"):
         run_jobs(suite_jobs("lift", trained[0], 1, PlanSettings(planner="mppi", plans=1)), progress=False)
+
+
+def test_vismpc_plan_runs_the_grasp_scene_from_a_sampled_task_or_pixels_per_view(trained, tmp_path, monkeypatch,
+                                                                                 capsys):
+    import sys
+
+    from vismpc.cli import main
+
+    def cli(*args):
+        monkeypatch.setattr(sys, "argv", ["vismpc", "plan", "--env", "grasp", "--model", str(trained[0]), *args])
+        try:
+            main()
+        except SystemExit as exc:
+            assert not exc.code, capsys.readouterr().err
+        return capsys.readouterr().out
+
+    out = cli("--show", "--out", str(tmp_path / "scene.gif"), "--seed", "2")  # writes scene.png
+    assert "cameras front, side" in out and (tmp_path / "scene.png").is_file()
+    out = cli("--task", "lift", "--plans", "1", "--seed", "3", "--out", str(tmp_path / "lift.gif"))
+    assert "grasp scene, lift: designated pixel to goal per view (front, side)" in out and "lifted" in out
+    assert (tmp_path / "lift.gif").is_file()
+    out = cli("--start-pixel", "40,30", "--start-pixel", "40,34", "--goal-pixel", "30,30", "--goal-pixel", "30,34",
+              "--plans", "1", "--out", str(tmp_path / "pixels.gif"))
+    assert "grasp scene, pixels" in out and (tmp_path / "pixels.gif").is_file()
+    from vismpc.api import plan_gripper_task
+
+    with pytest.raises(ConfigError, match="one designated and one goal pixel per camera view"):
+        plan_gripper_task(trained[0], tmp_path / "x.gif", pixels=([[40, 30]], [[30, 30]]))
+    with pytest.raises(ConfigError, match="unknown gripper task 'juggle'"):
+        plan_gripper_task(trained[0], tmp_path / "x.gif", task="juggle")

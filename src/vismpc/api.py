@@ -108,6 +108,64 @@ def plan_clicked_task(checkpoint: str | Path, start_pixel: tuple[float, float], 
             **({"recording": str(record)} if record is not None else {})}
 
 
+def plan_gripper_task(checkpoint: str | Path, out_gif: str | Path, seed: int = 0, task: str = "relocate",
+                      pixels: tuple[np.ndarray, np.ndarray] | None = None, settings=None, device: str = "auto",
+                      record: str | Path | None = None) -> dict:
+    """Visual Foresight with the gripper (VF §7, §8.2.2): the `grasp` scene, mixed continuous +
+    discrete CEM (x-y-z velocity, close command) through a two-view DNA/SNA (`--preset grasp`),
+    the expected-distance cost summed over the views. The task: `pixels` = (designated `[V,2]`,
+    goals `[V,2]`), one (row, col) per camera view in the model's order, in the scene of `seed`;
+    or else the benchmark's `task` sampled from `seed`: 'relocate' (object 0 to a table target
+    10-18 cm away) or 'lift' (object 0 10 cm straight up). Writes a GIF of both views' predictions
+    and heatmaps for each plan (and `record`, a Rerun `.rrd`). Returns the true start and final
+    distances per view (px), for sampled tasks the object's final distance to its 3-D target (cm),
+    its lift (cm) and success, whether it was grasped, and the mean planning time per MPC step."""
+    from vismpc.envs import make_env
+    from vismpc.evaluate.grasp_tasks import GRASP_SAMPLERS, success
+    from vismpc.evaluate.video_push import QUICK, SUITE_PLANS, load_world, run_task
+    from vismpc.evaluate.visual_tasks import Task, object_pixels
+
+    if task not in GRASP_SAMPLERS:
+        raise ConfigError(f"unknown gripper task {task!r}: {' or '.join(GRASP_SAMPLERS)}")
+    settings = settings or QUICK
+    if settings.plans is None:
+        settings = replace(settings, plans=SUITE_PLANS[task])
+    env = make_env("grasp")
+    try:
+        world = load_world(checkpoint, settings, device)
+        if tuple(world.config.views) != tuple(env.camera_names):
+            raise ConfigError(f"{checkpoint}: the model sees {', '.join(world.config.views)}; the grasp scene has "
+                              f"{', '.join(env.camera_names)} (train it with `--preset grasp`)")
+        if pixels is None:
+            goal = GRASP_SAMPLERS[task](env, seed)
+        else:
+            designated, goals = (np.asarray(p, float).reshape(-1, 2) for p in pixels)
+            views = len(env.camera_names)
+            if designated.shape != (views, 2) or goals.shape != (views, 2):
+                raise ConfigError(f"give one designated and one goal pixel per camera view ({views}: "
+                                  f"{', '.join(env.camera_names)}), got {len(designated)} and {len(goals)}")
+            h, w = env.config.height, env.config.width
+            if any(not (0 <= r < h and 0 <= c < w) for r, c in np.concatenate([designated, goals])):
+                raise ConfigError(f"pixels must lie in the {h}x{w} images as row,col")
+            env.reset(seed=seed)
+            k = int(np.argmin(np.linalg.norm(object_pixels(env) - designated[0], axis=1)))  # the clicked object
+            offsets = designated - np.stack([object_pixels(env, v)[k] for v in range(views)])
+            goal = Task(seed, env.get_state(), designated, goals, objects=(k,), weights=(1.0,) * views,
+                        offsets=offsets, views=tuple(range(views)))
+        hooks = [] if record is None else [video_recorder(record, world, goal, env)]
+        result = run_task(env, goal, world, settings, record=True, hooks=hooks)
+        path = write_gif(out_gif, result.frames, fps=4)
+    finally:
+        env.close()
+    out = {"gif": str(path), "task": task if pixels is None else "pixels", "cameras": list(env.camera_names),
+           "true_start_dist_px": result.start_dist_px, "true_final_dist_px": result.final_dist_px,
+           "grasped": result.grasped, "plan_time_s": float(np.mean(result.plan_times_s))}
+    if goal.goal_point is not None:
+        out.update(final_dist_cm=result.final_dist_cm, lift_cm=result.lift_cm,
+                   success=success(task, result.final_dist_cm, result.lift_cm))
+    return out
+
+
 def video_recorder(path: str | Path, world, task, env):
     """A `RerunRecorder` of a Visual Foresight task in a vismpc scene: the method's views (predicted
     images, heatmaps, believed and goal pixels) and, as ground truth, the designated pixels' true
@@ -115,13 +173,14 @@ def video_recorder(path: str | Path, world, task, env):
     from vismpc.methods.video.viz import record_views
     from vismpc.recording import RerunRecorder
 
-    camera = world.config.camera
+    views = world.config.views
 
     def truth(info: dict) -> dict:
         if "object_points" not in info:
             return {}
         points = np.asarray(info["object_points"])
-        return {f"camera/{camera}/true_designated": ("points2d", task.tracked_pixels(env, points)),
+        pixels = task.tracked_pixels(env, points).reshape(len(views), -1, 2)  # view-major [V*P,2]
+        return {**{f"camera/{cam}/true_designated": ("points2d", pixels[v]) for v, cam in enumerate(views)},
                 "world/true_objects": ("points3d", points.mean(1))}
 
     return RerunRecorder(path, record_views(world, task.goals), truth, app_id="vismpc-plan")
@@ -221,21 +280,25 @@ def plan_with_goal_images(checkpoint: str | Path, scorers, out_gif: str | Path |
 
 
 def show_scene(out_png: str | Path, seed: int = 0, env=None) -> dict:
-    """Writes the first camera image of the video benchmark's scene of `seed` (or of `env`, a
-    `PixelEnv`, after `reset(seed)`) with a (row, col) grid, for picking the pixels to give `vismpc
-    plan`. Returns the PNG path, the camera and the image size."""
+    """Writes the camera images of the video benchmark's scene of `seed` (or of `env`, a `PixelEnv`
+    or a vismpc scene, after `reset(seed)`; several cameras side by side) with a (row, col) grid,
+    for picking the pixels to give `vismpc plan`. Returns the PNG path, the first camera, all of
+    them and the image size."""
     from vismpc.evaluate.video_push import make_benchmark_env
     from vismpc.viz import write_grid_image
 
     scene = make_benchmark_env() if env is None else env
     try:
         obs, _ = scene.reset(seed=seed)
-        camera = next(iter(obs["rgb"]))
-        image = np.asarray(obs["rgb"][camera])
-        path = write_grid_image(out_png, image, f"seed {seed}, camera {camera}: (row, col) pixels")
+        images = {name: np.asarray(im) for name, im in obs["rgb"].items()}
+        camera = next(iter(images))
+        if len(images) > 1:  # each panel's title ends with its camera's name
+            path = write_grid_image(out_png, images, f"seed {seed}: (row, col) pixels, camera")
+        else:
+            path = write_grid_image(out_png, images[camera], f"seed {seed}, camera {camera}: (row, col) pixels")
     finally:
         scene.close()
-    return {"png": str(path), "camera": camera, "size": list(image.shape[:2])}
+    return {"png": str(path), "camera": camera, "cameras": list(images), "size": list(images[camera].shape[:2])}
 
 
 def pixels_off_objects(env, pixels) -> list[tuple[float, float]]:

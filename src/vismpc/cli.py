@@ -333,10 +333,13 @@ def _pixel(text: str, name: str) -> tuple[float, float]:
 @app.command()
 def plan(
     model: Annotated[Path, typer.Option(help="Video model checkpoint (DNA or SNA).")] = Path("assets/demo/sna-angled"),
-    start_pixel: Annotated[str | None, typer.Option(help="Designated pixel row,col in the model camera's image "
-                                                         "(default for vismpc's scene: 30,40).")] = None,
-    goal_pixel: Annotated[str | None, typer.Option(help="Where that pixel should go, row,col (default for vismpc's "
-                                                        "scene: 24,44).")] = None,
+    start_pixel: Annotated[list[str] | None, typer.Option(help="Designated pixel row,col in the model camera's "
+                                                               "image (default for vismpc's scene: 30,40); in the "
+                                                               "grasp scene once per view, front then side.")
+                           ] = None,
+    goal_pixel: Annotated[list[str] | None, typer.Option(help="Where that pixel should go, row,col (default for "
+                                                              "vismpc's scene: 24,44); in the grasp scene once per "
+                                                              "view.")] = None,
     out: Annotated[Path, typer.Option(help="GIF of predictions and designated-pixel heatmaps.")] = Path(
         "runs/plan.gif"),
     seed: Annotated[int, typer.Option(help="Scene seed.")] = 5,
@@ -349,10 +352,14 @@ def plan(
     goal_image: Annotated[Path | None, typer.Option(help="A PNG of the camera's view with the object at its goal; "
                                                          "--goal-pixel is clicked in it (registration uses "
                                                          "both images).")] = None,
-    env: Annotated[str, typer.Option(help="vismpc's benchmark scene (angled), or gym:<id> for any Gymnasium env "
-                                          "with image observations (without options: those the model's dataset "
-                                          "was collected with, when it is still on disk).")
+    env: Annotated[str, typer.Option(help="vismpc's benchmark scene (angled), the gripper scene (grasp: a "
+                                          "two-view model, `vismpc train sna --preset grasp`), or gym:<id> for "
+                                          "any Gymnasium env with image observations (without options: those "
+                                          "the model's dataset was collected with, when it is still on disk).")
                    ] = "angled",
+    task: Annotated[str, typer.Option(help="grasp scene without pixels: the benchmark task sampled from --seed, "
+                                           "relocate (object 0 to a table target 10-18 cm away) or lift (10 cm "
+                                           "up).")] = "relocate",
     plans: Annotated[int | None, typer.Option(min=1, help="MPC steps (each runs the plan's first action for 3 real "
                                                           "steps); default: the task's.")] = None,
     env_kwargs: EnvKwargsOption = None,
@@ -398,11 +405,29 @@ def plan(
     if show:
         from vismpc.api import show_scene
 
-        r = show_scene(out.with_suffix(".png"), seed, None if spec is None else spec.make())
-        typer.echo(f"wrote {r['png']} (camera {r['camera']}, {r['size'][0]}x{r['size'][1]}: give --start-pixel and "
-                   f"--goal-pixel as row,col in it)")
+        scene = None
+        if spec is not None:
+            scene = spec.make()
+        elif env == "grasp":
+            from vismpc.envs import make_env
+
+            scene = make_env("grasp")
+        r = show_scene(out.with_suffix(".png"), seed, scene)
+        typer.echo(f"wrote {r['png']} (camera{'s' if len(r['cameras']) > 1 else ''} {', '.join(r['cameras'])}, "
+                   f"{r['size'][0]}x{r['size'][1]}: give --start-pixel and --goal-pixel as row,col in it"
+                   f"{', once per camera' if len(r['cameras']) > 1 else ''})")
         return
     settings = replace(QUICK, plans=plans)
+    if env == "grasp":
+        if goal_images or goal_image is not None or tracker != "propagation":
+            raise ConfigError("the grasp scene plans with pixels per view and predictor propagation (no "
+                              "--goal-images, --goal-image, --tracker)")
+        _plan_gripper(model, start_pixel, goal_pixel, task, out, seed, settings, device, record)
+        return
+    if len(start_pixel or []) > 1 or len(goal_pixel or []) > 1:
+        raise typer.BadParameter("one --start-pixel and one --goal-pixel (several only for the two views of the "
+                                 "grasp scene)", param_hint="--start-pixel")
+    start_pixel, goal_pixel = (p[0] if p else None for p in (start_pixel, goal_pixel))
     if goal_images:
         _plan_with_goal_images(model, goal_images, classifier, goal_scorer, out, seed, settings, device)
         return
@@ -419,7 +444,8 @@ def plan(
                    f"wrote {r['gif']}")
         return
     if env != "angled":
-        raise ConfigError(f"--env {env!r}: plan runs vismpc's benchmark scene (angled) or gym:<id>")
+        raise ConfigError(f"--env {env!r}: plan runs vismpc's benchmark scene (angled), the gripper scene (grasp) "
+                          "or gym:<id>")
     image_arr = None if goal_image is None else _read_rgb(goal_image, "--goal-image")
     r = plan_clicked_task(model, _pixel(start_pixel or "30,40", "--start-pixel"),
                           _pixel(goal_pixel or "24,44", "--goal-pixel"), out, seed, settings=settings,
@@ -430,6 +456,27 @@ def plan(
     typer.echo(f"designated pixel to goal (ground truth): {r['true_start_dist_px'][0]:.1f} px -> "
                f"{r['true_final_dist_px'][0]:.1f} px; {tracker} believes {r['tracked_final_dist_px'][0]:.1f} px "
                f"({1000 * r['plan_time_s']:.0f} ms per plan)\nwrote {r['gif']}")
+    if record is not None:
+        typer.echo(f"wrote {record} (open it with `rerun {record}`)")
+
+
+def _plan_gripper(model, start_pixels, goal_pixels, task, out, seed, settings, device, record) -> None:
+    from vismpc.api import plan_gripper_task
+
+    pixels = None
+    if start_pixels or goal_pixels:
+        if len(start_pixels or []) != len(goal_pixels or []):
+            raise typer.BadParameter("give as many --goal-pixel as --start-pixel (one per camera view)",
+                                     param_hint="--goal-pixel")
+        pixels = ([_pixel(p, "--start-pixel") for p in start_pixels], [_pixel(p, "--goal-pixel") for p in goal_pixels])
+    r = plan_gripper_task(model, out, seed, task, pixels, settings, device, record)
+    views = " / ".join(f"{a:.1f} -> {b:.1f}" for a, b in zip(r["true_start_dist_px"], r["true_final_dist_px"],
+                                                               strict=True))
+    line = f"grasp scene, {r['task']}: designated pixel to goal per view ({', '.join(r['cameras'])}) {views} px"
+    if "final_dist_cm" in r:
+        line += (f"; object {r['final_dist_cm']:.1f} cm from its target, lifted {r['lift_cm']:.1f} cm, "
+                 f"success {r['success']}")
+    typer.echo(f"{line}; grasped {r['grasped']} ({1000 * r['plan_time_s']:.0f} ms per plan)\nwrote {r['gif']}")
     if record is not None:
         typer.echo(f"wrote {record} (open it with `rerun {record}`)")
 

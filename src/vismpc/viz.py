@@ -64,10 +64,12 @@ def write_gif(path: str | Path, frames: np.ndarray, fps: float = 10.0) -> Path:
     return path
 
 
-def write_grid_image(path: str | Path, image: np.ndarray, title: str = "", step: int = 8) -> Path:
-    """Writes `image [h,w,3]` uint8 as a PNG with a (row, col) grid every `step` pixels and the
-    pixel indices on the axes, so a person can read off the pixels to click (pixel [r, c]'s centre
-    is at (r, c), the library's convention). Written to a temporary file renamed into place."""
+def write_grid_image(path: str | Path, image: np.ndarray | dict[str, np.ndarray], title: str = "",
+                     step: int = 8) -> Path:
+    """Writes `image [h,w,3]` uint8 (or `{view name: image}`, side by side) as a PNG with a (row,
+    col) grid every `step` pixels and the pixel indices on the axes, so a person can read off the
+    pixels to click (pixel [r, c]'s centre is at (r, c), the library's convention). Written to a
+    temporary file renamed into place."""
     import os
 
     import matplotlib
@@ -75,23 +77,28 @@ def write_grid_image(path: str | Path, image: np.ndarray, title: str = "", step:
     matplotlib.use("Agg")
     from matplotlib import pyplot as plt
 
-    image = np.asarray(image)
-    if image.ndim != 3 or image.shape[-1] != 3 or image.dtype != np.uint8:
-        raise ConfigError(f"an image must be [h,w,3] uint8, got {list(image.shape)} {image.dtype}")
+    views = {"": image} if not isinstance(image, dict) else image
+    views = {name: np.asarray(im) for name, im in views.items()}
+    for im in views.values():
+        if im.ndim != 3 or im.shape[-1] != 3 or im.dtype != np.uint8:
+            raise ConfigError(f"an image must be [h,w,3] uint8, got {list(im.shape)} {im.dtype}")
     path = Path(path)
     if path.suffix.lower() != ".png":
         raise ConfigError(f"{path}: the grid image is a PNG; give a path ending in .png")
-    h, w = image.shape[:2]
-    fig, ax = plt.subplots(figsize=(max(4.0, w / 12), max(4.0, h / 12)), dpi=100)
-    ax.imshow(image, interpolation="nearest", extent=(-0.5, w - 0.5, h - 0.5, -0.5))
-    ax.set_xticks(range(0, w, step))
-    ax.set_yticks(range(0, h, step))
-    ax.set_xticks(range(w), minor=True)
-    ax.set_yticks(range(h), minor=True)
-    ax.grid(which="major", color="white", alpha=0.5, linewidth=0.6)
-    ax.set_xlabel("col")
-    ax.set_ylabel("row")
-    ax.set_title(title, fontsize=9)
+    h, w = next(iter(views.values())).shape[:2]
+    size = (max(4.0, w / 12), max(4.0, h / 12))
+    fig, axes = plt.subplots(1, len(views), figsize=(size[0] * len(views), size[1]), dpi=100, squeeze=False)
+    for ax, (name, im) in zip(axes[0], views.items(), strict=True):
+        h, w = im.shape[:2]
+        ax.imshow(im, interpolation="nearest", extent=(-0.5, w - 0.5, h - 0.5, -0.5))
+        ax.set_xticks(range(0, w, step))
+        ax.set_yticks(range(0, h, step))
+        ax.set_xticks(range(w), minor=True)
+        ax.set_yticks(range(h), minor=True)
+        ax.grid(which="major", color="white", alpha=0.5, linewidth=0.6)
+        ax.set_xlabel("col")
+        ax.set_ylabel("row")
+        ax.set_title(f"{title} {name}".strip(), fontsize=9)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.stem}.partial-{os.getpid()}.png")
     fig.savefig(tmp, bbox_inches="tight")
