@@ -11,9 +11,8 @@ tasks in an existing report, so tasks can be run one at a time. --workers N (def
 runs the closed-loop episodes on N Ray actors (--ray-address: a cluster); the figures do not depend
 on N (pair i's planner is seeded from (seed, i)), only the planning times do.
 Models are cached under runs/models/<task>/ (delete it to retrain). JSON shape:
-{"mode", "task", "n_pairs", "seed", "wall_s", "avg_trajectory": {"pos_cm", "angle_deg"},
- "methods": {"GT-3D": {"pos_cm", "angle_deg", "success_rate", ...}, "DS": ..., "SDS": ..., "WDS": ..., "WSDS": ...},
- "tasks": [same for further tasks]}.
+{"tasks": {"<task>": {"mode", "task", "n_pairs", "seed", "wall_s", "avg_trajectory": {"pos_cm", "angle_deg"},
+ "methods": {"GT-3D": {"pos_cm", "angle_deg", "success_rate", ...}, "DS": ..., "SDS": ..., ...}}, ...}}.
 """
 
 from __future__ import annotations

@@ -101,12 +101,16 @@ def test_reports_merge_by_task(tmp_path):
     out = tmp_path / "kp"
     write_reports([fake_report("top-down"), fake_report("angled")], out)
     merged = write_reports([fake_report("angled", 5.0), fake_report("occlusions")], out, merge=True)
-    assert merged["task"] == "top-down" and [t["task"] for t in merged["tasks"]] == ["angled", "occlusions"]
+    assert list(merged["tasks"]) == ["top-down", "angled", "occlusions"]
+    assert merged["tasks"]["angled"]["methods"]["SDS"]["pos_cm"] == 5.0
     assert [r["methods"]["SDS"]["pos_cm"] for r in read_reports(out.with_suffix(".json"))] == [1.0, 5.0, 1.0]
     assert out.with_suffix(".md").read_text().count("# Keypoints into the Future") == 3
     write_reports([fake_report("angled")], out)  # without merge: replaced
-    assert read_reports(out.with_suffix(".json"))[0]["task"] == "angled"
-    assert "tasks" not in json.loads(out.with_suffix(".json").read_text())
+    assert [r["task"] for r in read_reports(out.with_suffix(".json"))] == ["angled"]
+    assert list(json.loads(out.with_suffix(".json").read_text())["tasks"]) == ["angled"]
+    old = out.with_name("old.json")  # the earlier layout: first task on top, the others in a list
+    old.write_text(json.dumps({**fake_report("top-down"), "tasks": [fake_report("mugs")]}))
+    assert [r["task"] for r in read_reports(old)] == ["top-down", "mugs"]
 
 
 def test_tracking_error_is_zero_for_object_points_and_large_for_a_jumping_keypoint():

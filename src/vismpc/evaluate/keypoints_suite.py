@@ -299,20 +299,23 @@ def run_suite(suite: KeypointsPushSuite, out_dir: str | Path, progress: bool = T
 
 
 def read_reports(path: str | Path) -> list[dict]:
-    """The per-task reports of a `write_reports` JSON (top level first, then "tasks")."""
+    """The per-task reports of a `write_reports` JSON, in order (also the earlier layout: the first
+    task at the top level, the others in a list under "tasks")."""
     data = json.loads(Path(path).read_text())
     tasks = data.pop("tasks", [])
+    if isinstance(tasks, dict):
+        return list(tasks.values())
     return [data, *tasks]
 
 
 def write_reports(reports: list[dict], out: str | Path, merge: bool = False) -> dict:
-    """Writes `<out>.json` (first task at the top level, the others under "tasks") and `<out>.md`.
-    `merge` keeps the tasks of an existing `<out>.json` that `reports` does not replace."""
+    """Writes `<out>.json`, `{"tasks": {task: report}}` (`tasks.<task>.methods.<method>.pos_cm`),
+    and `<out>.md`. `merge` keeps the tasks of an existing `<out>.json` that `reports` does not replace."""
     out = Path(out)
     if merge and out.with_suffix(".json").exists():
         by_task = {r["task"]: r for r in read_reports(out.with_suffix(".json"))}
         by_task.update({r["task"]: r for r in reports})  # replaced tasks keep their place
         reports = list(by_task.values())
-    result = {**reports[0], "tasks": reports[1:]} if len(reports) > 1 else reports[0]
+    result = {"tasks": {r["task"]: r for r in reports}}
     write_report(out, result, "\n".join(markdown_table(r) for r in reports), echo=False)
     return result
