@@ -120,7 +120,8 @@ def main() -> None:
                 rows = [cache[key((s, m, i, args.seed))] for i in range(n_tasks)]
                 report["mpc"][s][m] = {"success": float(np.mean([r["success"] for r in rows])), "tasks": len(rows),
                                        "scorer_said_done": float(np.mean([r["scorer_done_at"][-1] is not None
-                                                                          for r in rows]))}
+                                                                          for r in rows])),
+                                       **diagnosis(rows)}
         report["tasks"] = [vars(mpc_task(i, "sequential", len(evaluation.pair_list))) for i in range(n_tasks)]
         beats = all(report["mpc"][s]["caml"]["success"] > max(report["mpc"][s][m]["success"] for m in METHODS[1:])
                     for s in SETTINGS)
@@ -154,6 +155,18 @@ def cached_accuracy(path: Path, evaluation: GoalExamples, eval_path: Path, class
     return accuracy
 
 
+def diagnosis(rows: list[dict]) -> dict:
+    """Why episodes failed, over those that recorded it (episodes cached before the fields existed
+    lack them): the last relation's bearing offset (degrees; 35 or less is needed) at the start,
+    the best during the episode and the end, and how far object a (the one to place) moved (cm)."""
+    rows = [r for r in rows if "offset_deg" in r]
+    if not rows:
+        return {}
+    offsets = np.array([r["offset_deg"][-1] for r in rows])  # [n,3]
+    return {"diagnosed": len(rows), "offset_deg_start_best_end": offsets.mean(0).round(1).tolist(),
+            "object_a_moved_cm": round(float(np.mean([r["moved_cm"][0] for r in rows])), 2)}
+
+
 def markdown(report: dict) -> str:
     acc = report["few_shot_accuracy"]
     lines = [f"# Few-shot goal classifier (VF §5.4, §8.3), {report['mode']} mode", "",
@@ -167,6 +180,16 @@ def markdown(report: dict) -> str:
     for m in METHODS:
         cells = "".join(f" {report['mpc'][s][m]['success']:.2f} |" for s in report["mpc"])
         lines.append(f"| {m} | {acc[m]:.3f} |" + cells)
+    rows = [(s, m, report["mpc"][s][m]) for s in report["mpc"] for m in METHODS if "diagnosed" in report["mpc"][s][m]]
+    if rows:
+        lines += ["", "Why episodes fail (the last relation of each task; a positive label needs a bearing offset of "
+                  "35 degrees or less): mean offset at the start, the best reached and the end, how far the object "
+                  "to place moved, and how often the scorer said done.", "",
+                  "| setting | method | episodes | offset start / best / end (deg) | object moved (cm) | "
+                  "scorer said done (all) | success (all) |", "| --- | --- | --- | --- | --- | --- | --- |"]
+        lines += [f"| {s} | {m} | {r['diagnosed']} | " + " / ".join(f"{v:.0f}" for v in r["offset_deg_start_best_end"])
+                  + f" | {r['object_a_moved_cm']:.1f} | {r['scorer_said_done']:.2f} | {r['success']:.2f} |"
+                  for s, m, r in rows]
     lines += ["", "Per relation (few-shot accuracy): " + "; ".join(
         f"{r}: " + ", ".join(f"{m} {v:.2f}" for m, v in row.items()) for r, row in acc["per_relation"].items())]
     if "claim" in report:

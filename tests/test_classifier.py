@@ -266,3 +266,32 @@ def test_colour_augmentation_permutes_channels_alike_within_a_task():
     assert len({tuple(c.tolist()) for c in s[:, 0]}) > 1  # but not the same order for every task
     plain, _, _ = sampler.sample(np.random.default_rng(0), 4, "cpu")
     assert torch.allclose(plain[:, :, :, 0, 0], torch.tensor([10, 120, 240]) / 255)
+
+
+def test_direction_offset_is_zero_on_the_relations_axis_and_180_opposite():
+    from vismpc.evaluate.goal_tasks import direction_offset_deg
+
+    left = RELATIONS.index("left_of")
+    poses = np.array([[[-0.1, 0.0, 0.0], [0.0, 0.0, 0.0]], [[0.1, 0.0, 0.0], [0.0, 0.0, 0.0]],
+                      [[0.0, 0.1, 0.0], [0.0, 0.0, 0.0]]])  # a left of, right of, behind b
+    assert np.allclose(direction_offset_deg(poses, left), [0.0, 180.0, 90.0])
+    assert relation_labels(poses)[0, left] == 1 and relation_labels(poses)[1, left] == 0
+
+
+def test_a_goal_mpc_episode_reports_its_success_and_why_it_failed(tmp_path):
+    from dataclasses import replace
+
+    from vismpc.api import SHIPPED_VIDEO
+    from vismpc.evaluate.goal_tasks import GoalTaskRunner
+    from vismpc.evaluate.video_push import QUICK
+    from vismpc.methods.classifier.goals import make_goal_examples
+
+    path = make_goal_examples("eval", 1, 120, progress=False).save(tmp_path / "e.npz")
+    settings = replace(QUICK, population=8, elites=2, iterations=1, plans=2)
+    r = GoalTaskRunner(str(path), str(SHIPPED_VIDEO), "unused by distance", settings)(("sequential", "distance", 0, 0))
+    assert r["relations"] == ["left_of", "right_of"] and r["steps"] <= 2 * settings.repeat
+    assert r["success"] in (True, False) and len(r["true_done_at"]) == 2
+    for start, best, end in r["offset_deg"]:  # per relation, degrees
+        assert 0 <= best <= min(start, end) <= 180
+    assert r["offset_deg"][0][0] > 35  # the task starts with its first relation false
+    assert len(r["moved_cm"]) == 2 and min(r["moved_cm"]) >= 0

@@ -16,6 +16,7 @@ import numpy as np
 import torch
 
 from vismpc.methods.classifier.goals import (
+    DIRECTIONS,
     RELATIONS,
     SCENE,
     GoalExamples,
@@ -61,6 +62,15 @@ def few_shot_accuracy(examples: GoalExamples, classifier: str | Path, k: int = 5
             "per_relation": {RELATIONS[r]: {m: float(np.mean([c for c, (_, rr) in zip(correct[m], tasks, strict=True)
                                                                if rr == r])) for m in METHODS}
                              for r in sorted({r for _, r in tasks})}}
+
+
+def direction_offset_deg(poses: np.ndarray, relation: int) -> np.ndarray:
+    """How far `[...]` (degrees) object a's bearing from object b is from directional `relation`'s
+    direction, for poses `[...,2,3]`: 0 on the relation's axis, 180 on the opposite side (the label
+    is positive below 35 degrees at 7 cm or more)."""
+    d = poses[..., 0, :2] - poses[..., 1, :2]
+    angle = np.arctan2(d[..., 1], d[..., 0])
+    return np.degrees(np.abs((angle - DIRECTIONS[RELATIONS[relation]] + np.pi) % (2 * np.pi) - np.pi))
 
 
 @dataclass(frozen=True)
@@ -137,8 +147,10 @@ class GoalTaskRunner:
             self.world = load_world(self.sna, self.settings, self.device)
         result = plan_with_goal_images(self.world, scorers, out_gif, seed, self.settings, self.device, env=env,
                                        state=state, goal_images=goal_sets)
-        truth = np.stack([relation_labels(planar_poses(np.asarray(s.info["object_pose"])[:2]))
-                          for s in result["episode"].steps])  # [T,R] from the simulator
+        episode = result["episode"]
+        poses = np.stack([planar_poses(np.asarray(i["object_pose"])[:2])
+                          for i in (episode.initial_info, *(s.info for s in episode.steps))])  # [T+1,2,3]
+        truth = relation_labels(poses[1:])  # [T,R] from the simulator
         true_done = [next((t + 1 for t in range(len(truth)) if truth[t, r] == 1), None) for r in task.relations]
         final = truth[-1]
         if setting == "sequential":
@@ -149,7 +161,12 @@ class GoalTaskRunner:
         return {"setting": setting, "method": method, "index": index, "pair": task.pair,
                 "relations": [RELATIONS[r] for r in task.relations], "success": success,
                 "scorer_done_at": result["done_at"], "true_done_at": true_done, "steps": len(truth),
-                "plan_time_s": result["plan_time_s"]}
+                "plan_time_s": result["plan_time_s"],
+                # why a task failed: each relation's bearing offset (start, best, end; degrees, 35 needed)
+                # and how far each object of the pair moved (cm)
+                "offset_deg": [[round(float(o), 1) for o in (off[0], off.min(), off[-1])]
+                               for off in (direction_offset_deg(poses, r) for r in task.relations)],
+                "moved_cm": (100 * np.linalg.norm(poses[-1, :, :2] - poses[0, :, :2], axis=-1)).round(2).tolist()}
 
 
 __all__ = ["GoalTask", "GoalTaskRunner", "METHODS", "SETTINGS", "few_shot_accuracy", "mpc_task"]
