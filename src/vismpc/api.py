@@ -279,11 +279,11 @@ def plan_with_goal_images(checkpoint: str | Path, scorers, out_gif: str | Path |
     return out
 
 
-def show_scene(out_png: str | Path, seed: int = 0, env=None) -> dict:
-    """Writes the camera images of the video benchmark's scene of `seed` (or of `env`, a `PixelEnv`
-    or a vismpc scene, after `reset(seed)`; several cameras side by side) with a (row, col) grid,
-    for picking the pixels to give `vismpc plan`. Returns the PNG path, the first camera, all of
-    them and the image size."""
+def show_scene(out_png: str | Path, seed: int = 0, env=None, all_cameras: bool = False) -> dict:
+    """Writes the first camera image of the video benchmark's scene of `seed` (or of `env`, a
+    `PixelEnv` or a vismpc scene, after `reset(seed)`; `all_cameras`: every camera side by side, for
+    two-view models) with a (row, col) grid, for picking the pixels to give `vismpc plan`. Returns
+    the PNG path, the first camera, the cameras drawn and the image size."""
     from vismpc.evaluate.video_push import make_benchmark_env
     from vismpc.viz import write_grid_image
 
@@ -292,6 +292,7 @@ def show_scene(out_png: str | Path, seed: int = 0, env=None) -> dict:
         obs, _ = scene.reset(seed=seed)
         images = {name: np.asarray(im) for name, im in obs["rgb"].items()}
         camera = next(iter(images))
+        images = images if all_cameras else {camera: images[camera]}
         if len(images) > 1:  # each panel's title ends with its camera's name
             path = write_grid_image(out_png, images, f"seed {seed}: (row, col) pixels, camera")
         else:

@@ -412,7 +412,7 @@ def plan(
             from vismpc.envs import make_env
 
             scene = make_env("grasp")
-        r = show_scene(out.with_suffix(".png"), seed, scene)
+        r = show_scene(out.with_suffix(".png"), seed, scene, all_cameras=env == "grasp")
         typer.echo(f"wrote {r['png']} (camera{'s' if len(r['cameras']) > 1 else ''} {', '.join(r['cameras'])}, "
                    f"{r['size'][0]}x{r['size'][1]}: give --start-pixel and --goal-pixel as row,col in it"
                    f"{', once per camera' if len(r['cameras']) > 1 else ''})")
