@@ -112,7 +112,14 @@ def test_the_autoencoder_world_model_plans_with_mppi_on_the_latent_l2(trained):
     assert cost.shape == (4,) and torch.isfinite(cost).all()
     planner = MPPIPlanner(ActionSpec.from_space(env.action_space), MPPIConfig(samples=16, iterations=1, horizon=3),
                           seed=0)
-    rec = run_episode(env, MPCController(model, method.default_cost(), planner, context=model.context), goal, 1,
-                      seed=0)
-    assert len(rec.steps) == 1 and np.isfinite(rec.predicted_costs).all()
+    from vismpc.methods.keypoints.viz import episode_overlay
+
+    overlay = episode_overlay(model, env.camera_params()[0])  # its GIF: image | decoded now | plan's end | goal
+    rec = run_episode(env, MPCController(model, method.default_cost(), planner, context=model.context), goal, 2,
+                      seed=0, hooks=[overlay])
+    assert len(rec.steps) == 2 and np.isfinite(rec.predicted_costs).all()
+    frames = overlay.frames
+    assert frames.shape == (3, 64, 4 * 64 + 6, 3) and frames.dtype == np.uint8  # 2 plans + the end, 4x upscaled
+    decoded = frames[0, :, 66:130]
+    assert decoded.std() > 0 and not np.array_equal(decoded, frames[0, :, :64])  # a decoding, not the image
     env.close()

@@ -112,13 +112,13 @@ class TaskRunner:
         self.record_frames, self.task_start, self.gifs, self.record = record_frames, task_start, gifs, record
 
     def __call__(self, job: tuple[int, int | PushTask]) -> TaskResult:
-        from vismpc.methods.keypoints.viz import KeypointOverlay
+        from vismpc.methods.keypoints.viz import episode_overlay
 
         i, task = job
         task = task if isinstance(task, PushTask) else sample_task(self.base, int(task), start=self.task_start)
         planner = MPPIPlanner(self.spec, self.planner_config, device=self.device, seed=self.seed + i)
         controller = MPCController(self.model, self.cost, planner, context=self.model.context)
-        overlay = KeypointOverlay(self.model, self.base.camera_params()[0]) if i < self.gifs else None
+        overlay = episode_overlay(self.model, self.base.camera_params()[0]) if i < self.gifs else None
         hooks = [overlay] if overlay else []
         if self.record is not None and i == 0:
             from vismpc.methods.keypoints.viz import record_views

@@ -277,14 +277,14 @@ def run_suite(suite: KeypointsPushSuite, out_dir: str | Path, progress: bool = T
     per_task = {}
     for method in tqdm(suite.methods, desc="methods", disable=not progress):
         factory = world_model_factory(suite, method, paths[method])
-        drawn = method != AUTOENCODER  # an abstract latent has no keypoints to draw into GIFs or recordings
+        drawn = method != AUTOENCODER  # an abstract latent has no keypoints to record (its GIFs show decodings)
         results = evaluate_method(suite.task, factory, tasks, suite.mpc_steps, MPPIConfig(), suite.seed,
-                                  device=suite.torch_device, progress=progress, gifs=suite.gifs if drawn else 0,
+                                  device=suite.torch_device, progress=progress, gifs=suite.gifs,
                                   workers=suite.workers, ray_address=suite.ray_address,
                                   record=method_recording(suite.record, method) if drawn else None)
         report["methods"][method] = _row(results)
         per_task[method] = [r.to_dict() for r in results]
-        for k, r in enumerate(results[:suite.gifs if drawn else 0]):  # drawn while it ran (KeypointOverlay)
+        for k, r in enumerate(results[:suite.gifs]):  # drawn while it ran (`episode_overlay`)
             write_gif(out_dir / "gifs" / f"{suite.task}_{method}_pair{k}.gif", r.overlay)
     report["training"] = {m: describe_training(load_checkpoint_meta(paths[m]["dynamics"])) for m in suite.methods}
     if net is not None:

@@ -94,6 +94,13 @@ class KeypointOverlay(Hook):
         return img
 
 
+def episode_overlay(model, camera: dict) -> Hook:
+    """The GIF hook of a keypoint world model's episode: `KeypointOverlay`, or the encoder's own
+    (`encoder.overlay(model)`) where its latent has no points to draw (the autoencoder baseline)."""
+    own = getattr(model.encoder, "overlay", None)
+    return own(model) if own is not None else KeypointOverlay(model, camera)
+
+
 def record_views(model, camera: dict):
     """`PlanEvent -> {entity: (kind, array)}` for `vismpc.recording.RerunRecorder`: the current and
     goal keypoints and the planned pusher path, in the camera image (row, col) and, for world-frame
