@@ -1,0 +1,191 @@
+"""Where SDS's angle error on top-down comes from (Keypoints into the Future, Table 1: SDS 5.4 deg
+against GT-3D's 3.2 deg here; the paper's 3.9 vs 4.0): keypoint noise, undertrained dynamics, or
+the latent's geometry, measured on the shipped SDS model (`assets/demo/top-down-sds`, the one
+`benchmarks/keypoints_push.py` trained) on fresh random-policy episodes (seeds no training used).
+
+1. Perception: the keypoints of every frame, fitted rigidly (2-D Kabsch in the table plane) to
+   their median positions in the object's frame; the fitted yaw against the simulator's yaw is the
+   orientation error the latent carries before any dynamics (deg), the fitted origin's error the
+   position error (cm); and the error of the yaw *between* two frames, what a final-latent cost to a
+   goal image sees at its minimum.
+2. Dynamics: from each window's first two latents, the dynamics MLP predicts k = 1..H steps under
+   the executed actions; the predicted keypoints' fitted yaw against the simulator's at step k,
+   beside the perception error of the encoded frame at the same step.
+3. Geometry: how strongly the latent L2 cost sees a rotation. A rotation by theta moves a keypoint
+   at radius r from the object's centre by about r * theta, so a latent's rotation "lever" is the
+   rms radius of its points; SDS's keypoints against GT-3D's four simulator points.
+
+    .venv/bin/python benchmarks/sds_angle_gap.py [--episodes 24] [--length 40] [--horizon 10]
+
+Writes results/sds_angle_gap.{json,md}.
+"""
+
+from __future__ import annotations
+
+import argparse
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from vismpc.data.collect import collect
+from vismpc.evaluate.report import write_report
+from vismpc.methods.keypoints.dynamics import make_latent, split_latent, window_starts
+from vismpc.methods.keypoints.keypoint_sets import ReferenceDescriptors, camera_dict, localize_frames
+
+ROOT = Path(__file__).resolve().parents[1]
+MODELS = ROOT / "assets" / "demo" / "top-down-sds"
+TEST_SEED = 910_000  # episodes no training or benchmark run used
+
+
+def planar_yaw(quat: np.ndarray) -> np.ndarray:
+    """Yaw `[...]` (rad) of quaternions `[...,4]` (w, x, y, z)."""
+    w, x, y, z = np.moveaxis(quat, -1, 0)
+    return np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+
+
+def object_frame(points: np.ndarray, pose: np.ndarray) -> np.ndarray:
+    """World points `[N,K,2]` (x-y) in the object's planar frame, for poses `[N,7]`."""
+    yaw = planar_yaw(pose[:, 3:7])
+    c, s = np.cos(yaw)[:, None], np.sin(yaw)[:, None]
+    d = points - pose[:, None, :2]
+    return np.stack([c * d[..., 0] + s * d[..., 1], -s * d[..., 0] + c * d[..., 1]], -1)
+
+
+def rigid_fit(reference: np.ndarray, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Yaw `[N]` and translation `[N,2]` of the 2-D rigid transform taking `reference [K,2]` onto
+    each frame's `points [N,K,2]` in the least-squares sense (Kabsch)."""
+    p = reference - reference.mean(0)
+    q = points - points.mean(1, keepdims=True)
+    h = np.einsum("ki,nkj->nij", p, q)
+    yaw = np.arctan2(h[:, 0, 1] - h[:, 1, 0], h[:, 0, 0] + h[:, 1, 1])
+    c, s = np.cos(yaw), np.sin(yaw)
+    rotated = np.stack([c[:, None] * reference[:, 0] - s[:, None] * reference[:, 1],
+                        s[:, None] * reference[:, 0] + c[:, None] * reference[:, 1]], -1)
+    return yaw, points.mean(1) - rotated.mean(1)
+
+
+def wrap_deg(rad: np.ndarray) -> np.ndarray:
+    return np.degrees(np.abs((rad + np.pi) % (2 * np.pi) - np.pi))
+
+
+def summary(values: np.ndarray) -> dict:
+    v = np.asarray(values, float)
+    return {"median": round(float(np.median(v)), 3), "mean": round(float(v.mean()), 3),
+            "p90": round(float(np.percentile(v, 90)), 3)}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--models", type=Path, default=MODELS, help="an SDS model folder (descriptors, keypoints, "
+                    "dynamics)")
+    ap.add_argument("--episodes", type=int, default=24)
+    ap.add_argument("--length", type=int, default=40)
+    ap.add_argument("--horizon", type=int, default=10, help="dynamics steps predicted (the planner's H)")
+    ap.add_argument("--out", type=Path, default=ROOT / "results" / "sds_angle_gap")
+    args = ap.parse_args()
+    start = time.time()
+    from vismpc.envs import make_env
+    from vismpc.evaluate.keypoints_push import KeypointModelFactory
+    from vismpc.methods.keypoints.descriptors import load_descriptor_net
+
+    with tempfile.TemporaryDirectory() as tmp:
+        store = collect("top-down", Path(tmp) / "d.zarr", args.episodes, args.length, seed=TEST_SEED, progress=True)
+        camera = store.camera_names[0]
+        rgb, depth = store.array(f"rgb/{camera}"), store.array(f"depth/{camera}")
+        pose = store.array("object_pose")[:, 0].astype(np.float64)  # [N,7]
+        truth_points = store.array("object_points")[:, 0].astype(np.float64)  # [N,4,3] GT-3D's points
+        pusher, actions = store.array("robot")[:, :2].astype(np.float32), store.array("action").astype(np.float32)
+        ends = np.asarray(store.episode_ends)
+        net, _ = load_descriptor_net(args.models / "descriptors", "cpu")
+        ref = ReferenceDescriptors.load(args.models / "keypoints")
+        keypoints, _ = localize_frames(net, ref, rgb, depth, camera_dict(store, camera), progress=True)  # [N,K,3]
+    env = make_env("top-down")
+    world = KeypointModelFactory(args.models / "dynamics", args.models / "keypoints", args.models / "descriptors",
+                                 "fp32")(env)
+    env.close()
+    yaw = planar_yaw(pose[:, 3:7])
+
+    # 1. perception
+    kp = keypoints[..., :2].astype(np.float64)
+    reference = np.median(object_frame(kp, pose), 0)  # [K,2] each keypoint's place on the object
+    fit_yaw, fit_t = rigid_fit(reference, kp)
+    perception_deg = wrap_deg(fit_yaw - yaw)
+    perception_cm = 100 * np.linalg.norm(fit_t - pose[:, :2], axis=1)  # the fit maps the object's origin to t
+    # what the cost sees at the goal: the error of the yaw between two frames (a current and a goal image)
+    rng = np.random.default_rng(0)
+    a, b = rng.integers(0, len(pose), (2, 4000))
+    pair_deg = wrap_deg((fit_yaw[a] - fit_yaw[b]) - (yaw[a] - yaw[b]))
+
+    # 2. dynamics: windows of context + H frames, the executed actions
+    ctx, h = world.context, args.horizon
+    starts = window_starts(ends, ctx + h)
+    with torch.no_grad():
+        lat = make_latent(world.latent_map(torch.as_tensor(keypoints, dtype=torch.float32)), torch.as_tensor(pusher))
+        idx = torch.as_tensor(starts)[:, None] + torch.arange(ctx + h)
+        pred = world.dynamics.rollout(lat[idx[:, :ctx]], torch.as_tensor(actions)[idx[:, ctx - 1:ctx - 1 + h]])
+    pred_kp, _ = split_latent(pred, world.dynamics.dims)  # [W,H,K,3]
+    target = idx[:, ctx:].numpy()  # [W,H] the frame each prediction is of
+    dyn = {}
+    for k in range(h):
+        pyaw, _ = rigid_fit(reference, pred_kp[:, k, :, :2].numpy().astype(np.float64))
+        dyn[k + 1] = {"predicted_deg": summary(wrap_deg(pyaw - yaw[target[:, k]])),
+                      "encoded_deg": summary(perception_deg[target[:, k]])}
+    moving = np.flatnonzero(np.r_[False, np.linalg.norm(np.diff(pose[:, :2], axis=0), axis=1) > 1e-4])
+
+    # 3. geometry: rms radius of each latent's points about the object's centre (cm)
+    def lever(points_object_frame: np.ndarray) -> float:
+        return float(100 * np.sqrt((points_object_frame ** 2).sum(-1).mean()))
+
+    gt_ref = np.median(object_frame(truth_points[..., :2], pose), 0)
+    report = {
+        "models": str(args.models.relative_to(ROOT) if args.models.is_relative_to(ROOT) else args.models),
+        "episodes": args.episodes, "length": args.length, "frames": int(len(pose)), "seed": TEST_SEED,
+        "keypoints": int(kp.shape[1]),
+        "perception": {"yaw_deg": summary(perception_deg), "centre_cm": summary(perception_cm),
+                       "yaw_deg_moving_frames": summary(perception_deg[moving]),
+                       "relative_yaw_deg_two_frames": summary(pair_deg)},
+        "dynamics": {"windows": int(len(starts)), "by_step": dyn},
+        "geometry": {"sds_lever_cm": round(lever(reference), 3), "gt3d_lever_cm": round(lever(gt_ref), 3),
+                     "sds_reference_cm": (100 * reference).round(2).tolist(),
+                     "gt3d_reference_cm": (100 * gt_ref).round(2).tolist()},
+        "wall_s": round(time.time() - start, 1),
+        "command": "python benchmarks/sds_angle_gap.py",
+    }
+    write_report(args.out, report, markdown(report))
+
+
+def markdown(r: dict) -> str:
+    p, g = r["perception"], r["geometry"]
+    steps = r["dynamics"]["by_step"]
+    ratio = g["gt3d_lever_cm"] / g["sds_lever_cm"]
+    lines = [f"# Where SDS's angle error comes from (top-down, `{r['models']}`)", "",
+             f"{r['frames']} frames of {r['episodes']} fresh random-policy episodes (seed {r['seed']}), "
+             f"{r['keypoints']} SDS keypoints; {r['wall_s']:.0f} s.", "",
+             "| measure | median | mean | p90 |", "| --- | --- | --- | --- |",
+             "| perception: yaw of the keypoints' rigid fit vs the simulator (deg) | "
+             + " | ".join(f"{p['yaw_deg'][k]:.2f}" for k in ("median", "mean", "p90")) + " |",
+             "| perception, frames where the object moves (deg) | "
+             + " | ".join(f"{p['yaw_deg_moving_frames'][k]:.2f}" for k in ("median", "mean", "p90")) + " |",
+             "| perception: yaw between two random frames vs the simulator's (deg: the final angle error "
+             "if a planner matched the goal latent exactly) | "
+             + " | ".join(f"{p['relative_yaw_deg_two_frames'][k]:.2f}" for k in ("median", "mean", "p90")) + " |",
+             "| perception: fitted centre vs the simulator (cm) | "
+             + " | ".join(f"{p['centre_cm'][k]:.2f}" for k in ("median", "mean", "p90")) + " |"]
+    for k in sorted(steps, key=int):
+        if int(k) in (1, 3, 5, 10) or int(k) == len(steps):
+            d = steps[k]
+            lines.append(f"| dynamics, {k} step{'s' if int(k) > 1 else ''} ahead: predicted yaw (deg) "
+                         f"[encoded frame] | " + " | ".join(f"{d['predicted_deg'][m]:.2f} [{d['encoded_deg'][m]:.2f}]"
+                                                            for m in ("median", "mean", "p90")) + " |")
+    lines += ["", f"Rotation lever (rms radius of the latent's points about the object's centre): SDS "
+              f"{g['sds_lever_cm']:.2f} cm, GT-3D {g['gt3d_lever_cm']:.2f} cm, so the same rotation moves "
+              f"GT-3D's latent {ratio:.2f}x as far as SDS's: the final-latent L2 cost charges a residual "
+              f"rotation {ratio ** 2:.2f}x less (squared) for SDS, against the same position term.", ""]
+    return "\n".join(lines) + "\n"
+
+
+if __name__ == "__main__":
+    main()
