@@ -368,8 +368,9 @@ def plan(
     success_key: SuccessKeyOption = "success",
     distance_key: DistanceKeyOption = None,
     absolute_actions: AbsoluteOption = False,
-    show: Annotated[bool, typer.Option(help="Only write the first camera image of the scene (--seed) with a "
-                                            "(row, col) grid to pick pixels from, as --out with .png, and exit.")
+    show: Annotated[bool, typer.Option(help="Only write the first camera image of the scene (--seed; both "
+                                            "cameras for --env grasp) with a (row, col) grid to pick pixels "
+                                            "from, as --out with .png, and exit.")
                     ] = False,
     goal_images: Annotated[list[Path] | None, typer.Option(help="A folder of ~5 PNG/JPEG images of the camera "
                                                                "showing success (VF §5.4): plan with the goal "
