@@ -236,7 +236,8 @@ def test_planning_towards_goal_images_runs_the_video_model_with_the_scorers_cost
     with pytest.raises(ConfigError, match="unknown goal scorer"):
         goal_scorer("telepathy", goals)
     with pytest.raises(ConfigError, match="needs a classifier checkpoint"):
-        goal_scorer("caml", goals)
+        goal_scorer("caml", goals, classifier=None)
+    assert goal_scorer("caml", goals).prob(torch.rand(2, 3, 32, 32)).shape == (2,)  # the shipped classifier
 
 
 def test_meta_training_runs_through_the_shared_trainer_and_a_user_adapts_the_checkpoint(tmp_path):

@@ -184,7 +184,7 @@ def test_dynamics_trained_on_other_keypoints_is_refused_and_a_refused_run_keeps_
 # ---- the paper's Table 2 baselines in the suite ----------------------------------------------------------
 def test_the_transporter_and_autoencoder_baselines_run_in_the_suite(tmp_path):
     """collect -> Transporter (frozen) -> Transporter 2D / 3D dynamics, and the jointly trained
-    Autoencoder -> closed-loop MPPI: one row each, GIFs where there are keypoints to draw."""
+    Autoencoder -> closed-loop MPPI: one row each, a GIF each."""
     from vismpc.evaluate.keypoints_suite import BASELINES, SUITE_METHODS, run_suite
 
     assert set(BASELINES) == {"Transporter 2D", "Transporter 3D", "Autoencoder"} and not set(BASELINES) & set(
@@ -199,7 +199,8 @@ def test_the_transporter_and_autoencoder_baselines_run_in_the_suite(tmp_path):
     assert set(report["training"]) == {*BASELINES, "transporter"}  # no descriptor network was trained
     assert not (tmp_path / "models" / "descriptors").exists()
     gifs = sorted(p.name for p in (tmp_path / "out" / "gifs").iterdir())
-    assert gifs == ["top-down_Transporter 2D_pair0.gif", "top-down_Transporter 3D_pair0.gif"]
+    assert gifs == ["top-down_Autoencoder_pair0.gif", "top-down_Transporter 2D_pair0.gif",
+                    "top-down_Transporter 3D_pair0.gif"]  # the autoencoder's shows its decodings
     assert "Transporter 3D 2.01 / 15.95" in markdown_table(report)
     with pytest.raises(ConfigError, match="unknown method"):
         KeypointsPushSuite(methods=("Transporter",))
