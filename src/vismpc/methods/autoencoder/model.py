@@ -43,6 +43,7 @@ from vismpc.methods.keypoints.dynamics import (
 )
 from vismpc.ops import to_float_images
 from vismpc.train import Logger, StepContext, TrainConfig, TrainResult, local_device, train
+from vismpc.viz import upscale
 
 KIND = "autoencoder"
 KERNELS = (3, 4, 3, 4, 4, 4)
@@ -289,7 +290,6 @@ class AutoencoderEncoder:
                                  channels_last=False)
         return self.model.encode(images)[0, :, None].float().cpu()
 
-
     def overlay(self, world) -> ReconstructionOverlay:
         """The GIF hook of an episode planned with this latent (it has no points to draw)."""
         return ReconstructionOverlay(world, self.model)
@@ -312,8 +312,6 @@ class ReconstructionOverlay(Hook):
     @torch.inference_mode()
     def decode(self, latent: Tensor, size: int) -> np.ndarray:
         """uint8 `[size,size',3]` of a state z `[L+2]` (its z_object part through the decoder)."""
-        from vismpc.viz import upscale
-
         z = latent.reshape(-1)[:self.model.config.latent].float().to(next(self.model.parameters()).device)
         image = self.model.decoder(z[None])[0].clamp(0, 1).permute(1, 2, 0).cpu().numpy()
         return upscale((image * 255).round().astype(np.uint8), max(1, size // image.shape[0]))
@@ -332,8 +330,6 @@ class ReconstructionOverlay(Hook):
         self._frames.append(self.frame(self._last, self.world.encode(self._last), None))
 
     def frame(self, obs: dict, latent: Tensor, planned: Tensor | None) -> np.ndarray:
-        from vismpc.viz import upscale
-
         real = upscale(np.asarray(obs["rgb"][self.model.config.camera]), self.scale)
         size = real.shape[0]
         panels = [real, self.decode(latent, size),
