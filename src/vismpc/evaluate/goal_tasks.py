@@ -16,10 +16,10 @@ import numpy as np
 import torch
 
 from vismpc.methods.classifier.goals import (
-    DIRECTIONS,
     RELATIONS,
     SCENE,
     GoalExamples,
+    bearing_offset_deg,
     object_catalogue,
     planar_poses,
     random_placement,
@@ -65,12 +65,9 @@ def few_shot_accuracy(examples: GoalExamples, classifier: str | Path, k: int = 5
 
 
 def direction_offset_deg(poses: np.ndarray, relation: int) -> np.ndarray:
-    """How far `[...]` (degrees) object a's bearing from object b is from directional `relation`'s
-    direction, for poses `[...,2,3]`: 0 on the relation's axis, 180 on the opposite side (the label
-    is positive below 35 degrees at 7 cm or more)."""
-    d = poses[..., 0, :2] - poses[..., 1, :2]
-    angle = np.arctan2(d[..., 1], d[..., 0])
-    return np.degrees(np.abs((angle - DIRECTIONS[RELATIONS[relation]] + np.pi) % (2 * np.pi) - np.pi))
+    """`bearing_offset_deg` of directional relation index `relation` (a positive label needs 35
+    degrees or less at 7 cm or more)."""
+    return bearing_offset_deg(poses, RELATIONS[relation])
 
 
 @dataclass(frozen=True)

@@ -40,17 +40,24 @@ CAMERA = "angled_south"
 MIN_HUE_GAP = 0.075  # the two objects of a pair differ in hue by at least this (27 degrees)
 
 
+def bearing_offset_deg(poses: np.ndarray, direction: str) -> np.ndarray:
+    """How far `[...]` (degrees) object a's bearing from object b is from `DIRECTIONS[direction]`,
+    for poses `[...,2,3]`: 0 on the direction's axis, 180 on the opposite side."""
+    d = poses[..., 0, :2] - poses[..., 1, :2]
+    angle = np.arctan2(d[..., 1], d[..., 0])
+    return np.degrees(np.abs((angle - DIRECTIONS[direction] + np.pi) % (2 * np.pi) - np.pi))
+
+
 def relation_labels(poses: np.ndarray) -> np.ndarray:
     """Labels `[...,R]` (1 positive, 0 negative, -1 ambiguous) of `RELATIONS` for object poses
     `[...,2,3]` (x, y, yaw of objects a and b)."""
-    d = poses[..., 0, :2] - poses[..., 1, :2]
-    dist, angle = np.linalg.norm(d, axis=-1), np.arctan2(d[..., 1], d[..., 0])
+    dist = np.linalg.norm(poses[..., 0, :2] - poses[..., 1, :2], axis=-1)
     labels = []
     for name in RELATIONS:
         if name in DIRECTIONS:
-            off = np.abs((angle - DIRECTIONS[name] + np.pi) % (2 * np.pi) - np.pi)
-            pos = (off < np.radians(35)) & (dist > 0.07)
-            neg = (off > np.radians(70)) | (dist < 0.05)
+            off = bearing_offset_deg(poses, name)
+            pos = (off < 35) & (dist > 0.07)
+            neg = (off > 70) | (dist < 0.05)
         elif name == "near":
             pos, neg = dist < 0.13, dist > 0.17
         else:
