@@ -28,7 +28,6 @@ from torch import Tensor, nn
 
 from vismpc.checkpoint import load_module
 from vismpc.config import Presets, from_dict, to_dict
-from vismpc.control import Hook, PlanEvent, StepEvent
 from vismpc.data.store import EpisodeStore, split_episodes
 from vismpc.errors import ConfigError, DatasetError
 from vismpc.methods.keypoints.dynamics import (
@@ -41,6 +40,7 @@ from vismpc.methods.keypoints.dynamics import (
     multi_step_loss,
     window_starts,
 )
+from vismpc.methods.keypoints.viz import LatentOverlay
 from vismpc.ops import to_float_images
 from vismpc.train import Logger, StepContext, TrainConfig, TrainResult, local_device, train
 from vismpc.viz import upscale
@@ -295,19 +295,15 @@ class AutoencoderEncoder:
         return ReconstructionOverlay(world, self.model)
 
 
-class ReconstructionOverlay(Hook):
-    """Runner hook drawing the autoencoder baseline's episodes, whose latent has no points to mark:
-    per plan, the camera image | the decoded current latent | the decoded last latent of the chosen
-    plan (where the model believes the plan ends) | the decoded goal latent, side by side, upscaled
-    `scale`x; `frames [P+1,H,4W,3]` once the episode ended (the last after the final step)."""
+class ReconstructionOverlay(LatentOverlay):
+    """The autoencoder baseline's episode frames, whose latent has no points to mark: per plan, the
+    camera image | the decoded current latent | the decoded last latent of the chosen plan (where
+    the model believes the plan ends) | the decoded goal latent, side by side, upscaled `scale`x
+    (`[H,4W+6,3]`)."""
 
     def __init__(self, world, model: Autoencoder, scale: int = 4) -> None:
-        self.world, self.model, self.scale = world, model, scale
-        self._frames: list[np.ndarray] = []
-
-    @property
-    def frames(self) -> np.ndarray:
-        return np.stack(self._frames)
+        super().__init__(world, scale)
+        self.model = model
 
     @torch.inference_mode()
     def decode(self, latent: Tensor, size: int) -> np.ndarray:
@@ -316,25 +312,12 @@ class ReconstructionOverlay(Hook):
         image = self.model.decoder(z[None])[0].clamp(0, 1).permute(1, 2, 0).cpu().numpy()
         return upscale((image * 255).round().astype(np.uint8), max(1, size // image.shape[0]))
 
-    def on_reset(self, obs, info, goal) -> None:
-        self._frames, self._last, self._goal = [], obs, goal
-
-    def on_plan(self, event: PlanEvent) -> None:
-        pred = self.world.rollout(event.state, event.record.plan[None])
-        self._frames.append(self.frame(event.obs, event.state.history[-1], pred.latents[0, -1]))
-
-    def on_step(self, event: StepEvent) -> None:
-        self._last = event.obs
-
-    def on_end(self, record) -> None:
-        self._frames.append(self.frame(self._last, self.world.encode(self._last), None))
-
     def frame(self, obs: dict, latent: Tensor, planned: Tensor | None) -> np.ndarray:
         real = upscale(np.asarray(obs["rgb"][self.model.config.camera]), self.scale)
         size = real.shape[0]
         panels = [real, self.decode(latent, size),
-                  self.decode(planned, size) if planned is not None else np.zeros_like(real),
-                  self.decode(self._goal, size)]
+                  self.decode(planned[-1], size) if planned is not None else np.zeros_like(real),
+                  self.decode(self.goal, size)]
         out = np.full((size, 4 * real.shape[1] + 6, 3), 255, np.uint8)  # white 2-px gaps between panels
         for k, panel in enumerate(panels):
             panel = panel[:size, :real.shape[1]]

@@ -4,6 +4,8 @@ all projected from world-frame latents into the first camera image."""
 
 from __future__ import annotations
 
+from abc import abstractmethod
+
 import numpy as np
 import torch
 
@@ -51,18 +53,17 @@ def latent_pixels(latents: torch.Tensor, cam: dict, pusher_z: float = PUSHER_Z, 
     return kp_px, project(p3, K, T)[..., :2]
 
 
-class KeypointOverlay(Hook):
-    """Runner hook drawing each plan's frame: the first camera's image (upscaled by `scale`) with the
-    goal keypoints (red rings), the current ones (blue) and the planned pusher path (yellow), plus
-    the final frame after the last step; `frames [P+1,H,W,3]` once the episode ended.
+class LatentOverlay(Hook):
+    """Runner hook collecting one GIF frame per plan of a latent world model's episode, plus the
+    final frame after the last step; `frames [P+1,H,W',3]` once the episode ended. Subclasses draw a
+    frame in `frame(obs, latent, planned)`: the camera observation, the current latent `[D]` and the
+    latents `[H,D]` the model predicts for the chosen plan (None for the final frame).
 
-    model: the KeypointWorldModel being run (its state gives the current keypoints; its rollout of
-    the chosen plan, the pusher path); camera: that camera's parameters (`env.camera_params()[0]`).
+    world: the KeypointWorldModel being run (its state gives the current latent, its rollout the plan's).
     """
 
-    def __init__(self, model, camera: dict, scale: int = 4) -> None:
-        self.model, self.cam, self.scale = model, camera, scale
-        self.dims = getattr(getattr(model, "dynamics", None), "dims", 3)
+    def __init__(self, world, scale: int = 4) -> None:
+        self.world, self.scale = world, scale
         self._frames: list[np.ndarray] = []
 
     @property
@@ -70,26 +71,43 @@ class KeypointOverlay(Hook):
         return np.stack(self._frames)
 
     def on_reset(self, obs, info, goal) -> None:
-        self._frames, self._last = [], obs
-        self.goal_px, _ = latent_pixels(goal, self.cam, dims=self.dims)
+        self._frames, self._last, self.goal = [], obs, goal
 
     def on_plan(self, event: PlanEvent) -> None:
-        pred = self.model.rollout(event.state, event.record.plan[None])
-        _, plan_px = latent_pixels(pred.latents[0], self.cam, dims=self.dims)
-        self._frames.append(self.frame(event.obs, event.state.history[-1], plan_px))
+        pred = self.world.rollout(event.state, event.record.plan[None])
+        self._frames.append(self.frame(event.obs, event.state.history[-1], pred.latents[0]))
 
     def on_step(self, event: StepEvent) -> None:
         self._last = event.obs
 
     def on_end(self, record) -> None:
-        self._frames.append(self.frame(self._last, self.model.encode(self._last)))
+        self._frames.append(self.frame(self._last, self.world.encode(self._last), None))
 
-    def frame(self, obs: dict, latent: torch.Tensor, plan_px: np.ndarray | None = None) -> np.ndarray:
+    @abstractmethod
+    def frame(self, obs: dict, latent: torch.Tensor, planned: torch.Tensor | None) -> np.ndarray:
+        """uint8 `[H,W',3]`: the picture of one plan (or of the end, `planned` None)."""
+
+
+class KeypointOverlay(LatentOverlay):
+    """Each plan's frame: the first camera's image (upscaled by `scale`) with the goal keypoints (red
+    rings), the current ones (blue) and the planned pusher path (yellow).
+
+    camera: that camera's parameters (`env.camera_params()[0]`).
+    """
+
+    def __init__(self, world, camera: dict, scale: int = 4) -> None:
+        super().__init__(world, scale)
+        self.cam = camera
+        self.dims = getattr(getattr(world, "dynamics", None), "dims", 3)
+
+    def frame(self, obs: dict, latent: torch.Tensor, planned: torch.Tensor | None = None) -> np.ndarray:
         img = upscale(np.asarray(obs["rgb"][self.cam["name"]]), self.scale).copy()
+        goal_px, _ = latent_pixels(self.goal, self.cam, dims=self.dims)
         cur_kp, _ = latent_pixels(latent, self.cam, dims=self.dims)
-        draw_marks(img, self.goal_px, GOAL, self.scale, radius=2, ring=True)
+        draw_marks(img, goal_px, GOAL, self.scale, radius=2, ring=True)
         draw_marks(img, cur_kp, CURRENT, self.scale, radius=1)
-        if plan_px is not None:
+        if planned is not None:
+            _, plan_px = latent_pixels(planned, self.cam, dims=self.dims)
             draw_marks(img, plan_px, PLAN, self.scale, radius=0)
         return img
 
