@@ -31,6 +31,7 @@ import numpy as np
 import torch
 
 from vismpc.data.collect import collect
+from vismpc.envs.tasks import quat_yaw
 from vismpc.evaluate.report import write_report
 from vismpc.methods.keypoints.dynamics import make_latent, split_latent, window_starts
 from vismpc.methods.keypoints.keypoint_sets import ReferenceDescriptors, camera_dict, localize_frames
@@ -40,15 +41,9 @@ MODELS = ROOT / "assets" / "demo" / "top-down-sds"
 TEST_SEED = 910_000  # episodes no training or benchmark run used
 
 
-def planar_yaw(quat: np.ndarray) -> np.ndarray:
-    """Yaw `[...]` (rad) of quaternions `[...,4]` (w, x, y, z)."""
-    w, x, y, z = np.moveaxis(quat, -1, 0)
-    return np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
-
-
 def object_frame(points: np.ndarray, pose: np.ndarray) -> np.ndarray:
     """World points `[N,K,2]` (x-y) in the object's planar frame, for poses `[N,7]`."""
-    yaw = planar_yaw(pose[:, 3:7])
+    yaw = quat_yaw(pose[:, 3:7])
     c, s = np.cos(yaw)[:, None], np.sin(yaw)[:, None]
     d = points - pose[:, None, :2]
     return np.stack([c * d[..., 0] + s * d[..., 1], -s * d[..., 0] + c * d[..., 1]], -1)
@@ -106,7 +101,7 @@ def main() -> None:
     world = KeypointModelFactory(args.models / "dynamics", args.models / "keypoints", args.models / "descriptors",
                                  "fp32")(env)
     env.close()
-    yaw = planar_yaw(pose[:, 3:7])
+    yaw = quat_yaw(pose[:, 3:7])
 
     # 1. perception
     kp = keypoints[..., :2].astype(np.float64)

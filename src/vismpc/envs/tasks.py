@@ -61,6 +61,12 @@ def rotation_angle_deg(q_a: np.ndarray, q_b: np.ndarray) -> float:
     return float(np.degrees(2.0 * np.arccos(min(1.0, dot))))
 
 
+def quat_yaw(quat: np.ndarray) -> np.ndarray:
+    """Yaw `[...]` (rad, about the world z axis) of unit quaternions `[...,4]` (w, x, y, z)."""
+    w, x, y, z = np.moveaxis(np.asarray(quat, dtype=np.float64), -1, 0)
+    return np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+
+
 def pose_error(pose: np.ndarray, goal: np.ndarray) -> tuple[float, float]:
     """Position error in cm (x-y plane) and rotation error in degrees between poses [7]."""
     pos_cm = 100.0 * float(np.linalg.norm(np.asarray(pose[:2]) - np.asarray(goal[:2])))

@@ -29,6 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
+from vismpc.envs.tasks import quat_yaw
 from vismpc.errors import DatasetError
 
 RELATIONS = ("left_of", "right_of", "behind", "in_front_of", "near", "far")
@@ -147,8 +148,7 @@ def random_placement(env, objects, rng: np.random.Generator, spread: float = 0.1
 def planar_poses(object_pose: np.ndarray) -> np.ndarray:
     """x, y, yaw `[O,3]` of object poses `[O,7]` (position, quaternion w x y z)."""
     poses = np.asarray(object_pose)
-    w, x, y, z = poses[:, 3:7].T
-    return np.stack([poses[:, 0], poses[:, 1], np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))], 1)
+    return np.stack([poses[:, 0], poses[:, 1], quat_yaw(poses[:, 3:7])], 1)
 
 
 def pair_poses(env) -> np.ndarray:
