@@ -71,9 +71,8 @@ def plan_clicked_task(checkpoint: str | Path, start_pixel: tuple[float, float], 
     try:
         env.reset(seed=seed)
         pairs = [(start_pixel, goal_pixel)] + list(extra_pixels or [])
+        check_pixels(env, [p for pair in pairs for p in pair])
         h, w = env.config.height, env.config.width
-        if any(not (0 <= p[0] < h and 0 <= p[1] < w) for pair in pairs for p in pair):
-            raise ConfigError(f"pixels must lie in the {h}x{w} image as row,col, got {pairs}")
         off = pixels_off_objects(env, [p[0] for p in pairs])
         warnings = [f"designated pixel {r:g},{c:g} lies on no object in scene seed {seed} (nothing there to "
                     f"push; see `vismpc plan --show --seed {seed}`)" for r, c in off]
@@ -106,6 +105,16 @@ def plan_clicked_task(checkpoint: str | Path, start_pixel: tuple[float, float], 
             "true_final_dist_px": result.final_dist_px, "tracking_error_px": result.tracking_error_px,
             "plan_time_s": float(np.mean(result.plan_times_s)), "settings": asdict(settings), "warnings": warnings,
             **({"recording": str(record)} if record is not None else {})}
+
+
+def check_pixels(env, pixels) -> None:
+    """Raises ConfigError unless every (row, col) of `pixels` lies in the env's camera images."""
+    h, w = env.config.height, env.config.width
+    bad = [(float(r), float(c)) for r, c in np.asarray(pixels, float).reshape(-1, 2)
+           if not (0 <= r < h and 0 <= c < w)]
+    if bad:
+        listed = ", ".join(f"{r:g},{c:g}" for r, c in bad)
+        raise ConfigError(f"pixels must lie in the {h}x{w} image as row,col, got {listed}")
 
 
 def plan_gripper_task(checkpoint: str | Path, out_gif: str | Path, seed: int = 0, task: str = "relocate",
@@ -144,9 +153,7 @@ def plan_gripper_task(checkpoint: str | Path, out_gif: str | Path, seed: int = 0
             if designated.shape != (views, 2) or goals.shape != (views, 2):
                 raise ConfigError(f"give one designated and one goal pixel per camera view ({views}: "
                                   f"{', '.join(env.camera_names)}), got {len(designated)} and {len(goals)}")
-            h, w = env.config.height, env.config.width
-            if any(not (0 <= r < h and 0 <= c < w) for r, c in np.concatenate([designated, goals])):
-                raise ConfigError(f"pixels must lie in the {h}x{w} images as row,col")
+            check_pixels(env, np.concatenate([designated, goals]))
             env.reset(seed=seed)
             k = int(np.argmin(np.linalg.norm(object_pixels(env) - designated[0], axis=1)))  # the clicked object
             offsets = designated - np.stack([object_pixels(env, v)[k] for v in range(views)])
