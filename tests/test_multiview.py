@@ -139,9 +139,16 @@ def test_vismpc_plan_runs_the_grasp_scene_from_a_sampled_task_or_pixels_per_view
 
     out = cli("--show", "--out", str(tmp_path / "scene.gif"), "--seed", "2")  # writes scene.png
     assert "cameras front, side" in out and (tmp_path / "scene.png").is_file()
-    out = cli("--task", "lift", "--plans", "1", "--seed", "3", "--out", str(tmp_path / "lift.gif"))
+    out = cli("--task", "lift", "--plans", "1", "--seed", "3", "--out", str(tmp_path / "lift.gif"),
+              "--record", str(tmp_path / "lift.rrd"))
     assert "grasp scene, lift: designated pixel to goal per view (front, side)" in out and "lifted" in out
     assert (tmp_path / "lift.gif").is_file()
+    from vismpc.recording import read_recording
+
+    rows = read_recording(tmp_path / "lift.rrd")  # both views: real images, beliefs, goals, predictions, truth
+    for cam in ("front", "side"):
+        assert rows[f"/camera/{cam}"] == 4 and rows[f"/camera/{cam}/true_designated"] == 4  # reset + 3 steps
+        assert rows[f"/camera/{cam}/designated"] == rows[f"/camera/{cam}/goal"] == rows[f"/prediction/{cam}/h0"] == 1
     out = cli("--start-pixel", "40,30", "--start-pixel", "40,34", "--goal-pixel", "30,30", "--goal-pixel", "30,34",
               "--plans", "1", "--out", str(tmp_path / "pixels.gif"))
     assert "grasp scene, pixels" in out and (tmp_path / "pixels.gif").is_file()
