@@ -149,9 +149,10 @@ _SMALL = {"model.height": 32, "model.width": 32, "model.channels": (12, 24), "mo
 # horizon (10 steps; plans look 15 ahead) and contact-rich data rather than resolution.
 _CPU = {**_SMALL, "model.channels": (24, 48), "model.horizon": 10, "model.eval_windows": 64,
         "train.batch_size": 12, "train.steps": 3000, "train.eval_every": 500, "train.schedule": "cosine"}
-# grasp: the two-view model of the gripper scene (front and side cameras, x-y-z velocity + close command)
+# grasp: the two-view model of the gripper scene (front and side cameras, x-y-z velocity + close command);
+# twice the cpu preset's cost per step, so a resume state every 100 steps (about 10 min here)
 _GRASP = {**_CPU, "model.cameras": ("front", "side"), "model.action_dim": 4, "model.robot_dim": 8,
-          "model.action_from_robot": (3, 4, 5, 7), "model.foresight_windows": 0}
+          "model.action_from_robot": (3, 4, 5, 7), "model.foresight_windows": 0, "train.checkpoint_every": 100}
 # external: any env's dataset (vismpc.envs.adapters): the cpu preset's size, its first camera, dims and
 # per-dimension normalisation from the data, the previous action from observations' last_action
 _EXTERNAL = {**_CPU, "model.camera": "", "model.action_dim": 0, "model.robot_dim": 0, "model.normalise": "data",
