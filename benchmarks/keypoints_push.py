@@ -3,13 +3,17 @@
 Run:  .venv/bin/python benchmarks/keypoints_push.py [--task top-down] [--pairs 200 | --quick]
 Writes results/keypoints_push.json and results/keypoints_push.md (and GIFs under runs/keypoints_push/).
 
-CPU budget configuration: 500 random-policy trajectories x 40 steps, descriptor training capped at
-10 minutes, each method's dynamics at 300 epochs or 9 minutes with a cosine lr decay (paper: 1000
-epochs), 200 init/goal pairs per task (--quick: 50), 30 MPC steps of MPPI (N=1000, M=3, H=10) per
-pair with the final-latent L2 cost, the same pairs for every method. --merge adds or replaces
-tasks in an existing report, so tasks can be run one at a time. --workers N (default 2) collects and
-runs the closed-loop episodes on N Ray actors (--ray-address: a cluster); the figures do not depend
-on N (pair i's planner is seeded from (seed, i)), only the planning times do.
+CPU budget configuration (`vismpc.evaluate.keypoints_suite.KeypointsPushSuite`, every budget in
+steps or epochs, so the figures do not depend on machine load): 500 random-policy trajectories x
+40 steps, 1400 descriptor-training steps, 120 dynamics epochs per method with a cosine lr decay
+(lr 1e-3, batch 512; paper: 1000 epochs at 1e-4), 1500 steps for the Transporter and for the
+autoencoder; 200 init/goal pairs per task (--quick: 50), 30 MPC steps of MPPI (N=1000, M=3,
+H=10) per pair with the final-latent L2 cost, the same pairs for every method. Methods: GT-3D,
+DS, SDS, WDS, WSDS by default; the Table 2 baselines on request (--methods ...,"Transporter 2D",
+"Transporter 3D",Autoencoder). --merge adds or replaces tasks in an existing report, so tasks
+can be run one at a time. --workers N (default 2) collects and runs the closed-loop episodes on N
+Ray actors (--ray-address: a cluster); the figures do not depend on N (pair i's planner is
+seeded from (seed, i)), only the planning times do.
 Models are cached under runs/models/<task>/ (delete it to retrain). JSON shape:
 {"tasks": {"<task>": {"mode", "task", "n_pairs", "seed", "wall_s", "avg_trajectory": {"pos_cm", "angle_deg"},
  "methods": {"GT-3D": {"pos_cm", "angle_deg", "success_rate", ...}, "DS": ..., "SDS": ..., ...}}, ...}}.
@@ -26,7 +30,7 @@ from vismpc.evaluate.keypoints_suite import ALL_METHODS, KeypointsPushSuite, run
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--task", action="append", help="top-down (default), angled, occlusions; repeatable")
+    p.add_argument("--task", action="append", help="top-down (default), angled, occlusions, mugs; repeatable")
     p.add_argument("--pairs", type=int, default=200)
     p.add_argument("--quick", action="store_true", help="50 pairs, labelled quick")
     p.add_argument("--steps", type=int, default=30, help="MPC steps per pair")
