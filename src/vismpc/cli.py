@@ -544,7 +544,8 @@ def _read_rgb(path: Path, name: str):
 @app.command()
 def evaluate(
     suite: Annotated[str, typer.Option(help="Benchmark suite: keypoints-push.")] = "keypoints-push",
-    task: Annotated[str, typer.Option(help="top-down, angled or occlusions.")] = "top-down",
+    task: Annotated[str, typer.Option(help="top-down, angled, occlusions or mugs (the category task: held-out "
+                                           "mug shapes).")] = "top-down",
     pairs: Annotated[int, typer.Option(min=1, help="Init/goal pairs (paper: 200; fewer is labelled quick).")] = 200,
     steps: Annotated[int, typer.Option(min=1, help="MPC steps per pair.")] = 30,
     task_start: Annotated[str, typer.Option(help="Init states: contact (once the random pusher reaches the object, "
