@@ -4,7 +4,7 @@ all projected from world-frame latents into the first camera image."""
 
 from __future__ import annotations
 
-from abc import abstractmethod
+from abc import ABC, abstractmethod
 
 import numpy as np
 import torch
@@ -53,7 +53,7 @@ def latent_pixels(latents: torch.Tensor, cam: dict, pusher_z: float = PUSHER_Z, 
     return kp_px, project(p3, K, T)[..., :2]
 
 
-class LatentOverlay(Hook):
+class LatentOverlay(Hook, ABC):
     """Runner hook collecting one GIF frame per plan of a latent world model's episode, plus the
     final frame after the last step; `frames [P+1,H,W',3]` once the episode ended. Subclasses draw a
     frame in `frame(obs, latent, planned)`: the camera observation, the current latent `[D]` and the
