@@ -270,12 +270,12 @@ def test_colour_augmentation_permutes_channels_alike_within_a_task():
 
 
 def test_direction_offset_is_zero_on_the_relations_axis_and_180_opposite():
-    from vismpc.evaluate.goal_tasks import direction_offset_deg
+    from vismpc.methods.classifier.goals import bearing_offset_deg
 
     left = RELATIONS.index("left_of")
     poses = np.array([[[-0.1, 0.0, 0.0], [0.0, 0.0, 0.0]], [[0.1, 0.0, 0.0], [0.0, 0.0, 0.0]],
                       [[0.0, 0.1, 0.0], [0.0, 0.0, 0.0]]])  # a left of, right of, behind b
-    assert np.allclose(direction_offset_deg(poses, left), [0.0, 180.0, 90.0])
+    assert np.allclose(bearing_offset_deg(poses, "left_of"), [0.0, 180.0, 90.0])
     assert relation_labels(poses)[0, left] == 1 and relation_labels(poses)[1, left] == 0
 
 

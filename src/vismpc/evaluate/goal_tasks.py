@@ -64,12 +64,6 @@ def few_shot_accuracy(examples: GoalExamples, classifier: str | Path, k: int = 5
                              for r in sorted({r for _, r in tasks})}}
 
 
-def direction_offset_deg(poses: np.ndarray, relation: int) -> np.ndarray:
-    """`bearing_offset_deg` of directional relation index `relation` (a positive label needs 35
-    degrees or less at 7 cm or more)."""
-    return bearing_offset_deg(poses, RELATIONS[relation])
-
-
 @dataclass(frozen=True)
 class GoalTask:
     """MPC task `index` of a setting: the pair (index into the examples' pair list), its relations
@@ -162,7 +156,7 @@ class GoalTaskRunner:
                 # why a task failed: each relation's bearing offset (start, best, end; degrees, 35 needed)
                 # and how far each object of the pair moved (cm)
                 "offset_deg": [[round(float(o), 1) for o in (off[0], off.min(), off[-1])]
-                               for off in (direction_offset_deg(poses, r) for r in task.relations)],
+                               for off in (bearing_offset_deg(poses, RELATIONS[r]) for r in task.relations)],
                 "moved_cm": (100 * np.linalg.norm(poses[-1, :, :2] - poses[0, :, :2], axis=-1)).round(2).tolist()}
 
 
