@@ -32,7 +32,7 @@ import numpy as np
 
 from vismpc.evaluate.grasp_tasks import LIFT_SUCCESS_CM, RELOCATE_SUCCESS_CM, success
 from vismpc.evaluate.report import write_report
-from vismpc.evaluate.video_push import QUICK, SUITE_PLANS, PlanSettings, run_jobs, suite_jobs
+from vismpc.evaluate.video_push import QUICK, SUITE_PLANS, PlanSettings, add_precision_option, run_jobs, suite_jobs
 from vismpc.metrics import mean_std
 from vismpc.viz import write_gif
 
@@ -97,6 +97,7 @@ def main() -> None:
     ap.add_argument("--mode", choices=list(MODES), default="quick")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--device", default="cpu")
+    add_precision_option(ap)
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--ray-address", default=None)
     ap.add_argument("--out", default="results/grasp_relocate")
@@ -110,7 +111,7 @@ def main() -> None:
                     "a minute's compile per worker; equal to eager within 1e-5; cached apart)")
     args = ap.parse_args()
     base, n_relocate, n_lift = MODES[args.mode]
-    base = replace(base, seed=args.seed, plans=args.plans, compile=args.compile)
+    base = replace(base, seed=args.seed, plans=args.plans, compile=args.compile, precision=args.precision)
     models = {"reflex": args.reflex, "no_reflex": args.no_reflex, "random": args.reflex}
     counts = {"relocate": n_relocate, "lift": n_lift}
     rows = [(kind, name) for kind, names in SECTIONS.items() for name in names]

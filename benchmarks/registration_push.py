@@ -30,7 +30,16 @@ from pathlib import Path
 import numpy as np
 
 from vismpc.evaluate.report import write_report
-from vismpc.evaluate.video_push import QUICK, SUITE_PLANS, JobCache, PlanSettings, job_key, run_jobs, suite_jobs
+from vismpc.evaluate.video_push import (
+    QUICK,
+    SUITE_PLANS,
+    JobCache,
+    PlanSettings,
+    add_precision_option,
+    job_key,
+    run_jobs,
+    suite_jobs,
+)
 from vismpc.metrics import mean_std
 from vismpc.viz import write_gif
 
@@ -149,12 +158,13 @@ def claims(res: dict) -> list[str]:
     return out
 
 
-def finished_tasks(rows: list[tuple[str, str]], jobs: list[list[tuple]], cache: Path) -> list[list[tuple]]:
+def finished_tasks(rows: list[tuple[str, str]], jobs: list[list[tuple]], cache: Path,
+                   device: str = "cpu") -> list[list[tuple]]:
     """The jobs of each section cut to the tasks that every row of it has in the cache."""
     done = set(JobCache(cache).results)
     keep = {}
     for (key, _), row in zip(rows, jobs, strict=True):
-        ok = {i for i, j in enumerate(row) if job_key(j) in done}
+        ok = {i for i, j in enumerate(row) if job_key(j, device) in done}
         keep[key] = ok if key not in keep else keep[key] & ok
     return [[j for i, j in enumerate(row) if i in keep[key]] for (key, _), row in zip(rows, jobs, strict=True)]
 
@@ -181,6 +191,7 @@ def main() -> None:
     ap.add_argument("--mode", choices=list(MODES), default="quick")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--device", default="cpu")
+    add_precision_option(ap)
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--ray-address", default=None)
     ap.add_argument("--curve-tasks", type=int, default=50, help="tasks of the threshold curve (0: skip it)")
@@ -200,7 +211,7 @@ def main() -> None:
                     "faster CEM here after a minute's compile per worker; equal to eager within 1e-5; cached apart)")
     args = ap.parse_args()
     base = replace(MODES[args.mode], seed=args.seed, registration=args.registration, plans=args.plans,
-                   compile=args.compile)
+                   compile=args.compile, precision=args.precision)
     rows = [(key, name) for key in TABLE for name in TABLE_ROWS]
     rows += [("curve", name) for name in CURVE_ROWS] if args.curve_tasks > 0 else []
     if args.rows:
@@ -221,9 +232,9 @@ def main() -> None:
     order = sorted(((priority[key], i, r) for r, ((key, _), row) in enumerate(zip(rows, jobs, strict=True))
                     for i in range(len(row))))
     if args.partial:
-        jobs = finished_tasks(rows, jobs, cache)
+        jobs = finished_tasks(rows, jobs, cache, args.device)
         store = JobCache(cache)
-        results = [store.results[job_key(j)] for row in jobs for j in row]
+        results = [store.results[job_key(j, args.device)] for row in jobs for j in row]
     else:
         flat = run_jobs([jobs[r][i] for _, i, r in order], args.device, args.workers, args.ray_address, cache=cache)
         by_job = {(r, i): result for (_, i, r), result in zip(order, flat, strict=True)}

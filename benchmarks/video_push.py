@@ -35,6 +35,7 @@ from vismpc.evaluate.video_push import (
     SUITE_PLANS,
     JobCache,
     PlanSettings,
+    add_precision_option,
     job_key,
     run_jobs,
     suite_jobs,
@@ -171,6 +172,7 @@ def main() -> None:
     ap.add_argument("--mode", choices=list(MODES), default="quick")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--device", default="cpu")
+    add_precision_option(ap)
     ap.add_argument("--out", default="results/video_push")
     ap.add_argument("--threads", type=int, default=1, help="torch CPU threads with --workers 1 (Ray workers use 1)")
     ap.add_argument("--gifs", default=None, help="folder for a GIF of each row's first configuration "
@@ -185,7 +187,7 @@ def main() -> None:
                     "1e-5, cached apart from eager runs)")
     args = ap.parse_args()
     settings, n_push, n_multi = MODES[args.mode]
-    settings = replace(settings, seed=args.seed, compile=args.compile)
+    settings = replace(settings, seed=args.seed, compile=args.compile, precision=args.precision)
     ckpt = {"dna": args.dna, "sna": args.sna}
     suites = ["pushing"] + (["pushing_short"] if args.short else [])
     rows = [(kind, name, model, cost) for kind in suites for name, (model, cost) in PUSH_ROWS.items()]
@@ -196,7 +198,7 @@ def main() -> None:
     start = time.perf_counter()
     cache = Path(args.cache or f"{args.out}.jobs.jsonl")
     flat = [j for row in jobs for j in row]
-    cached = len({job_key(j) for j in flat} & JobCache(cache).results.keys())
+    cached = len({job_key(j, args.device) for j in flat} & JobCache(cache).results.keys())
     if cached:
         print(f"resuming: {cached} of {len(flat)} configurations already finished in {cache}")
     results = run_jobs(flat, args.device, args.workers, args.ray_address, cache=cache)

@@ -181,6 +181,24 @@ def test_a_stopped_benchmark_resumes_from_its_cache_and_a_retrained_model_reruns
     assert len(cache.read_text().splitlines()) == 3  # new weights: rerun
 
 
+
+def test_the_cache_key_holds_the_precision_the_rollouts_really_use(tmp_path, monkeypatch):
+    """'auto' is keyed as what it resolves to: a cache filled in fp32 is not extended in bf16 on a CPU
+    with native bf16, and 'auto' on a CPU without it finds the fp32 results."""
+    from vismpc import device as device_mod
+    from vismpc.checkpoint import save_checkpoint
+    from vismpc.config import to_dict
+    from vismpc.evaluate.video_push import job_key, suite_jobs
+
+    cfg = VideoConfig(model="dna", height=16, width=16, channels=(2, 4), context=2)
+    save_checkpoint(tmp_path / "dna", VideoPredictor(cfg), {"model": to_dict(cfg)}, kind="video", meta={})
+    key = lambda precision: job_key(suite_jobs("pushing", tmp_path / "dna", 1, PlanSettings(precision=precision))[0])  # noqa: E731
+    for native, resolved in ((False, "fp32"), (True, "bf16")):
+        monkeypatch.setattr(device_mod, "cpu_has_native_bf16", lambda native=native: native)
+        assert key("auto") == key(resolved)
+        assert key("fp32") != key("bf16")
+        assert f'"precision": "{resolved}"' in key("auto")
+
 def test_table3_tasks_push_15_and_30_cm_and_come_with_a_goal_image(env):
     from vismpc.envs.wrappers import current_observation
 

@@ -37,6 +37,7 @@ from vismpc.actions import ActionSpec
 from vismpc.checkpoint import load_checkpoint_meta
 from vismpc.control import Hook, MPCController, run_episode
 from vismpc.costs import PixelDistanceCost
+from vismpc.device import PRECISIONS, resolve_device, resolve_precision
 from vismpc.envs import TabletopPushEnv, make_env
 from vismpc.envs.wrappers import ResetToState, current_observation
 from vismpc.errors import ConfigError
@@ -246,8 +247,6 @@ def load_world(checkpoint: str | Path, settings: PlanSettings, device: str = "cp
                obs_size: tuple[int, int] = (64, 64)) -> VideoWorldModel:
     """The video world model of a DNA/SNA checkpoint, each planned action held `settings.repeat`
     steps, for observation images of `obs_size` (the benchmark scene's 64x64 by default)."""
-    from vismpc.device import resolve_device
-
     dev = resolve_device(device)
     return VideoWorldModel(load_video_model(checkpoint, dev), obs_size=obs_size, repeat=settings.repeat, device=dev,
                            precision=settings.precision, compile=settings.compile)
@@ -405,16 +404,29 @@ def suite_jobs(kind: str, checkpoint: str | Path, n: int, settings: PlanSettings
     return [(kind, str(checkpoint), settings, seed, i, gif and i == 0) for i in range(n)]
 
 
-def job_key(job: tuple) -> str:
+def job_key(job: tuple, device: str = "cpu") -> str:
     """A `suite_jobs` job as a cache key: suite, the checkpoint's weights (SHA-256 from its meta.json,
-    so a retrained model never reuses results), planner settings, suite seed and configuration index."""
+    so a retrained model never reuses results), planner settings with the precision the rollouts
+    really use on `device` ('auto' resolved: bf16 and fp32 plans differ, so a cache filled on a CPU
+    without native bf16 is not extended by one with it), suite seed and configuration index."""
     kind, checkpoint, settings, seed, index, _ = job
     weights = [_weights_digest(checkpoint)]
     if settings.tracker == "registration" and settings.registration is not None:
         weights.append(_weights_digest(settings.registration))
     fields = {k: v for k, v in asdict(settings).items() if k not in _LATER_DEFAULTS or v != _LATER_DEFAULTS[k]}
+    fields["precision"] = resolve_precision(settings.precision, resolve_device(device))
     return json.dumps([kind, *weights, fields, seed, index], sort_keys=True)
 
+
+
+def add_precision_option(parser) -> None:
+    """`--precision` of the closed-loop benchmarks (an argparse parser): part of their cache keys as
+    resolved (`job_key`), so a cache written in fp32 is extended on a CPU with native bf16 only with
+    `--precision fp32`."""
+    parser.add_argument("--precision", choices=PRECISIONS, default="auto", help="the model rollouts' precision "
+                        "(auto: bf16 where the CPU has it natively, else fp32); cached results are keyed on it as "
+                        "resolved, and the committed caches are fp32: pass fp32 to extend or rebuild them on a CPU "
+                        "with native bf16")
 
 # settings added after caches were written: at their defaults they leave the key as it was
 _LATER_DEFAULTS = {"tracker": "propagation", "registration": None, "compile": False, "planner": "cem"}
@@ -463,7 +475,7 @@ def run_jobs(jobs: Sequence[tuple], device: str = "cpu", workers: int = 1, ray_a
     cache: a `JobCache` file; configurations found there are not rerun (except those that record a
     GIF), each finished one is added."""
     store = JobCache(cache) if cache is not None else None
-    keys = [job_key(j) for j in jobs] if store else [None] * len(jobs)
+    keys = [job_key(j, device) for j in jobs] if store else [None] * len(jobs)
     todo = [i for i, (j, k) in enumerate(zip(jobs, keys, strict=True))
             if store is None or j[5] or k not in store.results]
     out: list[TaskResult | None] = [None if i in todo else store.results[keys[i]] for i in range(len(jobs))]
