@@ -7,6 +7,8 @@ two-view SNA; expected-distance cost over both views, equal weights):
   reflex     the model trained on data collected with the grasp reflex (~25% of episodes grasp)
   no_reflex  the model trained on data without it (random close commands; ~5% grasp)
   random     uniformly random actions on the same tasks: the floor
+  scripted   a pick-and-place script reading the simulator's true state (`ScriptedPickPlace`), in the
+             same number of real steps: the ceiling, which says whether the tasks can be done in time
 Sections: `relocate`, 20 tasks moving object 0 to a target 10-18 cm away on the table (success:
 its centre within 5 cm; how often the plan grasps vs pushes: `grasp_fraction`, the fraction of
 episodes in which the object was lifted while held), and `lift`, raising object 0 by 10 cm where
@@ -30,14 +32,27 @@ from pathlib import Path
 
 import numpy as np
 
+from vismpc.envs import make_env
 from vismpc.evaluate.grasp_tasks import LIFT_SUCCESS_CM, RELOCATE_SUCCESS_CM, success
 from vismpc.evaluate.report import write_report
-from vismpc.evaluate.video_push import QUICK, SUITE_PLANS, PlanSettings, add_precision_option, run_jobs, suite_jobs
+from vismpc.evaluate.video_push import (
+    QUICK,
+    SCENES,
+    SUITE_PLANS,
+    PlanSettings,
+    add_precision_option,
+    run_jobs,
+    run_scripted_task,
+    sampler,
+    suite_jobs,
+    suite_seed,
+)
 from vismpc.metrics import mean_std
 from vismpc.viz import write_gif
 
 MODES = {"quick": (QUICK, 20, 10), "full": (PlanSettings(), 20, 10)}  # settings, relocate / lift tasks
 SECTIONS = {"relocate": ("reflex", "no_reflex", "random"), "lift": ("reflex", "random")}
+UPPER_BOUND = "scripted"  # run in this process after the planners' rows (physics only, seconds)
 
 
 def summarize(kind: str, results) -> dict:
@@ -50,7 +65,7 @@ def summarize(kind: str, results) -> dict:
             "final_dist_px": [mean_std(px[:, v]) for v in range(px.shape[1])],
             "start_dist_px": [mean_std(start[:, v]) for v in range(px.shape[1])],
             "grasp_fraction": round(float(np.mean([bool(r.grasped) for r in results])), 3),
-            "plan_time_s": mean_std([t for r in results for t in r.plan_times_s]),
+            "plan_time_s": mean_std(times) if (times := [t for r in results for t in r.plan_times_s]) else None,
             "final_cm": cm.round(2).tolist()}
 
 
@@ -64,6 +79,16 @@ def grasp_fraction(model: str) -> float | None:
         return round(EpisodeStore.open(dataset).grasp_episode_fraction(), 4)
     except (VismpcError, OSError, KeyError, ValueError):
         return None
+
+
+def scripted(kind: str, n: int, seed: int, steps: int, gif: bool) -> list:
+    """The upper-bound row: `run_scripted_task` on the suite's `n` tasks (the planners' scenes and seeds)."""
+    env = make_env(SCENES[kind])
+    try:
+        return [run_scripted_task(env, sampler(kind)(env, suite_seed(seed, i)), steps, record=gif and i == 0)
+                for i in range(n)]
+    finally:
+        env.close()
 
 
 def markdown(res: dict) -> str:
@@ -132,6 +157,12 @@ def main() -> None:
             write_gif(Path(args.gifs) / f"{kind}_{name}.gif", part[0].frames, fps=4)
         sec = res.setdefault(kind, {"n": len(row), "plans": base.plans or SUITE_PLANS[kind], "rows": {}})
         sec["rows"][name] = summarize(kind, part)
+    for kind in SECTIONS:
+        sec = res[kind]
+        part = scripted(kind, sec["n"], args.seed, sec["plans"] * base.repeat, args.gifs is not None)
+        if args.gifs:
+            write_gif(Path(args.gifs) / f"{kind}_{UPPER_BOUND}.gif", part[0].frames, fps=8)
+        sec["rows"][UPPER_BOUND] = summarize(kind, part)
     write_report(args.out, res, markdown(res))
 
 

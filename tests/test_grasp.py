@@ -93,3 +93,19 @@ def test_gripper_datasets_record_grasps_and_the_reflex_makes_them_common(tmp_pat
     assert EpisodeStore.open(tmp_path / "True.zarr").attrs["collection"]["policy"]["reflex"] is True
     with pytest.raises(ConfigError, match="not a gripper"):
         collect("top-down", tmp_path / "p.zarr", episodes=1, length=3, grasp_reflex=False, progress=False)
+
+
+def test_the_scripted_upper_bound_relocates_and_lifts_within_the_planners_step_budget(env):
+    """The gripper benchmark's ceiling (`run_scripted_task`): from the true state it grasps object 0
+    and meets both suites' success criteria in their 30 real steps; the lift is not done in 6 steps."""
+    from vismpc.evaluate.grasp_tasks import success
+    from vismpc.evaluate.video_push import SUITE_PLANS, run_scripted_task, sampler, suite_seed
+
+    for kind in ("relocate", "lift"):
+        task = sampler(kind)(env, suite_seed(0, 1))
+        r = run_scripted_task(env, task, SUITE_PLANS[kind] * 3, record=True)
+        assert r.grasped and success(kind, r.final_dist_cm, r.lift_cm), (kind, r.final_dist_cm, r.lift_cm)
+        assert r.frames.shape == (SUITE_PLANS[kind] * 3 + 1, 32, 64, 3)  # both views side by side
+        assert max(r.final_dist_px) < min(r.start_dist_px)
+    short = run_scripted_task(env, sampler("lift")(env, suite_seed(0, 1)), 6)
+    assert not success("lift", short.final_dist_cm, short.lift_cm)

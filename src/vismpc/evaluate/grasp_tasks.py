@@ -61,4 +61,53 @@ def success(kind: str, final_dist_cm: float, lift_cm: float) -> bool:
     return lift_cm >= LIFT_SUCCESS_CM if kind == "lift" else final_dist_cm <= RELOCATE_SUCCESS_CM
 
 
+class ScriptedPickPlace:
+    """The `scripted` row's policy, an upper bound that reads the simulator's true state (no images):
+    over object 0, down around it, close, carry it (lift: straight up by the task's height;
+    relocate: 4 cm above the table to the target, down, open), each waypoint approached by a
+    proportional controller at the env's speed limit. `act(env) -> [vx, vy, vz, close]`."""
+
+    GRASP_Z = 0.004   # m: fingertip height to close at
+    CARRY_Z = 0.04    # m: fingertip height while carrying to a target on the table
+    CLOSE_STEPS = 3   # steps the fingers get to close before lifting
+
+    def __init__(self, task: Task):
+        self.goal = np.asarray(task.goal_point, dtype=float)
+        self.k = task.objects[0]
+        self.phase, self.closed_for, self.grasp_offset = "above", 0, 0.0
+
+    def _waypoint(self, env: TabletopPushEnv, gripper: np.ndarray) -> tuple[np.ndarray, int]:
+        obj = env.object_poses()[self.k, :3]
+        if self.phase == "above":
+            wp = np.r_[obj[:2], max(gripper[2], 0.06)]
+            if np.linalg.norm(gripper[:2] - obj[:2]) < 0.005:
+                self.phase = "down"
+        if self.phase == "down":
+            wp = np.r_[obj[:2], self.GRASP_Z]
+            if gripper[2] < 2 * self.GRASP_Z:
+                self.phase = "close"
+        if self.phase == "close":
+            self.closed_for += 1
+            wp = np.r_[obj[:2], self.GRASP_Z]
+            if self.closed_for > self.CLOSE_STEPS:
+                self.phase, self.grasp_offset = "carry", obj[2] - gripper[2]
+            return wp, 1
+        if self.phase == "carry":
+            lift = self.goal[2] - self.grasp_offset
+            wp = np.r_[self.goal[:2], max(lift, self.CARRY_Z)]
+            if np.linalg.norm(gripper[:2] - self.goal[:2]) < 0.005 and lift < self.CARRY_Z:
+                self.phase = "place"
+            return wp, 1
+        if self.phase == "place":
+            wp = np.r_[self.goal[:2], self.goal[2] - self.grasp_offset]
+            return wp, int(gripper[2] > wp[2] + 0.003)
+        return wp, 0
+
+    def act(self, env: TabletopPushEnv) -> np.ndarray:
+        gripper = env.robot_state()[:3]
+        wp, close = self._waypoint(env, gripper)
+        s = env.config.max_speed
+        return np.r_[np.clip((wp - gripper) / env.config.dt, -s, s), close].astype(np.float32)
+
+
 GRASP_SAMPLERS = {"relocate": sample_relocate_task, "lift": sample_lift_task}

@@ -307,11 +307,41 @@ def run_task(env: TabletopPushEnv, task: Task, world: VideoWorldModel, settings:
                         np.stack(panels.frames) if panels else None, np.asarray(belief_now).tolist())
     if task.goal_point is None:
         return result
+    return gripper_outcome(result, task, episode.initial_info, [s.info for s in episode.steps])
+
+
+def gripper_outcome(result: TaskResult, task: Task, initial_info: dict, infos: Sequence[dict]) -> TaskResult:
+    """`result` with a gripper task's ground-truth scores from the env infos of the episode's steps:
+    object 0's centre to `task.goal_point` (cm), its height gained (cm), whether it was ever lifted
+    while held."""
     k = task.objects[0]
-    centre, first = (np.asarray(i["object_pose"])[k, :3] for i in (episode.final_info, episode.initial_info))
-    lifted = any(bool(s.info["object_lifted"][k]) for s in episode.steps if "object_lifted" in s.info)
+    centre, first = (np.asarray(i["object_pose"])[k, :3] for i in (infos[-1], initial_info))
+    lifted = any(bool(i["object_lifted"][k]) for i in infos if "object_lifted" in i)
     return replace(result, final_dist_cm=float(100 * np.linalg.norm(centre - task.goal_point)), grasped=lifted,
                    lift_cm=float(100 * (centre[2] - first[2])))
+
+
+def run_scripted_task(env: TabletopPushEnv, task: Task, steps: int, record: bool = False) -> TaskResult:
+    """A gripper task done by `ScriptedPickPlace` from the simulator's true state in `steps` real
+    steps (the planners' budget): whether the task can be done in that time, the upper bound of the
+    gripper benchmark. `record`: GIF frames, the views side by side `[T+1,h,V*w,3]`."""
+    from vismpc.evaluate.grasp_tasks import ScriptedPickPlace
+
+    obs, info = ResetToState(env).reset(options={"state": task.state})
+    initial_info, infos, policy = dict(info), [], ScriptedPickPlace(task)
+    frames = [np.concatenate(list(obs["rgb"].values()), axis=1)] if record else None
+    for _ in range(steps):
+        obs, _, terminated, truncated, info = env.step(policy.act(env))
+        infos.append(info)
+        if record:
+            frames.append(np.concatenate(list(obs["rgb"].values()), axis=1))
+        if terminated or truncated:
+            break
+    start = np.linalg.norm(task.tracked_pixels(env, initial_info["object_points"]) - task.goals, axis=1)
+    final = np.linalg.norm(task.tracked_pixels(env, infos[-1]["object_points"]) - task.goals, axis=1)
+    result = TaskResult(start.tolist(), final.tolist(), [], [0.0] * len(final),
+                        np.stack(frames) if record else None)
+    return gripper_outcome(result, task, initial_info, infos)
 
 
 def nearest_objects(env: TabletopPushEnv, task: Task) -> list[int]:
@@ -333,7 +363,8 @@ SAMPLERS = {"pushing": sample_pushing_task, "pushing_short": partial(sample_push
 SCENES = {"relocate": "grasp", "lift": "grasp"}
 # MPC steps when settings.plans is None (each executes `repeat` = 3 real steps)
 SUITE_PLANS = {"pushing": PAPER_PLANS, "pushing_short": 10, "multi": 10, "push_15cm": 12, "push_30cm": 20,
-               "curve": 40, "relocate": 10, "lift": 6}
+               "curve": 40, "relocate": 10, "lift": 10}  # gripper: 30 real steps, the training episodes' length
+# (the scripted upper bound, `run_scripted_task`, lifts 10 of 10 in 30 steps and 2 of 10 in 18)
 
 
 def sampler(kind: str):
