@@ -7,6 +7,9 @@ two-view SNA; expected-distance cost over both views, equal weights):
   reflex     the model trained on data collected with the grasp reflex (~25% of episodes grasp)
   no_reflex  the model trained on data without it (random close commands; ~5% grasp)
   random     uniformly random actions on the same tasks: the floor
+  reflex_oracle  the reflex model with the designated pixels put where the simulator says the object
+             is in each view before every plan (the registration benchmark's oracle): how much of the
+             gap is the model's own propagation of the pixels drifting from the real object
   scripted   a pick-and-place script reading the simulator's true state (`ScriptedPickPlace`), in the
              same number of real steps: the ceiling, which says whether the tasks can be done in time
 Sections: `relocate`, 20 tasks moving object 0 to a target 10-18 cm away on the table (success:
@@ -15,9 +18,9 @@ episodes in which the object was lifted while held), and `lift`, raising object 
 it stands (success: 8 cm or more; a task the front view alone cannot tell from "push it away").
 Distances from the simulator: cm in the world and px per view (64x64).
 
-Run (after collecting data and training the two models, see the README's "Grasping" section):
-    python benchmarks/grasp_relocate.py --reflex runs/video/sna-grasp --no-reflex runs/video/sna-grasp-noreflex \
-        --mode quick --workers 2
+Run (the two shipped models; the README's "Grasping" section rebuilds data and models):
+    python benchmarks/grasp_relocate.py --reflex assets/benchmark/sna-grasp \
+        --no-reflex assets/benchmark/sna-grasp-noreflex --mode quick --workers 2 --compile
 Configurations run on Ray workers and are cached one JSON line each (`--cache`), so a stopped run
 resumes. Writes results/grasp_relocate.{json,md}.
 """
@@ -51,7 +54,11 @@ from vismpc.metrics import mean_std
 from vismpc.viz import write_gif
 
 MODES = {"quick": (QUICK, 20, 10), "full": (PlanSettings(), 20, 10)}  # settings, relocate / lift tasks
-SECTIONS = {"relocate": ("reflex", "no_reflex", "random"), "lift": ("reflex", "random")}
+SECTIONS = {"relocate": ("reflex", "no_reflex", "random", "reflex_oracle"),
+            "lift": ("reflex", "random", "reflex_oracle")}
+# row -> (model, planner, how the designated pixels are found before each plan)
+ROWS = {"reflex": ("reflex", "cem", "propagation"), "no_reflex": ("no_reflex", "cem", "propagation"),
+        "random": ("reflex", "random", "propagation"), "reflex_oracle": ("reflex", "cem", "oracle")}
 UPPER_BOUND = "scripted"  # run in this process after the planners' rows (physics only, seconds)
 
 
@@ -65,6 +72,7 @@ def summarize(kind: str, results) -> dict:
             "final_dist_px": [mean_std(px[:, v]) for v in range(px.shape[1])],
             "start_dist_px": [mean_std(start[:, v]) for v in range(px.shape[1])],
             "grasp_fraction": round(float(np.mean([bool(r.grasped) for r in results])), 3),
+            "moved_at_step": [r.moved_at_step for r in results],  # first step the object was 1 cm off (None: never)
             "plan_time_s": mean_std(times) if (times := [t for r in results for t in r.plan_times_s]) else None,
             "final_cm": cm.round(2).tolist()}
 
@@ -91,6 +99,12 @@ def scripted(kind: str, n: int, seed: int, steps: int, gif: bool) -> list:
         env.close()
 
 
+def moved(steps: list) -> str:
+    """'k of n, step m' for the tasks whose object moved 1 cm (m: their median first step)."""
+    hit = [t for t in steps if t is not None]
+    return f"{len(hit)} of {len(steps)}" + (f", step {np.median(hit):.0f}" if hit else "")
+
+
 def markdown(res: dict) -> str:
     fmt = lambda ms: f"{ms[0]:.2f} ± {ms[1]:.2f}"  # noqa: E731
     s = res["settings"]
@@ -106,11 +120,12 @@ def markdown(res: dict) -> str:
         sec = res[kind]
         lines += [f"## {title}: {sec['n']} tasks, {sec['plans']} MPC steps (success: {crit})", "",
                   "| row | success | final dist. (cm) | lift (cm) | final px front / side | start px front / side "
-                  "| grasped |", "| --- | --- | --- | --- | --- | --- | --- |"]
+                  "| grasped | moved 1 cm: tasks, median step |", "| --- | --- | --- | --- | --- | --- | --- | --- |"]
         for name, r in sec["rows"].items():
             lines.append(f"| {name} | {r['success']:.2f} | {fmt(r['final_dist_cm'])} | {fmt(r['lift_cm'])} | "
                          + " / ".join(fmt(v) for v in r["final_dist_px"]) + " | "
-                         + " / ".join(fmt(v) for v in r["start_dist_px"]) + f" | {r['grasp_fraction']:.2f} |")
+                         + " / ".join(fmt(v) for v in r["start_dist_px"]) + f" | {r['grasp_fraction']:.2f} | "
+                         + moved(r["moved_at_step"]) + " |")
         lines.append("")
     return "\n".join(lines) + "\n"
 
@@ -131,17 +146,20 @@ def main() -> None:
                     "script; not the benchmark)")
     ap.add_argument("--plans", type=int, default=None, help="MPC steps per episode instead of the suites' "
                     "(trying the script; not the benchmark)")
+    ap.add_argument("--blocks", type=int, default=None, help="planning horizon in action blocks of 3 steps instead "
+                    "of the mode's 5 (a longer look ahead than the models were trained for; use another --out)")
     ap.add_argument("--gifs", default=None, help="folder for a GIF of each row's first task (both views)")
     ap.add_argument("--compile", action="store_true", help="torch.compile the video model's core (faster after "
                     "a minute's compile per worker; equal to eager within 1e-5; cached apart)")
     args = ap.parse_args()
     base, n_relocate, n_lift = MODES[args.mode]
-    base = replace(base, seed=args.seed, plans=args.plans, compile=args.compile, precision=args.precision)
-    models = {"reflex": args.reflex, "no_reflex": args.no_reflex, "random": args.reflex}
+    base = replace(base, seed=args.seed, plans=args.plans, compile=args.compile, precision=args.precision,
+                   blocks=args.blocks or base.blocks)
+    models = {"reflex": args.reflex, "no_reflex": args.no_reflex}
     counts = {"relocate": n_relocate, "lift": n_lift}
     rows = [(kind, name) for kind, names in SECTIONS.items() for name in names]
-    jobs = [suite_jobs(kind, models[name], min(counts[kind], args.tasks or 10**9),
-                       replace(base, planner="random" if name == "random" else "cem"), args.seed,
+    jobs = [suite_jobs(kind, models[ROWS[name][0]], min(counts[kind], args.tasks or 10**9),
+                       replace(base, planner=ROWS[name][1], tracker=ROWS[name][2]), args.seed,
                        gif=args.gifs is not None) for kind, name in rows]
     cache = Path(args.cache or f"{args.out}.jobs.jsonl")
     start = time.perf_counter()
@@ -161,7 +179,8 @@ def main() -> None:
         sec = res[kind]
         part = scripted(kind, sec["n"], args.seed, sec["plans"] * base.repeat, args.gifs is not None)
         if args.gifs:
-            write_gif(Path(args.gifs) / f"{kind}_{UPPER_BOUND}.gif", part[0].frames, fps=8)
+            big = part[0].frames.repeat(4, axis=1).repeat(4, axis=2)  # the 64x64 camera images, 4x
+            write_gif(Path(args.gifs) / f"{kind}_{UPPER_BOUND}.gif", big, fps=8)
         sec["rows"][UPPER_BOUND] = summarize(kind, part)
     write_report(args.out, res, markdown(res))
 

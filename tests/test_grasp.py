@@ -107,5 +107,6 @@ def test_the_scripted_upper_bound_relocates_and_lifts_within_the_planners_step_b
         assert r.grasped and success(kind, r.final_dist_cm, r.lift_cm), (kind, r.final_dist_cm, r.lift_cm)
         assert r.frames.shape == (SUITE_PLANS[kind] * 3 + 1, 32, 64, 3)  # both views side by side
         assert max(r.final_dist_px) < min(r.start_dist_px)
+        assert 5 < r.moved_at_step < SUITE_PLANS[kind] * 3  # the gripper has to get there first
     short = run_scripted_task(env, sampler("lift")(env, suite_seed(0, 1)), 6)
     assert not success("lift", short.final_dist_cm, short.lift_cm)

@@ -98,6 +98,8 @@ class TaskResult:
     final_dist_cm: float | None = None  # tasks with a goal_point: the object's centre to it at the end
     grasped: bool | None = None         # gripper tasks: the object was lifted while held at some step
     lift_cm: float | None = None        # gripper tasks: the object's final height above its start
+    moved_at_step: int | None = None    # gripper tasks: the first real step with the object 1 cm or more
+                                        # from its start (None: never)
 
     @property
     def improvement_px(self) -> list[float]:
@@ -313,12 +315,13 @@ def run_task(env: TabletopPushEnv, task: Task, world: VideoWorldModel, settings:
 def gripper_outcome(result: TaskResult, task: Task, initial_info: dict, infos: Sequence[dict]) -> TaskResult:
     """`result` with a gripper task's ground-truth scores from the env infos of the episode's steps:
     object 0's centre to `task.goal_point` (cm), its height gained (cm), whether it was ever lifted
-    while held."""
+    while held, the first step it had moved 1 cm."""
     k = task.objects[0]
     centre, first = (np.asarray(i["object_pose"])[k, :3] for i in (infos[-1], initial_info))
     lifted = any(bool(i["object_lifted"][k]) for i in infos if "object_lifted" in i)
+    moved = [t + 1 for t, i in enumerate(infos) if np.linalg.norm(np.asarray(i["object_pose"])[k, :3] - first) >= 0.01]
     return replace(result, final_dist_cm=float(100 * np.linalg.norm(centre - task.goal_point)), grasped=lifted,
-                   lift_cm=float(100 * (centre[2] - first[2])))
+                   lift_cm=float(100 * (centre[2] - first[2])), moved_at_step=moved[0] if moved else None)
 
 
 def run_scripted_task(env: TabletopPushEnv, task: Task, steps: int, record: bool = False) -> TaskResult:
