@@ -41,7 +41,7 @@ from vismpc.device import PRECISIONS, resolve_device, resolve_precision
 from vismpc.envs import TabletopPushEnv, make_env
 from vismpc.envs.wrappers import ResetToState, current_observation
 from vismpc.errors import ConfigError
-from vismpc.evaluate.grasp_tasks import GRASP_SAMPLERS
+from vismpc.evaluate.grasp_tasks import GRASP_SAMPLERS, ScriptedPickPlace
 from vismpc.evaluate.visual_tasks import Task, object_pixels
 from vismpc.methods.video.model import load_video_model
 from vismpc.methods.video.tracking import (
@@ -328,8 +328,6 @@ def run_scripted_task(env: TabletopPushEnv, task: Task, steps: int, record: bool
     """A gripper task done by `ScriptedPickPlace` from the simulator's true state in `steps` real
     steps (the planners' budget): whether the task can be done in that time, the upper bound of the
     gripper benchmark. `record`: GIF frames, the views side by side `[T+1,h,V*w,3]`."""
-    from vismpc.evaluate.grasp_tasks import ScriptedPickPlace
-
     obs, info = ResetToState(env).reset(options={"state": task.state})
     initial_info, infos, policy = dict(info), [], ScriptedPickPlace(task)
     frames = [np.concatenate(list(obs["rgb"].values()), axis=1)] if record else None
