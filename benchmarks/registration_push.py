@@ -29,6 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
+from vismpc.device import PRECISIONS, resolve_device, resolve_precision
 from vismpc.evaluate.report import write_report
 from vismpc.evaluate.video_push import (
     QUICK,
@@ -97,7 +98,8 @@ def markdown(res: dict) -> str:
              f"{res['device']}, {res['workers']} workers)", "",
              f"Model {res['model']}; registration {res['registration']}. CEM {res['settings']['population']} samples x "
              f"{res['settings']['iterations']} iterations, {res['settings']['blocks']} blocks x "
-             f"{res['settings']['repeat']} steps. Success: final designated pixel within {SUCCESS_PX:.0f} px of "
+             f"{res['settings']['repeat']} steps, {res.get('precision', 'fp32')} rollouts. "
+             f"Success: final designated pixel within {SUCCESS_PX:.0f} px of "
              "the goal (the paper's 15 px at 48x64, scaled by image width to our 64x64; ~1 px/cm here). "
              "Distances from projected ground truth; unseen seeds (held-out shapes and colours).", ""]
     if res.get("partial"):
@@ -118,7 +120,8 @@ def markdown(res: dict) -> str:
         lines.append("")
     if "curve" in res:
         c = res["curve"]
-        lines += [f"## Threshold curve (Appendix A.0.1): {c['n']} tasks, up to {c['steps']} real steps", "",
+        lines += [f"## Threshold curve (Appendix A.0.1): {c['n']} tasks, up to {c['steps']} real steps, "
+                  f"{c.get('precision', 'fp32')} rollouts", "",
                   "![curve](registration_curve.png)", "",
                   "| row | within 5 px | within 10 px | within 15 px | final dist. (px) |",
                   "| --- | --- | --- | --- | --- |"]
@@ -195,6 +198,9 @@ def main() -> None:
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--ray-address", default=None)
     ap.add_argument("--curve-tasks", type=int, default=50, help="tasks of the threshold curve (0: skip it)")
+    ap.add_argument("--curve-precision", choices=PRECISIONS, default=None, help="the curve's rollout precision "
+                    "(default: --precision); the curve is its own experiment, so it may run in bf16 where the CPU "
+                    "has it (2x faster CEM here) while the table extends an fp32 cache")
     ap.add_argument("--out", default="results/registration_push")
     ap.add_argument("--cache", default=None, help="finished configurations (default OUT.jobs.jsonl)")
     ap.add_argument("--tasks", type=int, default=None, help="at most this many tasks per section (trying the "
@@ -221,8 +227,10 @@ def main() -> None:
             ap.error(f"unknown rows {', '.join(sorted(unknown))}: choose from {', '.join(TABLE_ROWS)}")
         rows = [(key, name) for key, name in rows if name in wanted]
     count = lambda key: min(TABLE[key][1] if key in TABLE else args.curve_tasks, args.tasks or 10**9)  # noqa: E731
+    curve_base = replace(base, precision=args.curve_precision or args.precision)
     jobs = [suite_jobs(TABLE[key][0] if key in TABLE else "curve", args.model, count(key),
-                       replace(base, tracker=name), args.seed, gif=args.gifs is not None and key == "long")
+                       replace(base if key in TABLE else curve_base, tracker=name), args.seed,
+                       gif=args.gifs is not None and key == "long")
             for key, name in rows]
     cache = Path(args.cache or f"{args.out}.jobs.jsonl")
     start = time.perf_counter()
@@ -242,7 +250,8 @@ def main() -> None:
     res = {"mode": args.mode, "partial": args.partial, "seed": args.seed, "device": args.device,
            "workers": args.workers,
            "wall_s": round(time.perf_counter() - start, 1), "model": args.model, "registration": args.registration,
-           "settings": asdict(base), "success_px": SUCCESS_PX, "cache": str(cache)}
+           "settings": asdict(base), "success_px": SUCCESS_PX, "cache": str(cache),
+           "precision": resolve_precision(base.precision, resolve_device(args.device))}
     k = 0
     for (key, name), row in zip(rows, jobs, strict=True):
         part, k = results[k:k + len(row)], k + len(row)
@@ -255,7 +264,8 @@ def main() -> None:
         sec = res.setdefault(key, {"n": len(row), "plans": plans, "rows": {}})
         summary = summarize(part)
         if key == "curve":
-            sec.update(steps=plans * base.repeat, thresholds_px=THRESHOLDS.tolist())
+            sec.update(steps=plans * base.repeat, thresholds_px=THRESHOLDS.tolist(),
+                       precision=resolve_precision(curve_base.precision, resolve_device(args.device)))
             summary["fraction_within"] = curve(summary["final"])
         sec["rows"][name] = summary
     if args.rows:  # a part of the benchmark: its rows are cached, the tables need all of them
