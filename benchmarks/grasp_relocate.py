@@ -89,6 +89,14 @@ def grasp_fraction(model: str) -> float | None:
         return None
 
 
+def trained_horizon(model: str) -> int | None:
+    """How many steps ahead the video model at `model` was trained to predict (its config's horizon)."""
+    try:
+        return int(json.loads((Path(model) / "config.json").read_text())["model"]["horizon"])
+    except (OSError, KeyError, ValueError, TypeError):
+        return None
+
+
 def scripted(kind: str, n: int, seed: int, steps: int, gif: bool) -> list:
     """The upper-bound row: `run_scripted_task` on the suite's `n` tasks (the planners' scenes and seeds)."""
     env = make_env(SCENES[kind])
@@ -111,12 +119,15 @@ def markdown(res: dict) -> str:
     lines = [f"# Grasping and two-view Visual Foresight ({res['mode']} mode, seed {res['seed']}, "
              f"{res['wall_s']:.0f} s, {res['workers']} workers)", "",
              f"Models: reflex {res['models']['reflex']} (trained on data whose episodes grasp "
-             f"{res['grasp_episode_fraction']}), no reflex {res['models']['no_reflex']} "
-             f"({res['grasp_episode_fraction_no_reflex']}). CEM {s['population']} samples x {s['iterations']} "
+             f"{res['grasp_episode_fraction']}), no reflex {res['models']['no_reflex'] or 'not run'} "
+             f"({res['grasp_episode_fraction_no_reflex']}); steps each was trained to predict: "
+             f"{res.get('model_horizons')}. CEM {s['population']} samples x {s['iterations']} "
              f"iterations over x-y-z velocity and the close command, {s['blocks']} blocks x {s['repeat']} steps; "
              "expected-distance cost in both views, equal weights. Unseen seeds.", ""]
     for kind, title, crit in (("relocate", "Object relocation", f"centre within {RELOCATE_SUCCESS_CM:.0f} cm"),
                               ("lift", "Lift by 10 cm", f"raised {LIFT_SUCCESS_CM:.0f} cm or more")):
+        if kind not in res:
+            continue
         sec = res[kind]
         lines += [f"## {title}: {sec['n']} tasks, {sec['plans']} MPC steps (success: {crit})", "",
                   "| row | success | final dist. (cm) | lift (cm) | final px front / side | start px front / side "
@@ -133,7 +144,8 @@ def markdown(res: dict) -> str:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--reflex", required=True, help="two-view video model trained on data with the grasp reflex")
-    ap.add_argument("--no-reflex", required=True, help="the same model trained on data without the reflex")
+    ap.add_argument("--no-reflex", default=None, help="the same model trained on data without the reflex (needed "
+                    "for the no_reflex row)")
     ap.add_argument("--mode", choices=list(MODES), default="quick")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--device", default="cpu")
@@ -151,13 +163,21 @@ def main() -> None:
     ap.add_argument("--gifs", default=None, help="folder for a GIF of each row's first task (both views)")
     ap.add_argument("--compile", action="store_true", help="torch.compile the video model's core (faster after "
                     "a minute's compile per worker; equal to eager within 1e-5; cached apart)")
+    ap.add_argument("--rows", default=None, help=f"comma-separated subset of the planners' rows ({', '.join(ROWS)}; "
+                    "default all), e.g. a new reflex model's rows with their own --out; the scripted ceiling "
+                    "always runs")
     args = ap.parse_args()
+    wanted = set(args.rows.split(",")) if args.rows else set(ROWS)
+    if unknown := wanted - set(ROWS):
+        ap.error(f"unknown rows {', '.join(sorted(unknown))}: choose from {', '.join(ROWS)}")
+    if "no_reflex" in wanted and args.no_reflex is None:
+        ap.error("the no_reflex row needs --no-reflex (or leave it out with --rows)")
     base, n_relocate, n_lift = MODES[args.mode]
     base = replace(base, seed=args.seed, plans=args.plans, compile=args.compile, precision=args.precision,
                    blocks=args.blocks or base.blocks)
     models = {"reflex": args.reflex, "no_reflex": args.no_reflex}
     counts = {"relocate": n_relocate, "lift": n_lift}
-    rows = [(kind, name) for kind, names in SECTIONS.items() for name in names]
+    rows = [(kind, name) for kind, names in SECTIONS.items() for name in names if name in wanted]
     jobs = [suite_jobs(kind, models[ROWS[name][0]], min(counts[kind], args.tasks or 10**9),
                        replace(base, planner=ROWS[name][1], tracker=ROWS[name][2]), args.seed,
                        gif=args.gifs is not None) for kind, name in rows]
@@ -167,7 +187,8 @@ def main() -> None:
     res = {"mode": args.mode, "seed": args.seed, "wall_s": round(time.perf_counter() - start, 1),
            "workers": args.workers, "settings": asdict(base), "cache": str(cache),
            "grasp_episode_fraction": grasp_fraction(args.reflex),
-           "grasp_episode_fraction_no_reflex": grasp_fraction(args.no_reflex), "models": models}
+           "grasp_episode_fraction_no_reflex": grasp_fraction(args.no_reflex) if args.no_reflex else None,
+           "models": models, "model_horizons": {k: trained_horizon(v) for k, v in models.items() if v}}
     k = 0
     for (kind, name), row in zip(rows, jobs, strict=True):
         part, k = results[k:k + len(row)], k + len(row)
@@ -175,7 +196,7 @@ def main() -> None:
             write_gif(Path(args.gifs) / f"{kind}_{name}.gif", part[0].frames, fps=4)
         sec = res.setdefault(kind, {"n": len(row), "plans": base.plans or SUITE_PLANS[kind], "rows": {}})
         sec["rows"][name] = summarize(kind, part)
-    for kind in SECTIONS:
+    for kind in (k for k in SECTIONS if k in res):
         sec = res[kind]
         part = scripted(kind, sec["n"], args.seed, sec["plans"] * base.repeat, args.gifs is not None)
         if args.gifs:
