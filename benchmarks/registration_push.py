@@ -158,6 +158,16 @@ def claims(res: dict) -> list[str]:
                    + ", ".join(f"{k} {v['success']:.2f}" for k, v in res["short"]["rows"].items()) + ".")
     else:
         out.append("Short pushes: not measured yet.")
+    if "curve" in res:
+        rows = res["curve"]["rows"]
+        area = {k: float(np.mean(v["fraction_within"])) for k, v in rows.items()}  # mean over 0-30 px
+        i = int(np.argmin(np.abs(np.array(res["curve"]["thresholds_px"]) - SUCCESS_PX)))
+        out.append(f"Threshold curve ({res['curve']['n']} tasks, up to {res['curve']['steps']} steps): within "
+                   f"{SUCCESS_PX:.0f} px " + ", ".join(f"{k} {v['fraction_within'][i]:.2f}" for k, v in rows.items())
+                   + "; mean fraction over the 0-30 px thresholds " + ", ".join(f"{k} {v:.2f}" for k, v in area.items())
+                   + (f" (registration {area['registration'] - area['oracle']:+.2f} from the oracle, "
+                      f"{area['registration'] - area['propagation']:+.2f} from propagation)."
+                      if {"registration", "oracle", "propagation"} <= set(area) else "."))
     return out
 
 
