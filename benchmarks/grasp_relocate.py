@@ -83,18 +83,22 @@ def grasp_fraction(model: str) -> float | None:
     from vismpc.errors import VismpcError
 
     try:
-        dataset = json.loads((Path(model) / "config.json").read_text())["dataset"]
-        return round(EpisodeStore.open(dataset).grasp_episode_fraction(), 4)
-    except (VismpcError, OSError, KeyError, ValueError):
+        return round(EpisodeStore.open(_config(model)["dataset"]).grasp_episode_fraction(), 4)
+    except (VismpcError, OSError, KeyError, ValueError, TypeError):
         return None
 
 
 def trained_horizon(model: str) -> int | None:
     """How many steps ahead the video model at `model` was trained to predict (its config's horizon)."""
     try:
-        return int(json.loads((Path(model) / "config.json").read_text())["model"]["horizon"])
+        return int(_config(model)["model"]["horizon"])
     except (OSError, KeyError, ValueError, TypeError):
         return None
+
+
+def _config(model: str) -> dict:
+    """The checkpoint's config.json (what it was trained with and on)."""
+    return json.loads((Path(model) / "config.json").read_text())
 
 
 def scripted(kind: str, n: int, seed: int, steps: int, gif: bool) -> list:

@@ -319,9 +319,10 @@ def gripper_outcome(result: TaskResult, task: Task, initial_info: dict, infos: S
     k = task.objects[0]
     centre, first = (np.asarray(i["object_pose"])[k, :3] for i in (infos[-1], initial_info))
     lifted = any(bool(i["object_lifted"][k]) for i in infos if "object_lifted" in i)
-    moved = [t + 1 for t, i in enumerate(infos) if np.linalg.norm(np.asarray(i["object_pose"])[k, :3] - first) >= 0.01]
+    moved = next((t + 1 for t, i in enumerate(infos)
+                  if np.linalg.norm(np.asarray(i["object_pose"])[k, :3] - first) >= 0.01), None)
     return replace(result, final_dist_cm=float(100 * np.linalg.norm(centre - task.goal_point)), grasped=lifted,
-                   lift_cm=float(100 * (centre[2] - first[2])), moved_at_step=moved[0] if moved else None)
+                   lift_cm=float(100 * (centre[2] - first[2])), moved_at_step=moved)
 
 
 def run_scripted_task(env: TabletopPushEnv, task: Task, steps: int, record: bool = False) -> TaskResult:
