@@ -17,6 +17,9 @@ its centre within 5 cm; how often the plan grasps vs pushes: `grasp_fraction`, t
 episodes in which the object was lifted while held), and `lift`, raising object 0 by 10 cm where
 it stands (success: 8 cm or more; a task the front view alone cannot tell from "push it away").
 Distances from the simulator: cm in the world and px per view (64x64).
+`--start near` runs the same tasks with the gripper starting 2-4 cm beside object 0 and 5-7 cm above
+the table (`grasp_tasks.place_gripper_near`; an easier benchmark than the paper's, written to its own
+--out): whether the planner grasps once the object is within a plan's reach.
 
 Run (the two shipped models; the README's "Grasping" section rebuilds data and models):
     python benchmarks/grasp_relocate.py --reflex assets/benchmark/sna-grasp \
@@ -127,7 +130,9 @@ def markdown(res: dict) -> str:
              f"({res['grasp_episode_fraction_no_reflex']}); steps each was trained to predict: "
              f"{res.get('model_horizons')}. CEM {s['population']} samples x {s['iterations']} "
              f"iterations over x-y-z velocity and the close command, {s['blocks']} blocks x {s['repeat']} steps; "
-             "expected-distance cost in both views, equal weights. Unseen seeds.", ""]
+             "expected-distance cost in both views, equal weights. Unseen seeds."
+             + (" **Gripper started near object 0** (2-4 cm beside it, 5-7 cm above the table): an easier "
+                "benchmark than the paper's." if res.get("start") == "near" else ""), ""]
     for kind, title, crit in (("relocate", "Object relocation", f"centre within {RELOCATE_SUCCESS_CM:.0f} cm"),
                               ("lift", "Lift by 10 cm", f"raised {LIFT_SUCCESS_CM:.0f} cm or more")):
         if kind not in res:
@@ -164,6 +169,9 @@ def main() -> None:
                     "(trying the script; not the benchmark)")
     ap.add_argument("--blocks", type=int, default=None, help="planning horizon in action blocks of 3 steps instead "
                     "of the mode's 5 (a longer look ahead than the models were trained for; use another --out)")
+    ap.add_argument("--start", choices=("scene", "near"), default="scene", help="where the gripper starts: "
+                    "where the scene put it (the benchmark), or 'near' object 0 (2-4 cm beside, 5-7 cm up; easier, "
+                    "tells finding the object from grasping it; use another --out)")
     ap.add_argument("--gifs", default=None, help="folder for a GIF of each row's first task (both views)")
     ap.add_argument("--compile", action="store_true", help="torch.compile the video model's core (faster after "
                     "a minute's compile per worker; equal to eager within 1e-5; cached apart)")
@@ -182,13 +190,14 @@ def main() -> None:
     models = {"reflex": args.reflex, "no_reflex": args.no_reflex}
     counts = {"relocate": n_relocate, "lift": n_lift}
     rows = [(kind, name) for kind, names in SECTIONS.items() for name in names if name in wanted]
-    jobs = [suite_jobs(kind, models[ROWS[name][0]], min(counts[kind], args.tasks or 10**9),
+    suite = {kind: kind if args.start == "scene" else f"{kind}_near" for kind in SECTIONS}  # section -> tasks
+    jobs = [suite_jobs(suite[kind], models[ROWS[name][0]], min(counts[kind], args.tasks or 10**9),
                        replace(base, planner=ROWS[name][1], tracker=ROWS[name][2]), args.seed,
                        gif=args.gifs is not None) for kind, name in rows]
     cache = Path(args.cache or f"{args.out}.jobs.jsonl")
     start = time.perf_counter()
     results = run_jobs([j for row in jobs for j in row], args.device, args.workers, args.ray_address, cache=cache)
-    res = {"mode": args.mode, "seed": args.seed, "wall_s": round(time.perf_counter() - start, 1),
+    res = {"mode": args.mode, "seed": args.seed, "start": args.start, "wall_s": round(time.perf_counter() - start, 1),
            "workers": args.workers, "settings": asdict(base), "cache": str(cache),
            "grasp_episode_fraction": grasp_fraction(args.reflex),
            "grasp_episode_fraction_no_reflex": grasp_fraction(args.no_reflex) if args.no_reflex else None,
@@ -202,7 +211,7 @@ def main() -> None:
         sec["rows"][name] = summarize(kind, part)
     for kind in (k for k in SECTIONS if k in res):
         sec = res[kind]
-        part = scripted(kind, sec["n"], args.seed, sec["plans"] * base.repeat, args.gifs is not None)
+        part = scripted(suite[kind], sec["n"], args.seed, sec["plans"] * base.repeat, args.gifs is not None)
         if args.gifs:
             big = part[0].frames.repeat(4, axis=1).repeat(4, axis=2)  # the 64x64 camera images, 4x
             write_gif(Path(args.gifs) / f"{kind}_{UPPER_BOUND}.gif", big, fps=8)

@@ -110,3 +110,25 @@ def test_the_scripted_upper_bound_relocates_and_lifts_within_the_planners_step_b
         assert 5 < r.moved_at_step < SUITE_PLANS[kind] * 3  # the gripper has to get there first
     short = run_scripted_task(env, sampler("lift")(env, suite_seed(0, 1)), 6)
     assert not success("lift", short.final_dist_cm, short.lift_cm)
+
+
+def test_the_near_tasks_keep_the_scene_and_put_the_open_gripper_within_reach_of_object_0(env):
+    """`relocate_near` / `lift_near`: the same objects and goal as the scene's task, the gripper moved
+    2-4 cm beside object 0 and 5-7 cm up, open and at rest; the scripted ceiling then touches the
+    object sooner. A position off the table is one clear error."""
+    from vismpc.evaluate.grasp_tasks import NEAR_HEIGHT, NEAR_RANGE
+    from vismpc.evaluate.video_push import run_scripted_task, sampler, suite_seed
+
+    for kind in ("relocate", "lift"):
+        far = sampler(kind)(env, suite_seed(0, 2))
+        far_moved = run_scripted_task(env, far, 30).moved_at_step
+        near = sampler(f"{kind}_near")(env, suite_seed(0, 2))
+        np.testing.assert_allclose(near.goal_point, far.goal_point, atol=1e-6)
+        env.set_state(near.state)
+        gripper, centre = env.robot_state(), env.object_poses()[0, :2]
+        assert NEAR_RANGE[0] - 1e-6 <= np.linalg.norm(gripper[:2] - centre) <= NEAR_RANGE[1] + 1e-6
+        assert NEAR_HEIGHT[0] <= gripper[2] <= NEAR_HEIGHT[1]
+        assert np.allclose(gripper[3:6], 0) and gripper[7] == 0 and gripper[6] > 0.02  # at rest, open
+        assert run_scripted_task(env, near, 30).moved_at_step < far_moved
+    with pytest.raises(ConfigError, match="outside the workspace"):
+        env.place_gripper([0.0, 0.0, -0.01])

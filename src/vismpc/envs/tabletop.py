@@ -389,6 +389,21 @@ class TabletopPushEnv(gym.Env):
         self._close = int(bool(close))
         self.data.ctrl[3:5] = FINGER_TRAVEL if self._close else 0.0
 
+    def place_gripper(self, xyz) -> None:
+        """Moves the open gripper's fingertips to `xyz [3]` (m; z above the table) at rest, the objects
+        untouched (a task's start; the caller keeps it clear of them)."""
+        if not self.gripper:
+            raise ConfigError("place_gripper needs the gripper (robot='gripper')")
+        xyz = np.asarray(xyz, dtype=np.float64).reshape(3)
+        ws = self.config.workspace
+        if not (np.all(np.isfinite(xyz)) and np.all(np.abs(xyz[:2]) <= ws) and 0 < xyz[2] <= self.config.max_height):
+            raise ConfigError(f"gripper position {xyz.tolist()} is outside the workspace (|x|, |y| <= {ws}, "
+                              f"0 < z <= {self.config.max_height})")
+        self.data.qpos[:3], self.data.qpos[3:5], self.data.qvel[:5] = xyz, 0.0, 0.0
+        self.set_gripper(False)
+        self.data.ctrl[:3] = 0.0
+        mujoco.mj_forward(self.model, self.data)
+
     def render(self):
         """Per render_mode: "rgb_array" the first camera's RGB [h,w,3] uint8, "depth_array" its depth
         [h,w] float32 metres, None: None (Gymnasium's convention)."""

@@ -5,12 +5,19 @@
 - lift: raise object 0 by 10 cm where it is, a 3-D task only the two views together define (in the
   front view alone "up" and "away from the camera" look alike). Success: 8 cm or more higher.
 
+Each also has a `_near` form (`relocate_near`, `lift_near`): the same scene with the gripper moved
+to NEAR_RANGE beside object 0 and NEAR_HEIGHT above the table, so that the object is within one
+plan's reach from the first plan. An easier benchmark than the paper's (its gripper starts anywhere
+above the table), for telling "cannot find the object" from "cannot grasp it" apart.
+
 A task's designated pixel is object 0's mean top point projected into each view and its goal
 pixels are the target's projections, view-major `[V,2]`, equally weighted (no registration in this
 scene yet). Scored from the simulator (`Task.goal_point`, `TaskResult.final_dist_cm`, `lift_cm`).
 """
 
 from __future__ import annotations
+
+from functools import partial
 
 import numpy as np
 
@@ -22,10 +29,14 @@ RELOCATE_RANGE = (0.10, 0.18)  # m between object 0's start and its target
 LIFT_HEIGHT = 0.10             # m the lift goal raises the object
 RELOCATE_SUCCESS_CM = 5.0      # relocation: within 5 cm of the target
 LIFT_SUCCESS_CM = 8.0          # lift: raised at least 8 cm
+NEAR_RANGE = (0.02, 0.04)      # m: the _near tasks' gripper, horizontally from object 0's centre
+NEAR_HEIGHT = (0.05, 0.07)     # m: and its fingertips above the table (over the tallest object, 4 cm)
 
 
-def sample_relocate_task(env: TabletopPushEnv, seed: int) -> Task:
-    """Object 0 and a target on the table RELOCATE_RANGE away, inside the workspace and clear of object 1."""
+def sample_relocate_task(env: TabletopPushEnv, seed: int, near: bool = False) -> Task:
+    """Object 0 and a target on the table RELOCATE_RANGE away, inside the workspace and clear of object 1
+    (`near`: the gripper then moved beside object 0 by `place_gripper_near`, from its own generator, so
+    the objects and the target are the scene task's)."""
     rng = np.random.default_rng(seed)
     margin = env.config.workspace - 0.04
     for _ in range(200):
@@ -34,14 +45,29 @@ def sample_relocate_task(env: TabletopPushEnv, seed: int) -> Task:
         angle = rng.uniform(-np.pi, np.pi)
         target = pose[0, :2] + rng.uniform(*RELOCATE_RANGE) * np.array([np.cos(angle), np.sin(angle)])
         if np.abs(target).max() < margin and np.linalg.norm(target - pose[1, :2]) > 0.07:
+            if near:
+                place_gripper_near(env, np.random.default_rng([seed, 1]))
             return _task(env, seed, np.r_[target - pose[0, :2], 0.0])
     raise ConfigError(f"no relocation target fits the table for seed {seed}")
 
 
-def sample_lift_task(env: TabletopPushEnv, seed: int) -> Task:
-    """Object 0 where the scene put it; its goal LIFT_HEIGHT straight above."""
+def sample_lift_task(env: TabletopPushEnv, seed: int, near: bool = False) -> Task:
+    """Object 0 where the scene put it; its goal LIFT_HEIGHT straight above (`near`: as for relocate)."""
     env.reset(seed=int(np.random.default_rng(seed).integers(2**31)))
+    if near:
+        place_gripper_near(env, np.random.default_rng([seed, 1]))
     return _task(env, seed, np.array([0.0, 0.0, LIFT_HEIGHT]))
+
+
+def place_gripper_near(env: TabletopPushEnv, rng: np.random.Generator) -> None:
+    """The open gripper's fingertips NEAR_RANGE from object 0's centre in a random direction (inside the
+    workspace) and NEAR_HEIGHT above the table, at rest; the objects stay where they are."""
+    if not env.gripper:
+        raise ConfigError("gripper tasks need the grasp scene (a gripper env)")
+    centre, ws = env.object_poses()[0, :2], env.config.workspace
+    angle = rng.uniform(-np.pi, np.pi)
+    xy = np.clip(centre + rng.uniform(*NEAR_RANGE) * np.array([np.cos(angle), np.sin(angle)]), -ws, ws)
+    env.place_gripper(np.r_[xy, rng.uniform(*NEAR_HEIGHT)])
 
 
 def _task(env: TabletopPushEnv, seed: int, move: np.ndarray) -> Task:
@@ -57,8 +83,8 @@ def _task(env: TabletopPushEnv, seed: int, move: np.ndarray) -> Task:
 
 
 def success(kind: str, final_dist_cm: float, lift_cm: float) -> bool:
-    """Whether a relocate or lift task succeeded."""
-    return lift_cm >= LIFT_SUCCESS_CM if kind == "lift" else final_dist_cm <= RELOCATE_SUCCESS_CM
+    """Whether a relocate or lift task (`kind`: a GRASP_SAMPLERS name) succeeded."""
+    return lift_cm >= LIFT_SUCCESS_CM if kind.startswith("lift") else final_dist_cm <= RELOCATE_SUCCESS_CM
 
 
 class ScriptedPickPlace:
@@ -110,4 +136,6 @@ class ScriptedPickPlace:
         return np.r_[np.clip((wp - gripper) / env.config.dt, -s, s), close].astype(np.float32)
 
 
-GRASP_SAMPLERS = {"relocate": sample_relocate_task, "lift": sample_lift_task}
+GRASP_SAMPLERS = {"relocate": sample_relocate_task, "lift": sample_lift_task,
+                  "relocate_near": partial(sample_relocate_task, near=True),
+                  "lift_near": partial(sample_lift_task, near=True)}

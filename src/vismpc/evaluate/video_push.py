@@ -362,10 +362,11 @@ SAMPLERS = {"pushing": sample_pushing_task, "pushing_short": partial(sample_push
             "curve": partial(sample_pushing_task, distance="paper", goal_image=True),
             **GRASP_SAMPLERS}  # the gripper scene's (SCENES)
 # the gripper scene's suites (VF §8.2.2, `vismpc.evaluate.grasp_tasks`): object relocation, 3-D lifts
-SCENES = {"relocate": "grasp", "lift": "grasp"}
+SCENES = {kind: "grasp" for kind in GRASP_SAMPLERS}  # relocate, lift and their gripper-near forms
 # MPC steps when settings.plans is None (each executes `repeat` = 3 real steps)
 SUITE_PLANS = {"pushing": PAPER_PLANS, "pushing_short": 10, "multi": 10, "push_15cm": 12, "push_30cm": 20,
-               "curve": 40, "relocate": 10, "lift": 10}  # gripper: 30 real steps, the training episodes' length
+               "curve": 40,
+               **{kind: 10 for kind in GRASP_SAMPLERS}}  # gripper: 30 real steps, the training episodes' length
 # (the scripted upper bound, `run_scripted_task`, lifts 10 of 10 in 30 steps and 2 of 10 in 18)
 
 
