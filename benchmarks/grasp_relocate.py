@@ -46,6 +46,7 @@ from vismpc.evaluate.video_push import (
     SCENES,
     SUITE_PLANS,
     PlanSettings,
+    add_cost_option,
     add_precision_option,
     run_jobs,
     run_scripted_task,
@@ -130,7 +131,7 @@ def markdown(res: dict) -> str:
              f"({res['grasp_episode_fraction_no_reflex']}); steps each was trained to predict: "
              f"{res.get('model_horizons')}. CEM {s['population']} samples x {s['iterations']} "
              f"iterations over x-y-z velocity and the close command, {s['blocks']} blocks x {s['repeat']} steps; "
-             "expected-distance cost in both views, equal weights. Unseen seeds."
+             f"{s['cost']} pixel cost in both views, equal weights. Unseen seeds."
              + (" **Gripper started near object 0** (2-4 cm beside it, 5-7 cm above the table): an easier "
                 "benchmark than the paper's." if res.get("start") == "near" else ""), ""]
     for kind, title, crit in (("relocate", "Object relocation", f"centre within {RELOCATE_SUCCESS_CM:.0f} cm"),
@@ -159,6 +160,7 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--device", default="cpu")
     add_precision_option(ap)
+    add_cost_option(ap)
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--ray-address", default=None)
     ap.add_argument("--out", default="results/grasp_relocate")
@@ -186,7 +188,7 @@ def main() -> None:
         ap.error("the no_reflex row needs --no-reflex (or leave it out with --rows)")
     base, n_relocate, n_lift = MODES[args.mode]
     base = replace(base, seed=args.seed, plans=args.plans, compile=args.compile, precision=args.precision,
-                   blocks=args.blocks or base.blocks)
+                   cost=args.cost, blocks=args.blocks or base.blocks)
     models = {"reflex": args.reflex, "no_reflex": args.no_reflex}
     counts = {"relocate": n_relocate, "lift": n_lift}
     rows = [(kind, name) for kind, names in SECTIONS.items() for name in names if name in wanted]

@@ -109,16 +109,19 @@ def classifier_cost(success_prob: Tensor) -> Tensor:
 @dataclass
 class PixelDistanceCost:
     """Eq. 5 (kind='expected') or eq. 6 (kind='goal_point') on `pred.<field> [B,H,P,h,w]`;
-    goal: goal pixels `[P,2]` (row, col)."""
+    goal: goal pixels `[P,2]` (row, col). `final_only`: the last predicted step alone instead of the
+    paper's sum over all H (a plan is then judged by where it leaves the pixels, not how soon they move)."""
 
     weights: Sequence[float] | None = None
     kind: str = "expected"
     field: str = "pixel_dists"
+    final_only: bool = False
 
     def __call__(self, pred, goal: Tensor) -> Tensor:
         fn = {"expected": expected_pixel_distance, "goal_point": goal_point_cost}[self.kind]
         w = None if self.weights is None else torch.tensor(self.weights)
-        return fn(getattr(pred, self.field), goal, w)
+        dists = getattr(pred, self.field)
+        return fn(dists[:, -1:] if self.final_only else dists, goal, w)
 
 
 @dataclass

@@ -75,7 +75,7 @@ class PlanSettings:
     blocks: int = 5
     repeat: int = 3
     plans: int | None = None   # MPC steps per episode (plans * repeat real steps); None: the suite's (SUITE_PLANS)
-    cost: str = "expected"     # expected (eq. 5) | goal_point (eq. 6)
+    cost: str = "expected"     # expected (eq. 5) | goal_point (eq. 6) | expected_final (eq. 5, last step only)
     seed: int = 0
     precision: str = "auto"    # model rollouts: auto (bf16 where native) | fp32 | bf16 (VideoWorldModel)
     tracker: str = "propagation"  # how designated pixels are found before each plan (vismpc.methods.video.tracking)
@@ -254,6 +254,17 @@ def load_world(checkpoint: str | Path, settings: PlanSettings, device: str = "cp
                            precision=settings.precision, compile=settings.compile)
 
 
+PIXEL_COSTS = ("expected", "goal_point", "expected_final")
+
+
+def pixel_cost(name: str, weights) -> PixelDistanceCost:
+    """The designated-pixel cost `name` (PIXEL_COSTS; PlanSettings.cost) with per-pixel `weights`."""
+    if name not in PIXEL_COSTS:
+        raise ConfigError(f"unknown pixel cost {name!r}: choose from {', '.join(PIXEL_COSTS)}")
+    return PixelDistanceCost(weights=list(weights), kind=name.removesuffix("_final"),
+                             final_only=name.endswith("_final"))
+
+
 def make_controller(world: VideoWorldModel, settings: PlanSettings, weights, spec: ActionSpec,
                     device="cpu", cost=None) -> MPCController:
     """CEM over `blocks` actions within the action bounds `spec` (the env's), with the §6 warm start;
@@ -271,7 +282,7 @@ def make_controller(world: VideoWorldModel, settings: PlanSettings, weights, spe
     cfg = CEMConfig(horizon=settings.blocks, population=settings.population, elites=settings.elites,
                     iterations=settings.iterations)
     planner = CEMPlanner(spec, cfg, device=device, seed=settings.seed)
-    cost = cost or PixelDistanceCost(weights=list(weights), kind=settings.cost)
+    cost = cost or pixel_cost(settings.cost, weights)
     return MPCController(world, cost, planner, context=world.config.context, warm_start=True)
 
 
@@ -451,6 +462,14 @@ def job_key(job: tuple, device: str = "cpu") -> str:
     fields["precision"] = resolve_precision(settings.precision, resolve_device(device))
     return json.dumps([kind, *weights, fields, seed, index], sort_keys=True)
 
+
+
+def add_cost_option(parser) -> None:
+    """`--cost` of the closed-loop benchmarks (an argparse parser): PlanSettings.cost, part of the cache keys."""
+    parser.add_argument("--cost", choices=PIXEL_COSTS, default="expected", help="designated-pixel cost: expected "
+                        "(eq. 5, summed over the plan's steps: the paper's), goal_point (eq. 6) or expected_final "
+                        "(eq. 5 at the last predicted step only: judges a plan by where it leaves the object, not "
+                        "how soon the object moves)")
 
 
 def add_precision_option(parser) -> None:
