@@ -21,6 +21,7 @@ from vismpc.costs import (
     registration_weights,
     trajectory_tracking,
 )
+from vismpc.errors import ConfigError
 
 
 def delta(h, w, r, c):
@@ -129,3 +130,25 @@ def test_costs_module_has_no_state():
     before = z.clone()
     assert torch.equal(costs.latent_l2(z, torch.ones(4)), costs.latent_l2(z, torch.ones(4)))
     assert torch.equal(z, before)
+
+
+def test_the_final_step_pixel_cost_judges_a_plan_by_where_it_leaves_the_pixel():
+    """A designated pixel that jumps to the goal at the last of three steps: eq. 5 sums its distance
+    over the steps (2 + 2 + 0), `final_only` counts the last step alone (0); one that moves at once
+    but stops short (1 + 1 + 1) costs less under eq. 5 and more at the end."""
+    from vismpc.evaluate.video_push import pixel_cost
+
+    class Late:
+        pixel_dists = torch.stack([delta(3, 3, 0, c) for c in (0, 0, 2)])[None, :, None]  # [1,3,1,3,3]
+
+    class Early:
+        pixel_dists = torch.stack([delta(3, 3, 0, 1)] * 3)[None, :, None]
+
+    goal = torch.tensor([[0.0, 2.0]])
+    assert PixelDistanceCost()(Late, goal).item() == pytest.approx(4.0)
+    assert PixelDistanceCost(final_only=True)(Late, goal).item() == pytest.approx(0.0)
+    assert PixelDistanceCost()(Early, goal).item() == pytest.approx(3.0)
+    assert PixelDistanceCost(final_only=True)(Early, goal).item() == pytest.approx(1.0)
+    assert pixel_cost("expected_final", [1.0]).final_only and not pixel_cost("expected", [1.0]).final_only
+    with pytest.raises(ConfigError, match="unknown pixel cost"):
+        pixel_cost("expected_last", [1.0])
