@@ -125,7 +125,8 @@ def plan_gripper_task(checkpoint: str | Path, out_gif: str | Path, seed: int = 0
     the expected-distance cost summed over the views. The task: `pixels` = (designated `[V,2]`,
     goals `[V,2]`), one (row, col) per camera view in the model's order, in the scene of `seed`;
     or else the benchmark's `task` sampled from `seed`: 'relocate' (object 0 to a table target
-    10-18 cm away) or 'lift' (object 0 10 cm straight up). Writes a GIF of both views' predictions
+    10-18 cm away) or 'lift' (object 0 10 cm straight up), or their '_near' forms (the gripper started
+    beside object 0). Writes a GIF of both views' predictions
     and heatmaps for each plan (and `record`, a Rerun `.rrd`). Returns the true start and final
     distances per view (px), for sampled tasks the object's final distance to its 3-D target (cm),
     its lift (cm) and success, whether it was grasped, and the mean planning time per MPC step."""
@@ -135,7 +136,7 @@ def plan_gripper_task(checkpoint: str | Path, out_gif: str | Path, seed: int = 0
     from vismpc.evaluate.visual_tasks import Task, object_pixels
 
     if task not in GRASP_SAMPLERS:
-        raise ConfigError(f"unknown gripper task {task!r}: {' or '.join(GRASP_SAMPLERS)}")
+        raise ConfigError(f"unknown gripper task {task!r}: choose from {', '.join(GRASP_SAMPLERS)}")
     settings = settings or QUICK
     if settings.plans is None:
         settings = replace(settings, plans=SUITE_PLANS[task])

@@ -359,7 +359,8 @@ def plan(
                    ] = "angled",
     task: Annotated[str, typer.Option(help="grasp scene without pixels: the benchmark task sampled from --seed, "
                                            "relocate (object 0 to a table target 10-18 cm away) or lift (10 cm "
-                                           "up).")] = "relocate",
+                                           "up); relocate_near / lift_near start the gripper beside object 0 "
+                                           "(easier).")] = "relocate",
     plans: Annotated[int | None, typer.Option(min=1, help="MPC steps (each runs the plan's first action for 3 real "
                                                           "steps); default: the task's.")] = None,
     env_kwargs: EnvKwargsOption = None,
