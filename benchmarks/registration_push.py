@@ -94,8 +94,10 @@ def plot_curve(res: dict, path: Path) -> None:
 
 def markdown(res: dict) -> str:
     fmt = lambda ms: f"{ms[0]:.2f} ± {ms[1]:.2f}"  # noqa: E731
-    lines = [f"# Visual Foresight with retrying ({res['mode']} mode, seed {res['seed']}, {res['wall_s']:.0f} s on "
-             f"{res['device']}, {res['workers']} workers)", "",
+    planning = (f"; planning summed over all episodes {res['plan_time_total_s'] / 3600:.1f} h, cached ones included"
+                if "plan_time_total_s" in res else "")
+    lines = [f"# Visual Foresight with retrying ({res['mode']} mode, seed {res['seed']}, {res['wall_s']:.0f} s this "
+             f"invocation on {res['device']}, {res['workers']} workers{planning})", "",
              f"Model {res['model']}; registration {res['registration']}. CEM {res['settings']['population']} samples x "
              f"{res['settings']['iterations']} iterations, {res['settings']['blocks']} blocks x "
              f"{res['settings']['repeat']} steps, {res.get('precision', 'fp32')} rollouts. "
@@ -261,7 +263,8 @@ def main() -> None:
            "workers": args.workers,
            "wall_s": round(time.perf_counter() - start, 1), "model": args.model, "registration": args.registration,
            "settings": asdict(base), "success_px": SUCCESS_PX, "cache": str(cache),
-           "precision": resolve_precision(base.precision, resolve_device(args.device))}
+           "precision": resolve_precision(base.precision, resolve_device(args.device)),
+           "plan_time_total_s": round(sum(sum(r.plan_times_s) for r in results), 1)}
     k = 0
     for (key, name), row in zip(rows, jobs, strict=True):
         part, k = results[k:k + len(row)], k + len(row)
