@@ -33,7 +33,7 @@ from tqdm import tqdm
 from vismpc.actions import ActionSpec
 from vismpc.envs import make_env
 from vismpc.envs.wrappers import ResetToState
-from vismpc.evaluate.grasp_tasks import GRASP_SAMPLERS, ScriptedPickPlace
+from vismpc.evaluate.grasp_tasks import GRASP_SAMPLERS
 from vismpc.evaluate.report import write_report
 from vismpc.evaluate.video_push import (
     QUICK,
@@ -44,6 +44,7 @@ from vismpc.evaluate.video_push import (
     load_world,
     make_controller,
     sampler,
+    scripted_episode,
     suite_seed,
 )
 from vismpc.metrics import mean_std
@@ -56,12 +57,7 @@ MOVED_M = 0.01  # the object moved: its centre 1 cm from where it started (in 3-
 
 def scripted_actions(env, task, steps: int) -> np.ndarray:
     """The scripted pick-and-place's first `steps` actions `[steps,A]` from `task.state` (executed to get them)."""
-    ResetToState(env).reset(options={"state": task.state})
-    policy, out = ScriptedPickPlace(task), []
-    for _ in range(steps):
-        out.append(policy.act(env))
-        env.step(out[-1])
-    return np.stack(out)
+    return np.stack(scripted_episode(env, task, steps)[0])
 
 
 def simulate(env, task, actions: np.ndarray) -> dict:

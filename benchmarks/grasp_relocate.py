@@ -17,9 +17,9 @@ its centre within 5 cm; how often the plan grasps vs pushes: `grasp_fraction`, t
 episodes in which the object was lifted while held), and `lift`, raising object 0 by 10 cm where
 it stands (success: 8 cm or more; a task the front view alone cannot tell from "push it away").
 Distances from the simulator: cm in the world and px per view (64x64).
-`--start near` runs the same tasks with the gripper starting 2-4 cm beside object 0 and 5-7 cm above
-the table (`grasp_tasks.place_gripper_near`; an easier benchmark than the paper's, written to its own
---out): whether the planner grasps once the object is within a plan's reach.
+`--start near` runs the same tasks with the gripper starting beside object 0 and above the table
+(`grasp_tasks.place_gripper_near`, `NEAR_RANGE` and `NEAR_HEIGHT`; an easier benchmark than the
+paper's, written to its own --out): whether the planner grasps once the object is within a plan's reach.
 
 Run (the two shipped models; the README's "Grasping" section rebuilds data and models):
     python benchmarks/grasp_relocate.py --reflex assets/benchmark/sna-grasp \
@@ -39,7 +39,7 @@ from pathlib import Path
 import numpy as np
 
 from vismpc.envs import make_env
-from vismpc.evaluate.grasp_tasks import LIFT_SUCCESS_CM, RELOCATE_SUCCESS_CM, success
+from vismpc.evaluate.grasp_tasks import LIFT_SUCCESS_CM, NEAR_HEIGHT, NEAR_RANGE, RELOCATE_SUCCESS_CM, success
 from vismpc.evaluate.report import write_report
 from vismpc.evaluate.video_push import (
     QUICK,
@@ -57,6 +57,9 @@ from vismpc.evaluate.video_push import (
 from vismpc.metrics import mean_std
 from vismpc.viz import write_gif
 
+# where --start near puts the gripper, for the report and --help
+NEAR = (f"{NEAR_RANGE[0] * 100:.0f}-{NEAR_RANGE[1] * 100:.0f} cm beside it, {NEAR_HEIGHT[0] * 100:.0f}-"
+        f"{NEAR_HEIGHT[1] * 100:.0f} cm above the table")
 MODES = {"quick": (QUICK, 20, 10), "full": (PlanSettings(), 20, 10)}  # settings, relocate / lift tasks
 SECTIONS = {"relocate": ("reflex", "no_reflex", "random", "reflex_oracle"),
             "lift": ("reflex", "random", "reflex_oracle")}
@@ -132,8 +135,8 @@ def markdown(res: dict) -> str:
              f"{res.get('model_horizons')}. CEM {s['population']} samples x {s['iterations']} "
              f"iterations over x-y-z velocity and the close command, {s['blocks']} blocks x {s['repeat']} steps; "
              f"{s['cost']} pixel cost in both views, equal weights. Unseen seeds."
-             + (" **Gripper started near object 0** (2-4 cm beside it, 5-7 cm above the table): an easier "
-                "benchmark than the paper's." if res.get("start") == "near" else ""), ""]
+             + (f" **Gripper started near object 0** ({NEAR}): an easier benchmark than the paper's."
+                if res.get("start") == "near" else ""), ""]
     for kind, title, crit in (("relocate", "Object relocation", f"centre within {RELOCATE_SUCCESS_CM:.0f} cm"),
                               ("lift", "Lift by 10 cm", f"raised {LIFT_SUCCESS_CM:.0f} cm or more")):
         if kind not in res:
@@ -172,7 +175,7 @@ def main() -> None:
     ap.add_argument("--blocks", type=int, default=None, help="planning horizon in action blocks of 3 steps instead "
                     "of the mode's 5 (a longer look ahead than the models were trained for; use another --out)")
     ap.add_argument("--start", choices=("scene", "near"), default="scene", help="where the gripper starts: "
-                    "where the scene put it (the benchmark), or 'near' object 0 (2-4 cm beside, 5-7 cm up; easier, "
+                    f"where the scene put it (the benchmark), or 'near' object 0 ({NEAR}; easier, "
                     "tells finding the object from grasping it; use another --out)")
     ap.add_argument("--gifs", default=None, help="folder for a GIF of each row's first task (both views)")
     ap.add_argument("--compile", action="store_true", help="torch.compile the video model's core (faster after "

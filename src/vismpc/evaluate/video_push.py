@@ -336,25 +336,31 @@ def gripper_outcome(result: TaskResult, task: Task, initial_info: dict, infos: S
                    lift_cm=float(100 * (centre[2] - first[2])), moved_at_step=moved)
 
 
+def scripted_episode(env: TabletopPushEnv, task: Task, steps: int) -> tuple[list[np.ndarray], list[dict], list[dict]]:
+    """`ScriptedPickPlace` from `task.state` for up to `steps` real steps (fewer if the episode ends):
+    its actions `[A]` each, and the observations and infos, the reset's first (one more than actions)."""
+    obs, info = ResetToState(env).reset(options={"state": task.state})
+    policy, actions, observations, infos = ScriptedPickPlace(task), [], [obs], [dict(info)]
+    for _ in range(steps):
+        actions.append(policy.act(env))
+        obs, _, terminated, truncated, info = env.step(actions[-1])
+        observations.append(obs)
+        infos.append(info)
+        if terminated or truncated:
+            break
+    return actions, observations, infos
+
+
 def run_scripted_task(env: TabletopPushEnv, task: Task, steps: int, record: bool = False) -> TaskResult:
     """A gripper task done by `ScriptedPickPlace` from the simulator's true state in `steps` real
     steps (the planners' budget): whether the task can be done in that time, the upper bound of the
     gripper benchmark. `record`: GIF frames, the views side by side `[T+1,h,V*w,3]`."""
-    obs, info = ResetToState(env).reset(options={"state": task.state})
-    initial_info, infos, policy = dict(info), [], ScriptedPickPlace(task)
-    frames = [np.concatenate(list(obs["rgb"].values()), axis=1)] if record else None
-    for _ in range(steps):
-        obs, _, terminated, truncated, info = env.step(policy.act(env))
-        infos.append(info)
-        if record:
-            frames.append(np.concatenate(list(obs["rgb"].values()), axis=1))
-        if terminated or truncated:
-            break
-    start = np.linalg.norm(task.tracked_pixels(env, initial_info["object_points"]) - task.goals, axis=1)
+    _, observations, infos = scripted_episode(env, task, steps)
+    frames = np.stack([np.concatenate(list(o["rgb"].values()), axis=1) for o in observations]) if record else None
+    start = np.linalg.norm(task.tracked_pixels(env, infos[0]["object_points"]) - task.goals, axis=1)
     final = np.linalg.norm(task.tracked_pixels(env, infos[-1]["object_points"]) - task.goals, axis=1)
-    result = TaskResult(start.tolist(), final.tolist(), [], [0.0] * len(final),
-                        np.stack(frames) if record else None)
-    return gripper_outcome(result, task, initial_info, infos)
+    result = TaskResult(start.tolist(), final.tolist(), [], [0.0] * len(final), frames)
+    return gripper_outcome(result, task, infos[0], infos[1:])
 
 
 def nearest_objects(env: TabletopPushEnv, task: Task) -> list[int]:
