@@ -14,7 +14,8 @@ DS, SDS, WDS, WSDS by default; the Table 2 baselines on request (--methods ...,"
 can be run one at a time. --workers N (default 2) collects and runs the closed-loop episodes on N
 Ray actors (--ray-address: a cluster); the figures do not depend on N (pair i's planner is
 seeded from (seed, i)), only the planning times do.
-Models are cached under runs/models/<task>/ (delete it to retrain). JSON shape:
+Models, and each method's closed-loop results once it finishes, are cached under runs/models/<task>/
+(delete it to retrain; a stopped run resumes at the method it was on). JSON shape:
 {"tasks": {"<task>": {"mode", "task", "n_pairs", "seed", "wall_s", "avg_trajectory": {"pos_cm", "angle_deg"},
  "methods": {"GT-3D": {"pos_cm", "angle_deg", "success_rate", ...}, "DS": ..., "SDS": ..., ...}}, ...}}.
 """

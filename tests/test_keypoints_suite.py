@@ -182,9 +182,12 @@ def test_dynamics_trained_on_other_keypoints_is_refused_and_a_refused_run_keeps_
 
 
 # ---- the paper's Table 2 baselines in the suite ----------------------------------------------------------
-def test_the_transporter_and_autoencoder_baselines_run_in_the_suite(tmp_path):
+def test_the_transporter_and_autoencoder_baselines_run_in_the_suite(tmp_path, monkeypatch):
     """collect -> Transporter (frozen) -> Transporter 2D / 3D dynamics, and the jointly trained
-    Autoencoder -> closed-loop MPPI: one row each, a GIF each."""
+    Autoencoder -> closed-loop MPPI: one row each, a GIF each; a rerun reads the finished results."""
+    from dataclasses import replace
+
+    from vismpc.evaluate import keypoints_suite
     from vismpc.evaluate.keypoints_suite import BASELINES, SUITE_METHODS, run_suite
 
     assert set(BASELINES) == {"Transporter 2D", "Transporter 3D", "Autoencoder"} and not set(BASELINES) & set(
@@ -202,5 +205,13 @@ def test_the_transporter_and_autoencoder_baselines_run_in_the_suite(tmp_path):
     assert gifs == ["top-down_Autoencoder_pair0.gif", "top-down_Transporter 2D_pair0.gif",
                     "top-down_Transporter 3D_pair0.gif"]  # the autoencoder's shows its decodings
     assert "Transporter 3D 2.01 / 15.95" in markdown_table(report)
+
+    def no_episodes(*args, **kwargs):
+        raise RuntimeError("ran the closed loop again")
+
+    monkeypatch.setattr(keypoints_suite, "evaluate_method", no_episodes)
+    assert run_suite(suite, tmp_path / "again", progress=False)["methods"] == report["methods"]
+    with pytest.raises(RuntimeError, match="again"):  # other MPC steps: not the same run
+        run_suite(replace(suite, mpc_steps=2), tmp_path / "other", progress=False)
     with pytest.raises(ConfigError, match="unknown method"):
         KeypointsPushSuite(methods=("Transporter",))

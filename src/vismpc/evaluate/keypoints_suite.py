@@ -28,7 +28,7 @@ from vismpc.device import resolve_precision
 from vismpc.envs import make_env
 from vismpc.envs.tasks import TASK_STARTS, PushTask, check_task_start, sample_task
 from vismpc.errors import ConfigError
-from vismpc.evaluate.keypoints_push import KeypointModelFactory, evaluate_method, gt3d_factory
+from vismpc.evaluate.keypoints_push import KeypointModelFactory, TaskResult, evaluate_method, gt3d_factory
 from vismpc.evaluate.report import write_report
 from vismpc.methods.keypoints.keypoint_sets import KeypointSetConfig, keypoint_dims
 from vismpc.methods.keypoints.training import KEYPOINT_METHODS, TRANSPORTER_METHODS, train_keypoint_method
@@ -250,8 +250,42 @@ def method_recording(record: str | None, method: str) -> str | None:
     return str(path.with_name(f"{path.stem}_{method}.rrd"))
 
 
+def results_key(suite: KeypointsPushSuite, method: str, paths: dict) -> str:
+    """What makes two closed-loop runs of `method` the same: the pairs (task, count, seed, start),
+    MPC steps, planner, rollout precision and device, and the weights of every model it plans with."""
+    folders = [paths["dynamics"], *([paths["transporter"]] if "transporter" in paths else []),
+               *([suite.models_path / "descriptors"] if needs_descriptors(method) else [])]
+    weights = [load_checkpoint_meta(f).get("files_sha256") for f in folders]
+    return json.dumps({"method": method, "task": suite.task, "n_pairs": suite.n_pairs, "seed": suite.seed,
+                       "task_start": suite.task_start, "mpc_steps": suite.mpc_steps, "mppi": asdict(MPPIConfig()),
+                       "precision": resolve_precision(suite.precision, suite.torch_device),
+                       "device": suite.torch_device, "weights": weights}, sort_keys=True)
+
+
+def cached_results(path: Path, key: str) -> list[TaskResult] | None:
+    """A method's finished closed-loop results at `path` if they were run under `key`, else None."""
+    try:
+        saved = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError):
+        return None
+    if saved.get("key") != key:
+        return None
+    return [TaskResult(r["seed"], tuple(r["init_error"]), tuple(r["final_error"]),
+                       [tuple(e) for e in r["step_errors"]], r["plan_time_s"]) for r in saved["results"]]
+
+
+def save_results(path: Path, key: str, results: list[TaskResult]) -> None:
+    """Writes a method's results under `key` atomically (a stop mid-write leaves the old file or none)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    tmp.write_text(json.dumps({"key": key, "results": [r.to_dict() for r in results]}) + "\n")
+    os.replace(tmp, path)
+
+
 def run_suite(suite: KeypointsPushSuite, out_dir: str | Path, progress: bool = True) -> dict:
-    """Runs the whole benchmark; writes report JSON/Markdown and GIFs to out_dir and returns the report."""
+    """Runs the whole benchmark; writes report JSON/Markdown and GIFs to out_dir and returns the report.
+    Each method's closed-loop results are kept under models_dir/results/ (`results_key`), so a
+    stopped run resumes at the method it was on and a rerun with the same models only reports."""
     import platform
 
     from vismpc.viz import write_gif
@@ -276,16 +310,20 @@ def run_suite(suite: KeypointsPushSuite, out_dir: str | Path, progress: bool = T
               "methods": {}, "config": json.loads(json.dumps(asdict(suite), default=str))}
     per_task = {}
     for method in tqdm(suite.methods, desc="methods", disable=not progress):
-        factory = world_model_factory(suite, method, paths[method])
-        drawn = method != AUTOENCODER  # an abstract latent has no keypoints to record (its GIFs show decodings)
-        results = evaluate_method(suite.task, factory, tasks, suite.mpc_steps, MPPIConfig(), suite.seed,
-                                  device=suite.torch_device, progress=progress, gifs=suite.gifs,
-                                  workers=suite.workers, ray_address=suite.ray_address,
-                                  record=method_recording(suite.record, method) if drawn else None)
+        key, cache = results_key(suite, method, paths[method]), suite.models_path / "results" / f"{method}.json"
+        results = cached_results(cache, key) if suite.record is None else None
+        if results is None:
+            factory = world_model_factory(suite, method, paths[method])
+            drawn = method != AUTOENCODER  # an abstract latent has no keypoints to record (its GIFs show decodings)
+            results = evaluate_method(suite.task, factory, tasks, suite.mpc_steps, MPPIConfig(), suite.seed,
+                                      device=suite.torch_device, progress=progress, gifs=suite.gifs,
+                                      workers=suite.workers, ray_address=suite.ray_address,
+                                      record=method_recording(suite.record, method) if drawn else None)
+            save_results(cache, key, results)
+            for k, r in enumerate(results[:suite.gifs]):  # drawn while it ran (`episode_overlay`)
+                write_gif(out_dir / "gifs" / f"{suite.task}_{method}_pair{k}.gif", r.overlay)
         report["methods"][method] = _row(results)
         per_task[method] = [r.to_dict() for r in results]
-        for k, r in enumerate(results[:suite.gifs]):  # drawn while it ran (`episode_overlay`)
-            write_gif(out_dir / "gifs" / f"{suite.task}_{method}_pair{k}.gif", r.overlay)
     report["training"] = {m: describe_training(load_checkpoint_meta(paths[m]["dynamics"])) for m in suite.methods}
     if net is not None:
         report["training"]["descriptors"] = describe_training(load_checkpoint_meta(suite.models_path / "descriptors"))
