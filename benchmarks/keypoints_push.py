@@ -45,13 +45,21 @@ def main() -> None:
     p.add_argument("--merge", action="store_true", help="keep the other tasks already in <out>.json")
     p.add_argument("--workers", type=int, default=2, help="Ray workers for collection and episodes (1: in process)")
     p.add_argument("--ray-address", default=None, help="run the workers on this Ray cluster")
+    p.add_argument("--dynamics-epochs", type=int, default=KeypointsPushSuite.dynamics_epochs,
+                   help="epochs of each method's dynamics (cosine decay from 1e-3; paper: 1000 at 1e-4); "
+                   "another budget needs its own --models-dir")
+    p.add_argument("--models-dir", default=None, help="where models and finished results are cached "
+                   "(default runs/models/<task>; one task only); the dataset stays runs/data/<task>.zarr")
     a = p.parse_args()
+    if a.models_dir and len(a.task or ["top-down"]) > 1:
+        p.error("--models-dir holds one task's models: give one --task")
     reports = []
     for task in a.task or ["top-down"]:
         suite = KeypointsPushSuite(task=task, n_pairs=50 if a.quick else a.pairs, mpc_steps=a.steps,
                                    task_start=a.task_start, methods=tuple(a.methods.split(",")), seed=a.seed,
                                    precision=a.precision, device=a.device, workers=a.workers,
-                                   ray_address=a.ray_address)
+                                   ray_address=a.ray_address, dynamics_epochs=a.dynamics_epochs,
+                                   models_dir=a.models_dir)
         reports.append(run_suite(suite, Path("runs/keypoints_push") / task))
     write_reports(reports, a.out, merge=a.merge)
     print(a.out.with_suffix(".md").read_text())

@@ -215,3 +215,9 @@ def test_the_transporter_and_autoencoder_baselines_run_in_the_suite(tmp_path, mo
         run_suite(replace(suite, mpc_steps=2), tmp_path / "other", progress=False)
     with pytest.raises(ConfigError, match="unknown method"):
         KeypointsPushSuite(methods=("Transporter",))
+
+
+def test_the_suite_refuses_empty_budgets_in_one_line():
+    for bad in ({"n_pairs": 0}, {"mpc_steps": 0}, {"dynamics_epochs": 0}):
+        with pytest.raises(ConfigError, match="need n_pairs >= 1"):
+            KeypointsPushSuite(**bad)

@@ -72,8 +72,8 @@ class KeypointsPushSuite:
         unknown = [m for m in self.methods if m not in SUITE_METHODS]
         if unknown:
             raise ConfigError(f"unknown method(s) {unknown}: choose from {', '.join(SUITE_METHODS)}")
-        if self.n_pairs < 1 or self.mpc_steps < 1:
-            raise ConfigError("need n_pairs >= 1 and mpc_steps >= 1")
+        if self.n_pairs < 1 or self.mpc_steps < 1 or self.dynamics_epochs < 1:
+            raise ConfigError("need n_pairs >= 1, mpc_steps >= 1 and dynamics_epochs >= 1")
         check_task_start(self.task_start)  # before any collection or training
 
         if self.record is not None and not str(self.record).endswith(".rrd"):
