@@ -263,15 +263,16 @@ def results_key(suite: KeypointsPushSuite, method: str, paths: dict) -> str:
 
 
 def cached_results(path: Path, key: str) -> list[TaskResult] | None:
-    """A method's finished closed-loop results at `path` if they were run under `key`, else None."""
+    """A method's finished closed-loop results at `path` if they were run under `key`, else None
+    (also for a file that is not such a record: the method then runs again and replaces it)."""
     try:
         saved = json.loads(path.read_text())
-    except (OSError, json.JSONDecodeError):
+        if saved["key"] != key:
+            return None
+        return [TaskResult(r["seed"], tuple(r["init_error"]), tuple(r["final_error"]),
+                           [tuple(e) for e in r["step_errors"]], r["plan_time_s"]) for r in saved["results"]]
+    except (OSError, ValueError, KeyError, TypeError):  # json.JSONDecodeError is a ValueError
         return None
-    if saved.get("key") != key:
-        return None
-    return [TaskResult(r["seed"], tuple(r["init_error"]), tuple(r["final_error"]),
-                       [tuple(e) for e in r["step_errors"]], r["plan_time_s"]) for r in saved["results"]]
 
 
 def save_results(path: Path, key: str, results: list[TaskResult]) -> None:
