@@ -71,6 +71,12 @@ class TaskResult:
         return {"seed": self.seed, "init_error": tuple(self.init_error), "final_error": tuple(self.final_error),
                 "step_errors": [tuple(e) for e in self.step_errors], "plan_time_s": self.plan_time_s}
 
+    @classmethod
+    def from_dict(cls, d: dict) -> TaskResult:
+        """The inverse of `to_dict` (no frames, no overlay)."""
+        return cls(d["seed"], tuple(d["init_error"]), tuple(d["final_error"]),
+                   [tuple(e) for e in d["step_errors"]], d["plan_time_s"])
+
 
 def wrap_env(env: TabletopPushEnv, ground_truth: bool = False):
     """The evaluation's view of a bare env: exact task starts (`ResetToState`) and, for GT-3D only,

@@ -29,7 +29,7 @@ from vismpc.envs import make_env
 from vismpc.envs.tasks import TASK_STARTS, PushTask, check_task_start, sample_task
 from vismpc.errors import ConfigError
 from vismpc.evaluate.keypoints_push import KeypointModelFactory, TaskResult, evaluate_method, gt3d_factory
-from vismpc.evaluate.report import write_report
+from vismpc.evaluate.report import write_report, write_text_atomic
 from vismpc.methods.keypoints.keypoint_sets import KeypointSetConfig, keypoint_dims
 from vismpc.methods.keypoints.training import KEYPOINT_METHODS, TRANSPORTER_METHODS, train_keypoint_method
 from vismpc.planning import MPPIConfig
@@ -269,18 +269,14 @@ def cached_results(path: Path, key: str) -> list[TaskResult] | None:
         saved = json.loads(path.read_text())
         if saved["key"] != key:
             return None
-        return [TaskResult(r["seed"], tuple(r["init_error"]), tuple(r["final_error"]),
-                           [tuple(e) for e in r["step_errors"]], r["plan_time_s"]) for r in saved["results"]]
+        return [TaskResult.from_dict(r) for r in saved["results"]]
     except (OSError, ValueError, KeyError, TypeError):  # json.JSONDecodeError is a ValueError
         return None
 
 
 def save_results(path: Path, key: str, results: list[TaskResult]) -> None:
     """Writes a method's results under `key` atomically (a stop mid-write leaves the old file or none)."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    tmp.write_text(json.dumps({"key": key, "results": [r.to_dict() for r in results]}) + "\n")
-    os.replace(tmp, path)
+    write_text_atomic(path, json.dumps({"key": key, "results": [r.to_dict() for r in results]}) + "\n")
 
 
 def run_suite(suite: KeypointsPushSuite, out_dir: str | Path, progress: bool = True) -> dict:
