@@ -48,6 +48,9 @@ def main() -> None:
     p.add_argument("--dynamics-epochs", type=int, default=KeypointsPushSuite.dynamics_epochs,
                    help="epochs of each method's dynamics (cosine decay from 1e-3; paper: 1000 at 1e-4); "
                    "another budget needs its own --models-dir")
+    p.add_argument("--autoencoder-steps", type=int, default=KeypointsPushSuite.autoencoder_steps,
+                   help="joint steps of the Autoencoder baseline (batch 8; ~0.9 epochs at the default); another "
+                   "budget needs its own --models-dir")
     p.add_argument("--models-dir", default=None, help="where models and finished results are cached "
                    "(default runs/models/<task>; one task only); the dataset stays runs/data/<task>.zarr")
     a = p.parse_args()
@@ -59,7 +62,7 @@ def main() -> None:
                                    task_start=a.task_start, methods=tuple(a.methods.split(",")), seed=a.seed,
                                    precision=a.precision, device=a.device, workers=a.workers,
                                    ray_address=a.ray_address, dynamics_epochs=a.dynamics_epochs,
-                                   models_dir=a.models_dir)
+                                   autoencoder_steps=a.autoencoder_steps, models_dir=a.models_dir)
         reports.append(run_suite(suite, Path("runs/keypoints_push") / task))
     write_reports(reports, a.out, merge=a.merge)
     print(a.out.with_suffix(".md").read_text())

@@ -218,6 +218,7 @@ def test_the_transporter_and_autoencoder_baselines_run_in_the_suite(tmp_path, mo
 
 
 def test_the_suite_refuses_empty_budgets_in_one_line():
-    for bad in ({"n_pairs": 0}, {"mpc_steps": 0}, {"dynamics_epochs": 0}):
-        with pytest.raises(ConfigError, match="need n_pairs >= 1"):
-            KeypointsPushSuite(**bad)
+    for name in ("n_pairs", "mpc_steps", "dynamics_epochs", "descriptor_steps", "transporter_steps",
+                 "autoencoder_steps"):
+        with pytest.raises(ConfigError, match=f"^need {name} >= 1$"):
+            KeypointsPushSuite(**{name: 0})

@@ -72,8 +72,12 @@ class KeypointsPushSuite:
         unknown = [m for m in self.methods if m not in SUITE_METHODS]
         if unknown:
             raise ConfigError(f"unknown method(s) {unknown}: choose from {', '.join(SUITE_METHODS)}")
-        if self.n_pairs < 1 or self.mpc_steps < 1 or self.dynamics_epochs < 1:
-            raise ConfigError("need n_pairs >= 1, mpc_steps >= 1 and dynamics_epochs >= 1")
+        budgets = {"n_pairs": self.n_pairs, "mpc_steps": self.mpc_steps, "dynamics_epochs": self.dynamics_epochs,
+                   "descriptor_steps": self.descriptor_steps, "transporter_steps": self.transporter_steps,
+                   "autoencoder_steps": self.autoencoder_steps}
+        empty = [name for name, value in budgets.items() if value < 1]
+        if empty:
+            raise ConfigError(f"need {', '.join(empty)} >= 1")
         check_task_start(self.task_start)  # before any collection or training
 
         if self.record is not None and not str(self.record).endswith(".rrd"):
