@@ -9,12 +9,14 @@ dynamics checkpoint, `vismpc train gt3d`), the ground-truth 3-D point baseline. 
 workers. Writes results/trajectory_tracking.{json,md} and docs/trajectory_tracking.png (Fig. 7's
 scatter plots: x and y offsets against the yaw offset, coloured by cost = Δpos/3 + Δangle/30).
 
-    .venv/bin/python benchmarks/trajectory_tracking.py [--trials 16] [--workers 2] [--gt3d GT3D_DYNAMICS_DIR]
+    .venv/bin/python benchmarks/trajectory_tracking.py [--trials 32] [--workers 2] [--gt3d GT3D_DYNAMICS_DIR]
 """
 
 from __future__ import annotations
 
 import argparse
+import os
+import platform
 import time
 from dataclasses import asdict
 from pathlib import Path
@@ -62,7 +64,7 @@ class TrackingRunner:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--trials", type=int, default=16)
+    parser.add_argument("--trials", type=int, default=32)
     parser.add_argument("--sds", default=str(ROOT / "assets" / "demo" / "top-down-sds"))
     parser.add_argument("--gt3d", default=None)
     parser.add_argument("--samples", type=int, default=1000, help="MPPI samples (the paper's N)")
@@ -73,7 +75,8 @@ def main() -> None:
     start = time.time()
     methods = {"SDS": args.sds, **({"GT-3D": args.gt3d} if args.gt3d else {})}
     jobs = [(name, k) for name in REFERENCES for k in range(args.trials)]
-    report = {"trials": args.trials, "seed": args.seed, "mppi_samples": args.samples, "methods": {}}
+    report = {"trials": args.trials, "seed": args.seed, "mppi_samples": args.samples, "workers": args.workers,
+              "gt3d": args.gt3d, "machine": f"{platform.machine()}, {os.cpu_count()} CPUs", "methods": {}}
     for method, path in methods.items():
         t0 = time.time()
         make = lambda m=method, p=path: TrackingRunner(m, p, args.samples, args.seed, args.trials)
@@ -103,9 +106,12 @@ def markdown(report: dict) -> str:
         for name, row in m["references"].items():
             lines.append(f"| {method} | {name} | {row['success_rate']:.2f} | {fmt(row['pos_cm'])} | "
                          f"{fmt(row['angle_deg'])} |")
-    lines += ["", f"Wall time {report['wall_s']} s (2-core CPU shared with another benchmark); rerun with "
+    walls = ", ".join(f"{m} {v['wall_s']:.0f} s" for m, v in report["methods"].items())
+    lines += ["", f"Wall time {report['wall_s']:.0f} s ({walls}) on {report.get('machine', 'this machine')} with "
+              f"{report.get('workers', '?')} worker(s); rerun with "
               f"`.venv/bin/python benchmarks/trajectory_tracking.py --trials {report['trials']} "
-              f"--samples {report['mppi_samples']}`."]
+              f"--samples {report['mppi_samples']}" + (f" --gt3d {report['gt3d']}" if report.get("gt3d") else "")
+              + "`."]
     return "\n".join(lines) + "\n"
 
 
