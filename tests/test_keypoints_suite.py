@@ -205,6 +205,8 @@ def test_the_transporter_and_autoencoder_baselines_run_in_the_suite(tmp_path, mo
     assert gifs == ["top-down_Autoencoder_pair0.gif", "top-down_Transporter 2D_pair0.gif",
                     "top-down_Transporter 3D_pair0.gif"]  # the autoencoder's shows its decodings
     assert "Transporter 3D 2.01 / 15.95" in markdown_table(report)
+    assert all(row["eval_s"] >= 0 for row in report["methods"].values())  # kept with the results, shown below
+    assert "Closed-loop evaluation (1 pairs, wall time): Transporter 2D " in markdown_table(report)
 
     def no_episodes(*args, **kwargs):
         raise RuntimeError("ran the closed loop again")

@@ -232,7 +232,8 @@ def markdown_table(report: dict) -> str:
              f"{report['n_pairs']} init/goal pairs ({report['mode']} mode), seed {report['seed']}, "
              f"init states {TASK_STARTS[report.get('task_start', 'reset')]}, "
              f"{report['mpc_steps']} MPC steps, MPPI N=1000 M=3 H=10 ({report['precision']} rollouts), "
-             f"wall time {report['wall_s'] / 60:.1f} min on {report['machine']}.", "",
+             f"on {report['machine']}; this invocation's wall time {report['wall_s'] / 60:.1f} min (cached models "
+             f"and results are not run again).", "",
              "| method | pos, cm | angle, ° | success (<3 cm, <30°) | median pos, cm | median angle, ° | plan, ms |",
              "|---|---|---|---|---|---|---|",
              f"| avg. trajectory | {avg['pos_cm']:.2f} | {avg['angle_deg']:.2f} | | | | |"]
@@ -243,6 +244,10 @@ def markdown_table(report: dict) -> str:
     if report.get("training"):
         lines += ["", "Training (shared trainer, budgets in steps/epochs): " + "; ".join(
             f"{name} {text}" for name, text in report["training"].items()) + "."]
+    timed = {name: row.get("eval_s") for name, row in report["methods"].items()}
+    if any(v is not None for v in timed.values()):
+        lines += ["", f"Closed-loop evaluation ({report['n_pairs']} pairs, wall time): " + "; ".join(
+            f"{name} {'not recorded' if v is None else f'{v / 60:.1f} min'}" for name, v in timed.items()) + "."]
     return "\n".join(lines) + "\n"
 
 
@@ -266,21 +271,24 @@ def results_key(suite: KeypointsPushSuite, method: str, paths: dict) -> str:
                        "device": suite.torch_device, "weights": weights}, sort_keys=True)
 
 
-def cached_results(path: Path, key: str) -> list[TaskResult] | None:
-    """A method's finished closed-loop results at `path` if they were run under `key`, else None
-    (also for a file that is not such a record: the method then runs again and replaces it)."""
+def cached_results(path: Path, key: str) -> tuple[list[TaskResult], float | None] | None:
+    """A method's finished closed-loop results at `path` and the seconds their evaluation took (None
+    in a file written before that was kept) if they were run under `key`, else None (also for a file
+    that is not such a record: the method then runs again and replaces it)."""
     try:
         saved = json.loads(path.read_text())
         if saved["key"] != key:
             return None
-        return [TaskResult.from_dict(r) for r in saved["results"]]
+        return [TaskResult.from_dict(r) for r in saved["results"]], saved.get("eval_s")
     except (OSError, ValueError, KeyError, TypeError):  # json.JSONDecodeError is a ValueError
         return None
 
 
-def save_results(path: Path, key: str, results: list[TaskResult]) -> None:
-    """Writes a method's results under `key` atomically (a stop mid-write leaves the old file or none)."""
-    write_text_atomic(path, json.dumps({"key": key, "results": [r.to_dict() for r in results]}) + "\n")
+def save_results(path: Path, key: str, results: list[TaskResult], eval_s: float) -> None:
+    """Writes a method's results under `key` with its evaluation's wall time, atomically (a stop
+    mid-write leaves the old file or none)."""
+    write_text_atomic(path, json.dumps({"key": key, "eval_s": eval_s,
+                                        "results": [r.to_dict() for r in results]}) + "\n")
 
 
 def run_suite(suite: KeypointsPushSuite, out_dir: str | Path, progress: bool = True) -> dict:
@@ -312,18 +320,22 @@ def run_suite(suite: KeypointsPushSuite, out_dir: str | Path, progress: bool = T
     per_task = {}
     for method in tqdm(suite.methods, desc="methods", disable=not progress):
         key, cache = results_key(suite, method, paths[method]), suite.models_path / "results" / f"{method}.json"
-        results = cached_results(cache, key) if suite.record is None else None
-        if results is None:
+        cached = cached_results(cache, key) if suite.record is None else None
+        if cached is not None:
+            results, eval_s = cached
+        else:
+            t0 = time.perf_counter()
             factory = world_model_factory(suite, method, paths[method])
             drawn = method != AUTOENCODER  # an abstract latent has no keypoints to record (its GIFs show decodings)
             results = evaluate_method(suite.task, factory, tasks, suite.mpc_steps, MPPIConfig(), suite.seed,
                                       device=suite.torch_device, progress=progress, gifs=suite.gifs,
                                       workers=suite.workers, ray_address=suite.ray_address,
                                       record=method_recording(suite.record, method) if drawn else None)
-            save_results(cache, key, results)
+            eval_s = round(time.perf_counter() - t0, 1)
+            save_results(cache, key, results, eval_s)
             for k, r in enumerate(results[:suite.gifs]):  # drawn while it ran (`episode_overlay`)
                 write_gif(out_dir / "gifs" / f"{suite.task}_{method}_pair{k}.gif", r.overlay)
-        report["methods"][method] = _row(results)
+        report["methods"][method] = {**_row(results), "eval_s": eval_s}
         per_task[method] = [r.to_dict() for r in results]
     report["training"] = {m: describe_training(load_checkpoint_meta(paths[m]["dynamics"])) for m in suite.methods}
     if net is not None:
