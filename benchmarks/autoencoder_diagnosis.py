@@ -142,7 +142,8 @@ def main() -> None:
               "task": args.task, "episodes": args.episodes, "length": args.length, "frames": int(len(z)),
               "seed": TEST_SEED, "latent": int(z.shape[1]), "filters": list(cfg.filters), "training": training,
               "reconstruction": recon_stats, "probes_r2": probes, "cost_view_spearman": cost_view,
-              "pairs": args.pairs, "wall_s": round(time.time() - start, 1),
+              "pairs": args.pairs, "wall_s": round(time.time() - start, 1), "init": cfg.init,
+              "figure": args.figure.name,
               "command": f"python benchmarks/autoencoder_diagnosis.py --model {args.model} --task {args.task}"}
     write_report(args.out, report, markdown(report))
     figure(x[test], recon.numpy()[test], mean_image, args.figure)
@@ -153,6 +154,7 @@ def markdown(r: dict) -> str:
     lines = [f"# Does the Autoencoder baseline's latent carry the box? ({r['task']}, `{r['model']}`)", "",
              f"{r['frames']} frames of {r['episodes']} fresh random-policy episodes (seed {r['seed']}; the odd "
              f"episodes test, the even ones fit the probes); latent {r['latent']}, filters {r['filters']}, "
+             f"{r.get('init', 'torch')} init, "
              f"trained {tr.get('steps')} steps ({tr.get('epochs')} epochs); {r['wall_s']:.0f} s.", "",
              "| reconstruction (squared error per 64x64 frame, held-out) | model | mean image |",
              "| --- | --- | --- |",
@@ -166,7 +168,7 @@ def markdown(r: dict) -> str:
     lines += ["", f"Latent distance ||z_a - z_b|| over {r['pairs']} random frame pairs, Spearman's rank correlation "
               f"with the box's pose distance (Δpos/3 + Δangle/30) {cv['box_pose_distance']:.2f}, with the box's "
               f"position {cv['box_position']:.2f}, with the pusher's position {cv['pusher_position']:.2f}.", "",
-              "![frames and reconstructions](../docs/autoencoder_diagnosis.png)", ""]
+              f"![frames and reconstructions](../docs/{r.get('figure', 'autoencoder_diagnosis.png')})", ""]
     return "\n".join(lines) + "\n"
 
 

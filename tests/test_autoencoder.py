@@ -55,9 +55,26 @@ def test_the_paper_architecture_maps_64x64_frames_to_a_64_d_latent_and_back():
     assert model.dynamics.dims == 1 and model.dynamics.latent_dim == 66
 
 
+def test_the_initial_encoder_keeps_different_frames_apart():
+    """A small object on a shared background must change the code at init, or the decoder learns the
+    mean image first and the encoder never separates the frames (torch's default init: ~1%)."""
+    torch.manual_seed(0)
+    frames = torch.full((8, 3, 64, 64), 0.7)
+    for k in range(8):  # one white 12x12 "box" per frame, at another place each time
+        frames[k, :, 6 + 6 * k:18 + 6 * k, 10 + 4 * k:22 + 4 * k] = 1.0
+    spread = {}
+    for init in ("kaiming", "torch"):
+        with torch.no_grad():
+            z = Autoencoder(AutoencoderConfig(filters=(16, 16, 16, 32, 64, 64), init=init)).encode(frames)
+        spread[init] = float((z - z.mean(0)).norm(dim=1).mean() / z.mean(0).norm())
+    assert spread["kaiming"] > 0.05 and spread["kaiming"] > 4 * spread["torch"], spread
+
+
 def test_config_checks_give_one_line_errors(dataset):
     with pytest.raises(ConfigError, match="multiples of 16"):
         AutoencoderConfig(height=24, width=32)
+    with pytest.raises(ConfigError, match="init: 'kaiming' or 'torch'"):
+        AutoencoderConfig(init="xavier")
     with pytest.raises(ConfigError, match="six positive"):
         AutoencoderConfig(filters=(8, 8, 8))
     with pytest.raises(ConfigError, match="augment=false"):

@@ -63,6 +63,11 @@ class AutoencoderConfig:
     reconstruction_weight: float = 1.0
     dynamics_weight: float = 1.0
     eval_windows: int = 256                   # held-out windows of each evaluation
+    # "kaiming": He-normal weights for leaky ReLU (a=0.2), zero biases, in the encoder and decoder.
+    # torch's default ("torch": kaiming-uniform, a=sqrt(5)) shrinks the signal through the six
+    # convolutions until every top-down frame encodes to nearly one code (spread 1% of its norm),
+    # and the decoder settles on the mean image (benchmarks/autoencoder_diagnosis.py)
+    init: str = "kaiming"
 
     def __post_init__(self) -> None:
         if self.height < 16 or self.width < 16 or self.height % 16 or self.width % 16:
@@ -76,6 +81,8 @@ class AutoencoderConfig:
                               "(SE(2) augmentation and pusher-relative inputs need world keypoints)")
         if self.reconstruction_weight < 0 or self.dynamics_weight < 0 or self.eval_windows < 1:
             raise ConfigError("autoencoder needs non-negative loss weights and eval_windows >= 1")
+        if self.init not in ("kaiming", "torch"):
+            raise ConfigError(f"autoencoder init: 'kaiming' or 'torch', got {self.init!r}")
 
 
 @dataclass(frozen=True)
@@ -139,6 +146,11 @@ class Autoencoder(nn.Module):
         super().__init__()
         self.config = config
         self.encoder, self.decoder = ConvEncoder(config), ConvDecoder(config)
+        if config.init == "kaiming":
+            for layer in [*self.encoder.modules(), *self.decoder.modules()]:
+                if isinstance(layer, (nn.Conv2d, nn.ConvTranspose2d, nn.Linear)):
+                    nn.init.kaiming_normal_(layer.weight, a=0.2, nonlinearity="leaky_relu")
+                    nn.init.zeros_(layer.bias)
         d = config.dynamics
         self.dynamics = KeypointDynamics(config.latent, d.hidden, d.history, action_dim, relative=False, dims=1)
 
