@@ -24,6 +24,7 @@ Writes results/autoencoder_diagnosis.{json,md}.
 from __future__ import annotations
 
 import argparse
+import json
 import tempfile
 import time
 from pathlib import Path
@@ -32,7 +33,7 @@ import numpy as np
 import torch
 
 from vismpc.data.collect import collect
-from vismpc.envs.tasks import quat_yaw
+from vismpc.envs.tasks import SUCCESS_ANGLE_DEG, SUCCESS_POS_CM, quat_yaw
 from vismpc.errors import ConfigError
 from vismpc.evaluate.report import write_report
 
@@ -93,9 +94,9 @@ def main() -> None:
         ends = np.asarray(store.episode_ends)
     frames = to_float_images(resize_images(rgb, cfg.height, cfg.width), "cpu", channels_last=False)  # [N,3,h,w]
     with torch.no_grad():
-        z = torch.cat([model.encode(c) for c in frames.split(256)]).numpy().astype(np.float64)  # [N,L]
-        recon = torch.cat([model.decoder(torch.as_tensor(c, dtype=torch.float32)).clamp(0, 1)
-                           for c in np.array_split(z, max(1, len(z) // 256))])
+        codes = [model.encode(c) for c in frames.split(256)]
+        recon = torch.cat([model.decoder(c).clamp(0, 1) for c in codes])  # [N,3,h,w]
+    z = torch.cat(codes).numpy().astype(np.float64)  # [N,L]
     episode = np.searchsorted(ends, np.arange(len(z)), side="right")  # [N] episode of each frame
     test = episode % 2 == 1
 
@@ -126,13 +127,11 @@ def main() -> None:
     box_cm = 100 * np.linalg.norm(pose[a, :2] - pose[b, :2], axis=1)
     box_deg = np.degrees(np.abs((yaw[a] - yaw[b] + np.pi) % (2 * np.pi) - np.pi))
     pusher_cm = 100 * np.linalg.norm(pusher[a] - pusher[b], axis=1)
-    cost_view = {"box_pose_distance": spearman(latent, box_cm / 3 + box_deg / 30),
+    cost_view = {"box_pose_distance": spearman(latent, box_cm / SUCCESS_POS_CM + box_deg / SUCCESS_ANGLE_DEG),
                  "box_position": spearman(latent, box_cm), "pusher_position": spearman(latent, pusher_cm)}
 
     training = {}
     try:
-        import json
-
         meta = json.loads((args.model / "meta.json").read_text()).get("training", {})
         training = {k: meta.get(k) for k in ("steps", "epochs", "train_time_s")}
         training["val_reconstruction"] = (meta.get("history") or [{}])[-1].get("val_reconstruction")
