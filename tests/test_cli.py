@@ -51,7 +51,7 @@ def small_dataset(tmp_path_factory):
     (["demo", "--tracker", "psychic"], "unknown tracker 'psychic'"),
     (["plan", "--model", "/definitely/missing"], "no such checkpoint"),
     (["evaluate", "--suite", "nope"], "unknown suite 'nope'"),
-    (["evaluate", "--task", "mugs"], "unknown task 'mugs'"),
+    (["evaluate", "--task", "cups"], "unknown task 'cups' for keypoints-push"),
     (["evaluate", "--task-start", "nowhere"], "unknown task start 'nowhere'"),
     (["train", "sds", "--data", "/definitely/missing.zarr", "--out", "/tmp/x", "--descriptors", "/tmp/d"],
      "no such checkpoint folder"),

@@ -224,3 +224,25 @@ def test_the_suite_refuses_empty_budgets_in_one_line():
                  "autoencoder_steps"):
         with pytest.raises(ConfigError, match=f"^need {name} >= 1$"):
             KeypointsPushSuite(**{name: 0})
+
+
+def test_the_mugs_task_is_evaluated_on_held_out_mugs_with_larger_rotations():
+    from vismpc.envs import make_env
+    from vismpc.envs.objects import mug
+    from vismpc.evaluate.keypoints_suite import sample_tasks
+
+    with pytest.raises(ConfigError, match="^unknown task 'cups' for keypoints-push"):
+        KeypointsPushSuite(task="cups")
+    suite = KeypointsPushSuite(task="mugs", n_pairs=4)
+    shapes = {m: [p.half for p in mug(m, np.random.default_rng(0), "obj0").parts] for m in range(10)}
+    env = make_env("mugs", **suite.eval_env)
+    for task in sample_tasks(suite):
+        assert task.displacement()[1] >= 30.0  # the paper's larger goal rotations
+        env.reset(seed=task.seed)  # the scene each evaluation episode rebuilds for this pair
+        model = [m for m, s in shapes.items() if s == [p.half for p in env.objects[0].parts]]
+        assert model and model[0] in (7, 8, 9)  # a shape held out of the training data (models 0-6)
+    env.close()
+    md = markdown_table({**fake_report("mugs"), "eval_env": suite.eval_env, "goal_rule": suite.goal_rule})
+    assert "mug_models = (7, 8, 9) (held out of training); goals min_angle_deg = 30.0" in md
+    assert "Paper (mugs): avg. trajectory 11.28 / 56.25" in md
+    assert KeypointsPushSuite().eval_env == {} and "held out" not in markdown_table(fake_report())

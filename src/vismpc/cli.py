@@ -576,8 +576,6 @@ def evaluate(
 
     if suite != "keypoints-push":
         raise ConfigError(f"unknown suite {suite!r}: keypoints-push")
-    if task not in ("top-down", "angled", "occlusions"):
-        raise ConfigError(f"unknown task {task!r} for keypoints-push: top-down, angled or occlusions")
     if precision not in ("auto", "fp32", "bf16"):
         raise ConfigError(f"unknown precision {precision!r}: auto, fp32 or bf16")
     _check_record(record)

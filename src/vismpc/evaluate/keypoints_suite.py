@@ -40,6 +40,12 @@ AUTOENCODER = "Autoencoder"
 BASELINES = (*TRANSPORTER_METHODS, AUTOENCODER)  # the paper's Table 2 baselines, run when asked for
 ALL_METHODS = tuple(m for m in KEYPOINT_METHODS if m not in BASELINES)  # run by default
 SUITE_METHODS = (*ALL_METHODS, *BASELINES)
+SUITE_TASKS = ("top-down", "angled", "occlusions", "mugs")
+# The category task (paper §4 and Appendix, "mugs"): trained on mug models 0-6 (the env's default),
+# evaluated on the shapes held out of training (7-9) with the paper's larger goal rotations (its
+# average trajectory is 56°, the single-object tasks' 32°): goals at least 30° from the start.
+EVAL_ENV = {"mugs": {"mug_models": (7, 8, 9)}}
+GOAL_RULES = {"mugs": {"min_angle_deg": 30.0}}
 
 
 @dataclass
@@ -69,6 +75,8 @@ class KeypointsPushSuite:
     record: str | None = None          # a .rrd path: pair 0 of each method recorded to <stem>_<method>.rrd (Rerun)
 
     def __post_init__(self) -> None:
+        if self.task not in SUITE_TASKS:
+            raise ConfigError(f"unknown task {self.task!r} for keypoints-push: {', '.join(SUITE_TASKS)}")
         unknown = [m for m in self.methods if m not in SUITE_METHODS]
         if unknown:
             raise ConfigError(f"unknown method(s) {unknown}: choose from {', '.join(SUITE_METHODS)}")
@@ -96,6 +104,16 @@ class KeypointsPushSuite:
     @property
     def models_path(self) -> Path:
         return Path(self.models_dir or f"runs/models/{self.task}")
+
+    @property
+    def eval_env(self) -> dict:
+        """Env overrides of the evaluation episodes (mugs: the held-out models); training data uses none."""
+        return dict(EVAL_ENV.get(self.task, {}))
+
+    @property
+    def goal_rule(self) -> dict:
+        """`sample_task` thresholds of the evaluation pairs (mugs: larger rotations)."""
+        return dict(GOAL_RULES.get(self.task, {}))
 
     @property
     def mode(self) -> str:
@@ -190,8 +208,8 @@ def world_model_factory(suite: KeypointsPushSuite, method: str, paths: dict, des
 
 def sample_tasks(suite: KeypointsPushSuite) -> list[PushTask]:
     """The init/goal pairs every method is evaluated on (seeds disjoint from the training data's)."""
-    env = make_env(suite.task)
-    tasks = [sample_task(env, seed=10_000 + suite.seed * 1_000_003 + i, start=suite.task_start)
+    env = make_env(suite.task, **suite.eval_env)
+    tasks = [sample_task(env, seed=10_000 + suite.seed * 1_000_003 + i, start=suite.task_start, **suite.goal_rule)
              for i in range(suite.n_pairs)]
     env.close()
     return tasks
@@ -206,7 +224,7 @@ def _row(results) -> dict:
 
 
 # Table 1 of the paper (pos cm, angle deg; 200 pairs). Its extracted text has three of the four
-# task columns: top-down, angled and mugs; the occlusions column is missing.
+# task columns: top-down, angled and mugs (its 56° average rotation); the occlusions column is missing.
 # The baselines' figures are Table 2's (the same 200 pairs).
 PAPER_TABLE1 = {
     "top-down": {"avg. trajectory": (11.32, 32.05), "GT-3D": (1.14, 4.01), "SDS": (1.19, 3.88), "WDS": (1.16, 4.43),
@@ -215,6 +233,10 @@ PAPER_TABLE1 = {
     "angled": {"avg. trajectory": (11.32, 32.05), "GT-3D": (1.14, 4.01), "SDS": (1.10, 3.97), "WDS": (1.30, 5.12),
                "DS": (1.45, 5.50), "WSDS": (1.18, 4.86), "Transporter 3D": (4.36, 25.14),
                "Transporter 2D": (3.60, 23.60), "Autoencoder": (2.85, 13.79)},
+    # GT-3D is "—" in the paper; SDS is Table 1's (Table 2 prints 1.46 / 6.77 for it)
+    "mugs": {"avg. trajectory": (11.28, 56.25), "SDS": (1.20, 15.03), "WDS": (1.00, 13.29), "DS": (1.19, 11.73),
+             "WSDS": (1.39, 18.18), "Transporter 3D": (2.81, 61.22), "Transporter 2D": (2.33, 60.18),
+             "Autoencoder": (9.05, 56.84)},
 }
 
 
@@ -223,6 +245,10 @@ def paper_line(task: str) -> str:
     if task not in PAPER_TABLE1:
         return f"Paper ({task}): not in the paper's Table 1 as extracted here."
     return f"Paper ({task}): " + ", ".join(f"{k} {p:.2f} / {a:.2f}" for k, (p, a) in PAPER_TABLE1[task].items()) + "."
+
+
+def _settings(values: dict | None) -> str:
+    return ", ".join(f"{k} = {v}" for k, v in (values or {}).items()) or "as in training"
 
 
 def markdown_table(report: dict) -> str:
@@ -234,6 +260,8 @@ def markdown_table(report: dict) -> str:
              f"{report['mpc_steps']} MPC steps, MPPI N=1000 M=3 H=10 ({report['precision']} rollouts), "
              f"on {report['machine']}; this invocation's wall time {report['wall_s'] / 60:.1f} min (cached models "
              f"and results are not run again).", "",
+             *([f"Evaluation protocol of this task: {_settings(report.get('eval_env'))} (held out of training); "
+                f"goals {_settings(report.get('goal_rule'))}.", ""] if report.get("eval_env") else []),
              "| method | pos, cm | angle, ° | success (<3 cm, <30°) | median pos, cm | median angle, ° | plan, ms |",
              "|---|---|---|---|---|---|---|",
              f"| avg. trajectory | {avg['pos_cm']:.2f} | {avg['angle_deg']:.2f} | | | | |"]
@@ -265,10 +293,11 @@ def results_key(suite: KeypointsPushSuite, method: str, paths: dict) -> str:
     folders = [paths["dynamics"], *([paths["transporter"]] if "transporter" in paths else []),
                *([suite.models_path / "descriptors"] if needs_descriptors(method) else [])]
     weights = [load_checkpoint_meta(f).get("files_sha256") for f in folders]
+    protocol = {k: v for k, v in (("eval_env", suite.eval_env), ("goal_rule", suite.goal_rule)) if v}
     return json.dumps({"method": method, "task": suite.task, "n_pairs": suite.n_pairs, "seed": suite.seed,
                        "task_start": suite.task_start, "mpc_steps": suite.mpc_steps, "mppi": asdict(MPPIConfig()),
                        "precision": resolve_precision(suite.precision, suite.torch_device),
-                       "device": suite.torch_device, "weights": weights}, sort_keys=True)
+                       "device": suite.torch_device, "weights": weights, **protocol}, sort_keys=True)
 
 
 def cached_results(path: Path, key: str) -> tuple[list[TaskResult], float | None] | None:
@@ -316,6 +345,7 @@ def run_suite(suite: KeypointsPushSuite, out_dir: str | Path, progress: bool = T
               "machine": (f"{platform.machine()} CPU ({os.cpu_count()} cores)" if suite.torch_device == "cpu"
                           else suite.torch_device),
               "avg_trajectory": {"pos_cm": float(disp[:, 0].mean()), "angle_deg": float(disp[:, 1].mean())},
+              "eval_env": suite.eval_env, "goal_rule": suite.goal_rule,
               "methods": {}, "config": json.loads(json.dumps(asdict(suite), default=str))}
     per_task = {}
     for method in tqdm(suite.methods, desc="methods", disable=not progress):
@@ -329,6 +359,7 @@ def run_suite(suite: KeypointsPushSuite, out_dir: str | Path, progress: bool = T
             drawn = method != AUTOENCODER  # an abstract latent has no keypoints to record (its GIFs show decodings)
             results = evaluate_method(suite.task, factory, tasks, suite.mpc_steps, MPPIConfig(), suite.seed,
                                       device=suite.torch_device, progress=progress, gifs=suite.gifs,
+                                      env_overrides=suite.eval_env,
                                       workers=suite.workers, ray_address=suite.ray_address,
                                       record=method_recording(suite.record, method) if drawn else None)
             eval_s = round(time.perf_counter() - t0, 1)
