@@ -211,7 +211,13 @@ def test_the_transporter_and_autoencoder_baselines_run_in_the_suite(tmp_path, mo
     def no_episodes(*args, **kwargs):
         raise RuntimeError("ran the closed loop again")
 
+    def no_localising(*args, **kwargs):
+        raise RuntimeError("localised the Transporter keypoints again")
+
+    from vismpc.methods.keypoints import training
+
     monkeypatch.setattr(keypoints_suite, "evaluate_method", no_episodes)
+    monkeypatch.setattr(training, "dataset_transporter_keypoints", no_localising)  # cached beside the methods
     assert run_suite(suite, tmp_path / "again", progress=False)["methods"] == report["methods"]
     with pytest.raises(RuntimeError, match="again"):  # other MPC steps: not the same run
         run_suite(replace(suite, mpc_steps=2), tmp_path / "other", progress=False)

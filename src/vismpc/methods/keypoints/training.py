@@ -84,17 +84,34 @@ def selected_keypoints(store: EpisodeStore, net, method: str, eta: float, config
     return ref, kp
 
 
-def transporter_arrays(store: EpisodeStore, transporter: str | Path, dims: int, progress: bool = True
-                       ) -> TrajectoryArrays:
+def transporter_arrays(store: EpisodeStore, transporter: str | Path, dims: int, progress: bool = True,
+                       cache_dir: Path | None = None) -> TrajectoryArrays:
     """The Transporter baselines' data: the frozen Transporter at `transporter` localises its
     keypoints in every frame (`[N,K,2]` image points for dims 2, `[N,K,3]` world points for dims 3),
-    with the pusher x-y and the actions."""
+    with the pusher x-y and the actions. With `cache_dir` they are kept there, keyed on the dataset,
+    the Transporter's weights and dims, so a rerun with a finished dynamics does not localise again."""
     from vismpc.methods.transporter.model import load_transporter
 
     if not (Path(transporter) / "model.safetensors").exists():
         raise ConfigError(f"{transporter}: no trained Transporter there (`vismpc train transporter --data ... "
                           f"--out {transporter}`)")
-    return keypoint_arrays(store, dataset_transporter_keypoints(load_transporter(transporter), store, dims, progress))
+    key = {"dataset": store.fingerprint(), "transporter_sha256": weights_digest(transporter), "dims": dims}
+    folder = None if cache_dir is None else Path(cache_dir) / f"keypoints-transporter-{dims}d"
+    if folder is not None and (folder / "meta.json").exists():
+        try:
+            if json.loads((folder / "meta.json").read_text()).get("cache_key") == key:
+                return keypoint_arrays(store, np.load(folder / "keypoints.npy", allow_pickle=False))
+        except (OSError, ValueError):  # a damaged cache is rebuilt
+            pass
+    kp = dataset_transporter_keypoints(load_transporter(transporter), store, dims, progress)
+    if folder is not None:
+        folder.mkdir(parents=True, exist_ok=True)
+        tmp = folder / ".keypoints.npy.partial.npy"
+        np.save(tmp, kp.astype(np.float32), allow_pickle=False)
+        os.replace(tmp, folder / "keypoints.npy")
+        (folder / ".meta.json.partial").write_text(json.dumps({"cache_key": key}) + "\n")
+        os.replace(folder / ".meta.json.partial", folder / "meta.json")  # the meta last: the commit
+    return keypoint_arrays(store, kp)
 
 
 def keypoint_arrays(store: EpisodeStore, keypoints: np.ndarray) -> TrajectoryArrays:
@@ -126,7 +143,7 @@ def train_keypoint_method(store: EpisodeStore, method: str, folder: str | Path, 
             raise ConfigError(f"method {method} needs a trained Transporter (`vismpc train transporter`, then "
                               f"--set transporter=PATH)")
         dims = TRANSPORTER_METHODS[method]
-        data = transporter_arrays(store, transporter, dims, progress)
+        data = transporter_arrays(store, transporter, dims, progress, cache_dir=folder.parent)
         train_dynamics(data, paths["dynamics"], training, "identity", progress=progress, overwrite=overwrite,
                        extra_config={"method": method, "transporter": str(transporter),
                                      "transporter_sha256": weights_digest(transporter)}, dims=dims)
