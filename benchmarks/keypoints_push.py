@@ -8,7 +8,9 @@ steps or epochs, so the figures do not depend on machine load): 500 random-polic
 40 steps, 1400 descriptor-training steps, 120 dynamics epochs per method with a cosine lr decay
 (lr 1e-3, batch 512; paper: 1000 epochs at 1e-4), 1500 steps for the Transporter and for the
 autoencoder; 200 init/goal pairs per task (--quick: 50), 30 MPC steps of MPPI (N=1000, M=3,
-H=10) per pair with the final-latent L2 cost, the same pairs for every method. Methods: GT-3D,
+H=10) per pair with the final-latent L2 cost, the same pairs for every method (mugs, the category
+task: trained on mug models 0-6, evaluated on the held-out 7-9 with goals at least 30 deg away,
+the paper's larger rotations). Methods: GT-3D,
 DS, SDS, WDS, WSDS by default; the Table 2 baselines on request (--methods ...,"Transporter 2D",
 "Transporter 3D",Autoencoder). --merge adds or replaces tasks in an existing report, so tasks
 can be run one at a time. --workers N (default 2) collects and runs the closed-loop episodes on N
