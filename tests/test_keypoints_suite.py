@@ -252,3 +252,27 @@ def test_the_mugs_task_is_evaluated_on_held_out_mugs_with_larger_rotations():
     assert "mug_models = (7, 8, 9) (held out of training); goals min_angle_deg = 30.0" in md
     assert "Paper (mugs): avg. trajectory 11.28 / 56.25" in md
     assert KeypointsPushSuite().eval_env == {} and "held out" not in markdown_table(fake_report())
+
+
+def test_the_papers_claims_are_checked_on_each_tasks_means(tmp_path):
+    from vismpc.evaluate.keypoints_suite import BASELINES, paper_claims
+
+    def rows(figures):
+        return {m: {"pos_cm": p, "angle_deg": a, "success_rate": 0.5, "pos_cm_median": p, "angle_deg_median": a,
+                    "plan_ms": 1.0} for m, (p, a) in figures.items()}
+
+    good = {"GT-3D": (1.0, 3.0), "DS": (1.1, 4.0), "WDS": (1.2, 4.5), "SDS": (1.3, 5.0), "WSDS": (1.4, 6.0),
+            "Transporter 2D": (2.0, 9.0), "Transporter 3D": (1.9, 9.5), "Autoencoder": (7.0, 25.0)}
+    mugs = {**fake_report("mugs"), "methods": rows(good)}
+    assert paper_claims(mugs) == {"dense_beats_baselines": {"holds": True, "fails": []},
+                                  "k50_best": {"holds": True, "fails": []}}
+    bad = {**good, "WSDS": (1.0, 9.2)}  # nearest in position, but turned further than Transporter 2D
+    claims = paper_claims({**mugs, "methods": rows(bad)})
+    assert claims["dense_beats_baselines"] == {"holds": False, "fails": ["WSDS vs Transporter 2D (angle)"]}
+    assert claims["k50_best"]["fails"] == ["DS vs WSDS (pos)", "WDS vs WSDS (pos)"]
+    top = {**fake_report("top-down"), "methods": rows({m: good[m] for m in ("GT-3D", "DS", "SDS", *BASELINES)})}
+    assert paper_claims(top) == {}  # WDS and WSDS did not run: no claim read off part of the methods
+    result = write_reports([{**mugs, "methods": rows(bad)}], tmp_path / "r")
+    assert result["tasks"]["mugs"]["claims"] == claims
+    md = (tmp_path / "r.md").read_text()
+    assert "**fails** (WSDS vs Transporter 2D (angle))" in md and "K = 50" in md

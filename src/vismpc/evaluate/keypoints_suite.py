@@ -390,14 +390,56 @@ def read_reports(path: str | Path) -> list[dict]:
     return [data, *tasks]
 
 
+DENSE = ("DS", "SDS", "WDS", "WSDS")  # the paper's methods: keypoints from dense correspondence
+K50, SPARSE = ("DS", "WDS"), ("SDS", "WSDS")  # K = 50 descriptors vs the K* = 4-5 spatial ones
+
+
+def _beats(methods: dict, better: tuple[str, ...], worse: tuple[str, ...]) -> dict | None:
+    """Whether each of `better` ends nearer the goal than each of `worse` in both mean position and
+    mean angle, with the pairs where it does not; None unless the task ran them all."""
+    if not all(m in methods for m in (*better, *worse)):
+        return None
+    fails = [f"{b} vs {w} ({'pos' if methods[b]['pos_cm'] >= methods[w]['pos_cm'] else 'angle'})"
+             for b in better for w in worse
+             if methods[b]["pos_cm"] >= methods[w]["pos_cm"] or methods[b]["angle_deg"] >= methods[w]["angle_deg"]]
+    return {"holds": not fails, "fails": fails}
+
+
+def paper_claims(report: dict) -> dict:
+    """The paper's claims checked on one task's means (§4.2, Table 2): `dense_beats_baselines`, every
+    dense-correspondence method (DS, SDS, WDS, WSDS) nearer the goal than every baseline (Transporter
+    2D / 3D, Autoencoder) in both position and angle; on mugs `k50_best`, DS and WDS (K = 50) each
+    nearer than SDS and WSDS. A claim is left out where its methods did not all run."""
+    checks = {"dense_beats_baselines": _beats(report["methods"], DENSE, BASELINES)}
+    if report["task"] == "mugs":
+        checks["k50_best"] = _beats(report["methods"], K50, SPARSE)
+    return {name: c for name, c in checks.items() if c is not None}
+
+
+CLAIM_TEXT = {"dense_beats_baselines": "every dense-correspondence method (DS, SDS, WDS, WSDS) ends nearer the "
+                                       "goal than every baseline (Transporter 2D / 3D, Autoencoder), in mean "
+                                       "position and angle",
+              "k50_best": "the K = 50 methods (DS, WDS) each end nearer than the sparse SDS and WSDS"}
+
+
+def claims_markdown(report: dict) -> str:
+    """The paper's claims on this task, each `holds` or `fails` with the pairs that break it."""
+    lines = [f"- Paper's claim, {CLAIM_TEXT[name]}: **{'holds' if c['holds'] else 'fails'}**"
+             + ("" if c["holds"] else f" ({', '.join(c['fails'])})") + "."
+             for name, c in report.get("claims", {}).items()]
+    return "\n".join(["", *lines, ""]) if lines else ""
+
+
 def write_reports(reports: list[dict], out: str | Path, merge: bool = False) -> dict:
-    """Writes `<out>.json`, `{"tasks": {task: report}}` (`tasks.<task>.methods.<method>.pos_cm`),
-    and `<out>.md`. `merge` keeps the tasks of an existing `<out>.json` that `reports` does not replace."""
+    """Writes `<out>.json`, `{"tasks": {task: report}}` (`tasks.<task>.methods.<method>.pos_cm`;
+    `tasks.<task>.claims`, `paper_claims`), and `<out>.md`. `merge` keeps the tasks of an existing
+    `<out>.json` that `reports` does not replace."""
     out = Path(out)
     if merge and out.with_suffix(".json").exists():
         by_task = {r["task"]: r for r in read_reports(out.with_suffix(".json"))}
         by_task.update({r["task"]: r for r in reports})  # replaced tasks keep their place
         reports = list(by_task.values())
+    reports = [{**r, "claims": paper_claims(r)} for r in reports]
     result = {"tasks": {r["task"]: r for r in reports}}
-    write_report(out, result, "\n".join(markdown_table(r) for r in reports), echo=False)
+    write_report(out, result, "\n".join(markdown_table(r) + claims_markdown(r) for r in reports), echo=False)
     return result
