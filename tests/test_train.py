@@ -247,3 +247,19 @@ def test_in_memory_training_fits_writes_nothing_and_leaves_the_global_rng(tmp_pa
     assert abs(w - 2) < 0.05 and abs(b - 1) < 0.05, (w, b)
     again = train(_LineRecipe(), None, TrainConfig(steps=300, batch_size=16, lr=0.05, device="cpu"), progress=False)
     assert torch.equal(again.model.weight, result.model.weight)  # same seed, same fit
+
+
+def test_train_init_starts_from_a_finished_checkpoints_weights(push_data, tmp_path):
+    train_gt3d(push_data, tmp_path / "a", 100)
+    start = tmp_path / "a" / "dynamics"
+    train_gt3d(push_data, tmp_path / "b", 1, extra=["--set", f"train.init={start}", "--set", "train.lr=1e-12"])
+    b, a = weights(tmp_path / "b" / "dynamics"), weights(start)
+    assert all(torch.allclose(b[k], a[k], atol=1e-6) for k in a)  # one step at lr 1e-12: the init's weights
+    train_gt3d(push_data, tmp_path / "c", 1, extra=["--set", "train.lr=1e-12"])
+    c = weights(tmp_path / "c" / "dynamics")
+    assert not all(torch.allclose(c[k], a[k], atol=1e-3) for k in a)  # without it: the recipe's own init
+    bad = train_gt3d(push_data, tmp_path / "d", 1, check=False,
+                     extra=["--set", f"train.init={start}", "--set", "model.hidden=[16,16]"])
+    assert bad.returncode != 0 and "do not fit this model" in bad.stderr and "Traceback" not in bad.stderr
+    missing = train_gt3d(push_data, tmp_path / "e", 1, check=False, extra=["--set", f"train.init={tmp_path}"])
+    assert missing.returncode != 0 and "not a vismpc checkpoint" in missing.stderr and "Traceback" not in missing.stderr

@@ -74,6 +74,8 @@ class TrainConfig:
     seed: int = 0
     device: str = "auto"
     threads: int = 0                   # torch intra-op threads (0: leave as is)
+    init: str = ""                     # a finished checkpoint of the same kind and shapes whose weights start
+                                       # the run (fine-tuning, e.g. on aggregated data); "": the recipe's init
 
     def __post_init__(self) -> None:
         if (self.steps > 0) == (self.epochs > 0) or self.steps < 0 or self.epochs < 0:
@@ -309,10 +311,31 @@ def autocast(precision: str, device: torch.device) -> Iterator[None]:
         yield
 
 
+def _load_init(model: torch.nn.Module, kind: str, path: Path) -> None:
+    """Loads the weights of the finished `kind` checkpoint at `path` into `model`, strictly (one
+    line naming the first tensor that does not fit)."""
+    from vismpc.checkpoint import load_checkpoint
+
+    if finished_meta(path) is None:
+        raise ConfigError(f"train.init {path}: not a finished checkpoint folder")
+    tensors, _, _ = load_checkpoint(path, kind)
+    mine = {k: tuple(v.shape) for k, v in model.state_dict().items()}
+    theirs = {k: tuple(v.shape) for k, v in tensors.items()}
+    if mine != theirs:
+        k = (sorted(set(mine) ^ set(theirs)) or [k for k in mine if mine[k] != theirs[k]])[0]
+        raise ConfigError(f"train.init {path}: its weights do not fit this model ({k}: model {mine.get(k, 'absent')}, "
+                          f"checkpoint {theirs.get(k, 'absent')}); give the model settings it was trained with")
+    model.load_state_dict(tensors)  # copied onto the model's device
+
+
 def run_key(recipe: Recipe, config: TrainConfig) -> str:
     """What makes two runs the same run: model config, training config (less device, threads and
     the time cap) and the data."""
-    train = {k: v for k, v in to_dict(config).items() if k not in ("device", "threads", "max_time_s")}
+    train = {k: v for k, v in to_dict(config).items() if k not in ("device", "threads", "max_time_s", "init")}
+    if config.init:  # the starting weights, by digest (not path), are part of the run; absent keeps old keys
+        from vismpc.checkpoint import weights_digest
+
+        train["init"] = weights_digest(config.init)
     return json.dumps({"kind": recipe.kind, "config": recipe.checkpoint_config(), "train": train,
                        "data": recipe.fingerprint}, sort_keys=True)
 
@@ -380,6 +403,8 @@ def _train(recipe: Recipe, out: Path | None, config: TrainConfig, progress: bool
         best_tensors = {k[5:]: v for k, v in tensors.items() if k.startswith("best.")} or None
         torch.set_rng_state(tensors["rng.torch"])
         step, best, history, elapsed = info["step"], info["best"], info["history"], info["elapsed_s"]
+    elif config.init:
+        _load_init(model, recipe.kind, Path(config.init))
     if step == 0:  # a fresh run: torch's global RNG (if a recipe uses it) starts from the seed
         torch.manual_seed(config.seed + 7919 * procs.rank)
 
