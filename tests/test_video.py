@@ -1,6 +1,7 @@
 """DNA/SNA video predictors: shapes, eq. 4 wiring, overfitting a few sequences, train/load round trip."""
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -140,3 +141,22 @@ def test_train_video_writes_loadable_checkpoint_with_per_step_metrics(tmp_path):
     metrics = model.meta["metrics"]
     assert len(metrics["psnr_per_step"]) == 3 and len(metrics["ssim_per_step"]) == 3
     assert (out / "samples" / "step000006.gif").is_file() and any((out / "tensorboard").iterdir())
+
+
+def test_fine_tuning_on_other_data_keeps_the_inits_normalisation(tmp_path):
+    from vismpc.data.collect import collect
+
+    small = {"height": 16, "width": 16, "depth": False}
+    for name, seed in (("a", 0), ("b", 5)):
+        collect("l-shape", tmp_path / f"{name}.zarr", episodes=3, length=8, seed=seed, progress=False,
+                env_overrides=small)
+    cfg = VideoConfig(model="sna", camera="top", height=16, width=16, channels=(4, 8), horizon=3, eval_windows=4,
+                      val_fraction=0.34, normalise="data")
+    run = TrainConfig(steps=2, batch_size=2, eval_every=2, device="cpu")
+    first = train_video(tmp_path / "a.zarr", tmp_path / "a", VideoTraining(cfg, run), progress=False).path
+    other = train_video(tmp_path / "b.zarr", tmp_path / "b", VideoTraining(cfg, run), progress=False).path
+    tuned = train_video(tmp_path / "b.zarr", tmp_path / "tuned", VideoTraining(cfg, replace(run, init=str(first))),
+                        progress=False).path
+    a, b, t = (load_video_model(p).config for p in (first, other, tuned))
+    assert a.action_std != b.action_std  # other data, other statistics
+    assert (t.action_mean, t.action_std, t.robot_std) == (a.action_mean, a.action_std, a.robot_std)

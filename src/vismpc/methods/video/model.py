@@ -562,7 +562,15 @@ def train_video(dataset_path: str | Path, out_dir: str | Path, training: VideoTr
     """Trains a DNA/SNA model through the shared trainer into the checkpoint folder `out_dir`
     (TensorBoard under `out_dir/tensorboard`, predicted-vs-true GIF strips under `out_dir/samples`)."""
     training = training or VideoTraining()
-    recipe = VideoRecipe(dataset_path, training.model, training.train.seed)
+    model = training.model
+    if training.train.init and model.normalise == "data" and not model.action_std:
+        import json  # fine-tuning keeps the normalisation statistics the init's weights were trained with
+        from dataclasses import replace
+
+        init = json.loads((Path(training.train.init) / "config.json").read_text()).get("model", {})
+        stats = ("action_mean", "action_std", "robot_mean", "robot_std")
+        model = replace(model, **{k: tuple(init[k]) for k in stats if init.get(k)})
+    recipe = VideoRecipe(dataset_path, model, training.train.seed)
     return train(recipe, out_dir, training.train, progress=progress, overwrite=overwrite)
 
 
