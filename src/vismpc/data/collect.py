@@ -65,31 +65,34 @@ def collect_episode(env, seed: int, length: int, policy: PolicyConfig | PolicyFa
     obs, info = env.reset(seed=seed)
     act = make_policy(env, policy, np.random.default_rng(seed))
     frames: dict[str, list] = {}
-
-    def record(o, i, action):
-        for cam, img in o["rgb"].items():
-            frames.setdefault(f"rgb/{cam}", []).append(img)
-        for cam, img in o.get("depth", {}).items():
-            frames.setdefault(f"depth/{cam}", []).append(img.astype(np.float16))
-        frames.setdefault("robot", []).append(o["robot"])
-        for key in GROUND_TRUTH_KEYS:
-            if key in i:
-                frames.setdefault(key, []).append(np.asarray(i[key]).astype(np.uint8 if key in (
-                    "object_lifted", "object_contacts") else np.float32))
-        frames.setdefault("action", []).append(action)
-
     for _ in range(length - 1):
         action = np.asarray(act(obs, info), np.float32)
         if not np.isfinite(action).all():
             raise ConfigError(f"the collection policy returned a non-finite action {action.tolist()}")
-        record(obs, info, action)
+        append_frame(frames, obs, info, action)
         obs, _, terminated, truncated, info = env.step(action)
         if terminated or truncated:  # an episode of the store has a fixed length: the env ended it early
             raise DatasetError(f"the env {'terminated' if terminated else 'truncated'} the episode after "
                                f"{len(frames['action'])} steps, before its {length} frames; collect shorter "
                                f"episodes (--length)")
-    record(obs, info, np.zeros_like(action))
+    append_frame(frames, obs, info, np.zeros_like(action))
     return {k: np.stack(v) for k, v in frames.items()}
+
+
+def append_frame(frames: dict[str, list], obs: dict, info: dict, action: np.ndarray) -> None:
+    """Adds one frame to `frames` (store array name -> list), as the episode store keeps it: each
+    camera's RGB (and depth, float16), the robot state, the simulator ground truth the info has
+    (`GROUND_TRUTH_KEYS`) and the action taken from it `[A]` (zeros after the last step)."""
+    for cam, img in obs["rgb"].items():
+        frames.setdefault(f"rgb/{cam}", []).append(img)
+    for cam, img in obs.get("depth", {}).items():
+        frames.setdefault(f"depth/{cam}", []).append(img.astype(np.float16))
+    frames.setdefault("robot", []).append(obs["robot"])
+    for key in GROUND_TRUTH_KEYS:
+        if key in info:
+            frames.setdefault(key, []).append(np.asarray(info[key]).astype(np.uint8 if key in (
+                "object_lifted", "object_contacts") else np.float32))
+    frames.setdefault("action", []).append(np.asarray(action, np.float32))
 
 
 @dataclass(frozen=True)
