@@ -407,7 +407,8 @@ class SuiteRunner:
     def __init__(self, device: str = "cpu") -> None:
         self.device, self.worlds, self.registrations, self.envs = device, {}, {}, {}
 
-    def __call__(self, job: tuple[str, str, PlanSettings, int, int, bool]) -> TaskResult:
+    def __call__(self, job: tuple[str, str, PlanSettings, int, int, bool], hooks: Sequence[Hook] = ()) -> TaskResult:
+        """Runs the job's episode (`hooks`: more `run_episode` hooks, e.g. a `StoreRecorder`)."""
         kind, checkpoint, settings, seed, index, record = job
         key = (str(checkpoint), settings.repeat, settings.precision, settings.compile)
         if key not in self.worlds:
@@ -420,7 +421,7 @@ class SuiteRunner:
         task = sampler(kind)(env, suite_seed(seed, index))
         world = self.worlds[key]
         tracker = make_tracker(settings, task, env, world.config.camera, self.device, self.registrations)
-        return run_task(env, task, world, settings, record=record, tracker=tracker)
+        return run_task(env, task, world, settings, record=record, hooks=hooks, tracker=tracker)
 
 
 def make_tracker(settings: PlanSettings, task: Task, env: TabletopPushEnv, camera: str, device="cpu",
