@@ -13,9 +13,10 @@ task: trained on mug models 0-6, evaluated on the held-out 7-9 with goals at lea
 the paper's larger rotations). Methods: GT-3D,
 DS, SDS, WDS, WSDS by default; the Table 2 baselines on request (--methods ...,"Transporter 2D",
 "Transporter 3D",Autoencoder). --merge adds or replaces tasks in an existing report, so tasks
-can be run one at a time. --workers N (default 2) collects and runs the closed-loop episodes on N
-Ray actors (--ray-address: a cluster); the figures do not depend on N (pair i's planner is
-seeded from (seed, i)), only the planning times do.
+can be run one at a time. --workers N (default 2) collects, trains the models (on a CPU; in three
+phases of independent trainings: `keypoints_suite.training_phases`) and runs the closed-loop
+episodes on N Ray actors (--ray-address: a cluster); the figures do not depend on N (each training
+is seeded alone, pair i's planner from (seed, i)), only the times do.
 Models, and each method's closed-loop results once it finishes, are cached under runs/models/<task>/
 (delete it to retrain; a stopped run resumes at the method it was on). JSON shape:
 {"tasks": {"<task>": {"mode", "task", "n_pairs", "seed", "wall_s", "avg_trajectory": {"pos_cm", "angle_deg"},
@@ -45,7 +46,8 @@ def main() -> None:
     p.add_argument("--device", default="auto")
     p.add_argument("--out", type=Path, default=Path("results/keypoints_push"))
     p.add_argument("--merge", action="store_true", help="keep the other tasks already in <out>.json")
-    p.add_argument("--workers", type=int, default=2, help="Ray workers for collection and episodes (1: in process)")
+    p.add_argument("--workers", type=int, default=2,
+                   help="Ray workers for collection, training and episodes (1: in process)")
     p.add_argument("--ray-address", default=None, help="run the workers on this Ray cluster")
     p.add_argument("--dynamics-epochs", type=int, default=KeypointsPushSuite.dynamics_epochs,
                    help="epochs of each method's dynamics (cosine decay from 1e-3; paper: 1000 at 1e-4); "

@@ -276,3 +276,46 @@ def test_the_papers_claims_are_checked_on_each_tasks_means(tmp_path):
     assert result["tasks"]["mugs"]["claims"] == claims
     md = (tmp_path / "r.md").read_text()
     assert "**fails** (WSDS vs Transporter 2D (angle))" in md and "K = 50" in md
+
+
+def test_training_in_parallel_gives_the_models_of_training_in_process(tmp_path):
+    """The suite's models trained phase by phase on 2 Ray workers equal those trained one after the
+    other in this process (one thread each), and run_suite then finds them finished."""
+    from dataclasses import replace
+    from pathlib import Path
+
+    import torch
+
+    from vismpc.checkpoint import load_checkpoint_meta
+    from vismpc.evaluate.keypoints_suite import (
+        SUITE_METHODS,
+        ensure_dataset,
+        ensure_descriptors,
+        ensure_method,
+        train_in_parallel,
+        training_phases,
+    )
+
+    assert training_phases(SUITE_METHODS) == [
+        ["descriptors", "transporter", "GT-3D", "Autoencoder"],
+        ["DS", "SDS", "SDS-2D", "Transporter 2D", "Transporter 3D"], ["WDS", "WSDS"]]
+    assert training_phases(("GT-3D", "WSDS")) == [["descriptors", "GT-3D"], ["WSDS"]]
+    methods = ("GT-3D", "DS", "WDS")
+    serial = KeypointsPushSuite(data=str(tmp_path / "d.zarr"), models_dir=str(tmp_path / "serial"), episodes=3,
+                                length=13, workers=1, methods=methods, precision="fp32", dynamics_epochs=1,
+                                descriptor_steps=2, device="cpu", task_start="reset")
+    parallel = replace(serial, models_dir=str(tmp_path / "parallel"), workers=2)
+    store = ensure_dataset(serial, progress=False)
+    train_in_parallel(parallel, progress=False)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        net, cfg = ensure_descriptors(serial, progress=False)
+        for m in methods:
+            ensure_method(serial, m, store, net, float(cfg["loss"]["eta"]), progress=False)
+    finally:
+        torch.set_num_threads(threads)
+    for m in methods:
+        metas = [load_checkpoint_meta(Path(s.models_path) / m / "dynamics") for s in (serial, parallel)]
+        assert all(meta["training"]["finished"] for meta in metas)
+        assert metas[0]["files_sha256"] == metas[1]["files_sha256"], m

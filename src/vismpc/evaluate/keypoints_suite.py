@@ -57,7 +57,7 @@ class KeypointsPushSuite:
     models_dir: str | None = None      # default runs/models/<task>
     episodes: int = 500
     length: int = 40
-    workers: int = 2                   # Ray workers for collection and for the closed-loop episodes
+    workers: int = 2                   # Ray workers for collection, training (CPU) and the closed-loop episodes
     ray_address: str | None = None     # run them on this Ray cluster
     n_pairs: int = 200
     mpc_steps: int = 30
@@ -185,6 +185,61 @@ def ensure_method(suite: KeypointsPushSuite, method: str, store: EpisodeStore, n
         return ensure_autoencoder(suite, store, progress)
     return train_keypoint_method(store, method, suite.models_path / method, dynamics_training(suite, method), net, eta,
                                  suite.keypoints, progress=progress, transporter=transporter)
+
+
+def training_phases(methods: tuple[str, ...]) -> list[list[str]]:
+    """The suite's training jobs in phases whose jobs are independent (`train_in_parallel`): first
+    what needs nothing trained (the descriptor network, the Transporter, GT-3D, the Autoencoder),
+    then one method per keypoint selection (each localises its own), then the methods sharing a
+    selection localised in the phase before (DS/WDS share one, SDS/WSDS another)."""
+    from vismpc.methods.keypoints.keypoint_sets import METHODS
+
+    first = [*(["descriptors"] if any(map(needs_descriptors, methods)) else []),
+             *(["transporter"] if any(m in TRANSPORTER_METHODS for m in methods) else []),
+             *(m for m in methods if not needs_descriptors(m) and m not in TRANSPORTER_METHODS)]
+    seen, second, third = set(), [], []
+    for m in (m for m in methods if needs_descriptors(m) or m in TRANSPORTER_METHODS):
+        selection = (m if m in TRANSPORTER_METHODS else METHODS[m][0], keypoint_dims(m))
+        (third if selection in seen else second).append(m)
+        seen.add(selection)
+    return [phase for phase in (first, second, third) if phase]
+
+
+class SuiteTrainer:
+    """One worker's share of a suite's training: `trainer(job)` trains `job` (a `training_phases`
+    name) unless finished, as `run_suite` would in process."""
+
+    def __init__(self, suite: KeypointsPushSuite) -> None:
+        self.suite = suite
+
+    def __call__(self, job: str) -> str:
+        suite = self.suite
+        if job == "descriptors":
+            ensure_descriptors(suite, progress=False)
+            return job
+        store = EpisodeStore.open(suite.data_path)
+        if job == "transporter":
+            ensure_transporter(suite, store, progress=False)
+            return job
+        net, cfg = ensure_descriptors(suite, progress=False) if needs_descriptors(job) else (None, {})
+        transporter = suite.models_path / "transporter" if job in TRANSPORTER_METHODS else None
+        ensure_method(suite, job, store, net, float(cfg.get("loss", {}).get("eta", 1.0)), False, transporter)
+        return job
+
+
+def train_in_parallel(suite: KeypointsPushSuite, progress: bool = True) -> None:
+    """Trains the suite's models on `suite.workers` Ray workers (one core and thread each), phase by
+    phase (`training_phases`), into the same folders as the in-process path, which then finds them
+    finished. The models do not depend on the worker count (each training is seeded alone)."""
+    from functools import partial
+
+    from vismpc.parallel import parallel_imap
+
+    for k, phase in enumerate(training_phases(suite.methods)):
+        for _ in parallel_imap(partial(SuiteTrainer, suite), phase, suite.workers, suite.ray_address,
+                               progress=f"training, phase {k + 1}: {', '.join(phase)}" if progress else None,
+                               unit="model"):
+            pass
 
 
 def world_model_factory(suite: KeypointsPushSuite, method: str, paths: dict, descriptors: str | Path | None = None):
@@ -331,6 +386,8 @@ def run_suite(suite: KeypointsPushSuite, out_dir: str | Path, progress: bool = T
     start = time.perf_counter()
     out_dir = Path(out_dir)
     store = ensure_dataset(suite, progress)
+    if suite.workers > 1 and suite.torch_device == "cpu":  # then the in-process path below only loads them
+        train_in_parallel(suite, progress)
     net, net_cfg = (ensure_descriptors(suite, progress) if any(map(needs_descriptors, suite.methods)) else (None, {}))
     eta = float(net_cfg.get("loss", {}).get("eta", 1.0))
     transporter = (ensure_transporter(suite, store, progress) if any(m in TRANSPORTER_METHODS for m in suite.methods)
