@@ -1,0 +1,74 @@
+"""Data aggregation: the controller's own closed-loop episodes added to a copy of a dataset.
+
+A video model trained on random-policy data is judged by the planner on the action sequences the
+planner picks, and those are where it is wrong most (in the gripper scene CEM's plans are
+mispredicted by ~7 px, `benchmarks/grasp_diagnosis.py`). Recording the planner's episodes as
+dataset episodes and fine-tuning on the mix (DAgger, Ross et al. 2011; not in the Visual Foresight
+paper, which collects more random data instead) trains the model where the planner goes.
+
+`StoreRecorder` is a `run_episode` hook keeping an episode as the store keeps it (`append_frame`);
+`aggregate` copies a store once and appends such episodes to the copy, resumably.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+from collections.abc import Iterable
+from pathlib import Path
+
+import numpy as np
+
+from vismpc.control import EpisodeRecord, Hook, StepEvent
+from vismpc.data.collect import append_frame
+from vismpc.data.store import EpisodeStore
+from vismpc.errors import DatasetError
+
+
+class StoreRecorder(Hook):
+    """Keeps a closed-loop episode as dataset arrays: each observation with the action taken from
+    it, the last with zeros, cut to the store's `length` frames (`episode`: name -> [length, ...];
+    None when the episode ended before `length` frames)."""
+
+    def __init__(self, length: int) -> None:
+        if length < 2:
+            raise ValueError(f"an episode needs at least 2 frames, got length {length}")
+        self.length, self.frames, self.episode, self._last = length, {}, None, None
+
+    def on_reset(self, obs, info, goal) -> None:
+        self.frames, self.episode, self._last = {}, None, (obs, dict(info))
+
+    def on_step(self, event: StepEvent) -> None:
+        append_frame(self.frames, *self._last, event.record.action)
+        self._last = (event.obs, dict(event.record.info))
+
+    def on_end(self, record: EpisodeRecord) -> None:
+        if not self.frames:
+            return  # no step was taken
+        append_frame(self.frames, *self._last, np.zeros_like(self.frames["action"][-1]))
+        if len(self.frames["action"]) < self.length:
+            return  # ended early: a store episode has a fixed length
+        self.episode = {k: np.stack(v[:self.length]) for k, v in self.frames.items()}
+        self.episode["action"][-1] = 0.0  # no action is taken from a store episode's last frame
+
+
+def aggregate(base: str | Path, out: str | Path, episodes: Iterable[tuple[int, dict]]) -> EpisodeStore:
+    """Appends `episodes` ((seed, arrays) each, e.g. `StoreRecorder.episode`s) to `out`, first made
+    as a copy of the store `base` (copied into a hidden sibling and renamed, so `out` is never half a
+    copy). Each append is durable when it returns; returns `out` opened for appending. Callers resume
+    by skipping the `n_episodes - base's` episodes `out` already holds."""
+    base, out = Path(base), Path(out)
+    source = EpisodeStore.open(base)
+    if not out.exists():
+        building = out.with_name(f".{out.name}.copying-{os.getpid()}")
+        shutil.rmtree(building, ignore_errors=True)
+        shutil.copytree(base, building)
+        os.rename(building, out)
+    store = EpisodeStore.open(out, mode="a")
+    length, base_length = store.attrs["episode_length"], source.attrs["episode_length"]
+    if store.n_episodes < source.n_episodes or length != base_length:
+        raise DatasetError(f"{out}: not an aggregate of {base} ({store.n_episodes} episodes of {length} frames; "
+                           f"the base: {source.n_episodes} of {base_length})")
+    for seed, arrays in episodes:
+        store.append(arrays, seed=seed)
+    return store

@@ -1,0 +1,88 @@
+"""Data aggregation: closed-loop episodes recorded as dataset episodes and added to a copy of a store."""
+
+import numpy as np
+import pytest
+import torch
+
+from vismpc.control import PlanRecord, run_episode
+from vismpc.data.aggregate import StoreRecorder, aggregate
+from vismpc.data.collect import collect
+from vismpc.data.store import EpisodeStore
+from vismpc.errors import DatasetError
+
+SMALL = {"height": 32, "width": 32}
+
+
+class ReplayController:
+    """A stand-in for MPCController that plans the given actions `[T,A]` in turn."""
+
+    def __init__(self, actions: np.ndarray) -> None:
+        self.actions = actions
+
+    def reset(self) -> None:
+        pass
+
+    def observe(self, obs) -> None:
+        pass
+
+    def plan(self, goal, step: int = 0):
+        return PlanRecord(step, torch.as_tensor(self.actions[step:step + 1]), 0.0, 0.0, np.zeros((0, 4))), None
+
+
+@pytest.fixture(scope="module")
+def base(tmp_path_factory):
+    path = tmp_path_factory.mktemp("agg") / "base.zarr"
+    collect("grasp", path, episodes=2, length=6, env_overrides=SMALL, progress=False)
+    return path
+
+
+def planned_episode(length: int, steps: int, seed: int = 5):
+    from vismpc.envs import make_env
+
+    env = make_env("grasp", **SMALL)
+    rng = np.random.default_rng(seed)
+    actions = np.c_[rng.uniform(-0.2, 0.2, (steps, 3)), rng.integers(0, 2, steps)].astype(np.float32)
+    recorder, frames = StoreRecorder(length), []
+
+    class Frames(StoreRecorder):  # the observations the episode saw, to compare with
+        def on_reset(self, obs, info, goal):
+            frames.append(obs["rgb"]["front"])
+
+        def on_step(self, event):
+            frames.append(event.obs["rgb"]["front"])
+
+        def on_end(self, record):
+            pass
+
+    run_episode(env, ReplayController(actions), None, steps, hooks=[recorder, Frames(2)], seed=seed)
+    env.close()
+    return recorder.episode, actions, np.stack(frames)
+
+
+def test_a_recorded_closed_loop_episode_is_a_store_episode_with_the_actions_it_took(base, tmp_path):
+    episode, actions, frames = planned_episode(length=6, steps=7)  # 8 observations, cut to the store's 6 frames
+    assert episode["action"].shape == (6, 4) and episode["rgb/front"].shape == (6, 32, 32, 3)
+    np.testing.assert_array_equal(episode["action"][:5], actions[:5])
+    assert not episode["action"][5].any()  # nothing is done from an episode's last frame
+    np.testing.assert_array_equal(episode["rgb/front"], frames[:6])
+    assert planned_episode(length=6, steps=3)[0] is None  # ended before the store's length
+
+    out = tmp_path / "agg.zarr"
+    store = aggregate(base, out, [(123, episode)])
+    assert store.n_episodes == 3 and EpisodeStore.open(base).n_episodes == 2  # the base is untouched
+    again = EpisodeStore.open(out)
+    got = again.episode(2, ["action", "rgb/front"])
+    np.testing.assert_array_equal(got["action"], episode["action"])
+    np.testing.assert_array_equal(got["rgb/front"], episode["rgb/front"])
+    assert int(again.episode_seeds[2]) == 123
+    np.testing.assert_array_equal(again.episode(0, ["action"])["action"],
+                                  EpisodeStore.open(base).episode(0, ["action"])["action"])
+    assert aggregate(base, out, []).n_episodes == 3  # resuming copies nothing again
+
+    other = tmp_path / "short.zarr"
+    collect("grasp", other, episodes=1, length=4, env_overrides=SMALL, progress=False)
+    with pytest.raises(DatasetError, match="not an aggregate"):
+        aggregate(base, other, [])
+    with pytest.raises(DatasetError, match="expected"):
+        aggregate(base, out, [(1, {**episode, "action": episode["action"][:, :3]})])
+    assert EpisodeStore.open(out).n_episodes == 3  # a bad episode adds nothing
