@@ -85,4 +85,6 @@ def test_a_recorded_closed_loop_episode_is_a_store_episode_with_the_actions_it_t
         aggregate(base, other, [])
     with pytest.raises(DatasetError, match="expected"):
         aggregate(base, out, [(1, {**episode, "action": episode["action"][:, :3]})])
+    with pytest.raises(DatasetError, match="action hold NaN"):
+        aggregate(base, out, [(1, {**episode, "action": np.full_like(episode["action"], np.nan)})])
     assert EpisodeStore.open(out).n_episodes == 3  # a bad episode adds nothing

@@ -22,7 +22,7 @@ import numpy as np
 from vismpc.control import EpisodeRecord, Hook, StepEvent
 from vismpc.data.collect import append_frame
 from vismpc.data.store import EpisodeStore
-from vismpc.errors import DatasetError
+from vismpc.errors import ConfigError, DatasetError
 
 
 class StoreRecorder(Hook):
@@ -32,7 +32,7 @@ class StoreRecorder(Hook):
 
     def __init__(self, length: int) -> None:
         if length < 2:
-            raise ValueError(f"an episode needs at least 2 frames, got length {length}")
+            raise ConfigError(f"an episode needs at least 2 frames, got length {length}")
         self.length, self.frames, self.episode, self._last = length, {}, None, None
 
     def on_reset(self, obs, info, goal) -> None:
@@ -55,8 +55,9 @@ class StoreRecorder(Hook):
 def aggregate(base: str | Path, out: str | Path, episodes: Iterable[tuple[int, dict]]) -> EpisodeStore:
     """Appends `episodes` ((seed, arrays) each, e.g. `StoreRecorder.episode`s) to `out`, first made
     as a copy of the store `base` (copied into a hidden sibling and renamed, so `out` is never half a
-    copy). Each append is durable when it returns; returns `out` opened for appending. Callers resume
-    by skipping the `n_episodes - base's` episodes `out` already holds."""
+    copy). An episode with a non-finite number is refused (DatasetError) before anything of it is
+    written; each append is durable when it returns. Returns `out` opened for appending; resuming is
+    the caller's (skip the episodes `out` already holds)."""
     base, out = Path(base), Path(out)
     source = EpisodeStore.open(base)
     if not out.exists():
@@ -70,5 +71,9 @@ def aggregate(base: str | Path, out: str | Path, episodes: Iterable[tuple[int, d
         raise DatasetError(f"{out}: not an aggregate of {base} ({store.n_episodes} episodes of {length} frames; "
                            f"the base: {source.n_episodes} of {base_length})")
     for seed, arrays in episodes:
+        bad = [k for k, v in arrays.items() if np.issubdtype(np.asarray(v).dtype, np.floating)
+               and not np.isfinite(v).all()]
+        if bad:
+            raise DatasetError(f"episode of seed {seed}: {', '.join(bad)} hold NaN or inf; not added to {out}")
         store.append(arrays, seed=seed)
     return store
