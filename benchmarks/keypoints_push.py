@@ -30,6 +30,7 @@ from pathlib import Path
 
 from vismpc.envs.tasks import TASK_STARTS
 from vismpc.evaluate.keypoints_suite import ALL_METHODS, KeypointsPushSuite, run_suite, write_reports
+from vismpc.methods.keypoints.keypoint_sets import KeypointSetConfig
 
 
 def main() -> None:
@@ -55,18 +56,25 @@ def main() -> None:
     p.add_argument("--autoencoder-steps", type=int, default=KeypointsPushSuite.autoencoder_steps,
                    help="joint steps of the Autoencoder baseline (batch 8; ~0.9 epochs at the default); another "
                    "budget needs its own --models-dir")
+    p.add_argument("--selection", default="confidence", choices=["confidence", "spread"],
+                   help="how SDS / WSDS choose their keypoints among the candidates: the paper's (most confident, "
+                   "min separation apart) or ours (farthest point among the more confident half); spread needs "
+                   "its own --models-dir")
     p.add_argument("--models-dir", default=None, help="where models and finished results are cached "
                    "(default runs/models/<task>; one task only); the dataset stays runs/data/<task>.zarr")
     a = p.parse_args()
     if a.models_dir and len(a.task or ["top-down"]) > 1:
         p.error("--models-dir holds one task's models: give one --task")
+    if a.selection != "confidence" and not a.models_dir:
+        p.error("--selection spread trains other SDS / WSDS models: give them their own --models-dir")
     reports = []
     for task in a.task or ["top-down"]:
         suite = KeypointsPushSuite(task=task, n_pairs=50 if a.quick else a.pairs, mpc_steps=a.steps,
                                    task_start=a.task_start, methods=tuple(a.methods.split(",")), seed=a.seed,
                                    precision=a.precision, device=a.device, workers=a.workers,
                                    ray_address=a.ray_address, dynamics_epochs=a.dynamics_epochs,
-                                   autoencoder_steps=a.autoencoder_steps, models_dir=a.models_dir)
+                                   autoencoder_steps=a.autoencoder_steps, models_dir=a.models_dir,
+                                   keypoints=KeypointSetConfig(selection=a.selection))
         reports.append(run_suite(suite, Path("runs/keypoints_push") / task))
     write_reports(reports, a.out, merge=a.merge)
     print(a.out.with_suffix(".md").read_text())

@@ -16,6 +16,7 @@ from vismpc.methods.keypoints.keypoint_sets import (
     reference_frame,
     rigidity,
     select_spatial,
+    select_spread,
 )
 
 
@@ -47,6 +48,21 @@ def test_select_spatial_greedy_with_separation():
     assert select_spatial(pixels, conf, 5, 100.0).tolist() == [1]
 
 
+def test_the_spread_selection_spans_the_confident_candidates_farthest_apart():
+    # a confident cluster in the middle, confident corners, and unconfident far points
+    pixels = np.array([[5, 5], [5, 6], [6, 5], [0, 0], [0, 10], [10, 0], [10, 10], [30, 30], [-20, -20]], float)
+    conf = np.array([0.99, 0.98, 0.97, 0.8, 0.8, 0.8, 0.8, 0.1, 0.1])
+    chosen = select_spread(pixels, conf, 3)
+    assert chosen[0] == 0 and len(set(chosen.tolist())) == 3
+    assert set(chosen.tolist()) <= {0, 1, 2, 3, 4, 5, 6}  # only the more confident half competes
+    greedy = select_spatial(pixels, conf, 3, 1.0)
+    span = [np.linalg.norm(pixels[c][:, None] - pixels[c][None], axis=-1).max() for c in (chosen, greedy)]
+    assert span[0] > 2 * span[1]
+    assert len(select_spread(pixels[:2], conf[:2], 5)) == 2  # fewer candidates than keypoints
+    with pytest.raises(ConfigError, match="unknown keypoint selection"):
+        KeypointSetConfig(selection="random")
+
+
 def test_rigidity_flags_a_keypoint_that_jumps_between_object_points():
     rng = np.random.default_rng(0)
     body = rng.normal(size=(5, 3)) * 0.05  # 5 points of one rigid object, metres
@@ -72,6 +88,10 @@ def test_ds_and_sds_keypoints_lie_on_the_object(store):
     assert len(sds.descriptors) <= 4 and sds.confidence is not None
     d = torch.cdist(sds.pixels, sds.pixels) + 1e3 * torch.eye(len(sds.pixels))
     assert d.min() >= 3.0
+    spread = build_reference_descriptors(net, store, "top", "SDS", eta=0.3,
+                                         config=KeypointSetConfig(**{**cfg.__dict__, "selection": "spread"}))
+    assert len(spread.descriptors) == 4 and all(mask[int(r), int(c)] for r, c in spread.pixels.numpy())
+    assert torch.pdist(spread.pixels).max() >= torch.pdist(sds.pixels).max()  # spans the object at least as far
 
     world, conf = dataset_keypoints(net, store, ds, progress=False)
     assert world.shape == (store.n_steps, 50, 3) and conf.shape == (store.n_steps, 50)

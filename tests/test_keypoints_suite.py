@@ -95,6 +95,8 @@ def test_markdown_table_layout():
     assert "| avg. trajectory | 11.00 | 30.00 |" in md and "| SDS | 1.00 | 2.00 | 50% |" in md
     assert "Paper (top-down): avg. trajectory 11.32 / 32.05, GT-3D 1.14 / 4.01" in md
     assert "not in the paper's Table 1" in markdown_table(fake_report("occlusions"))
+    assert "spread selection" not in md
+    assert "spread selection" in markdown_table({**fake_report(), "config": {"keypoints": {"selection": "spread"}}})
 
 
 def test_reports_merge_by_task(tmp_path):

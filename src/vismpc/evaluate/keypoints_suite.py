@@ -317,6 +317,10 @@ def markdown_table(report: dict) -> str:
              f"and results are not run again).", "",
              *([f"Evaluation protocol of this task: {_settings(report.get('eval_env'))} (held out of training); "
                 f"goals {_settings(report.get('goal_rule'))}.", ""] if report.get("eval_env") else []),
+             *(["SDS / WSDS keypoints: the spread selection (ours: farthest point among the more confident half "
+                "of the candidates), not the paper's.", ""]
+               if report.get("config", {}).get("keypoints", {}).get("selection", "confidence") != "confidence"
+               else []),
              "| method | pos, cm | angle, ° | success (<3 cm, <30°) | median pos, cm | median angle, ° | plan, ms |",
              "|---|---|---|---|---|---|---|",
              f"| avg. trajectory | {avg['pos_cm']:.2f} | {avg['angle_deg']:.2f} | | | | |"]

@@ -42,6 +42,7 @@ from vismpc.errors import ConfigError, DatasetError
 from vismpc.ops import expected_depth, localize, spatial_expectation, to_float_images, unproject_points
 
 KIND = "keypoints"
+SPATIAL_SELECTIONS = ("confidence", "spread")
 METHODS = {"DS": ("random", "identity"), "SDS": ("spatial", "identity"),
            "WDS": ("random", "weighted"), "WSDS": ("spatial", "weighted"),
            "SDS-2D": ("spatial", "identity")}  # method -> (selection, latent map)
@@ -69,6 +70,13 @@ class KeypointSetConfig:
     confidence_images: int = 400  # training frames that score each candidate's confidence
     rigid_fraction: float = 0.5   # SDS / WSDS: the most rigid share of candidates that compete (paper: 1.0)
     seed: int = 0
+    selection: str = "confidence"  # SDS / WSDS: "confidence" (the paper's: most confident first, min_separation_px
+    #                                apart) | "spread" (ours: farthest point among the more confident half)
+
+    def __post_init__(self) -> None:
+        if self.selection not in SPATIAL_SELECTIONS:
+            raise ConfigError(f"unknown keypoint selection {self.selection!r}: choose from "
+                              f"{', '.join(SPATIAL_SELECTIONS)}")
 
 
 @dataclass
@@ -215,6 +223,18 @@ def select_spatial(pixels: np.ndarray, confidence: np.ndarray, k: int, min_separ
     return np.array(chosen)
 
 
+def select_spread(pixels: np.ndarray, confidence: np.ndarray, k: int) -> np.ndarray:
+    """Spread SDS choice (ours, not the paper's): among the more confident half of the candidates
+    (pixels [C,2], confidence [C]), the most confident, then k-1 times the one farthest from those
+    chosen (farthest-point sampling), so the keypoints span the object: a longer lever on its yaw."""
+    pool = np.argsort(-confidence, kind="stable")[:max(k, (len(confidence) + 1) // 2)]
+    chosen = [int(pool[0])]
+    while len(chosen) < min(k, len(pool)):
+        gap = np.min(np.linalg.norm(pixels[pool, None] - pixels[chosen][None], axis=-1), axis=1)
+        chosen.append(int(pool[np.argmax(gap)]))
+    return np.array(chosen)
+
+
 def build_reference_descriptors(net: nn.Module, store: EpisodeStore, camera: str, method: str, eta: float,
                                 config: KeypointSetConfig | None = None, progress: bool = False
                                 ) -> ReferenceDescriptors:
@@ -237,8 +257,9 @@ def build_reference_descriptors(net: nn.Module, store: EpisodeStore, camera: str
     mean_conf = conf.mean(axis=0)
     n_rigid = max(config.n_spatial, int(round(config.rigid_fraction * len(mean_conf))))
     rigid = np.sort(np.argsort(rigidity(world), kind="stable")[:n_rigid])
-    keep = rigid[select_spatial(cands.pixels.numpy()[rigid], mean_conf[rigid], config.n_spatial,
-                                config.min_separation_px)]
+    pixels = cands.pixels.numpy()[rigid]
+    keep = rigid[select_spatial(pixels, mean_conf[rigid], config.n_spatial, config.min_separation_px)
+                 if config.selection == "confidence" else select_spread(pixels, mean_conf[rigid], config.n_spatial)]
     return ReferenceDescriptors(cands.descriptors[keep].contiguous(), cands.pixels[keep].contiguous(), camera, eta,
                                 method, torch.from_numpy(mean_conf[keep]).float(), dims)
 

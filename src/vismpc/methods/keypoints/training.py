@@ -67,8 +67,9 @@ def selected_keypoints(store: EpisodeStore, net, method: str, eta: float, config
     folder = Path(cache_dir) / f"keypoints-{METHODS[method][0]}{'' if keypoint_dims(method) == 3 else '-2d'}"
     # everything the selection depends on: another dataset, descriptor network, eta, selection
     # config or camera is a cache miss (the cache is rebuilt), never a stale hit
+    chosen = {k: v for k, v in asdict(config).items() if not (k == "selection" and v == "confidence")}
     key = {"dataset": store.fingerprint(), "descriptors": module_digest(net), "eta": float(eta),
-           "config": json.loads(json.dumps(asdict(config))), "camera": camera}
+           "config": json.loads(json.dumps(chosen)), "camera": camera}  # (the default selection: keys as before)
     if (folder / "model.safetensors").exists() and (folder / "keypoints.npy").exists():
         meta = json.loads((folder / "meta.json").read_text())
         if meta.get("cache_key") == key:
