@@ -38,7 +38,8 @@ from pathlib import Path
 
 import numpy as np
 
-from vismpc.data.aggregate import StoreRecorder, aggregate
+from vismpc.control import StoreRecorder
+from vismpc.data.aggregate import aggregate
 from vismpc.data.store import EpisodeStore
 from vismpc.evaluate.grasp_tasks import success
 from vismpc.evaluate.report import write_report

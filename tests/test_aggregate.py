@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 import torch
 
-from vismpc.control import PlanRecord, run_episode
-from vismpc.data.aggregate import StoreRecorder, aggregate
+from vismpc.control import PlanRecord, StoreRecorder, run_episode
+from vismpc.data.aggregate import aggregate
 from vismpc.data.collect import collect
 from vismpc.data.store import EpisodeStore
 from vismpc.errors import DatasetError

@@ -310,3 +310,34 @@ class FrameRecorder(Hook):
 
     def on_step(self, event: StepEvent) -> None:
         self.frames.append(self.frame(event.obs))
+
+
+class StoreRecorder(Hook):
+    """Keeps a closed-loop episode as dataset arrays: each observation with the action taken from
+    it, the last with zeros, cut to the store's `length` frames (`episode`: name -> [length, ...];
+    None when the episode ended before `length` frames)."""
+
+    def __init__(self, length: int) -> None:
+        if length < 2:
+            raise ConfigError(f"an episode needs at least 2 frames, got length {length}")
+        self.length, self.frames, self.episode, self._last = length, {}, None, None
+
+    def on_reset(self, obs, info, goal) -> None:
+        self.frames, self.episode, self._last = {}, None, (obs, dict(info))
+
+    def on_step(self, event: StepEvent) -> None:
+        from vismpc.data.store import append_frame  # (control stays free of the store's imports)
+
+        append_frame(self.frames, *self._last, event.record.action)
+        self._last = (event.obs, dict(event.record.info))
+
+    def on_end(self, record: EpisodeRecord) -> None:
+        if not self.frames:
+            return  # no step was taken
+        from vismpc.data.store import append_frame
+
+        append_frame(self.frames, *self._last, np.zeros_like(self.frames["action"][-1]))
+        if len(self.frames["action"]) < self.length:
+            return  # ended early: a store episode has a fixed length
+        self.episode = {k: np.stack(v[:self.length]) for k, v in self.frames.items()}
+        self.episode["action"][-1] = 0.0  # no action is taken from a store episode's last frame

@@ -6,8 +6,8 @@ mispredicted by ~7 px, `benchmarks/grasp_diagnosis.py`). Recording the planner's
 dataset episodes and fine-tuning on the mix (DAgger, Ross et al. 2011; not in the Visual Foresight
 paper, which collects more random data instead) trains the model where the planner goes.
 
-`StoreRecorder` is a `run_episode` hook keeping an episode as the store keeps it (`append_frame`);
-`aggregate` copies a store once and appends such episodes to the copy, resumably.
+`vismpc.control.StoreRecorder` keeps a closed-loop episode as the store keeps it; `aggregate` copies
+a store once and appends such episodes to the copy, resumably.
 """
 
 from __future__ import annotations
@@ -19,43 +19,14 @@ from pathlib import Path
 
 import numpy as np
 
-from vismpc.control import EpisodeRecord, Hook, StepEvent
-from vismpc.data.collect import append_frame
 from vismpc.data.store import EpisodeStore
-from vismpc.errors import ConfigError, DatasetError
-
-
-class StoreRecorder(Hook):
-    """Keeps a closed-loop episode as dataset arrays: each observation with the action taken from
-    it, the last with zeros, cut to the store's `length` frames (`episode`: name -> [length, ...];
-    None when the episode ended before `length` frames)."""
-
-    def __init__(self, length: int) -> None:
-        if length < 2:
-            raise ConfigError(f"an episode needs at least 2 frames, got length {length}")
-        self.length, self.frames, self.episode, self._last = length, {}, None, None
-
-    def on_reset(self, obs, info, goal) -> None:
-        self.frames, self.episode, self._last = {}, None, (obs, dict(info))
-
-    def on_step(self, event: StepEvent) -> None:
-        append_frame(self.frames, *self._last, event.record.action)
-        self._last = (event.obs, dict(event.record.info))
-
-    def on_end(self, record: EpisodeRecord) -> None:
-        if not self.frames:
-            return  # no step was taken
-        append_frame(self.frames, *self._last, np.zeros_like(self.frames["action"][-1]))
-        if len(self.frames["action"]) < self.length:
-            return  # ended early: a store episode has a fixed length
-        self.episode = {k: np.stack(v[:self.length]) for k, v in self.frames.items()}
-        self.episode["action"][-1] = 0.0  # no action is taken from a store episode's last frame
+from vismpc.errors import DatasetError
 
 
 def aggregate(base: str | Path, out: str | Path, episodes: Iterable[tuple[int, dict]]) -> EpisodeStore:
-    """Appends `episodes` ((seed, arrays) each, e.g. `StoreRecorder.episode`s) to `out`, first made
-    as a copy of the store `base` (copied into a hidden sibling and renamed, so `out` is never half a
-    copy). An episode with a non-finite number is refused (DatasetError) before anything of it is
+    """Appends `episodes` ((seed, arrays) each, e.g. `vismpc.control.StoreRecorder.episode`s) to
+    `out`, first made as a copy of the store `base` (copied into a hidden sibling and renamed, so
+    `out` is never half a copy). An episode with a non-finite number is refused (DatasetError) before anything of it is
     written; each append is durable when it returns. Returns `out` opened for appending; resuming is
     the caller's (skip the episodes `out` already holds)."""
     base, out = Path(base), Path(out)

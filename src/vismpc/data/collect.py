@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from vismpc.data.store import GROUND_TRUTH_KEYS, EpisodeStore
+from vismpc.data.store import EpisodeStore, append_frame
 from vismpc.envs import TabletopPushEnv, make_env
 from vismpc.envs.adapters import CorrelatedNoiseConfig, CorrelatedNoisePolicy, GymEnvSpec, PixelEnv, is_gym_name
 from vismpc.envs.policy import RandomGraspConfig, RandomPushConfig, RandomPushPolicy, random_policy
@@ -77,22 +77,6 @@ def collect_episode(env, seed: int, length: int, policy: PolicyConfig | PolicyFa
                                f"episodes (--length)")
     append_frame(frames, obs, info, np.zeros_like(action))
     return {k: np.stack(v) for k, v in frames.items()}
-
-
-def append_frame(frames: dict[str, list], obs: dict, info: dict, action: np.ndarray) -> None:
-    """Adds one frame to `frames` (store array name -> list), as the episode store keeps it: each
-    camera's RGB (and depth, float16), the robot state, the simulator ground truth the info has
-    (`GROUND_TRUTH_KEYS`) and the action taken from it `[A]` (zeros after the last step)."""
-    for cam, img in obs["rgb"].items():
-        frames.setdefault(f"rgb/{cam}", []).append(img)
-    for cam, img in obs.get("depth", {}).items():
-        frames.setdefault(f"depth/{cam}", []).append(img.astype(np.float16))
-    frames.setdefault("robot", []).append(obs["robot"])
-    for key in GROUND_TRUTH_KEYS:
-        if key in info:
-            frames.setdefault(key, []).append(np.asarray(info[key]).astype(np.uint8 if key in (
-                "object_lifted", "object_contacts") else np.float32))
-    frames.setdefault("action", []).append(np.asarray(action, np.float32))
 
 
 @dataclass(frozen=True)

@@ -384,3 +384,19 @@ class EpisodeStore:
                 **({"grasp_episode_fraction": round(self.grasp_episode_fraction(), 4)}
                    if "object_lifted" in self.specs else {}),
                 "disk_mb": round(size / 2**20, 2)}
+
+
+def append_frame(frames: dict[str, list], obs: dict, info: dict, action: np.ndarray) -> None:
+    """Adds one frame to `frames` (store array name -> list), as the episode store keeps it: each
+    camera's RGB (and depth, float16), the robot state, the simulator ground truth the info has
+    (`GROUND_TRUTH_KEYS`) and the action taken from it `[A]` (zeros after the last step)."""
+    for cam, img in obs["rgb"].items():
+        frames.setdefault(f"rgb/{cam}", []).append(img)
+    for cam, img in obs.get("depth", {}).items():
+        frames.setdefault(f"depth/{cam}", []).append(img.astype(np.float16))
+    frames.setdefault("robot", []).append(obs["robot"])
+    for key in GROUND_TRUTH_KEYS:
+        if key in info:
+            frames.setdefault(key, []).append(np.asarray(info[key]).astype(np.uint8 if key in (
+                "object_lifted", "object_contacts") else np.float32))
+    frames.setdefault("action", []).append(np.asarray(action, np.float32))
