@@ -30,7 +30,7 @@ from pathlib import Path
 
 from vismpc.envs.tasks import TASK_STARTS
 from vismpc.evaluate.keypoints_suite import ALL_METHODS, KeypointsPushSuite, run_suite, write_reports
-from vismpc.methods.keypoints.keypoint_sets import KeypointSetConfig
+from vismpc.methods.keypoints.keypoint_sets import SPATIAL_SELECTIONS, KeypointSetConfig
 
 
 def main() -> None:
@@ -56,7 +56,7 @@ def main() -> None:
     p.add_argument("--autoencoder-steps", type=int, default=KeypointsPushSuite.autoencoder_steps,
                    help="joint steps of the Autoencoder baseline (batch 8; ~0.9 epochs at the default); another "
                    "budget needs its own --models-dir")
-    p.add_argument("--selection", default="confidence", choices=["confidence", "spread"],
+    p.add_argument("--selection", default="confidence", choices=list(SPATIAL_SELECTIONS),
                    help="how SDS / WSDS choose their keypoints among the candidates: the paper's (most confident, "
                    "min separation apart) or ours (farthest point among the more confident half); spread needs "
                    "its own --models-dir")
