@@ -17,6 +17,8 @@ import shutil
 from collections.abc import Iterable
 from pathlib import Path
 
+import numpy as np
+
 from vismpc.data.store import EpisodeStore
 from vismpc.errors import DatasetError
 
@@ -24,8 +26,8 @@ from vismpc.errors import DatasetError
 def aggregate(base: str | Path, out: str | Path, episodes: Iterable[tuple[int, dict]]) -> EpisodeStore:
     """Appends `episodes` ((seed, arrays) each, e.g. `vismpc.control.StoreRecorder.episode`s) to
     `out`, first made as a copy of the store `base` (copied into a hidden sibling and renamed, so
-    `out` is never half a copy). Each append is durable when it returns (and refuses, like every
-    `EpisodeStore.append`, an episode with NaN or inf). Returns `out` opened for appending; resuming is
+    `out` is never half a copy). An episode with a non-finite number is refused (DatasetError) before anything of it is
+    written; each append is durable when it returns. Returns `out` opened for appending; resuming is
     the caller's (skip the episodes `out` already holds)."""
     base, out = Path(base), Path(out)
     source = EpisodeStore.open(base)
@@ -40,5 +42,9 @@ def aggregate(base: str | Path, out: str | Path, episodes: Iterable[tuple[int, d
         raise DatasetError(f"{out}: not an aggregate of {base} ({store.n_episodes} episodes of {length} frames; "
                            f"the base: {source.n_episodes} of {base_length})")
     for seed, arrays in episodes:
-        store.append(arrays, seed=seed)  # (refuses a non-finite episode before writing any of it)
+        bad = [k for k, v in arrays.items() if np.issubdtype(np.asarray(v).dtype, np.floating)
+               and not np.isfinite(v).all()]
+        if bad:
+            raise DatasetError(f"episode of seed {seed}: {', '.join(bad)} hold NaN or inf; not added to {out}")
+        store.append(arrays, seed=seed)
     return store

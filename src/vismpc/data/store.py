@@ -311,7 +311,7 @@ class EpisodeStore:
 
     # ---- writing -----------------------------------------------------------------------------
     def append(self, episode: dict[str, np.ndarray], seed: int) -> None:
-        """Appends one episode (every array [T,...] with equal T, finite), durable once this returns."""
+        """Appends one episode (every array [T,...] with equal T), durable once this returns."""
         if not self.writable:
             raise DatasetError(f"{self.path}: opened read-only")
         missing = set(self.specs) - set(episode)
@@ -324,10 +324,6 @@ class EpisodeStore:
             if tuple(np.shape(episode[name])[1:]) != shape:
                 raise DatasetError(f"episode array {name}: expected [T,{','.join(map(str, shape))}], "
                                    f"got {list(np.shape(episode[name]))}")
-        bad = [k for k in self.specs if np.issubdtype(np.asarray(episode[k]).dtype, np.floating)
-               and not np.isfinite(episode[k]).all()]
-        if bad:
-            raise DatasetError(f"episode (seed {seed}): {', '.join(bad)} hold NaN or inf; not added to {self.path}")
         t = lengths.pop()
         start, e = self.n_steps, self.n_episodes
         for name, (_shape, dtype) in self.specs.items():
