@@ -60,6 +60,9 @@ def main() -> None:
                    help="how SDS / WSDS choose their keypoints among the candidates: the paper's (most confident, "
                    "min separation apart) or ours (farthest point among the more confident half); spread needs "
                    "its own --models-dir")
+    p.add_argument("--image-size", type=int, default=KeypointsPushSuite.image_size,
+                   help="camera images (height = width) of the data and the evaluation; another than 64 collects "
+                   "and trains its own (runs/data/<task>-<N>px.zarr, runs/models/<task>-<N>px)")
     p.add_argument("--models-dir", default=None, help="where models and finished results are cached "
                    "(default runs/models/<task>; one task only); the dataset stays runs/data/<task>.zarr")
     a = p.parse_args()
@@ -74,6 +77,7 @@ def main() -> None:
                                    precision=a.precision, device=a.device, workers=a.workers,
                                    ray_address=a.ray_address, dynamics_epochs=a.dynamics_epochs,
                                    autoencoder_steps=a.autoencoder_steps, models_dir=a.models_dir,
+                                   image_size=a.image_size,
                                    keypoints=KeypointSetConfig(selection=a.selection))
         reports.append(run_suite(suite, Path("runs/keypoints_push") / task))
     write_reports(reports, a.out, merge=a.merge)

@@ -1,9 +1,11 @@
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 from vismpc.data.collect import collect
+from vismpc.data.store import EpisodeStore
 from vismpc.envs.tabletop import quat_to_mat
 from vismpc.errors import ConfigError
 from vismpc.evaluate.keypoints_push import evaluate_method, tracking_error_cm
@@ -197,9 +199,13 @@ def test_the_transporter_and_autoencoder_baselines_run_in_the_suite(tmp_path, mo
     suite = KeypointsPushSuite(data=str(tmp_path / "d.zarr"), models_dir=str(tmp_path / "models"), episodes=3,
                                length=13, workers=1, n_pairs=1, mpc_steps=1, methods=BASELINES, precision="fp32",
                                dynamics_epochs=1, transporter_steps=4, autoencoder_steps=4, gifs=1, device="cpu",
-                               task_start="reset")
+                               task_start="reset", image_size=32)
     report = run_suite(suite, tmp_path / "out", progress=False)
     assert list(report["methods"]) == list(BASELINES)
+    store = EpisodeStore.open(tmp_path / "d.zarr")  # another image size: data and evaluation alike
+    assert store.array(f"rgb/{store.camera_names[0]}").shape[1:] == (32, 32, 3)
+    assert suite.eval_env == {"height": 32, "width": 32} and "Camera images 32 x 32 px" in markdown_table(report)
+    assert KeypointsPushSuite(task="mugs", image_size=96).models_path == Path("runs/models/mugs-96px")
     assert all(np.isfinite(row["pos_cm"]) for row in report["methods"].values())
     assert set(report["training"]) == {*BASELINES, "transporter"}  # no descriptor network was trained
     assert not (tmp_path / "models" / "descriptors").exists()
@@ -229,7 +235,7 @@ def test_the_transporter_and_autoencoder_baselines_run_in_the_suite(tmp_path, mo
 
 def test_the_suite_refuses_empty_budgets_in_one_line():
     for name in ("n_pairs", "mpc_steps", "dynamics_epochs", "descriptor_steps", "transporter_steps",
-                 "autoencoder_steps"):
+                 "autoencoder_steps", "image_size"):
         with pytest.raises(ConfigError, match=f"^need {name} >= 1$"):
             KeypointsPushSuite(**{name: 0})
 

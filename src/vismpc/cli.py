@@ -555,6 +555,9 @@ def evaluate(
                                               "the baselines Transporter 2D,Transporter 3D,Autoencoder (quoted).")] = \
         "GT-3D,DS,SDS,WDS,WSDS",
     models: Annotated[Path | None, typer.Option(help="Model cache (default runs/models/<task>).")] = None,
+    image_size: Annotated[int, typer.Option(min=8, help="Camera images of the data and the evaluation (height = "
+                                                         "width); another than 64 collects its own dataset and "
+                                                         "models (runs/{data,models}/<task>-<N>px).")] = 64,
     out: Annotated[Path, typer.Option(help="Report prefix: writes <out>.json and <out>.md.")] = Path(
         "runs/evaluate/keypoints_push"),
     precision: Annotated[str, typer.Option(help="MPPI rollout precision: auto (bf16 where native), fp32 "
@@ -582,7 +585,7 @@ def evaluate(
     cfg = KeypointsPushSuite(task=task, n_pairs=pairs, mpc_steps=steps, task_start=task_start,
                              methods=tuple(methods.split(",")),
                              models_dir=str(models) if models else None, precision=precision, device=device,
-                             seed=seed, workers=workers, ray_address=ray_address,
+                             seed=seed, workers=workers, ray_address=ray_address, image_size=image_size,
                              record=None if record is None else str(record))
     write_reports([run_suite(cfg, out.parent / f"{out.name}_{task}")], out, merge=merge)
     typer.echo(out.with_suffix(".md").read_text())

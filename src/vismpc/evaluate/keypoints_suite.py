@@ -25,7 +25,7 @@ from vismpc.checkpoint import load_checkpoint_meta
 from vismpc.data.collect import collect
 from vismpc.data.store import EpisodeStore
 from vismpc.device import resolve_precision
-from vismpc.envs import make_env
+from vismpc.envs import EnvConfig, make_env
 from vismpc.envs.tasks import TASK_STARTS, PushTask, check_task_start, sample_task
 from vismpc.errors import ConfigError
 from vismpc.evaluate.keypoints_push import KeypointModelFactory, TaskResult, evaluate_method, gt3d_factory
@@ -45,6 +45,7 @@ SUITE_TASKS = ("top-down", "angled", "occlusions", "mugs")
 # evaluated on the shapes held out of training (7-9) with the paper's larger goal rotations (its
 # average trajectory is 56°, the single-object tasks' 32°): goals at least 30° from the start.
 EVAL_ENV = {"mugs": {"mug_models": (7, 8, 9)}}
+SCENE_IMAGE_SIZE = EnvConfig.height  # the scenes' default camera images (64 x 64)
 GOAL_RULES = {"mugs": {"min_angle_deg": 30.0}}
 
 
@@ -70,6 +71,7 @@ class KeypointsPushSuite:
     transporter_steps: int = 1500      # Transporter 2D / 3D: the Transporter's (1.3 s a step on one busy core)
     autoencoder_steps: int = 1500      # Autoencoder, jointly with its dynamics (its `cpu` preset's budget)
     keypoints: KeypointSetConfig = field(default_factory=KeypointSetConfig)
+    image_size: int = SCENE_IMAGE_SIZE  # camera images (height = width) of training data and evaluation alike
     gifs: int = 3
     device: str = "auto"
     record: str | None = None          # a .rrd path: pair 0 of each method recorded to <stem>_<method>.rrd (Rerun)
@@ -83,7 +85,7 @@ class KeypointsPushSuite:
         budgets = {"n_pairs": self.n_pairs, "mpc_steps": self.mpc_steps, "dynamics_epochs": self.dynamics_epochs,
                    "descriptor_steps": self.descriptor_steps, "transporter_steps": self.transporter_steps,
                    "autoencoder_steps": self.autoencoder_steps}
-        empty = [name for name, value in budgets.items() if value < 1]
+        empty = [name for name, value in {**budgets, "image_size": self.image_size}.items() if value < 1]
         if empty:
             raise ConfigError(f"need {', '.join(empty)} >= 1")
         check_task_start(self.task_start)  # before any collection or training
@@ -98,17 +100,26 @@ class KeypointsPushSuite:
         return str(resolve_device(self.device))
 
     @property
+    def _size_suffix(self) -> str:
+        return "" if self.image_size == SCENE_IMAGE_SIZE else f"-{self.image_size}px"
+
+    @property
     def data_path(self) -> Path:
-        return Path(self.data or f"runs/data/{self.task}.zarr")
+        return Path(self.data or f"runs/data/{self.task}{self._size_suffix}.zarr")
 
     @property
     def models_path(self) -> Path:
-        return Path(self.models_dir or f"runs/models/{self.task}")
+        return Path(self.models_dir or f"runs/models/{self.task}{self._size_suffix}")
+
+    @property
+    def scene(self) -> dict:
+        """Env overrides of training data and evaluation alike (another image size; none by default)."""
+        return {} if self.image_size == SCENE_IMAGE_SIZE else {"height": self.image_size, "width": self.image_size}
 
     @property
     def eval_env(self) -> dict:
-        """Env overrides of the evaluation episodes (mugs: the held-out models); training data uses none."""
-        return dict(EVAL_ENV.get(self.task, {}))
+        """Env overrides of the evaluation episodes: `scene`, and the task's held-out objects (mugs)."""
+        return {**self.scene, **EVAL_ENV.get(self.task, {})}
 
     @property
     def goal_rule(self) -> dict:
@@ -123,7 +134,7 @@ class KeypointsPushSuite:
 def ensure_dataset(suite: KeypointsPushSuite, progress: bool = True) -> EpisodeStore:
     """The training dataset, collected (or resumed) with the random policy if needed."""
     return collect(suite.task, suite.data_path, suite.episodes, suite.length, workers=suite.workers, seed=suite.seed,
-                   ray_address=suite.ray_address, progress=progress)
+                   ray_address=suite.ray_address, env_overrides=suite.scene, progress=progress)
 
 
 def ensure_descriptors(suite: KeypointsPushSuite, progress: bool = True):
@@ -309,14 +320,18 @@ def _settings(values: dict | None) -> str:
 def markdown_table(report: dict) -> str:
     """The paper's Table 1 layout for one task, plus success rate and planning time."""
     avg = report["avg_trajectory"]
+    size = report.get("config", {}).get("image_size", SCENE_IMAGE_SIZE)
+    held_out = {k: v for k, v in (report.get("eval_env") or {}).items() if k not in ("height", "width")}
     lines = [f"# Keypoints into the Future, Table 1 in vismpc's simulator: `{report['task']}`", "",
              f"{report['n_pairs']} init/goal pairs ({report['mode']} mode), seed {report['seed']}, "
              f"init states {TASK_STARTS[report.get('task_start', 'reset')]}, "
              f"{report['mpc_steps']} MPC steps, MPPI N=1000 M=3 H=10 ({report['precision']} rollouts), "
              f"on {report['machine']}; this invocation's wall time {report['wall_s'] / 60:.1f} min (cached models "
              f"and results are not run again).", "",
-             *([f"Evaluation protocol of this task: {_settings(report.get('eval_env'))} (held out of training); "
-                f"goals {_settings(report.get('goal_rule'))}.", ""] if report.get("eval_env") else []),
+             *([f"Camera images {size} x {size} px (the scenes' default: {SCENE_IMAGE_SIZE}), for training data "
+                "and evaluation alike.", ""] if size != SCENE_IMAGE_SIZE else []),
+             *([f"Evaluation protocol of this task: {_settings(held_out)} (held out of training); "
+                f"goals {_settings(report.get('goal_rule'))}.", ""] if held_out else []),
              *(["SDS / WSDS keypoints: the spread selection (ours: farthest point among the more confident half "
                 "of the candidates), not the paper's.", ""]
                if report.get("config", {}).get("keypoints", {}).get("selection", "confidence") != "confidence"
