@@ -125,11 +125,11 @@ def main() -> None:
     kp = keypoints[..., :2].astype(np.float64)
     episode = np.searchsorted(ends, np.arange(len(pose)), side="right")  # [N] each frame's episode
     local = object_frame(kp, pose)
+    reference = np.median(local, 0)  # [K,2] each keypoint's place on the object, all episodes
     if per_episode:  # [N,K,2] each keypoint's place on this episode's object
         reference_of = np.stack([np.median(local[episode == e], 0) for e in range(len(ends))])[episode]
     else:
-        reference_of = np.broadcast_to(np.median(local, 0), local.shape)
-    reference = np.median(local, 0)  # [K,2] each keypoint's place on the object, all episodes
+        reference_of = np.broadcast_to(reference, local.shape)
     fit_yaw, fit_t = rigid_fit(reference_of, kp)
     perception_deg = wrap_deg(fit_yaw - yaw)
     perception_cm = 100 * np.linalg.norm(fit_t - pose[:, :2], axis=1)  # the fit maps the object's origin to t

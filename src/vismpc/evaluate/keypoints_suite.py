@@ -84,8 +84,8 @@ class KeypointsPushSuite:
             raise ConfigError(f"unknown method(s) {unknown}: choose from {', '.join(SUITE_METHODS)}")
         budgets = {"n_pairs": self.n_pairs, "mpc_steps": self.mpc_steps, "dynamics_epochs": self.dynamics_epochs,
                    "descriptor_steps": self.descriptor_steps, "transporter_steps": self.transporter_steps,
-                   "autoencoder_steps": self.autoencoder_steps}
-        empty = [name for name, value in {**budgets, "image_size": self.image_size}.items() if value < 1]
+                   "autoencoder_steps": self.autoencoder_steps, "image_size": self.image_size}
+        empty = [name for name, value in budgets.items() if value < 1]
         if empty:
             raise ConfigError(f"need {', '.join(empty)} >= 1")
         check_task_start(self.task_start)  # before any collection or training
