@@ -280,6 +280,9 @@ def test_the_papers_claims_are_checked_on_each_tasks_means(tmp_path):
     assert claims["k50_best"]["fails"] == ["DS vs WSDS (pos)", "WDS vs WSDS (pos)"]
     top = {**fake_report("top-down"), "methods": rows({m: good[m] for m in ("GT-3D", "DS", "SDS", *BASELINES)})}
     assert paper_claims(top) == {}  # WDS and WSDS did not run: no claim read off part of the methods
+    occlusions = paper_claims({**fake_report("occlusions"), "methods": rows(good)})  # DS nearest of the four
+    assert occlusions["selection_beats_ds"]["fails"] == ["SDS vs DS (pos)", "WDS vs DS (pos)", "WSDS vs DS (pos)"]
+    assert "k50_best" not in occlusions and "selection_beats_ds" not in paper_claims(mugs)
     result = write_reports([{**mugs, "methods": rows(bad)}], tmp_path / "r")
     assert result["tasks"]["mugs"]["claims"] == claims
     md = (tmp_path / "r.md").read_text()

@@ -468,6 +468,7 @@ def read_reports(path: str | Path) -> list[dict]:
 
 DENSE = ("DS", "SDS", "WDS", "WSDS")  # the paper's methods: keypoints from dense correspondence
 K50, SPARSE = ("DS", "WDS"), ("SDS", "WSDS")  # K = 50 descriptors vs the K* = 4-5 spatial ones
+SELECTED = ("SDS", "WDS", "WSDS")  # the selections that can leave occluded descriptors out (§4.2)
 
 
 def _beats(methods: dict, better: tuple[str, ...], worse: tuple[str, ...]) -> dict | None:
@@ -484,9 +485,13 @@ def _beats(methods: dict, better: tuple[str, ...], worse: tuple[str, ...]) -> di
 def paper_claims(report: dict) -> dict:
     """The paper's claims checked on one task's means (§4.2, Table 2): `dense_beats_baselines`, every
     dense-correspondence method (DS, SDS, WDS, WSDS) nearer the goal than every baseline (Transporter
-    2D / 3D, Autoencoder) in both position and angle; on mugs `k50_best`, DS and WDS (K = 50) each
-    nearer than SDS and WSDS. A claim is left out where its methods did not all run."""
+    2D / 3D, Autoencoder) in both position and angle; on occlusions `selection_beats_ds`, SDS, WDS
+    and WSDS each nearer than DS (§4.2: DS tracks descriptors that become occluded); on mugs
+    `k50_best`, DS and WDS (K = 50) each nearer than SDS and WSDS. A claim is left out where its
+    methods did not all run."""
     checks = {"dense_beats_baselines": _beats(report["methods"], DENSE, BASELINES)}
+    if report["task"] == "occlusions":
+        checks["selection_beats_ds"] = _beats(report["methods"], SELECTED, ("DS",))
     if report["task"] == "mugs":
         checks["k50_best"] = _beats(report["methods"], K50, SPARSE)
     return {name: c for name, c in checks.items() if c is not None}
@@ -495,6 +500,8 @@ def paper_claims(report: dict) -> dict:
 CLAIM_TEXT = {"dense_beats_baselines": "every dense-correspondence method (DS, SDS, WDS, WSDS) ends nearer the "
                                        "goal than every baseline (Transporter 2D / 3D, Autoencoder), in mean "
                                        "position and angle",
+              "selection_beats_ds": "SDS, WDS and WSDS each end nearer the goal than DS, whose descriptors "
+                                    "become occluded, in mean position and angle",
               "k50_best": "the K = 50 methods (DS, WDS) each end nearer than the sparse SDS and WSDS"}
 
 
