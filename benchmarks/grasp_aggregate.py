@@ -151,7 +151,9 @@ def markdown(res: dict) -> str:
         c, t = r["collect"], r["train"]
         lines.append(f"| {r['round']} | {c['success']:.2f} | {c['grasped']:.2f} | {c['episodes']} "
                      f"({c['kept']} planned) | {t['val_l2']:.2e} | {t['psnr_last_step']:.2f} |")
-    lines += ["", "## Unseen tasks, gripper starting near object 0", "",
+    counts = next(iter(res["evaluation"].values()))
+    lines += ["", f"## Unseen tasks, gripper starting near object 0 ({counts['relocate_near']['n']} relocate_near, "
+              f"{counts['lift_near']['n']} lift_near)", "",
               "| model | relocate_near: success | final dist. (cm) | grasped | lift_near: success | lift (cm) "
               "| grasped |",
               "| --- | --- | --- | --- | --- | --- | --- |"]
