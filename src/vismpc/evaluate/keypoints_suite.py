@@ -468,7 +468,8 @@ def read_reports(path: str | Path) -> list[dict]:
 
 DENSE = ("DS", "SDS", "WDS", "WSDS")  # the paper's methods: keypoints from dense correspondence
 K50, SPARSE = ("DS", "WDS"), ("SDS", "WSDS")  # K = 50 descriptors vs the K* = 4-5 spatial ones
-SELECTED = ("SDS", "WDS", "WSDS")  # the selections that can leave occluded descriptors out (§4.2)
+TASK_CLAIMS = {"occlusions": {"selection_beats_ds": (("SDS", "WDS", "WSDS"), ("DS",))},
+               "mugs": {"k50_best": (K50, SPARSE)}}  # claim: (methods that should be nearer, than these)
 
 
 def _beats(methods: dict, better: tuple[str, ...], worse: tuple[str, ...]) -> dict | None:
@@ -489,11 +490,8 @@ def paper_claims(report: dict) -> dict:
     and WSDS each nearer than DS (§4.2: DS tracks descriptors that become occluded); on mugs
     `k50_best`, DS and WDS (K = 50) each nearer than SDS and WSDS. A claim is left out where its
     methods did not all run."""
-    checks = {"dense_beats_baselines": _beats(report["methods"], DENSE, BASELINES)}
-    if report["task"] == "occlusions":
-        checks["selection_beats_ds"] = _beats(report["methods"], SELECTED, ("DS",))
-    if report["task"] == "mugs":
-        checks["k50_best"] = _beats(report["methods"], K50, SPARSE)
+    claims = {"dense_beats_baselines": (DENSE, BASELINES), **TASK_CLAIMS.get(report["task"], {})}
+    checks = {name: _beats(report["methods"], better, worse) for name, (better, worse) in claims.items()}
     return {name: c for name, c in checks.items() if c is not None}
 
 
