@@ -39,6 +39,7 @@ from pathlib import Path
 import numpy as np
 
 from vismpc.envs import make_env
+from vismpc.envs.reflex import REFLEX_HEIGHT
 from vismpc.evaluate.grasp_tasks import LIFT_SUCCESS_CM, NEAR_HEIGHT, NEAR_RANGE, RELOCATE_SUCCESS_CM, success
 from vismpc.evaluate.report import write_report
 from vismpc.evaluate.video_push import (
@@ -136,7 +137,11 @@ def markdown(res: dict) -> str:
              f"iterations over x-y-z velocity and the close command, {s['blocks']} blocks x {s['repeat']} steps; "
              f"{s['cost']} pixel cost in both views, equal weights. Unseen seeds."
              + (f" **Gripper started near object 0** ({NEAR}): an easier benchmark than the paper's."
-                if res.get("start") == "near" else ""), ""]
+                if res.get("start") == "near" else "")
+             + (" **The robot keeps the grasp reflex at run time** (`--run-reflex`: it closes below "
+                f"{100 * REFLEX_HEIGHT:.1f} cm whatever the plan says, and the planner's rollouts apply the same "
+                "rule; not the paper's, which uses the reflex for data collection)."
+                if s.get("run_reflex") else ""), ""]
     for kind, title, crit in (("relocate", "Object relocation", f"centre within {RELOCATE_SUCCESS_CM:.0f} cm"),
                               ("lift", "Lift by 10 cm", f"raised {LIFT_SUCCESS_CM:.0f} cm or more")):
         if kind not in res:
@@ -177,6 +182,9 @@ def main() -> None:
     ap.add_argument("--start", choices=("scene", "near"), default="scene", help="where the gripper starts: "
                     f"where the scene put it (the benchmark), or 'near' object 0 ({NEAR}; easier, "
                     "tells finding the object from grasping it; use another --out)")
+    ap.add_argument("--run-reflex", action="store_true", help="the robot keeps the grasp reflex in the planned "
+                    "episodes too (closes below the collector's height whatever the plan says; the rollouts apply "
+                    "the same rule, so the model only sees actions of the kind its data has; use another --out)")
     ap.add_argument("--gifs", default=None, help="folder for a GIF of each row's first task (both views)")
     ap.add_argument("--compile", action="store_true", help="torch.compile the video model's core (faster after "
                     "a minute's compile per worker; equal to eager within 1e-5; cached apart)")
@@ -191,7 +199,7 @@ def main() -> None:
         ap.error("the no_reflex row needs --no-reflex (or leave it out with --rows)")
     base, n_relocate, n_lift = MODES[args.mode]
     base = replace(base, seed=args.seed, plans=args.plans, compile=args.compile, precision=args.precision,
-                   cost=args.cost, blocks=args.blocks or base.blocks)
+                   cost=args.cost, blocks=args.blocks or base.blocks, run_reflex=args.run_reflex)
     models = {"reflex": args.reflex, "no_reflex": args.no_reflex}
     counts = {"relocate": n_relocate, "lift": n_lift}
     rows = [(kind, name) for kind, names in SECTIONS.items() for name in names if name in wanted]

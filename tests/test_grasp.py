@@ -132,3 +132,39 @@ def test_the_near_tasks_keep_the_scene_and_put_the_open_gripper_within_reach_of_
         assert run_scripted_task(env, near, 30).moved_at_step < far_moved
     with pytest.raises(ConfigError, match="outside the workspace"):
         env.place_gripper([0.0, 0.0, -0.01])
+
+
+def test_the_run_time_reflex_closes_the_robot_low_down_and_the_planned_rollouts_predict_when():
+    """`ReflexActions` overrides an open command below the reflex height (and says so in the info a
+    `StoreRecorder` keeps); `GraspReflex.plan` predicts from the planned z velocity the same steps."""
+    import torch
+
+    from vismpc.control import StepEvent, StepRecord, StoreRecorder
+    from vismpc.envs.reflex import REFLEX_HEIGHT, GraspReflex, ReflexActions
+
+    env = ReflexActions(make_env("grasp", **SMALL))
+    obs, info = env.reset(seed=2)
+    env.unwrapped.data.qpos[2] = 0.05  # fingertips 5 cm up, open
+    robot = env.unwrapped.robot_state().copy()
+    actions = np.tile(np.float32([0.0, 0.0, -0.05, 0.0]), (14, 1))  # down 5 mm a step, the plan says "open"
+    real = []
+    for a in actions:
+        obs, _, _, _, info = env.step(a)
+        real.append(info["applied_action"][3])
+    real = np.asarray(real)
+    assert real[0] == 0.0 and real[-1] == 1.0 and env.unwrapped.robot_state()[7] == 1.0
+    assert env.unwrapped.robot_state()[2] < REFLEX_HEIGHT
+    planned = GraspReflex.for_env(env).plan(torch.from_numpy(robot), torch.from_numpy(actions)[None])[0, :, 3].numpy()
+    assert abs(int(np.argmax(planned)) - int(np.argmax(real))) <= 1, (planned, real)
+    assert planned[np.argmax(planned):].all()  # closed from then on, as the robot is
+    recorder = StoreRecorder(3)  # a dataset episode keeps what the robot ran, not the plan's "open"
+    recorder.on_reset(obs, info, None)
+    obs, _, _, _, info = env.step(actions[0])
+    recorder.on_step(StepEvent(0, StepRecord(actions[0], 0.0, False, False, info), obs))
+    assert recorder.frames["action"][0][3] == 1.0
+    # above the height the plan's own close command stands, and the reflex needs a gripper
+    up = torch.tensor([[[0.0, 0.0, 0.05, 1.0], [0.0, 0.0, 0.05, 0.0]]])
+    assert GraspReflex().plan(torch.tensor([0, 0, 0.05]), up)[0, :, 3].tolist() == [1.0, 0.0]
+    with pytest.raises(ConfigError, match="gripper"):
+        ReflexActions(make_env("top-down"))
+    env.close()

@@ -363,6 +363,9 @@ def plan(
                                            "(easier).")] = "relocate",
     plans: Annotated[int | None, typer.Option(min=1, help="MPC steps (each runs the plan's first action for 3 real "
                                                           "steps); default: the task's.")] = None,
+    run_reflex: Annotated[bool, typer.Option(help="grasp scene: the robot keeps the grasp reflex while planned "
+                                                  "(closes below 1.2 cm whatever the plan says; the rollouts "
+                                                  "apply the same rule, as in the reflex data).")] = False,
     env_kwargs: EnvKwargsOption = None,
     image: ImageOption = "render",
     proprio: ProprioOption = None,
@@ -394,6 +397,8 @@ def plan(
     from vismpc.evaluate.video_push import QUICK
     from vismpc.viz import check_gif_path
 
+    if run_reflex and env != "grasp":
+        raise typer.BadParameter("the grasp reflex needs the gripper scene (--env grasp)", param_hint="--run-reflex")
     check_gif_path(out)  # before the episode runs
     _check_record(record)
     spec = _gym_options(env, env_kwargs, image, proprio, success_key, distance_key, None, absolute_actions)
@@ -419,7 +424,7 @@ def plan(
                    f"{r['size'][0]}x{r['size'][1]}: give --start-pixel and --goal-pixel as row,col in it"
                    f"{', once per camera' if len(r['cameras']) > 1 else ''})")
         return
-    settings = replace(QUICK, plans=plans)
+    settings = replace(QUICK, plans=plans, run_reflex=run_reflex)
     if env == "grasp":
         if goal_images or goal_image is not None or tracker != "propagation":
             raise ConfigError("the grasp scene plans with pixels per view and predictor propagation (no "

@@ -328,7 +328,8 @@ class StoreRecorder(Hook):
     def on_step(self, event: StepEvent) -> None:
         from vismpc.data.store import append_frame  # (control stays free of the store's imports)
 
-        append_frame(self.frames, *self._last, event.record.action)
+        # the action the robot ran: a wrapper that changes it (e.g. `ReflexActions`) says so in the info
+        append_frame(self.frames, *self._last, event.record.info.get("applied_action", event.record.action))
         self._last = (event.obs, dict(event.record.info))
 
     def on_end(self, record: EpisodeRecord) -> None:

@@ -145,7 +145,11 @@ class RandomGraspPolicy:
 
     def reflex(self, env, close: float) -> float:
         """The close command after the reflex: 1 below reflex_height (with the reflex on), else `close`."""
-        return 1.0 if self.config.reflex and env.robot_state()[2] < self.config.reflex_height else close
+        from vismpc.envs.reflex import GraspReflex
+
+        if not self.config.reflex:
+            return close
+        return GraspReflex(height=self.config.reflex_height).command(env.robot_state()[2], close)
 
     def act(self, env) -> np.ndarray:
         """The action [4] float32 for the env's current state."""

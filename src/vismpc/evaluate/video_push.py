@@ -39,6 +39,7 @@ from vismpc.control import Hook, MPCController, run_episode
 from vismpc.costs import PixelDistanceCost
 from vismpc.device import PRECISIONS, resolve_device, resolve_precision
 from vismpc.envs import TabletopPushEnv, make_env
+from vismpc.envs.reflex import ReflexActions
 from vismpc.envs.wrappers import ResetToState, current_observation
 from vismpc.errors import ConfigError
 from vismpc.evaluate.grasp_tasks import GRASP_SAMPLERS, ScriptedPickPlace
@@ -82,6 +83,7 @@ class PlanSettings:
     registration: str | None = None  # the registration checkpoint (tracker 'registration')
     compile: bool = False      # torch.compile the model's core (VideoWorldModel): faster, equal to 1e-5
     planner: str = "cem"       # cem | random (uniformly random actions: the floor of a table)
+    run_reflex: bool = False   # gripper: the robot keeps the grasp reflex and the rollouts apply it (envs.reflex)
 
 
 QUICK = PlanSettings(population=64, elites=6, iterations=2, blocks=5, repeat=3)
@@ -309,7 +311,12 @@ def run_task(env: TabletopPushEnv, task: Task, world: VideoWorldModel, settings:
         goal_fn = belief.goal
     hooks = [belief, *([panels] if panels else []), *hooks]
     plans = PAPER_PLANS if settings.plans is None else settings.plans
-    episode = run_episode(ResetToState(env), controller, goals, plans * settings.repeat, repeat=settings.repeat,
+    runner_env = ResetToState(env)
+    world.action_map = None
+    if settings.run_reflex:
+        runner_env = ReflexActions(runner_env)
+        world.action_map = runner_env.reflex.plan
+    episode = run_episode(runner_env, controller, goals, plans * settings.repeat, repeat=settings.repeat,
                           options={"state": task.state}, hooks=hooks, goal_fn=goal_fn)
     start = np.linalg.norm(task.tracked_pixels(env, episode.initial_info["object_points"]) - task.goals, axis=1)
     truth = task.tracked_pixels(env, episode.final_info["object_points"])
@@ -489,7 +496,8 @@ def add_precision_option(parser) -> None:
                         "with native bf16")
 
 # settings added after caches were written: at their defaults they leave the key as it was
-_LATER_DEFAULTS = {"tracker": "propagation", "registration": None, "compile": False, "planner": "cem"}
+_LATER_DEFAULTS = {"tracker": "propagation", "registration": None, "compile": False, "planner": "cem",
+                   "run_reflex": False}
 
 
 def _weights_digest(checkpoint) -> str:

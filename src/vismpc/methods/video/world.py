@@ -65,6 +65,9 @@ class VideoWorldModel:
     compile: the model's per-step core through `torch.compile` (inductor): 1.7-1.9x faster CEM
     rollouts of the shipped SNA on this CPU (12.2 -> 6.2-7.0 s for 200 samples x 16 steps), outputs
     within 1e-5 of eager, after a one-off compile of about a minute per process and batch size.
+    `action_map`: None, or `(robot [R], actions [B,T,A]) -> actions [B,T,A]`, what the robot does
+    with planned actions on its own (e.g. `vismpc.envs.reflex.GraspReflex.plan`), applied to every
+    rollout's model-step actions from the robot vector now.
     """
 
     def __init__(self, model: VideoPredictor, obs_size: tuple[int, int] = (64, 64), repeat: int = 1,
@@ -87,6 +90,7 @@ class VideoWorldModel:
         self.config = model.config
         self.obs_size, self.repeat, self.chunk, self.device = tuple(obs_size), repeat, chunk, torch.device(device)
         self.size = (self.config.height, self.config.width)
+        self.action_map = None  # (robot [R], actions [B,T,A]) -> actions: see the class docstring
         self.dists: Tensor | None = None  # [P,h,w] on the current real frame
         self.last_state: VideoState | None = None
 
@@ -159,6 +163,8 @@ class VideoWorldModel:
     def rollout(self, state: VideoState, actions: Tensor) -> VideoPrediction:
         """Predictions for planned actions `[B,K,A]` (each held `repeat` steps) from `state`."""
         future = self.expand(actions.to(self.device, torch.float32))
+        if self.action_map is not None:
+            future = self.action_map(state.robot[0, -1], future)
         outs = []
         for part in future.split(self.chunk):
             b = part.shape[0]
