@@ -9,7 +9,10 @@ far more random data), then measures the closed loop again. Per round r (--round
      views, equal weights) on training tasks: relocate, relocate_near and lift_near in turn, scene
      seeds `suite_seed(100 + r, i)`, apart from every benchmark's (seeds < 100) and the collector's;
      each recorded as a dataset episode (`StoreRecorder`, the store's 30 frames);
-  2. appended to a copy of the previous round's data (round 0: --data) at OUT_DIR/data-r<r>.zarr;
+  2. appended to a copy of the previous round's data (round 0: --data) at OUT_DIR/data-r<r>.zarr,
+     which records the random data's episode count so that the appended episodes train and the
+     held-out episodes stay the random data's (before 2026-12-20 the appended episodes were the
+     last ones and so the held-out ones: `results/grasp_aggregate_e48` never trained on them);
   3. the model fine-tuned on the mix from the current weights (`train.init`), --steps steps at
      --lr (cosine), into OUT_DIR/model-r<r>.
 Then the base model and every round's model run the `grasp_relocate.py --start near` tasks, unseen
@@ -143,7 +146,10 @@ def markdown(res: dict) -> str:
              f"({', '.join(TRAIN_SUITES)} in turn, training seeds) appended, then {res['steps']} fine-tuning steps "
              f"at lr {res['lr']}. CEM {res['settings']['population']} samples x {res['settings']['iterations']} "
              f"iterations, {res['settings']['blocks']} blocks x {res['settings']['repeat']} steps, "
-             f"{res['settings']['cost']} cost in both views.", "",
+             f"{res['settings']['cost']} cost in both views"
+             + ("; **the robot keeps the grasp reflex at run time** (`--run-reflex`)."
+                if res["settings"].get("run_reflex") else ".")
+             + " The appended episodes train; the held-out episodes are the random data's.", "",
              "## Rounds (training tasks)", "",
              "| round | planned episodes: success | grasped | data episodes | fine-tuned val L2 | last-step PSNR |",
              "| --- | --- | --- | --- | --- | --- |"]
@@ -179,6 +185,9 @@ def main() -> None:
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--compile", action="store_true", help="torch.compile the video model's core for the episodes "
                     "(faster after a minute's compile per worker; equal to eager within 1e-5)")
+    ap.add_argument("--run-reflex", action="store_true", help="the robot keeps the grasp reflex in every planned "
+                    "episode, training and evaluation (grasp_relocate.py --run-reflex; use another --work-dir "
+                    "and --out)")
     ap.add_argument("--work-dir", type=Path, default=Path("runs/aggregate"), help="aggregated data and models")
     ap.add_argument("--out", default="results/grasp_aggregate")
     ap.add_argument("--tasks", type=int, default=None, help="at most this many evaluation tasks per suite (trying "
@@ -189,7 +198,8 @@ def main() -> None:
             ap.error(f"{name} must be at least 1, got {value}")
     if not (Path(args.model) / "config.json").is_file():
         ap.error(f"--model {args.model}: not a checkpoint folder (no config.json)")
-    settings = replace(QUICK, cost="expected_final", seed=args.seed, precision=args.precision, compile=args.compile)
+    settings = replace(QUICK, cost="expected_final", seed=args.seed, precision=args.precision, compile=args.compile,
+                       run_reflex=args.run_reflex)
     start = time.perf_counter()
     args.work_dir.mkdir(parents=True, exist_ok=True)
     model, data, log, models = args.model, args.data, [], {"base": args.model}

@@ -88,3 +88,30 @@ def test_a_recorded_closed_loop_episode_is_a_store_episode_with_the_actions_it_t
     with pytest.raises(DatasetError, match="action hold NaN"):
         aggregate(base, out, [(1, {**episode, "action": np.full_like(episode["action"], np.nan)})])
     assert EpisodeStore.open(out).n_episodes == 3  # a bad episode adds nothing
+
+
+def test_appended_episodes_train_and_the_held_out_episodes_stay_the_originals():
+    """`split_episodes` with `first` (the `split_episodes` an aggregate records): the held-out
+    episodes are the original data's last ones, and the episodes appended after it train. (Without
+    it the appended planned episodes were the held-out ones, and fine-tuning never saw them.)"""
+    from vismpc.methods.video.model import split_episodes
+
+    ends = np.arange(1, 13) * 5  # 12 episodes of 5 frames: 10 original, 2 appended
+    (tr_s, tr_e), (va_s, va_e) = split_episodes(ends, 0.2, first=10)
+    assert va_s.tolist() == [40, 45] and tr_s.tolist() == [0, 5, 10, 15, 20, 25, 30, 35, 50, 55]
+    assert split_episodes(ends, 0.2)[1][0].tolist() == [50, 55]  # a plain store: its own last episodes
+    assert split_episodes(ends, 0.2, first=12)[1][0].tolist() == [50, 55]
+
+
+def test_an_aggregate_records_the_original_split_and_its_video_windows_train_on_the_appended(base, tmp_path):
+    from vismpc.methods.video.model import PRESETS, VideoSequences
+
+    episode, _, _ = planned_episode(length=6, steps=7)
+    first = aggregate(base, tmp_path / "r0.zarr", [(1, episode)])
+    second = aggregate(tmp_path / "r0.zarr", tmp_path / "r1.zarr", [(2, episode)])
+    assert first.attrs["split_episodes"] == 2 and second.attrs["split_episodes"] == 2  # rounds keep the original's
+    config = PRESETS.make("grasp", {"model.horizon": 2, "model.height": 16, "model.width": 16}).model
+    data = VideoSequences(tmp_path / "r1.zarr", config)
+    windows = 6 - data.length + 1  # per episode of 6 frames
+    assert set(data.val // 6) == {1} and set(data.train // 6) == {0, 2, 3}  # episode 1 held out (the original's last)
+    assert len(data.train) == 3 * windows

@@ -18,6 +18,7 @@ from collections.abc import Iterable
 from pathlib import Path
 
 import numpy as np
+import zarr
 
 from vismpc.data.store import EpisodeStore
 from vismpc.errors import DatasetError
@@ -26,15 +27,20 @@ from vismpc.errors import DatasetError
 def aggregate(base: str | Path, out: str | Path, episodes: Iterable[tuple[int, dict]]) -> EpisodeStore:
     """Appends `episodes` ((seed, arrays) each, e.g. `vismpc.control.StoreRecorder.episode`s) to
     `out`, first made as a copy of the store `base` (copied into a hidden sibling and renamed, so
-    `out` is never half a copy). An episode with a non-finite number is refused (DatasetError) before anything of it is
-    written; each append is durable when it returns. Returns `out` opened for appending; resuming is
-    the caller's (skip the episodes `out` already holds)."""
+    `out` is never half a copy; the copy records `split_episodes`, the original data's episode
+    count, so the video models' held-out episodes stay the original's and the appended ones train).
+    An episode with a non-finite number is refused (DatasetError) before anything of it is written;
+    each append is durable when it returns. Returns `out` opened for appending; resuming is the
+    caller's (skip the episodes `out` already holds)."""
     base, out = Path(base), Path(out)
     source = EpisodeStore.open(base)
     if not out.exists():
         building = out.with_name(f".{out.name}.copying-{os.getpid()}")
         shutil.rmtree(building, ignore_errors=True)
         shutil.copytree(base, building)
+        group = zarr.open_group(str(building), mode="r+", zarr_format=3)
+        # the held-out split stays the original data's: appended episodes train (methods.video.model.split_episodes)
+        group.attrs["split_episodes"] = int(source.attrs.get("split_episodes", source.n_episodes))
         os.rename(building, out)
     store = EpisodeStore.open(out, mode="a")
     length, base_length = store.attrs["episode_length"], source.attrs["episode_length"]

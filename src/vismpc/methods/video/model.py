@@ -384,8 +384,13 @@ class VideoSequences:
         self.images = views[0] if len(views) == 1 else torch.stack(views, 1)  # [N,3,h,w] or [N,V,3,h,w] uint8
         self.actions = torch.from_numpy(np.asarray(store.array("action"), dtype=np.float32))
         self.robot = torch.from_numpy(np.asarray(store.array("robot"), dtype=np.float32))
-        train, self.val_bounds = split_episodes(store.episode_ends, config.val_fraction)  # held-out episodes
-        self.config = config = resolve_from_data(config, self.actions, self.robot, int(train[1][-1]))
+        train, self.val_bounds = split_episodes(store.episode_ends, config.val_fraction,
+                                                store.attrs.get("split_episodes"))  # held-out episodes
+        # normalisation statistics from the training episodes before the held-out ones (an aggregate's
+        # original data: what a fine-tuned model's init was trained with)
+        before = train[1][train[1] <= self.val_bounds[0][0]] if self.val_bounds is not train else train[1]
+        self.config = config = resolve_from_data(config, self.actions, self.robot,
+                                                 int(before[-1]) if len(before) else int(train[1][-1]))
         for name, arr, dim in (("action", self.actions, config.action_dim), ("robot", self.robot, config.robot_dim)):
             if arr.shape[1] != dim:
                 raise DatasetError(f"{dataset_path}: {name} has {arr.shape[1]} dims, the model {dim} "
@@ -428,17 +433,25 @@ def resolve_from_data(config: VideoConfig, actions: Tensor, robot: Tensor, n_tra
     return replace(config, **updates) if updates else config
 
 
-def split_episodes(episode_ends, val_fraction: float) -> tuple[tuple[np.ndarray, np.ndarray], ...]:
+def split_episodes(episode_ends, val_fraction: float, first: int | None = None
+                   ) -> tuple[tuple[np.ndarray, np.ndarray], ...]:
     """(train, held-out) episode bounds `(starts [E], ends [E])` from a store's `episode_ends`: the
-    last `val_fraction` of the episodes (at least one) are held out; a one-episode store holds out
+    last `val_fraction` of the first `first` episodes (default all; at least one) are held out and
+    every other episode trains, so episodes appended to a dataset (`vismpc.data.aggregate`, which
+    records `first`) train and the held-out set stays the original's. A one-episode store holds out
     nothing and returns its bounds as both (the same object)."""
     ends = np.asarray(episode_ends)
     starts = np.concatenate([[0], ends[:-1]])
     if len(ends) <= 1:
         both = (starts, ends)
         return both, both
-    split = len(ends) - max(1, int(round(val_fraction * len(ends))))
-    return (starts[:split], ends[:split]), (starts[split:], ends[split:])
+    n = len(ends) if first is None else min(max(int(first), 1), len(ends))
+    split = n - max(1, int(round(val_fraction * n)))
+    if split < 1:  # (a one-episode original: nothing of it trains otherwise)
+        both = (starts, ends)
+        return both, both
+    train = np.r_[0:split, n:len(ends)]
+    return (starts[train], ends[train]), (starts[split:n], ends[split:n])
 
 
 def resize_images(rgb: Tensor, height: int, width: int) -> Tensor:
