@@ -20,6 +20,10 @@ Distances from the simulator: cm in the world and px per view (64x64).
 `--start near` runs the same tasks with the gripper starting beside object 0 and above the table
 (`grasp_tasks.place_gripper_near`, `NEAR_RANGE` and `NEAR_HEIGHT`; an easier benchmark than the
 paper's, written to its own --out): whether the planner grasps once the object is within a plan's reach.
+`--run-reflex` keeps the grasp reflex on the robot in the planned episodes (`vismpc.envs.reflex`:
+it closes below the collector's 1.2 cm whatever the plan says, and the rollouts apply the same rule,
+so CEM never asks the model about an open gripper at table level, which the reflex data never
+shows; not the paper's, which uses the reflex for collection only; its own --out).
 
 Run (the two shipped models; the README's "Grasping" section rebuilds data and models):
     python benchmarks/grasp_relocate.py --reflex assets/benchmark/sna-grasp \

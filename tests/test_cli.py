@@ -47,6 +47,7 @@ def small_dataset(tmp_path_factory):
     (["plan", "--start-pixel", "100,3"], "pixels must lie in the 64x64 image"),
     (["plan", "--tracker", "psychic"], "unknown tracker 'psychic'"),
     (["plan", "--run-reflex"], "the grasp reflex needs the gripper scene"),
+    (["plan", "--cost", "vibes"], "unknown cost 'vibes'"),
     (["plan", "--tracker", "registration", "--registration", "/definitely/missing"], "no such checkpoint folder"),
     (["plan", "--goal-image", "/definitely/missing.png"], "no such file"),
     (["demo", "--tracker", "psychic"], "unknown tracker 'psychic'"),

@@ -363,6 +363,9 @@ def plan(
                                            "(easier).")] = "relocate",
     plans: Annotated[int | None, typer.Option(min=1, help="MPC steps (each runs the plan's first action for 3 real "
                                                           "steps); default: the task's.")] = None,
+    cost: Annotated[str, typer.Option(help="Designated-pixel cost: expected (eq. 5, summed over the plan), "
+                                           "goal_point (eq. 6) or expected_final (eq. 5 at the plan's last step "
+                                           "only; ours, the gripper's benchmarks use it).")] = "expected",
     run_reflex: Annotated[bool, typer.Option(help="grasp scene: the robot keeps the grasp reflex while planned "
                                                   "(closes below 1.2 cm whatever the plan says; the rollouts "
                                                   "apply the same rule, as in the reflex data).")] = False,
@@ -394,9 +397,11 @@ def plan(
 
     from vismpc.api import plan_clicked_task, plan_in_env
     from vismpc.errors import ConfigError
-    from vismpc.evaluate.video_push import QUICK
+    from vismpc.evaluate.video_push import PIXEL_COSTS, QUICK
     from vismpc.viz import check_gif_path
 
+    if cost not in PIXEL_COSTS:
+        raise typer.BadParameter(f"unknown cost {cost!r}: choose from {', '.join(PIXEL_COSTS)}", param_hint="--cost")
     if run_reflex and env != "grasp":
         raise typer.BadParameter("the grasp reflex needs the gripper scene (--env grasp)", param_hint="--run-reflex")
     check_gif_path(out)  # before the episode runs
@@ -424,7 +429,7 @@ def plan(
                    f"{r['size'][0]}x{r['size'][1]}: give --start-pixel and --goal-pixel as row,col in it"
                    f"{', once per camera' if len(r['cameras']) > 1 else ''})")
         return
-    settings = replace(QUICK, plans=plans, run_reflex=run_reflex)
+    settings = replace(QUICK, plans=plans, run_reflex=run_reflex, cost=cost)
     if env == "grasp":
         if goal_images or goal_image is not None or tracker != "propagation":
             raise ConfigError("the grasp scene plans with pixels per view and predictor propagation (no "
