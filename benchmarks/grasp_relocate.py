@@ -132,11 +132,13 @@ def moved(steps: list) -> str:
 def markdown(res: dict) -> str:
     fmt = lambda ms: f"{ms[0]:.2f} ± {ms[1]:.2f}"  # noqa: E731
     s = res["settings"]
+    frac = lambda f: "an unknown fraction: its dataset is not on this machine" if f is None else f  # noqa: E731
     lines = [f"# Grasping and two-view Visual Foresight ({res['mode']} mode, seed {res['seed']}, "
              f"{res['wall_s']:.0f} s, {res['workers']} workers)", "",
              f"Models: reflex {res['models']['reflex']} (trained on data whose episodes grasp "
-             f"{res['grasp_episode_fraction']}), no reflex {res['models']['no_reflex'] or 'not run'} "
-             f"({res['grasp_episode_fraction_no_reflex']}); steps each was trained to predict: "
+             f"{frac(res['grasp_episode_fraction'])}), no reflex "
+             + (f"{res['models']['no_reflex']} ({frac(res['grasp_episode_fraction_no_reflex'])})"
+                if res["models"]["no_reflex"] else "not run") + "; steps each was trained to predict: "
              f"{res.get('model_horizons')}. CEM {s['population']} samples x {s['iterations']} "
              f"iterations over x-y-z velocity and the close command, {s['blocks']} blocks x {s['repeat']} steps; "
              f"{s['cost']} pixel cost in both views, equal weights. Unseen seeds."
