@@ -56,6 +56,7 @@ from vismpc.evaluate.video_push import (
     make_controller,
     sampler,
     scripted_episode,
+    scripted_midway,
     suite_seed,
 )
 from vismpc.metrics import mean_std
@@ -70,22 +71,6 @@ MOVED_M = 0.01  # the object moved: its centre 1 cm from where it started (in 3-
 def scripted_actions(env, task, steps: int) -> np.ndarray:
     """The scripted pick-and-place's first `steps` actions `[steps,A]` from `task.state` (executed to get them)."""
     return np.stack(scripted_episode(env, task, steps)[0])
-
-
-def advance(env, task, k: int, steps: int):
-    """The scripted pick-and-place run `k` steps from `task.state`: the task restarted there (its
-    state, the designated pixels where object 0 now is), the observations `0..k` (the controller's
-    context) and the scripted actions `[steps,A]` that continue the run."""
-    actions = scripted_actions(env, task, k + steps)
-    if len(actions) < k + steps:
-        raise SystemExit(f"task {task.seed}: the scripted run ended after {len(actions)} steps, before {k + steps}")
-    obs, info = ResetToState(env).reset(options={"state": task.state})
-    history = [obs]
-    for a in actions[:k]:
-        obs, _, _, _, info = env.step(a)
-        history.append(obs)
-    later = replace(task, state=env.get_state(), designated=task.tracked_pixels(env, info["object_points"]))
-    return later, history, actions[k:]
 
 
 def opened(actions: np.ndarray, spec: ActionSpec) -> np.ndarray:
@@ -119,7 +104,7 @@ def diagnose(env, world, settings: PlanSettings, task, from_step: int = 0) -> di
     spec = ActionSpec.from_space(env.action_space)
     controller = make_controller(world, settings, task.weights, spec, world.device)
     if from_step:
-        task, history, scripted = advance(env, task, from_step, steps)
+        task, history, scripted = scripted_midway(env, task, from_step, steps)
     else:
         obs, _ = ResetToState(env).reset(options={"state": task.state})
         history, scripted = [obs], scripted_actions(env, task, steps)

@@ -168,3 +168,24 @@ def test_the_run_time_reflex_closes_the_robot_low_down_and_the_planned_rollouts_
     with pytest.raises(ConfigError, match="gripper"):
         ReflexActions(make_env("top-down"))
     env.close()
+
+
+def test_a_task_restarted_midway_through_the_scripted_lift_holds_the_object_and_continues_the_script(env):
+    """`scripted_midway` (the drop test's start): after 12 scripted steps of a near lift the object is
+    held off the table, the restarted task's designated pixels are where it now is, the context has
+    the 13 observations, and its continuation keeps it up while the same steps opened let it fall."""
+    from vismpc.envs.wrappers import ResetToState
+    from vismpc.evaluate.video_push import sampler, scripted_midway, suite_seed
+
+    task = sampler("lift_near")(env, suite_seed(0, 0))
+    later, history, rest = scripted_midway(env, task, 12, 6)
+    assert len(history) == 13 and rest.shape == (6, 4)
+    _, info = ResetToState(env).reset(options={"state": later.state})
+    assert env.object_lifted()[task.objects[0]]
+    np.testing.assert_allclose(later.designated, task.tracked_pixels(env, info["object_points"]))
+    assert np.linalg.norm(later.designated - task.designated, axis=1).min() > 1.0  # it rose in the images
+    for close, held in ((rest[:, 3], True), (np.zeros(6), False)):
+        ResetToState(env).reset(options={"state": later.state})
+        for a, c in zip(rest, close, strict=True):
+            env.step(np.r_[a[:3], c])
+        assert bool(env.object_lifted()[task.objects[0]]) == held

@@ -358,6 +358,23 @@ def scripted_episode(env: TabletopPushEnv, task: Task, steps: int) -> tuple[list
     return actions, observations, infos
 
 
+def scripted_midway(env: TabletopPushEnv, task: Task, k: int, steps: int) -> tuple[Task, list[dict], np.ndarray]:
+    """`ScriptedPickPlace` run `k` real steps from `task.state`: the task restarted there (its state,
+    its designated pixels moved to where the objects now are), the observations `0..k` (a
+    controller's context) and the script's next `steps` actions `[steps,A]`. An error where the
+    script ends before `k + steps`."""
+    actions = np.stack(scripted_episode(env, task, k + steps)[0])
+    if len(actions) < k + steps:
+        raise ConfigError(f"task {task.seed}: the scripted run ended after {len(actions)} steps, before {k + steps}")
+    obs, info = ResetToState(env).reset(options={"state": task.state})
+    history = [obs]
+    for a in actions[:k]:
+        obs, _, _, _, info = env.step(a)
+        history.append(obs)
+    later = replace(task, state=env.get_state(), designated=task.tracked_pixels(env, info["object_points"]))
+    return later, history, actions[k:]
+
+
 def run_scripted_task(env: TabletopPushEnv, task: Task, steps: int, record: bool = False) -> TaskResult:
     """A gripper task done by `ScriptedPickPlace` from the simulator's true state in `steps` real
     steps (the planners' budget): whether the task can be done in that time, the upper bound of the
