@@ -44,7 +44,7 @@ from tqdm import tqdm
 from vismpc.actions import ActionSpec
 from vismpc.envs import make_env
 from vismpc.envs.wrappers import ResetToState
-from vismpc.evaluate.grasp_tasks import GRASP_SAMPLERS
+from vismpc.evaluate.grasp_tasks import GRASP_SAMPLERS, scripted_episode, scripted_midway
 from vismpc.evaluate.report import write_report
 from vismpc.evaluate.video_push import (
     QUICK,
@@ -55,8 +55,6 @@ from vismpc.evaluate.video_push import (
     load_world,
     make_controller,
     sampler,
-    scripted_episode,
-    scripted_midway,
     suite_seed,
 )
 from vismpc.metrics import mean_std

@@ -175,7 +175,8 @@ def test_a_task_restarted_midway_through_the_scripted_lift_holds_the_object_and_
     held off the table, the restarted task's designated pixels are where it now is, the context has
     the 13 observations, and its continuation keeps it up while the same steps opened let it fall."""
     from vismpc.envs.wrappers import ResetToState
-    from vismpc.evaluate.video_push import sampler, scripted_midway, suite_seed
+    from vismpc.evaluate.grasp_tasks import scripted_midway
+    from vismpc.evaluate.video_push import sampler, suite_seed
 
     task = sampler("lift_near")(env, suite_seed(0, 0))
     later, history, rest = scripted_midway(env, task, 12, 6)

@@ -13,15 +13,20 @@ above the table), for telling "cannot find the object" from "cannot grasp it" ap
 A task's designated pixel is object 0's mean top point projected into each view and its goal
 pixels are the target's projections, view-major `[V,2]`, equally weighted (no registration in this
 scene yet). Scored from the simulator (`Task.goal_point`, `TaskResult.final_dist_cm`, `lift_cm`).
+
+`ScriptedPickPlace` does a task from the simulator's true state (the benchmark's ceiling);
+`scripted_episode` runs it, `scripted_midway` restarts a task part way through it (the drop test).
 """
 
 from __future__ import annotations
 
+from dataclasses import replace
 from functools import partial
 
 import numpy as np
 
 from vismpc.envs.tabletop import TabletopPushEnv
+from vismpc.envs.wrappers import ResetToState
 from vismpc.errors import ConfigError
 from vismpc.evaluate.visual_tasks import Task, object_pixels
 
@@ -139,3 +144,35 @@ class ScriptedPickPlace:
 GRASP_SAMPLERS = {"relocate": sample_relocate_task, "lift": sample_lift_task,
                   "relocate_near": partial(sample_relocate_task, near=True),
                   "lift_near": partial(sample_lift_task, near=True)}
+
+
+def scripted_episode(env: TabletopPushEnv, task: Task, steps: int) -> tuple[list[np.ndarray], list[dict], list[dict]]:
+    """`ScriptedPickPlace` from `task.state` for up to `steps` real steps (fewer if the episode ends):
+    its actions `[A]` each, and the observations and infos, the reset's first (one more than actions)."""
+    obs, info = ResetToState(env).reset(options={"state": task.state})
+    policy, actions, observations, infos = ScriptedPickPlace(task), [], [obs], [dict(info)]
+    for _ in range(steps):
+        actions.append(policy.act(env))
+        obs, _, terminated, truncated, info = env.step(actions[-1])
+        observations.append(obs)
+        infos.append(info)
+        if terminated or truncated:
+            break
+    return actions, observations, infos
+
+
+def scripted_midway(env: TabletopPushEnv, task: Task, k: int, steps: int) -> tuple[Task, list[dict], np.ndarray]:
+    """`ScriptedPickPlace` run `k` real steps from `task.state`: the task restarted there (its state,
+    its designated pixels moved to where the objects now are), the observations `0..k` (a
+    controller's context) and the script's next `steps` actions `[steps,A]`. An error where the
+    script ends before `k + steps`."""
+    actions = np.stack(scripted_episode(env, task, k + steps)[0])
+    if len(actions) < k + steps:
+        raise ConfigError(f"task {task.seed}: the scripted run ended after {len(actions)} steps, before {k + steps}")
+    obs, info = ResetToState(env).reset(options={"state": task.state})
+    history = [obs]
+    for a in actions[:k]:
+        obs, _, _, _, info = env.step(a)
+        history.append(obs)
+    later = replace(task, state=env.get_state(), designated=task.tracked_pixels(env, info["object_points"]))
+    return later, history, actions[k:]

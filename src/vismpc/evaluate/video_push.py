@@ -42,7 +42,7 @@ from vismpc.envs import TabletopPushEnv, make_env
 from vismpc.envs.reflex import ReflexActions
 from vismpc.envs.wrappers import ResetToState, current_observation
 from vismpc.errors import ConfigError
-from vismpc.evaluate.grasp_tasks import GRASP_SAMPLERS, ScriptedPickPlace
+from vismpc.evaluate.grasp_tasks import GRASP_SAMPLERS, scripted_episode
 from vismpc.evaluate.visual_tasks import Task, object_pixels
 from vismpc.methods.video.model import load_video_model
 from vismpc.methods.video.tracking import (
@@ -341,38 +341,6 @@ def gripper_outcome(result: TaskResult, task: Task, initial_info: dict, infos: S
                   if np.linalg.norm(np.asarray(i["object_pose"])[k, :3] - first) >= 0.01), None)
     return replace(result, final_dist_cm=float(100 * np.linalg.norm(centre - task.goal_point)), grasped=lifted,
                    lift_cm=float(100 * (centre[2] - first[2])), moved_at_step=moved)
-
-
-def scripted_episode(env: TabletopPushEnv, task: Task, steps: int) -> tuple[list[np.ndarray], list[dict], list[dict]]:
-    """`ScriptedPickPlace` from `task.state` for up to `steps` real steps (fewer if the episode ends):
-    its actions `[A]` each, and the observations and infos, the reset's first (one more than actions)."""
-    obs, info = ResetToState(env).reset(options={"state": task.state})
-    policy, actions, observations, infos = ScriptedPickPlace(task), [], [obs], [dict(info)]
-    for _ in range(steps):
-        actions.append(policy.act(env))
-        obs, _, terminated, truncated, info = env.step(actions[-1])
-        observations.append(obs)
-        infos.append(info)
-        if terminated or truncated:
-            break
-    return actions, observations, infos
-
-
-def scripted_midway(env: TabletopPushEnv, task: Task, k: int, steps: int) -> tuple[Task, list[dict], np.ndarray]:
-    """`ScriptedPickPlace` run `k` real steps from `task.state`: the task restarted there (its state,
-    its designated pixels moved to where the objects now are), the observations `0..k` (a
-    controller's context) and the script's next `steps` actions `[steps,A]`. An error where the
-    script ends before `k + steps`."""
-    actions = np.stack(scripted_episode(env, task, k + steps)[0])
-    if len(actions) < k + steps:
-        raise ConfigError(f"task {task.seed}: the scripted run ended after {len(actions)} steps, before {k + steps}")
-    obs, info = ResetToState(env).reset(options={"state": task.state})
-    history = [obs]
-    for a in actions[:k]:
-        obs, _, _, _, info = env.step(a)
-        history.append(obs)
-    later = replace(task, state=env.get_state(), designated=task.tracked_pixels(env, info["object_points"]))
-    return later, history, actions[k:]
 
 
 def run_scripted_task(env: TabletopPushEnv, task: Task, steps: int, record: bool = False) -> TaskResult:
