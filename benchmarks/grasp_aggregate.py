@@ -15,18 +15,22 @@ far more random data), then measures the closed loop again. Per round r (--round
      last ones and so the held-out ones: `results/grasp_aggregate_e48` never trained on them);
   3. the model fine-tuned on the mix from the current weights (`train.init`), --steps steps at
      --lr (cosine), into OUT_DIR/model-r<r>.
-Then the base model and every round's model run the `grasp_relocate.py --start near` tasks, unseen
-seeds: relocate_near (20; success within 5 cm) and lift_near (10; raised 8 cm), QUICK CEM, same
-cost. Every stage resumes (episodes already in the store are not rerun; finished checkpoints are
-kept; evaluated configurations are cached in OUT.jobs.jsonl).
+Then every model's prediction error on the same windows of the last round's data (the random
+held-out episodes and the planned ones: does fine-tuning learn the planner's episodes, and what
+does it cost on the random ones), and the base model and every round's model run the
+`grasp_relocate.py --start near` tasks, unseen seeds: relocate_near (20; success within 5 cm) and
+lift_near (10; raised 8 cm), QUICK CEM, same cost. Every stage resumes (episodes already in the
+store are not rerun; finished checkpoints are kept; evaluated configurations are cached in
+OUT.jobs.jsonl).
 
 Run (the base data: `vismpc collect --env grasp --episodes 1000 --length 30 --out
 runs/data/grasp-reflex-1k.zarr`, the first 1000 episodes of the README's 3000-episode dataset):
     python benchmarks/grasp_aggregate.py --model assets/benchmark/sna-grasp-h20 \\
         --data runs/data/grasp-reflex-1k.zarr --workers 2 --compile
-Cost on this 2-core machine (eager, measured beside other work): ~60 CPU-s per planned episode,
-~1.6 s per fine-tuning step, so one round of 120 episodes and 1000 steps plus the 60 evaluation
-episodes is about 3.5 core-hours.
+Cost on this 2-core machine: one round of 120 episodes and 1000 steps plus the 30 evaluation
+episodes of its model took 64 min on both cores with --compile and --run-reflex (2026-12-20: 41
+min of episodes, 17 min of fine-tuning at ~1 s a step, 8 min of evaluation; the base model's
+evaluation cached; partly beside a test run).
 Writes results/grasp_aggregate.{json,md}.
 """
 
@@ -122,6 +126,31 @@ def fine_tune(model: str, data: Path, out: Path, steps: int, lr: float, seed: in
             "train_s": result.meta["training"].get("train_time_s")}
 
 
+def prediction_error(models: dict[str, str], data: Path, windows: int = 128) -> dict:
+    """Every model's L2 and last-step PSNR on the same windows of the last round's data `data`: the
+    random data's held-out episodes and the planned episodes (`VideoSequences`' split; no teacher
+    forcing). Where --data is part of the base model's own training data (the README's 1000-episode
+    subset of its 3000), the random held-out figure is a training error for every model; the
+    rounds' figure on the planned episodes too (they trained on them)."""
+    from vismpc.data.store import EpisodeStore
+    from vismpc.methods.video.model import VideoSequences, evaluate_video, load_video_model
+
+    store = EpisodeStore.open(data)
+    ends = np.asarray(store.episode_ends)
+    first = int(store.attrs.get("split_episodes") or len(ends))
+    starts = np.r_[0, ends[:-1]]
+    out = {}
+    for name, path in models.items():
+        model = load_video_model(path)
+        seqs = VideoSequences(data, model.config)
+        held = evaluate_video(model, seqs, windows, "cpu")
+        seqs.val = seqs._windows(starts[first:], ends[first:])
+        planned = evaluate_video(model, seqs, windows, "cpu")
+        out[name] = {k: {"l2": m["val_l2"], "psnr_last_step": m["psnr_per_step"][-1], "windows": m["val_windows"]}
+                     for k, m in (("random_held_out", held), ("planned", planned))}
+    return out
+
+
 def evaluate(models: dict[str, str], settings, device: str, workers: int, cache: Path, most: int | None = None) -> dict:
     """Every model on the EVAL_SUITES' unseen tasks (seed 0: `grasp_relocate --start near`'s; at most
     `most` per suite)."""
@@ -141,7 +170,8 @@ def evaluate(models: dict[str, str], settings, device: str, workers: int, cache:
 
 def markdown(res: dict) -> str:
     lines = [f"# Data aggregation for the gripper planner ({res['rounds']} round(s), seed {res['seed']}, "
-             f"{res['wall_s']:.0f} s, {res['workers']} workers)", "",
+             f"{res['wall_s']:.0f} s in this invocation, stages finished before it resumed, "
+             f"{res['workers']} workers)", "",
              f"Base model {res['model']} on {res['data']}; per round {res['episodes']} planned episodes "
              f"({', '.join(TRAIN_SUITES)} in turn, training seeds) appended, then {res['steps']} fine-tuning steps "
              f"at lr {res['lr']}. CEM {res['settings']['population']} samples x {res['settings']['iterations']} "
@@ -157,6 +187,17 @@ def markdown(res: dict) -> str:
         c, t = r["collect"], r["train"]
         lines.append(f"| {r['round']} | {c['success']:.2f} | {c['grasped']:.2f} | {c['episodes']} "
                      f"({c['kept']} planned) | {t['val_l2']:.2e} | {t['psnr_last_step']:.2f} |")
+    if res.get("prediction"):
+        lines += ["", "## Prediction error on the last round's data (same windows for every model)", "",
+                  "| model | random held-out: L2 | last-step PSNR | planned episodes: L2 | last-step PSNR |",
+                  "| --- | --- | --- | --- | --- |"]
+        for name, r in res["prediction"].items():
+            h, p = r["random_held_out"], r["planned"]
+            lines.append(f"| {name} | {h['l2']:.2e} | {h['psnr_last_step']:.2f} | {p['l2']:.2e} | "
+                         f"{p['psnr_last_step']:.2f} |")
+        lines += ["", "(Where the random data is part of the base model's own (the README's 1000-episode subset "
+                  "of its 3000), every model has seen those episodes in training; every round trained on the "
+                  "planned ones.)"]
     counts = next(iter(res["evaluation"].values()))
     lines += ["", f"## Unseen tasks, gripper starting near object 0 ({counts['relocate_near']['n']} relocate_near, "
               f"{counts['lift_near']['n']} lift_near)", "",
@@ -214,6 +255,7 @@ def main() -> None:
     res = {"rounds": args.rounds, "seed": args.seed, "workers": args.workers, "model": args.model,
            "data": str(args.data), "episodes": args.episodes, "steps": args.steps, "lr": args.lr,
            "eval_tasks": args.tasks, "settings": asdict(settings), "round_log": log, "evaluation": evaluation,
+           "prediction": prediction_error(models, data),
            "wall_s": round(time.perf_counter() - start, 1)}
     write_report(args.out, res, markdown(res))
 
