@@ -126,28 +126,22 @@ def fine_tune(model: str, data: Path, out: Path, steps: int, lr: float, seed: in
             "train_s": result.meta["training"].get("train_time_s")}
 
 
-def prediction_error(models: dict[str, str], data: Path, windows: int = 128) -> dict:
+def prediction_error(models: dict[str, str], data: Path, device: str, windows: int = 128) -> dict:
     """Every model's L2 and last-step PSNR on the same windows of the last round's data `data`: the
-    random data's held-out episodes and the planned episodes (`VideoSequences`' split; no teacher
-    forcing). Where --data is part of the base model's own training data (the README's 1000-episode
-    subset of its 3000), the random held-out figure is a training error for every model; the
-    rounds' figure on the planned episodes too (they trained on them)."""
-    from vismpc.data.store import EpisodeStore
+    random data's held-out episodes and the planned episodes (`VideoSequences.val` and `.appended`;
+    no teacher forcing). Where --data is part of the base model's own training data (the README's
+    1000-episode subset of its 3000), the random held-out figure is a training error for every
+    model; the rounds' figure on the planned episodes too (they trained on them)."""
+    from vismpc.device import resolve_device
     from vismpc.methods.video.model import VideoSequences, evaluate_video, load_video_model
 
-    store = EpisodeStore.open(data)
-    ends = np.asarray(store.episode_ends)
-    first = int(store.attrs.get("split_episodes") or len(ends))
-    starts = np.r_[0, ends[:-1]]
-    out = {}
+    device, out = resolve_device(device), {}
     for name, path in models.items():
-        model = load_video_model(path)
+        model = load_video_model(path, device)
         seqs = VideoSequences(data, model.config)
-        held = evaluate_video(model, seqs, windows, "cpu")
-        seqs.val = seqs._windows(starts[first:], ends[first:])
-        planned = evaluate_video(model, seqs, windows, "cpu")
         out[name] = {k: {"l2": m["val_l2"], "psnr_last_step": m["psnr_per_step"][-1], "windows": m["val_windows"]}
-                     for k, m in (("random_held_out", held), ("planned", planned))}
+                     for k, m in (("random_held_out", evaluate_video(model, seqs, windows, device)),
+                                  ("planned", evaluate_video(model, seqs, windows, device, pool=seqs.appended)))}
     return out
 
 
@@ -255,7 +249,7 @@ def main() -> None:
     res = {"rounds": args.rounds, "seed": args.seed, "workers": args.workers, "model": args.model,
            "data": str(args.data), "episodes": args.episodes, "steps": args.steps, "lr": args.lr,
            "eval_tasks": args.tasks, "settings": asdict(settings), "round_log": log, "evaluation": evaluation,
-           "prediction": prediction_error(models, data),
+           "prediction": prediction_error(models, data, args.device),
            "wall_s": round(time.perf_counter() - start, 1)}
     write_report(args.out, res, markdown(res))
 

@@ -115,3 +115,5 @@ def test_an_aggregate_records_the_original_split_and_its_video_windows_train_on_
     windows = 6 - data.length + 1  # per episode of 6 frames
     assert set(data.val // 6) == {1} and set(data.train // 6) == {0, 2, 3}  # episode 1 held out (the original's last)
     assert len(data.train) == 3 * windows
+    assert set(data.appended // 6) == {2, 3} and len(data.appended) == 2 * windows  # the planned episodes
+    assert len(VideoSequences(base, config).appended) == 0  # a plain store appended nothing

@@ -397,6 +397,11 @@ class VideoSequences:
                                    f"(set model.{name}_dim, 0 for the dataset's; the grasp scene: action 4, robot 8)")
         self.train = self._windows(*train)
         self.val = self._windows(*self.val_bounds) if self.val_bounds is not train else self.train
+        first = store.attrs.get("split_episodes")  # an aggregate's original episode count (None: plain store)
+        ends = np.asarray(store.episode_ends)
+        # windows of the episodes appended to an aggregate (the planner's own; they train): empty otherwise
+        self.appended = (self._windows(np.r_[0, ends[:-1]][int(first):], ends[int(first):]) if first is not None
+                         else np.zeros(0, np.int64))
         if len(self.train) == 0:
             raise DatasetError(f"{dataset_path}: no episode has {self.length} frames for context + horizon")
 
@@ -472,10 +477,15 @@ def split_window(batch: dict[str, Tensor], context: int):
 
 
 @torch.no_grad()
-def evaluate_video(model: VideoPredictor, data: VideoSequences, n: int, device, seed: int = 0) -> dict:
-    """Held-out PSNR/SSIM per prediction step (no teacher forcing) on `n` windows, plus the L2."""
+def evaluate_video(model: VideoPredictor, data: VideoSequences, n: int, device, seed: int = 0,
+                   pool: np.ndarray | None = None) -> dict:
+    """PSNR/SSIM per prediction step (no teacher forcing) on `n` windows drawn from `pool` (window
+    starts; default the held-out `data.val`), plus the L2."""
+    pool = data.val if pool is None else pool
+    if len(pool) == 0:
+        raise DatasetError("no windows to evaluate the video model on")
     rng = np.random.default_rng(seed)
-    starts = rng.choice(data.val, size=min(n, len(data.val)), replace=False)
+    starts = rng.choice(pool, size=min(n, len(pool)), replace=False)
     model.eval()
     ps, ss, l2 = [], [], []
     for chunk in np.array_split(starts, max(1, len(starts) // 32)):
