@@ -19,7 +19,7 @@ sequence joins: `scripted_open`, the scripted continuation with the gripper open
 command at its open value). Where the simulator drops the object under `scripted_open` but the
 model costs the two alike, the model does not foresee the drop, and a planner whose cost cannot
 tell an open gripper from a closed one lets the object fall (the lift failure of
-`results/grasp_relocate_near_runreflex.md`).
+`results/grasp_relocate_near_final_runreflex.md`).
 
 Reading it: where the model gives `scripted` a lower cost than `cem`, CEM missed a plan the model
 already prefers (search); where the model scores `scripted` no better than `zero` although the
