@@ -27,5 +27,5 @@ test: setup
 	$(PY) -m pytest -q -n 2 --dist loadfile tests
 
 benchmarks: setup
-	$(PY) benchmarks/env_throughput.py
-	$(PY) benchmarks/train_speed.py
+	$(PY) benchmarks/speed/env_throughput.py
+	$(PY) benchmarks/speed/train_speed.py

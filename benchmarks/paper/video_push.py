@@ -1,8 +1,8 @@
 """Visual Foresight Tables 1 and 2 in simulation: DNA/SNA with pixel-distance costs, CEM, closed loop.
 
 Run (after training a DNA and an SNA checkpoint on the benchmark scene, see the README):
-    python benchmarks/video_push.py --dna runs/video/dna --sna runs/video/sna --mode quick --workers 2
-    python benchmarks/video_push.py --dna ... --sna ... --mode full --compile --out results/video_push_full
+    python benchmarks/paper/video_push.py --dna runs/video/dna --sna runs/video/sna --mode quick --workers 2
+    python benchmarks/paper/video_push.py --dna ... --sna ... --mode full --compile --out results/video_push_full
 
 Every configuration of every row is one episode of `vismpc.control.run_episode`; `--workers N` runs
 them on N Ray actors (one torch thread each; `--ray-address` for a cluster), and the results do not

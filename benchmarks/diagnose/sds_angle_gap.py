@@ -1,7 +1,7 @@
 """Where SDS's angle error on top-down comes from (Keypoints into the Future, Table 1: SDS 5.4 deg
 against GT-3D's 3.2 deg here; the paper's 3.9 vs 4.0): keypoint noise, undertrained dynamics, or
 the latent's geometry, measured on the shipped SDS model (`assets/demo/top-down-sds`, the one
-`benchmarks/keypoints_push.py` trained) on fresh random-policy episodes (seeds no training used).
+`benchmarks/paper/keypoints_push.py` trained) on fresh random-policy episodes (seeds no training used).
 
 1. Perception: the keypoints of every frame, fitted rigidly (2-D Kabsch in the table plane) to
    their median positions in the object's frame; the fitted yaw against the simulator's yaw is the
@@ -15,12 +15,12 @@ the latent's geometry, measured on the shipped SDS model (`assets/demo/top-down-
    at radius r from the object's centre by about r * theta, so a latent's rotation "lever" is the
    rms radius of its points; SDS's keypoints against GT-3D's four simulator points.
 
-    .venv/bin/python benchmarks/sds_angle_gap.py [--episodes 24] [--length 40] [--horizon 10]
-    .venv/bin/python benchmarks/sds_angle_gap.py --task mugs --models runs/models/mugs --method DS \
+    .venv/bin/python benchmarks/diagnose/sds_angle_gap.py [--episodes 24] [--length 40] [--horizon 10]
+    .venv/bin/python benchmarks/diagnose/sds_angle_gap.py --task mugs --models runs/models/mugs --method DS \
         --out results/mugs_angle_gap_ds
 
 --task picks the scene (the evaluation protocol's env: mugs, the held-out mug models 7-9); --method
-reads a `benchmarks/keypoints_push.py` models folder (<models>/<method>/{keypoints,dynamics},
+reads a `benchmarks/paper/keypoints_push.py` models folder (<models>/<method>/{keypoints,dynamics},
 <models>/descriptors). On the category task each keypoint's place on the object is fitted per
 episode (one mug each), and the two frames of (3) come from the same episode, as an init and a goal
 do. Writes results/sds_angle_gap.{json,md}.
@@ -44,7 +44,7 @@ from vismpc.evaluate.report import write_report
 from vismpc.methods.keypoints.dynamics import make_latent, split_latent, window_starts
 from vismpc.methods.keypoints.keypoint_sets import ReferenceDescriptors, camera_dict, localize_frames
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 MODELS = ROOT / "assets" / "demo" / "top-down-sds"
 TEST_SEED = 910_000  # episodes no training or benchmark run used
 
@@ -175,7 +175,8 @@ def main() -> None:
                      "keypoints_reference_cm": (100 * reference).round(2).tolist(),
                      "gt3d_reference_cm": (100 * gt_ref).round(2).tolist()},
         "wall_s": round(time.time() - start, 1),
-        "command": "python benchmarks/sds_angle_gap.py" + (f" --task {args.task}" if args.task != "top-down" else "")
+        "command": "python benchmarks/diagnose/sds_angle_gap.py"
+                   + (f" --task {args.task}" if args.task != "top-down" else "")
                    + (f" --models {args.models} --method {args.method}" if args.method else "")
                    + (" --training-objects" if args.training_objects else ""),
     }

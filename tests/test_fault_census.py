@@ -1,4 +1,5 @@
-"""Faults a user can cause, run against the CLI: bad option values, bad paths, corrupted datasets
+"""The fault census (a test, not a benchmark: every case has one right answer and nothing in it is a
+measurement): faults a user can cause, run against the CLI: bad option values, bad paths, corrupted datasets
 and checkpoints, and runs that must not touch existing data (issue 18's case families).
 
 Every case runs `vismpc ...` in this process (as `vismpc.cli.main`, the console entry point) and is
@@ -9,10 +10,12 @@ classified:
   traceback     an exception escaped, or a traceback was printed
   silent_wrong  exit code 0 on input that must fail (or a failure on input that must succeed)
   data_lost     existing data or a finished checkpoint changed or became unreadable
-Writes results/faults.json (`{"cases", "clean_error", "ok", "traceback", "silent_wrong",
-"data_lost"}` plus each case) and results/faults.md (the case list).
-
-Run: `python benchmarks/faults.py` (a few minutes on one core; data is made in a temporary folder).
+`pytest tests/test_fault_census.py` fails if any case ends in anything but `clean_error` or `ok`
+(about 3 minutes on one core; data is made in a temporary folder; marked `slow`).
+`python tests/test_fault_census.py [--out runs/fault_census]` runs the same cases and writes the
+census record, `<out>.json` (`{"cases", "clean_error", "ok", "traceback", "silent_wrong",
+"data_lost"}` plus each case) and `<out>.md` (the case list); the last committed record is
+`experiments/2026-12-15-fault-census/`.
 """
 
 from __future__ import annotations
@@ -29,6 +32,8 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
+
+import pytest
 
 from vismpc.evaluate.report import write_report
 
@@ -385,7 +390,7 @@ def markdown(res: dict) -> str:
              f"{res['cases']} cases in {len(res['families'])} families, {res['wall_s']:.0f} s: clean error "
              f"{res['clean_error']}, ok {res['ok']}, unexpected error (last-resort line) {res['unexpected_error']}, "
              f"traceback {res['traceback']}, silent wrong "
-             f"{res['silent_wrong']}, data lost {res['data_lost']}. Command: `python benchmarks/faults.py`.", "",
+             f"{res['silent_wrong']}, data lost {res['data_lost']}. Command: `python tests/test_fault_census.py`.", "",
              "| family | case | outcome | what the user sees (last line) |", "| --- | --- | --- | --- |"]
     for r in res["results"]:
         text = r["last_line"].replace("|", "\\|")
@@ -395,7 +400,7 @@ def markdown(res: dict) -> str:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--out", default="results/faults")
+    ap.add_argument("--out", default="runs/fault_census")
     ap.add_argument("--only", default=None, help="run only the cases whose family or name contains this text")
     args = ap.parse_args()
     from tqdm import tqdm
@@ -413,6 +418,14 @@ def main() -> None:
     bad = [r for r in results if r["outcome"] not in ("clean_error", "ok")]
     for r in bad:
         print(f"{r['outcome']:13s} {r['family']}: {r['case']} -> {r['last_line']}")
+
+
+@pytest.mark.slow
+def test_every_user_fault_ends_in_one_clear_line_or_a_correct_result(tmp_path):
+    results = [run_case(c, tmp_path / f"case{i:03d}") for i, c in enumerate(cases(tmp_path))]
+    bad = [f"{r['outcome']}: {r['family']}: {r['case']} -> {r['last_line']}" for r in results
+           if r["outcome"] not in ("clean_error", "ok")]
+    assert len(results) > 200 and not bad, "\n".join(bad)
 
 
 if __name__ == "__main__":

@@ -11,7 +11,7 @@ classifier against a classifier trained from scratch and a pixel-distance metric
    the simulator's poses. Episodes run on Ray workers and are cached one JSON line each
    (results/goal_classifier.jobs.jsonl), so a stopped run resumes.
 
-    .venv/bin/python benchmarks/goal_classifier.py [--mode quick|full] [--workers 2] [--compile]
+    .venv/bin/python benchmarks/paper/goal_classifier.py [--mode quick|full] [--workers 2] [--compile]
 
 Writes results/goal_classifier.{json,md} and docs/goal_classifier.png (K goal images of a task).
 """
@@ -34,7 +34,7 @@ from vismpc.evaluate.video_push import QUICK
 from vismpc.methods.classifier.goals import RELATIONS, GoalExamples, make_goal_examples
 from vismpc.parallel import parallel_imap
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 MODES = {"quick": {"tasks": 6, "plans": 8}, "full": {"tasks": 20, "plans": 10}}
 
 
@@ -77,7 +77,7 @@ def main() -> None:
               "classifier": {"path": str(classifier), "training": meta.get("training", {}).get("summary"),
                              "metrics": meta.get("metrics")},
               "machine": f"{os.cpu_count()}-core CPU", "mpc": {},
-              "command": ".venv/bin/python benchmarks/goal_classifier.py " + " ".join(sys.argv[1:])}
+              "command": ".venv/bin/python benchmarks/paper/goal_classifier.py " + " ".join(sys.argv[1:])}
     if not args.skip_mpc:
         settings = replace(QUICK, plans=mode["plans"], compile=args.compile)
         cache_path = args.out.with_suffix(".jobs.jsonl")

@@ -1,6 +1,6 @@
 """Keypoints into the Future's simulated pushing benchmark (Table 1) in vismpc's MuJoCo scenes.
 
-Run:  .venv/bin/python benchmarks/keypoints_push.py [--task top-down] [--pairs 200 | --quick]
+Run:  .venv/bin/python benchmarks/paper/keypoints_push.py [--task top-down] [--pairs 200 | --quick]
 Writes results/keypoints_push.json and results/keypoints_push.md (and GIFs under runs/keypoints_push/).
 
 CPU budget configuration (`vismpc.evaluate.keypoints_suite.KeypointsPushSuite`, every budget in

@@ -25,8 +25,8 @@ Reading it: where the model gives `scripted` a lower cost than `cem`, CEM missed
 already prefers (search); where the model scores `scripted` no better than `zero` although the
 simulator says it brings the object nearer the goal, the model does not foresee the grasp (model).
 
-    python benchmarks/grasp_diagnosis.py --model assets/benchmark/sna-grasp --suite relocate_near
-    python benchmarks/grasp_diagnosis.py --model assets/benchmark/sna-grasp-h20 --suite lift_near \
+    python benchmarks/diagnose/grasp_diagnosis.py --model assets/benchmark/sna-grasp --suite relocate_near
+    python benchmarks/diagnose/grasp_diagnosis.py --model assets/benchmark/sna-grasp-h20 --suite lift_near \
         --from-step 12 --cost expected_final --tasks 10 --out results/grasp_drop_test
 Writes results/grasp_diagnosis.{json,md} (one process; a few seconds a task in quick mode).
 """

@@ -1,6 +1,6 @@
 """Planner speed at the keypoint paper's MPPI setting, against pytorch-mppi and the matmul roofline.
 
-Run:  .venv/bin/python benchmarks/planner_speed.py  [--rounds 15] [--out results/planner_speed.json]
+Run:  .venv/bin/python benchmarks/speed/planner_speed.py  [--rounds 15] [--out results/planner_speed.json]
 
 Setting (Keypoints into the Future, appendix §7.2 and §8): MPPI with N=1000 samples, M=3
 iterations, horizon H=10, β=0.7; dynamics an MLP with two hidden layers of 500 units over an

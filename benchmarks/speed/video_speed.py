@@ -3,7 +3,7 @@ autocast, and one MPC step of the paper's CEM (200 samples, 10 elites, 3 iterati
 steps) through today's path (fp32, 1 thread, NCHW) vs the new path (precision auto, 2 threads,
 channels-last), plus forced bf16 for reference.
 
-    .venv/bin/python benchmarks/video_speed.py --model runs/video/sna --data runs/data/angled-2l-contact-3k.zarr
+    .venv/bin/python benchmarks/speed/video_speed.py --model runs/video/sna --data runs/data/angled-2l-contact-3k.zarr
 
 Training: `--train-steps` optimiser steps of the checkpoint's own training config through the shared
 trainer (its time includes one small evaluation), best of `--rounds` alternating rounds. CEM: one
@@ -40,7 +40,7 @@ from vismpc.methods.video.model import VideoRecipe, load_video_model
 from vismpc.methods.video.world import VideoWorldModel
 from vismpc.train import TrainConfig, train
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 PATHS = {  # name -> (precision, threads, channels_last, torch.compile of the model's core)
     "today_fp32_1thread": ("fp32", 1, False, False),
     "auto_1thread_cl": ("auto", 1, True, False),
@@ -161,8 +161,8 @@ def main() -> None:
     res = {"machine": f"{platform.machine()} CPU, {os.cpu_count()} cores, torch {torch.__version__}",
            "native_bf16": cpu_has_native_bf16(), "auto_precision": resolve_precision("auto", "cpu"),
            "model": a.model, "model_config": f"{c.model} {c.height}x{c.width} channels {list(c.channels)}",
-           "command": "benchmarks/video_speed.py " + " ".join(f"--{k.replace('_', '-')} {v}" for k, v in vars(a).items()
-                                                              if k != "out")}
+           "command": "benchmarks/speed/video_speed.py "
+                      + " ".join(f"--{k.replace('_', '-')} {v}" for k, v in vars(a).items() if k != "out")}
     res.update(training_speed(a.model, a.data, a.train_steps, a.rounds))
     res.update(cem_step(a.model, a.states, PlanSettings()))
     res["wall_s"] = round(time.perf_counter() - start, 1)

@@ -7,7 +7,7 @@ alternating order over `--rounds` rounds, and reports the best steps/s of each a
 Times are the trainer's own (`training.train_time_s`: the steps, one evaluation at the end and the
 checkpoint write). One intra-op thread per run unless `--threads`.
 
-    .venv/bin/python benchmarks/train_speed.py            # -> results/train_speed.{json,md}
+    .venv/bin/python benchmarks/speed/train_speed.py            # -> results/train_speed.{json,md}
 """
 
 from __future__ import annotations
@@ -27,7 +27,7 @@ from vismpc.data.collect import collect
 from vismpc.data.store import EpisodeStore
 from vismpc.train import train
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 
 
 def datasets(folder: Path) -> dict[str, Path]:

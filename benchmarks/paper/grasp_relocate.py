@@ -26,7 +26,7 @@ so CEM never asks the model about an open gripper at table level, which the refl
 shows; not the paper's, which uses the reflex for collection only; its own --out).
 
 Run (the two shipped models; the README's "Grasping" section rebuilds data and models):
-    python benchmarks/grasp_relocate.py --reflex assets/benchmark/sna-grasp \
+    python benchmarks/paper/grasp_relocate.py --reflex assets/benchmark/sna-grasp \
         --no-reflex assets/benchmark/sna-grasp-noreflex --mode quick --workers 2 --compile
 Configurations run on Ray workers and are cached one JSON line each (`--cache`), so a stopped run
 resumes. Writes results/grasp_relocate.{json,md}.

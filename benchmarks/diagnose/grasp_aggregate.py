@@ -25,7 +25,7 @@ OUT.jobs.jsonl).
 
 Run (the base data: `vismpc collect --env grasp --episodes 1000 --length 30 --out
 runs/data/grasp-reflex-1k.zarr`, the first 1000 episodes of the README's 3000-episode dataset):
-    python benchmarks/grasp_aggregate.py --model assets/benchmark/sna-grasp-h20 \\
+    python benchmarks/diagnose/grasp_aggregate.py --model assets/benchmark/sna-grasp-h20 \\
         --data runs/data/grasp-reflex-1k.zarr --workers 2 --compile
 Cost on this 2-core machine: one round of 120 episodes and 1000 steps plus the 30 evaluation
 episodes of its model took 64 min on both cores with --compile and --run-reflex (2026-12-20: 41

@@ -1,8 +1,8 @@
 """How well each keypoint selection tracks the object: DS, the paper's SDS (confidence only) and
 vismpc's SDS (confidence among the most rigid half of the candidates).
 
-Run:  .venv/bin/python benchmarks/keypoint_tracking.py [--task top-down --task angled]
-after benchmarks/keypoints_push.py has trained the task's descriptors (runs/models/<task>/descriptors)
+Run:  .venv/bin/python benchmarks/paper/keypoint_tracking.py [--task top-down --task angled]
+after benchmarks/paper/keypoints_push.py has trained the task's descriptors (runs/models/<task>/descriptors)
 on its dataset (runs/data/<task>.zarr). Writes results/keypoint_tracking.{json,md}.
 
 Tracking error (`vismpc.evaluate.keypoints_push.tracking_error_cm`): each keypoint's median
@@ -41,7 +41,7 @@ def task_tracking(task: str, stride: int) -> tuple[dict, int]:
     """{selection: summary} for one task's dataset and descriptors, and the number of frames scored."""
     data, desc = Path(f"runs/data/{task}.zarr"), Path(f"runs/models/{task}/descriptors")
     if not (desc / "model.safetensors").exists():
-        raise ConfigError(f"{desc} not found: run benchmarks/keypoints_push.py --task {task} first")
+        raise ConfigError(f"{desc} not found: run benchmarks/paper/keypoints_push.py --task {task} first")
     store = EpisodeStore.open(data)
     net, cfg = load_descriptor_net(desc, "cpu")
     eta = float(cfg.get("train", {}).get("eta", 1.0))

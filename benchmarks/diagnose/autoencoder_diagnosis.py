@@ -1,6 +1,6 @@
 """Why the Autoencoder baseline (Keypoints into the Future, Appendix 9.3, Table 2) barely moves the
 box on top-down: does its 64-d latent carry the box at all? Measured on a trained autoencoder
-(`runs/models/<task>/Autoencoder`, the one `benchmarks/keypoints_push.py` trains) on fresh
+(`runs/models/<task>/Autoencoder`, the one `benchmarks/paper/keypoints_push.py` trains) on fresh
 random-policy episodes (seeds no training used).
 
 1. Reconstruction: the frames' squared error (the training loss's unit: summed over a 64x64 frame's
@@ -16,7 +16,8 @@ random-policy episodes (seeds no training used).
 
 Also draws docs/autoencoder_diagnosis.png: frames, their reconstructions and their changing pixels.
 
-    .venv/bin/python benchmarks/autoencoder_diagnosis.py [--model runs/models/top-down/Autoencoder] [--episodes 24]
+    .venv/bin/python benchmarks/diagnose/autoencoder_diagnosis.py \\
+        [--model runs/models/top-down/Autoencoder] [--episodes 24]
 
 Writes results/autoencoder_diagnosis.{json,md}.
 """
@@ -37,8 +38,8 @@ from vismpc.envs.tasks import SUCCESS_ANGLE_DEG, SUCCESS_POS_CM, quat_yaw
 from vismpc.errors import ConfigError
 from vismpc.evaluate.report import write_report
 
-ROOT = Path(__file__).resolve().parents[1]
-TEST_SEED = 910_000  # episodes no training or benchmark run used (as benchmarks/sds_angle_gap.py)
+ROOT = Path(__file__).resolve().parents[2]
+TEST_SEED = 910_000  # episodes no training or benchmark run used (as benchmarks/diagnose/sds_angle_gap.py)
 CHANGE = 0.1         # a pixel "changes" where it is this far (any channel, [0, 1]) from the mean image
 
 
@@ -143,7 +144,7 @@ def main() -> None:
               "reconstruction": recon_stats, "probes_r2": probes, "cost_view_spearman": cost_view,
               "pairs": args.pairs, "wall_s": round(time.time() - start, 1), "init": cfg.init,
               "figure": args.figure.name,
-              "command": f"python benchmarks/autoencoder_diagnosis.py --model {args.model} --task {args.task}"}
+              "command": f"python benchmarks/diagnose/autoencoder_diagnosis.py --model {args.model} --task {args.task}"}
     write_report(args.out, report, markdown(report))
     figure(x[test], recon.numpy()[test], mean_image, args.figure)
 

@@ -1,6 +1,6 @@
 """Environment and collection throughput on this machine.
 
-Run:  .venv/bin/python benchmarks/env_throughput.py [--episodes 60] [--out results/env_throughput.json]
+Run:  .venv/bin/python benchmarks/speed/env_throughput.py [--episodes 60] [--out results/env_throughput.json]
 
 Measures, one after the other in one process:
   env_steps_per_s_1_worker       env.step with the full observation (two cameras, RGB + depth, 64x64)

@@ -9,7 +9,7 @@ dynamics checkpoint, `vismpc train gt3d`), the ground-truth 3-D point baseline. 
 workers. Writes results/trajectory_tracking.{json,md} and docs/trajectory_tracking.png (Fig. 7's
 scatter plots: x and y offsets against the yaw offset, coloured by cost = Δpos/3 + Δangle/30).
 
-    .venv/bin/python benchmarks/trajectory_tracking.py [--trials 32] [--workers 2] [--gt3d GT3D_DYNAMICS_DIR]
+    .venv/bin/python benchmarks/paper/trajectory_tracking.py [--trials 32] [--workers 2] [--gt3d GT3D_DYNAMICS_DIR]
 """
 
 from __future__ import annotations
@@ -27,7 +27,7 @@ from vismpc.evaluate.report import write_report
 from vismpc.evaluate.tracking_tasks import REFERENCES, perturbations
 from vismpc.parallel import parallel_map
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 
 
 class TrackingRunner:
@@ -109,7 +109,7 @@ def markdown(report: dict) -> str:
     walls = ", ".join(f"{m} {v['wall_s']:.0f} s" for m, v in report["methods"].items())
     lines += ["", f"Wall time {report['wall_s']:.0f} s ({walls}) on {report.get('machine', 'this machine')} with "
               f"{report.get('workers', '?')} worker(s); rerun with "
-              f"`.venv/bin/python benchmarks/trajectory_tracking.py --trials {report['trials']} "
+              f"`.venv/bin/python benchmarks/paper/trajectory_tracking.py --trials {report['trials']} "
               f"--samples {report['mppi_samples']}" + (f" --gt3d {report['gt3d']}" if report.get("gt3d") else "")
               + "`."]
     return "\n".join(lines) + "\n"

@@ -21,7 +21,7 @@ end of the episode; success: that distance below 0.10 m (fixed before any run). 
 dynamics MLP) with MPPI towards a goal image of the same scene with the object moved onto the goal
 (set through the simulator: Pusher's object slide joints), latent L2 cost, 45 steps.
 
-Run:  python benchmarks/byo_env.py [--episodes 200 --steps 1000 --tasks 10]
+Run:  python benchmarks/paper/byo_env.py [--episodes 200 --steps 1000 --tasks 10]
 Resumable: the dataset and the training resume, and each finished task is one cached JSON line
 (`results/byo_env.jobs.jsonl`). Writes results/byo_env.{json,md} and docs/byo_pusher.gif.
 """
@@ -244,7 +244,7 @@ def main() -> None:
               "distance_unit": "m", "success_below": SUCCESS_M, "rows": rows,
               "data_check": check,
               "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores",
-              "command": f"python benchmarks/byo_env.py --episodes {args.episodes} --steps {args.steps} "
+              "command": f"python benchmarks/paper/byo_env.py --episodes {args.episodes} --steps {args.steps} "
                          f"--tasks {args.tasks}" + kp_flags}
     write_report(args.out, result, markdown(result))
 
