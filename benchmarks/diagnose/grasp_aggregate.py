@@ -21,7 +21,7 @@ does it cost on the random ones), and the base model and every round's model run
 `grasp_relocate.py --start near` tasks, unseen seeds: relocate_near (20; success within 5 cm) and
 lift_near (10; raised 8 cm), QUICK CEM, same cost. Every stage resumes (episodes already in the
 store are not rerun; finished checkpoints are kept; evaluated configurations are cached in
-OUT.jobs.jsonl).
+runs/cache/<name of OUT>.jobs.jsonl).
 
 Run (the base data: `vismpc collect --env grasp --episodes 1000 --length 30 --out
 runs/data/grasp-reflex-1k.zarr`, the first 1000 episodes of the README's 3000-episode dataset):
@@ -245,7 +245,8 @@ def main() -> None:
         trained = fine_tune(model, out_data, out_model, args.steps, args.lr, args.seed, args.device)
         log.append({"round": rnd, "collect": collected, "train": trained})
         model, data, models[f"round {rnd}"] = str(out_model), out_data, str(out_model)
-    evaluation = evaluate(models, settings, args.device, args.workers, Path(f"{args.out}.jobs.jsonl"), args.tasks)
+    evaluation = evaluate(models, settings, args.device, args.workers,
+                          Path(f"runs/cache/{Path(args.out).name}.jobs.jsonl"), args.tasks)
     res = {"rounds": args.rounds, "seed": args.seed, "workers": args.workers, "model": args.model,
            "data": str(args.data), "episodes": args.episodes, "steps": args.steps, "lr": args.lr,
            "eval_tasks": args.tasks, "settings": asdict(settings), "round_log": log, "evaluation": evaluation,

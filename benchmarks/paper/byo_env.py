@@ -23,7 +23,7 @@ dynamics MLP) with MPPI towards a goal image of the same scene with the object m
 
 Run:  python benchmarks/paper/byo_env.py [--episodes 200 --steps 1000 --tasks 10]
 Resumable: the dataset and the training resume, and each finished task is one cached JSON line
-(`results/byo_env.jobs.jsonl`). Writes results/byo_env.{json,md} and docs/byo_pusher.gif.
+(`runs/cache/byo_env.jobs.jsonl`). Writes results/byo_env.{json,md} and docs/byo_pusher.gif.
 """
 
 from __future__ import annotations
@@ -198,7 +198,7 @@ def main() -> None:
     t0 = time.perf_counter()
     trained = train_method("sna", store.path, args.work / "sna", "external", {"train.steps": args.steps})
     train_s = float(trained.meta["training"].get("train_time_s", time.perf_counter() - t0))
-    cache = args.out.with_suffix(".jobs.jsonl")
+    cache = Path("runs/cache") / args.out.with_suffix(".jobs.jsonl").name
     done = {}
     if cache.exists():
         for line in cache.read_text().splitlines():

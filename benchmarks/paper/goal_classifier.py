@@ -9,7 +9,7 @@ classifier against a classifier trained from scratch and a pixel-distance metric
 4. MPC with CEM through the shipped SNA, the cost from each method, over `--tasks` tasks (full: 20
    = the 10 novel pairs x 2) in the three settings (plain, distractors, sequential); success from
    the simulator's poses. Episodes run on Ray workers and are cached one JSON line each
-   (results/goal_classifier.jobs.jsonl), so a stopped run resumes.
+   (runs/cache/goal_classifier.jobs.jsonl), so a stopped run resumes.
 
     .venv/bin/python benchmarks/paper/goal_classifier.py [--mode quick|full] [--workers 2] [--compile]
 
@@ -72,7 +72,8 @@ def main() -> None:
 
         train_method("classifier", train_path, classifier)
     meta = json.loads((classifier / "meta.json").read_text())
-    accuracy = cached_accuracy(args.out.with_suffix(".fewshot.json"), evaluation, eval_path, classifier, args.seed)
+    accuracy = cached_accuracy(Path("runs/cache") / args.out.with_suffix(".fewshot.json").name, evaluation,
+                               eval_path, classifier, args.seed)
     report = {"mode": args.mode, "seed": args.seed, "k": 5, "few_shot_accuracy": accuracy,
               "classifier": {"path": str(classifier), "training": meta.get("training", {}).get("summary"),
                              "metrics": meta.get("metrics")},
@@ -80,7 +81,7 @@ def main() -> None:
               "command": ".venv/bin/python benchmarks/paper/goal_classifier.py " + " ".join(sys.argv[1:])}
     if not args.skip_mpc:
         settings = replace(QUICK, plans=mode["plans"], compile=args.compile)
-        cache_path = args.out.with_suffix(".jobs.jsonl")
+        cache_path = Path("runs/cache") / args.out.with_suffix(".jobs.jsonl").name
         cache = {}
         if cache_path.is_file():
             for line in cache_path.read_text().splitlines():

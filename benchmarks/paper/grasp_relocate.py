@@ -178,7 +178,8 @@ def main() -> None:
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--ray-address", default=None)
     ap.add_argument("--out", default="results/grasp_relocate")
-    ap.add_argument("--cache", default=None, help="finished configurations (default OUT.jobs.jsonl)")
+    ap.add_argument("--cache", default=None,
+                    help="finished configurations (default runs/cache/<name of OUT>.jobs.jsonl)")
     ap.add_argument("--tasks", type=int, default=None, help="at most this many tasks per section (trying the "
                     "script; not the benchmark)")
     ap.add_argument("--plans", type=int, default=None, help="MPC steps per episode instead of the suites' "
@@ -213,7 +214,7 @@ def main() -> None:
     jobs = [suite_jobs(suite[kind], models[ROWS[name][0]], min(counts[kind], args.tasks or 10**9),
                        replace(base, planner=ROWS[name][1], tracker=ROWS[name][2]), args.seed,
                        gif=args.gifs is not None) for kind, name in rows]
-    cache = Path(args.cache or f"{args.out}.jobs.jsonl")
+    cache = Path(args.cache or f"runs/cache/{Path(args.out).name}.jobs.jsonl")
     start = time.perf_counter()
     results = run_jobs([j for row in jobs for j in row], args.device, args.workers, args.ray_address, cache=cache)
     res = {"mode": args.mode, "seed": args.seed, "start": args.start, "wall_s": round(time.perf_counter() - start, 1),

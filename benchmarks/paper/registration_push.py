@@ -214,7 +214,8 @@ def main() -> None:
                     "(default: --precision); the curve is its own experiment, so it may run in bf16 where the CPU "
                     "has it (2x faster CEM here) while the table extends an fp32 cache")
     ap.add_argument("--out", default="results/registration_push")
-    ap.add_argument("--cache", default=None, help="finished configurations (default OUT.jobs.jsonl)")
+    ap.add_argument("--cache", default=None,
+                    help="finished configurations (default runs/cache/<name of OUT>.jobs.jsonl)")
     ap.add_argument("--tasks", type=int, default=None, help="at most this many tasks per section (trying the "
                     "script; not the benchmark)")
     ap.add_argument("--plans", type=int, default=None, help="MPC steps per episode instead of the suites' "
@@ -244,7 +245,7 @@ def main() -> None:
                        replace(base if key in TABLE else curve_base, tracker=name), args.seed,
                        gif=args.gifs is not None and key == "long")
             for key, name in rows]
-    cache = Path(args.cache or f"{args.out}.jobs.jsonl")
+    cache = Path(args.cache or f"runs/cache/{Path(args.out).name}.jobs.jsonl")
     start = time.perf_counter()
     # run order: long pushes first, then short, then the curve; within each, task by task across the rows,
     # so a stopped run (resumed from the cache) has compared the rows on the same tasks

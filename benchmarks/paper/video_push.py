@@ -181,7 +181,8 @@ def main() -> None:
     ap.add_argument("--ray-address", default=None, help="run the workers on this Ray cluster")
     ap.add_argument("--short", action="store_true", help="also run the first set's short pushes (6-9 cm)")
     ap.add_argument("--cache", default=None, help="finished configurations, one JSON line each, so a stopped "
-                    "run resumes (default: OUT.jobs.jsonl; keyed on the checkpoints' weights and the settings)")
+                    "run resumes (default: runs/cache/<name of OUT>.jobs.jsonl; keyed on the checkpoints' weights "
+                    "and the settings)")
     ap.add_argument("--compile", action="store_true", help="torch.compile the video model's core (about 1.8x "
                     "faster CEM on this CPU after a minute's compile per worker; outputs equal to eager within "
                     "1e-5, cached apart from eager runs)")
@@ -196,7 +197,7 @@ def main() -> None:
                        args.seed, gif=args.gifs is not None) for kind, name, model, cost in rows]
     torch.set_num_threads(args.threads)
     start = time.perf_counter()
-    cache = Path(args.cache or f"{args.out}.jobs.jsonl")
+    cache = Path(args.cache or f"runs/cache/{Path(args.out).name}.jobs.jsonl")
     flat = [j for row in jobs for j in row]
     cached = len({job_key(j, args.device) for j in flat} & JobCache(cache).results.keys())
     if cached:
