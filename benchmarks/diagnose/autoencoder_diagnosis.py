@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -37,6 +38,9 @@ from vismpc.data.collect import collect
 from vismpc.envs.tasks import SUCCESS_ANGLE_DEG, SUCCESS_POS_CM, quat_yaw
 from vismpc.errors import ConfigError
 from vismpc.evaluate.report import write_report
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # benchmarks/: provenance.py
+from provenance import stamp  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[2]
 TEST_SEED = 910_000  # episodes no training or benchmark run used (as benchmarks/diagnose/sds_angle_gap.py)
@@ -145,7 +149,7 @@ def main() -> None:
               "pairs": args.pairs, "wall_s": round(time.time() - start, 1), "init": cfg.init,
               "figure": args.figure.name,
               "command": f"python benchmarks/diagnose/autoencoder_diagnosis.py --model {args.model} --task {args.task}"}
-    write_report(args.out, report, markdown(report))
+    write_report(args.out, stamp(report), markdown(report))
     figure(x[test], recon.numpy()[test], mean_image, args.figure)
 
 

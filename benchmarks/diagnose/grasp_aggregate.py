@@ -38,6 +38,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 import time
 from dataclasses import asdict, replace
 from functools import partial
@@ -53,6 +54,9 @@ from vismpc.evaluate.report import write_report
 from vismpc.evaluate.video_push import QUICK, SuiteRunner, add_precision_option, run_jobs, suite_jobs, suite_seed
 from vismpc.metrics import mean_std
 from vismpc.parallel import parallel_imap
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # benchmarks/: provenance.py
+from provenance import stamp  # noqa: E402
 
 TRAIN_SUITES = ("relocate", "relocate_near", "lift_near")
 EVAL_SUITES = {"relocate_near": 20, "lift_near": 10}
@@ -252,7 +256,7 @@ def main() -> None:
            "eval_tasks": args.tasks, "settings": asdict(settings), "round_log": log, "evaluation": evaluation,
            "prediction": prediction_error(models, data, args.device),
            "wall_s": round(time.perf_counter() - start, 1)}
-    write_report(args.out, res, markdown(res))
+    write_report(args.out, stamp(res), markdown(res))
 
 
 if __name__ == "__main__":

@@ -34,8 +34,10 @@ Writes results/grasp_diagnosis.{json,md} (one process; a few seconds a task in q
 from __future__ import annotations
 
 import argparse
+import sys
 import time
 from dataclasses import asdict, replace
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -59,6 +61,9 @@ from vismpc.evaluate.video_push import (
 )
 from vismpc.metrics import mean_std
 from vismpc.nn.warp import expected_position
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # benchmarks/: provenance.py
+from provenance import stamp  # noqa: E402
 
 MODES = {"quick": QUICK, "full": PlanSettings()}
 SEQUENCES = ("zero", "scripted", "cem")
@@ -218,7 +223,7 @@ def main() -> None:
            "from_step": args.from_step,
            "settings": asdict(settings) | {"precision": world.precision},
            "wall_s": round(time.perf_counter() - start, 1), "summary": summarize(tasks), "tasks": tasks}
-    write_report(args.out, res, markdown(res))
+    write_report(args.out, stamp(res), markdown(res))
 
 
 if __name__ == "__main__":

@@ -29,6 +29,7 @@ do. Writes results/sds_angle_gap.{json,md}.
 from __future__ import annotations
 
 import argparse
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -43,6 +44,9 @@ from vismpc.evaluate.keypoints_suite import EVAL_ENV
 from vismpc.evaluate.report import write_report
 from vismpc.methods.keypoints.dynamics import make_latent, split_latent, window_starts
 from vismpc.methods.keypoints.keypoint_sets import ReferenceDescriptors, camera_dict, localize_frames
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # benchmarks/: provenance.py
+from provenance import stamp  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[2]
 MODELS = ROOT / "assets" / "demo" / "top-down-sds"
@@ -180,7 +184,7 @@ def main() -> None:
                    + (f" --models {args.models} --method {args.method}" if args.method else "")
                    + (" --training-objects" if args.training_objects else ""),
     }
-    write_report(args.out, report, markdown(report))
+    write_report(args.out, stamp(report), markdown(report))
 
 
 def markdown(r: dict) -> str:

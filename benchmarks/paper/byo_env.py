@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 import time
 from dataclasses import asdict, replace
 from pathlib import Path
@@ -43,6 +44,9 @@ from vismpc.envs.cameras import project
 from vismpc.evaluate.report import write_report
 from vismpc.evaluate.video_push import QUICK, _weights_digest
 from vismpc.metrics import mean_std
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # benchmarks/: provenance.py
+from provenance import stamp  # noqa: E402
 
 CAMERA = {"distance": 1.4, "elevation": -89.0, "azimuth": 90.0, "lookat": [0.25, -0.25, -0.3]}
 PUSHER = GymEnvSpec("Pusher-v5", kwargs={"width": 64, "height": 64, "default_camera_config": CAMERA},
@@ -246,7 +250,7 @@ def main() -> None:
               "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores",
               "command": f"python benchmarks/paper/byo_env.py --episodes {args.episodes} --steps {args.steps} "
                          f"--tasks {args.tasks}" + kp_flags}
-    write_report(args.out, result, markdown(result))
+    write_report(args.out, stamp(result), markdown(result))
 
 
 if __name__ == "__main__":

@@ -34,6 +34,9 @@ from vismpc.evaluate.video_push import QUICK
 from vismpc.methods.classifier.goals import RELATIONS, GoalExamples, make_goal_examples
 from vismpc.parallel import parallel_imap
 
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # benchmarks/: provenance.py
+from provenance import stamp  # noqa: E402
+
 ROOT = Path(__file__).resolve().parents[2]
 MODES = {"quick": {"tasks": 6, "plans": 8}, "full": {"tasks": 20, "plans": 10}}
 
@@ -129,7 +132,7 @@ def main() -> None:
         report["claim"] = {"text": "the meta-learned classifier beats both baselines in every setting",
                            "holds": bool(beats)}
     report["wall_s"] = round(time.time() - start, 1)
-    write_report(args.out, report, markdown(report))
+    write_report(args.out, stamp(report), markdown(report))
     draw_goal_images(evaluation, ROOT / "docs" / "goal_classifier.png")
     if not args.skip_mpc and not args.partial:  # the README's GIF: sequential task 0 with the meta-learned classifier
         gif = ROOT / "docs" / "goal_classifier_run.gif"

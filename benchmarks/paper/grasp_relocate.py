@@ -36,6 +36,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 import time
 from dataclasses import asdict, replace
 from pathlib import Path
@@ -61,6 +62,9 @@ from vismpc.evaluate.video_push import (
 )
 from vismpc.metrics import mean_std
 from vismpc.viz import write_gif
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # benchmarks/: provenance.py
+from provenance import stamp  # noqa: E402
 
 # where --start near puts the gripper, for the report and --help
 NEAR = (f"{NEAR_RANGE[0] * 100:.0f}-{NEAR_RANGE[1] * 100:.0f} cm beside it, {NEAR_HEIGHT[0] * 100:.0f}-"
@@ -236,7 +240,7 @@ def main() -> None:
             big = part[0].frames.repeat(4, axis=1).repeat(4, axis=2)  # the 64x64 camera images, 4x
             write_gif(Path(args.gifs) / f"{kind}_{UPPER_BOUND}.gif", big, fps=8)
         sec["rows"][UPPER_BOUND] = summarize(kind, part)
-    write_report(args.out, res, markdown(res))
+    write_report(args.out, stamp(res), markdown(res))
 
 
 if __name__ == "__main__":

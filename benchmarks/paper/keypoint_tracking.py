@@ -14,6 +14,7 @@ distance, in cm, from a fixed point of the object (simulator pose, for evaluatio
 from __future__ import annotations
 
 import argparse
+import sys
 import time
 from pathlib import Path
 
@@ -31,6 +32,9 @@ from vismpc.methods.keypoints.keypoint_sets import (
     camera_dict,
     localize_frames,
 )
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # benchmarks/: provenance.py
+from provenance import stamp  # noqa: E402
 
 SELECTIONS = {"DS": ("DS", KeypointSetConfig()),
               "SDS (paper: confidence only)": ("SDS", KeypointSetConfig(rigid_fraction=1.0)),
@@ -80,7 +84,7 @@ def main() -> None:
     for task in a.task or ["top-down"]:
         result["tasks"][task], result["frames"][task] = task_tracking(task, a.stride)
     result["wall_s"] = time.perf_counter() - start
-    write_report(a.out, result, markdown(result))
+    write_report(a.out, stamp(result), markdown(result))
 
 
 if __name__ == "__main__":

@@ -26,11 +26,15 @@ Models, and each method's closed-loop results once it finishes, are cached under
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 
 from vismpc.envs.tasks import TASK_STARTS
 from vismpc.evaluate.keypoints_suite import ALL_METHODS, KeypointsPushSuite, run_suite, write_reports
 from vismpc.methods.keypoints.keypoint_sets import SPATIAL_SELECTIONS, KeypointSetConfig
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # benchmarks/: provenance.py
+from provenance import stamp_file  # noqa: E402
 
 
 def main() -> None:
@@ -81,6 +85,7 @@ def main() -> None:
                                    keypoints=KeypointSetConfig(selection=a.selection))
         reports.append(run_suite(suite, Path("runs/keypoints_push") / task))
     write_reports(reports, a.out, merge=a.merge)
+    stamp_file(a.out.with_suffix(".json"))
     print(a.out.with_suffix(".md").read_text())
 
 

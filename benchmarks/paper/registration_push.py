@@ -23,6 +23,7 @@ resumes. Writes results/registration_push.{json,md} and results/registration_cur
 from __future__ import annotations
 
 import argparse
+import sys
 import time
 from dataclasses import asdict, replace
 from pathlib import Path
@@ -43,6 +44,9 @@ from vismpc.evaluate.video_push import (
 )
 from vismpc.metrics import mean_std
 from vismpc.viz import write_gif
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # benchmarks/: provenance.py
+from provenance import stamp  # noqa: E402
 
 MODES = {"quick": QUICK, "full": PlanSettings()}
 SUCCESS_PX = 15.0
@@ -294,7 +298,7 @@ def main() -> None:
     out.parent.mkdir(parents=True, exist_ok=True)
     if "curve" in res:
         plot_curve(res, out.parent / "registration_curve.png")
-    write_report(out, res, markdown(res))
+    write_report(out, stamp(res), markdown(res))
 
 
 if __name__ == "__main__":

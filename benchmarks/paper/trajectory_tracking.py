@@ -17,6 +17,7 @@ from __future__ import annotations
 import argparse
 import os
 import platform
+import sys
 import time
 from dataclasses import asdict
 from pathlib import Path
@@ -26,6 +27,9 @@ import numpy as np
 from vismpc.evaluate.report import write_report
 from vismpc.evaluate.tracking_tasks import REFERENCES, perturbations
 from vismpc.parallel import parallel_map
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # benchmarks/: provenance.py
+from provenance import stamp  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -37,8 +41,9 @@ class TrackingRunner:
         import torch
 
         from vismpc.envs import make_env
-        from vismpc.evaluate.keypoints_push import KeypointModelFactory, gt3d_factory, wrap_env
+        from vismpc.evaluate.keypoints_push import KeypointModelFactory, gt3d_factory
         from vismpc.evaluate.tracking_tasks import record_demonstration
+        from vismpc.mpc import wrap_env
 
         torch.set_num_threads(1)
         base = make_env("top-down")
@@ -55,11 +60,11 @@ class TrackingRunner:
 
     def __call__(self, job):
         from vismpc.evaluate.tracking_tasks import track
-        from vismpc.planning import MPPIConfig
+        from vismpc.mpc import KEYPOINT
 
         name, k = job
-        return track(self.env, self.model, self.demos[name], self.offsets[k], MPPIConfig(samples=self.samples),
-                     seed=self.seed + k)
+        settings = KEYPOINT.with_planner("mppi", {"samples": self.samples})
+        return track(self.env, self.model, self.demos[name], self.offsets[k], settings, seed=self.seed + k)
 
 
 def main() -> None:
@@ -91,7 +96,7 @@ def main() -> None:
                           "trials_detail": [asdict(r) for r in mine]}
         report["methods"][method] = {"references": rows, "wall_s": round(time.time() - t0, 1)}
     report["wall_s"] = round(time.time() - start, 1)
-    write_report(args.out, report, markdown(report))
+    write_report(args.out, stamp(report), markdown(report))
     scatter(report, ROOT / "docs" / "trajectory_tracking.png")
 
 

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 import time
 from dataclasses import asdict, replace
 from pathlib import Path
@@ -45,6 +46,9 @@ from vismpc.methods.video.foresight import checkpoint_foresight
 from vismpc.methods.video.model import load_video_model
 from vismpc.train import describe_training
 from vismpc.viz import write_gif
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # benchmarks/: provenance.py
+from provenance import stamp  # noqa: E402
 
 MODES = {"quick": (QUICK, 20, 8), "full": (PlanSettings(), 20, 8)}  # settings, configurations per pushing / multi suite
 PUSH_ROWS = {"dna_goalpoint": ("dna", "goal_point"), "dna_expected": ("dna", "expected"),
@@ -218,7 +222,7 @@ def main() -> None:
             "n": n_multi if kind == "multi" else n_push, "plans": settings.plans or SUITE_PLANS[kind], "rows": section}
     res.update({
            "models": {k: model_info(v) for k, v in ckpt.items()}})
-    write_report(args.out, res, markdown(res))
+    write_report(args.out, stamp(res), markdown(res))
 
 
 if __name__ == "__main__":

@@ -17,11 +17,15 @@ import json
 import os
 import platform
 import shutil
+import sys
 import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # benchmarks/: provenance.py
+from provenance import stamp  # noqa: E402
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
@@ -92,7 +96,7 @@ def main() -> None:
                            "episodes": args.episodes, "env_steps": args.steps}
     results = {k: round(v, 2) if isinstance(v, float) else v for k, v in results.items()}
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(results, indent=2) + "\n")
+    args.out.write_text(json.dumps(stamp(results), indent=2) + "\n")
     print(json.dumps(results, indent=2))
     shutil.rmtree(tmp, ignore_errors=True)
 

@@ -39,6 +39,9 @@ from vismpc.costs import latent_l2
 from vismpc.methods.analytic import PusherDiscCost, PusherDiscEnv, PusherDiscModel, precision_dtype
 from vismpc.planning import CEMConfig, CEMPlanner, MPPIConfig, MPPIPlanner
 
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # benchmarks/: provenance.py
+from provenance import stamp  # noqa: E402
+
 S, A, HID, HIST = 18, 2, 500, 1  # state dim, action dim, hidden units, steps of history
 N, M, H = 1000, 3, 10
 SPEC = ActionSpec.box([-1.0] * A, [1.0] * A)
@@ -344,7 +347,7 @@ def main() -> None:
         result["cuda"] = {"device": torch.cuda.get_device_name(0), **run_device(cuda, args.rounds, args.reps)}
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(result, indent=2) + "\n")
+    out.write_text(json.dumps(stamp(result), indent=2) + "\n")
     print(json.dumps({k: v for k, v in result.items() if not k.startswith(("profile", "notes"))}, indent=2))
 
 

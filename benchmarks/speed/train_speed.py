@@ -16,6 +16,7 @@ import argparse
 import json
 import os
 import platform
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -26,6 +27,9 @@ from vismpc.config import override
 from vismpc.data.collect import collect
 from vismpc.data.store import EpisodeStore
 from vismpc.train import train
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # benchmarks/: provenance.py
+from provenance import stamp  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -86,7 +90,7 @@ def main() -> None:
         out[f"{name}_bf16_steps_per_s"] = round(rates["bf16"], 3)
         out[f"{name}_bf16_speedup"] = round(rates["bf16"] / rates["fp32"], 3)
     a.out.parent.mkdir(parents=True, exist_ok=True)
-    a.out.with_suffix(".json").write_text(json.dumps(out, indent=2) + "\n")
+    a.out.with_suffix(".json").write_text(json.dumps(stamp(out), indent=2) + "\n")
     lines = ["# Training speed, fp32 vs bf16 autocast (shared trainer)", "",
              f"{out['machine']}, {a.threads} thread(s), best of {a.rounds} alternating rounds, steps {steps}.", "",
              "| training | fp32 steps/s | bf16 steps/s | bf16 speedup |", "|---|---|---|---|"]

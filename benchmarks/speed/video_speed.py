@@ -17,6 +17,7 @@ from __future__ import annotations
 import argparse
 import os
 import platform
+import sys
 import tempfile
 import time
 from dataclasses import replace
@@ -39,6 +40,9 @@ from vismpc.evaluate.video_push import (
 from vismpc.methods.video.model import VideoRecipe, load_video_model
 from vismpc.methods.video.world import VideoWorldModel
 from vismpc.train import TrainConfig, train
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # benchmarks/: provenance.py
+from provenance import stamp  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[2]
 PATHS = {  # name -> (precision, threads, channels_last, torch.compile of the model's core)
@@ -166,7 +170,7 @@ def main() -> None:
     res.update(training_speed(a.model, a.data, a.train_steps, a.rounds))
     res.update(cem_step(a.model, a.states, PlanSettings()))
     res["wall_s"] = round(time.perf_counter() - start, 1)
-    write_report(a.out, res, markdown(res))
+    write_report(a.out, stamp(res), markdown(res))
 
 
 if __name__ == "__main__":
