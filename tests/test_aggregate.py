@@ -8,6 +8,7 @@ from vismpc.control import PlanRecord, StoreRecorder, run_episode
 from vismpc.data.aggregate import aggregate
 from vismpc.data.collect import collect
 from vismpc.data.store import EpisodeStore
+from vismpc.data.windows import ORIGINAL_EPISODES
 from vismpc.errors import DatasetError
 
 SMALL = {"height": 32, "width": 32}
@@ -91,16 +92,17 @@ def test_a_recorded_closed_loop_episode_is_a_store_episode_with_the_actions_it_t
 
 
 def test_appended_episodes_train_and_the_held_out_episodes_stay_the_originals():
-    """`split_episodes` with `first` (the `split_episodes` an aggregate records): the held-out
+    """`split_episodes` with `first` (the `ORIGINAL_EPISODES` an aggregate records): the held-out
     episodes are the original data's last ones, and the episodes appended after it train. (Without
     it the appended planned episodes were the held-out ones, and fine-tuning never saw them.)"""
-    from vismpc.methods.video.model import split_episodes
+    from vismpc.data.windows import episode_bounds, split_episodes
 
     ends = np.arange(1, 13) * 5  # 12 episodes of 5 frames: 10 original, 2 appended
-    (tr_s, tr_e), (va_s, va_e) = split_episodes(ends, 0.2, first=10)
+    train, val = split_episodes(ends, 0.2, first=10)
+    (tr_s, _), (va_s, _) = episode_bounds(ends, train), episode_bounds(ends, val)
     assert va_s.tolist() == [40, 45] and tr_s.tolist() == [0, 5, 10, 15, 20, 25, 30, 35, 50, 55]
-    assert split_episodes(ends, 0.2)[1][0].tolist() == [50, 55]  # a plain store: its own last episodes
-    assert split_episodes(ends, 0.2, first=12)[1][0].tolist() == [50, 55]
+    assert split_episodes(ends, 0.2)[1].tolist() == [10, 11]  # a plain store: its own last episodes
+    assert split_episodes(ends, 0.2, first=12)[1].tolist() == [10, 11]
 
 
 def test_an_aggregate_records_the_original_split_and_its_video_windows_train_on_the_appended(base, tmp_path):
@@ -109,7 +111,7 @@ def test_an_aggregate_records_the_original_split_and_its_video_windows_train_on_
     episode, _, _ = planned_episode(length=6, steps=7)
     first = aggregate(base, tmp_path / "r0.zarr", [(1, episode)])
     second = aggregate(tmp_path / "r0.zarr", tmp_path / "r1.zarr", [(2, episode)])
-    assert first.attrs["split_episodes"] == 2 and second.attrs["split_episodes"] == 2  # rounds keep the original's
+    assert first.attrs[ORIGINAL_EPISODES] == 2 and second.attrs[ORIGINAL_EPISODES] == 2  # rounds keep the original's
     config = PRESETS.make("grasp", {"model.horizon": 2, "model.height": 16, "model.width": 16}).model
     data = VideoSequences(tmp_path / "r1.zarr", config)
     windows = 6 - data.length + 1  # per episode of 6 frames
@@ -117,3 +119,19 @@ def test_an_aggregate_records_the_original_split_and_its_video_windows_train_on_
     assert len(data.train) == 3 * windows
     assert set(data.appended // 6) == {2, 3} and len(data.appended) == 2 * windows  # the planned episodes
     assert len(VideoSequences(base, config).appended) == 0  # a plain store appended nothing
+
+
+def test_every_family_holds_out_an_aggregates_original_episodes_only(base, tmp_path):
+    """The one split rule reaches every method's data: frame pairs (registration, Transporter), the
+    keypoint dynamics' arrays and the store split the descriptors and the autoencoder use."""
+    from vismpc.data.frame_pairs import FramePairs
+    from vismpc.data.windows import split_store
+    from vismpc.methods.keypoints.dynamics import gt3d_arrays
+
+    episode, _, _ = planned_episode(length=6, steps=7)
+    store = aggregate(base, tmp_path / "r0.zarr", [(1, episode), (2, episode)])  # 2 original + 2 appended
+    train, val = split_store(store, 0.1)
+    assert val.tolist() == [1] and train.tolist() == [0, 2, 3]
+    pairs = FramePairs(tmp_path / "r0.zarr", "front", (16, 16))
+    assert pairs.val[0].tolist() == [6] and pairs.train[0].tolist() == [0, 12, 18]
+    assert gt3d_arrays(store).original_episodes == 2 and gt3d_arrays(EpisodeStore.open(base)).original_episodes is None

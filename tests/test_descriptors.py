@@ -8,12 +8,14 @@ import torch
 
 from vismpc.config import from_dict
 from vismpc.data.collect import collect
+from vismpc.data.windows import split_episodes
 from vismpc.errors import CheckpointError, ConfigError, DatasetError
 from vismpc.methods.keypoints.descriptors import (
     PRESETS,
     DescriptorLossConfig,
     DescriptorNet,
     DescriptorNetConfig,
+    DescriptorRecipe,
     DescriptorTraining,
     PairBatch,
     descriptor_rgb,
@@ -23,7 +25,6 @@ from vismpc.methods.keypoints.descriptors import (
     pixelwise_contrastive_loss,
     spatial_losses,
     spatial_pixel_loss,
-    split_episodes,
     target_heatmap,
     train_descriptors,
 )
@@ -104,10 +105,15 @@ def test_bad_configs_raise_config_errors():
         DescriptorNet(DescriptorNetConfig(widths=(32, 32), blocks=(1,), dilations=(1, 2)))
     with pytest.raises(ConfigError, match="unknown loss"):
         DescriptorLossConfig(loss="triplet")
+    train, val = split_episodes(np.arange(1, 11) * 4, 0.2)  # the one rule (vismpc.data.windows): the last 20%
+    assert val.tolist() == [8, 9] and train.tolist() == list(range(8))
+
+
+def test_descriptor_training_needs_a_held_out_episode(tmp_path):
+    collect("top-down", tmp_path / "one.zarr", episodes=1, length=3, seed=0, env_overrides={"height": 32, "width": 32},
+            progress=False)
     with pytest.raises(DatasetError, match="at least 2 episodes"):
-        split_episodes(1, 0.1, seed=0)
-    train, val = split_episodes(10, 0.2, seed=3)
-    assert len(val) == 2 and set(train) | set(val) == set(range(10)) and not set(train) & set(val)
+        DescriptorRecipe(tmp_path / "one.zarr", DescriptorNetConfig(), DescriptorLossConfig())
 
 
 @pytest.fixture(scope="module")

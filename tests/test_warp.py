@@ -2,7 +2,8 @@
 
 import torch
 
-from vismpc.nn.warp import composite, expected_position, normalise, pixel_grid, point_distribution, propagate, warp
+from vismpc.nn.warp import composite, expected_position, normalise, point_distribution, propagate, warp
+from vismpc.ops import pixel_grid
 
 
 def constant_flow(b, h, w, dr, dc):
@@ -17,10 +18,10 @@ def test_integer_flow_moves_pattern_exactly():
 
 
 def test_fractional_flow_on_linear_ramp_is_exact():
-    grid = pixel_grid(16, 16)
-    x = (0.3 * grid[0] + 0.7 * grid[1])[None, None]  # linear in (row, col): bilinear sampling is exact
+    row, col = pixel_grid(16, 16).unbind(-1)  # [h,w] each
+    x = (0.3 * row + 0.7 * col)[None, None]  # linear in (row, col): bilinear sampling is exact
     out = warp(x, constant_flow(1, 16, 16, 1.25, -0.5))
-    expect = 0.3 * (grid[0] - 1.25) + 0.7 * (grid[1] + 0.5)
+    expect = 0.3 * (row - 1.25) + 0.7 * (col + 0.5)
     assert torch.allclose(out[0, 0, 2:, :-1], expect[2:, :-1], atol=1e-4)
 
 

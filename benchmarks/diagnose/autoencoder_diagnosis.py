@@ -78,8 +78,8 @@ def main() -> None:
     args = ap.parse_args()
     if args.episodes < 2 or args.length < 2 or args.pairs < 10:
         ap.error("need --episodes >= 2 (half fit the probes, half test them), --length >= 2 and --pairs >= 10")
+    from vismpc.data.windows import resize_images
     from vismpc.methods.autoencoder.model import load_autoencoder
-    from vismpc.methods.video.model import resize_images
     from vismpc.ops import to_float_images
 
     start = time.time()

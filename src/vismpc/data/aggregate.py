@@ -21,14 +21,16 @@ import numpy as np
 import zarr
 
 from vismpc.data.store import EpisodeStore
+from vismpc.data.windows import ORIGINAL_EPISODES, original_episodes
 from vismpc.errors import DatasetError
 
 
 def aggregate(base: str | Path, out: str | Path, episodes: Iterable[tuple[int, dict]]) -> EpisodeStore:
     """Appends `episodes` ((seed, arrays) each, e.g. `vismpc.control.StoreRecorder.episode`s) to
     `out`, first made as a copy of the store `base` (copied into a hidden sibling and renamed, so
-    `out` is never half a copy; the copy records `split_episodes`, the original data's episode
-    count, so the video models' held-out episodes stay the original's and the appended ones train).
+    `out` is never half a copy; the copy records `ORIGINAL_EPISODES`, the original data's episode
+    count, so every model's held-out episodes stay the original's and the appended ones train:
+    `vismpc.data.windows.split_episodes`).
     An episode with a non-finite number is refused (DatasetError) before anything of it is written;
     each append is durable when it returns. Returns `out` opened for appending; resuming is the
     caller's (skip the episodes `out` already holds)."""
@@ -39,8 +41,9 @@ def aggregate(base: str | Path, out: str | Path, episodes: Iterable[tuple[int, d
         shutil.rmtree(building, ignore_errors=True)
         shutil.copytree(base, building)
         group = zarr.open_group(str(building), mode="r+", zarr_format=3)
-        # the held-out split stays the original data's: appended episodes train (methods.video.model.split_episodes)
-        group.attrs["split_episodes"] = int(source.attrs.get("split_episodes", source.n_episodes))
+        # the held-out split stays the original data's: appended episodes train (data.windows.split_episodes)
+        first = original_episodes(source)
+        group.attrs[ORIGINAL_EPISODES] = source.n_episodes if first is None else first
         os.rename(building, out)
     store = EpisodeStore.open(out, mode="a")
     length, base_length = store.attrs["episode_length"], source.attrs["episode_length"]

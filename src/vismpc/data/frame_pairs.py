@@ -9,21 +9,21 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from vismpc.data.store import EpisodeStore
+from vismpc.data.windows import episode_bounds, resize_images, split_store
 from vismpc.errors import DatasetError
 from vismpc.ops import to_float_images
 
 
 class FramePairs:
     """Frames of one camera from an episode store (uint8 `[N,3,h,w]`, resized once to `size` (h, w)
-    unless it is (0, 0)), split by episode into train and held-out like the video model's data (the
-    last `val_fraction` of episodes); `pairs(rng, n, gap, held_out)` draws (t, t+h) index pairs;
+    unless it is (0, 0)), split by episode into train and held-out by the one rule of
+    `vismpc.data.windows.split_store` (the last `val_fraction` of the original episodes);
+    `train`, `val`: (starts, ends) of those episodes; `pairs(rng, n, gap, held_out)` draws (t, t+h) index pairs;
     `points [N,O,2]` are the objects' true projected points where the dataset has them."""
 
     def __init__(self, dataset_path: str | Path, camera: str, size: tuple[int, int] = (0, 0),
                  val_fraction: float = 0.1):
-        from vismpc.data.store import EpisodeStore
-        from vismpc.methods.video.model import resize_images, split_episodes
-
         store = EpisodeStore.open(dataset_path)
         if camera not in store.camera_names:
             raise DatasetError(f"{dataset_path}: no camera {camera!r} (has {', '.join(store.camera_names)})")
@@ -33,7 +33,9 @@ class FramePairs:
         h, w = size if size[0] else rgb.shape[1:3]
         self.size = (int(h), int(w))
         self.images = resize_images(rgb, *self.size)
-        self.train, self.val = split_episodes(store.episode_ends, val_fraction)
+        train, val = split_store(store, val_fraction)
+        self.train = episode_bounds(store.episode_ends, train)
+        self.val = episode_bounds(store.episode_ends, val) if len(val) else self.train  # (one episode: its own)
         if not len(self.train[0]) or int((self.train[1] - self.train[0]).max()) < 2:
             raise DatasetError(f"{dataset_path}: frame pairs need episodes of at least two frames")
         self.points = None  # [N,O,2] true projected object points, where the dataset has them

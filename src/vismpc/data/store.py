@@ -46,15 +46,6 @@ _UNCOMMITTED = -1  # fill value of meta arrays: a slot whose write never finishe
 INTEGRITY = 1  # attribute `integrity`: chunks checksummed and always written (see the module docstring)
 
 
-def split_episodes(n_episodes: int, val_fraction: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
-    """(train, validation) episode indices of a seeded permutation; at least one validation episode
-    when val_fraction > 0 and there are two or more episodes, never all of them."""
-    perm = np.random.default_rng(seed).permutation(n_episodes)
-    n_val = int(round(val_fraction * n_episodes))
-    n_val = min(max(n_val, 1 if val_fraction > 0 and n_episodes > 1 else 0), max(n_episodes - 1, 0))
-    return np.sort(perm[n_val:]), np.sort(perm[:n_val])
-
-
 def _ensure_capacity(arr: zarr.Array, rows: int) -> None:
     """Grows an array's first axis to hold `rows`, doubling so that resizes stay rare."""
     if arr.shape[0] < rows:

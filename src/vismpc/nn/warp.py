@@ -1,10 +1,11 @@
 """Pixel transformations of the video models (Visual Foresight §4): bilinear flow warping (eq. 1),
 designated-pixel distribution propagation (eq. 2) and mask compositing (eqs. 3-4).
 
-Pure tensor functions. Pixel convention as everywhere in vismpc: continuous (row, col) with the
-centre of pixel [r, c] at (r, c). A flow `[B,2,h,w]` holds, per output pixel, the (row, col)
-displacement by which content moves: `warp(x, F)(p) = x(p - F(p))`, sampled bilinearly. A constant
-flow (dr, dc) therefore moves a pattern by exactly (dr, dc) pixels.
+Pure tensor functions. Pixel convention as everywhere in vismpc (`vismpc.ops`, whose `pixel_grid`
+`[h,w,2]` this module uses): continuous (row, col) with the centre of pixel [r, c] at (r, c). A
+flow `[B,2,h,w]` holds, per output pixel, the (row, col) displacement by which content moves:
+`warp(x, F)(p) = x(p - F(p))`, sampled bilinearly. A constant flow (dr, dc) therefore moves a
+pattern by exactly (dr, dc) pixels.
 """
 
 from __future__ import annotations
@@ -14,13 +15,7 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from vismpc.errors import ConfigError
-from vismpc.ops import pixel_grid as _pixel_grid_hw2
-from vismpc.ops import to_grid_sample
-
-
-def pixel_grid(h: int, w: int, device=None, dtype=torch.float32) -> Tensor:
-    """(row, col) coordinates of every pixel centre, channels first `[2,h,w]` (`ops.pixel_grid` moved)."""
-    return _pixel_grid_hw2(h, w, device, dtype).permute(2, 0, 1)
+from vismpc.ops import pixel_grid, to_grid_sample
 
 
 def warp(x: Tensor, flow: Tensor, padding: str = "border") -> Tensor:
@@ -34,7 +29,7 @@ def warp(x: Tensor, flow: Tensor, padding: str = "border") -> Tensor:
     if padding not in ("border", "zeros"):
         raise ConfigError(f"unknown warp padding {padding!r}: border or zeros")
     h, w = x.shape[-2:]
-    src = pixel_grid(h, w, x.device, flow.dtype) - flow  # [B,2,h,w] (row, col) to sample
+    src = pixel_grid(h, w, x.device, flow.dtype).permute(2, 0, 1) - flow  # [B,2,h,w] (row, col) to sample
     grid = to_grid_sample(src.permute(0, 2, 3, 1), h, w).to(x.dtype)  # [B,h,w,2]
     return F.grid_sample(x, grid, mode="bilinear", padding_mode=padding, align_corners=True)
 
@@ -62,7 +57,7 @@ def point_distribution(points: Tensor, h: int, w: int) -> Tensor:
     weights of the four pixels around each point (clamped into the image), summing to 1."""
     r = points[..., 0].clamp(0, h - 1)
     c = points[..., 1].clamp(0, w - 1)
-    grid = pixel_grid(h, w, points.device, points.dtype)
+    grid = pixel_grid(h, w, points.device, points.dtype).permute(2, 0, 1)  # [2,h,w]
     wr = (1 - (grid[0] - r[..., None, None]).abs()).clamp_min(0)
     wc = (1 - (grid[1] - c[..., None, None]).abs()).clamp_min(0)
     return normalise(wr * wc)
@@ -70,5 +65,5 @@ def point_distribution(points: Tensor, h: int, w: int) -> Tensor:
 
 def expected_position(dists: Tensor) -> Tensor:
     """Mean (row, col) `[...,2]` of distributions `[...,h,w]` (each summing to 1)."""
-    grid = pixel_grid(*dists.shape[-2:], dists.device, dists.dtype)
+    grid = pixel_grid(*dists.shape[-2:], dists.device, dists.dtype).permute(2, 0, 1)  # [2,h,w]
     return torch.einsum("...yx,kyx->...k", dists, grid)

@@ -28,7 +28,8 @@ from torch import Tensor, nn
 
 from vismpc.checkpoint import load_module
 from vismpc.config import Presets, from_dict, to_dict
-from vismpc.data.store import EpisodeStore, split_episodes
+from vismpc.data.store import EpisodeStore
+from vismpc.data.windows import resize_images, split_store, window_index, window_starts
 from vismpc.errors import ConfigError, DatasetError
 from vismpc.methods.keypoints.dynamics import (
     ACTION_DIM,
@@ -38,7 +39,6 @@ from vismpc.methods.keypoints.dynamics import (
     KeypointDynamics,
     make_latent,
     multi_step_loss,
-    window_starts,
 )
 from vismpc.methods.keypoints.viz import LatentOverlay
 from vismpc.ops import to_float_images
@@ -180,16 +180,14 @@ def autoencoder_loss(model: Autoencoder, images: Tensor, pusher: Tensor, actions
 
 class AutoencoderRecipe:
     """The trainer's recipe: windows of l+1+H frames of one camera (resized once), train/held-out
-    split by episode as the dynamics' (`DynamicsConfig.val_fraction`, seeded); the joint loss of
-    `autoencoder_loss`; selected on the held-out joint loss."""
+    split by episode by the one rule (`vismpc.data.windows.split_store`, `DynamicsConfig.val_fraction`);
+    the joint loss of `autoencoder_loss`; selected on the held-out joint loss."""
 
     kind = KIND
     select = "val_loss"
 
     def __init__(self, dataset_path: str | Path, config: AutoencoderConfig, seed: int = 0,
                  device: str | torch.device = "cpu") -> None:
-        from vismpc.methods.video.model import resize_images
-
         store = EpisodeStore.open(dataset_path)
         camera = config.camera or store.camera_names[0]
         if camera not in store.camera_names:
@@ -207,7 +205,7 @@ class AutoencoderRecipe:
         ends = np.asarray(store.episode_ends, dtype=np.int64)
         d = config.dynamics
         self.length = d.history + d.horizon + 1
-        train_ep, val_ep = split_episodes(len(ends), d.val_fraction, seed)
+        train_ep, val_ep = split_store(store, d.val_fraction)
         self.train_starts = window_starts(ends, self.length, train_ep)
         if len(self.train_starts) == 0:
             raise DatasetError(f"{dataset_path}: no training window of {self.length} frames (history {d.history} + "
@@ -219,8 +217,7 @@ class AutoencoderRecipe:
 
     def windows(self, starts: np.ndarray, device: torch.device) -> tuple[Tensor, Tensor, Tensor]:
         """Float images `[B,T,3,h,w]`, pusher `[B,T,2]` and actions `[B,T,A]` of windows starting at `starts [B]`."""
-        idx = torch.as_tensor(np.asarray(starts), dtype=torch.long, device=self.images.device)[:, None] + \
-            torch.arange(self.length, device=self.images.device)
+        idx = window_index(starts, self.length, self.images.device)
         images = to_float_images(self.images[idx], device, channels_last=False)
         return images, self.pusher[idx].to(device), self.actions[idx].to(device)
 
@@ -294,8 +291,6 @@ class AutoencoderEncoder:
 
     @torch.inference_mode()
     def __call__(self, obs: dict) -> Tensor:
-        from vismpc.methods.video.model import resize_images
-
         cfg = self.model.config
         rgb = torch.as_tensor(np.ascontiguousarray(obs["rgb"][cfg.camera]))[None]
         images = to_float_images(resize_images(rgb, cfg.height, cfg.width), next(self.model.parameters()).device,

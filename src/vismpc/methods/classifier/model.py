@@ -32,6 +32,7 @@ from torch.func import functional_call
 from vismpc.checkpoint import load_model
 from vismpc.config import Presets, to_dict
 from vismpc.costs import classifier_cost
+from vismpc.data.windows import resize_images
 from vismpc.errors import ConfigError
 from vismpc.methods.classifier.goals import RELATIONS, GoalExamples
 from vismpc.ops import spatial_soft_argmax
@@ -138,8 +139,6 @@ def caml_loss(model: GoalClassifier, support: Tensor, query: Tensor, labels: Ten
 # ---- data --------------------------------------------------------------------------------------
 def to_input(images, size: tuple[int, int], device="cpu") -> Tensor:
     """uint8 `[N,h,w,3]` -> float `[N,3,H,W]` in [0,1] at the classifier's size (area averaging)."""
-    from vismpc.methods.video.model import resize_images
-
     x = resize_images(torch.as_tensor(np.ascontiguousarray(images)), *size).float() / 255.0
     return x.to(device)
 

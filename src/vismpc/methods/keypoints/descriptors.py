@@ -28,7 +28,7 @@ from vismpc.checkpoint import load_module
 from vismpc.config import Presets, from_dict, to_dict
 from vismpc.data.correspondence import PairLabels, colour_foreground_mask, sample_training_pairs, sample_warp_pairs
 from vismpc.data.store import EpisodeStore
-from vismpc.data.store import split_episodes as store_split_episodes
+from vismpc.data.windows import original_episodes, split_store
 from vismpc.device import resolve_device
 from vismpc.errors import ConfigError, DatasetError
 from vismpc.nn.homography import WarpConfig, jitter_colours, sample_homography, sample_jitter, warp_image
@@ -395,14 +395,6 @@ class WarpPairSampler:
         return batch
 
 
-def split_episodes(n_episodes: int, val_fraction: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
-    """(train, validation) episodes; descriptor training needs at least one held-out episode."""
-    if n_episodes < 2:
-        raise DatasetError(f"descriptor training needs at least 2 episodes (one held out), the dataset has "
-                           f"{n_episodes}")
-    return store_split_episodes(n_episodes, max(val_fraction, 1e-9), seed)
-
-
 # ---- logging -------------------------------------------------------------------------------------
 def descriptor_rgb(desc: Tensor) -> Tensor:
     """A descriptor image [D,h,w] as RGB [3,h,w] in [0,1]: first three channels, each min-max scaled."""
@@ -479,7 +471,11 @@ class DescriptorRecipe:
         self.net_config, self.cfg, self.warp, self.foreground = net, loss, warp, foreground
         store = EpisodeStore.open(dataset_path)
         self.fingerprint = store.fingerprint()
-        train_eps, val_eps = split_episodes(store.n_episodes, loss.val_fraction, seed)
+        train_eps, val_eps = split_store(store, loss.val_fraction)  # the one rule (vismpc.data.windows)
+        if not len(val_eps):
+            raise DatasetError(f"descriptor training needs at least 2 episodes (one held out), the dataset has "
+                               f"{store.n_episodes}" + ("" if original_episodes(store) is None else
+                                                        f" ({original_episodes(store)} of them its original's)"))
         if warp is None:
             self.train_data, val = PairSampler(store, train_eps, loss), PairSampler(store, val_eps, loss)
         else:

@@ -31,7 +31,7 @@ from torch import Tensor, nn
 
 from vismpc.checkpoint import load_module
 from vismpc.config import Presets, from_dict, to_dict
-from vismpc.data.store import split_episodes
+from vismpc.data.windows import original_episodes, split_episodes, window_index, window_starts
 from vismpc.errors import ConfigError, DatasetError
 from vismpc.train import Logger, StepContext, TrainConfig, TrainResult, local_device, train
 
@@ -290,24 +290,11 @@ def multi_step_loss(model: KeypointDynamics, z: Tensor, actions: Tensor, unit: f
 
 
 # ---- windows ------------------------------------------------------------------------------------
-def window_starts(episode_ends: np.ndarray, length: int, episodes: np.ndarray | None = None) -> np.ndarray:
-    """First frames `[W]` of every window of `length` frames inside one episode.
-
-    A window s..s+length-1 uses the actions at frames < s+length-1, so the last frame of an
-    episode (a zero action that was never executed) is at most a target, never an input action.
-    `episodes` restricts to those episode indices.
-    """
-    ends = np.asarray(episode_ends, dtype=np.int64)
-    starts = np.concatenate([[0], ends[:-1]])
-    keep = np.arange(len(ends)) if episodes is None else np.asarray(episodes, dtype=np.int64)
-    out = [np.arange(starts[e], ends[e] - length + 1) for e in keep]
-    return np.concatenate(out) if out else np.zeros(0, dtype=np.int64)
-
-
 def gather_windows(keypoints: Tensor, pusher: Tensor, actions: Tensor, starts: np.ndarray,
                    length: int) -> tuple[Tensor, Tensor, Tensor]:
-    """Windows `[W,T,K,dims]`, `[W,T,2]`, `[W,T,A]` (T = length) from per-frame arrays."""
-    idx = torch.as_tensor(starts, dtype=torch.long)[:, None] + torch.arange(length)
+    """Windows `[W,T,K,dims]`, `[W,T,2]`, `[W,T,A]` (T = length) from per-frame arrays (window
+    starts: `vismpc.data.windows.window_starts`)."""
+    idx = window_index(starts, length)
     return keypoints[idx], pusher[idx], actions[idx]
 
 
@@ -436,7 +423,7 @@ class DynamicsRecipe:
         self.fingerprint = data.fingerprint or _array_fingerprint(kp.numpy(), pu.numpy(), act.numpy(), ends)
         self.extra_meta = dict(extra_meta or {})
         length = config.history + config.horizon + 1
-        train_ep, val_ep = split_episodes(len(ends), config.val_fraction, seed)
+        train_ep, val_ep = split_episodes(ends, config.val_fraction, data.original_episodes)
         self.train_w, val = (_Windows(*gather_windows(kp, pu, act, window_starts(ends, length, eps), length))
                              .to(torch.device(device)) for eps in (train_ep, val_ep))
         if len(self.train_w) == 0:
@@ -503,7 +490,8 @@ def load_dynamics(path: str | Path, device: str | torch.device = "cpu"
 @dataclass
 class TrajectoryArrays:
     """Per-frame training arrays: keypoints `[N,K,3]` (or `[N,K,2]` image keypoints), pusher `[N,2]`,
-    actions `[N,A]`, ends `[E]`."""
+    actions `[N,A]`, ends `[E]`; `original_episodes`: an aggregate's original episode count (its
+    appended episodes always train; `vismpc.data.windows.split_episodes`), None otherwise."""
 
     keypoints: np.ndarray
     pusher: np.ndarray
@@ -511,6 +499,7 @@ class TrajectoryArrays:
     episode_ends: np.ndarray
     fingerprint: str = ""
     extra: dict = field(default_factory=dict)
+    original_episodes: int | None = None
 
 
 def gt3d_arrays(store, obj: int = 0) -> TrajectoryArrays:
@@ -521,4 +510,4 @@ def gt3d_arrays(store, obj: int = 0) -> TrajectoryArrays:
         raise DatasetError(f"{store.path}: object {obj} out of range (dataset has {points.shape[1]})")
     return TrajectoryArrays(points[:, obj].astype(np.float32), store.array("robot")[:, :PUSHER_DIM].astype(np.float32),
                             store.array("action").astype(np.float32), np.asarray(store.episode_ends),
-                            store.fingerprint())
+                            store.fingerprint(), original_episodes=original_episodes(store))

@@ -38,6 +38,7 @@ from tqdm import tqdm
 from vismpc.checkpoint import load_checkpoint, save_checkpoint
 from vismpc.data.correspondence import colour_foreground_mask, object_mask_from_depth
 from vismpc.data.store import EpisodeStore
+from vismpc.data.windows import resize_images
 from vismpc.errors import ConfigError, DatasetError
 from vismpc.ops import expected_depth, localize, spatial_expectation, to_float_images, unproject_points
 
@@ -306,8 +307,6 @@ def transporter_keypoints(model: nn.Module, rgb: np.ndarray, depth: np.ndarray |
     image points `[N,K,2]` (dims 2) or world points `[N,K,3]` from depth `[N,h,w]` (dims 3,
     `world_keypoints`). The frames are resized to the Transporter's input size for dims 2; world
     points need the camera's own size (the depth pixels must be the keypoint maps' pixels)."""
-    from vismpc.methods.video.model import resize_images
-
     if dims not in (2, 3):
         raise ConfigError(f"Transporter keypoints are 2-D or 3-D, not dims={dims}")
     size = (model.config.height, model.config.width)

@@ -24,6 +24,7 @@ import numpy as np
 from vismpc.checkpoint import module_digest, weights_digest
 from vismpc.config import Presets
 from vismpc.data.store import EpisodeStore
+from vismpc.data.windows import original_episodes
 from vismpc.errors import ConfigError
 from vismpc.methods.keypoints.dynamics import (
     PRESETS,
@@ -119,7 +120,7 @@ def keypoint_arrays(store: EpisodeStore, keypoints: np.ndarray) -> TrajectoryArr
     """The dynamics' data: per-frame keypoints `[N,K,dims]` of `store` with its pusher x-y and actions."""
     return TrajectoryArrays(keypoints.astype(np.float32), store.array("robot")[:, :2].astype(np.float32),
                             store.array("action").astype(np.float32), np.asarray(store.episode_ends),
-                            store.fingerprint())
+                            store.fingerprint(), original_episodes=original_episodes(store))
 
 
 def train_keypoint_method(store: EpisodeStore, method: str, folder: str | Path, training: DynamicsTraining,

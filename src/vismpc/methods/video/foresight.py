@@ -1,145 +1,33 @@
-"""Foresight: does the model predict where objects go? (prediction, apart from planning)
+"""A video checkpoint's foresight on its own dataset's held-out episodes (the metric itself, what it
+measures and its window classes: `vismpc.methods.video.foresight_metric`, re-exported here).
 
-On held-out episodes of the training dataset, a designated pixel is put on each object's projected
-ground-truth point in the last context frame (I_0) and pushed through the model's predictions of the
-episode's real actions (eq. 2, no real frames after I_0). The error is the distance (pixels of the
-dataset's camera image) between the distribution's mean and the object's true projected point after
-`STEPS` = 5, 10 and 15 predicted steps, per window class:
-
-  pusher:  the object moved (> `MOVED_M`) and touched the pusher during the window
-  object:  it moved, touched another object and never the pusher: a push passed on by an object
-  still:   it did not move (the model should keep it in place)
-
-Contacts come from the dataset's `object_contacts` (MuJoCo's contacts at each frame); datasets
-collected before it existed only separate `moved` from `still`.
+Import order: `foresight_metric` <- `model` <- this module; nothing imports back up.
 """
 
 from __future__ import annotations
 
-import numpy as np
-import torch
+import json
+from pathlib import Path
 
-from vismpc.envs.cameras import project
-from vismpc.metrics import mean_std
-from vismpc.nn.warp import expected_position, point_distribution
+from vismpc.methods.video.foresight_metric import (
+    CLASSES,
+    MOVED_M,
+    STEPS,
+    ForesightWindows,
+    describe_foresight,
+    foresight_error,
+)
+from vismpc.methods.video.model import VideoSequences, load_video_model
 
-STEPS = (5, 10, 15)
-MOVED_M = 0.01  # an object "moved" when its mean point travels more than 1 cm in the window
-CLASSES = ("pusher", "object", "still", "moved")
-
-
-class ForesightWindows:
-    """Held-out windows of `context + max(STEPS)` frames with ground truth, `per_class` of each class.
-
-    Built from `data` (a `VideoSequences`, its held-out episodes and resized images) and the store at
-    `dataset_path` (object points, contacts, camera). Attributes: `starts [W]` window starts,
-    `objects [W]` object index, `labels [W]` class names, `truth [W,H,2]` true (row, col) after each
-    predicted step and `first [W,2]` on I_0, in observation pixels of a `obs_size` image.
-    """
-
-    def __init__(self, data, dataset_path, camera: str, context: int, per_class: int = 32, seed: int = 0):
-        from vismpc.data.store import EpisodeStore
-
-        store = EpisodeStore.open(dataset_path)
-        cam = next(c for c in store.attrs["cameras"] if c["name"] == camera)
-        self.obs_size = (int(cam["height"]), int(cam["width"]))
-        self.context, self.horizon = context, max(STEPS)
-        points = np.asarray(store.array("object_points"), dtype=np.float64).mean(2)  # [N,O,3]
-        contacts = np.asarray(store.array("object_contacts")) if "object_contacts" in store.specs else None
-        pix = project(points, np.array(cam["K"]), np.array(cam["world_from_camera"]))[..., :2]  # [N,O,2]
-        length = context + self.horizon
-        rows = []
-        for a, e in zip(*data.val_bounds, strict=True):
-            for s in range(a, e - length + 1, max(1, self.horizon // 3)):
-                window = slice(s + context - 1, s + length)  # I_0 and the predicted frames
-                moved = np.linalg.norm(np.diff(points[window, :, :2], axis=0), axis=-1).sum(0) > MOVED_M  # path [O]
-                for k in range(points.shape[1]):
-                    rows.append((s, k, _label(moved[k], None if contacts is None else contacts[window, k])))
-        rng = np.random.default_rng(seed)
-        picked = []
-        for name in CLASSES:
-            idx = [i for i, r in enumerate(rows) if r[2] == name]
-            picked += list(rng.choice(idx, size=min(per_class, len(idx)), replace=False)) if idx else []
-        picked.sort()
-        self.starts = np.array([rows[i][0] for i in picked], dtype=np.int64)
-        self.objects = np.array([rows[i][1] for i in picked], dtype=np.int64)
-        self.labels = [rows[i][2] for i in picked]
-        frames = self.starts[:, None] + context - 1 + np.arange(self.horizon + 1)  # [W,H+1]
-        track = pix[frames, self.objects[:, None]] if len(picked) else np.zeros((0, self.horizon + 1, 2))
-        self.first, self.truth = track[:, 0], track[:, 1:]
-
-    def __len__(self) -> int:
-        return len(self.starts)
-
-
-def _label(moved: bool, contacts: np.ndarray | None) -> str | None:
-    """Class of one object in one window from whether it moved and its contacts `[T,2]` (or None)."""
-    if not moved:
-        return "still"
-    if contacts is None:
-        return "moved"
-    if contacts[:, 0].any():
-        return "pusher"
-    return "object" if contacts[:, 1].any() else None
-
-
-@torch.no_grad()
-def foresight_error(model, data, windows: ForesightWindows, device, chunk: int = 64) -> dict:
-    """Per class: mean and std of the propagated designated-pixel mean's error (px) after each of
-    `STEPS` predicted steps, the same for a model that predicts no motion (`no_motion_*`: the
-    true displacement), and the number of windows. `model` a VideoPredictor, `data` the
-    `VideoSequences` the windows came from (model-size images)."""
-    cfg = model.config
-    scale = torch.tensor([cfg.height / windows.obs_size[0], cfg.width / windows.obs_size[1]])
-    errors = []
-    was_training = model.training
-    model.eval()
-    for part in np.array_split(np.arange(len(windows)), max(1, -(-len(windows) // chunk))):
-        if len(part) == 0:
-            continue
-        batch = data.batch(windows.starts[part], cfg.context, device, length=cfg.context + windows.horizon)
-        c = cfg.context
-        pts = (torch.as_tensor(windows.first[part], dtype=torch.float32) + 0.5) * scale - 0.5  # [B,2] model px
-        dists = point_distribution(pts[:, None], cfg.height, cfg.width).to(device)  # [B,1,h,w]
-        out = model(batch["images"][:, :c], batch["robot"][:, :c], batch["actions"], dists=dists)
-        mean = (expected_position(out.pixel_dists[:, :, 0]).float().cpu() + 0.5) / scale - 0.5  # [B,H,2]
-        errors.append(np.linalg.norm(mean.numpy() - windows.truth[part], axis=-1))
-    model.train(was_training)
-    err = np.concatenate(errors) if errors else np.zeros((0, windows.horizon))
-    still = np.linalg.norm(windows.truth - windows.first[:, None], axis=-1)  # [W,H] error of predicting no motion
-    labels = np.array(windows.labels)
-    out = {}
-    for name in CLASSES:
-        sel = labels == name if len(labels) else np.zeros(0, bool)
-        if sel.any():
-            out[name] = {"n": int(sel.sum()), **{f"step{t}_px": mean_std(err[sel, t - 1]) for t in STEPS},
-                         **{f"no_motion_step{t}_px": mean_std(still[sel, t - 1]) for t in STEPS}}
-    return out
+__all__ = ["CLASSES", "MOVED_M", "STEPS", "ForesightWindows", "checkpoint_foresight", "describe_foresight",
+           "foresight_error"]
 
 
 def checkpoint_foresight(path, device="cpu", per_class: int = 32, seed: int = 0) -> dict:
     """`foresight_error` of a video checkpoint on its own dataset's held-out episodes (the windows
     its training evaluated, for the same `per_class` and `seed`)."""
-    import json
-    from pathlib import Path
-
-    from vismpc.methods.video.model import VideoSequences, load_video_model
-
     model = load_video_model(path, device)
     dataset = json.loads((Path(path) / "config.json").read_text())["dataset"]
     data = VideoSequences(dataset, model.config)
     windows = ForesightWindows(data, dataset, model.config.camera, model.config.context, per_class, seed)
     return foresight_error(model, data, windows, device)
-
-
-def describe_foresight(metrics: dict | None) -> str:
-    """One line: 'pusher (n=32) 1.2 / 2.3 / 3.4 px (no motion 2.0 / 4.1 / 6.3); ...' after 5 / 10 / 15 steps."""
-    if not metrics:
-        return "foresight: not measured"
-    parts = []
-    for name, m in metrics.items():
-        model = " / ".join(f"{m[f'step{t}_px'][0]:.2f}" for t in STEPS)
-        still = " / ".join(f"{m[f'no_motion_step{t}_px'][0]:.2f}" for t in STEPS if f"no_motion_step{t}_px" in m)
-        parts.append(f"{name} (n={m['n']}) {model} px" + (f" (no motion {still})" if still else ""))
-    return (f"foresight error of the designated-pixel mean after {' / '.join(map(str, STEPS))} predicted steps: "
-            + "; ".join(parts))

@@ -37,7 +37,17 @@ from torch import Tensor, nn
 
 from vismpc.checkpoint import load_model
 from vismpc.config import Presets, to_dict
+from vismpc.data.store import EpisodeStore
+from vismpc.data.windows import (
+    episode_bounds,
+    original_episodes,
+    resize_images,
+    split_store,
+    window_index,
+    window_starts,
+)
 from vismpc.errors import ConfigError, DatasetError
+from vismpc.methods.video.foresight_metric import STEPS, ForesightWindows, foresight_error
 from vismpc.metrics import psnr, ssim
 from vismpc.nn.convlstm import ConvLSTMCell
 from vismpc.nn.warp import composite, normalise, warp
@@ -362,11 +372,12 @@ def video_loss(out: VideoOutput, images: Tensor, robot: Tensor, config: VideoCon
 # ---- data ------------------------------------------------------------------------------------
 class VideoSequences:
     """Training windows of `context + horizon` frames from an episode store, resized to the model
-    size once at load (area averaging). Episodes are split into train and held-out by index."""
+    size once at load (area averaging). Episodes are split into train and held-out by the one rule
+    of `vismpc.data.windows.split_store` (the last `val_fraction` of the original episodes; an
+    aggregate's appended episodes train). `train`, `val`, `appended`: window starts; `val_bounds`:
+    the held-out episodes' (starts, ends)."""
 
     def __init__(self, dataset_path: str | Path, config: VideoConfig):
-        from vismpc.data.store import EpisodeStore
-
         store = EpisodeStore.open(dataset_path)
         if not config.cameras and not config.camera:  # '': the dataset's first camera
             from dataclasses import replace
@@ -384,35 +395,33 @@ class VideoSequences:
         self.images = views[0] if len(views) == 1 else torch.stack(views, 1)  # [N,3,h,w] or [N,V,3,h,w] uint8
         self.actions = torch.from_numpy(np.asarray(store.array("action"), dtype=np.float32))
         self.robot = torch.from_numpy(np.asarray(store.array("robot"), dtype=np.float32))
-        train, self.val_bounds = split_episodes(store.episode_ends, config.val_fraction,
-                                                store.attrs.get("split_episodes"))  # held-out episodes
+        ends = np.asarray(store.episode_ends)
+        train_ep, val_ep = split_store(store, config.val_fraction)
+        if not len(val_ep):  # nothing held out (one episode): select on the training episodes
+            val_ep = train_ep
+        train, self.val_bounds = episode_bounds(ends, train_ep), episode_bounds(ends, val_ep)
         # normalisation statistics from the training episodes before the held-out ones (an aggregate's
         # original data: what a fine-tuned model's init was trained with)
-        before = train[1][train[1] <= self.val_bounds[0][0]] if self.val_bounds is not train else train[1]
+        before = train[1][train[1] <= self.val_bounds[0][0]] if val_ep is not train_ep else train[1]
         self.config = config = resolve_from_data(config, self.actions, self.robot,
                                                  int(before[-1]) if len(before) else int(train[1][-1]))
         for name, arr, dim in (("action", self.actions, config.action_dim), ("robot", self.robot, config.robot_dim)):
             if arr.shape[1] != dim:
                 raise DatasetError(f"{dataset_path}: {name} has {arr.shape[1]} dims, the model {dim} "
                                    f"(set model.{name}_dim, 0 for the dataset's; the grasp scene: action 4, robot 8)")
-        self.train = self._windows(*train)
-        self.val = self._windows(*self.val_bounds) if self.val_bounds is not train else self.train
-        first = store.attrs.get("split_episodes")  # an aggregate's original episode count (None: plain store)
-        ends = np.asarray(store.episode_ends)
+        self.train = window_starts(ends, self.length, train_ep)
+        self.val = window_starts(ends, self.length, val_ep) if val_ep is not train_ep else self.train
+        first = original_episodes(store)  # an aggregate's original episode count (None: plain store)
         # windows of the episodes appended to an aggregate (the planner's own; they train): empty otherwise
-        self.appended = (self._windows(np.r_[0, ends[:-1]][int(first):], ends[int(first):]) if first is not None
-                         else np.zeros(0, np.int64))
+        self.appended = (window_starts(ends, self.length, np.arange(min(first, len(ends)), len(ends)))
+                         if first is not None else np.zeros(0, np.int64))
         if len(self.train) == 0:
             raise DatasetError(f"{dataset_path}: no episode has {self.length} frames for context + horizon")
-
-    def _windows(self, starts: np.ndarray, ends: np.ndarray) -> np.ndarray:
-        return np.array([s for a, e in zip(starts, ends, strict=True) for s in range(a, e - self.length + 1)],
-                        dtype=np.int64)
 
     def batch(self, starts: np.ndarray, context: int, device, length: int | None = None) -> dict[str, Tensor]:
         """Windows of `length` (default context + horizon) frames starting at `starts [B]`: images
         `[B,T,3,h,w]` (views: `[B,T,V,3,h,w]`) float, actions `[B,T-1,A]`, robot `[B,T,R]`."""
-        idx = torch.from_numpy(starts)[:, None] + torch.arange(length or self.length)
+        idx = window_index(starts, length or self.length)
         return {"images": to_float_images(self.images[idx], device, channels_last=False),
                 "actions": self.actions[idx[:, :-1]].to(device), "robot": self.robot[idx].to(device)}
 
@@ -436,38 +445,6 @@ def resolve_from_data(config: VideoConfig, actions: Tensor, robot: Tensor, n_tra
     from dataclasses import replace
 
     return replace(config, **updates) if updates else config
-
-
-def split_episodes(episode_ends, val_fraction: float, first: int | None = None
-                   ) -> tuple[tuple[np.ndarray, np.ndarray], ...]:
-    """(train, held-out) episode bounds `(starts [E], ends [E])` from a store's `episode_ends`: the
-    last `val_fraction` of the first `first` episodes (default all; at least one) are held out and
-    every other episode trains, so episodes appended to a dataset (`vismpc.data.aggregate`, which
-    records `first`) train and the held-out set stays the original's. A one-episode store holds out
-    nothing and returns its bounds as both (the same object)."""
-    ends = np.asarray(episode_ends)
-    starts = np.concatenate([[0], ends[:-1]])
-    if len(ends) <= 1:
-        both = (starts, ends)
-        return both, both
-    n = len(ends) if first is None else min(max(int(first), 1), len(ends))
-    split = n - max(1, int(round(val_fraction * n)))
-    if split < 1:  # (a one-episode original: nothing of it trains otherwise)
-        both = (starts, ends)
-        return both, both
-    train = np.r_[0:split, n:len(ends)]
-    return (starts[train], ends[train]), (starts[split:n], ends[split:n])
-
-
-def resize_images(rgb: Tensor, height: int, width: int) -> Tensor:
-    """uint8 `[N,H,W,3]` -> uint8 `[N,3,height,width]` (area averaging when shrinking), in chunks."""
-    out = []
-    for chunk in rgb.split(2048):
-        x = chunk.permute(0, 3, 1, 2).float()
-        if x.shape[-2:] != (height, width):
-            x = F.interpolate(x, size=(height, width), mode="area")
-        out.append(x.round().clamp(0, 255).to(torch.uint8))
-    return torch.cat(out)
 
 
 def split_window(batch: dict[str, Tensor], context: int):
@@ -534,8 +511,6 @@ class VideoRecipe:
         self.fingerprint = self.data.fingerprint
         self.foresight = None
         if config.foresight_windows > 0 and len(config.views) == 1 and self.data.ground_truth:  # (one view)
-            from vismpc.methods.video.foresight import ForesightWindows
-
             self.foresight = ForesightWindows(self.data, dataset_path, config.camera, config.context,
                                               config.foresight_windows, seed)
 
@@ -563,8 +538,6 @@ class VideoRecipe:
         metrics = evaluate_video(model, self.data, self.config.eval_windows, device, self.seed)
         log.scalars("val", {f"psnr_step{k + 1}": v for k, v in enumerate(metrics["psnr_per_step"])}, step)
         if self.foresight is not None and len(self.foresight):
-            from vismpc.methods.video.foresight import STEPS, foresight_error
-
             metrics["foresight"] = foresight_error(model, self.data, self.foresight, device)
             log.scalars("foresight", {f"{k}_step{t}": v[f"step{t}_px"][0] for k, v in metrics["foresight"].items()
                                       for t in STEPS}, step)

@@ -41,8 +41,8 @@ from vismpc.checkpoint import load_model
 from vismpc.config import Presets, to_dict
 from vismpc.data.frame_pairs import FramePairs
 from vismpc.errors import ConfigError
-from vismpc.nn.warp import pixel_grid, warp
-from vismpc.ops import to_float_images
+from vismpc.nn.warp import warp
+from vismpc.ops import pixel_grid, to_float_images
 from vismpc.train import Logger, StepContext, TrainConfig, TrainResult, train
 
 
@@ -149,7 +149,7 @@ def blur(images: Tensor, factor: int) -> Tensor:
 def inside(flow: Tensor) -> Tensor:
     """`[B,1,H,W]` 1 where `p - flow(p)` (the pixel `warp` samples) lies inside the image."""
     h, w = flow.shape[-2:]
-    src = pixel_grid(h, w, flow.device, flow.dtype) - flow
+    src = pixel_grid(h, w, flow.device, flow.dtype).permute(2, 0, 1) - flow
     ok = (src[:, 0] >= 0) & (src[:, 0] <= h - 1) & (src[:, 1] >= 0) & (src[:, 1] <= w - 1)
     return ok[:, None].float()
 

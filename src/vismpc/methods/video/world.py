@@ -23,8 +23,9 @@ import torch
 from torch import Tensor
 
 from vismpc.control import Hook, PlanEvent
+from vismpc.data.windows import resize_images
 from vismpc.errors import ConfigError
-from vismpc.methods.video.model import VideoPredictor, resize_images
+from vismpc.methods.video.model import VideoPredictor
 from vismpc.nn.warp import expected_position, point_distribution
 from vismpc.ops import to_float_images
 from vismpc.train import autocast
