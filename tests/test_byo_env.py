@@ -22,7 +22,7 @@ from vismpc.envs.adapters import (
 )
 from vismpc.envs.cameras import project
 from vismpc.errors import ConfigError
-from vismpc.evaluate.video_push import QUICK
+from vismpc.mpc import QUICK
 from vismpc.planning import shift_plan
 
 TOP_DOWN = {"distance": 1.4, "elevation": -89.0, "azimuth": 90.0, "lookat": [0.25, -0.25, -0.3]}
@@ -122,7 +122,7 @@ def test_dict_image_env_with_position_targets_goes_through_the_same_path(tmp_pat
 
 
 def test_a_wrong_image_size_is_an_error_never_a_resize(tmp_path):
-    from vismpc.evaluate.video_push import load_world
+    from vismpc.mpc import load_world
 
     collect(DOT, tmp_path / "dot.zarr", episodes=2, length=6, progress=False)
     _train(tmp_path / "dot.zarr", tmp_path / "sna")

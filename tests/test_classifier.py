@@ -222,8 +222,9 @@ def test_a_goal_sequence_moves_to_the_next_task_when_its_scorer_says_done():
 
 
 def test_planning_towards_goal_images_runs_the_video_model_with_the_scorers_cost(tmp_path):
-    from vismpc.api import SHIPPED_VIDEO, goal_scorer, plan_with_goal_images, random_scene_images
-    from vismpc.evaluate.video_push import PlanSettings
+    from vismpc.api import SHIPPED_VIDEO, plan_with_goal_images, random_scene_images
+    from vismpc.methods.classifier.sequence import goal_scorer
+    from vismpc.mpc import PlanSettings
 
     goals = random_scene_images(3, seed=4)
     scorers = [goal_scorer("distance", goals), goal_scorer("distance", goals[::-1])]
@@ -284,8 +285,8 @@ def test_a_goal_mpc_episode_reports_its_success_and_why_it_failed(tmp_path):
 
     from vismpc.api import SHIPPED_VIDEO
     from vismpc.evaluate.goal_tasks import GoalTaskRunner
-    from vismpc.evaluate.video_push import QUICK
     from vismpc.methods.classifier.goals import make_goal_examples
+    from vismpc.mpc import QUICK
 
     path = make_goal_examples("eval", 1, 120, progress=False).save(tmp_path / "e.npz")
     settings = replace(QUICK, population=8, elites=2, iterations=1, plans=2)

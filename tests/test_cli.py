@@ -126,8 +126,7 @@ def test_a_goal_image_of_the_wrong_size_or_kind_is_one_line(monkeypatch, capsys,
 
 def test_plan_show_writes_a_grid_image_and_off_object_pixels_are_found(tmp_path, monkeypatch, capsys):
     from vismpc.api import pixels_off_objects
-    from vismpc.evaluate.video_push import make_benchmark_env
-    from vismpc.evaluate.visual_tasks import object_pixels
+    from vismpc.envs.visual_tasks import make_benchmark_env, object_pixels
 
     code, out, _ = run_cli(monkeypatch, capsys, "plan", "--show", "--seed", "1", "--out", str(tmp_path / "p.gif"))
     assert code == 0 and "give --start-pixel" in out and (tmp_path / "p.png").stat().st_size > 1000

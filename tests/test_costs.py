@@ -136,7 +136,7 @@ def test_the_final_step_pixel_cost_judges_a_plan_by_where_it_leaves_the_pixel():
     """A designated pixel that jumps to the goal at the last of three steps: eq. 5 sums its distance
     over the steps (2 + 2 + 0), `final_only` counts the last step alone (0); one that moves at once
     but stops short (1 + 1 + 1) costs less under eq. 5 and more at the end."""
-    from vismpc.evaluate.video_push import pixel_cost
+    from vismpc.mpc import pixel_cost
 
     class Late:
         pixel_dists = torch.stack([delta(3, 3, 0, c) for c in (0, 0, 2)])[None, :, None]  # [1,3,1,3,3]

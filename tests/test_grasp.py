@@ -98,8 +98,9 @@ def test_gripper_datasets_record_grasps_and_the_reflex_makes_them_common(tmp_pat
 def test_the_scripted_upper_bound_relocates_and_lifts_within_the_planners_step_budget(env):
     """The gripper benchmark's ceiling (`run_scripted_task`): from the true state it grasps object 0
     and meets both suites' success criteria in their 30 real steps; the lift is not done in 6 steps."""
-    from vismpc.evaluate.grasp_tasks import success
-    from vismpc.evaluate.video_push import SUITE_PLANS, run_scripted_task, sampler, suite_seed
+    from vismpc.envs.grasp_tasks import success
+    from vismpc.evaluate.video_push import SUITE_PLANS, sampler, suite_seed
+    from vismpc.mpc import run_scripted_task
 
     for kind in ("relocate", "lift"):
         task = sampler(kind)(env, suite_seed(0, 1))
@@ -116,8 +117,9 @@ def test_the_near_tasks_keep_the_scene_and_put_the_open_gripper_within_reach_of_
     """`relocate_near` / `lift_near`: the same objects and goal as the scene's task, the gripper moved
     2-4 cm beside object 0 and 5-7 cm up, open and at rest; the scripted ceiling then touches the
     object sooner. A position off the table is one clear error."""
-    from vismpc.evaluate.grasp_tasks import NEAR_HEIGHT, NEAR_RANGE
-    from vismpc.evaluate.video_push import run_scripted_task, sampler, suite_seed
+    from vismpc.envs.grasp_tasks import NEAR_HEIGHT, NEAR_RANGE
+    from vismpc.evaluate.video_push import sampler, suite_seed
+    from vismpc.mpc import run_scripted_task
 
     for kind in ("relocate", "lift"):
         far = sampler(kind)(env, suite_seed(0, 2))
@@ -174,8 +176,8 @@ def test_a_task_restarted_midway_through_the_scripted_lift_holds_the_object_and_
     """`scripted_midway` (the drop test's start): after 12 scripted steps of a near lift the object is
     held off the table, the restarted task's designated pixels are where it now is, the context has
     the 13 observations, and its continuation keeps it up while the same steps opened let it fall."""
+    from vismpc.envs.grasp_tasks import scripted_midway
     from vismpc.envs.wrappers import ResetToState
-    from vismpc.evaluate.grasp_tasks import scripted_midway
     from vismpc.evaluate.video_push import sampler, suite_seed
 
     task = sampler("lift_near")(env, suite_seed(0, 0))

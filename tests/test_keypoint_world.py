@@ -10,7 +10,7 @@ from vismpc.methods.keypoints.world import (
     KeypointPrediction,
     KeypointWorldModel,
 )
-from vismpc.planning import MPPIConfig
+from vismpc.mpc import KEYPOINT
 
 
 def gt_obs(points, pusher):
@@ -135,7 +135,8 @@ class SpyFactory:
 def test_world_models_never_see_ground_truth_but_gt3d_gets_it_through_its_wrapper():
     from vismpc.evaluate.keypoints_push import evaluate_method
 
-    small, planner = {"height": 16, "width": 16}, MPPIConfig(samples=16, iterations=1, horizon=2)
+    small = {"height": 16, "width": 16}
+    planner = KEYPOINT.with_planner("mppi", {"samples": 16, "iterations": 1, "horizon": 2})
     learned = SpyFactory(ground_truth=False)
     (r,) = evaluate_method("top-down", learned, [0], 3, planner, env_overrides=small, task_start="reset")
     assert learned.models[0].encoder.keys == {"rgb", "depth", "robot"}  # no info, no ground truth
@@ -151,7 +152,7 @@ def test_gt3d_end_to_end_reduces_pose_error(tmp_path):
     from vismpc.data.collect import collect
     from vismpc.evaluate.keypoints_push import evaluate_method, gt3d_factory, summarize
     from vismpc.methods.keypoints.dynamics import DynamicsConfig, DynamicsTraining, gt3d_arrays, train_dynamics
-    from vismpc.planning import MPPIConfig
+    from vismpc.mpc import KEYPOINT
     from vismpc.train import TrainConfig
 
     small = {"height": 16, "width": 16}
@@ -163,7 +164,7 @@ def test_gt3d_end_to_end_reduces_pose_error(tmp_path):
     result = train_dynamics(data, tmp_path / "gt3d", cfg, progress=False)
     assert result.metrics["val_loss"] < result.meta["training"]["history"][0]["val_loss"] / 3
     path = result.path
-    planner = MPPIConfig(samples=200, iterations=2, horizon=5)
+    planner = KEYPOINT.with_planner("mppi", {"samples": 200, "iterations": 2, "horizon": 5})
     results = evaluate_method("top-down", gt3d_factory(path), [2], 15, planner, seed=0, env_overrides=small,
                               record_frames=True, task_start="reset",  # an easy task: a short push
                               record=str(tmp_path / "e.rrd"))

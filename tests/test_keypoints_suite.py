@@ -22,7 +22,7 @@ from vismpc.methods.keypoints.descriptors import load_descriptor_net, train_desc
 from vismpc.methods.keypoints.dynamics import DynamicsConfig, DynamicsTraining
 from vismpc.methods.keypoints.keypoint_sets import KeypointSetConfig
 from vismpc.methods.keypoints.training import selected_keypoints, train_keypoint_method
-from vismpc.planning import MPPIConfig
+from vismpc.mpc import KEYPOINT
 from vismpc.train import TrainConfig
 
 SMALL = {"height": 32, "width": 32}
@@ -59,7 +59,7 @@ def test_tiny_end_to_end_sds_reduces_pose_error(tiny_models):
     suite = KeypointsPushSuite(precision="fp32")
     factory = world_model_factory(suite, "SDS", tiny_models["paths"]["SDS"], tiny_models["descriptors"])
     assert not factory.ground_truth
-    planner = MPPIConfig(samples=200, iterations=2, horizon=5)
+    planner = KEYPOINT.with_planner("mppi", {"samples": 200, "iterations": 2, "horizon": 5})
     (r,) = evaluate_method("top-down", factory, [4], 15, planner, seed=0, env_overrides=SMALL,
                            task_start="reset")  # an easy task
     assert r.final_error[0] < 0.85 * r.init_error[0], (r.init_error, r.final_error)
@@ -71,7 +71,7 @@ def test_evaluation_figures_do_not_depend_on_the_number_of_ray_workers(tiny_mode
 
     started = not ray.is_initialized()
     suite = KeypointsPushSuite(precision="fp32", device="cpu")
-    planner = MPPIConfig(samples=64, iterations=2, horizon=4)
+    planner = KEYPOINT.with_planner("mppi", {"samples": 64, "iterations": 2, "horizon": 4})
     factory = world_model_factory(suite, "SDS", tiny_models["paths"]["SDS"], tiny_models["descriptors"])
     try:
         runs = [evaluate_method("top-down", factory, [4, 5, 6], 4, planner, seed=1, env_overrides=SMALL,

@@ -104,8 +104,9 @@ def test_a_two_view_model_trains_on_grasp_data_and_plans_through_the_world_model
 
 
 def test_relocate_and_lift_tasks_run_through_the_benchmark_loop_and_are_scored_in_cm(trained, tmp_path):
-    from vismpc.evaluate.grasp_tasks import LIFT_HEIGHT, sample_lift_task
-    from vismpc.evaluate.video_push import PlanSettings, run_jobs, suite_jobs
+    from vismpc.envs.grasp_tasks import LIFT_HEIGHT, sample_lift_task
+    from vismpc.evaluate.video_push import run_jobs, suite_jobs
+    from vismpc.mpc import PlanSettings
 
     env = make_env("grasp")
     task = sample_lift_task(env, 3)

@@ -136,7 +136,7 @@ def _moving_object_frames(env, task, steps: int = 20, step_m=(0.008, 0.004)):
 
 
 def test_the_mil_and_oracle_trackers_follow_a_moving_object_in_a_rendered_episode():
-    from vismpc.evaluate.video_push import make_benchmark_env, object_pixels, sample_pushing_task
+    from vismpc.envs.visual_tasks import make_benchmark_env, object_pixels, sample_pushing_task
     from vismpc.methods.video.tracking import MILTracker, OracleTracker
 
     env = make_benchmark_env()

@@ -90,7 +90,7 @@ class StopAfter(Hook):
 
 def test_a_hook_stops_an_episode_and_a_recording_holds_every_step(tmp_path):
     from vismpc.api import SHIPPED_VIDEO, plan_clicked_task
-    from vismpc.evaluate.video_push import PlanSettings
+    from vismpc.mpc import PlanSettings
     from vismpc.recording import read_recording
 
     settings = PlanSettings(population=8, elites=2, iterations=1, blocks=2, repeat=3, plans=3)

@@ -9,8 +9,8 @@ from vismpc.costs import TrackingCost, reference_window
 from vismpc.envs import make_env
 from vismpc.envs.tasks import pose_error
 from vismpc.errors import ConfigError
-from vismpc.evaluate.keypoints_push import wrap_env
 from vismpc.evaluate.tracking_tasks import REFERENCES, perturbations, record_demonstration
+from vismpc.mpc import wrap_env
 
 
 def test_the_tracking_cost_of_the_models_own_rollout_is_zero():
@@ -58,14 +58,14 @@ def test_sds_tracks_the_straight_demonstration_from_a_perturbed_start():
     from vismpc.api import SHIPPED
     from vismpc.evaluate.keypoints_push import KeypointModelFactory
     from vismpc.evaluate.tracking_tasks import track
-    from vismpc.planning import MPPIConfig
+    from vismpc.mpc import KEYPOINT
 
     base = make_env("top-down")
     env = wrap_env(base)
     model = KeypointModelFactory(SHIPPED / "dynamics", SHIPPED / "keypoints", SHIPPED / "descriptors", "bf16")(base)
     demo = record_demonstration(env, "straight")
     offset = np.array([0.015, -0.015, np.radians(10)])
-    r = track(env, model, demo, offset, MPPIConfig(samples=200), extra_steps=4)
+    r = track(env, model, demo, offset, KEYPOINT.with_planner("mppi", {"samples": 200}), extra_steps=4)
     env.close()
     moved_cm, _ = pose_error(demo.object_poses[0], demo.final_pose)
     assert r.offset == pytest.approx([1.5, -1.5, 10.0]) and moved_cm > 15

@@ -8,17 +8,11 @@ import torch
 
 from vismpc.api import plan_clicked_task
 from vismpc.control import Hook
+from vismpc.envs.visual_tasks import make_benchmark_env, object_pixels, sample_multi_task, sample_pushing_task
 from vismpc.errors import ConfigError
-from vismpc.evaluate.video_push import (
-    PlanSettings,
-    make_benchmark_env,
-    object_pixels,
-    run_task,
-    sample_multi_task,
-    sample_pushing_task,
-)
 from vismpc.methods.video.model import VideoConfig, VideoPredictor
 from vismpc.methods.video.world import VideoWorldModel
+from vismpc.mpc import PlanSettings, run_pixel_task
 
 
 class ActionFlow(VideoPredictor):
@@ -82,7 +76,7 @@ def test_tiny_closed_loop_plan_moves_designated_pixel_to_goal(env):
     world.set_designated(task.designated)
     start = np.linalg.norm(world.designated_mean().numpy() - task.goals, axis=1)[0]
     beliefs = Beliefs(world)
-    result = run_task(env, task, world, settings, record=True, hooks=[beliefs])
+    result = run_pixel_task(env, task, world, settings, record=True, hooks=[beliefs])
     final = np.linalg.norm(world.designated_mean().numpy() - task.goals, axis=1)[0]
     assert final < 0.5 * start
     assert result.frames.shape[0] == 3 * 2 * 2 and result.frames.dtype == np.uint8
@@ -95,7 +89,7 @@ def test_a_run_is_reproducible_and_starts_from_the_task_state(env):
     model = ActionFlow(VideoConfig(model="dna", height=16, width=16, channels=(2, 4), context=2))
     settings = PlanSettings(population=16, elites=4, iterations=1, blocks=2, repeat=2, plans=2)
     task = sample_pushing_task(env, 1)
-    runs = [run_task(env, task, VideoWorldModel(model, repeat=2), settings) for _ in range(2)]
+    runs = [run_pixel_task(env, task, VideoWorldModel(model, repeat=2), settings) for _ in range(2)]
     assert runs[0].final_dist_px == runs[1].final_dist_px and runs[0].tracking_error_px == runs[1].tracking_error_px
     env.set_state(task.state)
     assert np.allclose(runs[0].start_dist_px, np.linalg.norm(task.tracked_pixels(env) - task.goals, axis=1))
@@ -226,10 +220,10 @@ def test_retrying_relocalises_designated_pixels_before_every_plan(env):
     beliefs, world = Beliefs(None), VideoWorldModel(model, repeat=2)
     beliefs.world = world
     oracle = OracleTracker(lambda info: task.tracked_pixels(env, info["object_points"]))
-    result = run_task(env, task, world, settings, hooks=[beliefs], tracker=oracle)
+    result = run_pixel_task(env, task, world, settings, hooks=[beliefs], tracker=oracle)
     assert result.tracking_error_px[0] < 1e-6
     registration = Registration(RegistrationNet(RegistrationConfig(channels=(2, 4, 4), height=64, width=64)))
     tracker = RegistrationTracker(registration, "angled_south")
-    result = run_task(env, task, world, settings, record=True, tracker=tracker)
+    result = run_pixel_task(env, task, world, settings, record=True, tracker=tracker)
     assert world.dists.shape[0] == 2  # the start image's and the goal image's estimate of the one pixel
     assert len(tracker.panels()) == 2 and result.frames.shape[2] == 3 * 64 * (2 + 2 + 2)

@@ -49,10 +49,11 @@ import numpy as np
 from vismpc.control import StoreRecorder
 from vismpc.data.aggregate import aggregate
 from vismpc.data.store import EpisodeStore
-from vismpc.evaluate.grasp_tasks import success
+from vismpc.envs.grasp_tasks import success
 from vismpc.evaluate.report import write_report
-from vismpc.evaluate.video_push import QUICK, SuiteRunner, add_precision_option, run_jobs, suite_jobs, suite_seed
+from vismpc.evaluate.video_push import SuiteRunner, add_precision_option, run_jobs, suite_jobs, suite_seed
 from vismpc.metrics import mean_std
+from vismpc.mpc import QUICK
 from vismpc.parallel import parallel_imap
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # benchmarks/: provenance.py

@@ -45,21 +45,12 @@ from tqdm import tqdm
 
 from vismpc.actions import ActionSpec
 from vismpc.envs import make_env
+from vismpc.envs.grasp_tasks import GRASP_SAMPLERS, scripted_episode, scripted_midway
 from vismpc.envs.wrappers import ResetToState
-from vismpc.evaluate.grasp_tasks import GRASP_SAMPLERS, scripted_episode, scripted_midway
 from vismpc.evaluate.report import write_report
-from vismpc.evaluate.video_push import (
-    QUICK,
-    SCENES,
-    PlanSettings,
-    add_cost_option,
-    add_precision_option,
-    load_world,
-    make_controller,
-    sampler,
-    suite_seed,
-)
+from vismpc.evaluate.video_push import SCENES, add_cost_option, add_precision_option, sampler, suite_seed
 from vismpc.metrics import mean_std
+from vismpc.mpc import QUICK, PlanSettings, load_world, pixel_controller
 from vismpc.nn.warp import expected_position
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # benchmarks/: provenance.py
@@ -105,7 +96,7 @@ def diagnose(env, world, settings: PlanSettings, task, from_step: int = 0) -> di
     simulated outcome."""
     steps = settings.blocks * settings.repeat
     spec = ActionSpec.from_space(env.action_space)
-    controller = make_controller(world, settings, task.weights, spec, world.device)
+    controller = pixel_controller(world, settings, task.weights, spec, world.device)
     if from_step:
         task, history, scripted = scripted_midway(env, task, from_step, steps)
     else:

@@ -42,8 +42,9 @@ from vismpc.data.store import EpisodeStore
 from vismpc.envs.adapters import GymEnvSpec
 from vismpc.envs.cameras import project
 from vismpc.evaluate.report import write_report
-from vismpc.evaluate.video_push import QUICK, _weights_digest
+from vismpc.evaluate.video_push import _weights_digest
 from vismpc.metrics import mean_std
+from vismpc.mpc import QUICK
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # benchmarks/: provenance.py
 from provenance import stamp  # noqa: E402
@@ -70,7 +71,7 @@ def run_row(row: str, model: Path, seed: int, gif: Path | None) -> dict:
 
     env = PUSHER.make()
     designated, goal, start = task_pixels(env, seed)
-    settings = replace(QUICK, plans=15, planner="random" if row == "random" else "cem")
+    settings = replace(QUICK, plans=15, planner="uniform" if row == "random" else "cem")
     out = plan_in_env(model, env, designated, goal, gif, seed=seed, settings=settings, device="cpu", gif_steps=1)
     env.close()
     final = out["distance"][1]

@@ -30,8 +30,8 @@ import numpy as np
 
 from vismpc.evaluate.goal_tasks import METHODS, SETTINGS, GoalTaskRunner, few_shot_accuracy, mpc_task
 from vismpc.evaluate.report import write_report
-from vismpc.evaluate.video_push import QUICK
 from vismpc.methods.classifier.goals import RELATIONS, GoalExamples, make_goal_examples
+from vismpc.mpc import QUICK
 from vismpc.parallel import parallel_imap
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # benchmarks/: provenance.py

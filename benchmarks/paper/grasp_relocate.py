@@ -44,23 +44,21 @@ from pathlib import Path
 import numpy as np
 
 from vismpc.envs import make_env
+from vismpc.envs.grasp_tasks import LIFT_SUCCESS_CM, NEAR_HEIGHT, NEAR_RANGE, RELOCATE_SUCCESS_CM, success
 from vismpc.envs.reflex import REFLEX_HEIGHT
-from vismpc.evaluate.grasp_tasks import LIFT_SUCCESS_CM, NEAR_HEIGHT, NEAR_RANGE, RELOCATE_SUCCESS_CM, success
 from vismpc.evaluate.report import write_report
 from vismpc.evaluate.video_push import (
-    QUICK,
     SCENES,
     SUITE_PLANS,
-    PlanSettings,
     add_cost_option,
     add_precision_option,
     run_jobs,
-    run_scripted_task,
     sampler,
     suite_jobs,
     suite_seed,
 )
 from vismpc.metrics import mean_std
+from vismpc.mpc import QUICK, PlanSettings, run_scripted_task
 from vismpc.viz import write_gif
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # benchmarks/: provenance.py
@@ -74,7 +72,7 @@ SECTIONS = {"relocate": ("reflex", "no_reflex", "random", "reflex_oracle"),
             "lift": ("reflex", "random", "reflex_oracle")}
 # row -> (model, planner, how the designated pixels are found before each plan)
 ROWS = {"reflex": ("reflex", "cem", "propagation"), "no_reflex": ("no_reflex", "cem", "propagation"),
-        "random": ("reflex", "random", "propagation"), "reflex_oracle": ("reflex", "cem", "oracle")}
+        "random": ("reflex", "uniform", "propagation"), "reflex_oracle": ("reflex", "cem", "oracle")}
 UPPER_BOUND = "scripted"  # run in this process after the planners' rows (physics only, seconds)
 
 

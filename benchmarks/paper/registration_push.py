@@ -32,17 +32,9 @@ import numpy as np
 
 from vismpc.device import PRECISIONS, resolve_device, resolve_precision
 from vismpc.evaluate.report import write_report
-from vismpc.evaluate.video_push import (
-    QUICK,
-    SUITE_PLANS,
-    JobCache,
-    PlanSettings,
-    add_precision_option,
-    job_key,
-    run_jobs,
-    suite_jobs,
-)
+from vismpc.evaluate.video_push import SUITE_PLANS, JobCache, add_precision_option, job_key, run_jobs, suite_jobs
 from vismpc.metrics import mean_std
+from vismpc.mpc import QUICK, PlanSettings
 from vismpc.viz import write_gif
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # benchmarks/: provenance.py

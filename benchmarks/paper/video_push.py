@@ -32,10 +32,8 @@ import torch
 from vismpc.errors import DatasetError
 from vismpc.evaluate.report import write_report
 from vismpc.evaluate.video_push import (
-    QUICK,
     SUITE_PLANS,
     JobCache,
-    PlanSettings,
     add_precision_option,
     job_key,
     run_jobs,
@@ -44,6 +42,7 @@ from vismpc.evaluate.video_push import (
 )
 from vismpc.methods.video.foresight import checkpoint_foresight
 from vismpc.methods.video.model import load_video_model
+from vismpc.mpc import QUICK, PlanSettings
 from vismpc.train import describe_training
 from vismpc.viz import write_gif
 

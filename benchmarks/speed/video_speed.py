@@ -28,17 +28,13 @@ import torch
 
 from vismpc.config import from_dict, override
 from vismpc.device import cpu_has_native_bf16, resolve_precision
+from vismpc.envs.visual_tasks import make_benchmark_env, sample_pushing_task
 from vismpc.envs.wrappers import ResetToState
 from vismpc.evaluate.report import write_report
-from vismpc.evaluate.video_push import (
-    PlanSettings,
-    make_benchmark_env,
-    make_controller,
-    sample_pushing_task,
-    suite_seed,
-)
+from vismpc.evaluate.video_push import suite_seed
 from vismpc.methods.video.model import VideoRecipe, load_video_model
 from vismpc.methods.video.world import VideoWorldModel
+from vismpc.mpc import PlanSettings, pixel_controller
 from vismpc.train import TrainConfig, train
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # benchmarks/: provenance.py
@@ -96,7 +92,7 @@ def cem_step(model_path: str, states: int, settings: PlanSettings) -> dict:
             torch.set_num_threads(threads)
             world = VideoWorldModel(load_video_model(model_path), repeat=settings.repeat, precision=precision,
                                     channels_last=channels_last, compile=compiled)
-            controller = make_controller(world, replace(settings, precision=precision), task.weights,
+            controller = pixel_controller(world, replace(settings, precision=precision), task.weights,
                                          _spec(env))
             world.set_designated(task.designated)
             goal = world.to_model(task.goals)

@@ -1,14 +1,19 @@
-"""Library entry points shared by the CLI (and, later, the browser page): plan one clicked task with
-Visual Foresight, and the two closed-loop demos. Each runs `vismpc.control.run_episode` with hooks
-that draw its GIF while the episode runs.
+"""What users call from Python; the CLI and the page call it. Plan one task with any checkpoint
+(`plan`: the method registry says which method trained it), and the two closed-loop demos. Each
+runs one task's episode from `vismpc.mpc` with hooks that draw its GIF while the episode runs.
 
-- `plan_clicked_task`: push a clicked pixel to a clicked goal pixel with a DNA/SNA model + CEM.
-- `video_demo`: the same on a benchmark configuration the shipped SNA solves.
-- `keypoint_demo`: SDS keypoints + MPPI push the box to a goal image.
+- `plan`: any registered world model's checkpoint -> the task its method plans (below).
+- `plan_clicked_task`: push a clicked pixel to a clicked goal pixel with a DNA/SNA model.
+- `plan_gripper_task`, `plan_in_env`, `plan_with_goal_images`: the gripper scene, any pixel env,
+  goals given by example images.
+- `plan_keypoint_task`: a keypoint model pushes the box to a goal image.
+- `video_demo`, `keypoint_demo`: the demos, with the small models shipped in `assets/demo/`
+  (trained by this project's benchmarks) or, when those are missing or `retrain` is set, small
+  ones trained under the output folder and reused on the next run.
 
-They use the small models shipped in `assets/demo/` (trained by this project's benchmarks,
-`benchmarks/keypoints_push.py` and `benchmarks/video_push.py`) or, when those are missing or
-`retrain` is set, train small ones under the output folder and reuse them on the next run.
+The planner is `settings.planner` (any name in `vismpc.planning.PLANNERS`); `progress` shows a
+bar per MPC step; a `vismpc.control.StopFlag` among the hooks ends an episode early, and the GIF
+and the summary of what ran are still written.
 """
 
 from __future__ import annotations
@@ -18,8 +23,20 @@ from pathlib import Path
 
 import numpy as np
 
-from vismpc.control import Hook
+from vismpc.control import Hook, PlanProgress
+from vismpc.envs.visual_tasks import random_scene_images
 from vismpc.errors import CheckpointError, ConfigError
+from vismpc.mpc import (
+    KEYPOINT,
+    KEYPOINT_STEPS,
+    QUICK,
+    PlanSettings,
+    default_settings,
+    load_world,
+    make_controller,
+    run_goal_images_task,
+)
+from vismpc.registry import method_of
 from vismpc.viz import upscale, write_gif
 
 SHIPPED = Path(__file__).resolve().parents[2] / "assets" / "demo" / "top-down-sds"
@@ -27,7 +44,108 @@ SHIPPED_VIDEO = SHIPPED.parent / "sna-angled"  # the "cpu" preset SNA (32x32, 24
 SHIPPED_REGISTRATION = SHIPPED.parent / "registration-angled"  # the "cpu" preset registration network R
 SHIPPED_CLASSIFIER = SHIPPED.parents[1] / "benchmark" / "goals" / "classifier"  # CAML, the goal benchmark's
 DEMO_SEED = 5  # paper-distance pushing configuration 5: the first the shipped SNA halves (22.1 -> 4.5 px)
-DEMO_SUITE = "pushing"  # the video benchmark suite the demo's configuration comes from
+__all__ = ["random_scene_images"]  # re-exported: the from-scratch goal scorer's negatives
+
+
+# ---- any checkpoint -----------------------------------------------------------------------------
+def plan(checkpoint: str | Path, out_gif: str | Path, *, scene: str = "angled", env=None, seed: int = 5,
+         start_pixels=(), goal_pixels=(), task: str = "relocate", tracker: str = "propagation",
+         registration: str | Path | None = None, goal_image: np.ndarray | None = None, goal_images=None,
+         classifier: str | Path | None = SHIPPED_CLASSIFIER, scorer: str = "caml", settings: PlanSettings | None = None,
+         changes: dict | None = None, device: str = "auto", record: str | Path | None = None, hooks=(),
+         progress: bool = False) -> dict:
+    """Plans one task with `checkpoint`, whichever registered method trained it
+    (`vismpc.registry.method_of`), with `settings` (default: the method's, `mpc.default_settings`):
+
+    - keypoint methods: keypoint task `seed` (`plan_keypoint_task`);
+    - video models: with `goal_images` (one uint8 `[K,h,w,3]` array per task), towards them
+      (`plan_with_goal_images`); in `scene` 'grasp', the gripper task `task` or the pixels per view
+      (`plan_gripper_task`); in `env` (a `PixelEnv` of an external env), the pixels pushed there
+      (`plan_in_env`); else in vismpc's benchmark scene of `seed`, the clicked pixels
+      (`plan_clicked_task`, default 30,40 -> 24,44).
+
+    Pixels are (row, col): `start_pixels` and `goal_pixels` one each, or one per view for 'grasp'.
+    `env` may be a `GymEnvSpec` (made here). `changes`: PlanSettings fields to change (e.g. plans,
+    cost, planner, planner_options; validated). Returns the task's figures and a one-line `summary`."""
+    method = method_of(checkpoint)
+    if not method.plans:
+        raise ConfigError(f"{checkpoint}: a {method.name} checkpoint is not a world model to plan with "
+                          f"(give a dna/sna or keypoint model folder)")
+    keypoints = method.family != "video"
+    settings = settings or replace(default_settings(checkpoint), seed=seed if keypoints else 0)
+    settings = _changed(settings, changes or {}, keypoints)
+    common = {"device": device, "hooks": hooks, "progress": progress}
+    if keypoints:
+        if goal_images is not None or scene != "angled" or env is not None or start_pixels or tracker != "propagation":
+            raise ConfigError(f"{checkpoint}: a {method.label} model plans keypoint task --seed towards its goal "
+                              "image in the top-down scene (no pixels, --env, --goal-image(s) or --tracker)")
+        return plan_keypoint_task(checkpoint, out_gif, seed, settings.plans or KEYPOINT_STEPS, settings=settings,
+                                  record=record, **common)
+    if scene == "grasp" and (goal_images is not None or goal_image is not None or tracker != "propagation"):
+        raise ConfigError("the grasp scene plans with pixels per view and predictor propagation (no goal images, "
+                          "goal image or tracker)")
+    if goal_images is not None:
+        negatives = random_scene_images(20, seed + 1) if scorer == "scratch" else None
+        from vismpc.methods.classifier.sequence import goal_scorer
+
+        scorers = [goal_scorer(scorer, images, classifier, negatives) for images in goal_images]
+        return plan_with_goal_images(checkpoint, scorers, out_gif, seed, settings, goal_images=goal_images, **common)
+    if scene == "grasp":
+        pixels = (start_pixels, goal_pixels) if start_pixels or goal_pixels else None
+        return plan_gripper_task(checkpoint, out_gif, seed, task, pixels, settings, record=record, **common)
+    if len(start_pixels) > 1 or len(goal_pixels) > 1:
+        raise ConfigError("give one start and one goal pixel (several only for the two views of the grasp scene)")
+    if env is not None:
+        if not start_pixels or not goal_pixels or tracker != "propagation" or goal_image is not None:
+            raise ConfigError("an external env needs a start and a goal pixel (row,col in its camera image) and "
+                              "plans with predictor propagation (no tracker, goal image)")
+        env = env.make() if hasattr(env, "make") else env
+        try:
+            return plan_in_env(checkpoint, env, start_pixels, goal_pixels, out_gif, seed, settings, record=record,
+                               **common)
+        finally:
+            env.close()
+    start, goal = (tuple(p[0]) if p else d for p, d in ((start_pixels, (30.0, 40.0)), (goal_pixels, (24.0, 44.0))))
+    return plan_clicked_task(checkpoint, start, goal, out_gif, seed, settings, tracker=tracker,
+                             registration=registration, goal_image=goal_image, record=record, **common)
+
+
+def _changed(settings: PlanSettings, changes: dict, keypoints: bool) -> PlanSettings:
+    """`settings` with the PlanSettings fields `changes` (None values are left as they are), the
+    planner and its options validated; for keypoint models only the planner and the step count."""
+    from vismpc.mpc import PIXEL_COSTS
+
+    changes = {k: v for k, v in changes.items() if v is not None and v is not False}
+    unknown = sorted(set(changes) - set(PlanSettings.__dataclass_fields__))
+    if unknown:
+        raise ConfigError(f"unknown plan setting(s) {', '.join(unknown)}")
+    if keypoints and set(changes) - {"planner", "planner_options", "plans", "precision"}:
+        bad = ", ".join(sorted(set(changes) - {"planner", "planner_options", "plans", "precision"}))
+        raise ConfigError(f"{bad}: Visual Foresight settings, not for a keypoint model (its cost is the latent L2)")
+    if "cost" in changes and changes["cost"] not in PIXEL_COSTS:
+        raise ConfigError(f"unknown cost {changes['cost']!r}: choose from {', '.join(PIXEL_COSTS)}")
+    planner, options = changes.pop("planner", None), changes.pop("planner_options", None)
+    return replace(settings, **changes).with_planner(planner, options)
+
+
+def plan_env(checkpoint: str | Path, spec, recorded: bool = True):
+    """The external env `spec` (a `GymEnvSpec`) to plan in with `checkpoint`: with `recorded`, the
+    one its dataset was collected with when that is still on disk (same id); returns (spec, note)."""
+    from vismpc.envs.adapters import dataset_env_spec
+
+    found = dataset_env_spec(checkpoint, spec.name) if recorded else None
+    if found is None:
+        return spec, None
+    return found, f"{found.name}: the options the model's dataset was collected with ({found.to_dict()})"
+
+
+def _progress(plans: int, desc: str, enabled: bool, measure=None) -> list[Hook]:
+    return [PlanProgress(plans, desc, measure)] if enabled else []
+
+
+def _stopped(hooks) -> str | None:
+    """Why a `StopFlag` among `hooks` stopped the episode (None: it ran to the end)."""
+    return next((h.reason for h in hooks if getattr(h, "reason", None)), None)
 
 
 # ---- Visual Foresight ---------------------------------------------------------------------------
@@ -35,11 +153,12 @@ def plan_clicked_task(checkpoint: str | Path, start_pixel: tuple[float, float], 
                       out_gif: str | Path, seed: int = 0, settings=None, device: str = "auto",
                       extra_pixels: list[tuple[tuple[float, float], tuple[float, float]]] | None = None,
                       tracker: str = "propagation", registration: str | Path | None = None,
-                      goal_image: np.ndarray | None = None, hooks=(), record: str | Path | None = None) -> dict:
+                      goal_image: np.ndarray | None = None, hooks=(), record: str | Path | None = None,
+                      progress: bool = False) -> dict:
     """Runs one task in simulation: the video benchmark's scene of `seed`, the designated pixel
     `start_pixel` moved to `goal_pixel` (row, col in the first camera image); `extra_pixels` adds
     (designated, goal) pairs, e.g. an obstacle with goal = itself. `settings`: a
-    `vismpc.evaluate.video_push.PlanSettings` (default QUICK). tracker: how the designated pixels
+    `vismpc.mpc.PlanSettings` (default QUICK). tracker: how the designated pixels
     are found before each plan, 'propagation' (the model's prediction), 'registration' (the
     registration network `registration` to the start image and, given `goal_image` (uint8 [h,w,3]
     of the camera, in which `goal_pixel` is clicked), to the goal image), 'mil' or 'oracle' (the
@@ -49,17 +168,9 @@ def plan_clicked_task(checkpoint: str | Path, start_pixel: tuple[float, float], 
     distances to the goals at the start and end, both as the tracker believes them and from ground
     truth (each clicked pixel follows its nearest object's projected point), the mean planning time
     per MPC step and the GIF path."""
-    from vismpc.evaluate.video_push import (
-        QUICK,
-        Task,
-        load_world,
-        make_benchmark_env,
-        make_tracker,
-        nearest_objects,
-        object_pixels,
-        run_task,
-    )
+    from vismpc.envs.visual_tasks import PAPER_PLANS, Task, make_benchmark_env, object_pixels
     from vismpc.methods.video.tracking import TRACKERS
+    from vismpc.mpc import make_tracker, nearest_objects, run_pixel_task
 
     if tracker not in TRACKERS:
         raise ConfigError(f"unknown tracker {tracker!r}: choose one of {', '.join(TRACKERS)}")
@@ -84,7 +195,7 @@ def plan_clicked_task(checkpoint: str | Path, start_pixel: tuple[float, float], 
                                   f"{goal_image.dtype} {list(goal_image.shape)}")
         task = Task(seed, env.get_state(), np.array([p[0] for p in pairs], float),
                     np.array([p[1] for p in pairs], float), tuple(range(len(pairs))), (1.0,) * len(pairs))
-        world = load_world(checkpoint, settings, device)
+        world = load_world(checkpoint, settings, device, env)
         if goal_image is not None:
             goal_obs = {"rgb": {world.config.camera: goal_image}}
         world.set_designated(task.designated)
@@ -94,16 +205,27 @@ def plan_clicked_task(checkpoint: str | Path, start_pixel: tuple[float, float], 
         extra = [h if isinstance(h, Hook) else h(world, task, env) for h in hooks]
         if record is not None:
             extra.append(video_recorder(record, world, task, env))
-        result = run_task(env, task, world, settings, record=True, goal_obs=goal_obs, hooks=extra,
-                          tracker=make_tracker(settings, task, env, world.config.camera, world.device))
+
+        def distance(info: dict):  # the designated pixels' mean ground-truth distance to their goals (px)
+            if "object_points" not in info:
+                return None
+            return float(np.linalg.norm(task.tracked_pixels(env, info["object_points"]) - task.goals, axis=1).mean())
+
+        extra += _progress(settings.plans or PAPER_PLANS, "plan", progress, distance)
+        result = run_pixel_task(env, task, world, settings, record=True, goal_obs=goal_obs, hooks=extra,
+                                tracker=make_tracker(settings, task, env, world.config.camera, world.device))
         final = np.linalg.norm(np.asarray(result.belief_px) - task.goals, axis=1)
-        path = write_gif(out_gif, result.frames, fps=4)
+        path = write_gif(out_gif, result.frames, fps=4) if result.frames is not None else None
     finally:
         env.close()
-    return {"gif": str(path), "tracker": tracker, "tracked_start_dist_px": start.tolist(),
+    summary = (f"designated pixel to goal (ground truth): {result.start_dist_px[0]:.1f} px -> "
+               f"{result.final_dist_px[0]:.1f} px; {tracker} believes {final[0]:.1f} px "
+               f"({1000 * np.mean(result.plan_times_s or [0.0]):.0f} ms per plan)")
+    return {"gif": None if path is None else str(path), "tracker": tracker, "tracked_start_dist_px": start.tolist(),
             "tracked_final_dist_px": final.tolist(), "true_start_dist_px": result.start_dist_px,
             "true_final_dist_px": result.final_dist_px, "tracking_error_px": result.tracking_error_px,
-            "plan_time_s": float(np.mean(result.plan_times_s)), "settings": asdict(settings), "warnings": warnings,
+            "plan_time_s": float(np.mean(result.plan_times_s or [0.0])), "plans": len(result.plan_times_s),
+            "settings": asdict(settings), "warnings": warnings, "stopped": _stopped(extra), "summary": summary,
             **({"recording": str(record)} if record is not None else {})}
 
 
@@ -119,9 +241,9 @@ def check_pixels(env, pixels) -> None:
 
 def plan_gripper_task(checkpoint: str | Path, out_gif: str | Path, seed: int = 0, task: str = "relocate",
                       pixels: tuple[np.ndarray, np.ndarray] | None = None, settings=None, device: str = "auto",
-                      record: str | Path | None = None) -> dict:
+                      record: str | Path | None = None, hooks=(), progress: bool = False) -> dict:
     """Visual Foresight with the gripper (VF §7, §8.2.2): the `grasp` scene, mixed continuous +
-    discrete CEM (x-y-z velocity, close command) through a two-view DNA/SNA (`--preset grasp`),
+    discrete planning (x-y-z velocity, close command) through a two-view DNA/SNA (`--preset grasp`),
     the expected-distance cost summed over the views. The task: `pixels` = (designated `[V,2]`,
     goals `[V,2]`), one (row, col) per camera view in the model's order, in the scene of `seed`;
     or else the benchmark's `task` sampled from `seed`: 'relocate' (object 0 to a table target
@@ -131,18 +253,18 @@ def plan_gripper_task(checkpoint: str | Path, out_gif: str | Path, seed: int = 0
     distances per view (px), for sampled tasks the object's final distance to its 3-D target (cm),
     its lift (cm) and success, whether it was grasped, and the mean planning time per MPC step."""
     from vismpc.envs import make_env
-    from vismpc.evaluate.grasp_tasks import GRASP_SAMPLERS, success
-    from vismpc.evaluate.video_push import QUICK, SUITE_PLANS, load_world, run_task
-    from vismpc.evaluate.visual_tasks import Task, object_pixels
+    from vismpc.envs.grasp_tasks import GRASP_PLANS, GRASP_SAMPLERS, success
+    from vismpc.envs.visual_tasks import Task, object_pixels
+    from vismpc.mpc import run_pixel_task
 
     if task not in GRASP_SAMPLERS:
         raise ConfigError(f"unknown gripper task {task!r}: choose from {', '.join(GRASP_SAMPLERS)}")
     settings = settings or QUICK
     if settings.plans is None:
-        settings = replace(settings, plans=SUITE_PLANS[task])
+        settings = replace(settings, plans=GRASP_PLANS)
     env = make_env("grasp")
     try:
-        world = load_world(checkpoint, settings, device)
+        world = load_world(checkpoint, settings, device, env)
         if tuple(world.config.views) != tuple(env.camera_names):
             raise ConfigError(f"{checkpoint}: the model sees {', '.join(world.config.views)}; the grasp scene has "
                               f"{', '.join(env.camera_names)} (train it with `--preset grasp`)")
@@ -160,17 +282,26 @@ def plan_gripper_task(checkpoint: str | Path, out_gif: str | Path, seed: int = 0
             offsets = designated - np.stack([object_pixels(env, v)[k] for v in range(views)])
             goal = Task(seed, env.get_state(), designated, goals, objects=(k,), weights=(1.0,) * views,
                         offsets=offsets, views=tuple(range(views)))
-        hooks = [] if record is None else [video_recorder(record, world, goal, env)]
-        result = run_task(env, goal, world, settings, record=True, hooks=hooks)
-        path = write_gif(out_gif, result.frames, fps=4)
+        extra = [*hooks, *([] if record is None else [video_recorder(record, world, goal, env)]),
+                 *_progress(settings.plans, "plan", progress)]
+        result = run_pixel_task(env, goal, world, settings, record=True, hooks=extra)
+        path = write_gif(out_gif, result.frames, fps=4) if result.frames is not None else None
     finally:
         env.close()
-    out = {"gif": str(path), "task": task if pixels is None else "pixels", "cameras": list(env.camera_names),
-           "true_start_dist_px": result.start_dist_px, "true_final_dist_px": result.final_dist_px,
-           "grasped": result.grasped, "plan_time_s": float(np.mean(result.plan_times_s))}
+    out = {"gif": None if path is None else str(path), "task": task if pixels is None else "pixels",
+           "cameras": list(env.camera_names), "true_start_dist_px": result.start_dist_px,
+           "true_final_dist_px": result.final_dist_px, "grasped": result.grasped,
+           "plan_time_s": float(np.mean(result.plan_times_s or [0.0])), "plans": len(result.plan_times_s),
+           "stopped": _stopped(extra)}
+    views = " / ".join(f"{a:.1f} -> {b:.1f}" for a, b in zip(result.start_dist_px, result.final_dist_px,
+                                                               strict=True))
+    line = f"grasp scene, {out['task']}: designated pixel to goal per view ({', '.join(out['cameras'])}) {views} px"
     if goal.goal_point is not None:
         out.update(final_dist_cm=result.final_dist_cm, lift_cm=result.lift_cm,
                    success=success(task, result.final_dist_cm, result.lift_cm))
+        line += (f"; object {out['final_dist_cm']:.1f} cm from its target, lifted {out['lift_cm']:.1f} cm, "
+                 f"success {out['success']}")
+    out["summary"] = f"{line}; grasped {out['grasped']} ({1000 * out['plan_time_s']:.0f} ms per plan)"
     return out
 
 
@@ -194,96 +325,36 @@ def video_recorder(path: str | Path, world, task, env):
     return RerunRecorder(path, record_views(world, task.goals), truth, app_id="vismpc-plan")
 
 
-GOAL_SCORERS = ("caml", "scratch", "distance")
-
-
-def goal_scorer(kind: str, goal_images: np.ndarray, classifier: str | Path | None = SHIPPED_CLASSIFIER, negatives=None,
-                size: tuple[int, int] = (32, 32), device: str = "cpu", seed: int = 0):
-    """A `GoalScorer` from K goal images (uint8 `[K,h,w,3]`): 'caml' (the meta-learned classifier
-    `classifier` adapted to them, VF §5.4.2), 'scratch' (the same network trained from a random
-    start on them plus `negatives`, random scene images) or 'distance' (pixel distance, §8.3's
-    baseline)."""
-    from vismpc.methods.classifier.model import DistanceScorer, adapt, load_classifier
-    from vismpc.methods.classifier.model import train_from_scratch as scratch
-
-    if kind not in GOAL_SCORERS:
-        raise ConfigError(f"unknown goal scorer {kind!r}: {', '.join(GOAL_SCORERS)}")
-    if kind == "distance":
-        return DistanceScorer(goal_images, size, device)
-    if classifier is None:
-        raise ConfigError(f"goal scorer {kind!r} needs a classifier checkpoint (`vismpc train classifier`)")
-    net = load_classifier(classifier, device)
-    if kind == "caml":
-        return adapt(net, goal_images, device)
-    if negatives is None or len(negatives) == 0:
-        raise ConfigError("the from-scratch classifier needs negative images (random scenes)")
-    return scratch(net.config, goal_images, negatives, seed=seed, device=device)
-
-
-def random_scene_images(n: int, seed: int = 0) -> np.ndarray:
-    """Camera images `[n,h,w,3]` of `n` random benchmark scenes (the from-scratch baseline's negatives)."""
-    from vismpc.evaluate.video_push import make_benchmark_env
-
-    env = make_benchmark_env()
-    try:
-        return np.stack([env.reset(seed=seed * 100_000 + i)[0]["rgb"][env.camera_names[0]] for i in range(n)])
-    finally:
-        env.close()
-
-
 def plan_with_goal_images(checkpoint: str | Path, scorers, out_gif: str | Path | None = None, seed: int = 0,
                           settings=None, device: str = "auto", env=None, state=None, hooks=(),
-                          goal_images=None) -> dict:
-    """Visual Foresight towards goals given by example images (§5.4, §8.3.1): CEM through the
-    DNA/SNA `checkpoint` (a path, or a `VideoWorldModel` loaded once for many episodes) with the
-    cost of `scorers` (`goal_scorer`s, one per task, done one after another: MPC on a task until
-    its scorer says the real image shows success) for at most
-    `settings.plans` MPC steps in all. The scene: `env` (default: the video benchmark's) at
-    `state` (an EnvState) or else reset with `seed`. hooks: more runner hooks, or functions
-    `(world, sequence) -> Hook` for hooks that need the loaded model or the task sequence (the
-    browser page's live view). Returns the step at which each task was done
-    (None: not reached), the per-step success probabilities, the episode record and the GIF path
-    (the camera image at every real step, beside the current task's `goal_images` when given: one
-    uint8 `[K,h,w,3]` array per task)."""
-    from vismpc.actions import ActionSpec
-    from vismpc.control import FrameRecorder, run_episode
-    from vismpc.envs.wrappers import ResetToState
-    from vismpc.evaluate.video_push import QUICK, load_world, make_benchmark_env, make_controller
-    from vismpc.methods.classifier.sequence import GoalSequence, GoalSequenceCost
+                          goal_images=None, progress: bool = False) -> dict:
+    """Visual Foresight towards goals given by example images (§5.4, §8.3.1) through the DNA/SNA
+    `checkpoint` (a path, or a `VideoWorldModel` loaded once for many episodes) with the cost of
+    `scorers` (`vismpc.methods.classifier.sequence.goal_scorer`s, one per task, done one after
+    another), in `env` (default: the video benchmark's scene) at `state` or else reset with
+    `seed`: `vismpc.mpc.run_goal_images_task`. Writes the GIF (the camera image at every real
+    step, beside the current task's `goal_images` when given) and returns the task's figures."""
+    from vismpc.envs.visual_tasks import make_benchmark_env
     from vismpc.methods.video.world import VideoWorldModel
+    from vismpc.mpc import GOAL_IMAGE_PLANS
 
     settings = settings or QUICK
     own = env is None
     env = make_benchmark_env() if own else env
     try:
         world = checkpoint if isinstance(checkpoint, VideoWorldModel) else load_world(checkpoint, settings, device)
-        world.set_designated(np.zeros((0, 2)))  # no designated pixels: the cost reads the predicted images only
-        camera = world.config.camera
-        controller = make_controller(world, settings, (), ActionSpec.from_space(env.action_space), world.device,
-                                     cost=GoalSequenceCost(list(scorers)))
-        sequence = GoalSequence(scorers, camera)
-        frames = FrameRecorder(lambda obs: np.asarray(obs["rgb"][camera]))
-        extra = [h if isinstance(h, Hook) else h(world, sequence) for h in hooks]
-        plans = 10 if settings.plans is None else settings.plans
-        episode = run_episode(ResetToState(env), controller, None, plans * settings.repeat, repeat=settings.repeat,
-                              hooks=[sequence, frames, *extra], seed=seed,
-                              options=None if state is None else {"state": state}, goal_fn=sequence.goal)
+        hooks = [*hooks, *_progress(settings.plans or GOAL_IMAGE_PLANS, "plan", progress)]
+        out = run_goal_images_task(world, scorers, settings, env, state, seed, hooks, goal_images)
     finally:
         if own:
             env.close()
-    out = {"done_at": sequence.done_at, "probs": sequence.probs, "episode": episode,
-           "plan_time_s": float(np.mean(episode.plan_times_s))}
+    frames = out.pop("frames")
     if out_gif is not None:
-        shots = upscale(np.stack(frames.frames), 3)
-        if goal_images is not None:  # the current task's goal images in a column beside each frame
-            done = [d if d is not None else len(shots) for d in sequence.done_at]
-            columns = [np.concatenate(list(np.asarray(g)[:3]), 0) for g in goal_images]
-            h = shots.shape[1]
-            columns = [upscale(c, max(1, h // c.shape[0])) for c in columns]
-            pad = lambda c: np.pad(c, ((0, max(0, h - c.shape[0])), (4, 0), (0, 0)), constant_values=255)[:h]
-            shots = np.stack([np.concatenate([f, pad(columns[min(sum(t >= d for d in done), len(columns) - 1)])], 1)
-                              for t, f in enumerate(shots)])
-        out["gif"] = str(write_gif(out_gif, shots, fps=4))
+        out["gif"] = str(write_gif(out_gif, frames, fps=4))
+    done = "; ".join(f"task {k + 1} {'done at real step ' + str(s) if s is not None else 'not reached'}"
+                     for k, s in enumerate(out["done_at"]))
+    out["summary"] = f"{done}; {len(out['episode'].steps)} real steps ({1000 * out['plan_time_s']:.0f} ms per plan)"
+    out["stopped"] = _stopped(hooks)
     return out
 
 
@@ -292,7 +363,7 @@ def show_scene(out_png: str | Path, seed: int = 0, env=None, all_cameras: bool =
     `PixelEnv` or a vismpc scene, after `reset(seed)`; `all_cameras`: every camera side by side, for
     two-view models) with a (row, col) grid, for picking the pixels to give `vismpc plan`. Returns
     the PNG path, the first camera, the cameras drawn and the image size."""
-    from vismpc.evaluate.video_push import make_benchmark_env
+    from vismpc.envs.visual_tasks import make_benchmark_env
     from vismpc.viz import write_grid_image
 
     scene = make_benchmark_env() if env is None else env
@@ -324,11 +395,11 @@ def pixels_off_objects(env, pixels) -> list[tuple[float, float]]:
 
 def plan_in_env(checkpoint: str | Path, env, designated, goals, out_gif: str | Path | None = None, seed: int = 0,
                 settings=None, device: str = "auto", weights=None, hooks=(), gif_steps: int | None = None,
-                record: str | Path | None = None) -> dict:
+                record: str | Path | None = None, progress: bool = False) -> dict:
     """Visual Foresight in any env with image observations (`vismpc.envs.adapters.PixelEnv`, e.g.
     `GymEnvSpec("Pusher-v5", ...).make()`): after `env.reset(seed)`, designated pixels `[P,2]`
     (row, col in the model camera's image, or `(obs, info) -> [P,2]`) are pushed towards `goals
-    [P,2]` with CEM through the DNA/SNA `checkpoint` in closed loop (predictor propagation), for
+    [P,2]` through the DNA/SNA `checkpoint` in closed loop (predictor propagation), for
     `settings.plans` MPC steps (default 15) of `settings.repeat` real steps. Writes a GIF of the
     predictions and heatmaps when `out_gif` is given. Returns the episode's record, the believed
     final distances (px), the env's distance measure (info "distance") after the first and last
@@ -336,9 +407,10 @@ def plan_in_env(checkpoint: str | Path, env, designated, goals, out_gif: str | P
     in the GIF (None: all; 1: one frame per plan, a small GIF); record: a `.rrd` Rerun recording."""
     from vismpc.control import run_episode
     from vismpc.envs.adapters import env_action_spec, find_pixel_env
-    from vismpc.evaluate.video_push import QUICK, load_world, make_controller
+    from vismpc.envs.visual_tasks import PAPER_PLANS
     from vismpc.methods.video.viz import VideoPanels
     from vismpc.methods.video.world import DesignatedPixelPropagation
+    from vismpc.mpc import pixel_controller
 
     settings = settings or QUICK
     pixel = find_pixel_env(env)
@@ -359,55 +431,53 @@ def plan_in_env(checkpoint: str | Path, env, designated, goals, out_gif: str | P
         raise ConfigError(f"give one goal pixel per designated pixel, got {np.shape(designated)} and {goals.shape}")
     if any(not (0 <= r < h and 0 <= c < w) for r, c in goals):
         raise ConfigError(f"goal pixels must lie in the {h}x{w} image as row,col, got {goals.tolist()}")
-    controller = make_controller(world, settings, weights, env_action_spec(env), world.device)
+    controller = pixel_controller(world, settings, weights, env_action_spec(env), world.device)
     panels = VideoPanels(world, goals) if out_gif is not None else None
-    hooks = [DesignatedPixelPropagation(world, designated), *([panels] if panels else []), *hooks]
+    plans = PAPER_PLANS if settings.plans is None else settings.plans
+    hooks = [DesignatedPixelPropagation(world, designated), *([panels] if panels else []), *hooks,
+             *_progress(plans, "plan", progress, lambda info: info.get("distance"))]
     if record is not None:
         from vismpc.methods.video.viz import record_views
         from vismpc.recording import RerunRecorder
 
         hooks.append(RerunRecorder(record, record_views(world, goals), app_id="vismpc-plan"))
-    plans = 15 if settings.plans is None else settings.plans
     episode = run_episode(env, controller, world.to_model(goals).to(world.device), plans * settings.repeat,
                           repeat=settings.repeat, hooks=hooks, seed=seed)
     belief = world.designated_mean().numpy()
     out = {"episode": episode, "believed_final_dist_px": np.linalg.norm(belief - goals, axis=1).tolist(),
            "distance": [episode.steps[0].info.get("distance"), episode.final_info.get("distance")],
-           "success": episode.success, "plan_time_s": float(np.mean(episode.plan_times_s))}
-    if panels is not None:
+           "success": episode.success, "plan_time_s": float(np.mean(episode.plan_times_s)),
+           "plans": len(episode.plans), "stopped": _stopped(hooks)}
+    if panels is not None and panels.frames:
         per_plan = settings.blocks * settings.repeat  # frames VideoPanels draws per plan
         frames = [f for i, f in enumerate(panels.frames) if gif_steps is None or i % per_plan < gif_steps]
         out["gif"] = str(write_gif(out_gif, np.stack(frames), fps=4 if gif_steps is None else 2))
+    d0, d1 = out["distance"]
+    measure = "" if d1 is None else f"; the env's distance {d0:.3f} -> {d1:.3f}"
+    out["summary"] = (f"the model believes the designated pixel ends {out['believed_final_dist_px'][0]:.1f} px from "
+                      f"its goal{measure}; success {out['success']} ({1000 * out['plan_time_s']:.0f} ms per plan)")
     return out
 
 
 def video_demo(checkpoint: str | Path, out_gif: str | Path, seed: int = DEMO_SEED, settings=None,
                device: str = "auto", tracker: str = "propagation", registration: str | Path = SHIPPED_REGISTRATION
                ) -> dict:
-    """Demo: pushing configuration `seed` of the video benchmark (default: the first one the shipped
-    SNA brings within half its start distance in quick mode; 9 of 20 go less well, see results/video_push_quick.md); its
-    designated and goal pixels are "clicked" at the projected object point, and the model pushes the
-    object there in closed loop, the designated pixel found before each plan by `tracker` (see
+    """Demo: paper-distance pushing configuration `seed` of the video benchmark (default: the first
+    one the shipped SNA brings within half its start distance in quick mode); its designated and
+    goal pixels are "clicked" at the projected object point, and the model pushes the object there
+    in closed loop, the designated pixel found before each plan by `tracker` (see
     `plan_clicked_task`). Writes the GIF (real image | prediction of the chosen plan | heatmaps)."""
-    from vismpc.evaluate.video_push import (
-        QUICK,
-        SAMPLERS,
-        SUITE_PLANS,
-        TEST_SEED_OFFSET,
-        load_world,
-        make_benchmark_env,
-        make_tracker,
-        run_task,
-    )
+    from vismpc.envs.visual_tasks import PAPER_PLANS, TEST_SEED_OFFSET, make_benchmark_env, sample_pushing_task
+    from vismpc.mpc import make_tracker, run_pixel_task
 
-    settings = replace(settings or replace(QUICK, plans=SUITE_PLANS[DEMO_SUITE]), tracker=tracker,
+    settings = replace(settings or replace(QUICK, plans=PAPER_PLANS), tracker=tracker,
                        registration=str(registration) if tracker == "registration" else None)
     env = make_benchmark_env()
     try:
-        task = SAMPLERS[DEMO_SUITE](env, TEST_SEED_OFFSET + seed)
-        world = load_world(checkpoint, settings, device)
-        result = run_task(env, task, world, settings, record=True,
-                          tracker=make_tracker(settings, task, env, world.config.camera, world.device))
+        task = sample_pushing_task(env, TEST_SEED_OFFSET + seed)
+        world = load_world(checkpoint, settings, device, env)
+        result = run_pixel_task(env, task, world, settings, record=True,
+                                tracker=make_tracker(settings, task, env, world.config.camera, world.device))
     finally:
         env.close()
     path = write_gif(out_gif, result.frames, fps=4)
@@ -422,7 +492,7 @@ def video_demo_models(out: Path, retrain: bool = False, progress: bool = True) -
     folder = out / "models" / "sna"
     if not (folder / "model.safetensors").exists():
         from vismpc.data.collect import collect
-        from vismpc.evaluate.video_push import ENV_NAME, ENV_OVERRIDES
+        from vismpc.envs.visual_tasks import ENV_NAME, ENV_OVERRIDES
 
         collect(ENV_NAME, out / "video_data.zarr", 200, 30, workers=2, env_overrides=ENV_OVERRIDES,
                 progress=progress)
@@ -475,8 +545,8 @@ def train_method(method: str, data: str | Path, out: str | Path, preset: str | N
     return get_method(method).train(data, out, preset, overrides, {"descriptors": descriptors}, progress, overwrite)
 
 
-def keypoint_demo(out: Path, models: Path | None = None, seed: int = 0, steps: int = 30, retrain: bool = False,
-                  progress: bool = True) -> dict:
+def keypoint_demo(out: Path, models: Path | None = None, seed: int = 0, steps: int = KEYPOINT_STEPS,
+                  retrain: bool = False, progress: bool = True) -> dict:
     """Runs one init/goal task with MPPI on SDS keypoints (`plan_keypoint_task` with the shipped
     models, or small ones trained under `out`); writes keypoints_mpc.gif."""
     check_keypoint_models(models)
@@ -496,41 +566,57 @@ def keypoint_goal_task(seed: int):
     return env, sample_task(env, seed=20_000 + seed, start="reset")
 
 
-def plan_keypoint_task(models: str | Path, out_gif: str | Path, seed: int = 0, steps: int = 30, hooks=(),
-                       record: str | Path | None = None) -> dict:
-    """Keypoints into the Future in closed loop: the keypoint model folder `models` (descriptors,
-    keypoints, dynamics) and MPPI push the box of `keypoint_goal_task(seed)` to its goal image for
-    `steps` real steps. hooks: more runner hooks, or functions `(model, task, env) -> Hook`; record:
-    a `.rrd` Rerun recording. Writes the GIF (annotated frames beside the goal image); returns the
-    initial and final pose errors, the planning time and the step count."""
+def plan_keypoint_task(models: str | Path, out_gif: str | Path, seed: int = 0, steps: int = KEYPOINT_STEPS,
+                       hooks=(), record: str | Path | None = None, settings: PlanSettings | None = None,
+                       device: str = "cpu", progress: bool = False) -> dict:
+    """Keypoints into the Future in closed loop: any keypoint method's model folder `models` (e.g.
+    descriptors, keypoints, dynamics of `vismpc train sds`; `vismpc.registry.method_of` says which)
+    and the planner of `settings` (default `vismpc.mpc.KEYPOINT`: the paper's MPPI, seeded `seed`)
+    push the box of `keypoint_goal_task(seed)` to its goal image for `steps` real steps. hooks:
+    more runner hooks, or functions `(model, task, env) -> Hook`; record: a `.rrd` Rerun recording.
+    Writes the GIF (annotated frames beside the goal image); returns the initial and final pose
+    errors, the planning time and the step count."""
     from vismpc.actions import ActionSpec
-    from vismpc.control import MPCController
-    from vismpc.evaluate.keypoints_push import KeypointModelFactory, run_task, wrap_env
-    from vismpc.methods.keypoints.viz import KeypointOverlay
-    from vismpc.planning import MPPIConfig, MPPIPlanner
+    from vismpc.envs.tasks import pose_error
+    from vismpc.methods.keypoints.viz import episode_overlay
+    from vismpc.mpc import run_pose_task, wrap_env
 
     folder = Path(models)
-    check_keypoint_models(folder)
+    method = method_of(folder)
+    settings = settings or replace(KEYPOINT, seed=seed)
     env, task = keypoint_goal_task(seed)
     try:
-        model = KeypointModelFactory(folder / "dynamics", folder / "keypoints", folder / "descriptors", "bf16")(env)
-        planner = MPPIPlanner(ActionSpec.from_space(env.action_space), MPPIConfig(), seed=seed)
-        controller = MPCController(model, model.default_cost(), planner, context=model.context)
+        model = load_world(folder, settings, device, env)
+        controller = make_controller(model, settings, ActionSpec.from_space(env.action_space), model.default_cost(),
+                                     device)
         camera = env.camera_params()[0]
-        overlay = KeypointOverlay(model, camera)
+        overlay = episode_overlay(model, camera)
         extra = [h if isinstance(h, Hook) else h(model, task, env) for h in hooks]
         if record is not None:
             from vismpc.methods.keypoints.viz import record_views
             from vismpc.recording import RerunRecorder
 
             extra.append(RerunRecorder(record, record_views(model, camera), app_id="vismpc-keypoints"))
-        result = run_task(wrap_env(env), controller, model, task, steps, hooks=[overlay, *extra])
-        frames = overlay.frames
-        goal = upscale(np.asarray(task.goal_obs["rgb"][env.camera_names[0]]), frames.shape[1] // env.config.height)
+        cm = lambda info: pose_error(info["object_pose"][task.obj], task.goal_pose[task.obj])[0] \
+            if "object_pose" in info else None
+        extra += _progress(steps, f"plan ({method.label})", progress, cm)
+        result = run_pose_task(wrap_env(env, method.ground_truth), controller, model, task, steps,
+                               hooks=[overlay, *extra])
+        frames = np.asarray(overlay.frames)
+        goal = np.asarray(task.goal_obs["rgb"][env.camera_names[0]])
     finally:
         env.close()
-    gap = np.full((frames.shape[1], 4, 3), 255, np.uint8)
-    gif = write_gif(out_gif, np.stack([np.concatenate([f, gap, goal], axis=1) for f in frames]))
-    return {"gif": str(gif), "models": str(folder), "initial_error": result.init_error,
+    gif = None
+    if len(frames):  # none when stopped before the first plan
+        goal = upscale(goal, frames.shape[1] // goal.shape[0])
+        gap = np.full((frames.shape[1], 4, 3), 255, np.uint8)
+        gif = write_gif(out_gif, np.stack([np.concatenate([f, gap, goal], axis=1) for f in frames]))
+    (ic, ia), (fc, fa) = result.init_error, result.final_error
+    summary = (f"keypoint MPC ({method.label}, {settings.planner}): object pose error {ic:.1f} cm / {ia:.1f} deg -> "
+               f"{fc:.1f} cm / {fa:.1f} deg in {len(result.step_errors)} steps "
+               f"({1000 * result.plan_time_s:.0f} ms per plan)")
+    return {"gif": None if gif is None else str(gif), "models": str(folder), "method": method.name,
+            "initial_error": result.init_error,
             "final_error": result.final_error, "plan_ms": 1000 * result.plan_time_s,
+            "plans": len(result.step_errors), "stopped": _stopped(extra), "summary": summary,
             **({"recording": str(record)} if record is not None else {})}

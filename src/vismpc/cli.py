@@ -332,17 +332,26 @@ def _pixel(text: str, name: str) -> tuple[float, float]:
 
 @app.command()
 def plan(
-    model: Annotated[Path, typer.Option(help="Video model checkpoint (DNA or SNA).")] = Path("assets/demo/sna-angled"),
-    start_pixel: Annotated[list[str] | None, typer.Option(help="Designated pixel row,col in the model camera's "
-                                                               "image (default for vismpc's scene: 30,40); in the "
-                                                               "grasp scene once per view, front then side.")
+    model: Annotated[Path, typer.Option(help="Checkpoint folder of any world model: a video model (DNA or SNA) or a "
+                                             "keypoint model (gt3d, ds, sds, wds, wsds, sds2d, transporter2d/3d, "
+                                             "autoencoder).")] = Path("assets/demo/sna-angled"),
+    start_pixel: Annotated[list[str] | None, typer.Option(help="Video models: designated pixel row,col in the model "
+                                                               "camera's image (default for vismpc's scene: 30,40); "
+                                                               "in the grasp scene once per view, front then side.")
                            ] = None,
     goal_pixel: Annotated[list[str] | None, typer.Option(help="Where that pixel should go, row,col (default for "
                                                               "vismpc's scene: 24,44); in the grasp scene once per "
                                                               "view.")] = None,
-    out: Annotated[Path, typer.Option(help="GIF of predictions and designated-pixel heatmaps.")] = Path(
-        "runs/plan.gif"),
-    seed: Annotated[int, typer.Option(help="Scene seed.")] = 5,
+    out: Annotated[Path, typer.Option(help="GIF of the episode (video: predictions and designated-pixel heatmaps; "
+                                           "keypoints: keypoints beside the goal image); with --show the PNG.")
+                   ] = Path("runs/plan.gif"),
+    seed: Annotated[int, typer.Option(help="Scene seed (keypoint models: keypoint task seed).")] = 5,
+    planner: Annotated[str | None, typer.Option(help="Planner by name: cem, mppi, random (random shooting), gradient, "
+                                                     "uniform (random actions) or any registered one; default: the "
+                                                     "method's (video: cem, keypoints: mppi).")] = None,
+    set_: Annotated[list[str] | None, typer.Option("--set", help="planner.FIELD=VALUE: a field of the planner's "
+                                                                 "config (e.g. planner.population=100, "
+                                                                 "planner.temperature=5); repeatable.")] = None,
     tracker: Annotated[str, typer.Option(help="How the designated pixel is found before each plan: propagation "
                                               "(the model's own prediction), registration (the registration "
                                               "network, to the start and the goal image: retrying), mil (OpenCV's "
@@ -361,11 +370,12 @@ def plan(
                                            "relocate (object 0 to a table target 10-18 cm away) or lift (10 cm "
                                            "up); relocate_near / lift_near start the gripper beside object 0 "
                                            "(easier).")] = "relocate",
-    plans: Annotated[int | None, typer.Option(min=1, help="MPC steps (each runs the plan's first action for 3 real "
-                                                          "steps); default: the task's.")] = None,
-    cost: Annotated[str, typer.Option(help="Designated-pixel cost: expected (eq. 5, summed over the plan), "
-                                           "goal_point (eq. 6) or expected_final (eq. 5 at the plan's last step "
-                                           "only; ours, the gripper's benchmarks use it).")] = "expected",
+    plans: Annotated[int | None, typer.Option(min=1, help="MPC steps (video: each runs the plan's first action for 3 "
+                                                          "real steps); default: the task's.")] = None,
+    cost: Annotated[str | None, typer.Option(help="Video models' designated-pixel cost: expected (eq. 5, summed over "
+                                                  "the plan; the default), goal_point (eq. 6) or expected_final (eq. "
+                                                  "5 at the plan's last step only; ours, the gripper's benchmarks "
+                                                  "use it).")] = None,
     run_reflex: Annotated[bool, typer.Option(help="grasp scene: the robot keeps the grasp reflex while planned "
                                                   "(closes below 1.2 cm whatever the plan says; the rollouts "
                                                   "apply the same rule, as in the reflex data).")] = False,
@@ -377,7 +387,7 @@ def plan(
     absolute_actions: AbsoluteOption = False,
     show: Annotated[bool, typer.Option(help="Only write the first camera image of the scene (--seed; both "
                                             "cameras for --env grasp) with a (row, col) grid to pick pixels "
-                                            "from, as --out with .png, and exit.")
+                                            "from, as --out with .png (a .gif suffix becomes .png), and exit.")
                     ] = False,
     goal_images: Annotated[list[Path] | None, typer.Option(help="A folder of ~5 PNG/JPEG images of the camera "
                                                                "showing success (VF §5.4): plan with the goal "
@@ -392,105 +402,109 @@ def plan(
     record: RecordOption = None,
     device: DeviceOption = "auto",
 ) -> None:
-    """Visual Foresight: push a clicked pixel to a clicked goal with CEM through the video model."""
-    from dataclasses import replace
-
-    from vismpc.api import plan_clicked_task, plan_in_env
-    from vismpc.errors import ConfigError
-    from vismpc.evaluate.video_push import PIXEL_COSTS, QUICK
+    """Plan one task in closed loop with any world model: Visual Foresight pushes a clicked pixel to a
+    clicked goal; a keypoint model pushes the box to a goal image. A progress bar shows each MPC
+    step; Ctrl-C or SIGTERM stops after the current step and still writes the GIF and the summary."""
+    from vismpc import api
     from vismpc.viz import check_gif_path
 
-    if cost not in PIXEL_COSTS:
-        raise typer.BadParameter(f"unknown cost {cost!r}: choose from {', '.join(PIXEL_COSTS)}", param_hint="--cost")
     if run_reflex and env != "grasp":
         raise typer.BadParameter("the grasp reflex needs the gripper scene (--env grasp)", param_hint="--run-reflex")
-    check_gif_path(out)  # before the episode runs
+    if show:
+        out = out.with_suffix(".png") if out.suffix.lower() in (".gif", ".png", "") else out
+        if out.suffix.lower() != ".png":
+            raise typer.BadParameter(f"{out}: the --show picture is a PNG (end --out in .png or .gif)",
+                                     param_hint="--out")
+    else:
+        check_gif_path(out)  # before the episode runs
     _check_record(record)
     spec = _gym_options(env, env_kwargs, image, proprio, success_key, distance_key, None, absolute_actions)
-    if spec is not None and not (env_kwargs or proprio or distance_key or absolute_actions) and image == "render":
-        from vismpc.envs.adapters import dataset_env_spec
-
-        recorded = dataset_env_spec(model, env)  # no options given: the env as the model's data was collected
-        if recorded is not None:
-            spec = recorded
-            typer.echo(f"{spec.name}: the options the model's dataset was collected with ({spec.to_dict()})")
-    if show:
-        from vismpc.api import show_scene
-
-        scene = None
-        if spec is not None:
-            scene = spec.make()
-        elif env == "grasp":
-            from vismpc.envs import make_env
-
-            scene = make_env("grasp")
-        r = show_scene(out.with_suffix(".png"), seed, scene, all_cameras=env == "grasp")
-        typer.echo(f"wrote {r['png']} (camera{'s' if len(r['cameras']) > 1 else ''} {', '.join(r['cameras'])}, "
-                   f"{r['size'][0]}x{r['size'][1]}: give --start-pixel and --goal-pixel as row,col in it"
-                   f"{', once per camera' if len(r['cameras']) > 1 else ''})")
-        return
-    settings = replace(QUICK, plans=plans, run_reflex=run_reflex, cost=cost)
-    if env == "grasp":
-        if goal_images or goal_image is not None or tracker != "propagation":
-            raise ConfigError("the grasp scene plans with pixels per view and predictor propagation (no "
-                              "--goal-images, --goal-image, --tracker)")
-        _plan_gripper(model, start_pixel, goal_pixel, task, out, seed, settings, device, record)
-        return
-    if len(start_pixel or []) > 1 or len(goal_pixel or []) > 1:
-        raise typer.BadParameter("one --start-pixel and one --goal-pixel (several only for the two views of the "
-                                 "grasp scene)", param_hint="--start-pixel")
-    start_pixel, goal_pixel = (p[0] if p else None for p in (start_pixel, goal_pixel))
-    if goal_images:
-        _plan_with_goal_images(model, goal_images, classifier, goal_scorer, out, seed, settings, device)
-        return
     if spec is not None:
-        if start_pixel is None or goal_pixel is None or tracker != "propagation" or goal_image is not None:
-            raise ConfigError("an external env needs --start-pixel and --goal-pixel (row,col in its camera image) "
-                              "and plans with predictor propagation (no --tracker, --goal-image)")
-        start, goal = _pixel(start_pixel, "--start-pixel"), _pixel(goal_pixel, "--goal-pixel")
-        r = plan_in_env(model, spec.make(), [start], [goal], out, seed, settings, device, record=record)
-        d0, d1 = r["distance"]
-        measure = "" if d1 is None else f"; the env's distance {d0:.3f} -> {d1:.3f}"
-        typer.echo(f"{spec.name}: the model believes the designated pixel ends {r['believed_final_dist_px'][0]:.1f} px "
-                   f"from its goal{measure}; success {r['success']} ({1000 * r['plan_time_s']:.0f} ms per plan)\n"
-                   f"wrote {r['gif']}")
+        spec, note = api.plan_env(model, spec, recorded=not (env_kwargs or proprio or distance_key or
+                                                              absolute_actions) and image == "render")
+        if note:
+            typer.echo(note)
+    if show:
+        _show(out, seed, spec, env)
         return
-    if env != "angled":
-        raise ConfigError(f"--env {env!r}: plan runs vismpc's benchmark scene (angled), the gripper scene (grasp) "
-                          "or gym:<id>")
-    image_arr = None if goal_image is None else _read_rgb(goal_image, "--goal-image")
-    r = plan_clicked_task(model, _pixel(start_pixel or "30,40", "--start-pixel"),
-                          _pixel(goal_pixel or "24,44", "--goal-pixel"), out, seed, settings=settings,
-                          device=device, tracker=tracker, registration=registration if tracker == "registration"
-                          else None, goal_image=image_arr, record=record)
-    for warning in r["warnings"]:
+    bad = [s for s in set_ or [] if not s.startswith("planner.")]
+    if bad:
+        raise typer.BadParameter(f"{bad[0]!r}: plan takes planner.FIELD=VALUE", param_hint="--set")
+    options = {k.removeprefix("planner."): v for k, v in _parse_overrides(set_).items()}
+    if env not in ("angled", "grasp") and spec is None:
+        raise typer.BadParameter(f"{env!r}: plan runs vismpc's benchmark scene (angled), the gripper scene (grasp) "
+                                 "or gym:<id>", param_hint="--env")
+    start = [_pixel(p, "--start-pixel") for p in start_pixel or []]
+    goal = [_pixel(p, "--goal-pixel") for p in goal_pixel or []]
+    if len(start) != len(goal) and (env == "grasp" or spec is not None):
+        raise typer.BadParameter("give as many --goal-pixel as --start-pixel", param_hint="--goal-pixel")
+    stop = _StopOnSignals()
+    with stop:
+        r = api.plan(model, out, scene=env if spec is None else "gym", env=spec, seed=seed, start_pixels=start,
+                     goal_pixels=goal, task=task, tracker=tracker, registration=registration,
+                     goal_image=None if goal_image is None else _read_rgb(goal_image, "--goal-image"),
+                     goal_images=[_read_goal_folder(f) for f in goal_images] if goal_images else None,
+                     classifier=classifier, scorer=goal_scorer, device=device, record=record, hooks=[stop.flag],
+                     progress=True, changes={"plans": plans, "cost": cost, "run_reflex": run_reflex,
+                                             "planner": planner, "planner_options": options or None})
+    for warning in r.get("warnings", []):
         typer.echo(f"vismpc: warning: {warning}", err=True)
-    typer.echo(f"designated pixel to goal (ground truth): {r['true_start_dist_px'][0]:.1f} px -> "
-               f"{r['true_final_dist_px'][0]:.1f} px; {tracker} believes {r['tracked_final_dist_px'][0]:.1f} px "
-               f"({1000 * r['plan_time_s']:.0f} ms per plan)\nwrote {r['gif']}")
+    typer.echo(r["summary"])
+    if r.get("gif"):
+        typer.echo(f"wrote {r['gif']}")
     if record is not None:
         typer.echo(f"wrote {record} (open it with `rerun {record}`)")
+    if r.get("stopped"):
+        print(f"vismpc: stopped by {r['stopped']} after {r.get('plans', 0)} MPC steps; the GIF and the figures "
+              f"above are of the steps that ran", file=sys.stderr)
+        sys.exit(130 if r["stopped"] == "SIGINT" else 143)
 
 
-def _plan_gripper(model, start_pixels, goal_pixels, task, out, seed, settings, device, record) -> None:
-    from vismpc.api import plan_gripper_task
+class _StopOnSignals:
+    """While entered, SIGINT and SIGTERM ask the running episode to stop after its current step
+    (`flag`, a `vismpc.control.StopFlag` hook); a second signal interrupts at once."""
 
-    pixels = None
-    if start_pixels or goal_pixels:
-        if len(start_pixels or []) != len(goal_pixels or []):
-            raise typer.BadParameter("give as many --goal-pixel as --start-pixel (one per camera view)",
-                                     param_hint="--goal-pixel")
-        pixels = ([_pixel(p, "--start-pixel") for p in start_pixels], [_pixel(p, "--goal-pixel") for p in goal_pixels])
-    r = plan_gripper_task(model, out, seed, task, pixels, settings, device, record)
-    views = " / ".join(f"{a:.1f} -> {b:.1f}" for a, b in zip(r["true_start_dist_px"], r["true_final_dist_px"],
-                                                               strict=True))
-    line = f"grasp scene, {r['task']}: designated pixel to goal per view ({', '.join(r['cameras'])}) {views} px"
-    if "final_dist_cm" in r:
-        line += (f"; object {r['final_dist_cm']:.1f} cm from its target, lifted {r['lift_cm']:.1f} cm, "
-                 f"success {r['success']}")
-    typer.echo(f"{line}; grasped {r['grasped']} ({1000 * r['plan_time_s']:.0f} ms per plan)\nwrote {r['gif']}")
-    if record is not None:
-        typer.echo(f"wrote {record} (open it with `rerun {record}`)")
+    def __init__(self) -> None:
+        from vismpc.control import StopFlag
+
+        self.flag, self.saved = StopFlag(), {}
+
+    def _handle(self, signum, frame) -> None:
+        import signal
+
+        if self.flag.reason is not None:  # asked twice: stop now
+            raise KeyboardInterrupt
+        self.flag.stop(signal.Signals(signum).name)
+
+    def __enter__(self):
+        import signal
+
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            self.saved[sig] = signal.signal(sig, self._handle)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        import signal
+
+        for sig, handler in self.saved.items():
+            signal.signal(sig, handler)
+
+
+def _show(out: Path, seed: int, spec, env: str) -> None:
+    """`plan --show`: the scene's camera image(s) with a (row, col) grid."""
+    from vismpc.api import show_scene
+
+    scene = None
+    if spec is not None:
+        scene = spec.make()
+    elif env == "grasp":
+        from vismpc.envs import make_env
+
+        scene = make_env("grasp")
+    r = show_scene(out, seed, scene, all_cameras=env == "grasp")
+    typer.echo(f"wrote {r['png']} (camera{'s' if len(r['cameras']) > 1 else ''} {', '.join(r['cameras'])}, "
+               f"{r['size'][0]}x{r['size'][1]}: give --start-pixel and --goal-pixel as row,col in it"
+               f"{', once per camera' if len(r['cameras']) > 1 else ''})")
 
 
 def _read_goal_folder(folder: Path):
@@ -506,21 +520,6 @@ def _read_goal_folder(folder: Path):
     if len({im.shape for im in images}) > 1:
         raise typer.BadParameter(f"{folder}: the goal images differ in size", param_hint="--goal-images")
     return np.stack(images)
-
-
-def _plan_with_goal_images(model, folders, classifier, kind, out, seed, settings, device) -> None:
-    from vismpc.api import GOAL_SCORERS, goal_scorer, plan_with_goal_images, random_scene_images
-
-    if kind not in GOAL_SCORERS:
-        raise typer.BadParameter(f"unknown goal scorer {kind!r}: {', '.join(GOAL_SCORERS)}", param_hint="--goal-scorer")
-    sets = [_read_goal_folder(f) for f in folders]
-    negatives = random_scene_images(20, seed + 1) if kind == "scratch" else None
-    scorers = [goal_scorer(kind, images, classifier, negatives) for images in sets]
-    r = plan_with_goal_images(model, scorers, out, seed, settings, device)
-    for k, (folder, step) in enumerate(zip(folders, r["done_at"], strict=True)):
-        status = f"done at real step {step}" if step is not None else "not reached"
-        typer.echo(f"task {k + 1} ({folder}): {status}")
-    typer.echo(f"{len(r['episode'].steps)} real steps ({1000 * r['plan_time_s']:.0f} ms per plan)\nwrote {r['gif']}")
 
 
 def _check_record(record: Path | None) -> None:

@@ -34,8 +34,8 @@ State = Any  # whatever a world model's observe returns (a tensor, or a dataclas
 Prediction = Any  # a small dataclass of predicted tensors, e.g. latents [B,H,D]
 Goal = Any  # whatever the cost compares against: goal pixels [P,2], a latent [D], a reference [H,D]
 
-__all__ = ["Cost", "EpisodeRecord", "GoalConditionedWorldModel", "Hook", "MPCController", "PlanEvent", "PlanRecord",
-           "Planner", "StepEvent", "StepRecord", "WorldModel", "run_episode"]
+__all__ = ["Cost", "EpisodeRecord", "GoalConditionedWorldModel", "Hook", "MPCController", "PlanEvent", "PlanProgress",
+           "PlanRecord", "Planner", "StepEvent", "StepRecord", "StopFlag", "WorldModel", "run_episode"]
 
 
 class WorldModel(Protocol):
@@ -342,3 +342,47 @@ class StoreRecorder(Hook):
             return  # ended early: a store episode has a fixed length
         self.episode = {k: np.stack(v[:self.length]) for k, v in self.frames.items()}
         self.episode["action"][-1] = 0.0  # no action is taken from a store episode's last frame
+
+
+class PlanProgress(Hook):
+    """A progress bar of an episode's MPC steps (on stderr): each plan's planning time, the ETA,
+    and the distance `measure(info)` (e.g. to the goal) when one is given."""
+
+    def __init__(self, plans: int, desc: str = "mpc", measure: Callable[[dict], float | None] | None = None,
+                 disable: bool = False) -> None:
+        self.plans, self.desc, self.measure, self.disable, self.bar = plans, desc, measure, disable, None
+        self.info: dict = {}
+
+    def on_reset(self, obs, info, goal) -> None:
+        from tqdm import tqdm
+
+        self.bar = tqdm(total=self.plans, desc=self.desc, unit="plan", disable=self.disable, dynamic_ncols=True)
+
+    def on_step(self, event: StepEvent) -> None:
+        self.info = event.record.info
+
+    def on_executed(self, event: PlanEvent) -> None:
+        postfix = {"plan": f"{event.record.plan_time_s:.2f}s"}
+        value = self.measure(self.info) if self.measure is not None else None
+        if value is not None:
+            postfix["distance"] = f"{value:.1f}"
+        self.bar.set_postfix(postfix, refresh=False)
+        self.bar.update(1)
+
+    def on_end(self, record: EpisodeRecord) -> None:
+        if self.bar is not None:
+            self.bar.close()
+
+
+class StopFlag(Hook):
+    """Ends the episode after the current real step once `stop(reason)` was called (a signal
+    handler, a stop button); `reason` says why, None while running."""
+
+    def __init__(self) -> None:
+        self.reason: str | None = None
+
+    def stop(self, reason: str = "stopped") -> None:
+        self.reason = reason
+
+    def wants_stop(self) -> bool:
+        return self.reason is not None

@@ -1,10 +1,16 @@
 """The method registry: a method name -> its presets (config + training budget), how it trains,
-how a checkpoint becomes a world model, and its default cost. The CLI and the library look methods
-up here, so adding a method is one package under `vismpc/methods/` and one `register(...)` call.
+how a checkpoint becomes a world model, its default cost and planner. The CLI and the library look
+methods up here, so adding a method is one package under `vismpc/methods/` and one `register(...)`
+call; `method_of(folder)` says which method trained a checkpoint folder, for every entry point.
 
-    from vismpc.registry import get_method
+    from vismpc.registry import get_method, method_of
     m = get_method("sna")
     result = m.train(data="runs/data/angled.zarr", out="runs/sna", preset="cpu", overrides={"train.steps": 100})
+    world = method_of("runs/sna").world_model("runs/sna", env)
+
+One vocabulary: a method's `name` ("gt3d", "sds", "transporter2d") is what users type and what
+code compares; its `label` ("GT-3D", "SDS", "Transporter 2D") is the papers' spelling, shown in
+tables and stored in keypoint checkpoints; `get_method` accepts either.
 """
 
 from __future__ import annotations
@@ -15,18 +21,21 @@ from pathlib import Path
 from typing import Any
 
 from vismpc.config import Presets, override
-from vismpc.errors import ConfigError
+from vismpc.errors import CheckpointError, ConfigError
 
 # train_fn(data, out, config, inputs, progress, overwrite) -> vismpc.train.TrainResult
 TrainFn = Callable[..., Any]
-# world_model_fn(checkpoint, env, device, precision) -> a WorldModel
+# world_model_fn(checkpoint, env, device, precision, **options) -> a WorldModel
 WorldModelFn = Callable[..., Any]
 
 
 @dataclass(frozen=True)
 class Method:
     """One trainable method. `fixed` are overrides the method implies (e.g. the video model kind);
-    `inputs` names extra paths its training needs (e.g. "descriptors")."""
+    `inputs` names extra paths its training needs (e.g. "descriptors"); `label` is its name in the
+    papers' tables (default: `name`); `planner` the planner it plans with by default (a name in
+    `vismpc.planning.PLANNERS`); `ground_truth`: its world model reads the simulator's object
+    points (GT-3D), so envs are wrapped in `vismpc.envs.wrappers.GroundTruthPoints` for it."""
 
     name: str
     family: str
@@ -38,6 +47,13 @@ class Method:
     inputs: tuple[str, ...] = ()
     world_model_fn: WorldModelFn | None = None
     default_cost_fn: Callable[[], Any] | None = None
+    label: str = ""
+    planner: str = "cem"
+    ground_truth: bool = False
+
+    def __post_init__(self) -> None:
+        if not self.label:
+            object.__setattr__(self, "label", self.name)
 
     def config(self, preset: str | None = None, overrides: Mapping[str, Any] | None = None) -> Any:
         """The method's full config: defaults, then the preset, then its fixed keys, then `overrides`."""
@@ -58,11 +74,17 @@ class Method:
             raise ConfigError(f"{self.name} needs --{missing[0]} (a checkpoint folder)")
         return self.train_fn(Path(data), Path(out), self.config(preset, overrides), inputs, progress, overwrite)
 
-    def world_model(self, checkpoint: str | Path, env, device: str = "cpu", precision: str = "fp32"):
-        """The method's WorldModel for `env` from a checkpoint it trained."""
+    @property
+    def plans(self) -> bool:
+        """Whether the method is a world model that can be planned with."""
+        return self.world_model_fn is not None
+
+    def world_model(self, checkpoint: str | Path, env, device: str = "cpu", precision: str = "fp32", **options):
+        """The method's WorldModel for `env` from a checkpoint it trained; `options` are its own
+        (video: `repeat`, `compile`)."""
         if self.world_model_fn is None:
             raise ConfigError(f"{self.name} is not a world model (it is trained as a part of another method)")
-        return self.world_model_fn(Path(checkpoint), env, device, precision)
+        return self.world_model_fn(Path(checkpoint), env, device, precision, **options)
 
     def default_cost(self):
         """The cost the method plans with by default (the paper's)."""
@@ -100,6 +122,34 @@ def method_names() -> list[str]:
     return list(METHODS)
 
 
+def method_of(checkpoint: str | Path) -> Method:
+    """The method that wrote the checkpoint folder `checkpoint` (a `vismpc train` --out folder),
+    read from its config (no weights are loaded), else a one-line CheckpointError."""
+    import json
+
+    folder = Path(checkpoint)
+    if not folder.is_dir():
+        raise CheckpointError(f"{folder}: no such checkpoint folder")
+    try:
+        if (folder / "dynamics" / "config.json").is_file():  # a keypoint method's folder (its parts inside)
+            return get_method(json.loads((folder / "dynamics" / "config.json").read_text())["method"])
+        meta = json.loads((folder / "meta.json").read_text())
+        kind = meta["kind"]
+        if kind == "dynamics":
+            raise CheckpointError(f"{folder}: the dynamics part of a {meta.get('method', 'keypoint')} model; "
+                                  f"give the folder above it (with descriptors/, keypoints/, dynamics/)")
+        if kind == "video":
+            return get_method(json.loads((folder / "config.json").read_text())["model"]["model"])
+        return get_method(kind)
+    except FileNotFoundError as exc:
+        raise CheckpointError(f"{folder}: not a checkpoint folder (no {Path(exc.filename).name}; give a folder "
+                              f"written by `vismpc train`)") from exc
+    except (ValueError, KeyError, TypeError) as exc:
+        raise CheckpointError(f"{folder}: unreadable checkpoint config ({type(exc).__name__}: {exc})") from exc
+    except ConfigError as exc:
+        raise CheckpointError(f"{folder}: written by no registered method ({exc})") from exc
+
+
 # ---- the built-in methods ---------------------------------------------------------------------------
 def _train_video(data, out, cfg, inputs, progress, overwrite):
     from vismpc.methods.video.model import train_video
@@ -107,14 +157,19 @@ def _train_video(data, out, cfg, inputs, progress, overwrite):
     return train_video(data, out, cfg, progress=progress, overwrite=overwrite)
 
 
-def _video_world(checkpoint, env, device, precision):
+def _video_world(checkpoint, env, device, precision, repeat: int = 1, compile: bool = False):
+    """A DNA/SNA checkpoint as a `VideoWorldModel`, each planned action held `repeat` steps, for
+    `env`'s observation images (a vismpc scene's size; 64x64 when `env` is None or another env:
+    `plan_in_env` sets it from the env's first observation)."""
     from vismpc.device import resolve_device
     from vismpc.methods.video.model import load_video_model
     from vismpc.methods.video.world import VideoWorldModel
 
     dev = resolve_device(device)
-    return VideoWorldModel(load_video_model(checkpoint, dev), obs_size=(env.config.height, env.config.width),
-                           device=dev, precision=precision)
+    config = getattr(getattr(env, "unwrapped", env), "config", None)
+    size = (config.height, config.width) if hasattr(config, "height") else (64, 64)
+    return VideoWorldModel(load_video_model(checkpoint, dev), obs_size=size, repeat=repeat, device=dev,
+                           precision=precision, compile=compile)
 
 
 def _video_cost():
@@ -166,7 +221,7 @@ def _keypoint_trainer(method: str) -> TrainFn:
 
 
 def _keypoint_world(method: str) -> WorldModelFn:
-    def world_fn(folder, env, device, precision):
+    def world_fn(folder, env, device, precision, **options):
         """A method folder (`keypoints/`, `dynamics/`) as a world model; the descriptor network is
         the one its dynamics config names, else `folder/descriptors`. GT-3D reads
         obs["ground_truth"]: run it in an env wrapped in `vismpc.envs.wrappers.GroundTruthPoints`."""
@@ -192,7 +247,7 @@ def _train_autoencoder(data, out, cfg, inputs, progress, overwrite):
     return train_autoencoder(data, out, cfg, progress=progress, overwrite=overwrite)
 
 
-def _autoencoder_world(checkpoint, env, device, precision):
+def _autoencoder_world(checkpoint, env, device, precision, **options):
     from vismpc.methods.autoencoder.model import AutoencoderModelFactory
 
     return AutoencoderModelFactory(checkpoint, precision, str(device))(env)
@@ -242,7 +297,7 @@ def _register_builtin() -> None:
                                  ("wsds", "WSDS", "SDS with the learnt convex combination of eq. 3")):
         register(Method(name, "keypoints", summary, dynamics.PRESETS, "cpu", _keypoint_trainer(label),
                         inputs=() if name == "gt3d" else ("descriptors",), world_model_fn=_keypoint_world(label),
-                        default_cost_fn=_keypoint_cost))
+                        default_cost_fn=_keypoint_cost, label=label, planner="mppi", ground_truth=name == "gt3d"))
     # variants of the paper's method without depth: one camera, image-plane keypoints
     register(Method("descriptors2d", "keypoints", "variant: descriptors from synthetic warps (homography, crop, colour "
                     "jitter) of one camera's frames, no depth (--set camera=NAME); for sds2d", descriptors.WARP_PRESETS,
@@ -250,7 +305,8 @@ def _register_builtin() -> None:
     register(Method("sds2d", "keypoints", "variant: SDS in the image plane, 2-D keypoints [K,2] without depth or "
                     "cameras + dynamics (no SE(2) augmentation)", dynamics.PRESETS, "cpu", _keypoint_trainer("SDS-2D"),
                     {"model.augment": False, "model.relative": False}, inputs=("descriptors",),
-                    world_model_fn=_keypoint_world("SDS-2D"), default_cost_fn=_keypoint_cost))
+                    world_model_fn=_keypoint_world("SDS-2D"), default_cost_fn=_keypoint_cost, label="SDS-2D",
+                    planner="mppi"))
     # the keypoint paper's latent-state baselines (Appendix 9.3, Table 2)
     for name, label, dims in (("transporter2d", "Transporter 2D", 2), ("transporter3d", "Transporter 3D", 3)):
         where = "image points [6,2]" if dims == 2 else "world points [6,3] lifted with depth"
@@ -258,7 +314,8 @@ def _register_builtin() -> None:
         register(Method(name, "keypoints", f"baseline: a frozen Transporter's keypoints as {where} + dynamics "
                         "(--set transporter=FOLDER of `vismpc train transporter`)", training.TRANSPORTER_PRESETS,
                         "cpu", _keypoint_trainer(label), fixed, world_model_fn=_keypoint_world(label),
-                        default_cost_fn=_keypoint_cost))
+                        default_cost_fn=_keypoint_cost, label=label, planner="mppi"))
     register(Method("autoencoder", "keypoints", "baseline: a convolutional autoencoder trained jointly with the "
                     "dynamics on its 64-d latent (eq. 1 + image reconstruction)", autoencoder.PRESETS, "cpu",
-                    _train_autoencoder, world_model_fn=_autoencoder_world, default_cost_fn=_keypoint_cost))
+                    _train_autoencoder, world_model_fn=_autoencoder_world, default_cost_fn=_keypoint_cost,
+                    label="Autoencoder", planner="mppi"))

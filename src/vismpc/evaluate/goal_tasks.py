@@ -41,8 +41,8 @@ def few_shot_accuracy(examples: GoalExamples, classifier: str | Path, k: int = 5
     (unlabelled, as a user would have them). Returns {"tasks": n, method: accuracy, ...}."""
     from tqdm import tqdm
 
-    from vismpc.api import goal_scorer
     from vismpc.methods.classifier.model import to_input
+    from vismpc.methods.classifier.sequence import goal_scorer
 
     rng = np.random.default_rng([seed, 11])
     tasks = [t for t in examples.tasks(k + query) if len(examples.task_indices(*t)[1]) >= query]
@@ -116,7 +116,9 @@ class GoalTaskRunner:
 
     def run(self, job: tuple[str, str, int, int], out_gif: str | Path | None = None) -> dict:
         """The episode of `job` (setting, method, task index, seed); `out_gif`: also its GIF."""
-        from vismpc.api import goal_scorer, plan_with_goal_images
+        from vismpc.methods.classifier.sequence import goal_scorer
+        from vismpc.mpc import run_goal_images_task
+        from vismpc.viz import write_gif
 
         setting, method, index, seed = job
         task = mpc_task(index, setting, len(self.examples.pair_list))
@@ -133,11 +135,12 @@ class GoalTaskRunner:
         scorers = [goal_scorer(method, g, self.classifier, negatives, seed=seed) for g in goal_sets]
         env, state = self.start_state(task, seed)
         if self.world is None:
-            from vismpc.evaluate.video_push import load_world
+            from vismpc.mpc import load_world
 
             self.world = load_world(self.sna, self.settings, self.device)
-        result = plan_with_goal_images(self.world, scorers, out_gif, seed, self.settings, self.device, env=env,
-                                       state=state, goal_images=goal_sets)
+        result = run_goal_images_task(self.world, scorers, self.settings, env, state, seed, goal_images=goal_sets)
+        if out_gif is not None:
+            write_gif(out_gif, result["frames"], fps=4)
         episode = result["episode"]
         poses = np.stack([planar_poses(np.asarray(i["object_pose"])[:2])
                           for i in (episode.initial_info, *(s.info for s in episode.steps))])  # [T+1,2,3]

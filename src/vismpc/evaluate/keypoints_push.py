@@ -8,7 +8,7 @@ reads; world models get observations. The GT-3D baseline reads the simulator's o
 through the `GroundTruthPoints` wrapper, which only it gets. Tasks can run on Ray workers
 (`workers`, `ray_address`); task i's planner is seeded with `seed + i`, so the results do not
 depend on the worker count. Run the GT-3D baseline end to end with
-`python -m vismpc.evaluate.keypoints_push --help`.
+`python -m vismpc.evaluate.keypoints_push --help`. One task's episode is `vismpc.mpc.run_pose_task`.
 """
 
 from __future__ import annotations
@@ -17,7 +17,7 @@ import argparse
 import json
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import replace
 from functools import partial
 from pathlib import Path
 from typing import Protocol
@@ -26,21 +26,13 @@ import numpy as np
 import torch
 
 from vismpc.actions import ActionSpec
-from vismpc.control import (
-    Cost,
-    FrameRecorder,
-    GoalConditionedWorldModel,
-    Hook,
-    MPCController,
-    run_episode,
-)
+from vismpc.control import Cost, GoalConditionedWorldModel
 from vismpc.envs import TabletopPushEnv, make_env
 from vismpc.envs.tabletop import quat_to_mat
-from vismpc.envs.tasks import PushTask, pose_error, sample_task
-from vismpc.envs.wrappers import GroundTruthPoints, ResetToState
+from vismpc.envs.tasks import PushTask, sample_task
 from vismpc.methods.keypoints.world import KeypointModelFactory
+from vismpc.mpc import KEYPOINT, KEYPOINT_STEPS, PlanSettings, PoseTaskResult, make_controller, run_pose_task, wrap_env
 from vismpc.parallel import gpu_share, parallel_map
-from vismpc.planning import MPPIConfig, MPPIPlanner
 
 
 class WorldModelFactory(Protocol):
@@ -53,60 +45,12 @@ class WorldModelFactory(Protocol):
     def __call__(self, env: TabletopPushEnv) -> GoalConditionedWorldModel: ...
 
 
-@dataclass
-class TaskResult:
-    """One task's outcome: errors (cm, deg) of the initial and final object pose to the goal, the
-    error after every step `[T,2]`, mean planning time, optional first-camera frames `[T+1,h,w,3]`
-    and optional annotated GIF frames (`KeypointOverlay`)."""
-
-    seed: int
-    init_error: tuple[float, float]
-    final_error: tuple[float, float]
-    step_errors: list[tuple[float, float]]
-    plan_time_s: float
-    frames: list[np.ndarray] = field(default_factory=list)
-    overlay: np.ndarray | None = None
-
-    def to_dict(self) -> dict:
-        return {"seed": self.seed, "init_error": tuple(self.init_error), "final_error": tuple(self.final_error),
-                "step_errors": [tuple(e) for e in self.step_errors], "plan_time_s": self.plan_time_s}
-
-    @classmethod
-    def from_dict(cls, d: dict) -> TaskResult:
-        """The inverse of `to_dict` (no frames, no overlay)."""
-        return cls(d["seed"], tuple(d["init_error"]), tuple(d["final_error"]),
-                   [tuple(e) for e in d["step_errors"]], d["plan_time_s"])
-
-
-def wrap_env(env: TabletopPushEnv, ground_truth: bool = False):
-    """The evaluation's view of a bare env: exact task starts (`ResetToState`) and, for GT-3D only,
-    the simulator's object points in the observation (`GroundTruthPoints`)."""
-    env = ResetToState(env)
-    return GroundTruthPoints(env) if ground_truth else env
-
-
-def run_task(env, controller: MPCController, model: GoalConditionedWorldModel, task: PushTask, mpc_steps: int,
-             hooks: Sequence[Hook] = (), record_frames: bool = False, obj: int = 0) -> TaskResult:
-    """Encodes the goal from the goal state's observation, then runs MPC from the initial state for
-    `mpc_steps` in `env` (a `wrap_env` env); errors of object `obj` from the env's info."""
-    goal_obs, _ = env.reset(options={"state": task.goal_state})
-    goal = model.encode_goal(goal_obs)
-    camera = env.unwrapped.camera_names[0]
-    frames = FrameRecorder(lambda obs: obs["rgb"][camera]) if record_frames else None
-    record = run_episode(env, controller, goal, mpc_steps, options={"state": task.init_state},
-                         hooks=[*hooks, *([frames] if frames else [])])
-    errors = [pose_error(s.info["object_pose"][obj], task.goal_pose[obj]) for s in record.steps]
-    final = errors[-1] if errors else task.displacement(obj)
-    return TaskResult(task.seed, task.displacement(obj), final, errors, float(np.mean(record.plan_times_s)),
-                      frames.frames if frames else [])
-
-
 class TaskRunner:
     """One worker's evaluation: an env and the world model, built once; `runner((i, task))` runs
-    task i (a PushTask, or a `sample_task` seed sampled with `task_start`) with the planner seeded
-    `seed + i`. Tasks with i < `gifs` also return the `KeypointOverlay` GIF frames."""
+    task i (a PushTask, or a `sample_task` seed sampled with `task_start`) with the planner of
+    `settings` seeded `seed + i`. Tasks with i < `gifs` also return the `KeypointOverlay` GIF frames."""
 
-    def __init__(self, env_name: str, factory: WorldModelFactory, mpc_steps: int, planner_config: MPPIConfig,
+    def __init__(self, env_name: str, factory: WorldModelFactory, mpc_steps: int, settings: PlanSettings,
                  seed: int, cost: Cost | None, record_frames: bool, env_overrides: dict, device: str,
                  task_start: str, gifs: int, record: str | None = None) -> None:
         self.base = make_env(env_name, **env_overrides)
@@ -114,16 +58,16 @@ class TaskRunner:
         self.model = factory(self.base)
         self.cost = cost or self.model.default_cost()
         self.spec = ActionSpec.from_space(self.env.action_space)
-        self.mpc_steps, self.planner_config, self.seed, self.device = mpc_steps, planner_config, seed, device
+        self.mpc_steps, self.settings, self.seed, self.device = mpc_steps, settings, seed, device
         self.record_frames, self.task_start, self.gifs, self.record = record_frames, task_start, gifs, record
 
-    def __call__(self, job: tuple[int, int | PushTask]) -> TaskResult:
+    def __call__(self, job: tuple[int, int | PushTask]) -> PoseTaskResult:
         from vismpc.methods.keypoints.viz import episode_overlay
 
         i, task = job
         task = task if isinstance(task, PushTask) else sample_task(self.base, int(task), start=self.task_start)
-        planner = MPPIPlanner(self.spec, self.planner_config, device=self.device, seed=self.seed + i)
-        controller = MPCController(self.model, self.cost, planner, context=self.model.context)
+        controller = make_controller(self.model, replace(self.settings, seed=self.seed + i), self.spec, self.cost,
+                                     self.device)
         overlay = episode_overlay(self.model, self.base.camera_params()[0]) if i < self.gifs else None
         hooks = [overlay] if overlay else []
         if self.record is not None and i == 0:
@@ -132,32 +76,33 @@ class TaskRunner:
 
             hooks.append(RerunRecorder(self.record, record_views(self.model, self.base.camera_params()[0]),
                                        app_id="vismpc-evaluate"))
-        result = run_task(self.env, controller, self.model, task, self.mpc_steps, hooks, self.record_frames)
+        result = run_pose_task(self.env, controller, self.model, task, self.mpc_steps, hooks, self.record_frames)
         result.overlay = overlay.frames if overlay else None
         return result
 
 
 def evaluate_method(env_name: str, world_model_factory: WorldModelFactory, tasks: Sequence[int | PushTask],
-                    mpc_steps: int = 30, planner_config: MPPIConfig | None = None, seed: int = 0,
+                    mpc_steps: int = KEYPOINT_STEPS, settings: PlanSettings | None = None, seed: int = 0,
                     cost: Cost | None = None, record_frames: bool = False, env_overrides: dict | None = None,
                     device: str | torch.device = "cpu", progress: bool = False, task_start: str = "contact",
                     gifs: int = 0, workers: int = 1, ray_address: str | None = None,
-                    record: str | None = None) -> list[TaskResult]:
-    """Closed-loop MPPI on each task (a `sample_task` seed, sampled with `task_start`, or a PushTask)
-    with the model's default cost (or `cost`); task i's planner is seeded with `seed + i`.
+                    record: str | None = None) -> list[PoseTaskResult]:
+    """Closed-loop MPC on each task (a `sample_task` seed, sampled with `task_start`, or a PushTask)
+    with the model's default cost (or `cost`) and the planner of `settings` (default
+    `vismpc.mpc.KEYPOINT`: the paper's MPPI); task i's planner is seeded with `seed + i`.
 
     world_model_factory(env) -> a GoalConditionedWorldModel (see `WorldModelFactory`); `workers` > 1
     or a `ray_address` runs the tasks on Ray workers, each building its own env and model. `gifs`:
     the first that many tasks also return annotated frames (`TaskResult.overlay`); `record`: a `.rrd`
     file for the Rerun recording of task 0.
     """
-    make_runner = partial(TaskRunner, env_name, world_model_factory, mpc_steps, planner_config or MPPIConfig(), seed,
+    make_runner = partial(TaskRunner, env_name, world_model_factory, mpc_steps, settings or KEYPOINT, seed,
                           cost, record_frames, dict(env_overrides or {}), str(device), task_start, gifs, record)
     return parallel_map(make_runner, list(enumerate(tasks)), workers, ray_address,
                         progress=f"mpc {env_name}" if progress else None, gpus_per_worker=gpu_share(device, workers))
 
 
-def summarize(results: Sequence[TaskResult]) -> dict:
+def summarize(results: Sequence[PoseTaskResult]) -> dict:
     """Means over tasks of the initial and final errors (cm, deg) and of planning time."""
     init, final = np.array([r.init_error for r in results]), np.array([r.final_error for r in results])
     return {"tasks": len(results), "init_cm": float(init[:, 0].mean()), "init_deg": float(init[:, 1].mean()),
@@ -198,8 +143,8 @@ def main(argv: Sequence[str] | None = None) -> None:
     p.add_argument("--train", help="dataset to train on first (an EpisodeStore path)")
     p.add_argument("--env", default="top-down")
     p.add_argument("--tasks", type=int, default=10, help="task seeds 0..n-1")
-    p.add_argument("--steps", type=int, default=30)
-    p.add_argument("--temperature", type=float, default=MPPIConfig.temperature)
+    p.add_argument("--steps", type=int, default=KEYPOINT_STEPS)
+    p.add_argument("--temperature", type=float, default=10.0, help="MPPI's γ (weights e^{-γ cost})")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--precision", default="fp32")
     p.add_argument("--out", help="write per-task results and the summary as JSON here")
@@ -210,7 +155,8 @@ def main(argv: Sequence[str] | None = None) -> None:
         train_gt3d(a.train, a.model)
     start = time.perf_counter()
     results = evaluate_method(a.env, gt3d_factory(a.model, a.precision), list(range(a.tasks)), a.steps,
-                              MPPIConfig(temperature=a.temperature), a.seed, progress=True, workers=a.workers,
+                              KEYPOINT.with_planner("mppi", {"temperature": a.temperature}), a.seed, progress=True,
+                              workers=a.workers,
                               ray_address=a.ray_address)
     summary = {**summarize(results), "wall_s": time.perf_counter() - start}
     print(json.dumps(summary, indent=2))

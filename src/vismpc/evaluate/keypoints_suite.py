@@ -28,11 +28,11 @@ from vismpc.device import resolve_precision
 from vismpc.envs import EnvConfig, make_env
 from vismpc.envs.tasks import TASK_STARTS, PushTask, check_task_start, sample_task
 from vismpc.errors import ConfigError
-from vismpc.evaluate.keypoints_push import KeypointModelFactory, TaskResult, evaluate_method, gt3d_factory
+from vismpc.evaluate.keypoints_push import KeypointModelFactory, evaluate_method, gt3d_factory
 from vismpc.evaluate.report import write_report, write_text_atomic
 from vismpc.methods.keypoints.keypoint_sets import KeypointSetConfig, keypoint_dims
 from vismpc.methods.keypoints.training import KEYPOINT_METHODS, TRANSPORTER_METHODS, train_keypoint_method
-from vismpc.planning import MPPIConfig
+from vismpc.mpc import KEYPOINT, KEYPOINT_STEPS, PoseTaskResult, planner_config
 from vismpc.train import describe_training
 
 SUCCESS_CM, SUCCESS_DEG = 3.0, 30.0  # the paper's hardware success criterion
@@ -61,7 +61,7 @@ class KeypointsPushSuite:
     workers: int = 2                   # Ray workers for collection, training (CPU) and the closed-loop episodes
     ray_address: str | None = None     # run them on this Ray cluster
     n_pairs: int = 200
-    mpc_steps: int = 30
+    mpc_steps: int = KEYPOINT_STEPS
     task_start: str = "contact"        # where init states are taken (`vismpc.envs.tasks.sample_task`)
     methods: tuple[str, ...] = ALL_METHODS
     seed: int = 0
@@ -369,12 +369,13 @@ def results_key(suite: KeypointsPushSuite, method: str, paths: dict) -> str:
     weights = [load_checkpoint_meta(f).get("files_sha256") for f in folders]
     protocol = {k: v for k, v in (("eval_env", suite.eval_env), ("goal_rule", suite.goal_rule)) if v}
     return json.dumps({"method": method, "task": suite.task, "n_pairs": suite.n_pairs, "seed": suite.seed,
-                       "task_start": suite.task_start, "mpc_steps": suite.mpc_steps, "mppi": asdict(MPPIConfig()),
+                       "task_start": suite.task_start, "mpc_steps": suite.mpc_steps,
+                       "mppi": asdict(planner_config(KEYPOINT)),
                        "precision": resolve_precision(suite.precision, suite.torch_device),
                        "device": suite.torch_device, "weights": weights, **protocol}, sort_keys=True)
 
 
-def cached_results(path: Path, key: str) -> tuple[list[TaskResult], float | None] | None:
+def cached_results(path: Path, key: str) -> tuple[list[PoseTaskResult], float | None] | None:
     """A method's finished closed-loop results at `path` and the seconds their evaluation took (None
     in a file written before that was kept) if they were run under `key`, else None (also for a file
     that is not such a record: the method then runs again and replaces it)."""
@@ -382,12 +383,12 @@ def cached_results(path: Path, key: str) -> tuple[list[TaskResult], float | None
         saved = json.loads(path.read_text())
         if saved["key"] != key:
             return None
-        return [TaskResult.from_dict(r) for r in saved["results"]], saved.get("eval_s")
+        return [PoseTaskResult.from_dict(r) for r in saved["results"]], saved.get("eval_s")
     except (OSError, ValueError, KeyError, TypeError):  # json.JSONDecodeError is a ValueError
         return None
 
 
-def save_results(path: Path, key: str, results: list[TaskResult], eval_s: float) -> None:
+def save_results(path: Path, key: str, results: list[PoseTaskResult], eval_s: float) -> None:
     """Writes a method's results under `key` with its evaluation's wall time, atomically (a stop
     mid-write leaves the old file or none)."""
     write_text_atomic(path, json.dumps({"key": key, "eval_s": eval_s,
@@ -433,7 +434,7 @@ def run_suite(suite: KeypointsPushSuite, out_dir: str | Path, progress: bool = T
             t0 = time.perf_counter()
             factory = world_model_factory(suite, method, paths[method])
             drawn = method != AUTOENCODER  # an abstract latent has no keypoints to record (its GIFs show decodings)
-            results = evaluate_method(suite.task, factory, tasks, suite.mpc_steps, MPPIConfig(), suite.seed,
+            results = evaluate_method(suite.task, factory, tasks, suite.mpc_steps, KEYPOINT, suite.seed,
                                       device=suite.torch_device, progress=progress, gifs=suite.gifs,
                                       env_overrides=suite.eval_env,
                                       workers=suite.workers, ray_address=suite.ray_address,

@@ -23,11 +23,11 @@ import numpy as np
 import torch
 
 from vismpc.actions import ActionSpec
-from vismpc.control import MPCController, run_episode
+from vismpc.control import run_episode
 from vismpc.costs import TrackingCost, reference_window
 from vismpc.envs.tasks import is_success, pose_distance, pose_error
 from vismpc.errors import ConfigError
-from vismpc.planning import MPPIConfig, MPPIPlanner
+from vismpc.mpc import KEYPOINT, PlanSettings, make_controller
 
 SPEED = 0.1  # m/s of the scripted pusher (the env's limit is 0.25)
 
@@ -105,18 +105,21 @@ class TrackResult:
     plan_time_s: float
 
 
-def track(env, model, demo: Demonstration, offset, planner: MPPIConfig | None = None, seed: int = 0,
+def track(env, model, demo: Demonstration, offset, settings: PlanSettings | None = None, seed: int = 0,
           extra_steps: int = 10) -> TrackResult:
     """MPC with eq. 19 towards `demo`'s latent trajectory (encoded by `model`) from the demo's start
-    with the box offset by `offset [3]`, for the demo's length plus `extra_steps`; scored against
+    with the box offset by `offset [3]`, for the demo's length plus `extra_steps`, with the planner
+    of `settings` (default `vismpc.mpc.KEYPOINT`: the paper's MPPI) seeded `seed`; scored against
     the demo's final pose."""
-    planner = planner or MPPIConfig()
+    from dataclasses import replace
+
     reference = torch.stack([model.encode(o) for o in demo.observations])  # [T+1,dz]
     state = start_state(env, np.asarray(offset, float), demo.pusher)
-    mppi = MPPIPlanner(ActionSpec.from_space(env.action_space), planner, seed=seed)
-    controller = MPCController(model, TrackingCost(), mppi, context=model.context)
+    controller = make_controller(model, replace(settings or KEYPOINT, seed=seed),
+                                 ActionSpec.from_space(env.action_space), TrackingCost())
+    horizon = controller.planner.horizon
     episode = run_episode(env, controller, None, len(demo.actions) + extra_steps, options={"state": state},
-                          goal_fn=lambda t: reference_window(reference, t, planner.horizon))
+                          goal_fn=lambda t: reference_window(reference, t, horizon))
     pos_cm, angle = pose_error(episode.final_info["object_pose"][0], demo.final_pose)
     o = np.asarray(offset, float)
     return TrackResult(demo.name, [100 * o[0], 100 * o[1], float(np.degrees(o[2]))], pos_cm, angle,

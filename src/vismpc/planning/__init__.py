@@ -3,6 +3,7 @@
 Planners know nothing of images or models: they call an objective `[B,H,A] -> [B]` (lower is
 better) and return the best sequence `[H,A]`. Every planner takes an `ActionSpec` (bounds and
 discrete choices), a config dataclass with the papers' defaults, a device and a torch.Generator.
+Each is registered by name (`vismpc.planning.registry`): `make_planner("cem", spec, {"horizon": 5})`.
 """
 
 from collections.abc import Callable
@@ -14,11 +15,20 @@ from vismpc.actions import ActionSpec
 from vismpc.planning.cem import CEMConfig, CEMPlanner
 from vismpc.planning.common import PlannerBase, make_generator, shift_plan
 from vismpc.planning.mppi import MPPIConfig, MPPIPlanner
+from vismpc.planning.registry import (
+    PLANNERS,
+    PlannerEntry,
+    get_planner,
+    make_planner,
+    planner_names,
+    register_planner,
+)
 from vismpc.planning.shooting import (
     GradientShootingConfig,
     GradientShootingPlanner,
     RandomShootingConfig,
     RandomShootingPlanner,
+    UniformActionsConfig,
 )
 
 
@@ -35,7 +45,8 @@ class Planner(Protocol):
 
 
 __all__ = [
-    "CEMConfig", "CEMPlanner", "GradientShootingConfig", "GradientShootingPlanner", "MPPIConfig",
-    "MPPIPlanner", "Planner", "PlannerBase", "RandomShootingConfig", "RandomShootingPlanner",
-    "make_generator", "shift_plan",
+    "PLANNERS", "CEMConfig", "CEMPlanner", "GradientShootingConfig", "GradientShootingPlanner", "MPPIConfig",
+    "MPPIPlanner", "Planner", "PlannerBase", "PlannerEntry", "RandomShootingConfig", "RandomShootingPlanner",
+    "UniformActionsConfig", "get_planner", "make_generator", "make_planner", "planner_names", "register_planner",
+    "shift_plan",
 ]

@@ -16,6 +16,7 @@ from torch import Tensor
 from vismpc.actions import ActionSpec
 from vismpc.errors import ConfigError
 from vismpc.planning.common import Objective, PlannerBase
+from vismpc.planning.registry import register_planner
 
 
 @dataclass
@@ -105,3 +106,7 @@ class CEMPlanner(PlannerBase):
             mean, std, probs = self.refit(costs, cont, idx, mean, std, probs)
         self.final_mean, self.final_std, self.final_probs = mean, std, probs
         return self.best()
+
+
+register_planner("cem", CEMPlanner, CEMConfig, "the cross-entropy method with the previous plan as the warm start "
+                  "(Visual Foresight §6; continuous + discrete dims)")

@@ -17,6 +17,7 @@ from torch import Tensor
 from vismpc.actions import ActionSpec
 from vismpc.errors import ConfigError
 from vismpc.planning.common import Objective, PlannerBase, finite_weights
+from vismpc.planning.registry import register_planner
 
 
 @dataclass
@@ -81,3 +82,7 @@ class MPPIPlanner(PlannerBase):
                 probs = torch.where(has, self.refit_choices(idx, w), probs)
         self.final_mean = mean
         return self.best()
+
+
+register_planner("mppi", MPPIPlanner, MPPIConfig, "MPPI with filtered noise (Keypoints into the Future §3.4, "
+                 "eqs. 15-18)")

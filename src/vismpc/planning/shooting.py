@@ -16,6 +16,7 @@ from torch import Tensor
 from vismpc.actions import ActionSpec
 from vismpc.errors import ConfigError, PlanningError
 from vismpc.planning.common import Objective, PlannerBase
+from vismpc.planning.registry import register_planner
 
 
 @dataclass
@@ -26,6 +27,13 @@ class RandomShootingConfig:
     def __post_init__(self) -> None:
         if self.samples < 1:
             raise ConfigError(f"random shooting needs samples >= 1, got {self.samples}")
+
+
+@dataclass
+class UniformActionsConfig(RandomShootingConfig):
+    """One uniformly random sequence per plan and no warm start: random actions, the floor of a table."""
+
+    samples: int = 1
 
 
 @dataclass
@@ -117,3 +125,11 @@ class GradientShootingPlanner(_UniformSampling):
                 theta.grad.nan_to_num_(0.0, 0.0, 0.0)
                 opt.step()
         return self.best()
+
+
+register_planner("random", RandomShootingPlanner, RandomShootingConfig, "random shooting: the best of N uniform "
+                 "samples (Keypoints into the Future §3.4's baseline)")
+register_planner("gradient", GradientShootingPlanner, GradientShootingConfig, "Adam through a differentiable "
+                 "objective from R uniform restarts")
+register_planner("uniform", RandomShootingPlanner, UniformActionsConfig, "one uniformly random sequence per plan, "
+                 "no search: random actions (the floor of a table)", warm_start=False)

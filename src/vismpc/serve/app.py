@@ -132,8 +132,8 @@ def scene_images(method: str, seed: int) -> dict:
     """The page's view of a scene: Visual Foresight, the benchmark scene of `seed` (its first
     camera); keypoints, the start and goal images of keypoint task `seed`."""
     from vismpc.api import keypoint_goal_task
+    from vismpc.envs.visual_tasks import make_benchmark_env
     from vismpc.envs.wrappers import current_observation
-    from vismpc.evaluate.video_push import make_benchmark_env
 
     if method in ("video", "goals"):
         env = make_benchmark_env()
@@ -198,8 +198,8 @@ def video_job(model: Path, seed: int, designated, goals, settings, tracker: str,
 def goals_job(model: Path, classifier: Path | None, scorer: str, goal_images: np.ndarray, seed: int, settings,
               device: str):
     """`Run -> summary`: Visual Foresight towards K goal images (`vismpc.api.plan_with_goal_images`)."""
-    from vismpc.api import goal_scorer, plan_with_goal_images, random_scene_images
-    from vismpc.methods.classifier.sequence import GoalPanels
+    from vismpc.api import plan_with_goal_images, random_scene_images
+    from vismpc.methods.classifier.sequence import GoalPanels, goal_scorer
 
     def job(run: Run) -> dict:
         run.emit(type="progress", message=f"adapting the {scorer} goal scorer to {len(goal_images)} goal images")
@@ -311,7 +311,7 @@ class Server:
                          record, self.device)
 
     def _goals(self, body: dict, seed: int, record: bool):
-        from vismpc.api import GOAL_SCORERS
+        from vismpc.methods.classifier.sequence import GOAL_SCORERS
 
         scorer = body.get("scorer", "caml")
         if scorer not in GOAL_SCORERS:
@@ -338,7 +338,7 @@ class Server:
 
 def cem_settings(body: dict):
     """The page's CEM settings (quick CEM by default): samples, iterations and MPC steps."""
-    from vismpc.evaluate.video_push import QUICK
+    from vismpc.mpc import QUICK
 
     population = _int(body, "population", QUICK.population)
     return replace(QUICK, population=population, elites=max(2, min(QUICK.elites, population // 4)),
@@ -348,7 +348,7 @@ def cem_settings(body: dict):
 @functools.cache
 def benchmark_scene() -> tuple[tuple[str, ...], tuple[int, int]]:
     """The Visual Foresight benchmark scene's camera names and image size (h, w)."""
-    from vismpc.evaluate.video_push import make_benchmark_env
+    from vismpc.envs.visual_tasks import make_benchmark_env
 
     env = make_benchmark_env()
     try:
@@ -396,8 +396,8 @@ def make_app(server: Server):
 
     async def catalogue(request: Request):
         from vismpc.api import SHIPPED, SHIPPED_VIDEO
-        from vismpc.evaluate.video_push import QUICK
         from vismpc.methods.video.tracking import TRACKERS
+        from vismpc.mpc import QUICK
 
         models = [{"name": n, "kind": m["kind"], **({"model": m["model"]} if "model" in m else {})}
                   for n, m in server.models.items()]

@@ -15,11 +15,13 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 from torch import Tensor
 
 from vismpc.control import Hook, StepEvent
+from vismpc.errors import ConfigError
 from vismpc.methods.classifier.model import GoalScorer, to_input
 
 
@@ -87,3 +89,44 @@ class GoalPanels(Hook):
         real = np.asarray(event.obs["rgb"][self.camera])
         last = upscale(last, max(1, real.shape[0] // last.shape[0]))
         self.frames.append(upscale(np.concatenate([real, last], 1), 3))
+
+
+GOAL_SCORERS = ("caml", "scratch", "distance")
+
+
+def goal_scorer(kind: str, goal_images: np.ndarray, classifier: str | Path | None, negatives=None,
+                size: tuple[int, int] = (32, 32), device: str = "cpu", seed: int = 0) -> GoalScorer:
+    """A `GoalScorer` from K goal images (uint8 `[K,h,w,3]`): 'caml' (the meta-learned classifier
+    `classifier` adapted to them, VF §5.4.2), 'scratch' (the same network trained from a random
+    start on them plus `negatives`, random scene images) or 'distance' (pixel distance, §8.3's
+    baseline)."""
+    from vismpc.methods.classifier.model import DistanceScorer, adapt, load_classifier
+    from vismpc.methods.classifier.model import train_from_scratch as scratch
+
+    if kind not in GOAL_SCORERS:
+        raise ConfigError(f"unknown goal scorer {kind!r}: {', '.join(GOAL_SCORERS)}")
+    if kind == "distance":
+        return DistanceScorer(goal_images, size, device)
+    if classifier is None:
+        raise ConfigError(f"goal scorer {kind!r} needs a classifier checkpoint (`vismpc train classifier`)")
+    net = load_classifier(classifier, device)
+    if kind == "caml":
+        return adapt(net, goal_images, device)
+    if negatives is None or len(negatives) == 0:
+        raise ConfigError("the from-scratch classifier needs negative images (random scenes)")
+    return scratch(net.config, goal_images, negatives, seed=seed, device=device)
+
+
+def goal_images_frames(frames: np.ndarray, done_at: Sequence[int | None], goal_images: Sequence[np.ndarray]
+                       ) -> np.ndarray:
+    """GIF frames: each camera frame `[T,h,w,3]` beside a column of the current task's first three
+    goal images (task k is current until its `done_at`)."""
+    from vismpc.viz import upscale
+
+    done = [d if d is not None else len(frames) for d in done_at]
+    columns = [np.concatenate(list(np.asarray(g)[:3]), 0) for g in goal_images]
+    h = frames.shape[1]
+    columns = [upscale(c, max(1, h // c.shape[0])) for c in columns]
+    pad = lambda c: np.pad(c, ((0, max(0, h - c.shape[0])), (4, 0), (0, 0)), constant_values=255)[:h]
+    return np.stack([np.concatenate([f, pad(columns[min(sum(t >= d for d in done), len(columns) - 1)])], 1)
+                     for t, f in enumerate(frames)])

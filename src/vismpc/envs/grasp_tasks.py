@@ -26,9 +26,9 @@ from functools import partial
 import numpy as np
 
 from vismpc.envs.tabletop import TabletopPushEnv
+from vismpc.envs.visual_tasks import Task, object_pixels
 from vismpc.envs.wrappers import ResetToState
 from vismpc.errors import ConfigError
-from vismpc.evaluate.visual_tasks import Task, object_pixels
 
 RELOCATE_RANGE = (0.10, 0.18)  # m between object 0's start and its target
 LIFT_HEIGHT = 0.10             # m the lift goal raises the object
@@ -141,6 +141,8 @@ class ScriptedPickPlace:
         return np.r_[np.clip((wp - gripper) / env.config.dt, -s, s), close].astype(np.float32)
 
 
+GRASP_PLANS = 10  # MPC steps of a gripper task: 30 real steps, the training episodes' length (the scripted
+# upper bound, `ScriptedPickPlace`, lifts 10 of 10 in 30 steps and 2 of 10 in 18)
 GRASP_SAMPLERS = {"relocate": sample_relocate_task, "lift": sample_lift_task,
                   "relocate_near": partial(sample_relocate_task, near=True),
                   "lift_near": partial(sample_lift_task, near=True)}

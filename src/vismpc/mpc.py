@@ -1,0 +1,352 @@
+"""MPC setup shared by every entry point (`vismpc plan`, the demo, the page, the suites, the
+benchmarks): plan settings, a checkpoint -> world model through the method registry, a planner by
+name through the planner registry, the controller, and one task's closed-loop episode.
+
+    world = load_world("assets/demo/sna-angled", QUICK)              # registry: method_of -> world_model
+    controller = make_controller(world, QUICK, weights, spec)        # planner registry: QUICK.planner
+    result = run_pixel_task(env, task, world, QUICK)                 # one Visual Foresight episode
+
+Two kinds of task, one runner (`vismpc.control.run_episode`) under both:
+- pixel tasks (Visual Foresight, `run_pixel_task` -> `PixelTaskResult`): designated pixels pushed
+  to goal pixels with a video model, scored by the projected ground truth (`vismpc.envs.visual_tasks`);
+- pose tasks (Keypoints into the Future, `run_pose_task` -> `PoseTaskResult`): an object pushed to
+  the pose of a goal image with a goal-conditioned world model, scored by its pose error.
+
+Closed loop (VF §3, §6): the planner optimises K blocks of an action held `repeat` steps; after
+each plan the first block is executed (`repeat` real steps, every observation joining the model's
+context), the warm start is the plan shifted by one block, and the `DesignatedPixelPropagation`
+hook moves the designated pixels by the model's prediction of the executed actions (or a `Tracker`
+re-localises them before each plan: retrying).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from vismpc.actions import ActionSpec
+from vismpc.control import Cost, FrameRecorder, GoalConditionedWorldModel, Hook, MPCController, run_episode
+from vismpc.costs import PixelDistanceCost
+from vismpc.envs import TabletopPushEnv
+from vismpc.envs.grasp_tasks import scripted_episode
+from vismpc.envs.reflex import ReflexActions
+from vismpc.envs.tasks import PushTask, pose_error
+from vismpc.envs.visual_tasks import PAPER_PLANS, Task, object_pixels
+from vismpc.envs.wrappers import GroundTruthPoints, ResetToState, current_observation
+from vismpc.errors import ConfigError
+from vismpc.methods.video.tracking import (
+    TRACKERS,
+    MILTracker,
+    OracleTracker,
+    RegistrationTracker,
+    Relocalisation,
+    Tracker,
+)
+from vismpc.methods.video.viz import VideoPanels
+from vismpc.methods.video.world import DesignatedPixelPropagation, VideoWorldModel
+from vismpc.planning import get_planner
+from vismpc.registry import method_of
+
+BUDGET_FIELDS = ("population", "elites", "iterations")  # PlanSettings fields given to planners that have them
+KEYPOINT_STEPS = 30  # real MPC steps of a pose task (Keypoints into the Future §9.2: 30)
+GOAL_IMAGE_PLANS = 10  # MPC steps towards goal images (VF §8.3.1)
+
+
+@dataclass(frozen=True)
+class PlanSettings:
+    """Planning and episode settings. Defaults: Visual Foresight's CEM (200 samples, 10 elites,
+    3 iterations, horizon 15 = 5 blocks x 3 steps); `QUICK` is the CPU-budget version and
+    `KEYPOINT` the keypoint paper's MPPI (N=1000, M=3, H=10, one real step per action).
+
+    The planner is `planner` (a name in `vismpc.planning.PLANNERS`) with horizon `blocks`;
+    `population`, `elites` and `iterations` go to every planner whose config has a field of that
+    name, and `planner_options` ((field, value) pairs: `--set planner.x=v`) override any field."""
+
+    population: int = 200
+    elites: int = 10
+    iterations: int = 3
+    blocks: int = 5
+    repeat: int = 3
+    plans: int | None = None   # MPC steps per episode (plans * repeat real steps); None: the task's (PAPER_PLANS)
+    cost: str = "expected"     # expected (eq. 5) | goal_point (eq. 6) | expected_final (eq. 5, last step only)
+    seed: int = 0
+    precision: str = "auto"    # model rollouts: auto (bf16 where native) | fp32 | bf16
+    tracker: str = "propagation"  # how designated pixels are found before each plan (vismpc.methods.video.tracking)
+    registration: str | None = None  # the registration checkpoint (tracker 'registration')
+    compile: bool = False      # torch.compile the model's core (VideoWorldModel): faster, equal to 1e-5
+    planner: str = "cem"       # a registered planner: cem | mppi | random | gradient | uniform (random actions) | ...
+    run_reflex: bool = False   # gripper: the robot keeps the grasp reflex and the rollouts apply it (envs.reflex)
+    planner_options: tuple[tuple[str, Any], ...] = ()  # the planner config's fields, e.g. (("init_std", 0.3),)
+
+    def with_planner(self, name: str | None, options: dict | None = None) -> PlanSettings:
+        """These settings with planner `name` (None: unchanged) and its config `options`; fails
+        with one line on an unknown planner or field."""
+        settings = replace(self, planner=name or self.planner,
+                           planner_options=tuple(sorted({**dict(self.planner_options), **(options or {})}.items())))
+        planner_config(settings)  # validates the name and the fields now, before any work
+        return settings
+
+
+QUICK = PlanSettings(population=64, elites=6, iterations=2, blocks=5, repeat=3)
+KEYPOINT = PlanSettings(blocks=10, repeat=1, iterations=3, planner="mppi", plans=KEYPOINT_STEPS)
+
+
+def default_settings(checkpoint: str | Path) -> PlanSettings:
+    """The settings a checkpoint plans with by default: QUICK for video models, KEYPOINT (with the
+    method's planner) for the others."""
+    method = method_of(checkpoint)
+    return QUICK if method.family == "video" else replace(KEYPOINT, planner=method.planner)
+
+
+def planner_config(settings: PlanSettings):
+    """The config of `settings.planner`: its defaults, horizon `blocks`, the budget fields it has
+    (BUDGET_FIELDS), then `planner_options`."""
+    entry = get_planner(settings.planner)
+    budget = {k: getattr(settings, k) for k in BUDGET_FIELDS if k in entry.fields()}
+    return entry.config({"horizon": settings.blocks, **budget, **dict(settings.planner_options)})
+
+
+def make_controller(world, settings: PlanSettings, spec: ActionSpec, cost: Cost, device="cpu",
+                    context: int | None = None) -> MPCController:
+    """The MPC controller: `world` and `cost`, the planner `settings.planner` over actions `spec`
+    (the env's) seeded with `settings.seed`, warm-started as its registration says (§6);
+    `context`: observations the model sees (default: the world model's)."""
+    entry = get_planner(settings.planner)
+    planner = entry.cls(spec, planner_config(settings), device=device, seed=settings.seed)
+    context = context or getattr(world, "context", None) or world.config.context
+    return MPCController(world, cost, planner, context=context, warm_start=entry.warm_start)
+
+
+def load_world(checkpoint: str | Path, settings: PlanSettings, device: str = "cpu", env=None):
+    """The world model of any registered method's checkpoint folder (`vismpc.registry.method_of`)
+    for `env` (video models: each planned action held `settings.repeat` steps; 64x64 images unless
+    `env` is a vismpc scene of another size)."""
+    method = method_of(checkpoint)
+    if not method.plans:
+        raise ConfigError(f"{checkpoint}: a {method.name} checkpoint is not a world model to plan with "
+                          f"(give a dna/sna or keypoint model folder)")
+    options = {"repeat": settings.repeat, "compile": settings.compile} if method.family == "video" else {}
+    return method.world_model(checkpoint, env, device, settings.precision, **options)
+
+
+PIXEL_COSTS = ("expected", "goal_point", "expected_final")
+
+
+def pixel_cost(name: str, weights) -> PixelDistanceCost:
+    """The designated-pixel cost `name` (PIXEL_COSTS; PlanSettings.cost) with per-pixel `weights`."""
+    if name not in PIXEL_COSTS:
+        raise ConfigError(f"unknown pixel cost {name!r}: choose from {', '.join(PIXEL_COSTS)}")
+    return PixelDistanceCost(weights=list(weights), kind=name.removesuffix("_final"),
+                             final_only=name.endswith("_final"))
+
+
+def pixel_controller(world, settings: PlanSettings, weights, spec: ActionSpec, device="cpu",
+                     cost=None) -> MPCController:
+    """`make_controller` with the designated pixels' cost (`settings.cost`, `weights`) unless
+    `cost` is given (e.g. a goal classifier's)."""
+    return make_controller(world, settings, spec, cost or pixel_cost(settings.cost, weights), device)
+
+
+# ---- pixel tasks (Visual Foresight) ---------------------------------------------------------------
+@dataclass
+class PixelTaskResult:
+    start_dist_px: list[float]     # per designated pixel, ground truth
+    final_dist_px: list[float]
+    plan_times_s: list[float]
+    tracking_error_px: list[float]  # per designated pixel at the end: model-propagated mean vs ground truth
+    frames: np.ndarray | None = None
+    belief_px: list[list[float]] | None = None  # [P,2] where the tracker (or propagation) puts each pixel at the end
+    final_dist_cm: float | None = None  # tasks with a goal_point: the object's centre to it at the end
+    grasped: bool | None = None         # gripper tasks: the object was lifted while held at some step
+    lift_cm: float | None = None        # gripper tasks: the object's final height above its start
+    moved_at_step: int | None = None    # gripper tasks: the first real step with the object 1 cm or more
+                                        # from its start (None: never)
+    stopped: bool = False               # a hook stopped the episode early (Ctrl-C, the page's stop button)
+
+    @property
+    def improvement_px(self) -> list[float]:
+        return [s - f for s, f in zip(self.start_dist_px, self.final_dist_px, strict=True)]
+
+
+def run_pixel_task(env: TabletopPushEnv, task: Task, world: VideoWorldModel, settings: PlanSettings,
+                   record: bool = False, hooks: Sequence[Hook] = (), tracker: Tracker | None = None,
+                   goal_obs: dict | None = None) -> PixelTaskResult:
+    """One closed-loop episode from `task.state` in the bare benchmark `env`; scores with projected
+    ground truth from the env's info. `record`: keep the `VideoPanels` GIF frames. tracker: None
+    for predictor propagation, else a `vismpc.methods.video.tracking.Tracker` that re-localises the
+    designated pixels from the real image before every plan (retrying), given the goal image
+    `goal_obs` (an observation, e.g. `{"rgb": {camera: [h,w,3] uint8}}`) or else `task.goal_state`'s."""
+    controller = pixel_controller(world, settings, task.weights, ActionSpec.from_space(env.action_space),
+                                  world.device)
+    world.set_designated(task.designated)
+    goals = world.to_model(task.goals).to(world.device)
+    panels = VideoPanels(world, task.goals, getattr(tracker, "panels", None)) if record else None
+    if tracker is None:
+        belief, goal_fn = DesignatedPixelPropagation(world), None
+    else:
+        if goal_obs is None and task.goal_state is not None:
+            env.set_state(task.goal_state)
+            goal_obs = current_observation(env)
+        belief = Relocalisation(world, tracker, controller.cost, task.designated, task.goals, task.weights, goal_obs)
+        goal_fn = belief.goal
+    hooks = [belief, *([panels] if panels else []), *hooks]
+    plans = PAPER_PLANS if settings.plans is None else settings.plans
+    runner_env = ResetToState(env)
+    world.action_map = None
+    if settings.run_reflex:
+        runner_env = ReflexActions(runner_env)
+        world.action_map = runner_env.reflex.plan
+    episode = run_episode(runner_env, controller, goals, plans * settings.repeat, repeat=settings.repeat,
+                          options={"state": task.state}, hooks=hooks, goal_fn=goal_fn)
+    start = np.linalg.norm(task.tracked_pixels(env, episode.initial_info["object_points"]) - task.goals, axis=1)
+    truth = task.tracked_pixels(env, episode.final_info["object_points"])
+    final = np.linalg.norm(truth - task.goals, axis=1)
+    belief_now = world.designated_mean().numpy() if tracker is None else belief.final
+    tracking = np.linalg.norm(belief_now - truth, axis=1)
+    result = PixelTaskResult(start.tolist(), final.tolist(), episode.plan_times_s.tolist(), tracking.tolist(),
+                             np.stack(panels.frames) if panels and panels.frames else None,
+                             np.asarray(belief_now).tolist(), stopped=episode.stopped)
+    if task.goal_point is None:
+        return result
+    return gripper_outcome(result, task, episode.initial_info, [s.info for s in episode.steps])
+
+
+def gripper_outcome(result: PixelTaskResult, task: Task, initial_info: dict, infos: Sequence[dict]) -> PixelTaskResult:
+    """`result` with a gripper task's ground-truth scores from the env infos of the episode's steps:
+    object 0's centre to `task.goal_point` (cm), its height gained (cm), whether it was ever lifted
+    while held, the first step it had moved 1 cm."""
+    k = task.objects[0]
+    centre, first = (np.asarray(i["object_pose"])[k, :3] for i in (infos[-1], initial_info))
+    lifted = any(bool(i["object_lifted"][k]) for i in infos if "object_lifted" in i)
+    moved = next((t + 1 for t, i in enumerate(infos)
+                  if np.linalg.norm(np.asarray(i["object_pose"])[k, :3] - first) >= 0.01), None)
+    return replace(result, final_dist_cm=float(100 * np.linalg.norm(centre - task.goal_point)), grasped=lifted,
+                   lift_cm=float(100 * (centre[2] - first[2])), moved_at_step=moved)
+
+
+def run_scripted_task(env: TabletopPushEnv, task: Task, steps: int, record: bool = False) -> PixelTaskResult:
+    """A gripper task done by `ScriptedPickPlace` from the simulator's true state in `steps` real
+    steps (the planners' budget): whether the task can be done in that time, the upper bound of the
+    gripper benchmark. `record`: GIF frames, the views side by side `[T+1,h,V*w,3]`."""
+    _, observations, infos = scripted_episode(env, task, steps)
+    frames = np.stack([np.concatenate(list(o["rgb"].values()), axis=1) for o in observations]) if record else None
+    start = np.linalg.norm(task.tracked_pixels(env, infos[0]["object_points"]) - task.goals, axis=1)
+    final = np.linalg.norm(task.tracked_pixels(env, infos[-1]["object_points"]) - task.goals, axis=1)
+    result = PixelTaskResult(start.tolist(), final.tolist(), [], [0.0] * len(final), frames)
+    return gripper_outcome(result, task, infos[0], infos[1:])
+
+
+def nearest_objects(env: TabletopPushEnv, task: Task) -> list[int]:
+    """For ground-truth scoring of clicked pixels: the object whose projected point is nearest each."""
+    pix = object_pixels(env)
+    return [int(np.argmin(np.linalg.norm(pix - d, axis=1))) for d in task.designated]
+
+
+def make_tracker(settings: PlanSettings, task: Task, env: TabletopPushEnv, camera: str, device="cpu",
+                 loaded: dict | None = None) -> Tracker | None:
+    """The `settings.tracker` for one task in `env` (None: predictor propagation); `loaded` caches
+    registration networks by path between tasks."""
+    name = settings.tracker
+    if name == "propagation":
+        return None
+    if name == "registration":
+        if settings.registration is None:
+            raise ConfigError("tracker 'registration' needs a registration checkpoint (settings.registration)")
+        loaded = {} if loaded is None else loaded
+        if settings.registration not in loaded:
+            from vismpc.methods.video.registration import Registration
+
+            loaded[settings.registration] = Registration.load(settings.registration, device)
+        return RegistrationTracker(loaded[settings.registration], camera)
+    if name == "mil":
+        return MILTracker(camera)
+    if name == "oracle":
+        return OracleTracker(lambda info: task.tracked_pixels(env, info["object_points"]))
+    raise ConfigError(f"unknown tracker {name!r}: choose one of {', '.join(TRACKERS)}")
+
+
+def run_goal_images_task(world: VideoWorldModel, scorers, settings: PlanSettings, env, state=None, seed: int = 0,
+                         hooks: Sequence[Hook] = (), goal_images=None) -> dict:
+    """Visual Foresight towards goals given by example images (§5.4, §8.3.1): the planner through
+    `world` with the cost of `scorers` (goal scorers, one per task, done one after another: MPC on
+    a task until its scorer says the real image shows success) for at most `settings.plans` MPC
+    steps in all (default 10), in `env` at `state` (an EnvState) or else reset with `seed`. hooks:
+    more runner hooks, or functions `(world, sequence) -> Hook` for hooks that need the loaded
+    model or the task sequence (the page's live view). Returns the step at which each task was done
+    (None: not reached), the per-step success probabilities, the episode record, the mean planning
+    time and GIF frames (the camera image at every real step, beside the current task's
+    `goal_images` when given: one uint8 `[K,h,w,3]` array per task)."""
+    from vismpc.methods.classifier.sequence import GoalSequence, GoalSequenceCost, goal_images_frames
+    from vismpc.viz import upscale
+
+    world.set_designated(np.zeros((0, 2)))  # no designated pixels: the cost reads the predicted images only
+    camera = world.config.camera
+    controller = make_controller(world, settings, ActionSpec.from_space(env.action_space),
+                                 GoalSequenceCost(list(scorers)), world.device)
+    sequence = GoalSequence(scorers, camera)
+    frames = FrameRecorder(lambda obs: np.asarray(obs["rgb"][camera]))
+    extra = [h if isinstance(h, Hook) else h(world, sequence) for h in hooks]
+    plans = GOAL_IMAGE_PLANS if settings.plans is None else settings.plans
+    episode = run_episode(ResetToState(env), controller, None, plans * settings.repeat, repeat=settings.repeat,
+                          hooks=[sequence, frames, *extra], seed=seed,
+                          options=None if state is None else {"state": state}, goal_fn=sequence.goal)
+    shots = upscale(np.stack(frames.frames), 3)
+    if goal_images is not None:
+        shots = goal_images_frames(shots, sequence.done_at, goal_images)
+    return {"done_at": sequence.done_at, "probs": sequence.probs, "episode": episode, "frames": shots,
+            "plan_time_s": float(np.mean(episode.plan_times_s)) if episode.plans else 0.0}
+
+
+# ---- pose tasks (Keypoints into the Future) -------------------------------------------------------
+@dataclass
+class PoseTaskResult:
+    """One pose task's outcome: errors (cm, deg) of the initial and final object pose to the goal,
+    the error after every step `[T,2]`, mean planning time, optional first-camera frames
+    `[T+1,h,w,3]` and optional annotated GIF frames (`KeypointOverlay`)."""
+
+    seed: int
+    init_error: tuple[float, float]
+    final_error: tuple[float, float]
+    step_errors: list[tuple[float, float]]
+    plan_time_s: float
+    frames: list[np.ndarray] = field(default_factory=list)
+    overlay: np.ndarray | None = None
+    stopped: bool = False  # a hook stopped the episode early (Ctrl-C, the page's stop button)
+
+    def to_dict(self) -> dict:
+        return {"seed": self.seed, "init_error": tuple(self.init_error), "final_error": tuple(self.final_error),
+                "step_errors": [tuple(e) for e in self.step_errors], "plan_time_s": self.plan_time_s}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> PoseTaskResult:
+        """The inverse of `to_dict` (no frames, no overlay)."""
+        return cls(d["seed"], tuple(d["init_error"]), tuple(d["final_error"]),
+                   [tuple(e) for e in d["step_errors"]], d["plan_time_s"])
+
+
+def wrap_env(env: TabletopPushEnv, ground_truth: bool = False):
+    """The evaluation's view of a bare env: exact task starts (`ResetToState`) and, for GT-3D only,
+    the simulator's object points in the observation (`GroundTruthPoints`)."""
+    env = ResetToState(env)
+    return GroundTruthPoints(env) if ground_truth else env
+
+
+def run_pose_task(env, controller: MPCController, model: GoalConditionedWorldModel, task: PushTask, mpc_steps: int,
+                  hooks: Sequence[Hook] = (), record_frames: bool = False, obj: int = 0) -> PoseTaskResult:
+    """Encodes the goal from the goal state's observation, then runs MPC from the initial state for
+    `mpc_steps` in `env` (a `wrap_env` env); errors of object `obj` from the env's info."""
+    goal_obs, _ = env.reset(options={"state": task.goal_state})
+    goal = model.encode_goal(goal_obs)
+    camera = env.unwrapped.camera_names[0]
+    frames = FrameRecorder(lambda obs: obs["rgb"][camera]) if record_frames else None
+    record = run_episode(env, controller, goal, mpc_steps, options={"state": task.init_state},
+                         hooks=[*hooks, *([frames] if frames else [])])
+    errors = [pose_error(s.info["object_pose"][obj], task.goal_pose[obj]) for s in record.steps]
+    final = errors[-1] if errors else task.displacement(obj)
+    return PoseTaskResult(task.seed, task.displacement(obj), final, errors,
+                          float(np.mean(record.plan_times_s)) if record.plans else 0.0,
+                          frames.frames if frames else [], stopped=record.stopped)

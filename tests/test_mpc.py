@@ -1,0 +1,151 @@
+"""One path from a checkpoint to a plan (issue 40): the method registry resolves checkpoint
+folders, the planner registry builds planners by name, `vismpc plan` plans any world model with
+any registered planner, shows its progress and stops cleanly on SIGTERM."""
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import pytest
+import torch
+
+from test_cli import run_cli  # the CLI run in this process, (code, stdout, stderr)
+from vismpc.actions import ActionSpec
+from vismpc.errors import CheckpointError, ConfigError
+from vismpc.mpc import KEYPOINT, QUICK, PlanSettings, planner_config
+from vismpc.planning import PLANNERS, CEMConfig, MPPIConfig, PlannerBase, make_planner, register_planner
+from vismpc.registry import method_of
+
+ASSETS = Path(__file__).resolve().parents[1] / "assets" / "demo"
+SNA, SDS, REGISTRATION = ASSETS / "sna-angled", ASSETS / "top-down-sds", ASSETS / "registration-angled"
+CLI = [sys.executable, "-m", "vismpc"]
+
+
+def test_method_of_reads_which_method_wrote_a_checkpoint(tmp_path):
+    assert method_of(SNA).name == "sna" and method_of(SNA).family == "video"
+    assert method_of(SDS).name == "sds" and method_of(SDS).label == "SDS" and method_of(SDS).planner == "mppi"
+    assert method_of(REGISTRATION).name == "registration" and not method_of(REGISTRATION).plans
+    with pytest.raises(CheckpointError, match="no such checkpoint folder"):
+        method_of(tmp_path / "missing")
+    with pytest.raises(CheckpointError, match="not a checkpoint folder"):
+        method_of(tmp_path)
+    with pytest.raises(CheckpointError, match="give the folder above it"):
+        method_of(SDS / "dynamics")
+
+
+def test_settings_give_the_papers_planners_unchanged():
+    """The registry path builds exactly the configs the entry points built by hand before."""
+    assert planner_config(QUICK) == CEMConfig(horizon=5, population=64, elites=6, iterations=2)
+    assert planner_config(PlanSettings()) == CEMConfig(horizon=5, population=200, elites=10, iterations=3)
+    assert planner_config(KEYPOINT) == MPPIConfig()
+    assert planner_config(QUICK.with_planner("mppi", {"samples": 50})) == MPPIConfig(horizon=5, iterations=2,
+                                                                                      samples=50)
+
+
+def test_unknown_planner_or_field_is_one_line():
+    with pytest.raises(ConfigError, match="unknown planner 'nope': choose one of cem, mppi, random, gradient"):
+        QUICK.with_planner("nope")
+    with pytest.raises(ConfigError, match="planner cem: unknown key"):
+        QUICK.with_planner("cem", {"temperature": 3.0})
+
+
+@dataclass
+class ToyConfig:
+    horizon: int = 5
+    action: float = 0.5
+
+
+class ToyPlanner(PlannerBase):
+    """Always the same sequence: `action` in every continuous dim (to see it was the one used)."""
+
+    calls = 0
+
+    def __init__(self, spec: ActionSpec, config: ToyConfig | None = None, device="cpu", seed: int = 0) -> None:
+        self.config = config or ToyConfig()
+        super().__init__(spec, self.config.horizon, device, seed=seed)
+
+    def plan(self, objective, warm_start=None):
+        ToyPlanner.calls += 1
+        self.reset_best()
+        actions = torch.full((1, self.horizon, self.spec.size), self.config.action)
+        self.evaluate(objective, actions)
+        return self.best()
+
+
+@pytest.fixture
+def toy_planner():
+    register_planner("toy", ToyPlanner, ToyConfig, "a test's planner")
+    yield
+    del PLANNERS["toy"]
+
+
+def test_a_new_planner_is_one_class_and_one_registration(toy_planner, monkeypatch, capsys, tmp_path):
+    spec = ActionSpec.box([-1, -1], [1, 1])
+    assert isinstance(make_planner("toy", spec, {"horizon": 3}), ToyPlanner)
+    ToyPlanner.calls = 0
+    code, out, err = run_cli(monkeypatch, capsys, "plan", "--model", str(SNA), "--planner", "toy",
+                             "--set", "planner.action=0.25", "--plans", "2", "--out", str(tmp_path / "toy.gif"),
+                             "--device", "cpu")
+    assert code == 0, err
+    assert ToyPlanner.calls == 2 and (tmp_path / "toy.gif").is_file()
+    assert "designated pixel to goal (ground truth)" in out
+
+
+def test_plan_takes_a_keypoint_checkpoint(monkeypatch, capsys, tmp_path):
+    code, out, err = run_cli(monkeypatch, capsys, "plan", "--model", str(SDS), "--seed", "1", "--plans", "3",
+                             "--set", "planner.samples=64", "--set", "planner.iterations=1",
+                             "--out", str(tmp_path / "kp.gif"), "--device", "cpu")
+    assert code == 0, err
+    assert "keypoint MPC (SDS, mppi): object pose error" in out and "in 3 steps" in out
+    assert (tmp_path / "kp.gif").is_file()
+    assert "plan (SDS)" in err  # the progress bar
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--planner", "nope"], "unknown planner 'nope': choose one of cem, mppi"),
+    (["--set", "planner.nope=1"], "planner cem: unknown key(s) nope"),
+    (["--set", "population=1"], "plan takes planner.FIELD=VALUE"),
+    (["--model", str(REGISTRATION)], "not a world model to plan with"),
+    (["--model", str(SDS), "--cost", "goal_point"], "cost: Visual Foresight settings, not for a keypoint model"),
+    (["--model", str(SDS), "--start-pixel", "3,4"], "a SDS model plans keypoint task --seed"),
+])
+def test_plan_refuses_bad_planning_input_in_one_line(monkeypatch, capsys, tmp_path, args, message):
+    code, out, err = run_cli(monkeypatch, capsys, "plan", *args, "--plans", "1", "--out", str(tmp_path / "x.gif"))
+    assert code != 0 and "Traceback" not in err
+    assert message in err, err
+    assert not (tmp_path / "x.gif").exists()
+
+
+@pytest.mark.parametrize("name", ["scene.png", "scene.gif"])
+def test_show_writes_the_png_where_out_says(monkeypatch, capsys, tmp_path, name):
+    code, out, err = run_cli(monkeypatch, capsys, "plan", "--show", "--out", str(tmp_path / name))
+    assert code == 0, err
+    assert (tmp_path / "scene.png").is_file() and f"wrote {tmp_path / 'scene.png'}" in out
+
+
+@pytest.mark.slow
+def test_sigterm_mid_plan_keeps_the_partial_gif_and_the_summary(tmp_path):
+    """A real process: progress lines appear while it plans; SIGTERM stops it after the current
+    step with the GIF so far, the summary line and a non-zero exit, no traceback."""
+    gif = tmp_path / "stopped.gif"
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    proc = subprocess.Popen([*CLI, "plan", "--model", str(SNA), "--plans", "200", "--out", str(gif), "--device",
+                             "cpu", "--set", "planner.population=8", "--set", "planner.elites=2",
+                             "--set", "planner.iterations=1"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True, env=env)
+    seen, deadline = "", time.monotonic() + 300
+    while "2/200" not in seen and time.monotonic() < deadline and proc.poll() is None:
+        seen += os.read(proc.stderr.fileno(), 4096).decode(errors="replace")
+    assert "/200" in seen and "plan=" in seen, seen  # the progress bar, with each plan's time
+    proc.send_signal(signal.SIGTERM)
+    out, err = proc.communicate(timeout=120)
+    err = seen + err
+    assert proc.returncode == 143, err
+    assert "Traceback" not in err
+    assert "stopped by SIGTERM after" in err
+    assert "designated pixel to goal (ground truth)" in out and f"wrote {gif}" in out
+    assert gif.is_file() and gif.stat().st_size > 0
