@@ -108,7 +108,7 @@ def test_plan_takes_a_keypoint_checkpoint(monkeypatch, capsys, tmp_path):
 @pytest.mark.parametrize("args, message", [
     (["--planner", "nope"], "unknown planner 'nope': choose one of cem, mppi"),
     (["--set", "planner.nope=1"], "planner cem: unknown key(s) nope"),
-    (["--set", "population=1"], "plan takes planner.FIELD=VALUE"),
+    (["--set", "population=1"], "this command takes planner.FIELD=VALUE"),
     (["--model", str(REGISTRATION)], "not a world model to plan with"),
     (["--model", str(SDS), "--cost", "goal_point"], "cost: Visual Foresight settings, not for a keypoint model"),
     (["--model", str(SDS), "--start-pixel", "3,4"], "a SDS model plans keypoint task --seed"),

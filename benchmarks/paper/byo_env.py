@@ -96,18 +96,15 @@ def goal_observation(env, seed: int) -> dict:
 
 def run_keypoints(folder: Path, seed: int) -> dict:
     """The keypoints_2d row on one task: sds2d + MPPI to the goal image, 45 env steps."""
-    from vismpc.control import MPCController, run_episode
+    from vismpc.control import run_episode
     from vismpc.envs.adapters import env_action_spec
-    from vismpc.planning import MPPIConfig, MPPIPlanner
-    from vismpc.registry import get_method
+    from vismpc.mpc import KEYPOINT, load_world, make_controller
 
     env = PUSHER.make()
     goal_obs = goal_observation(env, seed)
     _, _, start = task_pixels(env, seed)
-    method = get_method("sds2d")
-    model = method.world_model(folder, env, "cpu")
-    planner = MPPIPlanner(env_action_spec(env), MPPIConfig(), seed=0)
-    controller = MPCController(model, model.default_cost(), planner, context=model.context)
+    model = load_world(folder, replace(KEYPOINT, precision="fp32"), "cpu", env)  # the registry: sds2d's world model
+    controller = make_controller(model, KEYPOINT, env_action_spec(env), model.default_cost())
     episode = run_episode(env, controller, model.encode_goal(goal_obs), 45, seed=seed)
     env.close()
     final = episode.final_info["distance"]

@@ -1,8 +1,8 @@
 """What users call from Python; the CLI and the page call it. Plan one task with any checkpoint
-(`plan`: the method registry says which method trained it), and the two closed-loop demos. Each
+(`plan_checkpoint`: the method registry says which method trained it), and the two closed-loop demos. Each
 runs one task's episode from `vismpc.mpc` with hooks that draw its GIF while the episode runs.
 
-- `plan`: any registered world model's checkpoint -> the task its method plans (below).
+- `plan_checkpoint`: any registered world model's checkpoint -> the task its method plans (below).
 - `plan_clicked_task`: push a clicked pixel to a clicked goal pixel with a DNA/SNA model.
 - `plan_gripper_task`, `plan_in_env`, `plan_with_goal_images`: the gripper scene, any pixel env,
   goals given by example images.
@@ -48,12 +48,12 @@ __all__ = ["random_scene_images"]  # re-exported: the from-scratch goal scorer's
 
 
 # ---- any checkpoint -----------------------------------------------------------------------------
-def plan(checkpoint: str | Path, out_gif: str | Path, *, scene: str = "angled", env=None, seed: int = 5,
+def plan_checkpoint(checkpoint: str | Path, out_gif: str | Path, *, scene: str = "angled", env=None, seed: int = 5,
          start_pixels=(), goal_pixels=(), task: str = "relocate", tracker: str = "propagation",
          registration: str | Path | None = None, goal_image: np.ndarray | None = None, goal_images=None,
          classifier: str | Path | None = SHIPPED_CLASSIFIER, scorer: str = "caml", settings: PlanSettings | None = None,
          changes: dict | None = None, device: str = "auto", record: str | Path | None = None, hooks=(),
-         progress: bool = False) -> dict:
+         progress: bool = False, recorded_env: bool = False) -> dict:
     """Plans one task with `checkpoint`, whichever registered method trained it
     (`vismpc.registry.method_of`), with `settings` (default: the method's, `mpc.default_settings`):
 
@@ -65,8 +65,10 @@ def plan(checkpoint: str | Path, out_gif: str | Path, *, scene: str = "angled", 
       (`plan_clicked_task`, default 30,40 -> 24,44).
 
     Pixels are (row, col): `start_pixels` and `goal_pixels` one each, or one per view for 'grasp'.
-    `env` may be a `GymEnvSpec` (made here). `changes`: PlanSettings fields to change (e.g. plans,
-    cost, planner, planner_options; validated). Returns the task's figures and a one-line `summary`."""
+    `env` may be a `GymEnvSpec` (made here; `recorded_env`: as the model's dataset was collected,
+    when that is on disk, `plan_env`). `changes`: PlanSettings fields to change (e.g. plans, cost,
+    planner, planner_options; validated). Returns the task's figures, a one-line `summary` and
+    `notes` (what was chosen for the user)."""
     method = method_of(checkpoint)
     if not method.plans:
         raise ConfigError(f"{checkpoint}: a {method.name} checkpoint is not a world model to plan with "
@@ -99,12 +101,16 @@ def plan(checkpoint: str | Path, out_gif: str | Path, *, scene: str = "angled", 
         if not start_pixels or not goal_pixels or tracker != "propagation" or goal_image is not None:
             raise ConfigError("an external env needs a start and a goal pixel (row,col in its camera image) and "
                               "plans with predictor propagation (no tracker, goal image)")
-        env = env.make() if hasattr(env, "make") else env
+        note = None
+        if hasattr(env, "make"):  # a GymEnvSpec
+            spec, note = plan_env(checkpoint, env, recorded_env)
+            env = spec.make()
         try:
-            return plan_in_env(checkpoint, env, start_pixels, goal_pixels, out_gif, seed, settings, record=record,
-                               **common)
+            out = plan_in_env(checkpoint, env, start_pixels, goal_pixels, out_gif, seed, settings, record=record,
+                              **common)
         finally:
             env.close()
+        return {**out, "notes": [note] if note else []}
     start, goal = (tuple(p[0]) if p else d for p, d in ((start_pixels, (30.0, 40.0)), (goal_pixels, (24.0, 44.0))))
     return plan_clicked_task(checkpoint, start, goal, out_gif, seed, settings, tracker=tracker,
                              registration=registration, goal_image=goal_image, record=record, **common)
@@ -356,6 +362,22 @@ def plan_with_goal_images(checkpoint: str | Path, scorers, out_gif: str | Path |
     out["summary"] = f"{done}; {len(out['episode'].steps)} real steps ({1000 * out['plan_time_s']:.0f} ms per plan)"
     out["stopped"] = _stopped(hooks)
     return out
+
+
+def show_plan_scene(checkpoint: str | Path, out_png: str | Path, seed: int = 0, scene: str = "angled", env=None,
+                    recorded_env: bool = False) -> dict:
+    """`vismpc plan --show`: `show_scene` of what `plan_checkpoint` would plan in: `env` (a
+    `GymEnvSpec`; `recorded_env` as for `plan_checkpoint`), else vismpc's `scene` ('angled' or
+    'grasp', both cameras)."""
+    from vismpc.envs import make_env
+
+    note = None
+    if env is not None:
+        spec, note = plan_env(checkpoint, env, recorded_env)
+        env = spec.make()
+    elif scene == "grasp":
+        env = make_env("grasp")
+    return {**show_scene(out_png, seed, env, all_cameras=scene == "grasp"), "notes": [note] if note else []}
 
 
 def show_scene(out_png: str | Path, seed: int = 0, env=None, all_cameras: bool = False) -> dict:

@@ -419,18 +419,22 @@ def plan(
         check_gif_path(out)  # before the episode runs
     _check_record(record)
     spec = _gym_options(env, env_kwargs, image, proprio, success_key, distance_key, None, absolute_actions)
-    if spec is not None:
-        spec, note = api.plan_env(model, spec, recorded=not (env_kwargs or proprio or distance_key or
-                                                              absolute_actions) and image == "render")
-        if note:
-            typer.echo(note)
+    recorded = not (env_kwargs or proprio or distance_key or absolute_actions) and image == "render"
     if show:
-        _show(out, seed, spec, env)
+        r = api.show_plan_scene(model, out, seed, env, spec, recorded)
+        for note in r["notes"]:
+            typer.echo(note)
+        typer.echo(f"wrote {r['png']} (camera{'s' if len(r['cameras']) > 1 else ''} {', '.join(r['cameras'])}, "
+                   f"{r['size'][0]}x{r['size'][1]}: give --start-pixel and --goal-pixel as row,col in it"
+                   f"{', once per camera' if len(r['cameras']) > 1 else ''})")
         return
-    bad = [s for s in set_ or [] if not s.startswith("planner.")]
-    if bad:
-        raise typer.BadParameter(f"{bad[0]!r}: plan takes planner.FIELD=VALUE", param_hint="--set")
-    options = {k.removeprefix("planner."): v for k, v in _parse_overrides(set_).items()}
+    options = _planner_options(set_)
+    if goal_images:
+        from vismpc.methods.classifier.sequence import GOAL_SCORERS
+
+        if goal_scorer not in GOAL_SCORERS:  # before reading any image
+            raise typer.BadParameter(f"unknown goal scorer {goal_scorer!r}: {', '.join(GOAL_SCORERS)}",
+                                     param_hint="--goal-scorer")
     if env not in ("angled", "grasp") and spec is None:
         raise typer.BadParameter(f"{env!r}: plan runs vismpc's benchmark scene (angled), the gripper scene (grasp) "
                                  "or gym:<id>", param_hint="--env")
@@ -440,13 +444,16 @@ def plan(
         raise typer.BadParameter("give as many --goal-pixel as --start-pixel", param_hint="--goal-pixel")
     stop = _StopOnSignals()
     with stop:
-        r = api.plan(model, out, scene=env if spec is None else "gym", env=spec, seed=seed, start_pixels=start,
-                     goal_pixels=goal, task=task, tracker=tracker, registration=registration,
-                     goal_image=None if goal_image is None else _read_rgb(goal_image, "--goal-image"),
-                     goal_images=[_read_goal_folder(f) for f in goal_images] if goal_images else None,
-                     classifier=classifier, scorer=goal_scorer, device=device, record=record, hooks=[stop.flag],
-                     progress=True, changes={"plans": plans, "cost": cost, "run_reflex": run_reflex,
-                                             "planner": planner, "planner_options": options or None})
+        r = api.plan_checkpoint(
+            model, out, scene=env if spec is None else "gym", env=spec, seed=seed, start_pixels=start,
+            goal_pixels=goal, task=task, tracker=tracker, registration=registration,
+            goal_image=None if goal_image is None else _read_rgb(goal_image, "--goal-image"),
+            goal_images=[_read_goal_folder(f) for f in goal_images] if goal_images else None,
+            classifier=classifier, scorer=goal_scorer, device=device, record=record, hooks=[stop.flag],
+            progress=True, recorded_env=recorded, changes={"plans": plans, "cost": cost, "run_reflex": run_reflex,
+                                                           "planner": planner, "planner_options": options or None})
+    for note in r.get("notes", []):
+        typer.echo(note)
     for warning in r.get("warnings", []):
         typer.echo(f"vismpc: warning: {warning}", err=True)
     typer.echo(r["summary"])
@@ -458,6 +465,14 @@ def plan(
         print(f"vismpc: stopped by {r['stopped']} after {r.get('plans', 0)} MPC steps; the GIF and the figures "
               f"above are of the steps that ran", file=sys.stderr)
         sys.exit(130 if r["stopped"] == "SIGINT" else 143)
+
+
+def _planner_options(items: list[str] | None) -> dict:
+    """`--set planner.FIELD=VALUE` items -> {FIELD: value}; anything else is a usage error."""
+    bad = [s for s in items or [] if not s.startswith("planner.")]
+    if bad:
+        raise typer.BadParameter(f"{bad[0]!r}: this command takes planner.FIELD=VALUE", param_hint="--set")
+    return {k.removeprefix("planner."): v for k, v in _parse_overrides(items).items()}
 
 
 class _StopOnSignals:
@@ -488,23 +503,6 @@ class _StopOnSignals:
 
         for sig, handler in self.saved.items():
             signal.signal(sig, handler)
-
-
-def _show(out: Path, seed: int, spec, env: str) -> None:
-    """`plan --show`: the scene's camera image(s) with a (row, col) grid."""
-    from vismpc.api import show_scene
-
-    scene = None
-    if spec is not None:
-        scene = spec.make()
-    elif env == "grasp":
-        from vismpc.envs import make_env
-
-        scene = make_env("grasp")
-    r = show_scene(out, seed, scene, all_cameras=env == "grasp")
-    typer.echo(f"wrote {r['png']} (camera{'s' if len(r['cameras']) > 1 else ''} {', '.join(r['cameras'])}, "
-               f"{r['size'][0]}x{r['size'][1]}: give --start-pixel and --goal-pixel as row,col in it"
-               f"{', once per camera' if len(r['cameras']) > 1 else ''})")
 
 
 def _read_goal_folder(folder: Path):
@@ -557,11 +555,12 @@ def evaluate(
     task: Annotated[str, typer.Option(help="top-down, angled, occlusions or mugs (the category task: held-out "
                                            "mug shapes).")] = "top-down",
     pairs: Annotated[int, typer.Option(min=1, help="Init/goal pairs (paper: 200; fewer is labelled quick).")] = 200,
-    steps: Annotated[int, typer.Option(min=1, help="MPC steps per pair.")] = 30,
+    steps: Annotated[int | None, typer.Option(min=1, help="MPC steps per pair (default: the paper's 30).")] = None,
     task_start: Annotated[str, typer.Option(help="Init states: contact (once the random pusher reaches the object, "
                                             "the paper's displacement) or reset.")] = "contact",
     methods: Annotated[str, typer.Option(help="Comma-separated subset of GT-3D,DS,SDS,WDS,WSDS,SDS-2D and "
-                                              "the baselines Transporter 2D,Transporter 3D,Autoencoder (quoted).")] = \
+                                              "the baselines Transporter 2D,Transporter 3D,Autoencoder (quoted), "
+                                              "or their `vismpc train` names (gt3d,sds,transporter2d,...).")] = \
         "GT-3D,DS,SDS,WDS,WSDS",
     models: Annotated[Path | None, typer.Option(help="Model cache (default runs/models/<task>).")] = None,
     image_size: Annotated[int, typer.Option(min=8, help="Camera images of the data and the evaluation (height = "
@@ -579,6 +578,11 @@ def evaluate(
     record: Annotated[Path | None, typer.Option(help="Rerun recordings of pair 0 of each method: FILE.rrd becomes "
                                                      "FILE_<method>.rrd (keypoints in 2-D and 3-D, the planned "
                                                      "pusher path, costs; pip install 'vismpc[record]').")] = None,
+    planner: Annotated[str, typer.Option(help="Planner by name (the paper's: mppi; or cem, random, gradient, "
+                                              "uniform, any registered one).")] = "mppi",
+    set_: Annotated[list[str] | None, typer.Option("--set", help="planner.FIELD=VALUE: a field of the planner's "
+                                                                 "config (e.g. planner.samples=500); repeatable.")
+                    ] = None,
     device: DeviceOption = "auto",
     seed: SeedOption = 0,
 ) -> None:
@@ -591,11 +595,12 @@ def evaluate(
     if precision not in ("auto", "fp32", "bf16"):
         raise ConfigError(f"unknown precision {precision!r}: auto, fp32 or bf16")
     _check_record(record)
-    cfg = KeypointsPushSuite(task=task, n_pairs=pairs, mpc_steps=steps, task_start=task_start,
+    cfg = KeypointsPushSuite(task=task, n_pairs=pairs, task_start=task_start, **({"mpc_steps": steps} if steps else {}),
                              methods=tuple(methods.split(",")),
                              models_dir=str(models) if models else None, precision=precision, device=device,
                              seed=seed, workers=workers, ray_address=ray_address, image_size=image_size,
-                             record=None if record is None else str(record))
+                             record=None if record is None else str(record), planner=planner,
+                             planner_options=tuple(_planner_options(set_).items()))
     write_reports([run_suite(cfg, out.parent / f"{out.name}_{task}")], out, merge=merge)
     typer.echo(out.with_suffix(".md").read_text())
 
@@ -605,7 +610,8 @@ def demo(
     out: Annotated[Path, typer.Option(help="Output folder.")] = Path("runs/demo"),
     episodes: Annotated[int, typer.Option(min=1, help="Episodes to collect for the dataset part.")] = 8,
     workers: Annotated[int, typer.Option(min=1, help="Parallel collection workers.")] = 2,
-    steps: Annotated[int, typer.Option(min=1, help="Closed-loop MPC steps.")] = 30,
+    steps: Annotated[int | None, typer.Option(min=1, help="Closed-loop MPC steps of the keypoint demo (default: "
+                                                          "the paper's 30).")] = None,
     models: Annotated[Path | None, typer.Option(help="SDS model folder (default: the shipped one).")] = None,
     retrain: Annotated[bool, typer.Option(help="Train small models instead of using the shipped ones.")] = False,
     method: Annotated[str, typer.Option(help="keypoints, video or both.")] = "both",
@@ -636,10 +642,10 @@ def demo(
     _print_info(store.info())
     typer.echo(f"wrote {write_gif(out / 'episode0.gif', tile_episode(store.episode(0), store.camera_names))}")
     if method in ("keypoints", "both"):
-        result = keypoint_demo(out, models, seed, steps, retrain)
+        result = keypoint_demo(out, models, seed, **({"steps": steps} if steps else {}), retrain=retrain)
         (ic, ia), (fc, fa) = result["initial_error"], result["final_error"]
         typer.echo(f"keypoint MPC ({result['models']}): object pose error {ic:.1f} cm / {ia:.1f} deg -> "
-                   f"{fc:.1f} cm / {fa:.1f} deg in {steps} steps ({result['plan_ms']:.0f} ms per plan)\n"
+                   f"{fc:.1f} cm / {fa:.1f} deg in {result['plans']} steps ({result['plan_ms']:.0f} ms per plan)\n"
                    f"wrote {result['gif']}")
     if method in ("video", "both"):
         r = video_demo(video_demo_models(out, retrain), out / "video_mpc.gif", tracker=tracker)

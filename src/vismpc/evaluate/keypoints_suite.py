@@ -49,6 +49,17 @@ SCENE_IMAGE_SIZE = EnvConfig.height  # the scenes' default camera images (64 x 6
 GOAL_RULES = {"mugs": {"min_angle_deg": 30.0}}
 
 
+def method_label(name: str) -> str:
+    """A method as the suite's tables name it (the registry's label: 'sds' and 'SDS' are 'SDS');
+    names the registry does not know are kept, for the suite's own one-line error."""
+    from vismpc.registry import get_method
+
+    try:
+        return get_method(name).label
+    except ConfigError:
+        return name
+
+
 @dataclass
 class KeypointsPushSuite:
     """Settings of one run; defaults are the CPU budget configuration (paper: 1000 dynamics epochs)."""
@@ -75,10 +86,14 @@ class KeypointsPushSuite:
     gifs: int = 3
     device: str = "auto"
     record: str | None = None          # a .rrd path: pair 0 of each method recorded to <stem>_<method>.rrd (Rerun)
+    planner: str = "mppi"              # a registered planner (vismpc.planning.PLANNERS): the paper's MPPI
+    planner_options: tuple = ()        # (field, value) pairs of its config, e.g. (("samples", 500),)
 
     def __post_init__(self) -> None:
+        self.planner_settings = KEYPOINT.with_planner(self.planner, dict(self.planner_options))  # fails early
         if self.task not in SUITE_TASKS:
             raise ConfigError(f"unknown task {self.task!r} for keypoints-push: {', '.join(SUITE_TASKS)}")
+        self.methods = tuple(method_label(m) for m in self.methods)
         unknown = [m for m in self.methods if m not in SUITE_METHODS]
         if unknown:
             raise ConfigError(f"unknown method(s) {unknown}: choose from {', '.join(SUITE_METHODS)}")
@@ -325,7 +340,8 @@ def markdown_table(report: dict) -> str:
     lines = [f"# Keypoints into the Future, Table 1 in vismpc's simulator: `{report['task']}`", "",
              f"{report['n_pairs']} init/goal pairs ({report['mode']} mode), seed {report['seed']}, "
              f"init states {TASK_STARTS[report.get('task_start', 'reset')]}, "
-             f"{report['mpc_steps']} MPC steps, MPPI N=1000 M=3 H=10 ({report['precision']} rollouts), "
+             f"{report['mpc_steps']} MPC steps, {report.get('planner', 'MPPI N=1000 M=3 H=10')} "
+             f"({report['precision']} rollouts), "
              f"on {report['machine']}; this invocation's wall time {report['wall_s'] / 60:.1f} min (cached models "
              f"and results are not run again).", "",
              *([f"Camera images {size} x {size} px (the scenes' default: {SCENE_IMAGE_SIZE}), for training data "
@@ -361,6 +377,22 @@ def method_recording(record: str | None, method: str) -> str | None:
     return str(path.with_name(f"{path.stem}_{method}.rrd"))
 
 
+def _planner_key(suite: KeypointsPushSuite) -> dict:
+    """The planner's part of a results key or report beyond the paper's MPPI (empty for it, so
+    results cached before planners were chosen by name keep their keys)."""
+    if suite.planner_settings == KEYPOINT:
+        return {}
+    return {"planner": f"{suite.planner} {asdict(planner_config(suite.planner_settings))}"}
+
+
+def _config(suite: KeypointsPushSuite) -> dict:
+    """The suite's settings for its report (the planner's only where it is not the paper's MPPI)."""
+    config = asdict(suite)
+    if not _planner_key(suite):
+        del config["planner"], config["planner_options"]
+    return config
+
+
 def results_key(suite: KeypointsPushSuite, method: str, paths: dict) -> str:
     """What makes two closed-loop runs of `method` the same: the pairs (task, count, seed, start),
     MPC steps, planner, rollout precision and device, and the weights of every model it plans with."""
@@ -370,7 +402,7 @@ def results_key(suite: KeypointsPushSuite, method: str, paths: dict) -> str:
     protocol = {k: v for k, v in (("eval_env", suite.eval_env), ("goal_rule", suite.goal_rule)) if v}
     return json.dumps({"method": method, "task": suite.task, "n_pairs": suite.n_pairs, "seed": suite.seed,
                        "task_start": suite.task_start, "mpc_steps": suite.mpc_steps,
-                       "mppi": asdict(planner_config(KEYPOINT)),
+                       "mppi": asdict(planner_config(KEYPOINT)), **_planner_key(suite),
                        "precision": resolve_precision(suite.precision, suite.torch_device),
                        "device": suite.torch_device, "weights": weights, **protocol}, sort_keys=True)
 
@@ -418,12 +450,12 @@ def run_suite(suite: KeypointsPushSuite, out_dir: str | Path, progress: bool = T
     disp = np.array([t.displacement() for t in tasks])
     report = {"mode": suite.mode, "task": suite.task, "n_pairs": suite.n_pairs, "seed": suite.seed,
               "mpc_steps": suite.mpc_steps, "task_start": suite.task_start,
-              "precision": resolve_precision(suite.precision, suite.torch_device),
+              "precision": resolve_precision(suite.precision, suite.torch_device), **_planner_key(suite),
               "machine": (f"{platform.machine()} CPU ({os.cpu_count()} cores)" if suite.torch_device == "cpu"
                           else suite.torch_device),
               "avg_trajectory": {"pos_cm": float(disp[:, 0].mean()), "angle_deg": float(disp[:, 1].mean())},
               "eval_env": suite.eval_env, "goal_rule": suite.goal_rule,
-              "methods": {}, "config": json.loads(json.dumps(asdict(suite), default=str))}
+              "methods": {}, "config": json.loads(json.dumps(_config(suite), default=str))}
     per_task = {}
     for method in tqdm(suite.methods, desc="methods", disable=not progress):
         key, cache = results_key(suite, method, paths[method]), suite.models_path / "results" / f"{method}.json"
@@ -434,7 +466,7 @@ def run_suite(suite: KeypointsPushSuite, out_dir: str | Path, progress: bool = T
             t0 = time.perf_counter()
             factory = world_model_factory(suite, method, paths[method])
             drawn = method != AUTOENCODER  # an abstract latent has no keypoints to record (its GIFs show decodings)
-            results = evaluate_method(suite.task, factory, tasks, suite.mpc_steps, KEYPOINT, suite.seed,
+            results = evaluate_method(suite.task, factory, tasks, suite.mpc_steps, suite.planner_settings, suite.seed,
                                       device=suite.torch_device, progress=progress, gifs=suite.gifs,
                                       env_overrides=suite.eval_env,
                                       workers=suite.workers, ray_address=suite.ray_address,
