@@ -19,7 +19,8 @@ Also draws docs/autoencoder_diagnosis.png: frames, their reconstructions and the
     .venv/bin/python benchmarks/diagnose/autoencoder_diagnosis.py \\
         [--model runs/models/top-down/Autoencoder] [--episodes 24]
 
-Writes results/autoencoder_diagnosis.{json,md}.
+Writes results/autoencoder_diagnosis.{json,md} (the committed record of both models:
+experiments/2026-12-18-autoencoder-diagnosis/).
 """
 
 from __future__ import annotations

@@ -12,7 +12,7 @@ far more random data), then measures the closed loop again. Per round r (--round
   2. appended to a copy of the previous round's data (round 0: --data) at OUT_DIR/data-r<r>.zarr,
      which records the random data's episode count so that the appended episodes train and the
      held-out episodes stay the random data's (before 2026-12-20 the appended episodes were the
-     last ones and so the held-out ones: `results/grasp_aggregate_e48` never trained on them);
+     last ones and so the held-out ones: `experiments/2026-12-20-grasp-dagger-e48-void/` never trained on them);
   3. the model fine-tuned on the mix from the current weights (`train.init`), --steps steps at
      --lr (cosine), into OUT_DIR/model-r<r>.
 Then every model's prediction error on the same windows of the last round's data (the random

@@ -27,8 +27,9 @@ simulator says it brings the object nearer the goal, the model does not foresee 
 
     python benchmarks/diagnose/grasp_diagnosis.py --model assets/benchmark/sna-grasp --suite relocate_near
     python benchmarks/diagnose/grasp_diagnosis.py --model assets/benchmark/sna-grasp-h20 --suite lift_near \
-        --from-step 12 --cost expected_final --tasks 10 --out results/grasp_drop_test
-Writes results/grasp_diagnosis.{json,md} (one process; a few seconds a task in quick mode).
+        --from-step 12 --cost expected_final --tasks 10 --out experiments/2026-12-20-grasp-drop-test/grasp_drop_test
+Writes results/grasp_diagnosis.{json,md} (one process; a few seconds a task in quick mode; the committed
+records: experiments/2026-12-18-grasp-diagnosis/, experiments/2026-12-20-grasp-drop-test/).
 """
 
 from __future__ import annotations

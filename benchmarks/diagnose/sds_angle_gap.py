@@ -17,13 +17,14 @@ the latent's geometry, measured on the shipped SDS model (`assets/demo/top-down-
 
     .venv/bin/python benchmarks/diagnose/sds_angle_gap.py [--episodes 24] [--length 40] [--horizon 10]
     .venv/bin/python benchmarks/diagnose/sds_angle_gap.py --task mugs --models runs/models/mugs --method DS \
-        --out results/mugs_angle_gap_ds
+        --out experiments/2026-12-20-mugs-angle-gap/mugs_angle_gap_ds
 
 --task picks the scene (the evaluation protocol's env: mugs, the held-out mug models 7-9); --method
 reads a `benchmarks/paper/keypoints_push.py` models folder (<models>/<method>/{keypoints,dynamics},
 <models>/descriptors). On the category task each keypoint's place on the object is fitted per
 episode (one mug each), and the two frames of (3) come from the same episode, as an init and a goal
-do. Writes results/sds_angle_gap.{json,md}.
+do. Writes results/sds_angle_gap.{json,md} (the committed records: experiments/2026-12-17-sds-angle-gap/,
+experiments/2026-12-20-sds-spread-selection/, experiments/2026-12-20-mugs-angle-gap/).
 """
 
 from __future__ import annotations
