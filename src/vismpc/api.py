@@ -136,12 +136,24 @@ def _changed(settings: PlanSettings, changes: dict, keypoints: bool) -> PlanSett
 
 def plan_env(checkpoint: str | Path, spec, recorded: bool = True):
     """The external env `spec` (a `GymEnvSpec`) to plan in with `checkpoint`: with `recorded`, the
-    one its dataset was collected with when that is still on disk (same id); returns (spec, note)."""
-    from vismpc.envs.adapters import dataset_env_spec
+    one its dataset was collected with (same env id, the dataset still on disk), so `plan` runs the
+    env as it was collected; returns (spec, a note saying so or None)."""
+    import json
 
-    found = dataset_env_spec(checkpoint, spec.name) if recorded else None
-    if found is None:
+    from vismpc.data.store import EpisodeStore
+    from vismpc.envs.adapters import GymEnvSpec
+    from vismpc.errors import VismpcError
+
+    if not recorded:
         return spec, None
+    try:
+        dataset = json.loads((Path(checkpoint) / "config.json").read_text()).get("dataset")
+        found = EpisodeStore.open(dataset).attrs.get("gym") if dataset else None
+    except (OSError, ValueError, VismpcError):
+        return spec, None
+    if not found or found.get("id") != spec.id:
+        return spec, None
+    found = GymEnvSpec.from_dict(found)
     return found, f"{found.name}: the options the model's dataset was collected with ({found.to_dict()})"
 
 

@@ -367,25 +367,6 @@ class GymEnvSpec:
         return cls(**{k: tuple(v) if k in tuples else v for k, v in d.items()})
 
 
-def dataset_env_spec(checkpoint, env_id: str) -> GymEnvSpec | None:
-    """The `GymEnvSpec` the dataset of a trained checkpoint was collected with, if it names the
-    external env `env_id` and is still on disk (so `plan` runs the env as it was collected), else None."""
-    from pathlib import Path
-
-    from vismpc.errors import VismpcError
-
-    try:
-        dataset = json.loads((Path(checkpoint) / "config.json").read_text()).get("dataset")
-        from vismpc.data.store import EpisodeStore
-
-        recorded = EpisodeStore.open(dataset).attrs.get("gym") if dataset else None
-    except (OSError, ValueError, VismpcError):
-        return None
-    if not recorded or recorded.get("id") != env_id.removeprefix(GYM_PREFIX):
-        return None
-    return GymEnvSpec.from_dict(recorded)
-
-
 def is_gym_name(name: str) -> bool:
     """Whether an --env value names an external Gymnasium env (`gym:<id>`)."""
     return isinstance(name, str) and name.startswith(GYM_PREFIX)
