@@ -196,7 +196,8 @@ def cases(tmp: Path) -> list[Case]:
         ("plan", ["--start-pixel", "3"]), ("plan", ["--start-pixel", "a,b"]), ("plan", ["--start-pixel", "100,3"]),
         ("plan", ["--start-pixel", "-1,3"]), ("plan", ["--goal-pixel", "1,2,3"]), ("plan", ["--goal-pixel", ""]),
         ("plan", ["--tracker", "psychic"]), ("plan", ["--device", "tpu"]), ("plan", ["--seed", "x"]),
-        ("evaluate", ["--suite", "nope"]), ("evaluate", ["--task", "mugs"]), ("evaluate", ["--pairs", "0"]),
+        # an unknown task (until 2026-12-20 this case was `--task mugs`, which is now a real task and trains models)
+        ("evaluate", ["--suite", "nope"]), ("evaluate", ["--task", "nowhere"]), ("evaluate", ["--pairs", "0"]),
         ("evaluate", ["--task-start", "nowhere"]), ("evaluate", ["--methods", "XYZ"]),
         ("dataset view", [str(dataset), "--episode", "-1", "--out", "{d}/v.gif"]),
         ("dataset view", [str(dataset), "--episode", "99", "--out", "{d}/v.gif"]),
