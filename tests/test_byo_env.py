@@ -106,10 +106,15 @@ def test_dict_image_env_with_position_targets_goes_through_the_same_path(tmp_pat
     store = collect(DOT, tmp_path / "dot.zarr", episodes=3, length=10, progress=False)
     assert store.camera_names == ["image"] and store.specs["robot"][0] == (2,)
     _train(tmp_path / "dot.zarr", tmp_path / "sna")
-    from vismpc.envs.adapters import dataset_env_spec
+    from vismpc.api import plan_env
+    from vismpc.envs.adapters import GymEnvSpec
 
-    assert dataset_env_spec(tmp_path / "sna", DOT.name) == DOT  # `plan --env gym:<id>` reuses the collection options
-    assert dataset_env_spec(tmp_path / "sna", "gym:Pusher-v5") is None
+    bare = GymEnvSpec.parse(DOT.name)  # `plan --env gym:<id>` without options reuses the collection options
+    assert plan_env(tmp_path / "sna", bare)[0] == DOT and "the options the model's dataset" in plan_env(
+        tmp_path / "sna", bare)[1]
+    assert plan_env(tmp_path / "sna", bare, recorded=False) == (bare, None)
+    pusher = GymEnvSpec.parse("gym:Pusher-v5")
+    assert plan_env(tmp_path / "sna", pusher) == (pusher, None)
     env = DOT.make()
     spec = env_action_spec(env)
     assert spec.absolute
@@ -126,7 +131,7 @@ def test_a_wrong_image_size_is_an_error_never_a_resize(tmp_path):
 
     collect(DOT, tmp_path / "dot.zarr", episodes=2, length=6, progress=False)
     _train(tmp_path / "dot.zarr", tmp_path / "sna")
-    world = load_world(tmp_path / "sna", QUICK, obs_size=(64, 64))  # the env gives 16x16
+    world = load_world(tmp_path / "sna", QUICK)  # 64x64 images (no env given); the env gives 16x16
     world.set_designated([[8.0, 8.0]])
     obs, _ = DOT.make().reset(seed=0)
     with pytest.raises(ConfigError, match="16x16 images"):

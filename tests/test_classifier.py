@@ -222,7 +222,7 @@ def test_a_goal_sequence_moves_to_the_next_task_when_its_scorer_says_done():
 
 
 def test_planning_towards_goal_images_runs_the_video_model_with_the_scorers_cost(tmp_path):
-    from vismpc.api import SHIPPED_VIDEO, plan_with_goal_images, random_scene_images
+    from vismpc.api import SHIPPED_CLASSIFIER, SHIPPED_VIDEO, plan_with_goal_images, random_scene_images
     from vismpc.methods.classifier.sequence import goal_scorer
     from vismpc.mpc import PlanSettings
 
@@ -238,7 +238,7 @@ def test_planning_towards_goal_images_runs_the_video_model_with_the_scorers_cost
         goal_scorer("telepathy", goals)
     with pytest.raises(ConfigError, match="needs a classifier checkpoint"):
         goal_scorer("caml", goals, classifier=None)
-    assert goal_scorer("caml", goals).prob(torch.rand(2, 3, 32, 32)).shape == (2,)  # the shipped classifier
+    assert goal_scorer("caml", goals, SHIPPED_CLASSIFIER).prob(torch.rand(2, 3, 32, 32)).shape == (2,)
 
 
 def test_meta_training_runs_through_the_shared_trainer_and_a_user_adapts_the_checkpoint(tmp_path):

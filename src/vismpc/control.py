@@ -168,6 +168,9 @@ class Hook:
     def on_end(self, record: EpisodeRecord) -> None:
         """After the last step."""
 
+    def on_abort(self, error: BaseException) -> None:
+        """When the episode ends in an exception (raised again after the hooks): e.g. close a bar."""
+
     def wants_stop(self) -> bool:
         """Asked after every real step: True ends the episode there (a stop button); the record
         says `stopped`."""
@@ -257,6 +260,18 @@ def run_episode(env, controller: MPCController, goal: Goal | None = None, steps:
     if repeat < 1 or steps < 1:
         raise ConfigError(f"run_episode needs steps >= 1 and repeat >= 1, got {steps} and {repeat}")
     hooks = list(hooks)
+    try:
+        return _episode(env, controller, goal, steps, repeat, hooks, seed, options, goal_fn)
+    except BaseException as error:
+        for h in hooks:
+            if hasattr(h, "on_abort"):  # hooks that only follow the protocol by its other methods
+                h.on_abort(error)
+        raise
+
+
+def _episode(env, controller: MPCController, goal, steps: int, repeat: int, hooks: list[Hook], seed, options,
+             goal_fn) -> EpisodeRecord:
+    """`run_episode`'s loop."""
     controller.reset()
     obs, info = env.reset(seed=seed, options=options)
     initial_info = dict(info)
@@ -353,15 +368,14 @@ class PlanProgress(Hook):
         self.plans, self.desc, self.measure, self.disable, self.bar = plans, desc, measure, disable, None
         self.info: dict = {}
 
-    def on_reset(self, obs, info, goal) -> None:
-        from tqdm import tqdm
-
-        self.bar = tqdm(total=self.plans, desc=self.desc, unit="plan", disable=self.disable, dynamic_ncols=True)
-
     def on_step(self, event: StepEvent) -> None:
         self.info = event.record.info
 
     def on_executed(self, event: PlanEvent) -> None:
+        if self.bar is None:  # drawn once the first plan is done: an error in it prints alone
+            from tqdm import tqdm
+
+            self.bar = tqdm(total=self.plans, desc=self.desc, unit="plan", disable=self.disable, dynamic_ncols=True)
         postfix = {"plan": f"{event.record.plan_time_s:.2f}s"}
         value = self.measure(self.info) if self.measure is not None else None
         if value is not None:
@@ -371,6 +385,11 @@ class PlanProgress(Hook):
 
     def on_end(self, record: EpisodeRecord) -> None:
         if self.bar is not None:
+            self.bar.close()
+
+    def on_abort(self, error: BaseException) -> None:
+        if self.bar is not None:  # erased, so the error's one line stands alone
+            self.bar.leave = False
             self.bar.close()
 
 

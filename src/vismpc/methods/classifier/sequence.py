@@ -94,7 +94,7 @@ class GoalPanels(Hook):
 GOAL_SCORERS = ("caml", "scratch", "distance")
 
 
-def goal_scorer(kind: str, goal_images: np.ndarray, classifier: str | Path | None, negatives=None,
+def goal_scorer(kind: str, goal_images: np.ndarray, classifier: str | Path | None = None, negatives=None,
                 size: tuple[int, int] = (32, 32), device: str = "cpu", seed: int = 0) -> GoalScorer:
     """A `GoalScorer` from K goal images (uint8 `[K,h,w,3]`): 'caml' (the meta-learned classifier
     `classifier` adapted to them, VF §5.4.2), 'scratch' (the same network trained from a random
