@@ -27,16 +27,14 @@ from vismpc.control import Hook, PlanProgress
 from vismpc.envs.visual_tasks import random_scene_images
 from vismpc.errors import CheckpointError, ConfigError
 from vismpc.mpc import (
-    KEYPOINT,
     KEYPOINT_STEPS,
     QUICK,
     PlanSettings,
-    default_settings,
     load_world,
     make_controller,
+    plan_settings,
     run_goal_images_task,
 )
-from vismpc.registry import method_of
 from vismpc.viz import upscale, write_gif
 
 SHIPPED = Path(__file__).resolve().parents[2] / "assets" / "demo" / "top-down-sds"
@@ -55,7 +53,7 @@ def plan_checkpoint(checkpoint: str | Path, out_gif: str | Path, *, scene: str =
          changes: dict | None = None, device: str = "auto", record: str | Path | None = None, hooks=(),
          progress: bool = False, recorded_env: bool = False) -> dict:
     """Plans one task with `checkpoint`, whichever registered method trained it
-    (`vismpc.registry.method_of`), with `settings` (default: the method's, `mpc.default_settings`):
+    (`vismpc.registry.method_of`), with `settings` (default: the method's, `mpc.plan_settings`):
 
     - keypoint methods: keypoint task `seed` (`plan_keypoint_task`);
     - video models: with `goal_images` (one uint8 `[K,h,w,3]` array per task), towards them
@@ -69,13 +67,8 @@ def plan_checkpoint(checkpoint: str | Path, out_gif: str | Path, *, scene: str =
     when that is on disk, `plan_env`). `changes`: PlanSettings fields to change (e.g. plans, cost,
     planner, planner_options; validated). Returns the task's figures, a one-line `summary` and
     `notes` (what was chosen for the user)."""
-    method = method_of(checkpoint)
-    if not method.plans:
-        raise ConfigError(f"{checkpoint}: a {method.name} checkpoint is not a world model to plan with "
-                          f"(give a dna/sna or keypoint model folder)")
+    method, settings = plan_settings(checkpoint, settings, changes, seed)
     keypoints = method.family != "video"
-    settings = settings or replace(default_settings(checkpoint), seed=seed if keypoints else 0)
-    settings = _changed(settings, changes or {}, keypoints)
     common = {"device": device, "hooks": hooks, "progress": progress}
     if keypoints:
         if goal_images is not None or scene != "angled" or env is not None or start_pixels or tracker != "propagation":
@@ -114,24 +107,6 @@ def plan_checkpoint(checkpoint: str | Path, out_gif: str | Path, *, scene: str =
     start, goal = (tuple(p[0]) if p else d for p, d in ((start_pixels, (30.0, 40.0)), (goal_pixels, (24.0, 44.0))))
     return plan_clicked_task(checkpoint, start, goal, out_gif, seed, settings, tracker=tracker,
                              registration=registration, goal_image=goal_image, record=record, **common)
-
-
-def _changed(settings: PlanSettings, changes: dict, keypoints: bool) -> PlanSettings:
-    """`settings` with the PlanSettings fields `changes` (None values are left as they are), the
-    planner and its options validated; for keypoint models only the planner and the step count."""
-    from vismpc.mpc import PIXEL_COSTS
-
-    changes = {k: v for k, v in changes.items() if v is not None and v is not False}
-    unknown = sorted(set(changes) - set(PlanSettings.__dataclass_fields__))
-    if unknown:
-        raise ConfigError(f"unknown plan setting(s) {', '.join(unknown)}")
-    if keypoints and set(changes) - {"planner", "planner_options", "plans", "precision"}:
-        bad = ", ".join(sorted(set(changes) - {"planner", "planner_options", "plans", "precision"}))
-        raise ConfigError(f"{bad}: Visual Foresight settings, not for a keypoint model (its cost is the latent L2)")
-    if "cost" in changes and changes["cost"] not in PIXEL_COSTS:
-        raise ConfigError(f"unknown cost {changes['cost']!r}: choose from {', '.join(PIXEL_COSTS)}")
-    planner, options = changes.pop("planner", None), changes.pop("planner_options", None)
-    return replace(settings, **changes).with_planner(planner, options)
 
 
 def plan_env(checkpoint: str | Path, spec, recorded: bool = True):
@@ -604,7 +579,7 @@ def plan_keypoint_task(models: str | Path, out_gif: str | Path, seed: int = 0, s
                        hooks=(), record: str | Path | None = None, settings: PlanSettings | None = None,
                        device: str = "cpu", progress: bool = False) -> dict:
     """Keypoints into the Future in closed loop: any keypoint method's model folder `models` (e.g.
-    descriptors, keypoints, dynamics of `vismpc train sds`; `vismpc.registry.method_of` says which)
+    descriptors, keypoints, dynamics of `vismpc train sds`; `vismpc.mpc.plan_settings` says which)
     and the planner of `settings` (default `vismpc.mpc.KEYPOINT`: the paper's MPPI, seeded `seed`)
     push the box of `keypoint_goal_task(seed)` to its goal image for `steps` real steps. hooks:
     more runner hooks, or functions `(model, task, env) -> Hook`; record: a `.rrd` Rerun recording.
@@ -616,8 +591,10 @@ def plan_keypoint_task(models: str | Path, out_gif: str | Path, seed: int = 0, s
     from vismpc.mpc import run_pose_task, wrap_env
 
     folder = Path(models)
-    method = method_of(folder)
-    settings = settings or replace(KEYPOINT, seed=seed)
+    method, settings = plan_settings(folder, settings, seed=seed)
+    if method.family == "video":
+        raise ConfigError(f"{folder}: a {method.label} video model plans pixels (`plan_clicked_task`), not a "
+                          f"keypoint task")
     env, task = keypoint_goal_task(seed)
     try:
         model = load_world(folder, settings, device, env)

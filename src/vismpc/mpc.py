@@ -95,11 +95,32 @@ QUICK = PlanSettings(population=64, elites=6, iterations=2, blocks=5, repeat=3)
 KEYPOINT = PlanSettings(blocks=10, repeat=1, iterations=3, planner="mppi", plans=KEYPOINT_STEPS)
 
 
-def default_settings(checkpoint: str | Path) -> PlanSettings:
-    """The settings a checkpoint plans with by default: QUICK for video models, KEYPOINT (with the
-    method's planner) for the others."""
+def plan_settings(checkpoint: str | Path, settings: PlanSettings | None = None, changes: dict | None = None,
+                  seed: int = 0):
+    """`(method, settings)` to plan with `checkpoint`: its method (`vismpc.registry.method_of`,
+    which must be a world model) and `settings` (default: QUICK for video models, else KEYPOINT with
+    the method's planner, seeded `seed`) with the PlanSettings fields `changes` (None values
+    left as they are), planner and options validated; keypoint models take only the planner, its
+    options, the step count and the precision."""
     method = method_of(checkpoint)
-    return QUICK if method.family == "video" else replace(KEYPOINT, planner=method.planner)
+    if not method.plans:
+        raise ConfigError(f"{checkpoint}: a {method.name} checkpoint is not a world model to plan with "
+                          f"(give a dna/sna or keypoint model folder)")
+    keypoints = method.family != "video"
+    if settings is None:
+        settings = QUICK if not keypoints else replace(KEYPOINT, planner=method.planner, seed=seed)
+    changes = {k: v for k, v in (changes or {}).items() if v is not None and v is not False}
+    unknown = sorted(set(changes) - set(PlanSettings.__dataclass_fields__))
+    if unknown:
+        raise ConfigError(f"unknown plan setting(s) {', '.join(unknown)}")
+    video_only = sorted(set(changes) - {"planner", "planner_options", "plans", "precision"})
+    if keypoints and video_only:
+        raise ConfigError(f"{', '.join(video_only)}: Visual Foresight settings, not for a keypoint model (its cost "
+                          f"is the latent L2)")
+    if "cost" in changes and changes["cost"] not in PIXEL_COSTS:
+        raise ConfigError(f"unknown cost {changes['cost']!r}: choose from {', '.join(PIXEL_COSTS)}")
+    planner, options = changes.pop("planner", None), changes.pop("planner_options", None)
+    return method, replace(settings, **changes).with_planner(planner, options)
 
 
 def planner_config(settings: PlanSettings):
