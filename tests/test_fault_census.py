@@ -295,7 +295,7 @@ def cases(tmp: Path) -> list[Case]:
     video_bad = {"model.height": ["abc", "30", "0"], "model.width": ["18"], "model.context": ["0", "x"],
                  "model.horizon": ["0"], "model.channels": ["[0,0]", "x", "[8]"], "model.max_sources": ["1"],
                  "model.cameras": ["[top]", "[top,top]"], "model.action_from_robot": ["[9,9]", "[0]"],
-                 "model.action_dim": ["0"], "model.max_flow": ["fast"], "model.camera": ["nowhere"],
+                 "model.action_dim": ["-1"], "model.max_flow": ["fast"], "model.camera": ["nowhere"],
                  "model.foresight_windows": ["-1x"],
                  "train.lr": ["x"], "train.batch_size": ["0"], "train.precision": ["fp4"], "train.schedule": ["zigzag"]}
     out.append(Case("train option", "the valid base trains (control case)", train, must_fail=False))
