@@ -60,6 +60,7 @@ def planned_episode(length: int, steps: int, seed: int = 5):
     return recorder.episode, actions, np.stack(frames)
 
 
+@pytest.mark.slow
 def test_a_recorded_closed_loop_episode_is_a_store_episode_with_the_actions_it_took(base, tmp_path):
     episode, actions, frames = planned_episode(length=6, steps=7)  # 8 observations, cut to the store's 6 frames
     assert episode["action"].shape == (6, 4) and episode["rgb/front"].shape == (6, 32, 32, 3)

@@ -70,6 +70,7 @@ def test_the_initial_encoder_keeps_different_frames_apart():
     assert spread["kaiming"] > 0.05 and spread["kaiming"] > 4 * spread["torch"], spread
 
 
+@pytest.mark.slow
 def test_config_checks_give_one_line_errors(dataset):
     with pytest.raises(ConfigError, match="multiples of 16"):
         AutoencoderConfig(height=24, width=32)
@@ -88,6 +89,7 @@ def test_config_checks_give_one_line_errors(dataset):
     assert get_method("autoencoder").config("paper").model.filters == (64, 64, 64, 128, 256, 256)
 
 
+@pytest.mark.slow
 def test_joint_training_lowers_the_held_out_loss(dataset, trained):
     """eq. 1 + reconstruction, trained jointly through the shared trainer: the held-out joint loss of
     the trained model is well below that of the model as built (same seed, same windows)."""
@@ -108,6 +110,7 @@ def test_joint_training_lowers_the_held_out_loss(dataset, trained):
     assert after.config.camera == "top" and json.loads((out / "meta.json").read_text())["kind"] == "autoencoder"
 
 
+@pytest.mark.slow
 def test_the_autoencoder_world_model_plans_with_mppi_on_the_latent_l2(trained):
     from vismpc.actions import ActionSpec
     from vismpc.control import MPCController, run_episode

@@ -72,6 +72,7 @@ def _train(data, out):
     return train_method("sna", data, out, "external", TINY, progress=False)
 
 
+@pytest.mark.slow
 def test_pusher_collects_trains_and_plans_through_the_runner(tmp_path):
     from vismpc.api import plan_in_env
 
@@ -200,6 +201,7 @@ def test_external_store_exports_to_lerobot_and_back(tmp_path):
 
 
 
+@pytest.mark.slow
 def test_gymnasium_render_observation_wrappers_are_read_as_cameras():
     base = lambda: gym.make("Pusher-v5", render_mode="rgb_array", width=16, height=16)  # noqa: E731
     image_only = PixelEnv(gym.wrappers.AddRenderObservation(base(), render_only=True), images=("observation",))
@@ -247,6 +249,7 @@ def test_a_discrete_action_env_collects_trains_and_plans_with_discrete_cem(tmp_p
     assert executed.shape == (3, 1) and set(executed[:, 0]) <= {0.0, 1.0, 2.0, 3.0, 4.0}
 
 
+@pytest.mark.slow
 def test_the_free_camera_does_not_depend_on_which_episode_a_process_renders_first():
     """Gymnasium aims a MuJoCo env's free camera at its first rendered scene (unless the camera
     config fixes lookat); the adapter renders a fixed scene first, so workers see alike."""
@@ -256,6 +259,7 @@ def test_the_free_camera_does_not_depend_on_which_episode_a_process_renders_firs
     assert np.array_equal(a.reset(seed=5)[0]["rgb"]["render"], b.reset(seed=5)[0]["rgb"]["render"])
 
 
+@pytest.mark.slow
 def test_collecting_large_renders_warns_once_with_the_fix(tmp_path):
     from vismpc.errors import VismpcWarning
 

@@ -85,6 +85,7 @@ def few_shot_accuracy(net, examples, cfg, seed=1, n=24) -> float:
     return float(caml_loss(net, support, query, labels, first_order=True)[1])
 
 
+@pytest.mark.slow
 def test_meta_training_on_a_toy_two_relation_problem_raises_held_out_few_shot_accuracy():
     torch.manual_seed(0)
     cfg = ClassifierConfig(height=16, width=16, channels=(8, 8, 8), hidden=(16,), k=5, query=5, inner_lr=0.05)
@@ -108,6 +109,7 @@ def test_meta_training_on_a_toy_two_relation_problem_raises_held_out_few_shot_ac
     assert scorer.prob(x(pos[5:])).mean() > scorer.prob(x(neg)).mean() + 0.2
 
 
+@pytest.mark.slow
 def test_the_baselines_score_their_goal_examples_as_success():
     examples = toy_examples(1, 80, seed=3)
     pos, neg = examples.task_indices(0, 0)
@@ -169,6 +171,7 @@ def test_training_and_evaluation_objects_differ_in_shape_and_colour():
         assert min(min(g, 1 - g) for g in gaps) >= MIN_HUE_GAP - 1e-3
 
 
+@pytest.mark.slow
 def test_goal_examples_from_the_simulator_round_trip_and_bad_files_fail_clearly(tmp_path):
     from vismpc.methods.classifier.goals import make_goal_examples
 
@@ -241,6 +244,7 @@ def test_planning_towards_goal_images_runs_the_video_model_with_the_scorers_cost
     assert goal_scorer("caml", goals, SHIPPED_CLASSIFIER).prob(torch.rand(2, 3, 32, 32)).shape == (2,)
 
 
+@pytest.mark.slow
 def test_meta_training_runs_through_the_shared_trainer_and_a_user_adapts_the_checkpoint(tmp_path):
     from vismpc.api import train_method
     from vismpc.methods.classifier.goals import make_goal_examples
@@ -280,6 +284,7 @@ def test_direction_offset_is_zero_on_the_relations_axis_and_180_opposite():
     assert relation_labels(poses)[0, left] == 1 and relation_labels(poses)[1, left] == 0
 
 
+@pytest.mark.slow
 def test_a_goal_mpc_episode_reports_its_success_and_why_it_failed(tmp_path):
     from dataclasses import replace
 

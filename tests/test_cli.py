@@ -124,6 +124,7 @@ def test_a_goal_image_of_the_wrong_size_or_kind_is_one_line(monkeypatch, capsys,
         assert code != 0 and message in err and "Traceback" not in err, err
 
 
+@pytest.mark.slow
 def test_plan_show_writes_a_grid_image_and_off_object_pixels_are_found(tmp_path, monkeypatch, capsys):
     from vismpc.api import pixels_off_objects
     from vismpc.envs.visual_tasks import make_benchmark_env, object_pixels
@@ -137,6 +138,7 @@ def test_plan_show_writes_a_grid_image_and_off_object_pixels_are_found(tmp_path,
     env.close()
 
 
+@pytest.mark.slow
 def test_train_transporter_through_the_shared_trainer(tmp_path, monkeypatch, capsys, small_dataset):
     import torch
 

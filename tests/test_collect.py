@@ -28,6 +28,7 @@ def _committed(path) -> int:
         return 0
 
 
+@pytest.mark.slow
 def test_sigkill_mid_run_then_resume_gives_exact_dataset(tmp_path):
     path, total = tmp_path / "crash.zarr", 60
     proc = subprocess.Popen([*CLI, "--episodes", str(total), "--out", str(path)],
@@ -51,12 +52,14 @@ def test_sigkill_mid_run_then_resume_gives_exact_dataset(tmp_path):
     assert _episodes_equal(resumed, clean)
 
 
+@pytest.mark.slow
 def test_ray_workers_give_the_same_dataset_as_one_worker(tmp_path):
     one = collect("top-down", tmp_path / "one.zarr", 4, 6, workers=1, seed=2, env_overrides=SMALL, progress=False)
     two = collect("top-down", tmp_path / "two.zarr", 4, 6, workers=2, seed=2, env_overrides=SMALL, progress=False)
     assert _episodes_equal(one, two)
 
 
+@pytest.mark.slow
 def test_random_policy_mostly_moves_the_object(tmp_path):
     store = collect("top-down", tmp_path / "m.zarr", 8, 40, seed=0, env_overrides=SMALL, progress=False)
     assert store.object_motion_fraction() > 0.25
@@ -68,6 +71,7 @@ def test_random_policy_mostly_moves_the_object(tmp_path):
     assert np.all(np.abs(actions) <= 0.25 + 1e-6)
 
 
+@pytest.mark.slow
 def test_aimless_policy_moves_the_object_less(tmp_path):
     from vismpc.data.collect import collect_episode
     from vismpc.envs import make_env

@@ -47,6 +47,7 @@ def point_mass_goal(env):
     return torch.cat([torch.as_tensor(env.goal), torch.zeros(2)])  # at the goal, at rest
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", ["mppi", "cem", "random", "gradient"])
 def test_point_mass_reaches_goal_within_budget(name):
     env = PointMassEnv()

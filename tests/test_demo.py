@@ -1,8 +1,10 @@
 import numpy as np
+import pytest
 
 from vismpc.api import SHIPPED, SHIPPED_VIDEO, has_keypoint_models, keypoint_demo
 
 
+@pytest.mark.slow
 def test_shipped_models_load_and_drive_the_keypoint_demo(tmp_path):
     assert has_keypoint_models(SHIPPED) and (SHIPPED_VIDEO / "model.safetensors").exists()
     result = keypoint_demo(tmp_path, steps=3)

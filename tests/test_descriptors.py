@@ -140,6 +140,7 @@ def train_losses(tb_dir):
     return [e.value for e in acc.Scalars("train/loss")], acc.Tags()["images"]
 
 
+@pytest.mark.slow
 def test_tiny_training_lowers_the_loss_and_writes_a_loadable_checkpoint(tiny_dataset, tmp_path, one_thread):
     cfg = DescriptorLossConfig(n_matches=16, n_nonmatches=8, val_fraction=0.34, val_pairs=8)
     net_cfg = DescriptorNetConfig(stem_width=8, widths=(16, 16), blocks=(1, 1), dilations=(1, 2), stride=2)

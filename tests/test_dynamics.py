@@ -137,6 +137,7 @@ def fit(tmp, kp, pu, act, ends, latent_map="identity", name="ck", model=None, **
     return load_dynamics(result.path)
 
 
+@pytest.mark.slow
 def test_tiny_model_learns_linear_dynamics(tmp_path):
     kp, pu, act, ends = linear_system()
     cfg = DynamicsConfig(hidden=(64, 64), horizon=3, augment=True, val_fraction=0.2)
@@ -148,6 +149,7 @@ def test_tiny_model_learns_linear_dynamics(tmp_path):
     assert isinstance(latent_map, IdentityKeypoints) and not model.training
 
 
+@pytest.mark.slow
 def test_weighted_latent_map_trains_jointly_and_checkpoint_round_trips(tmp_path):
     kp, pu, act, ends = linear_system(n_episodes=12, length=10, k=2)
     model, latent_map, config, meta = fit(tmp_path, kp, pu, act, ends, "weighted", model=DynamicsConfig(
@@ -187,6 +189,7 @@ def test_latent_split_round_trip():
     assert torch.equal(k2, kp) and torch.equal(p2, pu)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("keep_spread", [False, True])
 def test_spread_factor_keeps_weighted_keypoints_apart(keep_spread, tmp_path):
     """Independent keypoint noise makes the centroid the easiest latent to predict: without the

@@ -12,6 +12,7 @@ from vismpc.errors import ConfigError
 SMALL = {"height": 32, "width": 32}
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("variant", list(VARIANTS))
 def test_check_env_every_variant(variant):
     env = gym.make(ENV_IDS[variant], height=32, width=32).unwrapped
@@ -19,6 +20,7 @@ def test_check_env_every_variant(variant):
     env.close()
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("variant", ["top-down", "multi-object"])
 def test_deterministic_under_seed(variant):
     def run():
@@ -129,6 +131,7 @@ def test_bad_env_inputs():
         env.step(np.array([np.nan, 0.0]))
 
 
+@pytest.mark.slow
 def test_contact_placement_starts_objects_closer_without_touching():
     """'contact' placement tests the shapes, not their footprint circles: L-shapes start closer
     (median centre distance over 20 resets) and never in contact with each other (seed 13 needed a
@@ -160,6 +163,7 @@ def test_pose_error_hand_values():
     assert rotation_angle_deg(b[3:], -b[3:]) == pytest.approx(0.0, abs=1e-4)  # q and -q: same rotation
 
 
+@pytest.mark.slow
 def test_task_sampling_rejects_close_pairs_and_is_deterministic():
     env = make_env("top-down", **SMALL)
     tasks = []
@@ -177,6 +181,7 @@ def test_task_sampling_rejects_close_pairs_and_is_deterministic():
         sample_task(env, seed=0, min_pos_cm=500.0, max_tries=2)
 
 
+@pytest.mark.slow
 def test_contact_start_puts_the_pusher_behind_the_object_and_pushes_it_further():
     env = make_env("top-down", **SMALL)
     gaps, moved = {"contact": [], "reset": []}, {"contact": [], "reset": []}
@@ -209,6 +214,7 @@ def _steps_until_truncated(env, limit=1000):
     return None
 
 
+@pytest.mark.slow
 def test_gym_make_truncates_at_the_registered_or_requested_episode_length():
     env = gym.make(ENV_IDS["top-down"], **FAST)
     assert env.spec.max_episode_steps == VARIANTS["top-down"].max_episode_steps == 40

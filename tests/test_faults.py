@@ -30,12 +30,20 @@ def one_error_line(code, out, err, *fragments):
     return lines[0]
 
 
+@pytest.fixture(scope="module")
+def collected(tmp_path_factory):
+    return collect("top-down", tmp_path_factory.mktemp("faults") / "d.zarr", 3, 6, env_overrides=SMALL,
+                   progress=False).path
+
+
 @pytest.fixture
-def dataset(tmp_path):
-    return collect("top-down", tmp_path / "d.zarr", 3, 6, env_overrides=SMALL, progress=False).path
+def dataset(collected, tmp_path):
+    """A fresh copy of one small collected dataset per test (the tests damage it)."""
+    return Path(shutil.copytree(collected, tmp_path / "d.zarr"))
 
 
 # ---- NaN never passes silently -----------------------------------------------------------------
+@pytest.mark.slow
 def test_a_video_model_with_nan_weights_fails_to_plan_with_one_line(monkeypatch, capsys, tmp_path):
     from vismpc.methods.video.model import load_video_model
 
@@ -133,6 +141,7 @@ def test_an_unexpected_exception_is_one_line_naming_the_command(monkeypatch, cap
     assert "something nobody expected" in line
 
 
+@pytest.mark.slow
 def test_a_full_disk_mid_collection_is_one_line_and_the_finished_episodes_resume(monkeypatch, capsys, tmp_path):
     real, calls = EpisodeStore.append, []
 

@@ -12,6 +12,8 @@ from vismpc.envs.tabletop import PUSHER_RADIUS
 from vismpc.methods.video.foresight import STEPS, ForesightWindows, describe_foresight, foresight_error
 from vismpc.methods.video.model import VideoConfig, VideoPredictor, VideoSequences
 
+pytestmark = pytest.mark.slow  # every test here collects data or simulates contacts
+
 
 def test_object_contacts_agree_with_geometry():
     env = make_env("l-shape", height=16, width=16, depth=False)

@@ -26,6 +26,7 @@ values = st.one_of(st.integers(-10**6, 10**6), st.floats(allow_nan=True, allow_i
                    st.text(max_size=12), st.lists(st.integers(-5, 5), max_size=3), st.none())
 
 
+@pytest.mark.slow
 @FUZZ
 @given(key=st.sampled_from(sorted(EnvConfig.__dataclass_fields__)), value=values)
 def test_fuzzed_env_sets_end_in_a_config_or_one_clear_error(key, value):
@@ -65,6 +66,7 @@ def _read_all(path: Path) -> dict | None:
 @FUZZ
 @given(key=st.sampled_from(["arrays", "cameras", "episode_length", "kind", "schema_version", "env", "collection",
                             "integrity", "ground_truth_keys"]), value=values, delete=st.booleans())
+@pytest.mark.slow
 def test_fuzzed_dataset_headers_are_refused_or_read_exactly(pristine, key, value, delete):
     path = _copy(pristine[0])
     try:
@@ -85,6 +87,7 @@ def test_fuzzed_dataset_headers_are_refused_or_read_exactly(pristine, key, value
 @FUZZ
 @given(pick=st.integers(0, 10**6), how=st.sampled_from(["flip", "truncate", "delete", "zero", "append"]),
        where=st.floats(0, 1))
+@pytest.mark.slow
 def test_fuzzed_chunks_are_refused_or_read_exactly(pristine, pick, how, where):
     path = _copy(pristine[0])
     try:
@@ -115,6 +118,7 @@ def test_fuzzed_chunks_are_refused_or_read_exactly(pristine, pick, how, where):
 @given(key=st.sampled_from(["model", "camera", "height", "width", "context", "channels", "action_dim", "robot_dim",
                             "action_scale", "max_flow", "max_sources", "horizon", "cameras", "action_from_robot",
                             "nonsense_key"]), value=values)
+@pytest.mark.slow
 def test_fuzzed_checkpoint_configs_load_or_fail_with_one_clear_error(key, value):
     from vismpc.methods.video.model import load_video_model
 

@@ -80,6 +80,7 @@ def test_a_gripper_state_round_trips_with_its_close_command(env):
     assert env.robot_state()[7] == 1.0
 
 
+@pytest.mark.slow
 def test_gripper_datasets_record_grasps_and_the_reflex_makes_them_common(tmp_path):
     fractions = {}
     for reflex in (True, False):
@@ -95,6 +96,7 @@ def test_gripper_datasets_record_grasps_and_the_reflex_makes_them_common(tmp_pat
         collect("top-down", tmp_path / "p.zarr", episodes=1, length=3, grasp_reflex=False, progress=False)
 
 
+@pytest.mark.slow
 def test_the_scripted_upper_bound_relocates_and_lifts_within_the_planners_step_budget(env):
     """The gripper benchmark's ceiling (`run_scripted_task`): from the true state it grasps object 0
     and meets both suites' success criteria in their 30 real steps; the lift is not done in 6 steps."""
@@ -113,6 +115,7 @@ def test_the_scripted_upper_bound_relocates_and_lifts_within_the_planners_step_b
     assert not success("lift", short.final_dist_cm, short.lift_cm)
 
 
+@pytest.mark.slow
 def test_the_near_tasks_keep_the_scene_and_put_the_open_gripper_within_reach_of_object_0(env):
     """`relocate_near` / `lift_near`: the same objects and goal as the scene's task, the gripper moved
     2-4 cm beside object 0 and 5-7 cm up, open and at rest; the scripted ceiling then touches the
@@ -172,6 +175,7 @@ def test_the_run_time_reflex_closes_the_robot_low_down_and_the_planned_rollouts_
     env.close()
 
 
+@pytest.mark.slow
 def test_a_task_restarted_midway_through_the_scripted_lift_holds_the_object_and_continues_the_script(env):
     """`scripted_midway` (the drop test's start): after 12 scripted steps of a near lift the object is
     held off the table, the restarted task's designated pixels are where it now is, the context has

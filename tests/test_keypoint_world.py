@@ -132,6 +132,7 @@ class SpyFactory:
         return model
 
 
+@pytest.mark.slow
 def test_world_models_never_see_ground_truth_but_gt3d_gets_it_through_its_wrapper():
     from vismpc.evaluate.keypoints_push import evaluate_method
 
@@ -147,6 +148,7 @@ def test_world_models_never_see_ground_truth_but_gt3d_gets_it_through_its_wrappe
     assert g.init_error == r.init_error and len(g.step_errors) == 3
 
 
+@pytest.mark.slow
 def test_gt3d_end_to_end_reduces_pose_error(tmp_path):
     """Collect a tiny dataset, train GT-3D dynamics briefly, and push the box towards an easy goal."""
     from vismpc.data.collect import collect

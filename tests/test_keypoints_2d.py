@@ -128,6 +128,7 @@ def descriptors(dataset, tmp_path_factory):
     return get_method("descriptors2d").train(dataset, out, overrides=sets, progress=False)
 
 
+@pytest.mark.slow
 def test_descriptors_train_from_warps_of_one_camera_and_lower_the_loss(descriptors):
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
@@ -186,6 +187,7 @@ def test_2d_keypoints_are_normalised_image_points_found_without_depth(dataset):
     env.close()
 
 
+@pytest.mark.slow
 def test_sds2d_trains_through_the_registry_and_plans_with_mppi(dataset, descriptors, tmp_path):
     from vismpc.actions import ActionSpec
     from vismpc.control import MPCController, run_episode

@@ -46,6 +46,7 @@ def tiny_models(tmp_path_factory):
             "descriptors": tmp_path / "desc", "models": tmp_path / "models"}
 
 
+@pytest.mark.slow
 def test_tiny_end_to_end_sds_reduces_pose_error(tiny_models):
     """collect -> train descriptors -> SDS keypoints -> train dynamics -> MPPI: the box gets closer."""
     store, net, eta, kp_cfg = (tiny_models[k] for k in ("store", "net", "eta", "kp_cfg"))
@@ -65,6 +66,7 @@ def test_tiny_end_to_end_sds_reduces_pose_error(tiny_models):
     assert r.final_error[0] < 0.85 * r.init_error[0], (r.init_error, r.final_error)
 
 
+@pytest.mark.slow
 def test_evaluation_figures_do_not_depend_on_the_number_of_ray_workers(tiny_models):
     """Each worker loads the models from their checkpoints; task i's planner is seeded (seed, i)."""
     import ray
@@ -132,6 +134,7 @@ def test_tracking_error_is_zero_for_object_points_and_large_for_a_jumping_keypoi
 
 
 # ---- faults (issue 18): caches keyed on what they depend on; keypoints and dynamics stay a pair ------
+@pytest.mark.slow
 def test_the_keypoint_cache_is_rebuilt_for_another_descriptor_network(tiny_models, monkeypatch):
     import copy
 
@@ -155,6 +158,7 @@ def test_the_keypoint_cache_is_rebuilt_for_another_descriptor_network(tiny_model
     assert len(calls) == 3  # a new network, then a new eta: each rebuilt, never the stale selection
 
 
+@pytest.mark.slow
 def test_dynamics_trained_on_other_keypoints_is_refused_and_a_refused_run_keeps_the_pair(tiny_models, tmp_path):
     import shutil
 
@@ -186,6 +190,7 @@ def test_dynamics_trained_on_other_keypoints_is_refused_and_a_refused_run_keeps_
 
 
 # ---- the paper's Table 2 baselines in the suite ----------------------------------------------------------
+@pytest.mark.slow
 def test_the_transporter_and_autoencoder_baselines_run_in_the_suite(tmp_path, monkeypatch):
     """collect -> Transporter (frozen) -> Transporter 2D / 3D dynamics, and the jointly trained
     Autoencoder -> closed-loop MPPI: one row each, a GIF each; a rerun reads the finished results."""
@@ -240,6 +245,7 @@ def test_the_suite_refuses_empty_budgets_in_one_line():
             KeypointsPushSuite(**{name: 0})
 
 
+@pytest.mark.slow
 def test_the_mugs_task_is_evaluated_on_held_out_mugs_with_larger_rotations():
     from vismpc.envs import make_env
     from vismpc.envs.objects import mug
@@ -289,6 +295,7 @@ def test_the_papers_claims_are_checked_on_each_tasks_means(tmp_path):
     assert "**fails** (WSDS vs Transporter 2D (angle))" in md and "K = 50" in md
 
 
+@pytest.mark.slow
 def test_training_in_parallel_gives_the_models_of_training_in_process(tmp_path):
     """The suite's models trained phase by phase on 2 Ray workers equal those trained one after the
     other in this process (one thread each), and run_suite then finds them finished."""

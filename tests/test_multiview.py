@@ -84,6 +84,7 @@ def trained(tmp_path_factory):
     return tmp / "m", data.path, res
 
 
+@pytest.mark.slow
 def test_a_two_view_model_trains_on_grasp_data_and_plans_through_the_world_model(trained, tmp_path):
     folder, data, res = trained
     with pytest.raises(DatasetError, match="action has 4 dims, the model 2"):
@@ -103,6 +104,7 @@ def test_a_two_view_model_trains_on_grasp_data_and_plans_through_the_world_model
         world.set_designated([[1.0, 2.0], [3.0, 4.0], [5.0, 6.0]])
 
 
+@pytest.mark.slow
 def test_relocate_and_lift_tasks_run_through_the_benchmark_loop_and_are_scored_in_cm(trained, tmp_path):
     from vismpc.envs.grasp_tasks import LIFT_HEIGHT, sample_lift_task
     from vismpc.evaluate.video_push import run_jobs, suite_jobs
@@ -124,6 +126,7 @@ def test_relocate_and_lift_tasks_run_through_the_benchmark_loop_and_are_scored_i
         run_jobs(suite_jobs("lift", trained[0], 1, PlanSettings(planner="mppi", plans=1)), progress=False)
 
 
+@pytest.mark.slow
 def test_vismpc_plan_runs_the_grasp_scene_from_a_sampled_task_or_pixels_per_view(trained, tmp_path, monkeypatch,
                                                                                  capsys):
     import sys

@@ -30,6 +30,7 @@ def shifted(images: torch.Tensor, shifts: torch.Tensor) -> torch.Tensor:
     return warp(images, flow)
 
 
+@pytest.mark.slow
 def test_r_learns_to_recover_a_known_translation_within_half_a_pixel():
     """Trained a few hundred steps on random textures moved by random sub-pixel translations
     (no labels: eq. 11's photometric loss only), R finds the translation of unseen textures
@@ -99,6 +100,7 @@ def dataset(tmp_path_factory):
     return path
 
 
+@pytest.mark.slow
 def test_a_tiny_r_trained_through_the_shared_trainer_reduces_the_photometric_loss(dataset, tmp_path):
     """`vismpc train registration`'s path: held-out photometric loss well below that of the identity
     (no registration), a checkpoint that loads, and the ground-truth registration error reported."""
@@ -135,6 +137,7 @@ def _moving_object_frames(env, task, steps: int = 20, step_m=(0.008, 0.004)):
     return frames
 
 
+@pytest.mark.slow
 def test_the_mil_and_oracle_trackers_follow_a_moving_object_in_a_rendered_episode():
     from vismpc.envs.visual_tasks import make_benchmark_env, object_pixels, sample_pushing_task
     from vismpc.methods.video.tracking import MILTracker, OracleTracker

@@ -88,6 +88,7 @@ def test_a_new_method_is_one_recipe_and_one_registration(tmp_path):
         METHODS.pop("line", None)
 
 
+@pytest.mark.slow
 def test_a_keypoint_method_trains_from_the_cli_and_becomes_a_world_model(tmp_path):
     """`vismpc train descriptors`, then `vismpc train sds --descriptors`, then the registry's world model."""
     import os

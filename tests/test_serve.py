@@ -49,6 +49,7 @@ def test_uploads_are_checked_for_size_type_and_shape():
         decode_upload(png_bytes(np.zeros((32, 48, 3), np.uint8)), "image/png", (64, 64))
 
 
+@pytest.mark.slow
 def test_clicks_outside_the_image_and_bad_requests_are_refused(tmp_path):
     assert _pixels({"goals": [[0, 63]]}, "goals", (64, 64)) == [(0.0, 63.0)]
     with pytest.raises(ConfigError, match="outside the 64x64 image: click inside the image"):
@@ -88,6 +89,7 @@ class StopAfter(Hook):
         return self.steps >= self.n
 
 
+@pytest.mark.slow
 def test_a_hook_stops_an_episode_and_a_recording_holds_every_step(tmp_path):
     from vismpc.api import SHIPPED_VIDEO, plan_clicked_task
     from vismpc.mpc import PlanSettings
@@ -163,6 +165,7 @@ def click_pixel(page, selector, row, col, scale=5):
     page.locator(selector).click(position={"x": (col + 0.5) * scale, "y": (row + 0.5) * scale})
 
 
+@pytest.mark.slow
 @pytest.mark.browser
 def test_clicking_a_task_and_running_it_matches_the_episode_json(page, page_url, tmp_path):
     assert page.input_value("#model") == SNA
@@ -189,6 +192,7 @@ def test_clicking_a_task_and_running_it_matches_the_episode_json(page, page_url,
     assert (tmp_path / "serve.png").stat().st_size > 20_000
 
 
+@pytest.mark.slow
 @pytest.mark.browser
 def test_the_page_shows_a_message_for_bad_uploads_and_clicks_and_stops_a_run(page, tmp_path):
     page.locator("#stage").click(position={"x": 5, "y": 5})  # the grey margin around the image
@@ -222,6 +226,7 @@ def test_the_page_shows_a_message_for_bad_uploads_and_clicks_and_stops_a_run(pag
     assert int(page.inner_text("#step-count")) < 40 * 3
 
 
+@pytest.mark.slow
 @pytest.mark.browser
 def test_planning_towards_uploaded_goal_images_from_the_page(page, page_url, tmp_path):
     from vismpc.api import random_scene_images

@@ -19,6 +19,7 @@ def dataset(tmp_path_factory):
     return path
 
 
+@pytest.mark.slow
 def test_round_trip_equals_direct_collection(dataset):
     store = EpisodeStore.open(dataset)
     assert store.n_episodes == 3 and store.n_steps == 18

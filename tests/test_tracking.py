@@ -38,6 +38,7 @@ def env():
     e.close()
 
 
+@pytest.mark.slow
 def test_the_references_move_the_box_differently_and_are_deterministic(env):
     moves = {}
     for name in REFERENCES:
@@ -54,6 +55,7 @@ def test_the_references_move_the_box_differently_and_are_deterministic(env):
     assert np.all(offsets[0] == 0) and np.abs(offsets[1:, :2]).max() <= 0.04 and np.abs(offsets[:, 2]).max() <= 0.53
 
 
+@pytest.mark.slow
 def test_sds_tracks_the_straight_demonstration_from_a_perturbed_start():
     from vismpc.api import SHIPPED
     from vismpc.evaluate.keypoints_push import KeypointModelFactory

@@ -68,6 +68,7 @@ def state_step(folder: Path) -> int:
         return -1
 
 
+@pytest.mark.slow
 def test_sigkilled_training_resumes_to_bitwise_equal_weights(push_data, tmp_path):
     steps = 1500
     train_gt3d(push_data, tmp_path / "straight", steps)
@@ -89,6 +90,7 @@ def test_sigkilled_training_resumes_to_bitwise_equal_weights(push_data, tmp_path
     assert_bitwise_equal(weights(tmp_path / "straight" / "dynamics"), weights(folder))
 
 
+@pytest.mark.slow
 def test_a_busy_machine_gives_the_same_weights(push_data, tmp_path):
     train_gt3d(push_data, tmp_path / "quiet", 300)
     hogs = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(2)]
@@ -100,6 +102,7 @@ def test_a_busy_machine_gives_the_same_weights(push_data, tmp_path):
     assert_bitwise_equal(weights(tmp_path / "quiet" / "dynamics"), weights(tmp_path / "busy" / "dynamics"))
 
 
+@pytest.mark.slow
 def test_a_finished_checkpoint_survives_a_new_run_killed_in_its_folder(push_data, tmp_path):
     train_gt3d(push_data, tmp_path / "m", 100)
     folder = tmp_path / "m" / "dynamics"
@@ -118,6 +121,7 @@ def test_a_finished_checkpoint_survives_a_new_run_killed_in_its_folder(push_data
     load_checkpoint(folder, "dynamics")  # still loads, hashes intact
 
 
+@pytest.mark.slow
 def test_bf16_video_training_reaches_a_loss_near_fp32(video_data, tmp_path):
     from vismpc.methods.video.model import VideoConfig, VideoTraining, train_video
 
@@ -132,6 +136,7 @@ def test_bf16_video_training_reaches_a_loss_near_fp32(video_data, tmp_path):
     assert losses["bf16"] < 1.5 * losses["fp32"], losses
 
 
+@pytest.mark.slow
 def test_two_process_torchrun_matches_one_process(video_data, tmp_path):
     common = ["train", "sna", "--data", str(video_data), "--preset", "small", "--steps", "8", "--device", "cpu",
               "--set", "model.camera=top", "--set", "model.height=16", "--set", "model.width=16",
@@ -177,6 +182,7 @@ def test_a_checkpoint_with_files_from_two_writes_is_refused(tmp_path):
         load_checkpoint(tmp_path / "a")
 
 
+@pytest.mark.slow
 def test_nan_loss_stops_with_one_line_and_keeps_the_resume_state(push_data, tmp_path):
     result = train_gt3d(push_data, tmp_path / "nan", 50, extra=["--set", "train.lr=1e30"], check=False)
     assert result.returncode != 0
@@ -184,6 +190,7 @@ def test_nan_loss_stops_with_one_line_and_keeps_the_resume_state(push_data, tmp_
     assert last.startswith("vismpc: error:") and "loss became" in last, last
 
 
+@pytest.mark.slow
 def test_old_train_commands_name_their_new_form():
     for old in (["train", "video", "--data", "d", "--out", "o", "--model", "sna"],
                 ["train", "dynamics", "--data", "d", "--out", "o", "--method", "SDS"]):
@@ -249,6 +256,7 @@ def test_in_memory_training_fits_writes_nothing_and_leaves_the_global_rng(tmp_pa
     assert torch.equal(again.model.weight, result.model.weight)  # same seed, same fit
 
 
+@pytest.mark.slow
 def test_train_init_starts_from_a_finished_checkpoints_weights(push_data, tmp_path):
     train_gt3d(push_data, tmp_path / "a", 100)
     start = tmp_path / "a" / "dynamics"

@@ -25,6 +25,7 @@ def test_gaussian_maps_peak_at_the_keypoint():
     assert maps.shape == (1, 1, 8, 8) and maps[0, 0, 2, 5] == 1.0 and maps[0, 0].argmax() == 2 * 8 + 5
 
 
+@pytest.mark.slow
 def test_a_tiny_transporter_puts_its_keypoint_on_the_moving_blob():
     torch.manual_seed(0)
     cfg = TransporterConfig(height=32, width=32, keypoints=1, channels=(8, 16, 16), sigma=0.1)
@@ -77,6 +78,7 @@ def tiny_transporter(tmp_path_factory):
     return store, tmp / "transporter", tmp
 
 
+@pytest.mark.slow
 def test_transporter_keypoints_are_image_points_and_world_points_on_the_table(tiny_transporter):
     from vismpc.envs.cameras import project
     from vismpc.methods.keypoints.keypoint_sets import camera_dict, dataset_transporter_keypoints
@@ -96,6 +98,7 @@ def test_transporter_keypoints_are_image_points_and_world_points_on_the_table(ti
     assert np.abs(pix[:, :2] - kp2.reshape(-1, 2) * 31).max() < 0.05
 
 
+@pytest.mark.slow
 def test_transporter_3d_needs_the_cameras_image_size(tiny_transporter):
     from vismpc.methods.keypoints.keypoint_sets import camera_dict, transporter_keypoints
     from vismpc.methods.transporter.model import load_transporter
@@ -110,6 +113,7 @@ def test_transporter_3d_needs_the_cameras_image_size(tiny_transporter):
 
 @pytest.mark.parametrize("name,method,dims", [("transporter2d", "Transporter 2D", 2),
                                               ("transporter3d", "Transporter 3D", 3)])
+@pytest.mark.slow
 def test_transporter_methods_train_the_dynamics_and_plan_with_mppi(tiny_transporter, name, method, dims):
     from vismpc.actions import ActionSpec
     from vismpc.control import MPCController, run_episode
@@ -148,6 +152,7 @@ def test_transporter_methods_train_the_dynamics_and_plan_with_mppi(tiny_transpor
     env.close()
 
 
+@pytest.mark.slow
 def test_transporter_dynamics_refuse_another_transporter(tiny_transporter):
     """The dynamics record the Transporter's weights digest: a retrained one under them is a clear error."""
     from vismpc.checkpoint import load_checkpoint, save_checkpoint

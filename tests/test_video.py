@@ -84,6 +84,7 @@ def one_thread():
     torch.set_num_threads(n)
 
 
+@pytest.mark.slow
 def test_tiny_model_overfits_a_few_sequences():
     torch.manual_seed(0)
     cfg = tiny("sna", robot_weight=0.0)
@@ -143,6 +144,7 @@ def test_train_video_writes_loadable_checkpoint_with_per_step_metrics(tmp_path):
     assert (out / "samples" / "step000006.gif").is_file() and any((out / "tensorboard").iterdir())
 
 
+@pytest.mark.slow
 def test_fine_tuning_on_other_data_keeps_the_inits_normalisation(tmp_path):
     from vismpc.data.collect import collect
 

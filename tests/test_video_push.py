@@ -34,6 +34,7 @@ def env():
     e.close()
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("distance, band", [("paper", (20.0, 30.5)), ("short", (3.0, 20.0))])
 def test_pushing_task_designates_object_and_a_distant_goal(env, distance, band):
     for seed in range(3):
@@ -67,6 +68,7 @@ class Beliefs(Hook):
         self.steps += 1
 
 
+@pytest.mark.slow
 def test_tiny_closed_loop_plan_moves_designated_pixel_to_goal(env):
     torch.manual_seed(0)
     model = ActionFlow(VideoConfig(model="dna", height=16, width=16, channels=(2, 4), context=1))
@@ -85,6 +87,7 @@ def test_tiny_closed_loop_plan_moves_designated_pixel_to_goal(env):
     assert all(np.linalg.norm(a - b) > 0.1 for a, b in zip(beliefs.means[:-1], beliefs.means[1:], strict=True))
 
 
+@pytest.mark.slow
 def test_a_run_is_reproducible_and_starts_from_the_task_state(env):
     model = ActionFlow(VideoConfig(model="dna", height=16, width=16, channels=(2, 4), context=2))
     settings = PlanSettings(population=16, elites=4, iterations=1, blocks=2, repeat=2, plans=2)
@@ -95,6 +98,7 @@ def test_a_run_is_reproducible_and_starts_from_the_task_state(env):
     assert np.allclose(runs[0].start_dist_px, np.linalg.norm(task.tracked_pixels(env) - task.goals, axis=1))
 
 
+@pytest.mark.slow
 def test_a_compiled_world_model_predicts_what_the_eager_one_does():
     torch.manual_seed(0)
     model = VideoPredictor(VideoConfig(model="sna", height=16, width=16, channels=(4, 8), context=2))
@@ -125,6 +129,7 @@ def test_clicked_pixels_are_scored_with_their_object(env):
     assert np.allclose(replace(task, offsets=off).tracked_pixels(env), task.designated + off)
 
 
+@pytest.mark.slow
 def test_the_benchmark_suite_runs_from_a_checkpoint_and_writes_its_gif(tmp_path):
     """The benchmark's path: a worker loads the model from its checkpoint, samples configuration i
     of the suite and runs it through the episode runner; the first one's GIF panels are written."""
@@ -146,6 +151,7 @@ def test_the_benchmark_suite_runs_from_a_checkpoint_and_writes_its_gif(tmp_path)
         run_suite("juggling", tmp_path / "sna", 1, settings)
 
 
+@pytest.mark.slow
 def test_a_stopped_benchmark_resumes_from_its_cache_and_a_retrained_model_reruns(tmp_path):
     """Finished configurations are read back (not rerun), a torn last line is cut off, and a model
     with other weights does not match the cached results."""
@@ -207,6 +213,7 @@ def test_table3_tasks_push_15_and_30_cm_and_come_with_a_goal_image(env):
         assert np.abs(current_observation(env)["rgb"]["angled_south"].astype(int) - before).max() > 50
 
 
+@pytest.mark.slow
 def test_retrying_relocalises_designated_pixels_before_every_plan(env):
     """With the oracle tracker the designated pixels come from the real scene before each plan (so
     the belief at the end is the truth); with registration every designated pixel has a source in

@@ -55,14 +55,13 @@ def _imports(path: Path) -> set[str]:
 
 
 def test_no_method_imports_another_method_for_data_views_and_the_video_model_has_no_cycle():
+    names = {"resize_images", "split_episodes", "window_starts", "split_store"}
     for path in (SRC / "methods").rglob("*.py"):
         family = path.relative_to(SRC / "methods").parts[0]
-        text = path.read_text()
-        for name in ("resize_images", "split_episodes", "window_starts", "split_store"):
-            for node in ast.walk(ast.parse(text)):
-                if isinstance(node, ast.ImportFrom) and any(a.name == name for a in node.names):
-                    assert node.module == "vismpc.data.windows" or (
-                        node.module.startswith(f"vismpc.methods.{family}")), (path, name, node.module)
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.ImportFrom) and names & {a.name for a in node.names}:
+                assert node.module == "vismpc.data.windows" or (
+                    node.module.startswith(f"vismpc.methods.{family}")), (path, node.module)
     data = {p.name: _imports(p) for p in (SRC / "data").glob("*.py")}
     assert not any(m.startswith("vismpc.methods") for ms in data.values() for m in ms)
     video = SRC / "methods" / "video"
