@@ -101,6 +101,7 @@ def test_mujoco_free_camera_projects_the_goal_onto_its_red_disc():
     env.close()
 
 
+@pytest.mark.slow
 def test_dict_image_env_with_position_targets_goes_through_the_same_path(tmp_path):
     from vismpc.api import plan_in_env
 

@@ -167,6 +167,7 @@ def test_weighted_latent_map_trains_jointly_and_checkpoint_round_trips(tmp_path)
         load_dynamics(tmp_path / "missing")
 
 
+@pytest.mark.slow
 def test_training_is_deterministic_and_validates_inputs(tmp_path):
     kp, pu, act, ends = linear_system(n_episodes=6, length=8)
     small = DynamicsConfig(hidden=(16,), horizon=2)

@@ -127,6 +127,7 @@ def test_bad_config_is_one_clear_error():
         VideoConfig(height=30)
 
 
+@pytest.mark.slow
 def test_train_video_writes_loadable_checkpoint_with_per_step_metrics(tmp_path):
     from vismpc.data.collect import collect
 
