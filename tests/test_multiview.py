@@ -117,13 +117,13 @@ def test_relocate_and_lift_tasks_run_through_the_benchmark_loop_and_are_scored_i
     assert np.isclose(task.goal_point[2] - env.object_poses()[0, 2], LIFT_HEIGHT)
     settings = PlanSettings(population=8, elites=2, iterations=1, blocks=2, repeat=2, plans=2)
     jobs = [*suite_jobs("relocate", trained[0], 1, settings, gif=True),
-            *suite_jobs("lift", trained[0], 1, PlanSettings(planner="random", blocks=2, repeat=2, plans=2))]
+            *suite_jobs("lift", trained[0], 1, PlanSettings(planner="uniform", blocks=2, repeat=2, plans=2))]
     results = run_jobs(jobs, progress=False, cache=tmp_path / "c.jsonl")
     for r in results:
         assert len(r.final_dist_px) == 2 and r.final_dist_cm > 0 and r.grasped in (True, False)
     assert results[0].frames.shape[1] == 2 * 3 * 64  # one row per view in the GIF
     with pytest.raises(ConfigError, match="unknown planner"):
-        run_jobs(suite_jobs("lift", trained[0], 1, PlanSettings(planner="mppi", plans=1)), progress=False)
+        run_jobs(suite_jobs("lift", trained[0], 1, PlanSettings(planner="nope", plans=1)), progress=False)
 
 
 @pytest.mark.slow
