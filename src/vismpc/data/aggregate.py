@@ -2,7 +2,7 @@
 
 A video model trained on random-policy data is judged by the planner on the action sequences the
 planner picks, and those are where it is wrong most (in the gripper scene CEM's plans are
-mispredicted by ~7 px, `benchmarks/grasp_diagnosis.py`). Recording the planner's episodes as
+mispredicted by ~7 px, `benchmarks/diagnose/grasp_diagnosis.py`). Recording the planner's episodes as
 dataset episodes and fine-tuning on the mix (DAgger, Ross et al. 2011; not in the Visual Foresight
 paper, which collects more random data instead) trains the model where the planner goes.
 

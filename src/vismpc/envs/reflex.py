@@ -4,7 +4,7 @@ collector, a closed-loop run on the robot, and the planner's rollouts in that ru
 The gripper closes by itself while its fingertips are below `height` above the table. The paper
 uses it for data collection. Data collected with it never shows an open gripper at table level,
 so a planner that may command one asks the video model about actions it never saw (and CEM finds
-such actions whose predictions are wrong in its favour: `benchmarks/grasp_diagnosis.py`). With the
+such actions whose predictions are wrong in its favour: `benchmarks/diagnose/grasp_diagnosis.py`). With the
 reflex kept at run time (`PlanSettings.run_reflex`, `vismpc plan --run-reflex`) the robot closes
 below the height whatever the plan says (`ReflexActions`), and the planner's rollouts apply the
 same rule to the fingertip height integrated from the planned z velocity (`GraspReflex.plan`), so

@@ -66,7 +66,7 @@ class AutoencoderConfig:
     # "kaiming": He-normal weights for leaky ReLU (a=0.2), zero biases, in the encoder and decoder.
     # torch's default ("torch": kaiming-uniform, a=sqrt(5)) shrinks the signal through the six
     # convolutions until every top-down frame encodes to nearly one code (spread 1% of its norm),
-    # and the decoder settles on the mean image (benchmarks/autoencoder_diagnosis.py)
+    # and the decoder settles on the mean image (benchmarks/diagnose/autoencoder_diagnosis.py)
     init: str = "kaiming"
 
     def __post_init__(self) -> None:

@@ -5,7 +5,7 @@
   images that are also at least `min_separation_px` apart in the reference image. Ours: only the
   most rigid `rigid_fraction` of the candidates compete (`rigidity`), because confidence alone
   favoured descriptors that flip between the flat box's symmetric corners (median tracking error
-  on `top-down` 1.13 cm against 0.34 cm: `benchmarks/keypoint_tracking.py`).
+  on `top-down` 1.13 cm against 0.34 cm: `benchmarks/paper/keypoint_tracking.py`).
 - **WDS / WSDS**: DS / SDS keypoints through the learnable convex combination of eq. 3
   (`vismpc.methods.keypoints.dynamics.WeightedKeypoints`), trained jointly with the dynamics.
 

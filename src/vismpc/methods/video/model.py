@@ -155,7 +155,7 @@ _SMALL = {"model.height": 32, "model.width": 32, "model.channels": (12, 24), "mo
           "train.batch_size": 12, "train.steps": 2800, "train.eval_every": 700, "train.threads": 1}
 # cpu: the benchmark's model. On a CPU without native bf16 the paper's CEM (600 rollouts of 16 steps per
 # MPC step) costs ~6x more at 64x64 than at 32x32 for the same widths, and the small models controlled
-# alike at both sizes (results/video_push_small_quick.md), so the budget goes into width (24/48),
+# alike at both sizes (experiments/2026-12-13-video-push-small-models/), so the budget goes into width (24/48),
 # horizon (10 steps; plans look 15 ahead) and contact-rich data rather than resolution.
 _CPU = {**_SMALL, "model.channels": (24, 48), "model.horizon": 10, "model.eval_windows": 64,
         "train.batch_size": 12, "train.steps": 3000, "train.eval_every": 500, "train.schedule": "cosine"}

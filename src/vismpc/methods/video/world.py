@@ -62,7 +62,7 @@ class VideoWorldModel:
     obs_size: (h, w) of the observation images; precision: 'fp32', 'bf16' (autocast: the
     convolutions in bf16, flows, masks, warping and distributions in fp32) or 'auto' (bf16 where
     the hardware has it natively, see `vismpc.device.resolve_precision`); channels_last: run the
-    convolutions in NHWC memory format (no faster for the cpu preset here: benchmarks/video_speed.py);
+    convolutions in NHWC memory format (no faster for the cpu preset here: benchmarks/speed/video_speed.py);
     compile: the model's per-step core through `torch.compile` (inductor): 1.7-1.9x faster CEM
     rollouts of the shipped SNA on this CPU (12.2 -> 6.2-7.0 s for 200 samples x 16 steps), outputs
     within 1e-5 of eager, after a one-off compile of about a minute per process and batch size.
