@@ -38,6 +38,7 @@ PROJECT = Path(__file__).resolve().parents[3]
 MAX_UPLOAD_BYTES = 2 * 1024 * 1024
 IMAGE_MAGIC = {"image/png": b"\x89PNG\r\n\x1a\n", "image/jpeg": b"\xff\xd8\xff"}
 DOWNLOADS = {"episode.gif": "image/gif", "episode.json": "application/json", "episode.rrd": "application/octet-stream"}
+PAGE_PLANS, PAGE_STEPS = 6, 20  # the page's defaults: short episodes to watch (the papers': 15 plans, 30 steps)
 LIMITS = {"seed": (0, 1_000_000), "population": (4, 1000), "iterations": (1, 10), "plans": (1, 50),
           "steps": (1, 100), "pixels": (1, 4)}
 
@@ -325,7 +326,7 @@ class Server:
                          cem_settings(body), self.device)
 
     def _keypoints(self, body: dict, seed: int, record: bool):
-        return keypoint_job(self.model(body.get("model"), "keypoints"), seed, _int(body, "steps", 20), record)
+        return keypoint_job(self.model(body.get("model"), "keypoints"), seed, _int(body, "steps", PAGE_STEPS), record)
 
     def upload(self, data: bytes, content_type: str) -> dict:
         image = decode_upload(data, content_type, scene_size())
@@ -342,7 +343,7 @@ def cem_settings(body: dict):
 
     population = _int(body, "population", QUICK.population)
     return replace(QUICK, population=population, elites=max(2, min(QUICK.elites, population // 4)),
-                   iterations=_int(body, "iterations", QUICK.iterations), plans=_int(body, "plans", 6))
+                   iterations=_int(body, "iterations", QUICK.iterations), plans=_int(body, "plans", PAGE_PLANS))
 
 
 @functools.cache
@@ -405,8 +406,8 @@ def make_app(server: Server):
         preferred = {k: n for n, m in server.models.items() for k, p in shipped.items() if m["path"] == p}
         return JSONResponse({"models": models, "trackers": list(TRACKERS), "record": server.record and
                              recording_available(), "defaults": {"population": QUICK.population,
-                                                                 "iterations": QUICK.iterations, "plans": 6,
-                                                                 "steps": 20, "seed": 5, "models": preferred}})
+                                                                 "iterations": QUICK.iterations, "plans": PAGE_PLANS,
+                                                                 "steps": PAGE_STEPS, "seed": 5, "models": preferred}})
 
     async def scene(request: Request):
         q = request.query_params
