@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from vismpc.control import Hook, PlanProgress
+from vismpc.control import Hook, PlanProgress, StopFlag
 from vismpc.envs.visual_tasks import random_scene_images
 from vismpc.errors import CheckpointError, ConfigError
 from vismpc.mpc import (
@@ -42,7 +42,6 @@ SHIPPED_VIDEO = SHIPPED.parent / "sna-angled"  # the "cpu" preset SNA (32x32, 24
 SHIPPED_REGISTRATION = SHIPPED.parent / "registration-angled"  # the "cpu" preset registration network R
 SHIPPED_CLASSIFIER = SHIPPED.parents[1] / "benchmark" / "goals" / "classifier"  # CAML, the goal benchmark's
 DEMO_SEED = 5  # paper-distance pushing configuration 5: the first the shipped SNA halves (22.1 -> 4.5 px)
-__all__ = ["random_scene_images"]  # re-exported: the from-scratch goal scorer's negatives
 
 
 # ---- any checkpoint -----------------------------------------------------------------------------
@@ -138,7 +137,7 @@ def _progress(plans: int, desc: str, enabled: bool, measure=None) -> list[Hook]:
 
 def _stopped(hooks) -> str | None:
     """Why a `StopFlag` among `hooks` stopped the episode (None: it ran to the end)."""
-    return next((h.reason for h in hooks if getattr(h, "reason", None)), None)
+    return next((h.reason for h in hooks if isinstance(h, StopFlag) and h.reason), None)
 
 
 # ---- Visual Foresight ---------------------------------------------------------------------------
