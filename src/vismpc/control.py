@@ -69,13 +69,15 @@ class GoalConditionedWorldModel(WorldModel, Protocol):
 class PlanRecord:
     """One plan: the real step `step` it was made at, the plan `[H,A]`, the planner's cost of it,
     planning wall time (s, observe + plan) and the real actions executed from it `[n,A]` (filled
-    in as they run; `n` is `repeat` unless the episode ended first)."""
+    in as they run; `n` is `repeat` unless the episode ended first), and the action sequences the
+    planner scored for it (model rollouts; 0 for a planner that does not count them)."""
 
     step: int
     plan: Tensor
     predicted_cost: float
     plan_time_s: float
     executed: np.ndarray
+    rollouts: int = 0
 
 
 @dataclass
@@ -229,7 +231,7 @@ class MPCController:
         elapsed = time.perf_counter() - start
         self.previous_plan = plan
         record = PlanRecord(step, plan.detach().cpu(), float(self.planner.last_cost), elapsed,
-                            np.zeros((0, self.spec.size), np.float32))
+                            np.zeros((0, self.spec.size), np.float32), int(getattr(self.planner, "rollouts", 0)))
         return record, state
 
     def act(self, obs: Observation, goal: Goal) -> np.ndarray:

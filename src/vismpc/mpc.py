@@ -27,10 +27,11 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import torch
 
 from vismpc.actions import ActionSpec
 from vismpc.control import Cost, FrameRecorder, GoalConditionedWorldModel, Hook, MPCController, run_episode
-from vismpc.costs import PixelDistanceCost
+from vismpc.costs import PixelDistanceCost, ReachCost, SumCost
 from vismpc.envs import TabletopPushEnv
 from vismpc.envs.grasp_tasks import scripted_episode
 from vismpc.envs.reflex import ReflexActions
@@ -54,6 +55,8 @@ from vismpc.registry import method_of
 BUDGET_FIELDS = ("population", "elites", "iterations")  # PlanSettings fields given to planners that have them
 KEYPOINT_STEPS = 30  # real MPC steps of a pose task (Keypoints into the Future §9.2: 30)
 GOAL_IMAGE_PLANS = 10  # MPC steps towards goal images (VF §8.3.1)
+REACH_OFFSET_PX = 6.0  # the reach term's pushing spot behind the object, pixels of the 64x64 image (~6 cm:
+                       # an L-shape's footprint radius plus the pusher's)
 
 
 @dataclass(frozen=True)
@@ -81,6 +84,8 @@ class PlanSettings:
     planner: str = "cem"       # a registered planner: cem | mppi | random | gradient | uniform (random actions) | ...
     run_reflex: bool = False   # gripper: the robot keeps the grasp reflex and the rollouts apply it (envs.reflex)
     planner_options: tuple[tuple[str, Any], ...] = ()  # the planner config's fields, e.g. (("init_std", 0.3),)
+    reach: float = 0.0         # weight of the reach term (ours: `vismpc.costs.reach_cost`, a designated pixel on
+                               # the robot drawn behind the object); 0: the paper's cost alone
 
     def with_planner(self, name: str | None, options: dict | None = None) -> PlanSettings:
         """These settings with planner `name` (None: unchanged) and its config `options`; fails
@@ -117,6 +122,8 @@ def plan_settings(checkpoint: str | Path, settings: PlanSettings | None = None, 
     if keypoints and video_only:
         raise ConfigError(f"{', '.join(video_only)}: Visual Foresight settings, not for a keypoint model (its cost "
                           f"is the latent L2)")
+    if changes.get("reach", 0) < 0:
+        raise ConfigError(f"the reach weight must be >= 0, got {changes['reach']}")
     if "cost" in changes and changes["cost"] not in PIXEL_COSTS:
         raise ConfigError(f"unknown cost {changes['cost']!r}: choose from {', '.join(PIXEL_COSTS)}")
     planner, options = changes.pop("planner", None), changes.pop("planner_options", None)
@@ -165,6 +172,51 @@ def pixel_cost(name: str, weights) -> PixelDistanceCost:
                              final_only=name.endswith("_final"))
 
 
+@dataclass
+class ProjectedRobot:
+    """`pred -> [B,H,2]`: the model's predicted pusher x-y (`pred.robot[..., :2]`, m, kept in the
+    workspace) at the pusher's top height, projected through the scene's camera `K [3,3]`,
+    `world_from_camera [4,4]` into (row, col) of the model's image (`scale`: model / observation size)."""
+
+    K: torch.Tensor
+    world_from_camera: torch.Tensor
+    height: float
+    workspace: float
+    scale: torch.Tensor
+
+    def __call__(self, pred) -> torch.Tensor:
+        from vismpc.ops import project_points
+
+        xy = pred.robot[..., :2].float().clamp(-self.workspace, self.workspace)  # [B,H,2]
+        pts = torch.cat([xy, torch.full_like(xy[..., :1], self.height)], -1)
+        pix, _ = project_points(pts.reshape(1, -1, 3), self.K[None], self.world_from_camera[None])
+        return (pix.reshape(*xy.shape[:-1], 2) + 0.5) * self.scale.to(pix) - 0.5
+
+
+def projected_robot(env: TabletopPushEnv, world: VideoWorldModel) -> ProjectedRobot:
+    """The pusher scene's `ProjectedRobot` for the world model's camera."""
+    from vismpc.envs.tabletop import PUSHER_HALF_HEIGHT
+
+    if env.gripper:
+        raise ConfigError("the reach term is built for the pusher scenes (the gripper's robot state differs)")
+    cam = env.camera_params()[env.camera_names.index(world.config.camera)]
+    height = float(env.data.body("pusher").xpos[2]) + PUSHER_HALF_HEIGHT
+    return ProjectedRobot(torch.tensor(cam["K"], dtype=torch.float32),
+                          torch.tensor(cam["world_from_camera"], dtype=torch.float32), height,
+                          float(env.config.workspace), world._scale())
+
+
+def reach_pixel_cost(world: VideoWorldModel, settings: PlanSettings, task: Task, env: TabletopPushEnv) -> SumCost:
+    """Eq. 5 (or `settings.cost`) on the task's designated pixels plus `settings.reach` x the reach
+    term (`vismpc.costs.reach_cost`): the model's predicted pusher, projected into the image
+    (`ProjectedRobot`), towards `REACH_OFFSET_PX` behind the designated pixel farthest (by weight x
+    distance) from its goal."""
+    far = np.asarray(task.weights) * np.linalg.norm(np.asarray(task.designated) - task.goals, axis=1)
+    scale = world.size[1] / world.obs_size[1]
+    reach = ReachCost(projected_robot(env, world), target=int(np.argmax(far)), offset=REACH_OFFSET_PX * scale)
+    return SumCost([(1.0, pixel_cost(settings.cost, task.weights)), (settings.reach, reach)])
+
+
 def pixel_controller(world, settings: PlanSettings, weights, spec: ActionSpec, device="cpu",
                      cost=None) -> MPCController:
     """`make_controller` with the designated pixels' cost (`settings.cost`, `weights`) unless
@@ -187,6 +239,8 @@ class PixelTaskResult:
     moved_at_step: int | None = None    # gripper tasks: the first real step with the object 1 cm or more
                                         # from its start (None: never)
     stopped: bool = False               # a hook stopped the episode early (Ctrl-C, the page's stop button)
+    moved_cm: float | None = None       # the farthest object objects[0]'s x-y got from its start (None: not measured)
+    rollouts: list[int] | None = None   # model rollouts the planner scored for each MPC step (None: not measured)
 
     @property
     def improvement_px(self) -> list[float]:
@@ -201,8 +255,13 @@ def run_pixel_task(env: TabletopPushEnv, task: Task, world: VideoWorldModel, set
     for predictor propagation, else a `vismpc.methods.video.tracking.Tracker` that re-localises the
     designated pixels from the real image before every plan (retrying), given the goal image
     `goal_obs` (an observation, e.g. `{"rgb": {camera: [h,w,3] uint8}}`) or else `task.goal_state`'s."""
-    controller = pixel_controller(world, settings, task.weights, ActionSpec.from_space(env.action_space),
-                                  world.device)
+    spec = ActionSpec.from_space(env.action_space)
+    reach = settings.reach > 0
+    if reach and tracker is not None:
+        raise ConfigError(f"the reach term needs predictor propagation, not the {settings.tracker} tracker (not yet "
+                          f"built: a tracker re-localises only the object's pixels)")
+    cost = reach_pixel_cost(world, settings, task, env) if reach else None
+    controller = pixel_controller(world, settings, task.weights, spec, world.device, cost)
     world.set_designated(task.designated)
     goals = world.to_model(task.goals).to(world.device)
     panels = VideoPanels(world, task.goals, getattr(tracker, "panels", None)) if record else None
@@ -228,9 +287,13 @@ def run_pixel_task(env: TabletopPushEnv, task: Task, world: VideoWorldModel, set
     final = np.linalg.norm(truth - task.goals, axis=1)
     belief_now = world.designated_mean().numpy() if tracker is None else belief.final
     tracking = np.linalg.norm(belief_now - truth, axis=1)
+    k = task.objects[0]
+    first = np.asarray(episode.initial_info["object_pose"])[k, :2]
+    moved = max((np.linalg.norm(np.asarray(s.info["object_pose"])[k, :2] - first) for s in episode.steps), default=0.0)
     result = PixelTaskResult(start.tolist(), final.tolist(), episode.plan_times_s.tolist(), tracking.tolist(),
                              np.stack(panels.frames) if panels and panels.frames else None,
-                             np.asarray(belief_now).tolist(), stopped=episode.stopped)
+                             np.asarray(belief_now).tolist(), stopped=episode.stopped, moved_cm=float(100 * moved),
+                             rollouts=[r.rollouts for r in episode.plans])
     if task.goal_point is None:
         return result
     return gripper_outcome(result, task, episode.initial_info, [s.info for s in episode.steps])

@@ -31,6 +31,17 @@ def object_pixels(env: TabletopPushEnv, camera: int = 0, points: np.ndarray | No
     return project(pts, np.array(cam["K"]), np.array(cam["world_from_camera"]))[..., :2]
 
 
+def robot_pixel(env: TabletopPushEnv, camera: int = 0) -> np.ndarray:
+    """Projected (row, col) `[2]` of the robot's top centre now (the pusher, or the gripper body)."""
+    body = env.data.body("gripper" if env.gripper else "pusher")
+    top = body.xpos.copy()
+    if not env.gripper:
+        from vismpc.envs.tabletop import PUSHER_HALF_HEIGHT
+
+        top[2] += PUSHER_HALF_HEIGHT
+    return object_pixels(env, camera, top[None])[0]
+
+
 @dataclass
 class Task:
     """A configuration: exact simulator state, designated and goal pixels `[P,2]` (row, col) in the
@@ -146,6 +157,34 @@ def sample_pushing_task(env: TabletopPushEnv, seed: int, distance: str = "paper"
         origin = goal - top[:2]  # the object's origin where its mean top point (the designated pixel) is on the goal
         task = replace(task, goal_state=_goal_scene(env, env_seed, task, {0: origin, 1: other}, (r0, r1), seed))
     return task
+
+
+ANYWHERE_STREAM = 41  # the `anywhere` suite's random stream: its scenes are disjoint from every other suite's
+ANYWHERE_BAND_PX = (20.0, 30.0)  # its start-to-goal distance in the 64x64 image
+ANYWHERE_PLANS = PAPER_PLANS  # 45 real steps at up to 2.5 cm per step and axis: an approach across the table
+                              # (<= ~40 cm) and a paper-distance push (~25 cm) both fit
+
+
+def sample_anywhere_task(env: TabletopPushEnv, seed: int) -> Task:
+    """A task as a user sets one up: the scene exactly as `env.reset` makes it (the pusher wherever it
+    starts), the designated pixel on a random object's point and its goal 20-30 px away in the 64x64
+    image, the object's goal on the table (|x|, |y| < 14 cm) and clear of the other object."""
+    rng = np.random.default_rng([seed, ANYWHERE_STREAM])
+    lo, hi = ANYWHERE_BAND_PX
+    for _ in range(100):
+        env.reset(seed=int(rng.integers(2**31)))
+        k = int(rng.integers(len(env.objects)))
+        pts, pix = env.object_points().mean(1), object_pixels(env)
+        radii = [env.footprint_radius(o) for o in env.objects]
+        for _ in range(200):
+            goal = pts[k].copy()
+            goal[:2] = rng.uniform(-0.14, 0.14, 2)
+            goal_pix = object_pixels(env, points=goal[None])[0]
+            clear = all(np.linalg.norm(goal[:2] - pts[j, :2]) > radii[k] + radii[j] + 0.01
+                        for j in range(len(pts)) if j != k)
+            if clear and lo + 0.5 <= np.linalg.norm(goal_pix - pix[k]) <= hi - 0.5:
+                return Task(seed, env.get_state(), pix[[k]], goal_pix[None], (k,), (1.0,))
+    raise ConfigError(f"no anywhere task fits the table for seed {seed}")
 
 
 def _goal_scene(env: TabletopPushEnv, env_seed: int, task: Task, xy: dict[int, np.ndarray], radii, seed: int):

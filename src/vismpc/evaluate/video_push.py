@@ -34,10 +34,12 @@ from vismpc.device import PRECISIONS, resolve_device, resolve_precision
 from vismpc.envs import make_env
 from vismpc.envs.grasp_tasks import GRASP_PLANS, GRASP_SAMPLERS
 from vismpc.envs.visual_tasks import (
+    ANYWHERE_PLANS,
     ENV_NAME,
     PAPER_PLANS,
     TEST_SEED_OFFSET,
     make_benchmark_env,
+    sample_anywhere_task,
     sample_multi_task,
     sample_pushing_task,
 )
@@ -55,12 +57,14 @@ SAMPLERS = {"pushing": sample_pushing_task, "pushing_short": partial(sample_push
             "push_15cm": partial(sample_pushing_task, distance="15cm", goal_image=True),
             "push_30cm": partial(sample_pushing_task, distance="30cm", goal_image=True),
             "curve": partial(sample_pushing_task, distance="paper", goal_image=True),
+            # a user's scene: the pusher where env.reset puts it, a goal 20-30 px from an object (issue 41)
+            "anywhere": sample_anywhere_task,
             **GRASP_SAMPLERS}  # the gripper scene's (SCENES)
 # the gripper scene's suites (VF §8.2.2, `vismpc.evaluate.grasp_tasks`): object relocation, 3-D lifts
 SCENES = {kind: "grasp" for kind in GRASP_SAMPLERS}  # relocate, lift and their gripper-near forms
 # MPC steps when settings.plans is None (each executes `repeat` = 3 real steps)
 SUITE_PLANS = {"pushing": PAPER_PLANS, "pushing_short": 10, "multi": 10, "push_15cm": 12, "push_30cm": 20,
-               "curve": 40,
+               "curve": 40, "anywhere": ANYWHERE_PLANS,
                **{kind: GRASP_PLANS for kind in GRASP_SAMPLERS}}
 
 
@@ -147,7 +151,7 @@ def add_precision_option(parser) -> None:
 
 # settings added after caches were written: at their defaults they leave the key as it was
 _LATER_DEFAULTS = {"tracker": "propagation", "registration": None, "compile": False, "planner": "cem",
-                   "run_reflex": False, "planner_options": ()}
+                   "run_reflex": False, "planner_options": (), "reach": 0.0}
 # planners renamed since caches were written: the planner registry's `uniform` (one random sequence per
 # plan) was PlanSettings.planner 'random', so its cached rows keep their keys
 _KEY_NAMES = {"uniform": "random"}

@@ -14,6 +14,7 @@ from torch import Tensor
 from vismpc.actions import ActionSpec
 from vismpc.planning.cem import CEMConfig, CEMPlanner
 from vismpc.planning.common import PlannerBase, make_generator, shift_plan
+from vismpc.planning.icem import ICEMConfig, ICEMPlanner, colored_noise
 from vismpc.planning.mppi import MPPIConfig, MPPIPlanner
 from vismpc.planning.registry import (
     PLANNERS,
@@ -45,7 +46,7 @@ class Planner(Protocol):
 
 
 __all__ = [
-    "PLANNERS", "CEMConfig", "CEMPlanner", "GradientShootingConfig", "GradientShootingPlanner", "MPPIConfig",
+    "PLANNERS", "CEMConfig", "CEMPlanner", "ICEMConfig", "ICEMPlanner", "colored_noise", "GradientShootingConfig", "GradientShootingPlanner", "MPPIConfig",
     "MPPIPlanner", "Planner", "PlannerBase", "PlannerEntry", "RandomShootingConfig", "RandomShootingPlanner",
     "UniformActionsConfig", "get_planner", "make_generator", "make_planner", "planner_names", "register_planner",
     "shift_plan",

@@ -51,6 +51,7 @@ class PlannerBase:
         self.centre = spec.centre(self.device)  # [A]
         self.values, self.valid = spec.choices(self.device)  # [D,V]
         self.last_cost: float = float("nan")  # the objective's value of the plan `plan` last returned
+        self.rollouts = 0  # action sequences the objective scored in the last `plan` call (model rollouts)
         self._best_cost: Tensor | None = None
         self._best_plan: Tensor | None = None
 
@@ -110,6 +111,8 @@ class PlannerBase:
 
     # ---- evaluation and best tracking ----------------------------------------------------
     def reset_best(self) -> None:
+        """Starts a plan: no best sequence yet, no rollouts counted."""
+        self.rollouts = 0
         self._best_cost = torch.tensor(float("inf"), device=self.device)
         self._best_plan = self.centre.expand(self.horizon, -1).clone()
 
@@ -117,6 +120,7 @@ class PlannerBase:
         """Costs `[N]` float32 of `actions [N,H,A]`; NaN/inf costs, and sequences holding a NaN or
         inf action, become +inf (such samples never win). Updates the best sequence seen."""
         costs = objective(actions)
+        self.rollouts += actions.shape[0]
         if costs.shape != (actions.shape[0],):
             raise PlanningError(f"objective must return costs of shape [{actions.shape[0]}], got {list(costs.shape)}")
         costs = costs.detach().float()
