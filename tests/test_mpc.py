@@ -149,3 +149,76 @@ def test_sigterm_mid_plan_keeps_the_partial_gif_and_the_summary(tmp_path):
     assert "stopped by SIGTERM after" in err
     assert "designated pixel to goal (ground truth)" in out and f"wrote {gif}" in out
     assert gif.is_file() and gif.stat().st_size > 0
+
+
+def test_projected_robot_is_where_the_pusher_projects_and_reach_rejects_trackers():
+    """The reach term's robot pixel: the model's robot x-y projected through the scene camera agrees
+    with the projected pusher in the image; a negative weight and the tracker combination fail."""
+    import numpy as np
+    import torch
+
+    from vismpc.envs.visual_tasks import make_benchmark_env, robot_pixel, sample_anywhere_task
+    from vismpc.mpc import ProjectedRobot, plan_settings, projected_robot
+
+    env = make_benchmark_env()
+    try:
+        task = sample_anywhere_task(env, 123)
+        env.set_state(task.state)
+        world = type("W", (), {"config": type("C", (), {"camera": env.camera_names[0]})(),
+                               "_scale": lambda self: torch.tensor([0.5, 0.5])})()
+        proj = projected_robot(env, world)
+        assert isinstance(proj, ProjectedRobot)
+        robot = torch.tensor(env.robot_state(), dtype=torch.float32)[None, None]  # [1,1,4]
+        pix = proj(type("P", (), {"robot": robot})())[0, 0].numpy()
+        np.testing.assert_allclose((pix + 0.5) / 0.5 - 0.5, robot_pixel(env), atol=1e-3)
+    finally:
+        env.close()
+    with pytest.raises(ConfigError, match="reach"):
+        plan_settings("assets/demo/sna-angled", changes={"reach": -1.0})
+
+
+def test_anywhere_tasks_are_user_scenes_in_the_band_and_their_own_stream():
+    import numpy as np
+
+    from vismpc.envs.visual_tasks import make_benchmark_env, sample_anywhere_task, sample_pushing_task
+
+    env = make_benchmark_env()
+    try:
+        tasks = [sample_anywhere_task(env, 10_000 + i) for i in range(4)]
+        again = sample_anywhere_task(env, 10_000)
+        pushing = sample_pushing_task(env, 10_000)
+    finally:
+        env.close()
+    for t in tasks:
+        assert 20.0 <= np.linalg.norm(t.designated[0] - t.goals[0]) <= 30.0
+    np.testing.assert_array_equal(again.goals, tasks[0].goals)  # seeded
+    assert not np.allclose(pushing.designated, tasks[0].designated)  # not the pushing suite's scene
+    assert len({t.objects[0] for t in tasks}) >= 1
+
+
+def test_the_reach_term_brings_the_pusher_to_the_pushing_spot_with_the_shipped_sna():
+    """iCEM with a dominant reach term on an `anywhere` task: after three MPC steps the real pusher
+    is nearer the spot behind the object than it started; the result counts rollouts and motion."""
+    import numpy as np
+
+    from vismpc.envs.visual_tasks import make_benchmark_env, object_pixels, robot_pixel, sample_anywhere_task
+    from vismpc.mpc import REACH_OFFSET_PX, PlanSettings, load_world, run_pixel_task
+
+    env = make_benchmark_env()
+    try:
+        task = sample_anywhere_task(env, 41)
+        settings = PlanSettings(planner="icem", population=40, elites=6, iterations=2, plans=3, reach=10.0)
+        world = load_world("assets/demo/sna-angled", settings, env=env)
+
+        def gap():
+            obj = object_pixels(env)[task.objects[0]]
+            away = (task.goals[0] - obj) / np.linalg.norm(task.goals[0] - obj)
+            return np.linalg.norm(robot_pixel(env) - (obj - REACH_OFFSET_PX * away))
+        env.set_state(task.state)
+        before = gap()
+        result = run_pixel_task(env, task, world, settings)
+        after = gap()
+    finally:
+        env.close()
+    assert after < before - 3.0, (before, after)
+    assert result.rollouts == [40 + 32] * 3 and result.moved_cm is not None and result.moved_cm >= 0

@@ -11,6 +11,8 @@ from vismpc.planning import (
     CEMPlanner,
     GradientShootingConfig,
     GradientShootingPlanner,
+    ICEMConfig,
+    ICEMPlanner,
     MPPIConfig,
     MPPIPlanner,
     RandomShootingConfig,
@@ -32,6 +34,9 @@ def make(name, spec=SPEC, horizon=3, seed=0, **kw):
     if name == "cem":
         cfg = dict(horizon=horizon, population=200, elites=20, iterations=10)
         return CEMPlanner(spec, CEMConfig(**{**cfg, **kw}), seed=seed)
+    if name == "icem":
+        cfg = dict(horizon=horizon, population=200, elites=20, iterations=10)
+        return ICEMPlanner(spec, ICEMConfig(**{**cfg, **kw}), seed=seed)
     if name == "mppi":
         cfg = dict(horizon=horizon, samples=500, iterations=10, noise_std=0.2, temperature=50.0)
         return MPPIPlanner(spec, MPPIConfig(**{**cfg, **kw}), seed=seed)
@@ -42,8 +47,8 @@ def make(name, spec=SPEC, horizon=3, seed=0, **kw):
     return GradientShootingPlanner(spec, GradientShootingConfig(**{**cfg, **kw}), seed=seed)
 
 
-ALL = ["cem", "mppi", "random", "gradient"]
-TOL = {"cem": 0.01, "mppi": 0.03, "random": 0.3, "gradient": 1e-3}  # cost at the returned plan
+ALL = ["cem", "icem", "mppi", "random", "gradient"]
+TOL = {"cem": 0.01, "icem": 0.01, "mppi": 0.03, "random": 0.3, "gradient": 1e-3}  # cost at the returned plan
 
 
 @pytest.mark.parametrize("name", ALL)
@@ -207,10 +212,11 @@ def test_discrete_dims_take_allowed_values_and_cem_finds_the_choice():
     assert (planner.final_probs[:, 0, 1] > 0.8).sum() >= 8
 
 
-@pytest.mark.parametrize("name", ["mppi", "random", "gradient"])
+@pytest.mark.parametrize("name", ["icem", "mppi", "random", "gradient"])
 def test_discrete_dims_allowed_in_every_planner(name):
     seen = []
-    planner = make(name, MIXED, horizon=4, **({"samples": 200} if name in ("mppi", "random") else {"steps": 5}))
+    options = {"samples": 200} if name in ("mppi", "random") else {"iterations": 3} if name == "icem" else {"steps": 5}
+    planner = make(name, MIXED, horizon=4, **options)
     plan = planner.plan(lambda a: seen.append(a.detach().clone()) or gripper_objective(a))
     for a in seen + [plan[None]]:
         assert MIXED.contains(a)
