@@ -157,7 +157,7 @@ def test_the_final_step_pixel_cost_judges_a_plan_by_where_it_leaves_the_pixel():
 def test_reach_cost_by_hand():
     """The pushing spot is `offset` behind the target's predicted mean, away from its goal; the cost
     sums the robot pixel's distance to it over the horizon."""
-    from vismpc.costs import ReachCost, reach_cost
+    from vismpc.costs import ReachingPixelCost, expected_pixel_distance, reach_cost
     from vismpc.nn.warp import point_distribution
 
     h = w = 16
@@ -165,8 +165,13 @@ def test_reach_cost_by_hand():
     dists = target[None].expand(2, -1, -1, -1, -1)  # [B=2,H,P,h,w]
     goals = torch.tensor([[8.0, 14.0]])  # to the right: the spot is `offset` to the left of the object
     robot = torch.tensor([[[8.0, 5.0], [8.0, 6.0]], [[2.0, 8.0], [8.0, 6.0]]])  # [B,H,2]
-    costs = reach_cost(dists, robot, goals, target=0, offset=3.0)
+    costs = reach_cost(dists, robot, goals, None, offset=3.0)
     # spots (8, 5) then (8, 6): sequence 0 sits on them; sequence 1 is 6 and then 0 pixels away at first
     torch.testing.assert_close(costs, torch.tensor([0.0, (6.0**2 + 3.0**2) ** 0.5]))
     pred = type("P", (), {"pixel_dists": dists})()
-    torch.testing.assert_close(ReachCost(lambda p: robot, 0, 3.0)(pred, goals), costs)
+    both = ReachingPixelCost(weights=[1.0], reach=2.0, robot=lambda p: robot, offset=3.0)(pred, goals)
+    torch.testing.assert_close(both, expected_pixel_distance(dists, goals) + 2 * costs)
+    # two sources of one pixel (a tracker's): the spot is behind their weighted mean
+    two = torch.cat([dists, point_distribution(torch.tensor([[14.0, 8.0]]), h, w)[None, None].expand(2, 2, 1, h, w)], 2)
+    goals2 = torch.tensor([[8.0, 14.0], [8.0, 14.0]])
+    torch.testing.assert_close(reach_cost(two, robot, goals2, torch.tensor([1.0, 0.0]), 3.0), costs)

@@ -151,9 +151,9 @@ def test_sigterm_mid_plan_keeps_the_partial_gif_and_the_summary(tmp_path):
     assert gif.is_file() and gif.stat().st_size > 0
 
 
-def test_projected_robot_is_where_the_pusher_projects_and_reach_rejects_trackers():
+def test_projected_robot_is_where_the_pusher_projects_and_a_negative_reach_fails():
     """The reach term's robot pixel: the model's robot x-y projected through the scene camera agrees
-    with the projected pusher in the image; a negative weight and the tracker combination fail."""
+    with the projected pusher in the image; a negative reach weight fails."""
     import numpy as np
     import torch
 

@@ -60,20 +60,23 @@ def goal_point_cost(pixel_dists: Tensor, goals: Tensor, weights: Tensor | None =
     return -(at_goal.sum(1) @ _pixel_weights(weights, goals.shape[0], at_goal))
 
 
-def reach_cost(pixel_dists: Tensor, robot: Tensor, goals: Tensor, target: int, offset: float) -> Tensor:
+def reach_cost(pixel_dists: Tensor, robot: Tensor, goals: Tensor, weights: Tensor | None, offset: float) -> Tensor:
     """Ours (not in the papers): Σ_t ||r_t - c_t||_2, how far the robot's predicted pixel r_t is from
-    the pushing spot c_t = μ_t - offset · (g - μ_t) / ||g - μ_t||, `offset` pixels behind the target
-    designated pixel's predicted mean μ_t on the side away from its goal g; costs `[B]`.
+    the pushing spot c_t = μ_t - offset · (g - μ_t) / ||g - μ_t||, `offset` pixels behind the
+    designated pixels' predicted mean μ_t (weighted by `weights`, e.g. a tracker's sources of one
+    pixel) on the side away from their goal g (weighted alike); costs `[B]`.
 
     The spot moves with the object's prediction, so a push towards the goal with the robot behind
     the object costs nothing here, while a sequence that leaves the object alone is still ranked by
     how near it brings the robot to where a push would start: the gradient eq. 5 lacks until a
     sample touches the object. pixel_dists `[B,H,P,h,w]`, robot `[B,H,2]` and goals `[P,2]` (row,
-    col, one image's coordinates), `target` an index into P."""
+    col, one image's coordinates), weights `[P]` (default all 1; normalised here)."""
     from vismpc.nn.warp import expected_position
 
-    mean = expected_position(pixel_dists[:, :, target].float())  # [B,H,2]
-    away = goals[target].to(mean) - mean
+    w = _pixel_weights(weights, goals.shape[0], pixel_dists).float().clamp_min(0)
+    w = w / w.sum().clamp_min(1e-12)
+    mean = torch.einsum("bhpk,p->bhk", expected_position(pixel_dists.float()), w)  # [B,H,2]
+    away = (goals.float() * w[:, None]).sum(0).to(mean) - mean
     spot = mean - offset * away / torch.linalg.vector_norm(away, dim=-1, keepdim=True).clamp_min(1e-6)
     return torch.linalg.vector_norm(robot.float() - spot, dim=-1).sum(1)
 
@@ -143,18 +146,20 @@ class PixelDistanceCost:
 
 
 @dataclass
-class ReachCost:
-    """`reach_cost` on `pred.<field> [B,H,P,h,w]` with the robot's pixels `robot(pred) -> [B,H,2]`
-    (e.g. its predicted position projected into the image), `offset` pixels behind designated pixel
-    `target`; goal: goal pixels `[P,2]` (row, col)."""
+class ReachingPixelCost(PixelDistanceCost):
+    """`PixelDistanceCost` + `reach` x `reach_cost` (ours) with the robot's pixels `robot(pred) ->
+    [B,H,2]` (e.g. its predicted position projected into the image) and the designated pixels'
+    `weights`; `offset`: the pushing spot's distance behind them, pixels. Trackers that re-weight the
+    designated pixels (`weights`) re-weight both terms."""
 
-    robot: Callable
-    target: int
-    offset: float
-    field: str = "pixel_dists"
+    reach: float = 1.0
+    robot: Callable | None = None
+    offset: float = 3.0
 
     def __call__(self, pred, goal: Tensor) -> Tensor:
-        return reach_cost(getattr(pred, self.field), self.robot(pred), goal, self.target, self.offset)
+        w = None if self.weights is None else torch.tensor(self.weights)
+        dists = getattr(pred, self.field)
+        return super().__call__(pred, goal) + self.reach * reach_cost(dists, self.robot(pred), goal, w, self.offset)
 
 
 @dataclass

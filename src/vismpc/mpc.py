@@ -31,7 +31,7 @@ import torch
 
 from vismpc.actions import ActionSpec
 from vismpc.control import Cost, FrameRecorder, GoalConditionedWorldModel, Hook, MPCController, run_episode
-from vismpc.costs import PixelDistanceCost, ReachCost, SumCost
+from vismpc.costs import PixelDistanceCost, ReachingPixelCost
 from vismpc.envs import TabletopPushEnv
 from vismpc.envs.grasp_tasks import scripted_episode
 from vismpc.envs.reflex import ReflexActions
@@ -206,15 +206,15 @@ def projected_robot(env: TabletopPushEnv, world: VideoWorldModel) -> ProjectedRo
                           float(env.config.workspace), world._scale())
 
 
-def reach_pixel_cost(world: VideoWorldModel, settings: PlanSettings, task: Task, env: TabletopPushEnv) -> SumCost:
-    """Eq. 5 (or `settings.cost`) on the task's designated pixels plus `settings.reach` x the reach
-    term (`vismpc.costs.reach_cost`): the model's predicted pusher, projected into the image
-    (`ProjectedRobot`), towards `REACH_OFFSET_PX` behind the designated pixel farthest (by weight x
-    distance) from its goal."""
-    far = np.asarray(task.weights) * np.linalg.norm(np.asarray(task.designated) - task.goals, axis=1)
-    scale = world.size[1] / world.obs_size[1]
-    reach = ReachCost(projected_robot(env, world), target=int(np.argmax(far)), offset=REACH_OFFSET_PX * scale)
-    return SumCost([(1.0, pixel_cost(settings.cost, task.weights)), (settings.reach, reach)])
+def reach_pixel_cost(world: VideoWorldModel, settings: PlanSettings, weights, env: TabletopPushEnv):
+    """Eq. 5 (or `settings.cost`) with per-pixel `weights` plus `settings.reach` x the reach term
+    (`vismpc.costs.reach_cost`): the model's predicted pusher, projected into the image
+    (`ProjectedRobot`), towards `REACH_OFFSET_PX` behind the designated pixels (a task of one
+    object's pixel, or a tracker's sources of it)."""
+    cost = pixel_cost(settings.cost, weights)
+    return ReachingPixelCost(cost.weights, cost.kind, final_only=cost.final_only, reach=settings.reach,
+                             robot=projected_robot(env, world),
+                             offset=REACH_OFFSET_PX * world.size[1] / world.obs_size[1])
 
 
 def pixel_controller(world, settings: PlanSettings, weights, spec: ActionSpec, device="cpu",
@@ -256,11 +256,7 @@ def run_pixel_task(env: TabletopPushEnv, task: Task, world: VideoWorldModel, set
     designated pixels from the real image before every plan (retrying), given the goal image
     `goal_obs` (an observation, e.g. `{"rgb": {camera: [h,w,3] uint8}}`) or else `task.goal_state`'s."""
     spec = ActionSpec.from_space(env.action_space)
-    reach = settings.reach > 0
-    if reach and tracker is not None:
-        raise ConfigError(f"the reach term needs predictor propagation, not the {settings.tracker} tracker (not yet "
-                          f"built: a tracker re-localises only the object's pixels)")
-    cost = reach_pixel_cost(world, settings, task, env) if reach else None
+    cost = reach_pixel_cost(world, settings, task.weights, env) if settings.reach > 0 else None
     controller = pixel_controller(world, settings, task.weights, spec, world.device, cost)
     world.set_designated(task.designated)
     goals = world.to_model(task.goals).to(world.device)
