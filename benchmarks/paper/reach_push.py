@@ -19,7 +19,6 @@ results/reach_push.{json,md}.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from dataclasses import asdict, replace
@@ -28,16 +27,23 @@ from pathlib import Path
 import numpy as np
 
 from vismpc.evaluate.report import write_report
-from vismpc.evaluate.video_push import JobCache, add_precision_option, job_key, run_jobs, suite_jobs
+from vismpc.evaluate.video_push import (
+    PLANNER_ROWS,
+    JobCache,
+    add_precision_option,
+    job_key,
+    run_jobs,
+    suite_jobs,
+)
 from vismpc.metrics import mean_std
 from vismpc.mpc import PlanSettings
+from vismpc.viz import write_gif
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # benchmarks/: provenance.py
 from provenance import machine, stamp  # noqa: E402
 
 CEM = PlanSettings()  # the paper's (VF §6 via its predecessors)
-ROWS = {"cem": CEM, "icem": replace(CEM, planner="icem", population=100),
-        "icem_reach": replace(CEM, planner="icem", population=100, reach=1.0)}
+ROWS = {"cem": CEM, **{name: replace(CEM, **changes) for name, changes in PLANNER_ROWS.items()}}
 SUITES = ("pushing", "anywhere")
 TABLE1_CACHE = "runs/cache/video_push_full.jobs.jsonl"  # the Table 1 run's episodes (the cem row on pushing)
 
@@ -55,7 +61,8 @@ def summarize(results, settings: PlanSettings) -> dict:
             "gain_px": mean_std(start - final), "start_px": mean_std(start), "final_px": mean_std(final),
             "rollouts_per_step": float(np.mean(rollouts)) if rollouts else settings.population * settings.iterations,
             "rollouts_counted": bool(rollouts), "plan_s": mean_std(times),
-            "tasks": [{"start": s, "final": f, "moved_cm": r.moved_cm} for s, f, r in zip(start, final, results)]}
+            "tasks": [{"start": s, "final": f, "moved_cm": r.moved_cm}
+                      for s, f, r in zip(start, final, results, strict=True)]}
 
 
 def markdown(res: dict) -> str:
@@ -101,7 +108,8 @@ def goals(suites: dict) -> list[str]:
 
 
 def main(argv=None) -> None:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--sna", default="assets/demo/sna-angled", help="the SNA checkpoint (the Table 1 row's)")
     ap.add_argument("--n", type=int, default=20, help="tasks per suite")
     ap.add_argument("--rows", default=",".join(ROWS), help=f"rows to run, in this order (of {', '.join(ROWS)})")
@@ -110,13 +118,24 @@ def main(argv=None) -> None:
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--cache", default="runs/cache/reach_push.jobs.jsonl", help="finished episodes (resumable)")
     ap.add_argument("--report-only", action="store_true", help="write the report from the caches, run nothing")
+    ap.add_argument("--gif", default=None, help="also write this GIF: `icem_reach` on the first task of the anywhere "
+                    "suite run with seed 1 (a scene no table uses), real image | prediction | heatmap")
     ap.add_argument("--out", default="results/reach_push")
     add_precision_option(ap)
     args = ap.parse_args(argv)
     rows, suites = args.rows.split(","), args.suites.split(",")
+    if args.gif:
+        settings = replace(ROWS["icem_reach"], precision=args.precision)
+        result = run_jobs(suite_jobs("anywhere", args.sna, 1, settings, seed=1, gif=True), args.device)[0]
+        write_gif(args.gif, result.frames, fps=4)
+        print(f"{args.gif}: {result.start_dist_px[0]:.1f} -> {result.final_dist_px[0]:.1f} px, object moved "
+              f"{result.moved_cm:.1f} cm")
+        return
     start = time.perf_counter()
     m = machine()
-    res = {"n": args.n, "checkpoint": args.sna, "machine_name": f"{m['cpu']}, {m['cores']} cores, {'gpu ' + m['gpu'] if m['gpu'] else 'no GPU'}", "precision": args.precision,
+    gpu = f"GPU {m['gpu']}" if m["gpu"] else "no GPU"
+    res = {"n": args.n, "checkpoint": args.sna, "machine_name": f"{m['cpu']}, {m['cores']} cores, {gpu}",
+           "precision": args.precision,
            "rows": {k: asdict(v) for k, v in ROWS.items()}, "suites": {s: {} for s in SUITES}}
     for suite in SUITES:
         for name in ROWS:

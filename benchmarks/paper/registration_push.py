@@ -32,7 +32,15 @@ import numpy as np
 
 from vismpc.device import PRECISIONS, resolve_device, resolve_precision
 from vismpc.evaluate.report import write_report
-from vismpc.evaluate.video_push import SUITE_PLANS, JobCache, add_precision_option, job_key, run_jobs, suite_jobs
+from vismpc.evaluate.video_push import (
+    PLANNER_ROWS,
+    SUITE_PLANS,
+    JobCache,
+    add_precision_option,
+    job_key,
+    run_jobs,
+    suite_jobs,
+)
 from vismpc.metrics import mean_std
 from vismpc.mpc import QUICK, PlanSettings
 from vismpc.viz import write_gif
@@ -151,6 +159,15 @@ def claims(res: dict) -> list[str]:
            f"end-of-episode tracking error {t['registration']:.2f} / {t['mil']:.2f} / {t['propagation']:.2f} px).",
            f"Registration close to the oracle on long pushes: {s['registration']:.2f} vs {s['oracle']:.2f} "
            f"(gap {s['oracle'] - s['registration']:+.2f})."]
+    for variant in sorted({n.partition("/")[2] for n in long} - {""}):
+        v = {k: s.get(f"{k}/{variant}") for k in ("registration", "mil", "propagation", "oracle")}
+        if None in v.values():
+            continue
+        out.append(f"With {variant} (ours): registration > MIL > propagation on long pushes: "
+                   f"{'holds' if v['registration'] > v['mil'] > v['propagation'] else 'does not hold'} "
+                   f"({v['registration']:.2f} / {v['mil']:.2f} / {v['propagation']:.2f}; oracle {v['oracle']:.2f}); "
+                   f"registration >= 0.66 (issue 41's goal): "
+                   f"{'holds' if v['registration'] >= 0.66 else 'does not hold'}.")
     if "short" in res:
         out.append("Short pushes: all comparable (paper 0.83 each): success "
                    + ", ".join(f"{k} {v['success']:.2f}" for k, v in res["short"]["rows"].items()) + ".")
@@ -167,6 +184,12 @@ def claims(res: dict) -> list[str]:
                       f"{area['registration'] - area['propagation']:+.2f} from propagation)."
                       if {"registration", "oracle", "propagation"} <= set(area) else "."))
     return out
+
+
+def row_settings(base: PlanSettings, name: str) -> PlanSettings:
+    """A row's settings: `TRACKER` (the paper's CEM) or `TRACKER/VARIANT` (`PLANNER_ROWS`)."""
+    tracker, _, variant = name.partition("/")
+    return replace(base, tracker=tracker, **PLANNER_ROWS.get(variant, {}))
 
 
 def finished_tasks(rows: list[tuple[str, str]], jobs: list[list[tuple]], cache: Path,
@@ -222,23 +245,30 @@ def main() -> None:
                     "section over the tasks that every row has finished (labelled partial)")
     ap.add_argument("--rows", default=None, help="comma-separated subset of the rows to run now (the others are "
                     "read from the cache; e.g. the baselines while R trains)")
+    ap.add_argument("--planner-rows", default="", help="also the table's rows with our planners (issue 41), "
+                    f"named TRACKER/VARIANT, comma-separated variants of {', '.join(PLANNER_ROWS)} (the paper's rows "
+                    "unchanged)")
     ap.add_argument("--compile", action="store_true", help="torch.compile the video model's core (about 1.8x "
                     "faster CEM here after a minute's compile per worker; equal to eager within 1e-5; cached apart)")
     args = ap.parse_args()
     base = replace(MODES[args.mode], seed=args.seed, registration=args.registration, plans=args.plans,
                    compile=args.compile, precision=args.precision)
-    rows = [(key, name) for key in TABLE for name in TABLE_ROWS]
+    variants = [v for v in args.planner_rows.split(",") if v]
+    if set(variants) - set(PLANNER_ROWS):
+        ap.error(f"unknown planner rows {args.planner_rows}: choose from {', '.join(PLANNER_ROWS)}")
+    names = [*TABLE_ROWS, *(f"{t}/{v}" for v in variants for t in TABLE_ROWS)]
+    rows = [(key, name) for key in TABLE for name in names]
     rows += [("curve", name) for name in CURVE_ROWS] if args.curve_tasks > 0 else []
     if args.rows:
         wanted = set(args.rows.split(","))
-        unknown = wanted - set(TABLE_ROWS)
+        unknown = wanted - set(names)
         if unknown:
-            ap.error(f"unknown rows {', '.join(sorted(unknown))}: choose from {', '.join(TABLE_ROWS)}")
+            ap.error(f"unknown rows {', '.join(sorted(unknown))}: choose from {', '.join(names)}")
         rows = [(key, name) for key, name in rows if name in wanted]
     count = lambda key: min(TABLE[key][1] if key in TABLE else args.curve_tasks, args.tasks or 10**9)  # noqa: E731
     curve_base = replace(base, precision=args.curve_precision or args.precision)
     jobs = [suite_jobs(TABLE[key][0] if key in TABLE else "curve", args.model, count(key),
-                       replace(base if key in TABLE else curve_base, tracker=name), args.seed,
+                       row_settings(base if key in TABLE else curve_base, name), args.seed,
                        gif=args.gifs is not None and key == "long")
             for key, name in rows]
     cache = Path(args.cache or f"runs/cache/{Path(args.out).name}.jobs.jsonl")

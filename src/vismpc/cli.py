@@ -376,6 +376,11 @@ def plan(
                                                   "the plan; the default), goal_point (eq. 6) or expected_final (eq. "
                                                   "5 at the plan's last step only; ours, the gripper's benchmarks "
                                                   "use it).")] = None,
+    reach: Annotated[float | None, typer.Option(min=0.0, help="Video models in vismpc's pusher scene: weight of "
+                                                    "the reach term (ours; 0: the paper's cost alone): the model's "
+                                                    "predicted pusher is drawn to a spot behind the object, away "
+                                                    "from its goal, so a pusher far from the object still plans a "
+                                                    "way to it.")] = None,
     run_reflex: Annotated[bool, typer.Option(help="grasp scene: the robot keeps the grasp reflex while planned "
                                                   "(closes below 1.2 cm whatever the plan says; the rollouts "
                                                   "apply the same rule, as in the reflex data).")] = False,
@@ -450,8 +455,9 @@ def plan(
             goal_image=None if goal_image is None else _read_rgb(goal_image, "--goal-image"),
             goal_images=[_read_goal_folder(f) for f in goal_images] if goal_images else None,
             classifier=classifier, scorer=goal_scorer, device=device, record=record, hooks=[stop.flag],
-            progress=True, recorded_env=recorded, changes={"plans": plans, "cost": cost, "run_reflex": run_reflex,
-                                                           "planner": planner, "planner_options": options or None})
+            progress=True, recorded_env=recorded,
+            changes={"plans": plans, "cost": cost, "run_reflex": run_reflex, "reach": reach, "planner": planner,
+                     "planner_options": options or None})
     for note in r.get("notes", []):
         typer.echo(note)
     for warning in r.get("warnings", []):

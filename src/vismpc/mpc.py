@@ -197,6 +197,10 @@ def projected_robot(env: TabletopPushEnv, world: VideoWorldModel) -> ProjectedRo
     """The pusher scene's `ProjectedRobot` for the world model's camera."""
     from vismpc.envs.tabletop import PUSHER_HALF_HEIGHT
 
+    if not isinstance(getattr(env, "unwrapped", env), TabletopPushEnv):
+        raise ConfigError("the reach term needs a vismpc scene (its camera and the pusher's predicted position); "
+                          "this env is not one")
+    env = env.unwrapped
     if env.gripper:
         raise ConfigError("the reach term is built for the pusher scenes (the gripper's robot state differs)")
     cam = env.camera_params()[env.camera_names.index(world.config.camera)]

@@ -68,6 +68,12 @@ SUITE_PLANS = {"pushing": PAPER_PLANS, "pushing_short": 10, "multi": 10, "push_1
                **{kind: GRASP_PLANS for kind in GRASP_SAMPLERS}}
 
 
+# our planner rows beside the paper's CEM (issue 41), as PlanSettings changes: iCEM with 100 -> 80 -> 64
+# samples (0.41x the CEM's rollouts), alone and with the reach term (weight 1)
+PLANNER_ROWS = {"icem": {"planner": "icem", "population": 100},
+                "icem_reach": {"planner": "icem", "population": 100, "reach": 1.0}}
+
+
 def sampler(kind: str):
     """The task sampler `(env, seed) -> Task` of suite `kind`."""
     if kind not in SAMPLERS:

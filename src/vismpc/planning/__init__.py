@@ -46,7 +46,8 @@ class Planner(Protocol):
 
 
 __all__ = [
-    "PLANNERS", "CEMConfig", "CEMPlanner", "ICEMConfig", "ICEMPlanner", "colored_noise", "GradientShootingConfig", "GradientShootingPlanner", "MPPIConfig",
+    "PLANNERS", "CEMConfig", "CEMPlanner", "ICEMConfig", "ICEMPlanner", "colored_noise",
+    "GradientShootingConfig", "GradientShootingPlanner", "MPPIConfig",
     "MPPIPlanner", "Planner", "PlannerBase", "PlannerEntry", "RandomShootingConfig", "RandomShootingPlanner",
     "UniformActionsConfig", "get_planner", "make_generator", "make_planner", "planner_names", "register_planner",
     "shift_plan",
