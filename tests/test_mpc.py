@@ -47,7 +47,7 @@ def test_settings_give_the_papers_planners_unchanged():
 
 
 def test_unknown_planner_or_field_is_one_line():
-    with pytest.raises(ConfigError, match="unknown planner 'nope': choose one of cem, mppi, random, gradient"):
+    with pytest.raises(ConfigError, match="unknown planner 'nope': choose one of cem, icem, mppi, random, gradient"):
         QUICK.with_planner("nope")
     with pytest.raises(ConfigError, match="planner cem: unknown key"):
         QUICK.with_planner("cem", {"temperature": 3.0})
@@ -106,7 +106,7 @@ def test_plan_takes_a_keypoint_checkpoint(monkeypatch, capsys, tmp_path):
 
 
 @pytest.mark.parametrize("args, message", [
-    (["--planner", "nope"], "unknown planner 'nope': choose one of cem, mppi"),
+    (["--planner", "nope"], "unknown planner 'nope': choose one of cem, icem, mppi"),
     (["--set", "planner.nope=1"], "planner cem: unknown key(s) nope"),
     (["--set", "population=1"], "this command takes planner.FIELD=VALUE"),
     (["--model", str(REGISTRATION)], "not a world model to plan with"),
