@@ -346,9 +346,10 @@ def plan(
                                            "keypoints: keypoints beside the goal image); with --show the PNG.")
                    ] = Path("runs/plan.gif"),
     seed: Annotated[int, typer.Option(help="Scene seed (keypoint models: keypoint task seed).")] = 5,
-    planner: Annotated[str | None, typer.Option(help="Planner by name: cem, icem (ours: iCEM), mppi, random (random shooting), gradient, "
-                                                     "uniform (random actions) or any registered one; default: the "
-                                                     "method's (video: cem, keypoints: mppi).")] = None,
+    planner: Annotated[str | None, typer.Option(help="Planner by name: cem, icem (ours: iCEM), mppi, random (random "
+                                                     "shooting), gradient, uniform (random actions) or any "
+                                                     "registered one; default: the method's (video: cem, "
+                                                     "keypoints: mppi).")] = None,
     set_: Annotated[list[str] | None, typer.Option("--set", help="planner.FIELD=VALUE: a field of the planner's "
                                                                  "config (e.g. planner.population=100, "
                                                                  "planner.temperature=5); repeatable.")] = None,
