@@ -7,7 +7,8 @@ Run (SNA, the shipped checkpoint; resumable, every finished episode cached):
 
 Rows: `cem` is the paper's (200 samples, 10 elites, 3 iterations, horizon 5 blocks x 3 steps, eq. 5);
 `icem` is iCEM (100 -> 80 -> 64 samples, beta 2, 30 % elites kept) with the same cost; `icem_reach`
-adds the reach term (ours, weight 1: `vismpc.costs.reach_cost`). Per row and suite: `touched`
+adds the reach term (ours, weight 1: `vismpc.costs.reach_cost`); `icem_reach_retrying` also re-finds the
+designated pixel with the registration network before every plan (VF §5.2). Per row and suite: `touched`
 (fraction of episodes whose object moved >= 1 cm), `halved` and `success` (final true distance
 <= 1/2 and <= 1/3 of the start), `gain_px` (start - final distance, 64x64 image), `rollouts_per_step`
 (model rollouts per MPC step), `plan_s`. The `cem` row on `pushing` is the Table 1 run's
@@ -44,6 +45,11 @@ from provenance import machine, stamp  # noqa: E402
 
 CEM = PlanSettings()  # the paper's (VF §6 via its predecessors)
 ROWS = {"cem": CEM, **{name: replace(CEM, **changes) for name, changes in PLANNER_ROWS.items()}}
+# added after the icem_reach row's anywhere run, whose failures went with the propagated pixel's drift (tracking
+# error 13-22 px in the 5 episodes that ended farther than they started): the same with retrying (VF §5.2),
+# the registration network re-finding the pixel in the start image before every plan
+ROWS["icem_reach_retrying"] = replace(ROWS["icem_reach"], tracker="registration",
+                                      registration="assets/demo/registration-angled")
 SUITES = ("pushing", "anywhere")
 TABLE1_CACHE = "runs/cache/video_push_full.jobs.jsonl"  # the Table 1 run's episodes (the cem row on pushing)
 
