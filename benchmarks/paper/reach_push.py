@@ -86,6 +86,7 @@ def markdown(res: dict) -> str:
                          f"{row['success']:.2f} | {row['gain_px'][0]:.2f} ± {row['gain_px'][1]:.2f} | "
                          f"{row['start_px'][0]:.1f} | {row['rollouts_per_step']:.0f} | "
                          f"{row['plan_s'][0]:.2f} ± {row['plan_s'][1]:.2f} |")
+        lines += [f"\n{name}: {row['from']}." for name, row in res["suites"][suite].items() if "from" in row]
         lines.append("")
     lines += ["## Goals (issue 41)", "", *[f"- {g}" for g in res["goals"]], ""]
     return "\n".join(lines)
@@ -156,6 +157,10 @@ def main(argv=None) -> None:
             store = JobCache(cache).results
             done = [store[k] for k in (job_key(j, args.device) for j in jobs) if k in store]
             res["suites"][suite][name] = summarize(done, settings) if done else {"n": 0}
+            if done and cache == TABLE1_CACHE:
+                res["suites"][suite][name]["from"] = ("the Table 1 run (results/video_push.json): fp32 compiled "
+                                                      "rollouts in an earlier session, its plan times under that "
+                                                      "run's load")
     res["suites"] = {s: {k: v for k, v in rows_.items() if v["n"]} for s, rows_ in res["suites"].items()}
     res["goals"] = goals(res["suites"])
     res["wall_s"] = time.perf_counter() - start
