@@ -175,3 +175,6 @@ def test_reach_cost_by_hand():
     two = torch.cat([dists, point_distribution(torch.tensor([[14.0, 8.0]]), h, w)[None, None].expand(2, 2, 1, h, w)], 2)
     goals2 = torch.tensor([[8.0, 14.0], [8.0, 14.0]])
     torch.testing.assert_close(reach_cost(two, robot, goals2, torch.tensor([1.0, 0.0]), 3.0), costs)
+    # an obstacle whose goal is where it is draws no weight
+    goals3 = torch.tensor([[8.0, 14.0], [14.0, 8.0]])
+    torch.testing.assert_close(reach_cost(two, robot, goals3, None, 3.0), costs)

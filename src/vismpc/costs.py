@@ -63,19 +63,22 @@ def goal_point_cost(pixel_dists: Tensor, goals: Tensor, weights: Tensor | None =
 def reach_cost(pixel_dists: Tensor, robot: Tensor, goals: Tensor, weights: Tensor | None, offset: float) -> Tensor:
     """Ours (not in the papers): Σ_t ||r_t - c_t||_2, how far the robot's predicted pixel r_t is from
     the pushing spot c_t = μ_t - offset · (g - μ_t) / ||g - μ_t||, `offset` pixels behind the
-    designated pixels' predicted mean μ_t (weighted by `weights`, e.g. a tracker's sources of one
-    pixel) on the side away from their goal g (weighted alike); costs `[B]`.
+    designated pixels' predicted mean μ_t on the side away from their goal g, both averaged with
+    weights w_p · ||μ_{1,p} - g_p|| (the pixels that still have a way to go: a tracker's sources of
+    one pixel alike, an obstacle whose goal is where it is not at all); costs `[B]`.
 
     The spot moves with the object's prediction, so a push towards the goal with the robot behind
     the object costs nothing here, while a sequence that leaves the object alone is still ranked by
     how near it brings the robot to where a push would start: the gradient eq. 5 lacks until a
     sample touches the object. pixel_dists `[B,H,P,h,w]`, robot `[B,H,2]` and goals `[P,2]` (row,
-    col, one image's coordinates), weights `[P]` (default all 1; normalised here)."""
+    col, one image's coordinates), weights `[P]` (default all 1)."""
     from vismpc.nn.warp import expected_position
 
-    w = _pixel_weights(weights, goals.shape[0], pixel_dists).float().clamp_min(0)
+    means = expected_position(pixel_dists.float())  # [B,H,P,2]
+    w = _pixel_weights(weights, goals.shape[0], means).clamp_min(0)
+    w = w * torch.linalg.vector_norm(means[:, 0].mean(0) - goals.to(means), dim=-1)  # [P]
     w = w / w.sum().clamp_min(1e-12)
-    mean = torch.einsum("bhpk,p->bhk", expected_position(pixel_dists.float()), w)  # [B,H,2]
+    mean = torch.einsum("bhpk,p->bhk", means, w)  # [B,H,2]
     away = (goals.float() * w[:, None]).sum(0).to(mean) - mean
     spot = mean - offset * away / torch.linalg.vector_norm(away, dim=-1, keepdim=True).clamp_min(1e-6)
     return torch.linalg.vector_norm(robot.float() - spot, dim=-1).sum(1)

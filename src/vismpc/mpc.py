@@ -213,8 +213,8 @@ def projected_robot(env: TabletopPushEnv, world: VideoWorldModel) -> ProjectedRo
 def reach_pixel_cost(world: VideoWorldModel, settings: PlanSettings, weights, env: TabletopPushEnv):
     """Eq. 5 (or `settings.cost`) with per-pixel `weights` plus `settings.reach` x the reach term
     (`vismpc.costs.reach_cost`): the model's predicted pusher, projected into the image
-    (`ProjectedRobot`), towards `REACH_OFFSET_PX` behind the designated pixels (a task of one
-    object's pixel, or a tracker's sources of it)."""
+    (`ProjectedRobot`), towards `REACH_OFFSET_PX` behind the designated pixels that still have a way
+    to go (`reach_cost`)."""
     cost = pixel_cost(settings.cost, weights)
     return ReachingPixelCost(cost.weights, cost.kind, final_only=cost.final_only, reach=settings.reach,
                              robot=projected_robot(env, world),
