@@ -107,7 +107,7 @@ def test_plan_takes_a_keypoint_checkpoint(monkeypatch, capsys, tmp_path):
 
 @pytest.mark.parametrize("args, message", [
     (["--planner", "nope"], "unknown planner 'nope': choose one of cem, icem, mppi"),
-    (["--set", "planner.nope=1"], "planner cem: unknown key(s) nope"),
+    (["--set", "planner.nope=1"], "planner icem: unknown key(s) nope"),  # the pusher scene plans with iCEM
     (["--set", "population=1"], "this command takes planner.FIELD=VALUE"),
     (["--model", str(REGISTRATION)], "not a world model to plan with"),
     (["--model", str(SDS), "--cost", "goal_point"], "cost: Visual Foresight settings, not for a keypoint model"),

@@ -27,6 +27,7 @@ from vismpc.control import Hook, PlanProgress, StopFlag
 from vismpc.envs.visual_tasks import random_scene_images
 from vismpc.errors import CheckpointError, ConfigError
 from vismpc.mpc import (
+    ANYWHERE,
     KEYPOINT_STEPS,
     QUICK,
     PlanSettings,
@@ -35,6 +36,7 @@ from vismpc.mpc import (
     plan_settings,
     run_goal_images_task,
 )
+from vismpc.registry import method_of
 from vismpc.viz import upscale, write_gif
 
 SHIPPED = Path(__file__).resolve().parents[2] / "assets" / "demo" / "top-down-sds"
@@ -66,6 +68,9 @@ def plan_checkpoint(checkpoint: str | Path, out_gif: str | Path, *, scene: str =
     when that is on disk, `plan_env`). `changes`: PlanSettings fields to change (e.g. plans, cost,
     planner, planner_options; validated). Returns the task's figures, a one-line `summary` and
     `notes` (what was chosen for the user)."""
+    pusher_scene = scene == "angled" and env is None and goal_images is None
+    if settings is None and pusher_scene and method_of(checkpoint).family == "video":
+        settings = ANYWHERE  # iCEM + reach: it beat the paper's CEM from wherever the scene puts the pusher
     method, settings = plan_settings(checkpoint, settings, changes, seed)
     keypoints = method.family != "video"
     common = {"device": device, "hooks": hooks, "progress": progress}

@@ -97,6 +97,10 @@ class PlanSettings:
 
 
 QUICK = PlanSettings(population=64, elites=6, iterations=2, blocks=5, repeat=3)
+# ours (issue 41): iCEM, 100 -> 80 -> 64 samples (0.41x the paper's CEM rollouts), with the reach term; the
+# default of `vismpc plan` and the page in the pusher scene, where it beat the paper's CEM on the anywhere suite
+# (touched 1.00 / 0.50, halved 0.45 / 0.30, success 0.30 / 0.15, n = 20: results/reach_push.md)
+ANYWHERE = PlanSettings(planner="icem", population=100, reach=1.0)
 KEYPOINT = PlanSettings(blocks=10, repeat=1, iterations=3, planner="mppi", plans=KEYPOINT_STEPS)
 
 

@@ -45,7 +45,7 @@ from vismpc.envs.visual_tasks import (
 )
 from vismpc.errors import ConfigError
 from vismpc.metrics import mean_std
-from vismpc.mpc import PIXEL_COSTS, PixelTaskResult, PlanSettings, load_world, make_tracker, run_pixel_task
+from vismpc.mpc import ANYWHERE, PIXEL_COSTS, PixelTaskResult, PlanSettings, load_world, make_tracker, run_pixel_task
 from vismpc.parallel import gpu_share, parallel_imap
 from vismpc.viz import write_gif
 
@@ -71,7 +71,7 @@ SUITE_PLANS = {"pushing": PAPER_PLANS, "pushing_short": 10, "multi": 10, "push_1
 # our planner rows beside the paper's CEM (issue 41), as PlanSettings changes: iCEM with 100 -> 80 -> 64
 # samples (0.41x the CEM's rollouts), alone and with the reach term (weight 1)
 PLANNER_ROWS = {"icem": {"planner": "icem", "population": 100},
-                "icem_reach": {"planner": "icem", "population": 100, "reach": 1.0}}
+                "icem_reach": {"planner": ANYWHERE.planner, "population": ANYWHERE.population, "reach": ANYWHERE.reach}}
 
 
 def sampler(kind: str):

@@ -338,12 +338,13 @@ class Server:
 
 
 def cem_settings(body: dict):
-    """The page's CEM settings (quick CEM by default): samples, iterations and MPC steps."""
-    from vismpc.mpc import QUICK
+    """The page's planner settings (`vismpc.mpc.ANYWHERE`, iCEM + the reach term, by default): samples,
+    iterations and MPC steps."""
+    from vismpc.mpc import ANYWHERE
 
-    population = _int(body, "population", QUICK.population)
-    return replace(QUICK, population=population, elites=max(2, min(QUICK.elites, population // 4)),
-                   iterations=_int(body, "iterations", QUICK.iterations), plans=_int(body, "plans", PAGE_PLANS))
+    population = _int(body, "population", ANYWHERE.population)
+    return replace(ANYWHERE, population=population, elites=max(2, min(ANYWHERE.elites, population // 4)),
+                   iterations=_int(body, "iterations", ANYWHERE.iterations), plans=_int(body, "plans", PAGE_PLANS))
 
 
 @functools.cache
@@ -398,15 +399,15 @@ def make_app(server: Server):
     async def catalogue(request: Request):
         from vismpc.api import SHIPPED, SHIPPED_VIDEO
         from vismpc.methods.video.tracking import TRACKERS
-        from vismpc.mpc import QUICK
+        from vismpc.mpc import ANYWHERE
 
         models = [{"name": n, "kind": m["kind"], **({"model": m["model"]} if "model" in m else {})}
                   for n, m in server.models.items()]
         shipped = {"video": SHIPPED_VIDEO, "keypoints": SHIPPED}  # the demo's models first, when listed
         preferred = {k: n for n, m in server.models.items() for k, p in shipped.items() if m["path"] == p}
         return JSONResponse({"models": models, "trackers": list(TRACKERS), "record": server.record and
-                             recording_available(), "defaults": {"population": QUICK.population,
-                                                                 "iterations": QUICK.iterations, "plans": PAGE_PLANS,
+                             recording_available(), "defaults": {"population": ANYWHERE.population,
+                                                                 "iterations": ANYWHERE.iterations, "plans": PAGE_PLANS,
                                                                  "steps": PAGE_STEPS, "seed": 5, "models": preferred}})
 
     async def scene(request: Request):
