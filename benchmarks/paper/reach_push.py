@@ -27,6 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
+from vismpc.device import resolve_device, resolve_precision
 from vismpc.evaluate.report import write_report
 from vismpc.evaluate.video_push import (
     PLANNER_ROWS,
@@ -73,8 +74,9 @@ def summarize(results, settings: PlanSettings) -> dict:
 
 def markdown(res: dict) -> str:
     lines = [f"# Planning from anywhere: CEM, iCEM, iCEM + reach (SNA, {res['n']} tasks per suite)", "",
-             f"Machine: {res['machine_name']}; rollouts in {res['precision']}. `cem` is the paper's planner and "
-             "cost; `icem` and `icem_reach` are ours. Distances in pixels of the 64x64 image from projected "
+             f"Machine: {res['machine_name']}; {res['precision']} rollouts (the Table 1 "
+             "CEM row: fp32). `cem` is the paper's planner and cost; `icem`, `icem_reach` and `icem_reach_retrying` "
+             "(+ the registration network re-finding the pixel before every plan) are ours. Distances in pixels of the 64x64 image from projected "
              "ground truth. success: final distance <= 1/3 of the start; halved: <= 1/2; touched: the object "
              "moved >= 1 cm.", ""]
     for suite in SUITES:
@@ -142,7 +144,7 @@ def main(argv=None) -> None:
     m = machine()
     gpu = f"GPU {m['gpu']}" if m["gpu"] else "no GPU"
     res = {"n": args.n, "checkpoint": args.sna, "machine_name": f"{m['cpu']}, {m['cores']} cores, {gpu}",
-           "precision": args.precision,
+           "precision": resolve_precision(args.precision, resolve_device(args.device)),
            "rows": {k: asdict(v) for k, v in ROWS.items()}, "suites": {s: {} for s in SUITES}}
     for suite in SUITES:
         for name in ROWS:
