@@ -75,9 +75,9 @@ def summarize(results, settings: PlanSettings) -> dict:
 def markdown(res: dict) -> str:
     lines = [f"# Planning from anywhere: CEM, iCEM, iCEM + reach (SNA, {res['n']} tasks per suite)", "",
              f"Machine: {res['machine_name']}; {res['precision']} rollouts (the Table 1 "
-             "CEM row: fp32). `cem` is the paper's planner and cost; `icem`, `icem_reach` and `icem_reach_retrying` "
-             "(+ the registration network re-finding the pixel before every plan) are ours. Distances in pixels of the 64x64 image from projected "
-             "ground truth. success: final distance <= 1/3 of the start; halved: <= 1/2; touched: the object "
+             "CEM row: fp32). `cem` is the paper's planner and cost; `icem`, `icem_reach` and "
+             "`icem_reach_retrying` (+ the registration network re-finding the pixel before every plan) are ours. "
+             "Distances in pixels of the 64x64 image from projected ground truth. success: final distance <= 1/3 of the start; halved: <= 1/2; touched: the object "
              "moved >= 1 cm.", ""]
     for suite in SUITES:
         lines += [f"## {suite}", "", "| row | n | touched | halved | success | gain (px) | start (px) | "
