@@ -77,8 +77,8 @@ def markdown(res: dict) -> str:
              f"Machine: {res['machine_name']}; {res['precision']} rollouts (the Table 1 "
              "CEM row: fp32). `cem` is the paper's planner and cost; `icem`, `icem_reach` and "
              "`icem_reach_retrying` (+ the registration network re-finding the pixel before every plan) are ours. "
-             "Distances in pixels of the 64x64 image from projected ground truth. success: final distance <= 1/3 of the start; halved: <= 1/2; touched: the object "
-             "moved >= 1 cm.", ""]
+             "Distances in pixels of the 64x64 image from projected ground truth. success: final distance "
+             "<= 1/3 of the start; halved: <= 1/2; touched: the object moved >= 1 cm.", ""]
     for suite in SUITES:
         lines += [f"## {suite}", "", "| row | n | touched | halved | success | gain (px) | start (px) | "
                   "rollouts / step | plan time / step (s) |", "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
