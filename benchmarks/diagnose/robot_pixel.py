@@ -8,7 +8,7 @@ For each of `--tasks` anywhere-suite scenes (seed 2, no table uses it) and each 
 pushes at full speed (+x, +y, -y, diagonal), 15 steps from the scene's start: the error (px of the
 64x64 image) of the propagated pixel's mean and of the projected predicted state after 5, 10, 15
 steps, and how concentrated the propagated distribution still is (its peak). Writes
-results/robot_pixel.{json,md}.
+experiments/2026-12-21-reach-push/robot_pixel.{json,md}.
 """
 
 from __future__ import annotations
@@ -60,7 +60,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--sna", default="assets/demo/sna-angled")
     ap.add_argument("--tasks", type=int, default=4)
-    ap.add_argument("--out", default="results/robot_pixel")
+    ap.add_argument("--out", default="experiments/2026-12-21-reach-push/robot_pixel")
     args = ap.parse_args()
     env = make_benchmark_env()
     world = load_world(args.sna, PlanSettings(), env=env)
