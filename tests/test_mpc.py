@@ -165,7 +165,7 @@ def test_projected_robot_is_where_the_pusher_projects_and_a_negative_reach_fails
         task = sample_anywhere_task(env, 123)
         env.set_state(task.state)
         world = type("W", (), {"config": type("C", (), {"camera": env.camera_names[0]})(),
-                               "_scale": lambda self: torch.tensor([0.5, 0.5])})()
+                               "size": (32, 32), "obs_size": (64, 64)})()
         proj = projected_robot(env, world)
         assert isinstance(proj, ProjectedRobot)
         robot = torch.tensor(env.robot_state(), dtype=torch.float32)[None, None]  # [1,1,4]

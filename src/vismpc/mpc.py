@@ -84,8 +84,8 @@ class PlanSettings:
     planner: str = "cem"       # a registered planner: cem | mppi | random | gradient | uniform (random actions) | ...
     run_reflex: bool = False   # gripper: the robot keeps the grasp reflex and the rollouts apply it (envs.reflex)
     planner_options: tuple[tuple[str, Any], ...] = ()  # the planner config's fields, e.g. (("init_std", 0.3),)
-    reach: float = 0.0         # weight of the reach term (ours: `vismpc.costs.reach_cost`, a designated pixel on
-                               # the robot drawn behind the object); 0: the paper's cost alone
+    reach: float = 0.0         # weight of the reach term (ours: `vismpc.costs.reach_cost`, the model's predicted
+                               # pusher drawn behind the object); 0: the paper's cost alone
 
     def with_planner(self, name: str | None, options: dict | None = None) -> PlanSettings:
         """These settings with planner `name` (None: unchanged) and its config `options`; fails
@@ -211,7 +211,8 @@ def projected_robot(env: TabletopPushEnv, world: VideoWorldModel) -> ProjectedRo
     height = float(env.data.body("pusher").xpos[2]) + PUSHER_HALF_HEIGHT
     return ProjectedRobot(torch.tensor(cam["K"], dtype=torch.float32),
                           torch.tensor(cam["world_from_camera"], dtype=torch.float32), height,
-                          float(env.config.workspace), world._scale())
+                          float(env.config.workspace),
+                          torch.tensor([m / o for m, o in zip(world.size, world.obs_size, strict=True)]))
 
 
 def reach_pixel_cost(world: VideoWorldModel, settings: PlanSettings, weights, env: TabletopPushEnv):
