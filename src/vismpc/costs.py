@@ -141,9 +141,13 @@ class PixelDistanceCost:
     field: str = "pixel_dists"
     final_only: bool = False
 
+    def weight_tensor(self) -> Tensor | None:
+        """The per-pixel weights `[P]` (None: all 1)."""
+        return None if self.weights is None else torch.tensor(self.weights)
+
     def __call__(self, pred, goal: Tensor) -> Tensor:
         fn = {"expected": expected_pixel_distance, "goal_point": goal_point_cost}[self.kind]
-        w = None if self.weights is None else torch.tensor(self.weights)
+        w = self.weight_tensor()
         dists = getattr(pred, self.field)
         return fn(dists[:, -1:] if self.final_only else dists, goal, w)
 
@@ -160,9 +164,8 @@ class ReachingPixelCost(PixelDistanceCost):
     offset: float = 3.0
 
     def __call__(self, pred, goal: Tensor) -> Tensor:
-        w = None if self.weights is None else torch.tensor(self.weights)
-        dists = getattr(pred, self.field)
-        return super().__call__(pred, goal) + self.reach * reach_cost(dists, self.robot(pred), goal, w, self.offset)
+        reach = reach_cost(getattr(pred, self.field), self.robot(pred), goal, self.weight_tensor(), self.offset)
+        return super().__call__(pred, goal) + self.reach * reach
 
 
 @dataclass
