@@ -302,3 +302,17 @@ def test_a_goal_mpc_episode_reports_its_success_and_why_it_failed(tmp_path):
         assert 0 <= best <= min(start, end) <= 180
     assert r["offset_deg"][0][0] > 35  # the task starts with its first relation false
     assert len(r["moved_cm"]) == 2 and min(r["moved_cm"]) >= 0
+
+
+def test_a_planner_row_changes_only_the_planner_and_refuses_the_reach_term():
+    from vismpc.evaluate.goal_tasks import row_method
+    from vismpc.mpc import QUICK
+
+    assert row_method("caml", QUICK) == ("caml", QUICK)
+    method, settings = row_method("scratch/icem", QUICK)
+    assert method == "scratch" and settings.planner == "icem" and settings.population == 100
+    assert (settings.plans, settings.repeat, settings.blocks) == (QUICK.plans, QUICK.repeat, QUICK.blocks)
+    with pytest.raises(ConfigError, match="needs a designated pixel"):
+        row_method("caml/icem_reach", QUICK)
+    with pytest.raises(ConfigError, match="the method is one of"):
+        row_method("nope/icem", QUICK)

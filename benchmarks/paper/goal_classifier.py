@@ -28,7 +28,8 @@ from pathlib import Path
 
 import numpy as np
 
-from vismpc.evaluate.goal_tasks import METHODS, SETTINGS, GoalTaskRunner, few_shot_accuracy, mpc_task
+from vismpc.errors import ConfigError
+from vismpc.evaluate.goal_tasks import METHODS, SETTINGS, GoalTaskRunner, few_shot_accuracy, mpc_task, row_method
 from vismpc.evaluate.report import write_report
 from vismpc.methods.classifier.goals import RELATIONS, GoalExamples, make_goal_examples
 from vismpc.mpc import QUICK
@@ -61,8 +62,17 @@ def main() -> None:
     parser.add_argument("--partial", action="store_true",
                         help="write the tables from the finished episodes only (the first tasks done in every row)")
     parser.add_argument("--skip-mpc", action="store_true", help="only the few-shot accuracy")
+    parser.add_argument("--planner-rows", default="", help="also the MPC rows METHOD/VARIANT planned with our "
+                        "planners (issue 41), comma-separated variants: icem (the paper's rows unchanged)")
     parser.add_argument("--out", type=Path, default=ROOT / "results" / "goal_classifier")
     args = parser.parse_args()
+    variants = [v for v in args.planner_rows.split(",") if v]
+    rows_run = [*METHODS, *(f"{m}/{v}" for v in variants for m in METHODS)]
+    try:
+        for r in rows_run:
+            row_method(r, QUICK)
+    except ConfigError as e:
+        parser.error(str(e))
     start = time.time()
     mode = MODES[args.mode]
     n_tasks = args.tasks or mode["tasks"]
@@ -99,7 +109,7 @@ def main() -> None:
         compiled = "/compiled" if args.compile else ""  # eager and compiled episodes are kept apart
         key = lambda job: f"{args.mode}/{job[0]}/{job[1]}/{job[2]}/seed{job[3]}/clf{digest}{compiled}"
         # task-major order, so a stopped run has finished the same tasks in every setting and row
-        jobs = [(s, m, i, args.seed) for i in range(n_tasks) for s in SETTINGS for m in METHODS]
+        jobs = [(s, m, i, args.seed) for i in range(n_tasks) for s in SETTINGS for m in rows_run]
         todo = [] if args.partial else [j for j in jobs if key(j) not in cache]
         make = lambda: GoalTaskRunner(str(eval_path), args.sna, str(classifier), settings)
         it = parallel_imap(make, todo, args.workers, progress="goal-classifier episodes")
@@ -114,23 +124,26 @@ def main() -> None:
             it.close()
         if args.partial:  # the first tasks that every setting and row has finished
             n_tasks = next((i for i in range(n_tasks) if any(key((s, m, i, args.seed)) not in cache
-                                                             for s in SETTINGS for m in METHODS)), n_tasks)
+                                                             for s in SETTINGS for m in rows_run)), n_tasks)
             report["partial"] = f"{n_tasks} of {args.tasks or mode['tasks']} tasks"
             if n_tasks == 0:
                 raise SystemExit("--partial: no task has finished in every setting and row yet")
         for s in SETTINGS:
             report["mpc"][s] = {}
-            for m in METHODS:
+            for m in rows_run:
                 rows = [cache[key((s, m, i, args.seed))] for i in range(n_tasks)]
                 report["mpc"][s][m] = {"success": float(np.mean([r["success"] for r in rows])), "tasks": len(rows),
                                        "scorer_said_done": float(np.mean([r["scorer_done_at"][-1] is not None
                                                                           for r in rows])),
                                        **diagnosis(rows)}
         report["tasks"] = [vars(mpc_task(i, "sequential", len(evaluation.pair_list))) for i in range(n_tasks)]
-        beats = all(report["mpc"][s]["caml"]["success"] > max(report["mpc"][s][m]["success"] for m in METHODS[1:])
-                    for s in SETTINGS)
-        report["claim"] = {"text": "the meta-learned classifier beats both baselines in every setting",
-                           "holds": bool(beats)}
+        report["claims"] = []
+        for v in ["", *(f"/{v}" for v in variants)]:
+            beats = all(report["mpc"][s][f"caml{v}"]["success"]
+                        > max(report["mpc"][s][f"{m}{v}"]["success"] for m in METHODS[1:]) for s in SETTINGS)
+            report["claims"].append({"text": "the meta-learned classifier beats both baselines in every setting"
+                                     + (f" (planner {v[1:]}, ours)" if v else " (the paper's CEM)"),
+                                     "holds": bool(beats)})
     report["wall_s"] = round(time.time() - start, 1)
     write_report(args.out, stamp(report), markdown(report))
     draw_goal_images(evaluation, ROOT / "docs" / "goal_classifier.png")
@@ -181,10 +194,11 @@ def markdown(report: dict) -> str:
              + (f" **Partial run: {report['partial']}.**" if "partial" in report else ""), "",
              "| method | few-shot accuracy |" + "".join(f" MPC success, {s} |" for s in report["mpc"]),
              "| --- | --- |" + "".join(" --- |" for _ in report["mpc"])]
-    for m in METHODS:
+    names = list(next(iter(report["mpc"].values()))) if report["mpc"] else list(METHODS)
+    for m in names:
         cells = "".join(f" {report['mpc'][s][m]['success']:.2f} |" for s in report["mpc"])
-        lines.append(f"| {m} | {acc[m]:.3f} |" + cells)
-    rows = [(s, m, report["mpc"][s][m]) for s in report["mpc"] for m in METHODS if "diagnosed" in report["mpc"][s][m]]
+        lines.append(f"| {m} | {acc[m.partition('/')[0]]:.3f} |" + cells)
+    rows = [(s, m, report["mpc"][s][m]) for s in report["mpc"] for m in names if "diagnosed" in report["mpc"][s][m]]
     if rows:
         lines += ["", "Why episodes fail (the last relation of each task; a positive label needs a bearing offset of "
                   "35 degrees or less): mean offset at the start, the best reached and the end, how far the object "
@@ -196,8 +210,8 @@ def markdown(report: dict) -> str:
                   for s, m, r in rows]
     lines += ["", "Per relation (few-shot accuracy): " + "; ".join(
         f"{r}: " + ", ".join(f"{m} {v:.2f}" for m, v in row.items()) for r, row in acc["per_relation"].items())]
-    if "claim" in report:
-        lines += ["", f"Claim ({report['claim']['text']}): **{'holds' if report['claim']['holds'] else 'fails'}**."]
+    for claim in report.get("claims", [report["claim"]] if "claim" in report else []):
+        lines += ["", f"Claim ({claim['text']}): **{'holds' if claim['holds'] else 'fails'}**."]
     lines += ["", f"Wall time {report['wall_s']} s on {report['machine']} (few-shot accuracy cached between runs); "
               f"rerun with `{report['command']}`."]
     return "\n".join(lines) + "\n"

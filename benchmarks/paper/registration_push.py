@@ -186,10 +186,12 @@ def claims(res: dict) -> list[str]:
     return out
 
 
-def row_settings(base: PlanSettings, name: str) -> PlanSettings:
-    """A row's settings: `TRACKER` (the paper's CEM) or `TRACKER/VARIANT` (`PLANNER_ROWS`)."""
+def row_settings(base: PlanSettings, name: str, compile_variants: bool = False) -> PlanSettings:
+    """A row's settings: `TRACKER` (the paper's CEM) or `TRACKER/VARIANT` (`PLANNER_ROWS`); with
+    `compile_variants` the variant rows' model core is compiled (cached apart), the paper's rows as cached."""
     tracker, _, variant = name.partition("/")
-    return replace(base, tracker=tracker, **PLANNER_ROWS.get(variant, {}))
+    compiled = {"compile": True} if compile_variants and variant else {}
+    return replace(base, tracker=tracker, **PLANNER_ROWS.get(variant, {}), **compiled)
 
 
 def finished_tasks(rows: list[tuple[str, str]], jobs: list[list[tuple]], cache: Path,
@@ -250,6 +252,8 @@ def main() -> None:
                     "unchanged)")
     ap.add_argument("--compile", action="store_true", help="torch.compile the video model's core (about 1.8x "
                     "faster CEM here after a minute's compile per worker; equal to eager within 1e-5; cached apart)")
+    ap.add_argument("--compile-variants", action="store_true", help="torch.compile only the --planner-rows rows "
+                    "(new, so cached apart anyway), the paper's rows read from their eager cache")
     args = ap.parse_args()
     base = replace(MODES[args.mode], seed=args.seed, registration=args.registration, plans=args.plans,
                    compile=args.compile, precision=args.precision)
@@ -268,7 +272,7 @@ def main() -> None:
     count = lambda key: min(TABLE[key][1] if key in TABLE else args.curve_tasks, args.tasks or 10**9)  # noqa: E731
     curve_base = replace(base, precision=args.curve_precision or args.precision)
     jobs = [suite_jobs(TABLE[key][0] if key in TABLE else "curve", args.model, count(key),
-                       row_settings(base if key in TABLE else curve_base, name), args.seed,
+                       row_settings(base if key in TABLE else curve_base, name, args.compile_variants), args.seed,
                        gif=args.gifs is not None and key == "long")
             for key, name in rows]
     cache = Path(args.cache or f"runs/cache/{Path(args.out).name}.jobs.jsonl")

@@ -4,7 +4,9 @@ novel objects), `distractors` (two more small objects in the scene) and `sequent
 the pair one after the other, each until its scorer says done) — success judged from the
 simulator's poses (`relation_labels`). Rows: the meta-learned classifier (`caml`), the same
 network trained from scratch on the K positives plus random negatives (`scratch`) and the pixel
-distance to the goal examples (`distance`).
+distance to the goal examples (`distance`). A row `METHOD/VARIANT` plans with one of
+`vismpc.evaluate.video_push.PLANNER_ROWS` instead (ours, issue 41; the reach term needs a designated
+pixel, which this interface has not).
 """
 
 from __future__ import annotations
@@ -85,6 +87,26 @@ def mpc_task(index: int, setting: str, n_pairs: int) -> GoalTask:
     return GoalTask(index, setting, index % n_pairs, relations, 2 if setting == "distractors" else 0)
 
 
+def row_method(row: str, settings):
+    """(method, plan settings) of row `METHOD` (the paper's planner, `settings`) or `METHOD/VARIANT`
+    (`settings` changed by `PLANNER_ROWS[VARIANT]`)."""
+    from dataclasses import replace
+
+    from vismpc.errors import ConfigError
+    from vismpc.evaluate.video_push import PLANNER_ROWS
+
+    method, _, variant = row.partition("/")
+    if method not in METHODS:
+        raise ConfigError(f"unknown goal-classifier row {row!r}: the method is one of {', '.join(METHODS)}")
+    if not variant:
+        return method, settings
+    if variant not in PLANNER_ROWS or PLANNER_ROWS[variant].get("reach"):
+        usable = [v for v, c in PLANNER_ROWS.items() if not c.get("reach")]
+        raise ConfigError(f"unknown planner row {variant!r} for goal images: choose from {', '.join(usable)} "
+                          "(the reach term needs a designated pixel)")
+    return method, replace(settings, **PLANNER_ROWS[variant])
+
+
 class GoalTaskRunner:
     """One worker: `runner((setting, method, index, seed))` runs that MPC episode and returns its
     success and the steps at which each task was judged done (by the scorer and by the simulator)."""
@@ -120,7 +142,8 @@ class GoalTaskRunner:
         from vismpc.mpc import run_goal_images_task
         from vismpc.viz import write_gif
 
-        setting, method, index, seed = job
+        setting, row, index, seed = job
+        method, settings = row_method(row, self.settings)
         task = mpc_task(index, setting, len(self.examples.pair_list))
         rng = np.random.default_rng([seed, 13, index])
         goal_sets, negatives = [], None
@@ -138,7 +161,7 @@ class GoalTaskRunner:
             from vismpc.mpc import load_world
 
             self.world = load_world(self.sna, self.settings, self.device)
-        result = run_goal_images_task(self.world, scorers, self.settings, env, state, seed, goal_images=goal_sets)
+        result = run_goal_images_task(self.world, scorers, settings, env, state, seed, goal_images=goal_sets)
         if out_gif is not None:
             write_gif(out_gif, result["frames"], fps=4)
         episode = result["episode"]
@@ -152,7 +175,7 @@ class GoalTaskRunner:
             success = first is not None and bool(final[task.relations[1]] == 1) and len(truth) > first
         else:
             success = bool(final[task.relations[0]] == 1)
-        return {"setting": setting, "method": method, "index": index, "pair": task.pair,
+        return {"setting": setting, "method": row, "index": index, "pair": task.pair,
                 "relations": [RELATIONS[r] for r in task.relations], "success": success,
                 "scorer_done_at": result["done_at"], "true_done_at": true_done, "steps": len(truth),
                 "plan_time_s": result["plan_time_s"],
@@ -163,4 +186,4 @@ class GoalTaskRunner:
                 "moved_cm": (100 * np.linalg.norm(poses[-1, :, :2] - poses[0, :, :2], axis=-1)).round(2).tolist()}
 
 
-__all__ = ["GoalTask", "GoalTaskRunner", "METHODS", "SETTINGS", "few_shot_accuracy", "mpc_task"]
+__all__ = ["GoalTask", "GoalTaskRunner", "METHODS", "SETTINGS", "few_shot_accuracy", "mpc_task", "row_method"]
