@@ -5,12 +5,17 @@
 - `override(cfg, {"train.steps": 100, "channels": [8, 16]})`: dotted keys into nested dataclasses.
 - `parse_sets(["train.steps=100", "model=dna"])`: `--set key=value` pairs, values read as YAML
   scalars/lists (`safe_load`: no code runs).
+- Every float leaf of a config read here is finite (`check_finite`: NaN and inf are refused, the error
+  names the dotted path, e.g. `env 'top-down'.cameras[1].pos[2]`); a config's own `__post_init__`
+  checks its domain (ranges, consistency) and may raise `FieldError`, which `from_dict` names by path.
 - `Presets`: named override dicts applied to a default config; the one way sizes are named.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import math
+import numbers
 import types
 import typing
 from collections.abc import Mapping
@@ -36,10 +41,51 @@ def to_dict(cfg: Any) -> dict:
     return plain(cfg)
 
 
+class FieldError(ConfigError):
+    """A config's `__post_init__` check failing on one field (`field`, dotted from the config; "" for
+    the whole config): `from_dict` reports it under the config's own path in what is being read."""
+
+    def __init__(self, owner: str, field: str, detail: str):
+        self.field, self.detail = field, detail
+        super().__init__(self.at(owner))
+
+    def at(self, where: str) -> str:
+        return f"{where}{'.' + self.field if self.field else ''}: {self.detail}"
+
+
+def check_finite(value: Any, where: str) -> None:
+    """Every float leaf of `value` (nested dataclasses, lists, tuples, mappings, arrays) finite;
+    otherwise a one-line ConfigError naming the first bad leaf by its path below `where`."""
+    if isinstance(value, (bool, str, bytes)) or value is None:
+        return
+    if isinstance(value, numbers.Real):
+        if not isinstance(value, numbers.Integral) and not math.isfinite(value):
+            raise ConfigError(f"{where}: expected a finite number, got {float(value)!r}")
+        return
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        for f in dataclasses.fields(value):
+            check_finite(getattr(value, f.name), f"{where}.{f.name}")
+    elif isinstance(value, Mapping):
+        for k, v in value.items():
+            check_finite(v, f"{where}.{k}")
+    elif isinstance(value, (list, tuple)):
+        for i, v in enumerate(value):
+            check_finite(v, f"{where}[{i}]")
+    elif hasattr(value, "__array__"):  # numpy arrays, tensors
+        import numpy as np
+
+        arr = np.asarray(value)
+        if arr.dtype.kind in "fc" and not np.isfinite(arr).all():
+            index = "".join(f"[{int(i)}]" for i in np.argwhere(~np.isfinite(arr))[0])
+            raise ConfigError(f"{where}{index}: expected a finite number, got {arr[~np.isfinite(arr)][0]!r}")
+
+
 def _coerce(value: Any, hint: Any, where: str) -> Any:
-    """`value` checked (and lists turned into tuples) against the type hint `hint`."""
+    """`value` checked (and lists turned into tuples) against the type hint `hint`; every float
+    leaf finite (`check_finite`), element paths indexed (`cameras[1].pos[2]`)."""
     origin, args = typing.get_origin(hint), typing.get_args(hint)
     if hint is Any:
+        check_finite(value, where)
         return value
     if origin in (typing.Union, types.UnionType):
         if value is None and type(None) in args:
@@ -63,19 +109,25 @@ def _coerce(value: Any, hint: Any, where: str) -> Any:
         if not isinstance(value, (list, tuple)):
             raise ConfigError(f"{where}: expected a list, got {value!r}")
         if len(args) == 2 and args[1] is Ellipsis:
-            return tuple(_coerce(v, args[0], where) for v in value)
+            return tuple(_coerce(v, args[0], f"{where}[{i}]") for i, v in enumerate(value))
         if args and len(args) != len(value):
             raise ConfigError(f"{where}: expected {len(args)} values, got {len(value)} ({value!r})")
-        return tuple(_coerce(v, a, where) for v, a in zip(value, args or [Any] * len(value), strict=False))
+        return tuple(_coerce(v, a, f"{where}[{i}]")
+                     for i, (v, a) in enumerate(zip(value, args or [Any] * len(value), strict=False)))
     if origin in (dict, Mapping) or hint is dict:
         if not isinstance(value, Mapping):
             raise ConfigError(f"{where}: expected a mapping, got {value!r}")
+        check_finite(value, where)
         return dict(value)
     if hint in _SCALARS:
         accepted, name = _SCALARS[hint]
         if not isinstance(value, accepted) or (hint is not bool and isinstance(value, bool)):
             raise ConfigError(f"{where}: expected {name}, got {value!r}")
-        return float(value) if hint is float else value
+        if hint is float:
+            check_finite(value, where)
+            return float(value)
+        return value
+    check_finite(value, where)
     return value
 
 
@@ -96,6 +148,8 @@ def from_dict(cls: type[T], data: Mapping, where: str | None = None) -> T:
     kwargs = {k: _coerce(v, hints[k], f"{where}.{k}") for k, v in data.items()}
     try:
         return cls(**kwargs)
+    except FieldError as exc:
+        raise ConfigError(exc.at(where)) from exc
     except TypeError as exc:
         raise ConfigError(f"{where}: {exc}") from exc
 
@@ -133,14 +187,23 @@ def parse_sets(items: list[str] | None) -> dict[str, Any]:
             value = yaml.safe_load(text) if text.strip() else ""
         except yaml.YAMLError as exc:
             raise ConfigError(f"--set {item!r}: cannot read the value ({str(exc).splitlines()[0]})") from exc
-        if isinstance(value, str):  # YAML 1.1 reads 1e-3 as a string
-            try:
-                value = float(value) if any(ch in value for ch in ".eE") or value.lower() in ("inf", "nan") \
-                    else int(value)
-            except ValueError:
-                pass
-        out[key.strip()] = value
+        out[key.strip()] = _numbers(value)
     return out
+
+
+def _numbers(value: Any) -> Any:
+    """Strings YAML 1.1 leaves unread (1e-3, nan, inf) as numbers, at any depth of lists and mappings."""
+    if isinstance(value, list):
+        return [_numbers(v) for v in value]
+    if isinstance(value, dict):
+        return {k: _numbers(v) for k, v in value.items()}
+    if isinstance(value, str):
+        try:
+            return float(value) if any(ch in value for ch in ".eE") or value.lower().lstrip("+-") in ("inf", "nan") \
+                else int(value)
+        except ValueError:
+            pass
+    return value
 
 
 class Presets:

@@ -81,8 +81,12 @@ class TrainConfig:
         if (self.steps > 0) == (self.epochs > 0) or self.steps < 0 or self.epochs < 0:
             raise ConfigError(f"train: give a budget of steps or of epochs (one of them > 0), got steps={self.steps}, "
                               f"epochs={self.epochs}")
-        if self.batch_size < 1 or self.lr <= 0 or self.log_every < 1:
-            raise ConfigError("train: batch_size and log_every must be >= 1 and lr > 0")
+        if self.batch_size < 1 or self.log_every < 1:
+            raise ConfigError("train: batch_size and log_every must be >= 1")
+        for name, low in (("lr", "> 0"), ("weight_decay", ">= 0"), ("grad_clip", ">= 0")):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and (value > 0 if low == "> 0" else value >= 0)):
+                raise ConfigError(f"train.{name} must be a finite number {low}, got {value!r}")
         if self.schedule not in ("constant", "cosine"):
             raise ConfigError(f"train.schedule must be constant or cosine, got {self.schedule!r}")
         if self.precision not in ("auto", "fp32", "bf16"):

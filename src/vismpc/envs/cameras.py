@@ -8,9 +8,16 @@ the OpenCV camera frame (x right, y down, z forward along the optical axis).
 
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass
 
 import numpy as np
+
+from vismpc.config import FieldError, check_finite
+
+NAME = re.compile(r"[A-Za-z0-9_.-]+")  # a camera's name is an array name in the dataset and an MJCF name
+MIN_FOVY = 1e-3  # degrees: below it the focal length is not a finite number at every image size
+MAX_COORD = 1e4  # metres: pos and look-at coordinates (far beyond any scene, well inside float64 arithmetic)
 
 
 @dataclass(frozen=True)
@@ -23,14 +30,37 @@ class CameraSpec:
     up: tuple[float, float, float] = (0.0, 0.0, 1.0)
     fovy_deg: float = 45.0
 
+    def __post_init__(self) -> None:
+        """Checked where a camera is made: finite numbers, a field of view in (0, 180) degrees, a
+        look-at point away from the camera and a non-zero up vector (one line naming the field)."""
+        owner = f"camera {self.name!r}"
+        if not isinstance(self.name, str) or not NAME.fullmatch(self.name):
+            raise FieldError(owner, "name", f"must be letters, digits, '_', '.' or '-', got {self.name!r}")
+        check_finite(self, owner)
+        if not MIN_FOVY <= self.fovy_deg < 180:
+            raise FieldError(owner, "fovy_deg", f"must be in (0, 180) degrees (at least {MIN_FOVY}), "
+                                                f"got {self.fovy_deg!r}")
+        for field in ("pos", "lookat"):
+            if max(abs(v) for v in getattr(self, field)) > MAX_COORD:
+                raise FieldError(owner, field, f"must be within {MAX_COORD:g} m of the origin on each axis, "
+                                               f"got {tuple(getattr(self, field))}")
+        if np.linalg.norm(np.subtract(self.lookat, self.pos)) < 1e-6:
+            raise FieldError(owner, "lookat", f"must differ from the camera's pos {tuple(self.pos)} (the "
+                                              f"direction it looks in), got {tuple(self.lookat)}")
+        if not any(self.up):
+            raise FieldError(owner, "up", f"must be a non-zero direction, got {tuple(self.up)}")
+
     def axes(self) -> np.ndarray:
         """[3,3] world directions of the OpenCV camera axes as columns (x right, y down, z forward)."""
         pos, lookat, up = (np.asarray(v, dtype=np.float64) for v in (self.pos, self.lookat, self.up))
+        up = up / np.abs(up).max()  # only its direction counts: scaled so that its cross product is finite
         forward = lookat - pos
         forward /= np.linalg.norm(forward)
         right = np.cross(forward, up)
-        if np.linalg.norm(right) < 1e-9:  # looking straight along `up`: fall back to world y as up
-            right = np.cross(forward, np.array([0.0, 1.0, 0.0]))
+        for fallback in ((0.0, 1.0, 0.0), (1.0, 0.0, 0.0)):  # looking straight along `up`: world y (or x) as up
+            if np.linalg.norm(right) >= 1e-9:
+                break
+            right = np.cross(forward, np.array(fallback))
         right /= np.linalg.norm(right)
         down = np.cross(forward, right)
         return np.stack([right, down, forward], axis=1)

@@ -26,7 +26,7 @@ import gymnasium as gym
 import mujoco
 import numpy as np
 
-from vismpc.config import from_dict, override, to_dict
+from vismpc.config import check_finite, from_dict, override, to_dict
 from vismpc.envs.cameras import CameraSpec, camera_params
 from vismpc.envs.objects import ObjectSpec, mug, random_distractor, random_graspable, random_l_shape, sugar_box
 from vismpc.envs.tasks import is_success, pose_distance, pose_error
@@ -99,7 +99,11 @@ class EnvConfig:
                   ("max_height", 0.02 <= self.max_height <= 1, "0.02..1 m"),
                   ("mug_models", bool(self.mug_models) and all(0 <= m < 10 for m in self.mug_models),
                    "a non-empty tuple of models 0..9")]
+        check_finite(self, f"env {self.variant!r}")  # every float leaf, cameras included (CameraSpec checks the rest)
         bad = [f"{name} must be {rule}, got {getattr(self, name)!r}" for name, ok, rule in checks if not ok]
+        names = [c.name for c in self.cameras]
+        if len(set(names)) != len(names):
+            bad.append(f"cameras must have distinct names, got {', '.join(names)}")
         if bad:
             raise ConfigError(f"env {self.variant!r}: " + "; ".join(bad))
 
