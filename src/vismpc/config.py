@@ -74,10 +74,13 @@ def check_finite(value: Any, where: str) -> None:
     elif hasattr(value, "__array__"):  # numpy arrays, tensors
         import numpy as np
 
-        arr = np.asarray(value)
+        try:
+            arr = np.asarray(value)
+        except (TypeError, ValueError, RuntimeError):  # e.g. a tensor on a GPU: not an option a user typed
+            return
         if arr.dtype.kind in "fc" and not np.isfinite(arr).all():
             index = "".join(f"[{int(i)}]" for i in np.argwhere(~np.isfinite(arr))[0])
-            raise ConfigError(f"{where}{index}: expected a finite number, got {arr[~np.isfinite(arr)][0]!r}")
+            raise ConfigError(f"{where}{index}: expected a finite number, got {arr[~np.isfinite(arr)][0].item()!r}")
 
 
 def _coerce(value: Any, hint: Any, where: str) -> Any:
