@@ -16,7 +16,17 @@ import pytest
 
 from vismpc.control import Hook
 from vismpc.errors import ConfigError
-from vismpc.serve.app import MAX_UPLOAD_BYTES, Server, _pixels, decode_upload, find_models
+from vismpc.serve.app import (
+    MAX_JSON_BYTES,
+    MAX_UPLOAD_BYTES,
+    Server,
+    _pixels,
+    decode_upload,
+    find_models,
+    make_app,
+    parse_request,
+    query_int,
+)
 
 ROOT = Path(__file__).resolve().parents[1]
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
@@ -43,9 +53,9 @@ def test_uploads_are_checked_for_size_type_and_shape():
         decode_upload(b"hello, not an image", "image/png", (64, 64))
     with pytest.raises(ConfigError, match="must be a PNG or JPEG"):
         decode_upload(png_bytes(good), "text/plain", (64, 64))
-    with pytest.raises(ConfigError, match="could not be read"):
+    with pytest.raises(ConfigError, match="not a readable image"):
         decode_upload(b"\x89PNG\r\n\x1a\n" + b"broken" * 10, "image/png", (64, 64))
-    with pytest.raises(ConfigError, match="the camera's 64x64 view, got 32x48"):
+    with pytest.raises(ConfigError, match="must be a 64x64 RGB image of the camera's view, got 32x48"):
         decode_upload(png_bytes(np.zeros((32, 48, 3), np.uint8)), "image/png", (64, 64))
 
 
@@ -265,3 +275,210 @@ def test_goal_image_requests_are_checked(tmp_path):
         server.start({"method": "video", "model": SNA, "designated": [[30, 40]], "goals": [[24, 44]],
                       "goal_image": {"x": 1}})
     assert not server.runs
+
+
+# ---- malformed requests over HTTP: a 4xx with one line, never a 500 ----------------------------
+def big_png(h: int, w: int) -> bytes:
+    """A valid 1-bit palette PNG of h x w (a few KB for 20000x20000: decoded, ~0.4 GB of pixels)."""
+    import struct
+    import zlib
+
+    def chunk(kind: bytes, data: bytes) -> bytes:
+        return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data))
+
+    row, packer = b"\x00" + bytes((w + 7) // 8), zlib.compressobj(9)
+    idat = b"".join(packer.compress(row) for _ in range(h)) + packer.flush()
+    return (b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", w, h, 1, 3, 0, 0, 0))
+            + chunk(b"PLTE", b"\x00\x00\x00\xff\xff\xff") + chunk(b"IDAT", idat) + chunk(b"IEND", b""))
+
+
+class Asgi:
+    """Calls the page's ASGI app in process: no HTTP client needed, and any unhandled exception
+    (what would be a 500 and a traceback in the log) is raised into the test."""
+
+    def __init__(self, app):
+        self.app = app
+
+    def __call__(self, method: str, path: str, query: dict | None = None, body: bytes = b"",
+                 headers: dict | None = None, chunks: list[bytes] | None = None) -> tuple[int, dict, int]:
+        """(status, JSON answer, request chunks the app read)."""
+        import urllib.parse
+
+        import anyio
+
+        parts = list(chunks) if chunks is not None else [body]
+        read, sent = [0], []
+        headers = dict(headers or {})
+        if chunks is None:
+            headers.setdefault("content-length", str(len(body)))
+
+        async def receive():
+            if parts:
+                read[0] += 1
+                part = parts.pop(0)
+                return {"type": "http.request", "body": part, "more_body": bool(parts)}
+            return {"type": "http.disconnect"}
+
+        async def send(message):
+            sent.append(message)
+
+        scope = {"type": "http", "asgi": {"version": "3.0"}, "http_version": "1.1", "method": method,
+                 "scheme": "http", "path": path, "raw_path": path.encode(), "root_path": "",
+                 "query_string": urllib.parse.urlencode(query or {}).encode(),
+                 "headers": [(k.lower().encode(), v.encode("latin-1")) for k, v in headers.items()],
+                 "client": ("127.0.0.1", 5000), "server": ("127.0.0.1", 8765)}
+        anyio.run(self.app, scope, receive, send)
+        status = next(m["status"] for m in sent if m["type"] == "http.response.start")
+        answer = b"".join(m.get("body", b"") for m in sent if m["type"] == "http.response.body")
+        return status, json.loads(answer), read[0]
+
+
+@pytest.fixture(scope="module")
+def served(tmp_path_factory):
+    server = Server([ROOT / "assets"], tmp_path_factory.mktemp("served"))
+    return server, Asgi(make_app(server))
+
+
+def refused(answer: tuple, status: int, message: str) -> str:
+    code, body, _ = answer
+    assert code == status and message in body["error"] and "\n" not in body["error"], answer
+    return body["error"]
+
+
+def run_request(served, text: str | bytes, status: int = 400, message: str = "") -> str:
+    server, call = served
+    data = text.encode() if isinstance(text, str) else text
+    out = refused(call("POST", "/api/run", body=data, headers={"content-type": "application/json"}), status,
+                  message)
+    assert not server.runs  # nothing started
+    return out
+
+
+def test_non_finite_and_overflowing_numbers_in_a_run_request_are_refused(served, caplog):
+    base = '{"method": "video", "model": "' + SNA + '", "designated": [[30, 40]], "goals": [[24, 44]], '
+    for number in ("NaN", "Infinity", "-Infinity"):
+        run_request(served, base + f'"seed": {number}}}', message="numbers must be finite")
+    run_request(served, base + '"seed": 1e999}', message="out of range")
+    run_request(served, base + '"population": -1e999}', message="out of range")
+    run_request(served, base + '"seed": ' + "9" * 5000 + "}", message="5000-digit number")
+    run_request(served, base.replace("[[30, 40]]", "[[1" + "0" * 400 + ", 40]]") + '"seed": 1}',
+                message="401-digit number")
+    run_request(served, base.replace("[[30, 40]]", "[[1e308, 40]]") + '"seed": 1}', message="outside the 64x64")
+    run_request(served, base + '"seed": 2.5}', message="seed must be a whole number")
+    run_request(served, base + '"seed": true}', message="seed must be a whole number")
+    run_request(served, base.replace("[[30, 40]]", "[[true, 40]]") + '"seed": 1}', message="two finite numbers")
+    run_request(served, base.replace("[[30, 40]]", "5") + '"seed": 1}', message="click 1 to 4 designated")
+    run_request(served, base + '"record": "yes"}', message="record must be true or false")
+    run_request(served, '{"method": ["video"]}', message="unknown method")
+    run_request(served, base + '"tracker": {"a": 1}}', message="unknown tracker")
+    run_request(served, '{"method": "video", "sneaky": 1}', message="unknown field 'sneaky'")
+    run_request(served, b'{"method": "\xff"}', message="not UTF-8 JSON")
+    run_request(served, '[1, 2]', message="must be a JSON object")
+    run_request(served, '{"method": ', message="not JSON")
+    assert not [r for r in caplog.records if r.levelname in ("ERROR", "CRITICAL")]
+    # direct callers of the checks: non-finite values never reach int() (ValueError / OverflowError)
+    with pytest.raises(ConfigError, match="seed must be a whole number"):
+        Server.start(served[0], {"method": "video", "seed": float("nan")})
+    with pytest.raises(ConfigError, match="two finite numbers"):
+        _pixels({"goals": [[float("inf"), 3]]}, "goals", (64, 64))
+
+
+def test_a_deeply_nested_run_request_is_refused(served):
+    run_request(served, '{"method": ' + "[" * 9 + "]" * 9 + "}", message="nested over 8 deep")
+    run_request(served, "[" * 30_000 + "]" * 30_000, message="nested over 8 deep")  # json: RecursionError
+    run_request(served, '{"method": "[[[[[[[[[[[[", "model": "\\"[[[[[[[[[["}', message="unknown method")  # strings
+    assert parse_request(b'{"designated": [[1, 2], [3, 4]]}') == {"designated": [[1, 2], [3, 4]]}
+
+
+def test_query_numbers_must_be_ascii_digits(served):
+    _, call = served
+    for seed in ("\u0661\u0662", "\u00b2", "\uff11\uff12", "12\u0663", "-1", "1e3", " 12", "NaN", "9" * 50, ""):
+        refused(call("GET", "/api/scene", {"method": "video", "seed": seed}), 400, "in ASCII digits")
+    refused(call("GET", "/api/scene", {"method": "telepathy", "seed": "1"}), 400, "unknown method")
+    refused(call("GET", "/api/scene", {"method": "video", "seed": "1000001"}), 400, "from 0 to 1000000")
+    assert query_int({"seed": "12"}, "seed", 0) == 12 and query_int({}, "seed", 7) == 7
+    assert int("\u0661\u0662") == 12  # what Python's int() would have let through
+
+
+def test_oversized_bodies_are_refused_from_content_length_and_while_reading(served):
+    server, call = served
+    size = MAX_JSON_BYTES + 1
+    answer = call("POST", "/api/run", body=b" " * size)
+    refused(answer, 413, "the limit is 64 KB")
+    assert answer[2] == 0  # refused from the header: nothing read
+    chunks = [b" " * 16384] * 100  # no Content-Length (chunked): 1.6 MB
+    answer = call("POST", "/api/run", chunks=chunks)
+    refused(answer, 413, "over the 64 KB limit")
+    assert answer[2] <= 5  # stopped once over the limit
+    answer = call("POST", "/api/goal-image", chunks=[b"\x89PNG\r\n\x1a\n" + bytes(2**20)] * 3,
+                  headers={"content-type": "image/png"})
+    refused(answer, 413, "over the 2 MB limit")
+    assert answer[2] == 2  # 2 MB + 16 bytes: the third part is never read
+    refused(call("POST", "/api/goal-image", body=bytes(MAX_UPLOAD_BYTES + 1), headers={"content-type": "image/png"}),
+            413, "the limit is 2 MB")
+    assert not server.runs
+
+
+def test_a_huge_image_is_refused_from_its_header_in_under_a_second(served):
+    import time
+
+    _, call = served
+    for n in (12_000, 20_000):  # 12000x12000 is under PIL's own bomb limit: decoded, ~7 s and 0.4 GB here
+        data = big_png(n, n)
+        assert len(data) < MAX_UPLOAD_BYTES
+        start = time.perf_counter()
+        refused(call("POST", "/api/goal-image", body=data, headers={"content-type": "image/png"}), 400,
+                "pixel limit")
+        assert time.perf_counter() - start < 1.0
+    start = time.perf_counter()  # under the pixel limit, over the camera's size: refused before decoding too
+    refused(call("POST", "/api/goal-image", body=big_png(4000, 4000), headers={"content-type": "image/png"}), 400,
+            "got 4000x4000")
+    assert time.perf_counter() - start < 1.0
+
+
+def test_uploads_of_the_wrong_size_or_kind_are_refused_and_the_right_one_is_kept(served):
+    server, call = served
+    png = {"content-type": "image/png"}
+    refused(call("POST", "/api/goal-image", body=png_bytes(np.zeros((32, 48, 3), np.uint8)), headers=png), 400,
+            "must be a 64x64 RGB image of the camera's view, got 32x48")
+    refused(call("POST", "/api/goal-image", body=png_bytes(np.zeros((64, 64), np.uint8)), headers=png), 400,
+            "8-bit RGB image, got mode L")
+    refused(call("POST", "/api/goal-image", body=b"GIF89a" + bytes(64), headers={"content-type": "image/gif"}),
+            400, "must be a PNG or JPEG")
+    image = np.random.default_rng(0).integers(0, 255, (64, 64, 4), np.uint8)
+    code, body, _ = call("POST", "/api/goal-image", body=png_bytes(image), headers=png)
+    assert code == 200 and np.array_equal(server.uploads[body["id"]], image[..., :3])
+
+
+def test_the_cli_and_the_page_refuse_the_same_mismatched_goal_image_by_the_same_rule(served, tmp_path,
+                                                                                     monkeypatch, capsys):
+    import typer
+
+    from vismpc.api import plan_clicked_task
+    from vismpc.cli import _read_goal_folder, _read_rgb, main
+    from vismpc.image_input import size_message
+
+    _, call = served
+    rule = size_message("", (64, 64), (32, 48)).strip()  # "must be a 64x64 ... got 32x48 (...)"
+    small = tmp_path / "small.png"
+    small.write_bytes(png_bytes(np.zeros((32, 48, 3), np.uint8)))
+    page = refused(call("POST", "/api/goal-image", body=small.read_bytes(), headers={"content-type": "image/png"}),
+                   400, rule)
+    monkeypatch.setattr(sys, "argv", ["vismpc", "plan", "--goal-image", str(small)])
+    with pytest.raises(SystemExit) as exit_:
+        main()
+    err = " ".join(capsys.readouterr().err.replace("│", " ").split())
+    assert exit_.value.code != 0 and rule in err and "Traceback" not in err, err
+    assert page == "the goal image " + rule
+    folder = tmp_path / "goals"
+    folder.mkdir()
+    (folder / "a.png").write_bytes(small.read_bytes())
+    with pytest.raises(typer.BadParameter, match="got 32x48"):
+        _read_goal_folder(folder, (64, 64))
+    with pytest.raises(ConfigError, match="got 32x48"):  # the Python API, before any model is loaded
+        plan_clicked_task(tmp_path / "no-model", (30, 40), (24, 44), tmp_path / "p.gif",
+                          goal_image=np.zeros((32, 48, 3), np.uint8))
+    good = tmp_path / "good.png"  # and both accept the camera's size
+    good.write_bytes(png_bytes(np.full((64, 64, 3), 7, np.uint8)))
+    assert _read_rgb(good, "--goal-image", (64, 64)).shape == (64, 64, 3)
+    assert call("POST", "/api/goal-image", body=good.read_bytes(), headers={"content-type": "image/png"})[0] == 200

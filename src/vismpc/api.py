@@ -26,6 +26,7 @@ import numpy as np
 from vismpc.control import Hook, PlanProgress, StopFlag
 from vismpc.envs.visual_tasks import random_scene_images
 from vismpc.errors import CheckpointError, ConfigError
+from vismpc.image_input import check_image
 from vismpc.mpc import (
     ANYWHERE,
     KEYPOINT_STEPS,
@@ -185,11 +186,8 @@ def plan_clicked_task(checkpoint: str | Path, start_pixel: tuple[float, float], 
         warnings = [f"designated pixel {r:g},{c:g} lies on no object in scene seed {seed} (nothing there to "
                     f"push; see `vismpc plan --show --seed {seed}`)" for r, c in off]
         goal_obs = None
-        if goal_image is not None:
-            goal_image = np.asarray(goal_image)
-            if goal_image.shape != (h, w, 3) or goal_image.dtype != np.uint8:
-                raise ConfigError(f"the goal image must be a {h}x{w} RGB image of the camera (uint8), got "
-                                  f"{goal_image.dtype} {list(goal_image.shape)}")
+        if goal_image is not None:  # the CLI's and the page's rule: the camera's size, never resized
+            goal_image = check_image(goal_image, "the goal image", (h, w))
         task = Task(seed, env.get_state(), np.array([p[0] for p in pairs], float),
                     np.array([p[1] for p in pairs], float), tuple(range(len(pairs))), (1.0,) * len(pairs))
         world = load_world(checkpoint, settings, device, env)
@@ -339,6 +337,9 @@ def plan_with_goal_images(checkpoint: str | Path, scorers, out_gif: str | Path |
     own = env is None
     env = make_benchmark_env() if own else env
     try:
+        if own and goal_images is not None:  # the CLI's and the page's rule: the camera's size
+            goal_images = [check_image(g, "the goal image", (env.config.height, env.config.width))
+                           for g in goal_images]
         world = checkpoint if isinstance(checkpoint, VideoWorldModel) else load_world(checkpoint, settings, device)
         hooks = [*hooks, *_progress(settings.plans or GOAL_IMAGE_PLANS, "plan", progress)]
         out = run_goal_images_task(world, scorers, settings, env, state, seed, hooks, goal_images)

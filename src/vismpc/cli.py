@@ -448,13 +448,18 @@ def plan(
     goal = [_pixel(p, "--goal-pixel") for p in goal_pixel or []]
     if len(start) != len(goal) and (env == "grasp" or spec is not None):
         raise typer.BadParameter("give as many --goal-pixel as --start-pixel", param_hint="--goal-pixel")
+    camera = None  # goal images are of the benchmark scene's camera, checked against its size
+    if (goal_image or goal_images) and env == "angled":
+        from vismpc.serve.app import scene_size
+
+        camera = scene_size()
     stop = _StopOnSignals()
     with stop:
         r = api.plan_checkpoint(
             model, out, scene=env if spec is None else "gym", env=spec, seed=seed, start_pixels=start,
             goal_pixels=goal, task=task, tracker=tracker, registration=registration,
-            goal_image=None if goal_image is None else _read_rgb(goal_image, "--goal-image"),
-            goal_images=[_read_goal_folder(f) for f in goal_images] if goal_images else None,
+            goal_image=None if goal_image is None else _read_rgb(goal_image, "--goal-image", camera),
+            goal_images=[_read_goal_folder(f, camera) for f in goal_images] if goal_images else None,
             classifier=classifier, scorer=goal_scorer, device=device, record=record, hooks=[stop.flag],
             progress=True, recorded_env=recorded,
             changes={"plans": plans, "cost": cost, "run_reflex": run_reflex, "reach": reach, "planner": planner,
@@ -512,8 +517,9 @@ class _StopOnSignals:
             signal.signal(sig, handler)
 
 
-def _read_goal_folder(folder: Path):
-    """The images of a --goal-images folder as uint8 [K,h,w,3] (sorted by name), or a one-line error."""
+def _read_goal_folder(folder: Path, size: tuple[int, int] | None = None):
+    """The images of a --goal-images folder as uint8 [K,h,w,3] (sorted by name), each of the camera's
+    `size` when given, or a one-line error."""
     import numpy as np
 
     if not folder.is_dir():
@@ -521,7 +527,7 @@ def _read_goal_folder(folder: Path):
     files = sorted(p for p in folder.iterdir() if p.suffix.lower() in (".png", ".jpg", ".jpeg"))
     if not files:
         raise typer.BadParameter(f"{folder}: no PNG or JPEG images", param_hint="--goal-images")
-    images = [_read_rgb(p, "--goal-images") for p in files]
+    images = [_read_rgb(p, "--goal-images", size) for p in files]
     if len({im.shape for im in images}) > 1:
         raise typer.BadParameter(f"{folder}: the goal images differ in size", param_hint="--goal-images")
     return np.stack(images)
@@ -539,21 +545,16 @@ def _check_record(record: Path | None) -> None:
         raise typer.BadParameter("recordings need the Rerun SDK: pip install 'vismpc[record]'", param_hint="--record")
 
 
-def _read_rgb(path: Path, name: str):
-    """An RGB image file as uint8 [h,w,3], or a one-line error."""
-    import imageio.v3 as iio
-    import numpy as np
+def _read_rgb(path: Path, name: str, size: tuple[int, int] | None = None):
+    """A PNG/JPEG RGB image file as uint8 [h,w,3] of the camera's `size` (h, w) when given, or a
+    one-line error: `vismpc.image_input.read_image`, the rule the page's uploads follow too."""
+    from vismpc.errors import ConfigError
+    from vismpc.image_input import read_image
 
-    if not path.is_file():
-        raise typer.BadParameter(f"{path}: no such file", param_hint=name)
     try:
-        img = np.asarray(iio.imread(path))
-    except Exception as exc:  # imageio raises several types for unreadable files
-        raise typer.BadParameter(f"{path}: not a readable image ({type(exc).__name__})", param_hint=name) from exc
-    if img.ndim != 3 or img.shape[-1] not in (3, 4) or img.dtype != np.uint8:
-        raise typer.BadParameter(f"{path}: expected an 8-bit RGB image, got {img.dtype} {list(img.shape)}",
-                                 param_hint=name)
-    return img[..., :3]
+        return read_image(path, "the goal image", size)
+    except ConfigError as exc:
+        raise typer.BadParameter(str(exc), param_hint=name) from None
 
 
 @app.command()
@@ -699,12 +700,32 @@ def _show_warning(message, category, filename, lineno, file=None, line=None, _de
         _default(message, category, filename, lineno, file, line)
 
 
+_SIGNALLED = {"name": None}
+
+
+def _catch_sigterm():
+    """Makes SIGTERM stop the command like Ctrl-C (KeyboardInterrupt, noted in `_SIGNALLED`, so that
+    `main` prints its one line and exits 143); returns the handler it replaced (None off the main thread)."""
+    import signal
+
+    def handle(signum, frame) -> None:
+        _SIGNALLED["name"] = "SIGTERM"
+        raise KeyboardInterrupt
+
+    _SIGNALLED["name"] = None
+    try:
+        return signal.signal(signal.SIGTERM, handle)
+    except ValueError:  # not the main thread
+        return None
+
+
 def main() -> None:
     """Entry point: runs the app, turning user errors into one line on stderr and a non-zero exit."""
     import functools
     import warnings
 
     warnings.showwarning = functools.partial(_show_warning, _default=warnings.showwarning)
+    previous = _catch_sigterm()
     try:
         app(standalone_mode=False)
     except Exit as exc:
@@ -724,6 +745,9 @@ def main() -> None:
         print(f"vismpc: error: {exc}", file=sys.stderr)
         sys.exit(1)
     except KeyboardInterrupt:
+        if _SIGNALLED["name"] == "SIGTERM":
+            print("vismpc: stopped by SIGTERM (finished work so far is kept)", file=sys.stderr)
+            sys.exit(143)
         print("vismpc: interrupted", file=sys.stderr)
         sys.exit(130)
     except OSError as exc:  # disk full, permissions, a path under a file: what the system said, about which path
@@ -740,3 +764,8 @@ def main() -> None:
         print(f"vismpc: error: {command} failed unexpectedly: {type(exc).__name__}: {exc} "
               f"(rerun with --debug for the traceback)", file=sys.stderr)
         sys.exit(1)
+    finally:
+        if previous is not None:  # a second SIGTERM while shutting down ends the process at once
+            import signal
+
+            signal.signal(signal.SIGTERM, previous)

@@ -21,8 +21,8 @@ Routes:
 from __future__ import annotations
 
 import functools
-import io
 import json
+import math
 import secrets
 from collections import OrderedDict
 from dataclasses import dataclass, field, replace
@@ -31,7 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from vismpc.errors import ConfigError
-from vismpc.serve.runs import LiveView, Run, png_data_url
+from vismpc.serve.runs import LiveView, Run, json_text, png_data_url
 
 STATIC = Path(__file__).parent / "static"
 PROJECT = Path(__file__).resolve().parents[3]
@@ -41,6 +41,10 @@ DOWNLOADS = {"episode.gif": "image/gif", "episode.json": "application/json", "ep
 PAGE_PLANS, PAGE_STEPS = 6, 20  # the page's defaults: short episodes to watch (the papers': 15 plans, 30 steps)
 LIMITS = {"seed": (0, 1_000_000), "population": (4, 1000), "iterations": (1, 10), "plans": (1, 50),
           "steps": (1, 100), "pixels": (1, 4)}
+MAX_JSON_BYTES, MAX_JSON_DEPTH, MAX_JSON_DIGITS = 64 * 1024, 8, 15  # a run request is ~300 bytes, 3 deep
+RUN_FIELDS = frozenset({"method", "model", "seed", "record", "designated", "goals", "tracker", "registration",
+                        "goal_image", "population", "iterations", "plans", "goal_images", "scorer", "classifier",
+                        "steps"})
 
 
 def default_model_roots() -> list[Path]:
@@ -81,24 +85,54 @@ def find_models(roots: list[Path]) -> dict[str, dict]:
     return found
 
 
-# ---- input checks: one clear line for the page ------------------------------------------------
+# ---- input checks: one clear line for the page, a 4xx for every bad request ---------------------
+class TooLarge(ConfigError):
+    """A request body over its limit (HTTP 413)."""
+
+    status = 413
+
+
+def limit_text(n: int) -> str:
+    """A byte limit in words: '2 MB', '64 KB'."""
+    return f"{n // 2**20} MB" if n >= 2**20 else f"{n // 1024} KB"
+
+
+def _show(value) -> str:
+    """`repr(value)`, cut to 40 characters (a refused value may be huge)."""
+    text = repr(value)
+    return text if len(text) <= 40 else text[:37] + "..."
+
+
+def _finite_number(value) -> bool:
+    return isinstance(value, int | float) and not isinstance(value, bool) and math.isfinite(value)
+
+
 def _int(body: dict, key: str, default: int) -> int:
     value = body.get(key, default)
     lo, hi = LIMITS[key]
-    if isinstance(value, bool) or not isinstance(value, int | float) or int(value) != value or not lo <= value <= hi:
-        raise ConfigError(f"{key} must be a whole number from {lo} to {hi}, got {value!r}")
+    if not _finite_number(value) or int(value) != value or not lo <= value <= hi:
+        raise ConfigError(f"{key} must be a whole number from {lo} to {hi}, got {_show(value)}")
     return int(value)
+
+
+def _choice(body, key: str, options, default=None, label: str | None = None) -> str:
+    """`body[key]`, one of the names `options` (`label`: what the message calls it, default `key`)."""
+    value = body.get(key, default)
+    if not isinstance(value, str) or value not in options:
+        raise ConfigError(f"unknown {label or key} {_show(value)}: {', '.join(options)}")
+    return value
 
 
 def _pixels(body: dict, key: str, size: tuple[int, int]) -> list[tuple[float, float]]:
     pts = body.get(key) or []
     lo, hi = LIMITS["pixels"]
     if not isinstance(pts, list) or not lo <= len(pts) <= hi:
-        raise ConfigError(f"click {lo} to {hi} {key.replace('_', ' ')} on the image (got {len(pts)})")
+        got = len(pts) if isinstance(pts, list) else _show(pts)
+        raise ConfigError(f"click {lo} to {hi} {key.replace('_', ' ')} on the image (got {got})")
     out = []
     for p in pts:
-        if not (isinstance(p, list) and len(p) == 2 and all(isinstance(v, int | float) for v in p)):
-            raise ConfigError(f"{key}: each pixel is [row, col], got {p!r}")
+        if not (isinstance(p, list) and len(p) == 2 and all(_finite_number(v) for v in p)):
+            raise ConfigError(f"{key}: each pixel is [row, col], two finite numbers, got {_show(p)}")
         r, c = float(p[0]), float(p[1])
         if not (0 <= r <= size[0] - 1 and 0 <= c <= size[1] - 1):
             raise ConfigError(f"pixel {r:g},{c:g} lies outside the {size[0]}x{size[1]} image: click inside the image")
@@ -106,26 +140,93 @@ def _pixels(body: dict, key: str, size: tuple[int, int]) -> list[tuple[float, fl
     return out
 
 
+def query_int(query, key: str, default: int) -> int:
+    """An integer query parameter: ASCII digits only (Python's int() also reads '١٢', '²' and
+    full-width digits), within `LIMITS[key]`."""
+    text = query.get(key)
+    if text is None:
+        return _int({}, key, default)
+    lo, hi = LIMITS[key]
+    if not (text.isascii() and text.isdigit() and len(text) <= len(str(hi))):
+        raise ConfigError(f"{key} must be a whole number from {lo} to {hi} in ASCII digits, got {_show(text)}")
+    return _int({key: int(text)}, key, default)
+
+
+def _json_depth(text: str) -> int:
+    """The deepest nesting of arrays and objects in JSON `text`, stopping once over MAX_JSON_DEPTH."""
+    depth = deepest = 0
+    in_string = escaped = False
+    for ch in text:
+        if in_string:
+            if escaped:
+                escaped = False
+            elif ch == "\\":
+                escaped = True
+            elif ch == '"':
+                in_string = False
+        elif ch == '"':
+            in_string = True
+        elif ch in "[{":
+            depth += 1
+            deepest = max(deepest, depth)
+            if deepest > MAX_JSON_DEPTH:
+                break
+        elif ch in "]}":
+            depth -= 1
+    return deepest
+
+
+def _json_number(text: str):
+    raise ConfigError(f"the run request holds {text}: numbers must be finite")
+
+
+def _json_float(text: str) -> float:
+    value = float(text)
+    if not math.isfinite(value):
+        raise ConfigError(f"the run request holds {_show(text)}: a number out of range")
+    return value
+
+
+def _json_int(text: str) -> int:
+    if len(text.lstrip("-")) > MAX_JSON_DIGITS:
+        raise ConfigError(f"the run request holds a {len(text)}-digit number: at most {MAX_JSON_DIGITS} digits")
+    return int(text)
+
+
+def parse_request(data: bytes) -> dict:
+    """A run request's body -> a JSON object of finite numbers (at most MAX_JSON_DIGITS digits),
+    nested at most MAX_JSON_DEPTH deep, with only the page's fields; else a one-line ConfigError."""
+    if len(data) > MAX_JSON_BYTES:
+        raise TooLarge(f"the run request is over the {limit_text(MAX_JSON_BYTES)} limit")
+    try:
+        text = data.decode("utf-8")
+    except UnicodeDecodeError:
+        raise ConfigError("the run request is not UTF-8 JSON") from None
+    if _json_depth(text) > MAX_JSON_DEPTH:
+        raise ConfigError(f"the run request is nested over {MAX_JSON_DEPTH} deep")
+    try:
+        body = json.loads(text, parse_constant=_json_number, parse_float=_json_float, parse_int=_json_int)
+    except (ValueError, RecursionError):
+        raise ConfigError("the run request is not JSON") from None
+    if not isinstance(body, dict):
+        raise ConfigError("the run request must be a JSON object")
+    unknown = sorted(set(body) - RUN_FIELDS)
+    if unknown:
+        raise ConfigError(f"unknown field {_show(unknown[0])} in the run request: {', '.join(sorted(RUN_FIELDS))}")
+    return body
+
+
 def decode_upload(data: bytes, content_type: str, size: tuple[int, int]) -> np.ndarray:
     """A goal-image upload -> uint8 `[h,w,3]`, or a one-line ConfigError (too large, not a PNG or
-    JPEG, unreadable, wrong size)."""
-    import imageio.v3 as iio
+    JPEG, unreadable, wrong size: `vismpc.image_input.read_image`, the CLI's rule)."""
+    from vismpc.image_input import read_image
 
     if len(data) > MAX_UPLOAD_BYTES:
-        raise ConfigError(f"the goal image is {len(data) / 1e6:.1f} MB: the limit is {MAX_UPLOAD_BYTES // 2**20} MB")
+        raise TooLarge(f"the goal image is {len(data):,} bytes: the limit is {limit_text(MAX_UPLOAD_BYTES)}")
     kind = content_type.split(";")[0].strip().lower()
     if kind not in IMAGE_MAGIC or not data.startswith(IMAGE_MAGIC[kind]):
         raise ConfigError("the goal image must be a PNG or JPEG file")
-    try:
-        img = np.asarray(iio.imread(io.BytesIO(data), extension=".png" if kind == "image/png" else ".jpg"))
-    except Exception as exc:  # decoders raise several types for broken files
-        raise ConfigError(f"the goal image could not be read ({type(exc).__name__})") from exc
-    if img.dtype != np.uint8 or img.ndim != 3 or img.shape[-1] not in (3, 4):
-        raise ConfigError(f"the goal image must be an 8-bit RGB image, got {img.dtype} {list(img.shape)}")
-    if img.shape[:2] != tuple(size):
-        raise ConfigError(f"the goal image must be the camera's {size[0]}x{size[1]} view, got "
-                          f"{img.shape[0]}x{img.shape[1]}")
-    return np.ascontiguousarray(img[..., :3])
+    return read_image(data, "the goal image", size)
 
 
 # ---- scenes ------------------------------------------------------------------------------------
@@ -277,12 +378,12 @@ class Server:
         """Validates a run request (the page's form as JSON) and starts it."""
         if self.busy():
             raise ConfigError("a run is in progress: stop it first")
-        method, seed = body.get("method"), _int(body, "seed", 0)
-        record = bool(body.get("record", self.record)) and recording_available()
         builders = {"video": self._video, "goals": self._goals, "keypoints": self._keypoints}
-        if method not in builders:
-            raise ConfigError(f"unknown method {method!r}: video, goals or keypoints")
-        job = builders[method](body, seed, record)
+        method, seed = _choice(body, "method", builders), _int(body, "seed", 0)
+        record = body.get("record", self.record)
+        if not isinstance(record, bool):
+            raise ConfigError(f"record must be true or false, got {_show(record)}")
+        job = builders[method](body, seed, record and recording_available())
         run = Run(self.out / "runs" / secrets.token_hex(8))
         run.id = run.folder.name
         self.runs[run.id] = run
@@ -303,9 +404,7 @@ class Server:
         if len(designated) != len(goals):
             raise ConfigError(f"click one goal per designated pixel ({len(designated)} designated, "
                               f"{len(goals)} goals)")
-        tracker = body.get("tracker", "propagation")
-        if tracker not in TRACKERS:
-            raise ConfigError(f"unknown tracker {tracker!r}: {', '.join(TRACKERS)}")
+        tracker = _choice(body, "tracker", TRACKERS, "propagation")
         registration = self.model(body.get("registration"), "registration") if tracker == "registration" else None
         goal_image = self._upload(body["goal_image"]) if body.get("goal_image") else None
         return video_job(model, seed, designated, goals, cem_settings(body), tracker, registration, goal_image,
@@ -314,9 +413,7 @@ class Server:
     def _goals(self, body: dict, seed: int, record: bool):
         from vismpc.methods.classifier.sequence import GOAL_SCORERS
 
-        scorer = body.get("scorer", "caml")
-        if scorer not in GOAL_SCORERS:
-            raise ConfigError(f"unknown goal scorer {scorer!r}: {', '.join(GOAL_SCORERS)}")
+        scorer = _choice(body, "scorer", GOAL_SCORERS, "caml", "goal scorer")
         ids = body.get("goal_images") or []
         if not isinstance(ids, list) or not 2 <= len(ids) <= 10:
             raise ConfigError("upload 2 to 10 goal images (the paper uses 5)")
@@ -390,8 +487,20 @@ def make_app(server: Server):
             try:
                 return await handler(request)
             except ConfigError as e:
-                return error(str(e), 409 if "in progress" in str(e) else 400)
+                return error(str(e), getattr(e, "status", 409 if "in progress" in str(e) else 400))
         return wrapped
+
+    async def read_body(request: Request, limit: int, what: str) -> bytes:
+        """The body, refused (413) once over `limit` bytes: by its Content-Length, then as it arrives."""
+        declared = request.headers.get("content-length", "")
+        if declared.isascii() and declared.isdigit() and int(declared) > limit:
+            raise TooLarge(f"{what} is {int(declared):,} bytes: the limit is {limit_text(limit)}")
+        data = bytearray()
+        async for part in request.stream():
+            data += part
+            if len(data) > limit:
+                raise TooLarge(f"{what} is over the {limit_text(limit)} limit")
+        return bytes(data)
 
     async def page(request: Request):
         return HTMLResponse((STATIC / "index.html").read_text())
@@ -412,29 +521,16 @@ def make_app(server: Server):
 
     async def scene(request: Request):
         q = request.query_params
-        seed = _int({"seed": int(q["seed"]) if q.get("seed", "").isdigit() else q.get("seed")}, "seed", 0)
-        return JSONResponse(await anyio.to_thread.run_sync(scene_images, q.get("method", "video"), seed))
+        method, seed = _choice(q, "method", ("video", "goals", "keypoints"), "video"), query_int(q, "seed", 0)
+        return JSONResponse(await anyio.to_thread.run_sync(scene_images, method, seed))
 
     async def goal_image(request: Request):
-        declared = request.headers.get("content-length")
-        if declared is not None and declared.isdigit() and int(declared) > MAX_UPLOAD_BYTES:
-            raise ConfigError(f"the goal image is {int(declared) / 1e6:.1f} MB: the limit is "
-                              f"{MAX_UPLOAD_BYTES // 2**20} MB")
-        data = bytearray()
-        async for part in request.stream():
-            data += part
-            if len(data) > MAX_UPLOAD_BYTES:
-                raise ConfigError(f"the goal image is over the {MAX_UPLOAD_BYTES // 2**20} MB limit")
-        return JSONResponse(server.upload(bytes(data), request.headers.get("content-type", "")))
+        data = await read_body(request, MAX_UPLOAD_BYTES, "the goal image")
+        kind = request.headers.get("content-type", "")  # decoded off the event loop
+        return JSONResponse(await anyio.to_thread.run_sync(server.upload, data, kind))
 
     async def start_run(request: Request):
-        try:
-            body = await request.json()
-        except ValueError:
-            raise ConfigError("the run request is not JSON") from None
-        if not isinstance(body, dict):
-            raise ConfigError("the run request must be a JSON object")
-        run = server.start(body)
+        run = server.start(parse_request(await read_body(request, MAX_JSON_BYTES, "the run request")))
         return JSONResponse({"run": run.id})
 
     def find_run(request: Request) -> Run:
@@ -451,7 +547,7 @@ def make_app(server: Server):
             while True:
                 new = await anyio.to_thread.run_sync(run.events_after, n, 0.5)
                 for e in new:
-                    yield f"data: {json.dumps(e, default=float)}\n\n"
+                    yield f"data: {json_text(e)}\n\n"
                 n += len(new)
                 if run.done and n >= len(run.events):
                     return

@@ -16,6 +16,7 @@ import base64
 import io
 import json
 import logging
+import math
 import secrets
 import threading
 import time
@@ -38,6 +39,27 @@ def png_data_url(image: np.ndarray) -> str:
     buf = io.BytesIO()
     iio.imwrite(buf, np.asarray(image, np.uint8), extension=".png")
     return "data:image/png;base64," + base64.b64encode(buf.getvalue()).decode()
+
+
+def plain(value):
+    """`value` as plain JSON data: numpy scalars and arrays to Python, NaN and infinities to None
+    (the browser's JSON.parse refuses them)."""
+    if isinstance(value, dict):
+        return {str(k): plain(v) for k, v in value.items()}
+    if isinstance(value, list | tuple | np.ndarray):
+        return [plain(v) for v in (value.tolist() if isinstance(value, np.ndarray) else value)]
+    if isinstance(value, np.generic):
+        value = value.item()
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    if value is None or isinstance(value, bool | int | float | str):
+        return value
+    return str(value)
+
+
+def json_text(value, **kwargs) -> str:
+    """Strict JSON of `value` (`plain`): what the page and episode.json get."""
+    return json.dumps(plain(value), allow_nan=False, **kwargs)
 
 
 class LiveView(Hook):
@@ -106,7 +128,7 @@ class Run:
                 steps = [e for e in self.events if e["type"] in ("plan", "step")]
                 episode = {"summary": summary, "events": [{k: v for k, v in e.items() if k not in ("image", "frame")}
                                                           for e in steps]}
-                (self.folder / "episode.json").write_text(json.dumps(episode, indent=1, default=float))
+                (self.folder / "episode.json").write_text(json_text(episode, indent=1))
                 self.emit(type="end", summary=summary)
             except VismpcError as e:
                 self.emit(type="error", message=str(e))
