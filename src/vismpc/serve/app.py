@@ -9,7 +9,12 @@ element ids.
 
 Security: bound to 127.0.0.1 unless `--host` says otherwise; the page reaches only the models found
 under the `--models` folders (chosen by name, never by path) and each run's own output folder under
-`--out`; goal-image uploads are size-, type- and shape-checked and kept in memory; no shell.
+`--out`; goal-image uploads are size-, type- and shape-checked (`vismpc.image_input`, the CLI's rule:
+the camera's size, the header read before any pixel is decoded, off the event loop) and kept in
+memory; no shell. Every request is checked before it does anything: bodies at most 2 MB (an image)
+or 64 KB (a run request), refused from Content-Length and while they arrive (413); run requests
+strict JSON (finite numbers of at most 15 digits, nested at most 8 deep, only the page's fields);
+query integers in ASCII digits. A bad request gets a 4xx with one line, never a 500.
 
 Routes:
     GET  /                          the page          GET  /api/catalogue        models, trackers, defaults
