@@ -11,15 +11,15 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
-import tempfile
 from collections.abc import Callable
 from pathlib import Path
 
 import torch
-from safetensors.torch import load_file, save_file
+from safetensors.torch import load_file
+from safetensors.torch import save as save_tensors
 
 from vismpc import __version__
+from vismpc.atomic import atomic_path
 from vismpc.errors import CheckpointError
 
 SCHEMA_VERSION = 2  # 2: config.json is {'model': ..., ...} with strict keys; meta.json holds file hashes
@@ -29,39 +29,26 @@ def _sha256(path: Path) -> str:
     return hashlib.sha256(path.read_bytes()).hexdigest()
 
 
-def _umask_mode() -> int:
-    """The mode a plainly created file gets under the process's umask (e.g. 0644), which mkstemp's
-    private 0600 would otherwise replace: checkpoints are meant to be shared."""
-    mask = os.umask(0)
-    os.umask(mask)
-    return 0o666 & ~mask
-
-
-def _write_json(path: Path, data: dict) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".partial")
-    with os.fdopen(fd, "w") as f:
-        json.dump(data, f, indent=2)
-    os.chmod(tmp, _umask_mode())
-    os.replace(tmp, path)
-
-
 def save_checkpoint(path: str | Path, tensors: dict[str, torch.Tensor] | torch.nn.Module, config: dict,
                     kind: str, meta: dict | None = None) -> Path:
-    """Writes tensors (or a module's state_dict), its JSON config and meta; each file atomically."""
+    """Writes tensors (or a module's state_dict), its JSON config and meta (`vismpc.atomic`): all three
+    are written to temporary files first and renamed into place only once all are complete, meta last,
+    so a full disk is one WriteError naming the file and leaves the folder's old checkpoint whole."""
     path = Path(path)
-    path.mkdir(parents=True, exist_ok=True)
     if isinstance(tensors, torch.nn.Module):
         tensors = tensors.state_dict()
-    tensors = {k: v.detach().to("cpu").contiguous() for k, v in tensors.items()}
-    fd, tmp = tempfile.mkstemp(dir=path, suffix=".partial")
-    os.close(fd)
-    save_file(tensors, tmp)
-    os.chmod(tmp, _umask_mode())
-    os.replace(tmp, path / "model.safetensors")
-    _write_json(path / "config.json", json.loads(json.dumps(config)))
-    files = {name: _sha256(path / name) for name in ("model.safetensors", "config.json")}
-    _write_json(path / "meta.json", {"schema_version": SCHEMA_VERSION, "kind": kind, "vismpc_version": __version__,
-                                     **json.loads(json.dumps(meta or {})), "files_sha256": files})
+    weights = save_tensors({k: v.detach().to("cpu").contiguous() for k, v in tensors.items()})  # in memory
+    config_text = json.dumps(json.loads(json.dumps(config)), indent=2).encode()
+    files = {"model.safetensors": hashlib.sha256(weights).hexdigest(),
+             "config.json": hashlib.sha256(config_text).hexdigest()}
+    meta_text = json.dumps({"schema_version": SCHEMA_VERSION, "kind": kind, "vismpc_version": __version__,
+                            **json.loads(json.dumps(meta or {})), "files_sha256": files}, indent=2).encode()
+    # renamed in the reverse order of entry: the weights, the config, then meta.json (the commit)
+    with (atomic_path(path / "meta.json") as meta_tmp, atomic_path(path / "config.json") as config_tmp,
+          atomic_path(path / "model.safetensors") as weights_tmp):
+        weights_tmp.write_bytes(weights)
+        config_tmp.write_bytes(config_text)
+        meta_tmp.write_bytes(meta_text)
     return path
 
 

@@ -28,3 +28,8 @@ class TrainingError(VismpcError):
 class VismpcWarning(UserWarning):
     """Something a user should know that does not stop the work (e.g. images far larger than the
     models use); the CLI prints it as one line, `vismpc: warning: ...`."""
+
+
+class WriteError(VismpcError):
+    """A file could not be written (a full disk, no permission, a read-only folder): names the file;
+    nothing half-written is left there and files written before are untouched."""

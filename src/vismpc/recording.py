@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from vismpc.control import Hook, PlanEvent, StepEvent
-from vismpc.errors import ConfigError
+from vismpc.errors import ConfigError, WriteError
 
 __all__ = ["RerunRecorder", "read_recording"]
 
@@ -58,10 +58,17 @@ class RerunRecorder(Hook):
         self.path = Path(path)
         if self.path.suffix != ".rrd":
             raise ConfigError(f"{self.path}: a recording file ends in .rrd")
-        self.path.parent.mkdir(parents=True, exist_ok=True)
         self.rr, self.views, self.truth = rr, views, truth
         self.stream = rr.RecordingStream(app_id)
-        self.stream.save(str(self.path))
+        existed = self.path.is_file()
+        try:  # streamed straight to `path` (a stopped episode keeps what was logged); a failure to start
+            self.path.parent.mkdir(parents=True, exist_ok=True)  # (a full disk) is one line, no empty file
+            self.stream.save(str(self.path))
+        except (OSError, RuntimeError) as exc:  # Rerun's save reports I/O errors as RuntimeError
+            if not existed and self.path.is_file() and self.path.stat().st_size == 0:
+                self.path.unlink()
+            reason = exc.strerror if isinstance(exc, OSError) and exc.strerror else str(exc)
+            raise WriteError(f"{self.path}: the recording could not be written ({reason})") from exc
         self.step = 0
 
     # ---- logging -------------------------------------------------------------------------------

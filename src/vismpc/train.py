@@ -175,7 +175,11 @@ class TrainResult:
 
 
 class Logger:
-    """TensorBoard scalars and images (process 0 only), plus a folder for sample files."""
+    """TensorBoard scalars and images (process 0 only), plus a folder for sample files.
+
+    TensorBoard logs are diagnostics, not results: if its writer fails (a full disk, no permission)
+    one `vismpc: warning:` names the folder and training carries on without them; the checkpoint
+    and the training state are still written (and a full disk stops there with one error line)."""
 
     def __init__(self, folder: Path | None, purge_step: int | None = None):
         self.folder = folder
@@ -183,22 +187,70 @@ class Logger:
         if folder is not None:
             from torch.utils.tensorboard import SummaryWriter
 
-            self.writer = SummaryWriter(str(folder / TENSORBOARD), purge_step=purge_step)
+            _quiet_tensorboard_thread()
+            try:
+                self.writer = SummaryWriter(str(folder / TENSORBOARD), purge_step=purge_step)
+            except OSError as exc:
+                self._failed(exc)
+
+    def _failed(self, exc: BaseException) -> None:
+        """Warns once and stops logging to TensorBoard."""
+        import warnings
+
+        from vismpc.errors import VismpcWarning
+
+        writer, self.writer = self.writer, None
+        reason = getattr(exc, "strerror", None) or str(exc) or type(exc).__name__
+        warnings.warn(f"{self.folder / TENSORBOARD}: TensorBoard logging stopped ({reason}); training goes on "
+                      f"without it", VismpcWarning, stacklevel=3)
+        if writer is not None:
+            try:
+                writer.close()
+            except Exception:  # noqa: BLE001 - the writer already failed; its error was just reported
+                pass
 
     def scalars(self, prefix: str, values: dict[str, float], step: int) -> None:
         if self.writer is not None:
-            for k, v in values.items():
-                if isinstance(v, (int, float)) and not isinstance(v, bool):
-                    self.writer.add_scalar(f"{prefix}/{k}", v, step)
+            try:
+                for k, v in values.items():
+                    if isinstance(v, (int, float)) and not isinstance(v, bool):
+                        self.writer.add_scalar(f"{prefix}/{k}", v, step)
+            except OSError as exc:
+                self._failed(exc)
 
     def image(self, name: str, image: np.ndarray, step: int) -> None:
         """An image `[H,W,3]` uint8 or float in [0,1]."""
         if self.writer is not None:
-            self.writer.add_image(name, image, step, dataformats="HWC")
+            try:
+                self.writer.add_image(name, image, step, dataformats="HWC")
+            except OSError as exc:
+                self._failed(exc)
 
     def close(self) -> None:
         if self.writer is not None:
-            self.writer.close()
+            try:
+                self.writer.close()
+            except OSError as exc:
+                self._failed(exc)
+
+
+def _quiet_tensorboard_thread() -> None:
+    """TensorBoard's writer thread prints a traceback when a write fails and hands the error to the
+    next call, which `Logger` turns into one warning: the thread's own traceback is not printed."""
+    import threading
+
+    from tensorboard.summary.writer.event_file_writer import _AsyncWriterThread
+
+    previous = threading.excepthook
+    if getattr(previous, "_vismpc_tensorboard", False):
+        return
+
+    def hook(args) -> None:
+        if not (isinstance(args.thread, _AsyncWriterThread) and issubclass(args.exc_type, OSError)):
+            previous(args)
+
+    hook._vismpc_tensorboard = True
+    threading.excepthook = hook
 
 
 # ---- distributed --------------------------------------------------------------------------------
@@ -277,12 +329,14 @@ def _load_optimizer_state(opt: torch.optim.Optimizer, tensors: dict[str, Tensor]
 
 
 def _write_state(path: Path, tensors: dict[str, Tensor], info: dict) -> None:
-    from safetensors.torch import save_file
+    """Serialised in memory, then written atomically (`vismpc.atomic`: a full disk is one WriteError
+    naming the file, the last complete state kept)."""
+    from safetensors.torch import save
 
-    tmp = path.with_name(path.name + f".partial-{os.getpid()}")
-    save_file({k: v.detach().cpu().contiguous() for k, v in tensors.items()}, str(tmp),
-              metadata={"state": json.dumps(info)})
-    os.replace(tmp, path)
+    from vismpc.atomic import write_atomic
+
+    write_atomic(path, save({k: v.detach().cpu().contiguous() for k, v in tensors.items()},
+                            metadata={"state": json.dumps(info)}))
 
 
 def _read_state(path: Path) -> tuple[dict[str, Tensor], dict]:

@@ -8,6 +8,7 @@ import imageio.v3 as iio
 import numpy as np
 from matplotlib import colormaps
 
+from vismpc.atomic import write_atomic
 from vismpc.errors import ConfigError
 
 
@@ -49,28 +50,22 @@ def check_gif_path(path: str | Path, option: str = "--out") -> Path:
 
 
 def write_gif(path: str | Path, frames: np.ndarray, fps: float = 10.0) -> Path:
-    """Writes frames [T,H,W,3] uint8 as a looping GIF (to a temporary file renamed into place, so a
-    stop never leaves a torn GIF); creates the parent folder."""
-    import os
-
+    """Writes frames [T,H,W,3] uint8 as a looping GIF: encoded in memory, then written atomically
+    (`vismpc.atomic`: a stop or a full disk never leaves a torn GIF); creates the parent folder."""
     frames = np.asarray(frames)
     if frames.ndim != 4 or frames.shape[-1] != 3 or frames.dtype != np.uint8:
         raise ConfigError(f"GIF frames must be [T,H,W,3] uint8, got {list(frames.shape)} {frames.dtype}")
     path = check_gif_path(path, "GIF")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.stem}.partial-{os.getpid()}.gif")
-    iio.imwrite(tmp, frames, duration=1000.0 / fps, loop=0)
-    os.replace(tmp, path)
-    return path
+    return write_atomic(path, iio.imwrite("<bytes>", frames, extension=".gif", duration=1000.0 / fps, loop=0))
 
 
 def write_grid_image(path: str | Path, image: np.ndarray | dict[str, np.ndarray], title: str = "",
                      step: int = 8) -> Path:
     """Writes `image [h,w,3]` uint8 (or `{view name: image}`, side by side) as a PNG with a (row,
     col) grid every `step` pixels and the pixel indices on the axes, so a person can read off the
-    pixels to click (pixel [r, c]'s centre is at (r, c), the library's convention). Written to a
-    temporary file renamed into place."""
-    import os
+    pixels to click (pixel [r, c]'s centre is at (r, c), the library's convention). Rendered in
+    memory, then written atomically (`vismpc.atomic`)."""
+    import io
 
     import matplotlib
 
@@ -99,9 +94,9 @@ def write_grid_image(path: str | Path, image: np.ndarray | dict[str, np.ndarray]
         ax.set_xlabel("col")
         ax.set_ylabel("row")
         ax.set_title(f"{title} {name}".strip(), fontsize=9)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.stem}.partial-{os.getpid()}.png")
-    fig.savefig(tmp, bbox_inches="tight")
-    plt.close(fig)
-    os.replace(tmp, path)
-    return path
+    buf = io.BytesIO()
+    try:
+        fig.savefig(buf, format="png", bbox_inches="tight")
+    finally:
+        plt.close(fig)
+    return write_atomic(path, buf.getvalue())

@@ -58,8 +58,9 @@ import pyarrow.parquet as pq
 from PIL import Image
 from tqdm import tqdm
 
+from vismpc.atomic import write_error
 from vismpc.data.store import EpisodeStore
-from vismpc.errors import DatasetError
+from vismpc.errors import DatasetError, WriteError
 
 CODEBASE_VERSION = "v3.0"
 CHUNKS_SIZE = 1000  # files per chunk folder (lerobot's DEFAULT_CHUNK_SIZE)
@@ -305,14 +306,14 @@ def export_lerobot(store_path: str | Path, out_dir: str | Path, fps: int = 10,
         raise DatasetError(f"{store.path}: has no episodes to export")
     building = out.with_name(f".{out.name}.exporting-{os.getpid()}")
     shutil.rmtree(building, ignore_errors=True)
-    building.mkdir(parents=True)
     try:
+        building.mkdir(parents=True)
         _write_dataset(store, building, fps, task, progress)
         os.rename(building, out)
     except BaseException as exc:
         shutil.rmtree(building, ignore_errors=True)
         if isinstance(exc, OSError):
-            raise DatasetError(f"{out}: could not be written ({exc})") from exc
+            raise write_error(out, exc) from exc
         raise
     return out
 
@@ -539,7 +540,11 @@ def import_lerobot(src_dir: str | Path, out_store: str | Path, progress: bool = 
                              disable=not progress):
             store.append(reader.episode(ep), seed=seed)
         os.rename(building, out)
-    except BaseException:
+    except BaseException as exc:
         shutil.rmtree(building, ignore_errors=True)
+        if isinstance(exc, OSError):
+            raise write_error(out, exc) from exc
+        if isinstance(exc, WriteError) and isinstance(exc.__cause__, OSError):  # named: the hidden folder is gone
+            raise write_error(out, exc.__cause__) from exc.__cause__
         raise
     return EpisodeStore.open(out)

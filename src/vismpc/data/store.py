@@ -29,6 +29,7 @@ append, so a crash loses at most the episode in flight.
 
 from __future__ import annotations
 
+import errno
 import json
 import os
 import shutil
@@ -37,7 +38,8 @@ from pathlib import Path
 import numpy as np
 import zarr
 
-from vismpc.errors import DatasetError
+from vismpc.atomic import write_error
+from vismpc.errors import DatasetError, WriteError
 
 SCHEMA_VERSION = 1
 STORE_KIND = "vismpc-episodes"
@@ -126,26 +128,29 @@ class EpisodeStore:
         specs = _array_specs(cameras, action_dim, robot_dim, n_objects, depth, grasp)
         building = path.with_name(f".{path.name}.creating-{os.getpid()}")
         shutil.rmtree(building, ignore_errors=True)
-        group = zarr.open_group(str(building), mode="w-", zarr_format=3)
         codec = {"compressors": zarr.codecs.ZstdCodec(level=3, checksum=True), "config": {"write_empty_chunks": True}}
         # (the config is not stored with the array: `_node` sets it again whenever the store is opened)
-        for name, (shape, dtype) in specs.items():
-            group.create_array(f"data/{name}", shape=(0, *shape), chunks=(episode_length, *shape), dtype=dtype,
-                               fill_value=0, **codec)
-        for name in ("episode_ends", "episode_seeds"):  # the first chunk written at once: its loss is detectable
-            meta = group.create_array(f"meta/{name}", shape=(4096,), chunks=(4096,), dtype="int64",
-                                      fill_value=_UNCOMMITTED, **codec)
-            meta[:] = np.full(4096, _UNCOMMITTED, dtype=np.int64)
-        group.attrs.update({"schema_version": SCHEMA_VERSION, "kind": STORE_KIND, "cameras": cameras,
-                            "arrays": {k: [list(s), d] for k, (s, d) in specs.items()},
-                            "episode_length": episode_length,
-                            "ground_truth_keys": [k for k in GROUND_TRUTH_KEYS if k in specs], "integrity": INTEGRITY,
-                            **json.loads(json.dumps(attrs))})
-        try:
+        try:  # a failure (a full disk) removes the hidden folder and is one line naming `path`
+            group = zarr.open_group(str(building), mode="w-", zarr_format=3)
+            for name, (shape, dtype) in specs.items():
+                group.create_array(f"data/{name}", shape=(0, *shape), chunks=(episode_length, *shape), dtype=dtype,
+                                   fill_value=0, **codec)
+            for name in ("episode_ends", "episode_seeds"):  # the first chunk written at once: its loss is detectable
+                meta = group.create_array(f"meta/{name}", shape=(4096,), chunks=(4096,), dtype="int64",
+                                          fill_value=_UNCOMMITTED, **codec)
+                meta[:] = np.full(4096, _UNCOMMITTED, dtype=np.int64)
+            group.attrs.update({"schema_version": SCHEMA_VERSION, "kind": STORE_KIND, "cameras": cameras,
+                                "arrays": {k: [list(s), d] for k, (s, d) in specs.items()},
+                                "episode_length": episode_length,
+                                "ground_truth_keys": [k for k in GROUND_TRUTH_KEYS if k in specs],
+                                "integrity": INTEGRITY,
+                                **json.loads(json.dumps(attrs))})
             os.rename(building, path)
-        except OSError as exc:
+        except BaseException as exc:
             shutil.rmtree(building, ignore_errors=True)
-            raise DatasetError(f"{path}: could not be created ({exc})") from exc
+            if isinstance(exc, OSError):
+                raise write_error(path, exc) from exc
+            raise
         return cls(path, zarr.open_group(str(path), mode="r+", zarr_format=3), writable=True)
 
     @classmethod
@@ -213,9 +218,17 @@ class EpisodeStore:
         for partial in self.path.rglob("*.partial"):
             partial.unlink(missing_ok=True)
         e = self.n_episodes
-        for arr, _name in ((self._seeds, "meta/episode_seeds"), (self._ends, "meta/episode_ends")):
-            if arr.shape[0] > e:
-                arr[e:] = np.full(arr.shape[0] - e, _UNCOMMITTED, dtype=np.int64)
+        try:
+            for arr, _name in ((self._seeds, "meta/episode_seeds"), (self._ends, "meta/episode_ends")):
+                if arr.shape[0] > e:
+                    arr[e:] = np.full(arr.shape[0] - e, _UNCOMMITTED, dtype=np.int64)
+        except OSError as exc:
+            raise self._write_failed(f"could not be opened to append ({exc.strerror or exc})", e, exc) from exc
+
+    def _write_failed(self, what: str, episodes: int, exc: OSError) -> WriteError:
+        """The one line for a failed write to the store: what failed, and that the finished episodes stay."""
+        fix = "free some space and rerun" if exc.errno == errno.ENOSPC else "rerun"
+        return WriteError(f"{self.path}: {what}; the {episodes} finished episodes are kept: {fix} to resume")
 
     def _check_chunks(self, arr: zarr.Array, name: str, rows: slice) -> None:
         """With the integrity attribute: every chunk file holding `rows` exists (a missing one is
@@ -317,14 +330,17 @@ class EpisodeStore:
                                    f"got {list(np.shape(episode[name]))}")
         t = lengths.pop()
         start, e = self.n_steps, self.n_episodes
-        for name, (_shape, dtype) in self.specs.items():
-            arr = self._arrays[name]
-            _ensure_capacity(arr, start + t)
-            arr[start:start + t] = np.asarray(episode[name]).astype(dtype, copy=False)
-        for arr in (self._seeds, self._ends):
-            _ensure_capacity(arr, e + 1)
-        self._seeds[e] = seed
-        self._ends[e] = start + t  # the commit point
+        try:  # zarr writes each chunk file atomically; a failure leaves the committed episodes as they were
+            for name, (_shape, dtype) in self.specs.items():
+                arr = self._arrays[name]
+                _ensure_capacity(arr, start + t)
+                arr[start:start + t] = np.asarray(episode[name]).astype(dtype, copy=False)
+            for arr in (self._seeds, self._ends):
+                _ensure_capacity(arr, e + 1)
+            self._seeds[e] = seed
+            self._ends[e] = start + t  # the commit point
+        except OSError as exc:
+            raise self._write_failed(f"episode {e} could not be written ({exc.strerror or exc})", e, exc) from exc
         self.episode_ends = np.append(self.episode_ends, start + t)
 
     # ---- summary -----------------------------------------------------------------------------

@@ -23,7 +23,6 @@ it is written atomically to an `.npz` file read without unpickling.
 
 from __future__ import annotations
 
-import os
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -185,14 +184,14 @@ class GoalExamples:
         return out
 
     def save(self, path: str | Path) -> Path:
-        """Writes the `.npz` atomically (a crash leaves the old file or none)."""
+        """Writes the `.npz` atomically (`vismpc.atomic`: a crash or a full disk leaves the old file or none)."""
+        from vismpc.atomic import atomic_path
+
         path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(path.name + ".tmp.npz")
-        np.savez_compressed(tmp, images=self.images, pairs=self.pairs, pair_list=self.pair_list, poses=self.poses,
-                            distractors=self.distractors, labels=self.labels, split=np.array(self.split),
-                            relations=np.array(RELATIONS))
-        os.replace(tmp, path)
+        with atomic_path(path) as tmp:
+            np.savez_compressed(tmp, images=self.images, pairs=self.pairs, pair_list=self.pair_list, poses=self.poses,
+                                distractors=self.distractors, labels=self.labels, split=np.array(self.split),
+                                relations=np.array(RELATIONS))
         return path
 
     @staticmethod

@@ -21,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
+from vismpc.atomic import atomic_path, write_atomic
 from vismpc.checkpoint import module_digest, weights_digest
 from vismpc.config import Presets
 from vismpc.data.store import EpisodeStore
@@ -78,10 +79,8 @@ def selected_keypoints(store: EpisodeStore, net, method: str, eta: float, config
     ref = build_reference_descriptors(net, store, camera or store.camera_names[0], method, eta, config,
                                       progress=progress)
     kp, _ = dataset_keypoints(net, store, ref, progress=progress)
-    folder.mkdir(parents=True, exist_ok=True)
-    tmp = folder / ".keypoints.npy.partial.npy"
-    np.save(tmp, kp.astype(np.float32), allow_pickle=False)
-    os.replace(tmp, folder / "keypoints.npy")
+    with atomic_path(folder / "keypoints.npy") as tmp:
+        np.save(tmp, kp.astype(np.float32), allow_pickle=False)
     ref.save(folder, meta={"dataset": store.fingerprint(), "cache_key": key})  # the meta last: the commit
     return ref, kp
 
@@ -107,12 +106,9 @@ def transporter_arrays(store: EpisodeStore, transporter: str | Path, dims: int, 
             pass
     kp = dataset_transporter_keypoints(load_transporter(transporter), store, dims, progress)
     if folder is not None:
-        folder.mkdir(parents=True, exist_ok=True)
-        tmp = folder / ".keypoints.npy.partial.npy"
-        np.save(tmp, kp.astype(np.float32), allow_pickle=False)
-        os.replace(tmp, folder / "keypoints.npy")
-        (folder / ".meta.json.partial").write_text(json.dumps({"cache_key": key}) + "\n")
-        os.replace(folder / ".meta.json.partial", folder / "meta.json")  # the meta last: the commit
+        with atomic_path(folder / "keypoints.npy") as tmp:
+            np.save(tmp, kp.astype(np.float32), allow_pickle=False)
+        write_atomic(folder / "meta.json", json.dumps({"cache_key": key}) + "\n")  # the meta last: the commit
     return keypoint_arrays(store, kp)
 
 
