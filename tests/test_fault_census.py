@@ -207,6 +207,26 @@ def cases(tmp: Path) -> list[Case]:
     ]
     for command, args in options:
         out.append(Case("option value", f"{command} {' '.join(args)}", [*command.split(), *args]))
+    nested = [  # issue 44: every leaf of a nested option is checked, the error names its dotted path
+        "cameras=[{name: a, pos: [0, 0, .nan]}]",
+        "cameras=[{name: a, pos: [0, 0, 0.7]}, {name: b, pos: [0.3, 0, inf]}]",
+        "cameras=[{name: a, pos: [0, 0, 0.7], fovy_deg: 0}]",
+        "cameras=[{name: a, pos: [0, 0, 0.7], fovy_deg: 180}]",
+        "cameras=[{name: a, pos: [0.1, 0, 0.3], lookat: [0.1, 0, 0.3]}]",
+        "cameras=[{name: a, pos: [0, 0, 0.7], up: [0, 0, 0]}]",
+        "cameras=[{name: a, pos: [0, 0, 0.7]}, {name: a, pos: [0, 0.1, 0.7]}]",
+        "cameras=[{name: a/b, pos: [0, 0, 0.7]}]",
+        "cameras=[{name: a, pos: [0, 0, 1e300]}]",
+        "cameras=[{name: a, pos: [0, 0, -inf]}]",
+    ]
+    small = [*collect, *SMALL, "--out", "{d}/x.zarr", "--set"]
+    for value in nested:
+        out.append(Case("nested option", f"collect --set {value}", [*small, value]))
+    out.append(Case("nested option", "grasp camera with a NaN field of view",
+                    [*collect, "--env", "grasp", "--out", "{d}/x.zarr", "--set",
+                     "cameras=[{name: front, pos: [0, -0.4, 0.27], lookat: [0, 0, 0.04], fovy_deg: nan}]"]))
+    out.append(Case("nested option", "a valid nested camera (control case)",
+                    [*small, "cameras=[{name: a, pos: [1e-3, -0.4, 0.5], fovy_deg: 60}]"], must_fail=False))
     paths = [
         ("dataset info", ["{d}/missing.zarr"], None), ("dataset view", ["{d}/missing.zarr"], None),
         ("dataset info", ["{d}/afile"], write_file("afile")), ("dataset info", ["{d}"], None),
@@ -297,7 +317,9 @@ def cases(tmp: Path) -> list[Case]:
                  "model.cameras": ["[top]", "[top,top]"], "model.action_from_robot": ["[9,9]", "[0]"],
                  "model.action_dim": ["-1"], "model.max_flow": ["fast"], "model.camera": ["nowhere"],
                  "model.foresight_windows": ["-1x"],
-                 "train.lr": ["x"], "train.batch_size": ["0"], "train.precision": ["fp4"], "train.schedule": ["zigzag"]}
+                 "train.lr": ["x", "nan", "inf", "-inf", "0"], "train.weight_decay": ["-1", "nan"],
+                 "train.grad_clip": ["inf"], "train.batch_size": ["0"], "train.precision": ["fp4"],
+                 "train.schedule": ["zigzag"]}
     out.append(Case("train option", "the valid base trains (control case)", train, must_fail=False))
     for key, bad in video_bad.items():
         for v in bad:
