@@ -10,6 +10,9 @@ classified:
   traceback     an exception escaped, or a traceback was printed
   silent_wrong  exit code 0 on input that must fail (or a failure on input that must succeed)
   data_lost     existing data or a finished checkpoint changed or became unreadable
+  server_5xx    (the page's server) a 5xx answer or an unhandled exception to a user's request
+Server cases (family `server`) send one HTTP request to the page's app in process: a 4xx with a one-line
+`error` is the clean answer.
 `pytest tests/test_fault_census.py` fails if any case ends in anything but `clean_error` or `ok`
 (about 3 minutes on one core; data is made in a temporary folder; marked `slow`).
 `python tests/test_fault_census.py [--out runs/fault_census]` runs the same cases and writes the
@@ -52,6 +55,7 @@ class Case:
     setup: Callable[[Path], None] | None = None   # prepares files under the case folder
     must_fail: bool = True
     guarded: list[str] = field(default_factory=list)  # paths (relative) whose contents must not change
+    request: dict | None = None  # a server case: {"method", "path", "query", "body", "headers", "chunks"}
 
 
 def run_cli(args: list[str]) -> tuple[int, str, bool]:
@@ -83,6 +87,29 @@ def digest(path: Path) -> str:
         h.update(p.relative_to(path.parent).as_posix().encode())
         h.update(p.read_bytes())
     return h.hexdigest()
+
+
+def run_request(case: Case, folder: Path) -> tuple[int, str]:
+    """(HTTP status, the answer's `error` or "") of a server case; status 500 for an unhandled exception."""
+    from asgi_client import Asgi
+    from vismpc.serve.app import Server, make_app
+
+    call = Asgi(make_app(Server([ROOT / "assets"], folder / "served")))
+    r = case.request
+    try:
+        status, answer, _ = call(r["method"], r["path"], r.get("query"), r.get("body", b""), r.get("headers"),
+                                 r.get("chunks"))
+    except Exception as exc:  # noqa: BLE001 - what the census counts: a would-be 500
+        return 500, f"{type(exc).__name__}: {exc}"
+    return status, str(answer.get("error", "")) if isinstance(answer, dict) else ""
+
+
+def classify_http(case: Case, status: int, error: str) -> str:
+    if status >= 500:
+        return "server_5xx"
+    if case.must_fail:
+        return "clean_error" if 400 <= status < 500 and error and "\n" not in error else "silent_wrong"
+    return "ok" if status < 300 else "silent_wrong"
 
 
 def classify(case: Case, code: int, output: str, escaped: bool, changed: bool) -> str:
@@ -144,6 +171,22 @@ def write_file(name: str, content: bytes | str = "x") -> Callable[[Path], None]:
         p.parent.mkdir(parents=True, exist_ok=True)
         p.write_bytes(content if isinstance(content, bytes) else content.encode())
     return setup
+
+
+def write_png(name: str, h: int, w: int) -> Callable[[Path], None]:
+    def setup(d: Path) -> None:
+        import numpy as np
+        from PIL import Image
+
+        (d / name).parent.mkdir(parents=True, exist_ok=True)
+        Image.fromarray(np.full((h, w, 3), 90, np.uint8)).save(d / name)
+    return setup
+
+
+def _big_png(n: int) -> bytes:
+    from asgi_client import big_png
+
+    return big_png(n, n)
 
 
 def chain(*setups: Callable[[Path], None]) -> Callable[[Path], None]:
@@ -324,6 +367,17 @@ def cases(tmp: Path) -> list[Case]:
     for key, bad in video_bad.items():
         for v in bad:
             out.append(Case("train option", f"--set {key}={v}", [*train, "--set", f"{key}={v}"]))
+    out += server_cases()
+    for name, setup, flag in (("a 32x48 goal image", write_png("small.png", 32, 48), ["--goal-image", "{d}/small.png"]),
+                              ("128x128 goal images", chain(write_png("goals/a.png", 128, 128),
+                                                            write_png("goals/b.png", 128, 128)),
+                               ["--goal-images", "{d}/goals"]),
+                              ("goal images of two sizes", chain(write_png("goals/a.png", 64, 64),
+                                                                 write_png("goals/b.png", 32, 32)),
+                               ["--goal-images", "{d}/goals"]),
+                              ("a 12000x12000 goal image in 30 KB", write_file("huge.png", _big_png(12000)),
+                               ["--goal-image", "{d}/huge.png"])):
+        out.append(Case("image size", f"plan with {name}", ["plan", *flag, "--out", "{d}/p.gif"], setup))
     # runs that must leave existing data alone
     out.append(Case("data safety", "collect into a dataset of other settings",
                     ["collect", "--episodes", "3", "--length", "6", "--out", "{d}/d.zarr", "--set", "height=32",
@@ -345,6 +399,50 @@ def cases(tmp: Path) -> list[Case]:
     out.append(Case("data safety", "demo --models into an incomplete folder",
                     ["demo", "--method", "keypoints", "--models", "{d}/models", "--out", "{d}/demo"],
                     write_file("models/descriptors/config.json", "{}"), guarded=["models"]))
+    return out
+
+
+def server_cases() -> list[Case]:
+    """Requests a user (or a script) can send the page's server (issue 44): each must get a 4xx."""
+    import numpy as np
+    from PIL import Image
+
+    from asgi_client import big_png
+
+    def png(h: int, w: int) -> bytes:
+        buf = io.BytesIO()
+        Image.fromarray(np.zeros((h, w, 3), np.uint8)).save(buf, format="PNG")
+        return buf.getvalue()
+
+    js = {"content-type": "application/json"}
+    run = '{"method": "video", "model": "assets/demo/sna-angled", "designated": [[30, 40]], "goals": [[24, 44]]'
+    post = lambda body, **kw: {"method": "POST", "path": "/api/run", "body": body.encode(), "headers": js, **kw}  # noqa: E731
+    image = lambda body: {"method": "POST", "path": "/api/goal-image", "body": body,  # noqa: E731
+                          "headers": {"content-type": "image/png"}}
+    scene = lambda seed: {"method": "GET", "path": "/api/scene", "query": {"method": "video", "seed": seed}}  # noqa: E731
+    requests = {
+        "run: seed NaN": post(run + ', "seed": NaN}'), "run: seed Infinity": post(run + ', "seed": Infinity}'),
+        "run: seed 1e999": post(run + ', "seed": 1e999}'),
+        "run: a 5000-digit seed": post(run + ', "seed": ' + "9" * 5000 + "}"),
+        "run: a NaN pixel": post(run.replace("[[30, 40]]", "[[NaN, 40]]") + "}"),
+        "run: a pixel outside the image": post(run.replace("[[30, 40]]", "[[300, 40]]") + "}"),
+        "run: nested 9 deep": post("[" * 9 + "]" * 9), "run: nested 30000 deep": post("[" * 30000 + "]" * 30000),
+        "run: an unknown field": post('{"method": "video", "sneaky": 1}'), "run: not JSON": post("{nope"),
+        "run: not UTF-8": {**post(""), "body": b'{"method": "\xff\xfe"}'},
+        "run: a boolean seed": post(run + ', "seed": true}'), "run: a list as the method": post('{"method": []}'),
+        "run: 65 KB by Content-Length": post(" " * 65_537),
+        "run: 1.6 MB streamed without a length": {**post(""), "chunks": [b" " * 2**19] * 3},
+        "scene: seed in Arabic-Indic digits": scene("\u0661\u0662"), "scene: seed superscript two": scene("\u00b2"),
+        "scene: seed in full-width digits": scene("\uff11\uff12"), "scene: seed -1": scene("-1"),
+        "scene: seed 10**7": scene("10000000"), "scene: an unknown method": {**scene("1"), "query": {"method": "x"}},
+        "goal image: 12000x12000 in 30 KB": image(big_png(12000, 12000)),
+        "goal image: 32x48": image(png(32, 48)), "goal image: garbage": image(b"\x89PNG garbage"),
+        "goal image: empty": image(b""), "goal image: 3 MB": image(bytes(3 * 2**20)),
+        "stop: an unknown run": {"method": "POST", "path": "/api/runs/nope/stop"},
+        "download: a path out of the run folder": {"method": "GET", "path": "/api/runs/nope/..%2F..%2Fetc%2Fpasswd"},
+    }
+    out = [Case("server", name, [], request=r) for name, r in requests.items()]
+    out.append(Case("server", "goal image: 64x64 (control case)", [], request=image(png(64, 64)), must_fail=False))
     return out
 
 
@@ -397,6 +495,11 @@ def run_case(case: Case, folder: Path) -> dict:
     folder.mkdir(parents=True)
     if case.setup is not None:
         case.setup(folder)
+    if case.request is not None:
+        start = time.perf_counter()
+        status, error = run_request(case, folder)
+        return {"family": case.family, "case": case.name, "outcome": classify_http(case, status, error),
+                "exit": status, "seconds": round(time.perf_counter() - start, 2), "last_line": error[:300]}
     before = {g: digest(folder / g) for g in case.guarded}
     args = [a.replace("{d}", str(folder)) for a in case.args]
     start = time.perf_counter()
@@ -413,7 +516,8 @@ def markdown(res: dict) -> str:
              f"{res['cases']} cases in {len(res['families'])} families, {res['wall_s']:.0f} s: clean error "
              f"{res['clean_error']}, ok {res['ok']}, unexpected error (last-resort line) {res['unexpected_error']}, "
              f"traceback {res['traceback']}, silent wrong "
-             f"{res['silent_wrong']}, data lost {res['data_lost']}. Command: `python tests/test_fault_census.py`.", "",
+             f"{res['silent_wrong']}, data lost {res['data_lost']}, server 5xx {res.get('server_5xx', 0)}. "
+             "Command: `python tests/test_fault_census.py`.", "",
              "| family | case | outcome | what the user sees (last line) |", "| --- | --- | --- | --- |"]
     for r in res["results"]:
         text = r["last_line"].replace("|", "\\|")
@@ -432,8 +536,8 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         todo = [c for c in cases(Path(tmp)) if args.only is None or args.only in c.family + c.name]
         results = [run_case(c, Path(tmp) / f"case{i:03d}") for i, c in enumerate(tqdm(todo, desc="fault cases"))]
-    counts = {k: sum(r["outcome"] == k for r in results)
-              for k in ("clean_error", "ok", "unexpected_error", "traceback", "silent_wrong", "data_lost")}
+    kinds = ("clean_error", "ok", "unexpected_error", "traceback", "silent_wrong", "data_lost", "server_5xx")
+    counts = {k: sum(r["outcome"] == k for r in results) for k in kinds}
     res = {"cases": len(results), **counts, "families": sorted({r["family"] for r in results}),
            "wall_s": round(time.perf_counter() - start, 1), "results": results}
     write_report(args.out, res, markdown(res), echo=False)
