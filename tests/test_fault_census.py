@@ -56,6 +56,8 @@ class Case:
     must_fail: bool = True
     guarded: list[str] = field(default_factory=list)  # paths (relative) whose contents must not change
     request: dict | None = None  # a server case: {"method", "path", "query", "body", "headers", "chunks"}
+    teardown: Callable[[Path], None] | None = None  # after the case (e.g. unmount its full disk)
+    no_partials: str | None = None  # a folder (relative) that must hold no hidden or partial file afterwards
 
 
 def run_cli(args: list[str]) -> tuple[int, str, bool]:
@@ -187,6 +189,41 @@ def _big_png(n: int) -> bytes:
     from asgi_client import big_png
 
     return big_png(n, n)
+
+
+class Unavailable(Exception):
+    """A case's setup cannot be made on this machine (the case is reported `not_run`)."""
+
+
+def full_disk(free: int = 0, before: Callable[[Path], None] | None = None) -> Callable[[Path], None]:
+    """Mount a 4 MB tmpfs at `disk/`, run `before` (files made before the disk fills), fill it but `free` bytes."""
+    def setup(d: Path) -> None:
+        import os
+        import subprocess
+
+        (d / "disk").mkdir()
+        if os.geteuid() != 0 or subprocess.run(["mount", "-t", "tmpfs", "-o", "size=4m", "tmpfs", str(d / "disk")],
+                                               capture_output=True).returncode != 0:
+            raise Unavailable("a full disk needs a tmpfs mount (root)")
+        if before is not None:
+            before(d)
+        reserve = d / "disk" / "reserve"
+        reserve.write_bytes(b"\0" * free)
+        with open(d / "disk" / "filler", "wb", buffering=0) as f:
+            try:
+                while True:
+                    f.write(b"\0" * 4096)
+            except OSError:
+                pass
+        reserve.unlink()
+    return setup
+
+
+def unmount(d: Path) -> None:
+    import subprocess
+
+    if subprocess.run(["umount", str(d / "disk")], capture_output=True).returncode != 0:
+        subprocess.run(["umount", "-l", str(d / "disk")], capture_output=True)
 
 
 def chain(*setups: Callable[[Path], None]) -> Callable[[Path], None]:
@@ -353,8 +390,7 @@ def cases(tmp: Path) -> list[Case]:
             out.append(Case("checkpoint corruption", f"keypoint models: {part} weights {how}", demo,
                             _keypoint_part(part, how)))
     # a valid base (the dataset's camera, tiny budget): each case's one bad value is the only fault
-    train = ["train", "sna", "--data", str(dataset), "--out", "{d}/m", "--steps", "1", "--set", "model.camera=top",
-             "--set", "model.height=16", "--set", "model.width=16", "--set", "model.horizon=2"]
+    train = train_base(dataset, "{d}/m")
     video_bad = {"model.height": ["abc", "30", "0"], "model.width": ["18"], "model.context": ["0", "x"],
                  "model.horizon": ["0"], "model.channels": ["[0,0]", "x", "[8]"], "model.max_sources": ["1"],
                  "model.cameras": ["[top]", "[top,top]"], "model.action_from_robot": ["[9,9]", "[0]"],
@@ -368,6 +404,24 @@ def cases(tmp: Path) -> list[Case]:
         for v in bad:
             out.append(Case("train option", f"--set {key}={v}", [*train, "--set", f"{key}={v}"]))
     out += server_cases()
+    view = ["dataset", "view", str(dataset), "--scale", "16"]
+    disk_cases = [
+        ("dataset view into a full disk", [*view, "--out", "{d}/disk/v.gif"],
+         full_disk(before=lambda d: run_cli([*view, "--out", str(d / "disk" / "v.gif")])), ["disk/v.gif"]),
+        ("collect onto a dataset on a full disk", ["collect", "--episodes", "4", "--length", "6", "--out",
+                                                    "{d}/disk/d.zarr", *SMALL],
+         full_disk(before=lambda d: shutil.copytree(dataset, d / "disk" / "d.zarr")), ["disk/d.zarr"]),
+        ("train onto a nearly full disk", [*train_base(dataset, "{d}/disk/m"), "--device", "cpu"],
+         full_disk(free=256 * 1024), []),
+        ("dataset export into a full disk", ["dataset", "export", str(dataset), "--out", "{d}/disk/le"],
+         full_disk(), []),
+        ("plan --show into a full disk", ["plan", "--model", str(SNA), "--show", "--out", "{d}/disk/scene.png"],
+         full_disk(before=lambda d: (d / "disk" / "scene.png").write_bytes(b"an earlier file")), ["disk/scene.png"]),
+        ("dataset goals into a full disk", ["dataset", "goals", "--out", "{d}/disk/g.npz", "--pairs", "1",
+                                            "--scenes", "2"], full_disk(), []),
+    ]
+    for name, args, setup, guarded in disk_cases:
+        out.append(Case("disk full", name, args, setup, guarded=guarded, teardown=unmount, no_partials="disk"))
     for name, setup, flag in (("a 32x48 goal image", write_png("small.png", 32, 48), ["--goal-image", "{d}/small.png"]),
                               ("128x128 goal images", chain(write_png("goals/a.png", 128, 128),
                                                             write_png("goals/b.png", 128, 128)),
@@ -400,6 +454,12 @@ def cases(tmp: Path) -> list[Case]:
                     ["demo", "--method", "keypoints", "--models", "{d}/models", "--out", "{d}/demo"],
                     write_file("models/descriptors/config.json", "{}"), guarded=["models"]))
     return out
+
+
+def train_base(dataset: Path, out: str) -> list[str]:
+    """A valid `train sna` of `dataset` (its camera, tiny sizes and budget) into `out`."""
+    return ["train", "sna", "--data", str(dataset), "--out", out, "--steps", "1", "--set", "model.camera=top",
+            "--set", "model.height=16", "--set", "model.width=16", "--set", "model.horizon=2"]
 
 
 def server_cases() -> list[Case]:
@@ -493,8 +553,26 @@ def _nan_model(d: Path) -> None:
 
 def run_case(case: Case, folder: Path) -> dict:
     folder.mkdir(parents=True)
-    if case.setup is not None:
-        case.setup(folder)
+    try:
+        if case.setup is not None:
+            case.setup(folder)
+    except Unavailable as e:  # e.g. no tmpfs for a full disk: the case cannot be made here
+        return {"family": case.family, "case": case.name, "outcome": "not_run", "exit": None, "seconds": 0.0,
+                "last_line": str(e)}
+    try:
+        result = _run_case(case, folder)
+        if case.no_partials is not None:
+            left = sorted(p.name for p in (folder / case.no_partials).rglob("*")
+                          if p.name.startswith(".") or p.suffix in (".partial", ".tmp"))
+            if left:
+                result.update(outcome="silent_wrong", last_line=f"left partial files: {', '.join(left)}")
+        return result
+    finally:
+        if case.teardown is not None:
+            case.teardown(folder)
+
+
+def _run_case(case: Case, folder: Path) -> dict:
     if case.request is not None:
         start = time.perf_counter()
         status, error = run_request(case, folder)
@@ -536,13 +614,14 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         todo = [c for c in cases(Path(tmp)) if args.only is None or args.only in c.family + c.name]
         results = [run_case(c, Path(tmp) / f"case{i:03d}") for i, c in enumerate(tqdm(todo, desc="fault cases"))]
-    kinds = ("clean_error", "ok", "unexpected_error", "traceback", "silent_wrong", "data_lost", "server_5xx")
+    kinds = ("clean_error", "ok", "unexpected_error", "traceback", "silent_wrong", "data_lost", "server_5xx",
+             "not_run")
     counts = {k: sum(r["outcome"] == k for r in results) for k in kinds}
     res = {"cases": len(results), **counts, "families": sorted({r["family"] for r in results}),
            "wall_s": round(time.perf_counter() - start, 1), "results": results}
     write_report(args.out, res, markdown(res), echo=False)
     print(json.dumps({k: res[k] for k in ("cases", *counts)}))
-    bad = [r for r in results if r["outcome"] not in ("clean_error", "ok")]
+    bad = [r for r in results if r["outcome"] not in ("clean_error", "ok", "not_run")]
     for r in bad:
         print(f"{r['outcome']:13s} {r['family']}: {r['case']} -> {r['last_line']}")
 
@@ -551,7 +630,7 @@ def main() -> None:
 def test_every_user_fault_ends_in_one_clear_line_or_a_correct_result(tmp_path):
     results = [run_case(c, tmp_path / f"case{i:03d}") for i, c in enumerate(cases(tmp_path))]
     bad = [f"{r['outcome']}: {r['family']}: {r['case']} -> {r['last_line']}" for r in results
-           if r["outcome"] not in ("clean_error", "ok")]
+           if r["outcome"] not in ("clean_error", "ok", "not_run")]
     assert len(results) > 200 and not bad, "\n".join(bad)
 
 
