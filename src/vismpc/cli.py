@@ -727,7 +727,8 @@ def main() -> None:
     warnings.showwarning = functools.partial(_show_warning, _default=warnings.showwarning)
     previous = _catch_sigterm()
     try:
-        app(standalone_mode=False)
+        if app(standalone_mode=False) == 130:  # typer's answer to a KeyboardInterrupt in a command
+            raise KeyboardInterrupt
     except Exit as exc:
         sys.exit(exc.exit_code)
     except Abort:

@@ -44,9 +44,92 @@ def check_reachable(address: str, timeout_s: float = 5.0) -> None:
                           f"or leave --ray-address out to run locally") from exc
 
 
+def _start_time(pid: int) -> int | None:
+    """The start time (clock ticks after boot) of process `pid`, or None when there is none: with
+    the pid it names one process, even after the pid is reused."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return int(f.read().rsplit(")", 1)[1].split()[19])
+    except (OSError, IndexError, ValueError):
+        return None
+
+
+def _children(pid: int) -> set[int]:
+    """The pids of `pid`'s living child processes (empty where /proc is missing)."""
+    try:
+        with open(f"/proc/{pid}/task/{pid}/children") as f:
+            return {int(c) for c in f.read().split()}
+    except OSError:
+        return set()
+
+
+# The reaper: a small process that, once its parent (the driver) is gone however it ended (SIGKILL
+# included; its stdin pipe reaches EOF), ends every process descending from the Ray processes the
+# driver started (raylet, GCS, agents, workers), each known by pid and start time.
+_REAPER = r"""# vismpc: ends the Ray processes of a driver that is gone
+import os, select, signal, sys, time
+def start(pid):
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return int(f.read().rsplit(")", 1)[1].split()[19])
+    except (OSError, IndexError, ValueError):
+        return None
+def kids(pid):
+    try:
+        with open(f"/proc/{pid}/task/{pid}/children") as f:
+            return [int(c) for c in f.read().split()]
+    except OSError:
+        return []
+known = {int(p): start(int(p)) for p in sys.argv[1:]}
+def scan():
+    todo = [p for p, t in known.items() if start(p) == t]
+    while todo:
+        for c in kids(todo.pop()):
+            if c not in known and c != os.getpid():
+                known[c] = start(c)
+                todo.append(c)
+signal.signal(signal.SIGINT, signal.SIG_IGN)
+while True:
+    scan()
+    if select.select([0], [], [], 0.5)[0] and not os.read(0, 4096):
+        break
+scan()
+alive = lambda: [p for p, t in known.items() if t is not None and start(p) == t]
+for sig, wait in ((signal.SIGTERM, 1.0), (signal.SIGKILL, 0.0)):
+    for p in alive():
+        try:
+            os.kill(p, sig)
+        except OSError:
+            pass
+    end = time.monotonic() + wait
+    while alive() and time.monotonic() < end:
+        time.sleep(0.05)
+"""
+_REAPERS: list = []
+
+
+def _start_reaper(roots: set[int]) -> None:
+    """Starts the reaper (see `_REAPER`) for the processes `roots` and their descendants."""
+    import subprocess
+    import sys
+
+    if not roots or not os.path.isdir("/proc"):
+        return
+    _REAPERS.append(subprocess.Popen([sys.executable, "-S", "-c", _REAPER, *map(str, sorted(roots))],
+                                     stdin=subprocess.PIPE, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                                     start_new_session=True))
+
+
 def init_ray(workers: int, address: str | None = None) -> None:
     """Starts Ray (`workers` CPUs, no dashboard) or connects to the cluster at `address`, unless it
-    is running already. Actors get one OpenMP/llvmpipe thread and this process's GL backend."""
+    is running already. Actors get one OpenMP/llvmpipe thread and this process's GL backend.
+
+    The SIGINT and SIGTERM handlers set before stay in force (Ray's own would end the process by
+    SIGABRT). A local Ray ends with this process, however it ends (a reaper process watches it,
+    and each actor watches it too, see `_watch_driver`)."""
+    import signal
+    import threading
+
     import ray
 
     if ray.is_initialized():
@@ -57,7 +140,34 @@ def init_ray(workers: int, address: str | None = None) -> None:
     if address and address != "auto":
         check_reachable(address)
     kwargs = {"address": address} if address else {"num_cpus": workers, "include_dashboard": False}
-    ray.init(**kwargs, log_to_driver=False, configure_logging=False, runtime_env={"env_vars": env_vars})
+    main = threading.current_thread() is threading.main_thread()
+    saved = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)} if main else {}
+    before = _children(os.getpid())
+    try:
+        ray.init(**kwargs, log_to_driver=False, configure_logging=False, runtime_env={"env_vars": env_vars})
+    finally:
+        for sig, handler in saved.items():
+            if handler is not None:
+                signal.signal(sig, handler)
+    if not address:
+        _start_reaper(_children(os.getpid()) - before - {r.pid for r in _REAPERS})
+
+
+def _watch_driver(pid: int, started: int | None, period_s: float = 1.0) -> None:
+    """In a Ray actor: a daemon thread that ends this process once the driver (`pid`, started at
+    `started`) is gone, e.g. SIGKILLed before it could stop its actors."""
+    import threading
+    import time
+
+    if started is None:
+        return
+
+    def watch() -> None:
+        while _start_time(pid) == started:
+            time.sleep(period_s)
+        os._exit(1)
+
+    threading.Thread(target=watch, name="vismpc-driver-watch", daemon=True).start()
 
 
 def _close(worker) -> None:
@@ -69,9 +179,11 @@ def _close(worker) -> None:
 class _Actor:
     """One Ray actor: builds its worker once and runs jobs with one intra-op torch thread."""
 
-    def __init__(self, make_worker: Callable[[], Callable]) -> None:
+    def __init__(self, make_worker: Callable[[], Callable], driver: tuple[int, int | None] | None = None) -> None:
         import torch
 
+        if driver is not None:
+            _watch_driver(*driver)
         torch.set_num_threads(1)
         self.worker = make_worker()
 
@@ -113,7 +225,9 @@ def parallel_imap(make_worker: Callable[[], Callable[[J], R]], jobs: Iterable[J]
     init_ray(workers, ray_address)
     workers = max(1, min(workers, len(jobs), int(ray.cluster_resources().get("CPU", workers))))
     actor_cls = ray.remote(num_cpus=1, num_gpus=gpus_per_worker)(_Actor)
-    actors = [actor_cls.remote(make_worker) for _ in range(workers)]
+    local = _REAPERS and not ray_address  # a Ray this process started: its actors run on this machine
+    driver = (os.getpid(), _start_time(os.getpid())) if local else None
+    actors = [actor_cls.remote(make_worker, driver) for _ in range(workers)]
     results: dict[int, R] = {}
     pending: dict = {}
     queue = list(enumerate(jobs))
