@@ -1,6 +1,9 @@
 """Planner speed at the keypoint paper's MPPI setting, against pytorch-mppi and the matmul roofline.
 
 Run:  .venv/bin/python benchmarks/speed/planner_speed.py  [--rounds 15] [--out results/planner_speed.json]
+      [--quick: 3 rounds of 2 plans, 2 episodes, to check it runs]
+      VISMPC_CPU_ISA=avx2 ...: the paths of an AVX2-only CPU (no fused oneDNN linears, oneDNN capped
+      at AVX2; see vismpc.device), on any CPU
 
 Setting (Keypoints into the Future, appendix §7.2 and §8): MPPI with N=1000 samples, M=3
 iterations, horizon H=10, β=0.7; dynamics an MLP with two hidden layers of 500 units over an
@@ -13,8 +16,11 @@ median and worst rounds are kept too, because other processes share this machine
   vismpc_fp32_ms, vismpc_cem_fp32_ms  vismpc MPPI / CEM (1000 samples, 50 elites, 3 iterations), fp32
   vismpc_bf16_ms                      vismpc MPPI with the rollout in bfloat16 (costs in fp32)
   pytorch_mppi_ms                     pytorch_mppi.MPPI on the same dynamics, cost, N, H, 3 iterations
-  roofline_fp32_ms, roofline_bf16_ms  H*M * Σ_layers (time of a plain torch.mm of that layer's shape),
-                                      i.e. the plan's FLOPs over the measured matmul throughput
+  roofline_fp32_ms, roofline_bf16_ms  H*M * Σ_layers (best time of that layer's matmul, over several
+                                      probes: torch.mm in both weight layouts, F.linear, and the very
+                                      op the planner runs), measured in the same rounds, precision and
+                                      threads as the planners: a lower bound on the plan's time, so
+                                      *_roofline_fraction (roofline / planner) is <= 1
   bf16_plan_agreement                 relative fp32 cost difference of the bf16 and fp32 plans (same seeds)
   pusher_success_{fp32,bf16}          closed-loop success on the analytic pusher task, both precisions
 plus a profile of one fp32 and one bf16 plan, and the same timings on CUDA when a GPU is present.
@@ -32,10 +38,12 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import torch
+import torch.nn.functional as F
 
 from vismpc.actions import ActionSpec
 from vismpc.control import MPCController, run_episode
 from vismpc.costs import latent_l2
+from vismpc.device import cpu_isa_limited, cpu_op_works
 from vismpc.methods.analytic import PusherDiscCost, PusherDiscEnv, PusherDiscModel, precision_dtype
 from vismpc.planning import CEMConfig, CEMPlanner, MPPIConfig, MPPIPlanner
 
@@ -52,33 +60,40 @@ class LatentPrediction:
     latents: torch.Tensor  # [B,H,S]
 
 
-def _linear_relu_fn(device: torch.device):
-    """`(x [B,K], w [N,K], b [N]) -> relu(x w^T + b)`: on CPU oneDNN's fused linear+bias+ReLU
-    (`torch.ops.mkldnn._linear_pointwise`, what inductor emits; uses AMX for bfloat16), else addmm
-    and an in-place ReLU."""
-    fused = getattr(torch.ops.mkldnn, "_linear_pointwise", None) if device.type == "cpu" else None
-    if fused is not None and torch.backends.mkldnn.is_available():
-        try:
-            x, w, b = torch.randn(3, 4), torch.randn(5, 4), torch.randn(5)
-            if torch.allclose(fused(x, w, b, "relu", [], ""), torch.relu(x @ w.T + b), atol=1e-5):
-                return lambda x, w, b: fused(x, w, b, "relu", [], "")
-        except RuntimeError:
-            pass
-    return lambda x, w, b: torch.addmm(b, x, w.T).relu_()
+def _fused_ok(device: torch.device, dtype: torch.dtype, op, reference, *shapes) -> bool:
+    """Whether the fused oneDNN `op` runs on this CPU for `dtype` at the planner's `shapes` (oneDNN
+    has no bf16 inner product below AVX-512, for one) and agrees with `reference`."""
+    if device.type != "cpu" or op is None or not torch.backends.mkldnn.is_available():
+        return False
+    g = torch.Generator().manual_seed(0)
+    args = [torch.randn(shape, generator=g).to(dtype) for shape in shapes]
+    if not cpu_op_works(op, *args):
+        return False
+    tol = 1e-4 if dtype == torch.float32 else 5e-2
+    return torch.allclose(op(*args).float(), reference(*args).float(), atol=tol, rtol=tol)
 
 
-def _linear_add_fn(device: torch.device):
-    """`(x [B,K], other [B,N], w [N,K], b [N]) -> x w^T + b + other`: on CPU oneDNN's linear with a
-    fused sum post-op (`torch.ops.mkldnn._linear_pointwise.binary`), else addmm and add_."""
-    fused = getattr(torch.ops.mkldnn, "_linear_pointwise", None) if device.type == "cpu" else None
-    if fused is not None and torch.backends.mkldnn.is_available():
-        try:
-            x, o, w, b = torch.randn(3, 4), torch.randn(3, 5), torch.randn(5, 4), torch.randn(5)
-            if torch.allclose(fused.binary(x, o, w, b, "add"), x @ w.T + b + o, atol=1e-5):
-                return lambda x, o, w, b: fused.binary(x, o, w, b, "add")
-        except RuntimeError:
-            pass
-    return lambda x, o, w, b: torch.addmm(o, x, w.T).add_(b)
+def _linear_relu_fn(device: torch.device, dtype: torch.dtype) -> tuple:
+    """`(x [B,K], w [N,K], b [N]) -> relu(x w^T + b)` and its name: on CPU oneDNN's fused
+    linear+bias+ReLU (`torch.ops.mkldnn._linear_pointwise`, what inductor emits; AMX or AVX512-BF16
+    for bfloat16) where it runs for `dtype`, else addmm and an in-place ReLU."""
+    base = getattr(torch.ops.mkldnn, "_linear_pointwise", None) if device.type == "cpu" else None
+    fused = None if base is None else (lambda x, w, b: base(x, w, b, "relu", [], ""))
+    reference = lambda x, w, b: torch.relu(x @ w.T + b)  # noqa: E731
+    if all(_fused_ok(device, dtype, fused, reference, (N, k), (HID, k), (HID,)) for k in ((HIST + 1) * S + A, HID)):
+        return fused, "onednn_linear_relu"
+    return (lambda x, w, b: torch.addmm(b, x, w.T).relu_()), "addmm_relu"
+
+
+def _linear_add_fn(device: torch.device, dtype: torch.dtype) -> tuple:
+    """`(x [B,K], other [B,N], w [N,K], b [N]) -> x w^T + b + other` and its name: on CPU oneDNN's
+    linear with a fused sum post-op (`torch.ops.mkldnn._linear_pointwise.binary`) where it runs for
+    `dtype`, else addmm and add_."""
+    base = getattr(torch.ops.mkldnn, "_linear_pointwise", None) if device.type == "cpu" else None
+    fused = None if base is None else (lambda x, o, w, b: base.binary(x, o, w, b, "add"))
+    if _fused_ok(device, dtype, fused, lambda x, o, w, b: x @ w.T + b + o, (N, HID), (N, S), (S, HID), (S,)):
+        return fused, "onednn_linear_add"
+    return (lambda x, o, w, b: torch.addmm(o, x, w.T).add_(b)), "addmm_add"
 
 
 class KeypointMLP:
@@ -100,13 +115,15 @@ class KeypointMLP:
         self.w2, self.b2 = init(HID, (HID, HID)), init(HID, (HID,))
         self.w3, self.b3 = init(HID, (HID, S), 0.1), init(HID, (S,), 0.1)
         self.device = torch.device(device)
-        self.linear_relu = _linear_relu_fn(self.device)
-        self.linear_add = _linear_add_fn(self.device)
         self.set_precision(precision)
 
     def set_precision(self, precision: str) -> None:
-        """Casts the weights once for rollouts in 'fp32' or 'bf16'."""
+        """Casts the weights once for rollouts in 'fp32' or 'bf16' and picks the linear ops that run
+        on this CPU in that precision."""
         self.precision, dt = precision, precision_dtype(precision)
+        (self.linear_relu, relu_name), (self.linear_add, add_name) = (
+            _linear_relu_fn(self.device, dt), _linear_add_fn(self.device, dt))
+        self.linear_path = f"{relu_name}+{add_name}"
         self.cast = [self.w1.T.to(dt).contiguous(), self.b1.to(dt), self.w2.T.to(dt).contiguous(),
                      self.b2.to(dt), self.w3.T.to(dt).contiguous(), self.b3.to(dt)]
 
@@ -159,20 +176,36 @@ def mean_ms(fn, device, reps: int) -> float:
     return (time.perf_counter() - t) / reps * 1e3
 
 
-def roofline_ms(device, dtype, reps: int = 30, rounds: int = 5) -> tuple[float, dict]:
-    """H*M times the summed best time of plain torch.mm for each layer shape; per-layer GFLOP/s."""
-    d_in = (HIST + 1) * S + A
+def roofline_probes(model: KeypointMLP) -> dict[str, dict]:
+    """Per layer of `model` (in its precision): the ways to compute that layer's matmul on a
+    [N,K] input whose best time bounds the planner's from below: torch.mm with the weight [K,N]
+    and (the planner's layout) [N,K] transposed, F.linear, and the planner's own op."""
     g = torch.Generator().manual_seed(0)
+    w1, b1, w2, b2, w3, b3 = model.cast
+    dt, dev = w1.dtype, w1.device
+    probes = {}
+    for w, b, last in ((w1, b1, False), (w2, b2, False), (w3, b3, True)):
+        n, k = w.shape
+        x = torch.randn(N, k, generator=g).to(dev, dt)
+        o = torch.randn(N, n, generator=g).to(dev, dt)
+        wk = w.T.contiguous()
+        own = ((lambda x=x, o=o, w=w, b=b: model.linear_add(x, o, w, b)) if last
+               else (lambda x=x, w=w, b=b: model.linear_relu(x, w, b)))
+        probes[f"{N}x{k}x{n}"] = {"flops": 2 * N * k * n, "mm": lambda x=x, wk=wk: torch.mm(x, wk),
+                                  "mm_transposed": lambda x=x, w=w: torch.mm(x, w.T),
+                                  "linear": lambda x=x, w=w, b=b: F.linear(x, w, b), "planner_op": own}
+    return probes
+
+
+def roofline(probes: dict, samples: dict) -> tuple[float, dict]:
+    """H*M * Σ_layers (best time over probes and rounds) in ms, and per layer its GFLOP/s and the
+    probe that gave it."""
     total, per = 0.0, {}
-    for k, n in [(d_in, HID), (HID, HID), (HID, S)]:
-        x = torch.randn(N, k, generator=g).to(device, dtype)
-        w = torch.randn(k, n, generator=g).to(device, dtype)
-        for _ in range(5):
-            torch.mm(x, w)
-        best = min(mean_ms(lambda: torch.mm(x, w), device, reps) for _ in range(rounds))  # noqa: B023 (called here)
-        per[f"{N}x{k}x{n}_gflops"] = round(2 * N * k * n / best / 1e6, 1)
+    for layer, ops in probes.items():
+        name, best = min(((op, min(samples[(layer, op)])) for op in ops if op != "flops"), key=lambda t: t[1])
+        per[layer] = {"gflops": round(ops["flops"] / best / 1e6, 1), "best_probe": name}
         total += best
-    return total * H * M, per
+    return round(total * H * M, 3), per
 
 
 def problem(device, precision="fp32", seed=0):
@@ -220,7 +253,8 @@ def pytorch_mppi_plan_fn(model: KeypointMLP, state, goal, device):
 
 
 def time_contenders(device, rounds: int, reps: int) -> dict:
-    """Best (and median) over alternating rounds of the mean ms per plan of each contender."""
+    """Best (and median) over alternating rounds of the mean ms per plan of each contender; in the
+    same rounds the roofline probes (`roofline_probes`) of both precisions, 10*reps calls each."""
     torch.manual_seed(0)  # pytorch_mppi draws from the global generator
     model, state, goal, obj32 = problem(device, "fp32")
     model16, _, _, obj16 = problem(device, "bf16")
@@ -232,17 +266,26 @@ def time_contenders(device, rounds: int, reps: int) -> dict:
         "vismpc_cem_fp32_ms": lambda: cem.plan(obj32),
         "pytorch_mppi_ms": theirs,
     }
+    probes = {"fp32": roofline_probes(model), "bf16": roofline_probes(model16)}
+    calls = {(p, layer, op): fn for p, layers in probes.items() for layer, ops in layers.items()
+             for op, fn in ops.items() if op != "flops"}
     with torch.inference_mode():
-        for fn in contenders.values():
+        for fn in [*contenders.values(), *calls.values()]:
             for _ in range(3):
                 fn()
-        samples = {k: [] for k in contenders}
+        samples = {k: [] for k in [*contenders, *calls]}
         for _ in range(rounds):
             for k, fn in contenders.items():
                 samples[k].append(mean_ms(fn, device, reps))
-    out = {k: round(min(v), 3) for k, v in samples.items()}
-    out["median_ms"] = {k: round(statistics.median(v), 3) for k, v in samples.items()}
-    out["max_ms"] = {k: round(max(v), 3) for k, v in samples.items()}
+            for k, fn in calls.items():
+                samples[k].append(mean_ms(fn, device, 10 * reps))
+    out = {k: round(min(samples[k]), 3) for k in contenders}
+    out["median_ms"] = {k: round(statistics.median(samples[k]), 3) for k in contenders}
+    out["max_ms"] = {k: round(max(samples[k]), 3) for k in contenders}
+    for p, layers in probes.items():
+        out[f"roofline_{p}_ms"], out[f"matmul_{p}"] = roofline(
+            layers, {(layer, op): samples[(p, layer, op)] for layer, ops in layers.items() for op in ops if op != "flops"})
+    out["linear_path"] = {"fp32": model.linear_path, "bf16": model16.linear_path}
     return out
 
 
@@ -290,15 +333,15 @@ def profile(device, precision: str, top: int = 8) -> list[dict]:
 
 def run_device(device: torch.device, rounds: int, reps: int) -> dict:
     out = time_contenders(device, rounds, reps)
-    out["roofline_fp32_ms"], out["matmul_fp32"] = roofline_ms(device, torch.float32)
-    out["roofline_bf16_ms"], out["matmul_bf16"] = roofline_ms(device, torch.bfloat16)
-    for key in ("roofline_fp32_ms", "roofline_bf16_ms"):
-        out[key] = round(out[key], 3)
     fastest = min(out["vismpc_fp32_ms"], out["vismpc_bf16_ms"])
     out["speedup_vs_pytorch_mppi"] = round(out["pytorch_mppi_ms"] / fastest, 3)
     out["speedup_vs_pytorch_mppi_fp32_only"] = round(out["pytorch_mppi_ms"] / out["vismpc_fp32_ms"], 3)
     out["fp32_roofline_fraction"] = round(out["roofline_fp32_ms"] / out["vismpc_fp32_ms"], 3)
     out["bf16_roofline_fraction"] = round(out["roofline_bf16_ms"] / out["vismpc_bf16_ms"], 3)
+    for p in ("fp32", "bf16"):
+        if out[f"{p}_roofline_fraction"] > 1:  # the probes missed the peak: say so, never hide it
+            print(f"planner_speed: warning: {p} roofline fraction {out[f'{p}_roofline_fraction']} > 1 on {device}",
+                  file=sys.stderr)
     out.update(plan_agreement(device))
     return out
 
@@ -310,14 +353,18 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=10)
     parser.add_argument("--out", default="results/planner_speed.json")
     parser.add_argument("--skip-cpu", action="store_true", help="only the CUDA figures (for a GPU machine)")
+    parser.add_argument("--quick", action="store_true", help="3 rounds of 2 plans and 2 episodes: checks it runs")
     args = parser.parse_args()
+    if args.quick:
+        args.rounds, args.reps, args.episodes = 3, 2, 2
 
     result: dict = {
         "setting": {"samples": N, "iterations": M, "horizon": H, "beta": 0.7, "state_dim": S, "history": HIST,
                     "action_dim": A, "hidden": [HID, HID], "mlp_input": (HIST + 1) * S + A, "cost": "latent L2",
                     "gflop_per_plan": round(flops_per_plan() / 1e9, 3), "cem_elites": 50},
         "machine": {"cpu": platform.processor() or platform.machine(), "threads": torch.get_num_threads(),
-                    "torch": torch.__version__, "python": sys.version.split()[0]},
+                    "torch": torch.__version__, "python": sys.version.split()[0],
+                    "vismpc_cpu_isa": "avx2 (forced)" if cpu_isa_limited() else "native"},
         "notes": [
             "Times are ms per plan: the best of --rounds alternating rounds, each the mean of --reps plans (other processes "
             "shared the 2 cores during the run; median_ms and max_ms show the interference). The roofline likewise uses "
@@ -328,8 +375,11 @@ def main() -> None:
             "i.e. 3 optimisation iterations over the same nominal sequence, each a full 1000 x 10 rollout. "
             "Its noise is i.i.d. per step (no beta filter) and it adds its action-perturbation cost.",
             "roofline_*_ms = H*M * sum over layer shapes (1000x38 @ 38x500, 1000x500 @ 500x500, 1000x500 @ 500x18) of the "
-            "best time of a plain torch.mm in that precision, measured in this run: the plan's FLOPs over the measured "
-            "per-shape matmul throughput (matmul_* gives the GFLOP/s per shape).",
+            "best time of that layer's matmul over several probes (torch.mm with either weight layout, F.linear, and the "
+            "planner's own fused or addmm op) in that precision and thread count, interleaved with the planners' rounds: "
+            "the plan's FLOPs at the best measured per-shape throughput, a lower bound on its time (matmul_* gives the "
+            "GFLOP/s per shape and the probe that reached it). linear_path: the ops the rollout runs in each precision "
+            "(the fused oneDNN ones only where they run for that dtype on this CPU, else addmm).",
             "bf16: vismpc's rollout casts the MLP weights to bfloat16 once and runs all rollout matmuls and activations in "
             "bfloat16; costs are accumulated in float32. bf16_plan_agreement is the max over 5 seeds of "
             "|c32(bf16 plan) - c32(fp32 plan)| / c32(fp32 plan), both plans scored by the fp32 objective.",

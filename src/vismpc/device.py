@@ -1,6 +1,12 @@
-"""Torch device and precision selection shared by every entry point."""
+"""Torch device and precision selection shared by every entry point.
+
+`VISMPC_CPU_ISA=avx2` makes vismpc treat this CPU as an AVX2-only one (no native bf16, no fused
+oneDNN paths) and caps oneDNN at AVX2 too (`ONEDNN_MAX_CPU_ISA`, unless set): the fallback paths
+of an older x86-64 CPU, testable on a newer one. Set it before torch runs its first oneDNN op.
+"""
 
 import functools
+import os
 from pathlib import Path
 
 import torch
@@ -21,6 +27,15 @@ def resolve_device(name: str = "auto") -> torch.device:
     return device
 
 
+if os.environ.get("VISMPC_CPU_ISA", "").lower() == "avx2":
+    os.environ.setdefault("ONEDNN_MAX_CPU_ISA", "AVX2")
+
+
+def cpu_isa_limited() -> bool:
+    """Whether `VISMPC_CPU_ISA=avx2` asks for the AVX2-only fallback paths."""
+    return os.environ.get("VISMPC_CPU_ISA", "").lower() == "avx2"
+
+
 _DTYPES = {"fp32": torch.float32, "bf16": torch.bfloat16}
 PRECISIONS = ("auto", "fp32", "bf16")
 
@@ -28,7 +43,10 @@ PRECISIONS = ("auto", "fp32", "bf16")
 @functools.cache
 def cpu_has_native_bf16() -> bool:
     """Whether this CPU does bf16 matrix work in hardware (AMX or AVX512-BF16, read from
-    /proc/cpuinfo); without it oneDNN emulates bf16 and it runs ~3x slower than fp32."""
+    /proc/cpuinfo; never under `VISMPC_CPU_ISA=avx2`); without it oneDNN emulates bf16 and it runs
+    ~3x slower than fp32 (and some of its fused bf16 ops do not exist)."""
+    if cpu_isa_limited():
+        return False
     try:
         flags = Path("/proc/cpuinfo").read_text().split()
     except OSError:
@@ -52,3 +70,16 @@ def resolve_precision(precision: str, device: torch.device | str = "cpu") -> str
 def precision_dtype(precision: str, device: torch.device | str = "cpu") -> torch.dtype:
     """torch dtype for 'fp32' | 'bf16' | 'auto' (see `resolve_precision`)."""
     return _DTYPES[resolve_precision(precision, device)]
+
+
+def cpu_op_works(fn, *args) -> bool:
+    """Whether `fn(*args)` runs on this CPU: the probe for an op (e.g. a fused oneDNN kernel) that
+    exists only for some instruction sets and dtypes; call it with the dtype and shapes to be run.
+    False under `VISMPC_CPU_ISA=avx2`."""
+    if cpu_isa_limited():
+        return False
+    try:
+        fn(*args)
+    except (RuntimeError, NotImplementedError):
+        return False
+    return True
