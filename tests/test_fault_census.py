@@ -28,6 +28,7 @@ import contextlib
 import hashlib
 import io
 import json
+import re
 import shutil
 import sys
 import tempfile
@@ -58,6 +59,7 @@ class Case:
     request: dict | None = None  # a server case: {"method", "path", "query", "body", "headers", "chunks"}
     teardown: Callable[[Path], None] | None = None  # after the case (e.g. unmount its full disk)
     no_partials: str | None = None  # a folder (relative) that must hold no hidden or partial file afterwards
+    signal: dict | None = None  # a process case: {"signals": [(name, after)], "code", "line"}, see run_signal_case
 
 
 def run_cli(args: list[str]) -> tuple[int, str, bool]:
@@ -404,6 +406,23 @@ def cases(tmp: Path) -> list[Case]:
         for v in bad:
             out.append(Case("train option", f"--set {key}={v}", [*train, "--set", f"{key}={v}"]))
     out += server_cases()
+    term, stop = "vismpc: stopped by SIGTERM (finished work so far is kept)", "vismpc: interrupted"
+    long_collect = lambda workers: ["collect", "--episodes", "200", "--length", "4", "--workers", str(workers),  # noqa: E731
+                                    "--out", "{d}/d.zarr", *SMALL]
+    for name, workers, signals, code, line in (
+            ("SIGTERM to a 2-worker collect", 2, [("SIGTERM", 5)], 143, term),
+            ("SIGINT to a 2-worker collect", 2, [("SIGINT", 5)], 130, stop),
+            ("SIGKILL to a 2-worker collect (no Ray process may outlive it)", 2, [("SIGKILL", 5)], -9, None),
+            ("SIGTERM to a 1-worker collect", 1, [("SIGTERM", 2)], 143, term),
+            ("SIGTERM while the CLI is imported", 2, [("SIGTERM", 1.0)], 143, "vismpc: stopped by SIGTERM while "
+                                                                                 "starting (nothing was done)"),
+            ("SIGINT while the CLI is imported", 2, [("SIGINT", 1.0)], 130, "vismpc: interrupted while starting "
+                                                                               "(nothing was done)"),
+            ("SIGTERM while Ray starts", 2, [("SIGTERM", 5.0)], 143, term),
+            # the second SIGTERM ends the process at once (by the signal), after the first one's line
+            ("two SIGTERMs 0.2 s apart", 2, [("SIGTERM", 5), ("SIGTERM", 0.2)], (143, -15), term)):
+        out.append(Case("signal", name, long_collect(workers),
+                        signal={"signals": signals, "code": code, "line": line}))
     view = ["dataset", "view", str(dataset), "--scale", "16"]
     disk_cases = [
         ("dataset view into a full disk", [*view, "--out", "{d}/disk/v.gif"],
@@ -572,7 +591,80 @@ def run_case(case: Case, folder: Path) -> dict:
             case.teardown(folder)
 
 
+def run_signal_case(case: Case, folder: Path) -> tuple[str, int | None, str]:
+    """Run the CLI as a process and send it `signals`, each (name, after): after the progress bar shows
+    `after` finished episodes (int) or `after` seconds after the previous signal (float). Checks the exit
+    code, the one `line` (None: no line, e.g. SIGKILL), no traceback or abort dump, no process of its tree
+    left 10 s later and that its dataset (`{d}/d.zarr`) still reads. (outcome, exit code, last line)."""
+    import os
+    import signal
+    import subprocess
+
+    from vismpc.parallel import _children, _start_time
+
+    def tree(pid: int) -> dict[int, int | None]:
+        out, todo = {}, [pid]
+        while todo:
+            p = todo.pop()
+            out[p] = _start_time(p)
+            todo += _children(p)
+        return out
+
+    alive = lambda procs: [p for p, t in procs.items() if t is not None and _start_time(p) == t]  # noqa: E731
+    cli = [sys.executable, "-m", "vismpc"]
+    err = folder / "stderr.txt"
+    with err.open("w") as f:
+        proc = subprocess.Popen([*cli, *[a.replace("{d}", str(folder)) for a in case.args]],
+                                stdout=subprocess.DEVNULL, stderr=f, cwd=ROOT)
+    procs: dict[int, int | None] = {}
+    try:
+        for name, after in case.signal["signals"]:
+            end = time.monotonic() + (after if isinstance(after, float) else 180)
+            while time.monotonic() < end and proc.poll() is None:
+                procs.update(tree(proc.pid))
+                done = [int(n) for n in re.findall(r"(\d+)/\d+ \[", err.read_text())]
+                if isinstance(after, int) and done and max(done) >= after:
+                    break
+                time.sleep(0.1)
+            if proc.poll() is not None:
+                return "silent_wrong", proc.returncode, f"ended before {name}: {err.read_text()[-200:]}"
+            procs.update(tree(proc.pid))
+            proc.send_signal(getattr(signal, name))
+        code = proc.wait(60)
+    finally:
+        proc.kill()
+        proc.wait()
+    text = err.read_text()
+    lines = [ln for ln in text.replace("\r", "\n").splitlines() if ln.startswith("vismpc:")]
+    end = time.monotonic() + 10
+    while alive({p: t for p, t in procs.items() if p != proc.pid}) and time.monotonic() < end:
+        time.sleep(0.2)
+    left = alive({p: t for p, t in procs.items() if p != proc.pid})
+    for p in left:  # leave nothing behind
+        os.kill(p, signal.SIGKILL)
+    last = lines[-1] if lines else ""
+    if "Traceback" in text or "SIGTERM received" in text:
+        return "traceback", code, next((ln for ln in text.splitlines() if "Traceback" in ln or "SIGTERM" in ln), "")
+    if left:
+        return "silent_wrong", code, f"{len(left)} processes of its tree still ran 10 s later"
+    expected = case.signal["line"]
+    codes = case.signal["code"] if isinstance(case.signal["code"], tuple) else (case.signal["code"],)
+    if code not in codes or (lines != [expected] if expected else bool(lines)):
+        return "silent_wrong", code, f"exit {code}: {last or text[-200:]}"
+    if (folder / "d.zarr").exists():
+        info = subprocess.run([*cli, "dataset", "info", str(folder / "d.zarr")], capture_output=True, text=True,
+                              cwd=ROOT)
+        if info.returncode != 0:
+            return "data_lost", code, info.stderr.strip().splitlines()[-1:][0] if info.stderr.strip() else "unreadable"
+    return "clean_error", code, last or f"exit {code}, no line, no process left"
+
+
 def _run_case(case: Case, folder: Path) -> dict:
+    if case.signal is not None:
+        start = time.perf_counter()
+        outcome, code, last = run_signal_case(case, folder)
+        return {"family": case.family, "case": case.name, "outcome": outcome, "exit": code,
+                "seconds": round(time.perf_counter() - start, 2), "last_line": last[:300]}
     if case.request is not None:
         start = time.perf_counter()
         status, error = run_request(case, folder)

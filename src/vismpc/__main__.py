@@ -1,5 +1,5 @@
 """`python -m vismpc` is the `vismpc` command."""
 
-from vismpc.cli import main
+from vismpc.entry import main
 
 main()

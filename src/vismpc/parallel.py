@@ -143,14 +143,24 @@ def init_ray(workers: int, address: str | None = None) -> None:
     main = threading.current_thread() is threading.main_thread()
     saved = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)} if main else {}
     before = _children(os.getpid())
+    started = False
     try:
         ray.init(**kwargs, log_to_driver=False, configure_logging=False, runtime_env={"env_vars": env_vars})
+        started = True
+    except SystemExit as exc:  # Ray's own SIGTERM handler (sys.exit(15)) stood in for the caller's while it started
+        handler = saved.get(signal.SIGTERM)
+        if exc.code == signal.SIGTERM and callable(handler):
+            handler(signal.SIGTERM, None)
+        raise
     finally:
         for sig, handler in saved.items():
             if handler is not None:
                 signal.signal(sig, handler)
-    if not address:
-        _start_reaper(_children(os.getpid()) - before - {r.pid for r in _REAPERS})
+        if not address:  # also when the start was cut short (Ctrl-C, SIGTERM): what it started ends with us
+            reapers = len(_REAPERS)
+            _start_reaper(_children(os.getpid()) - before - {r.pid for r in _REAPERS})
+            if not started and len(_REAPERS) > reapers:  # the start failed: reap what it left now
+                _REAPERS[-1].stdin.close()
 
 
 def _watch_driver(pid: int, started: int | None, period_s: float = 1.0) -> None:
