@@ -419,8 +419,8 @@ def cases(tmp: Path) -> list[Case]:
             ("SIGINT while the CLI is imported", 2, [("SIGINT", 1.0)], 130, "vismpc: interrupted while starting "
                                                                                "(nothing was done)"),
             ("SIGTERM while Ray starts", 2, [("SIGTERM", 5.0)], 143, term),
-            # the second SIGTERM ends the process at once (by the signal), after the first one's line
-            ("two SIGTERMs 0.2 s apart", 2, [("SIGTERM", 5), ("SIGTERM", 0.2)], (143, -15), term)):
+            # the second SIGTERM ends the process at once, quietly, after the first one's line
+            ("two SIGTERMs 0.2 s apart", 2, [("SIGTERM", 5), ("SIGTERM", 0.2)], 143, term)):
         out.append(Case("signal", name, long_collect(workers),
                         signal={"signals": signals, "code": code, "line": line}))
     view = ["dataset", "view", str(dataset), "--scale", "16"]
@@ -614,8 +614,10 @@ def run_signal_case(case: Case, folder: Path) -> tuple[str, int | None, str]:
     cli = [sys.executable, "-m", "vismpc"]
     err = folder / "stderr.txt"
     with err.open("w") as f:
+        # as from a terminal: Ctrl-C's default even if this process ignores SIGINT (a child inherits SIG_IGN)
         proc = subprocess.Popen([*cli, *[a.replace("{d}", str(folder)) for a in case.args]],
-                                stdout=subprocess.DEVNULL, stderr=f, cwd=ROOT)
+                                stdout=subprocess.DEVNULL, stderr=f, cwd=ROOT,
+                                preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     procs: dict[int, int | None] = {}
     try:
         for name, after in case.signal["signals"]:
@@ -640,13 +642,17 @@ def run_signal_case(case: Case, folder: Path) -> tuple[str, int | None, str]:
     while alive({p: t for p, t in procs.items() if p != proc.pid}) and time.monotonic() < end:
         time.sleep(0.2)
     left = alive({p: t for p, t in procs.items() if p != proc.pid})
+    names = []
+    for p in left:
+        with contextlib.suppress(OSError):
+            names.append(Path(f"/proc/{p}/cmdline").read_bytes().replace(b"\0", b" ").decode()[:60].strip())
     for p in left:  # leave nothing behind
         os.kill(p, signal.SIGKILL)
     last = lines[-1] if lines else ""
     if "Traceback" in text or "SIGTERM received" in text:
         return "traceback", code, next((ln for ln in text.splitlines() if "Traceback" in ln or "SIGTERM" in ln), "")
     if left:
-        return "silent_wrong", code, f"{len(left)} processes of its tree still ran 10 s later"
+        return "silent_wrong", code, f"{len(left)} processes of its tree still ran 10 s later: {'; '.join(names)}"
     expected = case.signal["line"]
     codes = case.signal["code"] if isinstance(case.signal["code"], tuple) else (case.signal["code"],)
     if code not in codes or (lines != [expected] if expected else bool(lines)):
@@ -697,7 +703,7 @@ def markdown(res: dict) -> str:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--out", default="runs/fault_census")
+    ap.add_argument("--out", default="runs/fault_census", help="the record (the committed one: results/faults)")
     ap.add_argument("--only", default=None, help="run only the cases whose family or name contains this text")
     args = ap.parse_args()
     from tqdm import tqdm
@@ -711,7 +717,11 @@ def main() -> None:
     counts = {k: sum(r["outcome"] == k for r in results) for k in kinds}
     res = {"cases": len(results), **counts, "families": sorted({r["family"] for r in results}),
            "wall_s": round(time.perf_counter() - start, 1), "results": results}
-    write_report(args.out, res, markdown(res), echo=False)
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    from provenance import stamp
+
+    res["command"] = "python tests/test_fault_census.py " + " ".join(sys.argv[1:])
+    write_report(args.out, stamp(res), markdown(res), echo=False)
     print(json.dumps({k: res[k] for k in ("cases", *counts)}))
     bad = [r for r in results if r["outcome"] not in ("clean_error", "ok", "not_run")]
     for r in bad:

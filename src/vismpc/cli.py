@@ -719,6 +719,27 @@ def _catch_sigterm():
         return None
 
 
+def _exit_now(code: int) -> None:
+    """Exit with `code` after the exit handlers (Ray's shutdown among them); ends the process, so only
+    for the command line's signal paths. Not `sys.exit`: after a KeyboardInterrupt raised inside some
+    imports, CPython may end the process by SIGINT instead."""
+    import atexit
+    import os
+    import signal
+
+    try:  # a second Ctrl-C or SIGTERM while the handlers run ends the process at once, quietly
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, lambda *_: os._exit(code))
+    except ValueError:  # not the main thread
+        pass
+    try:
+        atexit._run_exitfuncs()
+    finally:
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(code)
+
+
 def main() -> None:
     """Entry point: runs the app, turning user errors into one line on stderr and a non-zero exit."""
     import functools
@@ -748,9 +769,9 @@ def main() -> None:
     except KeyboardInterrupt:
         if _SIGNALLED["name"] == "SIGTERM":
             print("vismpc: stopped by SIGTERM (finished work so far is kept)", file=sys.stderr)
-            sys.exit(143)
+            _exit_now(143)
         print("vismpc: interrupted", file=sys.stderr)
-        sys.exit(130)
+        _exit_now(130)
     except OSError as exc:  # disk full, permissions, a path under a file: what the system said, about which path
         if _DEBUG["on"]:
             raise

@@ -5,6 +5,7 @@ handles them (finished work kept)."""
 
 from __future__ import annotations
 
+import os
 import signal
 import sys
 
@@ -22,7 +23,8 @@ def main() -> None:
         from vismpc.cli import main as run
     except KeyboardInterrupt:
         how = "stopped by SIGTERM" if got["sigterm"] else "interrupted"
-        print(f"vismpc: {how} while starting (nothing was done)", file=sys.stderr)
-        sys.exit(143 if got["sigterm"] else 130)
+        print(f"vismpc: {how} while starting (nothing was done)", file=sys.stderr, flush=True)
+        # at once: half-imported modules (torch) may not shut down cleanly, and there is nothing to keep
+        os._exit(143 if got["sigterm"] else 130)
     signal.signal(signal.SIGTERM, previous)
     run()

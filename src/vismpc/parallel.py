@@ -89,6 +89,7 @@ def scan():
                 known[c] = start(c)
                 todo.append(c)
 signal.signal(signal.SIGINT, signal.SIG_IGN)
+signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGTERM})  # started while the driver blocked it
 while True:
     scan()
     if select.select([0], [], [], 0.5)[0] and not os.read(0, 4096):
@@ -120,6 +121,16 @@ def _start_reaper(roots: set[int]) -> None:
                                      start_new_session=True))
 
 
+def _import_ray():
+    """`ray`, imported without its C++ failure-signal handler (read at import), which would dump
+    "*** SIGTERM received ..." for a SIGTERM the CLI answers with its one line (a worker's crash still
+    ends the job with its error)."""
+    os.environ.setdefault("RAY_DISABLE_FAILURE_SIGNAL_HANDLER", "1")
+    import ray
+
+    return ray
+
+
 def init_ray(workers: int, address: str | None = None) -> None:
     """Starts Ray (`workers` CPUs, no dashboard) or connects to the cluster at `address`, unless it
     is running already. Actors get one OpenMP/llvmpipe thread and this process's GL backend.
@@ -130,8 +141,7 @@ def init_ray(workers: int, address: str | None = None) -> None:
     import signal
     import threading
 
-    import ray
-
+    ray = _import_ray()
     if ray.is_initialized():
         return
     env_vars = {"MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"), "LP_NUM_THREADS": "1", "OMP_NUM_THREADS": "1"}
@@ -157,10 +167,15 @@ def init_ray(workers: int, address: str | None = None) -> None:
             if handler is not None:
                 signal.signal(sig, handler)
         if not address:  # also when the start was cut short (Ctrl-C, SIGTERM): what it started ends with us
-            reapers = len(_REAPERS)
-            _start_reaper(_children(os.getpid()) - before - {r.pid for r in _REAPERS})
-            if not started and len(_REAPERS) > reapers:  # the start failed: reap what it left now
-                _REAPERS[-1].stdin.close()
+            signals = {signal.SIGINT, signal.SIGTERM}
+            signal.pthread_sigmask(signal.SIG_BLOCK, signals)  # a signal now waits until the reaper runs
+            try:
+                reapers = len(_REAPERS)
+                _start_reaper(_children(os.getpid()) - before - {r.pid for r in _REAPERS})
+                if not started and len(_REAPERS) > reapers:  # the start failed: reap what it left now
+                    _REAPERS[-1].stdin.close()
+            finally:
+                signal.pthread_sigmask(signal.SIG_UNBLOCK, signals)
 
 
 def _watch_driver(pid: int, started: int | None, period_s: float = 1.0) -> None:
@@ -220,30 +235,32 @@ def parallel_imap(make_worker: Callable[[], Callable[[J], R]], jobs: Iterable[J]
     bar = tqdm(total=done + len(jobs), initial=done, desc=progress, unit=unit, disable=progress is None,
                dynamic_ncols=True)
     if workers == 1 and not ray_address:
-        worker = make_worker()
-        try:
+        worker = None
+        try:  # the bar is closed however this ends, so a last line (an error, a signal's) starts a line
+            worker = make_worker()
             for job in jobs:
                 result = worker(job)
                 bar.update(1)
                 yield result
         finally:
             bar.close()
-            _close(worker)
+            if worker is not None:
+                _close(worker)
         return
-    import ray
-
-    init_ray(workers, ray_address)
-    workers = max(1, min(workers, len(jobs), int(ray.cluster_resources().get("CPU", workers))))
-    actor_cls = ray.remote(num_cpus=1, num_gpus=gpus_per_worker)(_Actor)
-    local = _REAPERS and not ray_address  # a Ray this process started: its actors run on this machine
-    driver = (os.getpid(), _start_time(os.getpid())) if local else None
-    actors = [actor_cls.remote(make_worker, driver) for _ in range(workers)]
-    results: dict[int, R] = {}
-    pending: dict = {}
-    queue = list(enumerate(jobs))
-    free = list(actors)
-    next_index = 0
+    ray = _import_ray()
+    actors = []
     try:
+        init_ray(workers, ray_address)
+        workers = max(1, min(workers, len(jobs), int(ray.cluster_resources().get("CPU", workers))))
+        actor_cls = ray.remote(num_cpus=1, num_gpus=gpus_per_worker)(_Actor)
+        local = _REAPERS and not ray_address  # a Ray this process started: its actors run on this machine
+        driver = (os.getpid(), _start_time(os.getpid())) if local else None
+        actors = [actor_cls.remote(make_worker, driver) for _ in range(workers)]
+        results: dict[int, R] = {}
+        pending: dict = {}
+        queue = list(enumerate(jobs))
+        free = list(actors)
+        next_index = 0
         while next_index < len(jobs):
             while free and queue:
                 actor = free.pop()
