@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -37,11 +38,13 @@ def _alive(procs: dict[int, int | None]) -> list[int]:
     return [p for p, t in procs.items() if t is not None and _start_time(p) == t]
 
 
-def _wait_for(path: Path, text: str, proc: subprocess.Popen, timeout_s: float) -> str:
+def _wait_for(path: Path, text: str | int, proc: subprocess.Popen, timeout_s: float) -> str:
+    """The file's text once it holds `text`, or (an int) once its progress bar has counted that many."""
     end = time.monotonic() + timeout_s
     while time.monotonic() < end:
         content = path.read_text() if path.exists() else ""
-        if text in content:
+        counts = [int(n) for n in re.findall(r"(\d+)/\d+ \[", content)]
+        if (text in content) if isinstance(text, str) else (counts and max(counts) >= text):
             return content
         assert proc.poll() is None, f"exited early ({proc.returncode}): {content[-2000:]}"
         time.sleep(0.2)
@@ -95,7 +98,7 @@ def test_sigterm_ends_a_parallel_collect_with_one_line(tmp_path):
     with err.open("w") as f:
         proc = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=f, cwd=ROOT)
     try:
-        _wait_for(err, " 5/200", proc, 180)  # Ray up and episodes done (the bar counts them out of order)
+        _wait_for(err, 5, proc, 180)  # Ray up and episodes done (the bar may skip a count)
         time.sleep(0.5)
         tree = _tree(proc.pid)
         proc.send_signal(signal.SIGTERM)
