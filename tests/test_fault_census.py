@@ -600,17 +600,9 @@ def run_signal_case(case: Case, folder: Path) -> tuple[str, int | None, str]:
     import signal
     import subprocess
 
-    from vismpc.parallel import _children, _start_time
+    from vismpc.parallel import process_tree as tree
+    from vismpc.parallel import still_running as alive
 
-    def tree(pid: int) -> dict[int, int | None]:
-        out, todo = {}, [pid]
-        while todo:
-            p = todo.pop()
-            out[p] = _start_time(p)
-            todo += _children(p)
-        return out
-
-    alive = lambda procs: [p for p, t in procs.items() if t is not None and _start_time(p) == t]  # noqa: E731
     cli = [sys.executable, "-m", "vismpc"]
     err = folder / "stderr.txt"
     with err.open("w") as f:

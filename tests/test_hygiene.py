@@ -17,25 +17,12 @@ from pathlib import Path
 
 import pytest
 
-from vismpc.parallel import _children, _start_time
+from vismpc.parallel import process_tree as _tree
+from vismpc.parallel import still_running as _alive
 
 ROOT = Path(__file__).resolve().parents[1]
 PY = sys.executable
 VISMPC = [PY, "-c", "from vismpc.cli import main; main()"]
-
-
-def _tree(pid: int) -> dict[int, int | None]:
-    """`pid` and every process below it, each with its start time."""
-    out, todo = {}, [pid]
-    while todo:
-        p = todo.pop()
-        out[p] = _start_time(p)
-        todo += _children(p)
-    return out
-
-
-def _alive(procs: dict[int, int | None]) -> list[int]:
-    return [p for p, t in procs.items() if t is not None and _start_time(p) == t]
 
 
 def _wait_for(path: Path, text: str | int, proc: subprocess.Popen, timeout_s: float) -> str:

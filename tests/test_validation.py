@@ -3,7 +3,6 @@ the camera's domain and consistency rules, and a non-finite learning rate, throu
 layer and through the CLI (issue 44)."""
 
 import re
-import sys
 
 import pytest
 
@@ -92,15 +91,10 @@ def test_learning_rate_must_be_finite_and_positive(lr):
 
 
 def run_cli(monkeypatch, capsys, *args):
-    from vismpc.cli import main
+    """(exit code, stdout + stderr) of the CLI run in this process."""
+    from test_cli import run_cli as run
 
-    monkeypatch.setattr(sys, "argv", ["vismpc", *args])
-    code = 0
-    try:
-        main()
-    except SystemExit as exc:
-        code = exc.code or 0
-    out, err = capsys.readouterr()
+    code, out, err = run(monkeypatch, capsys, *args)
     return code, out + err
 
 

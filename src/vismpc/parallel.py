@@ -63,6 +63,21 @@ def _children(pid: int) -> set[int]:
         return set()
 
 
+def process_tree(pid: int) -> dict[int, int | None]:
+    """`pid` and every process below it, each with its start time (see `_start_time`)."""
+    out, todo = {}, [pid]
+    while todo:
+        p = todo.pop()
+        out[p] = _start_time(p)
+        todo += _children(p)
+    return out
+
+
+def still_running(procs: dict[int, int | None]) -> list[int]:
+    """The processes of `procs` ({pid: start time}) that still run (the same pid and start time)."""
+    return [p for p, t in procs.items() if t is not None and _start_time(p) == t]
+
+
 # The reaper: a small process that, once its parent (the driver) is gone however it ended (SIGKILL
 # included; its stdin pipe reaches EOF), ends every process descending from the Ray processes the
 # driver started (raylet, GCS, agents, workers), each known by pid and start time.
