@@ -108,6 +108,13 @@ def markdown(res: dict) -> str:
              f"Success: final designated pixel within {SUCCESS_PX:.0f} px of "
              "the goal (the paper's 15 px at 48x64, scaled by image width to our 64x64; ~1 px/cm here). "
              "Distances from projected ground truth; unseen seeds (held-out shapes and colours).", ""]
+    variants = sorted({n.partition("/")[2] for k in ("short", "long") if k in res for n in res[k]["rows"]} - {""})
+    for v in variants:
+        lines += [f"Rows `TRACKER/{v}` (ours, issue 41): the same closed loop with "
+                  + ", ".join(f"{k} {val}" for k, val in PLANNER_ROWS[v].items())
+                  + (" (iCEM 100 -> 80 -> 64 samples, 0.41x the paper's rollouts; reach: the pusher's predicted "
+                     "pixel drawn to a spot behind the object)" if v == "icem_reach" else "")
+                  + f"; {'torch.compile-d model core (cached apart)' if res.get('compile_variants') else 'eager'}.", ""]
     if res.get("partial"):
         lines += ["**Partial**: written from the cache of a run still in progress; each section covers only the "
                   "tasks that every row has finished (n below), so the figures will change.", ""]
@@ -291,7 +298,7 @@ def main() -> None:
         by_job = {(r, i): result for (_, i, r), result in zip(order, flat, strict=True)}
         results = [by_job[(r, i)] for r, row in enumerate(jobs) for i in range(len(row))]
     res = {"mode": args.mode, "partial": args.partial, "seed": args.seed, "device": args.device,
-           "workers": args.workers,
+           "workers": args.workers, "compile_variants": args.compile_variants,
            "wall_s": round(time.perf_counter() - start, 1), "model": args.model, "registration": args.registration,
            "settings": asdict(base), "success_px": SUCCESS_PX, "cache": str(cache),
            "precision": resolve_precision(base.precision, resolve_device(args.device)),
