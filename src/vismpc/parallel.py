@@ -96,6 +96,30 @@ def kids(pid):
     except OSError:
         return []
 known = {int(p): start(int(p)) for p in sys.argv[1:]}
+driver = os.getppid()
+group, since = os.getpgid(driver), start(driver)
+def stat(pid):
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            fields = f.read().rsplit(")", 1)[1].split()
+        return int(fields[1]), int(fields[2]), int(fields[19])  # ppid, pgid, start time
+    except (OSError, IndexError, ValueError):
+        return None
+def ray_named(pid):
+    try:
+        with open(f"/proc/{pid}/cmdline", "rb") as f:
+            return f.read().startswith(b"ray::")
+    except OSError:
+        return False
+def orphans():
+    # what a dying Ray process spawned after the last scan: re-parented (to init or a subreaper), still in
+    # the driver's process group and younger than the driver, and orphaned or one of Ray's own processes
+    for name in os.listdir("/proc"):
+        if name.isdigit() and int(name) not in known and int(name) not in (os.getpid(), driver):
+            st = stat(int(name))
+            if (st and st[1] == group and since is not None and st[2] >= since
+                    and (st[0] == 1 or st[0] in known or ray_named(int(name)))):
+                known[int(name)] = st[2]
 def scan():
     todo = [p for p, t in known.items() if start(p) == t]
     while todo:
@@ -109,17 +133,22 @@ while True:
     scan()
     if select.select([0], [], [], 0.5)[0] and not os.read(0, 4096):
         break
-scan()
 alive = lambda: [p for p, t in known.items() if t is not None and start(p) == t]
-for sig, wait in ((signal.SIGTERM, 1.0), (signal.SIGKILL, 0.0)):
-    for p in alive():
-        try:
-            os.kill(p, sig)
-        except OSError:
-            pass
-    end = time.monotonic() + wait
-    while alive() and time.monotonic() < end:
-        time.sleep(0.05)
+for round in range(4):  # again while new orphans turn up (a raylet cut short in its start spawns agents late)
+    scan()
+    orphans()
+    if round and not alive():
+        break
+    for sig, wait in ((signal.SIGTERM, 1.0), (signal.SIGKILL, 0.0)):
+        for p in alive():
+            try:
+                os.kill(p, sig)
+            except OSError:
+                pass
+        end = time.monotonic() + wait
+        while alive() and time.monotonic() < end:
+            time.sleep(0.05)
+    time.sleep(0.5)
 """
 _REAPERS: list = []
 
