@@ -105,20 +105,13 @@ def stat(pid):
         return int(fields[1]), int(fields[2]), int(fields[19])  # ppid, pgid, start time
     except (OSError, IndexError, ValueError):
         return None
-def ray_named(pid):
-    try:
-        with open(f"/proc/{pid}/cmdline", "rb") as f:
-            return f.read().startswith(b"ray::")
-    except OSError:
-        return False
 def orphans():
-    # what a dying Ray process spawned after the last scan: re-parented (to init or a subreaper), still in
-    # the driver's process group and younger than the driver, and orphaned or one of Ray's own processes
+    # what a dying Ray process spawned after the last scan: re-parented to init, still in the driver's
+    # process group and younger than the driver (another command's living processes have a living parent)
     for name in os.listdir("/proc"):
         if name.isdigit() and int(name) not in known and int(name) not in (os.getpid(), driver):
             st = stat(int(name))
-            if (st and st[1] == group and since is not None and st[2] >= since
-                    and (st[0] == 1 or st[0] in known or ray_named(int(name)))):
+            if st and st[1] == group and since is not None and st[2] >= since and (st[0] == 1 or st[0] in known):
                 known[int(name)] = st[2]
 def scan():
     todo = [p for p, t in known.items() if start(p) == t]
