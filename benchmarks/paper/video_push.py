@@ -13,7 +13,8 @@ image: pushing at the paper's start distances (20-30 px, ~25 cm; final distance 
 improvement; rows DNA + goal-point cost, DNA + expected distance, SNA + expected distance), the
 first set's short pushes (6-9 cm, ~8 px; `pushing_short`, same rows) and multi-objective with
 occlusion (improvement of the moved and of the stationary object; rows DNA, SNA, both with expected
-distance). Each model's foresight metric (held-out prediction error of the propagated designated
+distance). `--planner-rows icem_reach` adds each row again as `ROW/icem_reach`, planned with our planner
+(issue 41), the paper's rows unchanged. Each model's foresight metric (held-out prediction error of the propagated designated
 pixel after 5/10/15 steps, per kind of push; `vismpc.methods.video.foresight`) is reported beside
 it. Writes results/video_push.json and results/video_push.md.
 """
@@ -32,6 +33,7 @@ import torch
 from vismpc.errors import DatasetError
 from vismpc.evaluate.report import write_report
 from vismpc.evaluate.video_push import (
+    PLANNER_ROWS,
     SUITE_PLANS,
     JobCache,
     add_precision_option,
@@ -108,19 +110,26 @@ def markdown(res: dict) -> str:
                   "| plan time / MPC step (s) | paper (dist / imp.) |", "| --- | --- | --- | --- | --- | --- | --- |"]
         for k, r in sec["rows"].items():
             lines.append(f"| {k} | {fmt(r['start_dist_px'])} | {fmt(r['final_dist_px'])} | {fmt(r['improvement_px'])} "
-                         f"| {tracking(r)} | {fmt(r['plan_time_s'])} | {PAPER[k]} |")
+                         f"| {tracking(r)} | {fmt(r['plan_time_s'])} | {paper(k)} |")
         lines.append("")
     lines += [f"## Multi-objective with occlusion ({m['n']} configurations, {m['plans']} MPC steps)", "",
               "| row | moved imp. (px) | stationary imp. (px) | model's tracking error, moved / stat. (px) "
               "| plan time / MPC step (s) | paper (moved / stat.) |", "| --- | --- | --- | --- | --- | --- |"]
     for k, r in m["rows"].items():
         lines.append(f"| {k} | {fmt(r['moved_improvement_px'])} | {fmt(r['stationary_improvement_px'])} "
-                     f"| {tracking(r)} | {fmt(r['plan_time_s'])} | {PAPER[k]} |")
+                     f"| {tracking(r)} | {fmt(r['plan_time_s'])} | {paper(k)} |")
+    for v in res.get("planner_rows", []):
+        lines += ["", f"Rows `ROW/{v}` (ours, issue 41): the same tasks and cost planned with "
+                  + ", ".join(f"{k} {val}" for k, val in PLANNER_ROWS[v].items())
+                  + (" (iCEM 100 -> 80 -> 64 samples; reach: the pusher's predicted pixel drawn to a spot behind "
+                     "the object)" if v == "icem_reach" else "") + "; the paper column is the paper's CEM row."]
     lines += ["", "Model's tracking error: at the end of the episode, the distance between where the model's "
               "designated-pixel distribution (propagated through its predictions of the executed actions) puts "
               "its mean and where the object's ground-truth point is; large values mean the planner was "
               "steering by a wrong belief."]
     lines += ["", "## The paper's claims, tested", ""] + findings(res)
+    for v in res.get("planner_rows", []):
+        lines += ["", f"### The same claims with the rows planned by `{v}` (ours)", ""] + findings(res, f"/{v}")
     lines += ["", "## Models", "", "| model | size | training | training data "
               "| held-out PSNR per step (dB) | SSIM per step |", "| --- | --- | --- | --- | --- | --- |"]
     for k, info in res["models"].items():
@@ -148,17 +157,23 @@ def tracking(row: dict) -> str:
     return " / ".join(fmt(t) for t in row.get("tracking_error_px", [])) or "-"
 
 
-def findings(res: dict) -> list[str]:
-    """Whether each claim holds here, read off the means (std given, so overlap is visible)."""
+def paper(row: str) -> str:
+    """The paper's figures for `row` (`ROW` or `ROW/VARIANT`: the paper's row it extends)."""
+    return PAPER[row.partition("/")[0]]
+
+
+def findings(res: dict, variant: str = "") -> list[str]:
+    """Whether each claim holds here, read off the means (std given, so overlap is visible); with
+    `variant` ('/icem_reach'), on the rows planned by that planner."""
     p, m = res["pushing"]["rows"], res["multi_objective"]["rows"]
-    gp, ex, sn = (p[k]["improvement_px"] for k in ("dna_goalpoint", "dna_expected", "sna_expected"))
-    dna, sna = m["dna"]["moved_improvement_px"], m["sna"]["moved_improvement_px"]
-    sd, ss = m["dna"]["stationary_improvement_px"], m["sna"]["stationary_improvement_px"]
+    gp, ex, sn = (p[k + variant]["improvement_px"] for k in ("dna_goalpoint", "dna_expected", "sna_expected"))
+    dna, sna = m["dna" + variant]["moved_improvement_px"], m["sna" + variant]["moved_improvement_px"]
+    sd, ss = m["dna" + variant]["stationary_improvement_px"], m["sna" + variant]["stationary_improvement_px"]
     holds = lambda ok: "holds on the means" if ok else "does not hold"  # noqa: E731
     return [f"- Expected distance (eq. 5) beats goal-point (eq. 6) with DNA: {holds(ex[0] > gp[0])} here "
             f"(improvement {fmt(ex)} vs {fmt(gp)} px).",
             f"- DNA + expected distance gains >= 8.3 px (the paper's Table 1) from the paper's start distance: "
-            f"{holds(ex[0] >= 8.3)} here ({fmt(ex)} px from {fmt(p['dna_expected']['start_dist_px'])} px; "
+            f"{holds(ex[0] >= 8.3)} here ({fmt(ex)} px from {fmt(p['dna_expected' + variant]['start_dist_px'])} px; "
             f"SNA {fmt(sn)} px, the paper's 7.7).",
             f"- Multi-objective: SNA moves its object >= 10.6 px while the obstacle stays within 2 px "
             f"(stationary improvement >= -2): {holds(sna[0] >= 10.6 and ss[0] >= -2.0)} here "
@@ -189,15 +204,23 @@ def main() -> None:
     ap.add_argument("--compile", action="store_true", help="torch.compile the video model's core (about 1.8x "
                     "faster CEM on this CPU after a minute's compile per worker; outputs equal to eager within "
                     "1e-5, cached apart from eager runs)")
+    ap.add_argument("--planner-rows", default="", help="also every row planned with our planners (issue 41), named "
+                    f"ROW/VARIANT, comma-separated variants of {', '.join(PLANNER_ROWS)} (the paper's rows unchanged)")
     args = ap.parse_args()
+    variants = [v for v in args.planner_rows.split(",") if v]
+    if set(variants) - set(PLANNER_ROWS):
+        ap.error(f"unknown planner rows {args.planner_rows}: choose from {', '.join(PLANNER_ROWS)}")
     settings, n_push, n_multi = MODES[args.mode]
     settings = replace(settings, seed=args.seed, compile=args.compile, precision=args.precision)
     ckpt = {"dna": args.dna, "sna": args.sna}
     suites = ["pushing"] + (["pushing_short"] if args.short else [])
-    rows = [(kind, name, model, cost) for kind in suites for name, (model, cost) in PUSH_ROWS.items()]
-    rows += [("multi", model, model, "expected") for model in ("dna", "sna")]
-    jobs = [suite_jobs(kind, ckpt[model], n_multi if kind == "multi" else n_push, replace(settings, cost=cost),
-                       args.seed, gif=args.gifs is not None) for kind, name, model, cost in rows]
+    paper_rows = [(kind, name, model, cost) for kind in suites for name, (model, cost) in PUSH_ROWS.items()]
+    paper_rows += [("multi", model, model, "expected") for model in ("dna", "sna")]
+    rows = [(kind, name, model, cost, {}) for kind, name, model, cost in paper_rows]
+    rows += [(kind, f"{name}/{v}", model, cost, PLANNER_ROWS[v]) for v in variants for kind, name, model, cost in paper_rows]
+    jobs = [suite_jobs(kind, ckpt[model], n_multi if kind == "multi" else n_push,
+                       replace(settings, cost=cost, **changes), args.seed, gif=args.gifs is not None)
+            for kind, name, model, cost, changes in rows]
     torch.set_num_threads(args.threads)
     start = time.perf_counter()
     cache = Path(args.cache or f"runs/cache/{Path(args.out).name}.jobs.jsonl")
@@ -210,10 +233,10 @@ def main() -> None:
     for (kind, name, *_), row in zip(rows, jobs, strict=True):
         part, k = results[k:k + len(row)], k + len(row)
         if args.gifs:
-            write_gif(Path(args.gifs) / f"{kind}_{name}.gif", part[0].frames, fps=4)
+            write_gif(Path(args.gifs) / f"{kind}_{name.replace('/', '_')}.gif", part[0].frames, fps=4)
         done.append(summarize_suite(kind, part))
     res = {"mode": args.mode, "seed": args.seed, "wall_s": round(time.perf_counter() - start, 1),
-           "device": args.device, "workers": args.workers, "settings": asdict(settings),
+           "device": args.device, "workers": args.workers, "settings": asdict(settings), "planner_rows": variants,
            "cache": str(cache), "resumed_configurations": cached}
     for kind in suites + ["multi"]:
         section = {name: r for (knd, name, *_), r in zip(rows, done, strict=True) if knd == kind}

@@ -1,0 +1,36 @@
+"""The Table 1 benchmark's planner rows (issue 41): `ROW/VARIANT` rows are reported beside the
+paper's, with the paper's column of the row they extend and the claims tested on them apart."""
+
+import copy
+import importlib.util
+import json
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def load_script():
+    spec = importlib.util.spec_from_file_location("video_push_bench", ROOT / "benchmarks/paper/video_push.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_variant_rows_get_the_paper_column_and_their_own_claims():
+    bench = load_script()
+    res = json.loads((ROOT / "results/video_push.json").read_text())
+    res["planner_rows"] = ["icem_reach"]
+    for key in ("pushing", "multi_objective"):
+        rows = res[key]["rows"]
+        for name in list(rows):
+            rows[f"{name}/icem_reach"] = copy.deepcopy(rows[name])
+    # the variant's SNA pushes further than the paper's row, so its claim line differs
+    res["pushing"]["rows"]["dna_expected/icem_reach"]["improvement_px"] = [12.5, 3.0]
+    text = bench.markdown(res)
+    assert "| dna_expected/icem_reach | " in text
+    assert text.count(bench.PAPER["dna_expected"]) >= 2  # the paper's figure beside both rows
+    claims = text.split("### The same claims with the rows planned by `icem_reach` (ours)")
+    assert len(claims) == 2
+    assert "gains >= 8.3 px (the paper's Table 1) from the paper's start distance: holds on the means here (12.50" \
+        in claims[1]
+    assert "Rows `ROW/icem_reach` (ours, issue 41)" in text
