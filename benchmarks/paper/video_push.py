@@ -13,10 +13,10 @@ image: pushing at the paper's start distances (20-30 px, ~25 cm; final distance 
 improvement; rows DNA + goal-point cost, DNA + expected distance, SNA + expected distance), the
 first set's short pushes (6-9 cm, ~8 px; `pushing_short`, same rows) and multi-objective with
 occlusion (improvement of the moved and of the stationary object; rows DNA, SNA, both with expected
-distance). `--planner-rows icem_reach` adds each row again as `ROW/icem_reach`, planned with our planner
-(issue 41), the paper's rows unchanged. Each model's foresight metric (held-out prediction error of the propagated designated
-pixel after 5/10/15 steps, per kind of push; `vismpc.methods.video.foresight`) is reported beside
-it. Writes results/video_push.json and results/video_push.md.
+distance). `--planner-rows icem_reach` adds each row again as `ROW/icem_reach`, planned with our
+planner (issue 41), the paper's rows unchanged. Each model's foresight metric (held-out prediction
+error of the propagated designated pixel after 5/10/15 steps, per kind of push;
+`vismpc.methods.video.foresight`) is reported beside it. Writes results/video_push.json and results/video_push.md.
 """
 
 from __future__ import annotations
@@ -217,7 +217,8 @@ def main() -> None:
     paper_rows = [(kind, name, model, cost) for kind in suites for name, (model, cost) in PUSH_ROWS.items()]
     paper_rows += [("multi", model, model, "expected") for model in ("dna", "sna")]
     rows = [(kind, name, model, cost, {}) for kind, name, model, cost in paper_rows]
-    rows += [(kind, f"{name}/{v}", model, cost, PLANNER_ROWS[v]) for v in variants for kind, name, model, cost in paper_rows]
+    rows += [(kind, f"{name}/{v}", model, cost, PLANNER_ROWS[v])
+             for v in variants for kind, name, model, cost in paper_rows]
     jobs = [suite_jobs(kind, ckpt[model], n_multi if kind == "multi" else n_push,
                        replace(settings, cost=cost, **changes), args.seed, gif=args.gifs is not None)
             for kind, name, model, cost, changes in rows]
