@@ -30,6 +30,7 @@ from pathlib import Path
 
 import torch
 
+from vismpc.device import PRECISIONS
 from vismpc.errors import DatasetError
 from vismpc.evaluate.report import write_report
 from vismpc.evaluate.video_push import (
@@ -122,7 +123,9 @@ def markdown(res: dict) -> str:
         lines += ["", f"Rows `ROW/{v}` (ours, issue 41): the same tasks and cost planned with "
                   + ", ".join(f"{k} {val}" for k, val in PLANNER_ROWS[v].items())
                   + (" (iCEM 100 -> 80 -> 64 samples; reach: the pusher's predicted pixel drawn to a spot behind "
-                     "the object)" if v == "icem_reach" else "") + "; the paper column is the paper's CEM row."]
+                     "the object)" if v == "icem_reach" else "")
+                  + f", {res.get('planner_rows_precision', res['settings']['precision'])} rollouts (the paper's rows: "
+                  f"{res['settings']['precision']}); the paper column is the paper's CEM row."]
     lines += ["", "Model's tracking error: at the end of the episode, the distance between where the model's "
               "designated-pixel distribution (propagated through its predictions of the executed actions) puts "
               "its mean and where the object's ground-truth point is; large values mean the planner was "
@@ -206,6 +209,9 @@ def main() -> None:
                     "1e-5, cached apart from eager runs)")
     ap.add_argument("--planner-rows", default="", help="also every row planned with our planners (issue 41), named "
                     f"ROW/VARIANT, comma-separated variants of {', '.join(PLANNER_ROWS)} (the paper's rows unchanged)")
+    ap.add_argument("--planner-rows-precision", choices=PRECISIONS, default=None, help="the --planner-rows rows' "
+                    "rollout precision (default: --precision): new rows are cached apart anyway, so they may run in "
+                    "bf16 where the CPU has it natively while the paper's rows extend their fp32 cache")
     args = ap.parse_args()
     variants = [v for v in args.planner_rows.split(",") if v]
     if set(variants) - set(PLANNER_ROWS):
@@ -217,7 +223,8 @@ def main() -> None:
     paper_rows = [(kind, name, model, cost) for kind in suites for name, (model, cost) in PUSH_ROWS.items()]
     paper_rows += [("multi", model, model, "expected") for model in ("dna", "sna")]
     rows = [(kind, name, model, cost, {}) for kind, name, model, cost in paper_rows]
-    rows += [(kind, f"{name}/{v}", model, cost, PLANNER_ROWS[v])
+    variant_precision = {"precision": args.planner_rows_precision or args.precision}
+    rows += [(kind, f"{name}/{v}", model, cost, {**PLANNER_ROWS[v], **variant_precision})
              for v in variants for kind, name, model, cost in paper_rows]
     jobs = [suite_jobs(kind, ckpt[model], n_multi if kind == "multi" else n_push,
                        replace(settings, cost=cost, **changes), args.seed, gif=args.gifs is not None)
@@ -238,6 +245,7 @@ def main() -> None:
         done.append(summarize_suite(kind, part))
     res = {"mode": args.mode, "seed": args.seed, "wall_s": round(time.perf_counter() - start, 1),
            "device": args.device, "workers": args.workers, "settings": asdict(settings), "planner_rows": variants,
+           "planner_rows_precision": variant_precision["precision"],
            "cache": str(cache), "resumed_configurations": cached}
     for kind in suites + ["multi"]:
         section = {name: r for (knd, name, *_), r in zip(rows, done, strict=True) if knd == kind}
