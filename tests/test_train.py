@@ -271,3 +271,38 @@ def test_train_init_starts_from_a_finished_checkpoints_weights(push_data, tmp_pa
     assert bad.returncode != 0 and "do not fit this model" in bad.stderr and "Traceback" not in bad.stderr
     missing = train_gt3d(push_data, tmp_path / "e", 1, check=False, extra=["--set", f"train.init={tmp_path}"])
     assert missing.returncode != 0 and "not a vismpc checkpoint" in missing.stderr and "Traceback" not in missing.stderr
+
+
+def _tiny_video(video_data, tmp_path, name, **execution):
+    from vismpc.methods.video.model import VideoConfig, VideoTraining, train_video
+
+    cfg = VideoConfig(model="sna", camera="top", height=16, width=16, channels=(4, 8), horizon=3, eval_windows=4,
+                      val_fraction=0.25, ss_k=20.0, foresight_windows=0)
+    run = TrainConfig(steps=6, batch_size=4, lr=3e-3, eval_every=6, precision="fp32", device="cpu", threads=1,
+                      **execution)
+    return train_video(video_data, tmp_path / name, VideoTraining(cfg, run), progress=False)
+
+
+def test_execution_settings_are_not_part_of_the_run_and_keep_the_weights(video_data, tmp_path):
+    """channels-last (and torch.compile, the slow test below) change how a run executes, not what it
+    trains: the same run key (so a resume state carries across them) and weights equal to float noise."""
+    from vismpc.methods.video.model import VideoConfig, VideoRecipe
+    from vismpc.train import run_key
+
+    recipe = VideoRecipe(video_data, VideoConfig(model="sna", camera="top", height=16, width=16, channels=(4, 8),
+                                                 horizon=3, val_fraction=0.25, foresight_windows=0))
+    plain = TrainConfig(steps=6)
+    assert run_key(recipe, plain) == run_key(recipe, override(plain, {"channels_last": True, "compile": True}))
+    assert run_key(recipe, plain) != run_key(recipe, override(plain, {"lr": 2e-3}))
+    nchw = weights(_tiny_video(video_data, tmp_path, "nchw").path)
+    cl = weights(_tiny_video(video_data, tmp_path, "cl", channels_last=True).path)
+    for k in nchw:
+        assert torch.allclose(nchw[k], cl[k], rtol=1e-4, atol=1e-5), k
+
+
+@pytest.mark.slow
+def test_a_compiled_training_step_trains_the_eager_steps_weights(video_data, tmp_path):
+    eager = weights(_tiny_video(video_data, tmp_path, "eager").path)
+    compiled = weights(_tiny_video(video_data, tmp_path, "compiled", compile=True).path)
+    for k in eager:
+        assert torch.allclose(eager[k], compiled[k], rtol=1e-3, atol=1e-5), k

@@ -1,22 +1,23 @@
-"""Video model speed on this machine, side by side in one run: training steps/s in fp32 vs bf16
-autocast, and one MPC step of the paper's CEM (200 samples, 10 elites, 3 iterations, 5 blocks x 3
-steps) through today's path (fp32, 1 thread, NCHW) vs the new path (precision auto, 2 threads,
-channels-last), plus forced bf16 for reference.
+"""Video model speed on this machine, side by side in one run: training steps/s of today's path
+(eager fp32, 1 thread, NCHW) against the new default (the `--preset`'s execution settings:
+precision auto = bf16 only where the CPU has it natively, every core, channels-last) and the paths
+between them, torch.compile of the training step included; and one MPC step of the paper's CEM
+(200 samples, 10 elites, 3 iterations, 5 blocks x 3 steps) through today's path vs the new ones.
 
-    .venv/bin/python benchmarks/speed/video_speed.py --model runs/video/sna --data runs/data/angled-2l-contact-3k.zarr
+    .venv/bin/python benchmarks/speed/video_speed.py --model assets/demo/sna-angled \
+        --data runs/data/angled-2l-contact-200.zarr
 
-Training: `--train-steps` optimiser steps of the checkpoint's own training config through the shared
-trainer (its time includes one small evaluation), best of `--rounds` alternating rounds. CEM: one
-planning call on each of `--states` paper-distance pushing configurations, same planner seed for every
-path; `plan_agreement` is the mean relative difference between the fp32 reference cost of the plan a
-path chose and that of today's path's plan (0: the same quality). Writes results/video_speed.{json,md}.
+Training: each path's steady-state rate (`training_speed`) on the checkpoint's own training config
+through the shared trainer, best of `--rounds` alternating rounds. CEM: one planning call on each of
+`--states` paper-distance pushing configurations, same planner seed for every path; `plan_agreement`
+is the mean relative difference between the fp32 reference cost of the plan a path chose and that of
+today's path's plan (0: the same quality). Writes results/video_speed.{json,md}; the machine's CPU
+model and flags are in `machine`.
 """
 
 from __future__ import annotations
 
 import argparse
-import os
-import platform
 import sys
 import tempfile
 import time
@@ -38,7 +39,7 @@ from vismpc.mpc import PlanSettings, pixel_controller
 from vismpc.train import TrainConfig, train
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # benchmarks/: provenance.py
-from provenance import stamp  # noqa: E402
+from provenance import machine, stamp  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[2]
 PATHS = {  # name -> (precision, threads, channels_last, torch.compile of the model's core)
@@ -51,30 +52,53 @@ PATHS = {  # name -> (precision, threads, channels_last, torch.compile of the mo
 }
 
 
-def training_speed(model_path: str, data: str, steps: int, rounds: int) -> dict:
-    """Best steps/s per precision of the checkpoint's training config (its batch, horizon, threads)."""
+# training paths: name -> TrainConfig changes (precision, threads, memory format, torch.compile of the step)
+TRAIN_PATHS = {
+    "today_fp32_1thread": {"precision": "fp32", "threads": 1, "channels_last": False, "compile": False},
+    "auto_1thread": {"precision": "auto", "threads": 1, "channels_last": False, "compile": False},
+    "auto_1thread_cl": {"precision": "auto", "threads": 1, "channels_last": True, "compile": False},
+    "fp32_all_threads": {"precision": "fp32", "threads": 0, "channels_last": False, "compile": False},
+    "auto_all_threads_cl": {"precision": "auto", "threads": 0, "channels_last": True, "compile": False},
+    "compiled_auto_all_threads_cl": {"precision": "auto", "threads": 0, "channels_last": True, "compile": True},
+}
+EXECUTION = ("precision", "threads", "channels_last", "compile")
+
+
+def training_speed(model_path: str, data: str, steps: int, rounds: int, preset: str) -> dict:
+    """Steady-state training steps/s of each path (`TRAIN_PATHS`, plus `new_default`: the execution
+    settings of `preset`) on the checkpoint's training config (batch, horizon, lr), best of `rounds`
+    alternating rounds. Each measure is two fresh runs of `steps` and `3 x steps` steps through the
+    shared trainer: the rate is their step difference over their time difference, so a compile's
+    warm-up and the final evaluation (the same in both) cancel."""
+    from vismpc.methods.video.model import PRESETS
+
     model = load_video_model(model_path)
     cfg = from_dict(TrainConfig, model.meta["training"]["config"], "training config")
+    default = {k: getattr(PRESETS.make(preset).train, k) for k in EXECUTION}
+    paths = {**TRAIN_PATHS, "new_default": default}
     recipe = VideoRecipe(data, replace(model.config, eval_windows=4, foresight_windows=0))
+
+    def seconds(n: int, changes: dict) -> float:
+        run = override(cfg, {"steps": n, "epochs": 0, "eval_every": n, "checkpoint_every": n, "device": "cpu",
+                             "max_time_s": None, "log_every": 10_000, **changes})
+        with tempfile.TemporaryDirectory() as tmp:
+            return train(recipe, tmp, run, progress=False).meta["training"]["train_time_s"]
+
     best: dict[str, float] = {}
-    variants = [("fp32", cfg.threads), ("bf16", cfg.threads), ("fp32", 2)]  # (precision, threads)
+    names = list(paths)
     for r in range(rounds):
-        for precision, threads in (variants if r % 2 == 0 else variants[::-1]):
-            run = override(cfg, {"steps": steps, "epochs": 0, "precision": precision, "eval_every": steps,
-                                 "checkpoint_every": steps, "device": "cpu", "max_time_s": None, "log_every": 10_000,
-                                 "threads": threads})
-            with tempfile.TemporaryDirectory() as tmp:
-                meta = train(recipe, tmp, run, progress=False).meta
-            rate = steps / meta["training"]["train_time_s"]
-            key = f"{precision}_{threads}"
-            best[key] = max(best.get(key, 0.0), rate)
-            print(f"train round {r + 1} {precision} {threads} thread(s): {rate:.3f} steps/s", flush=True)
-    one = cfg.threads
-    return {"train_threads": one, "train_batch": cfg.batch_size, "train_horizon": model.config.horizon,
-            "train_fp32_steps_per_s": round(best[f"fp32_{one}"], 4),
-            "train_bf16_steps_per_s": round(best[f"bf16_{one}"], 4),
-            "train_bf16_speedup": round(best[f"bf16_{one}"] / best[f"fp32_{one}"], 3),
-            "train_fp32_2threads_steps_per_s": round(best["fp32_2"], 4)}
+        for name in (names if r % 2 == 0 else names[::-1]):
+            threads = torch.get_num_threads()
+            rate = 2 * steps / max(seconds(3 * steps, paths[name]) - seconds(steps, paths[name]), 1e-9)
+            torch.set_num_threads(threads)
+            best[name] = max(best.get(name, 0.0), rate)
+            print(f"train round {r + 1} {name}: {rate:.3f} steps/s", flush=True)
+    out = {"train_batch": cfg.batch_size, "train_horizon": model.config.horizon, "train_steps_measured": steps,
+           "train_paths": paths, "train_default_preset": preset,
+           **{f"train_steps_per_s_{k}": round(v, 4) for k, v in best.items()}}
+    out["train_speedup"] = round(best["new_default"] / best["today_fp32_1thread"], 3)
+    out["train_compile_speedup"] = round(best["compiled_auto_all_threads_cl"] / best["auto_all_threads_cl"], 3)
+    return out
 
 
 def cem_step(model_path: str, states: int, settings: PlanSettings) -> dict:
@@ -128,15 +152,19 @@ def _spec(env):
 
 def markdown(res: dict) -> str:
     lines = ["# Video model speed (side by side in one run)", "",
-             f"{res['machine']}; native bf16: {res['native_bf16']} (so `auto` means {res['auto_precision']}). "
+             f"{res['machine']['cpu']}, {res['machine']['cores']} cores, flags {' '.join(res['machine']['flags'])}, "
+             f"torch {res['machine']['torch']}; native bf16: {res['native_bf16']} "
+             f"(so `auto` means {res['auto_precision']}). "
              f"Model: `{res['model']}` ({res['model_config']}). Command: `{res['command']}`.", "",
-             "| measure | value | goal |", "|---|---|---|",
-             f"| training fp32 steps/s ({res['train_threads']} thread, batch {res['train_batch']}, horizon "
-             f"{res['train_horizon']}) | {res['train_fp32_steps_per_s']} | |",
-             f"| training bf16 steps/s | {res['train_bf16_steps_per_s']} | |",
-             f"| `train_bf16_speedup` | {res['train_bf16_speedup']}x | >= 2 |",
-             f"| training fp32 steps/s, one process with 2 threads | {res['train_fp32_2threads_steps_per_s']} "
-             "| vs 2 x the 1-thread rate for two processes |"]
+             "| measure | value | goal |", "|---|---|---|"]
+    for name, changes in res["train_paths"].items():
+        how = ", ".join(f"{k} {v}" for k, v in changes.items())
+        lines.append(f"| training steps/s, {name} ({how}; batch {res['train_batch']}, horizon {res['train_horizon']}) "
+                     f"| {res[f'train_steps_per_s_{name}']} | |")
+    lines += [f"| `train_speedup` (new_default = the `{res['train_default_preset']}` preset's execution, vs "
+              f"today_fp32_1thread) | {res['train_speedup']}x | >= 2 |",
+              f"| torch.compile of the training step (compiled vs eager, both auto, all threads, channels-last) "
+              f"| {res['train_compile_speedup']}x | |"]
     for name in PATHS:
         lines.append(f"| CEM step, {name} (s) | {res[f'cem_step_s_{name}']} | |")
     lines += [f"| `cem_step_speedup` (today / new) | {res['cem_step_speedup']}x | >= 3 |",
@@ -149,7 +177,9 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--model", required=True, help="the benchmark's video checkpoint")
     p.add_argument("--data", required=True, help="its training dataset (for the training-speed runs)")
-    p.add_argument("--train-steps", type=int, default=8)
+    p.add_argument("--train-steps", type=int, default=8, help="each training measure runs this many and 3x as "
+                   "many steps (their difference is timed)")
+    p.add_argument("--preset", default="cpu", help="the video preset whose execution settings are `new_default`")
     p.add_argument("--rounds", type=int, default=2)
     p.add_argument("--states", type=int, default=3)
     p.add_argument("--out", type=Path, default=ROOT / "results" / "video_speed")
@@ -158,15 +188,16 @@ def main() -> None:
     torch.set_num_threads(1)
     model = load_video_model(a.model)
     c = model.config
-    res = {"machine": f"{platform.machine()} CPU, {os.cpu_count()} cores, torch {torch.__version__}",
+    res = {"machine": machine(),
            "native_bf16": cpu_has_native_bf16(), "auto_precision": resolve_precision("auto", "cpu"),
            "model": a.model, "model_config": f"{c.model} {c.height}x{c.width} channels {list(c.channels)}",
            "command": "benchmarks/speed/video_speed.py "
                       + " ".join(f"--{k.replace('_', '-')} {v}" for k, v in vars(a).items() if k != "out")}
-    res.update(training_speed(a.model, a.data, a.train_steps, a.rounds))
+    res.update(training_speed(a.model, a.data, a.train_steps, a.rounds, a.preset))
     res.update(cem_step(a.model, a.states, PlanSettings()))
     res["wall_s"] = round(time.perf_counter() - start, 1)
-    write_report(a.out, stamp(res), markdown(res))
+    res = stamp(res)
+    write_report(a.out, res, markdown(res))
 
 
 if __name__ == "__main__":

@@ -73,7 +73,10 @@ class TrainConfig:
     max_time_s: float | None = None
     seed: int = 0
     device: str = "auto"
-    threads: int = 0                   # torch intra-op threads (0: leave as is)
+    threads: int = 0                   # torch intra-op threads (0: leave as is: torch's default, every core)
+    channels_last: bool = False        # the model's weights (so its convolutions' activations) channels-last
+    compile: bool = False              # torch.compile the model for the training steps (forward, and backward
+                                       # through AOTAutograd); evaluation runs the same weights eagerly
     init: str = ""                     # a finished checkpoint of the same kind and shapes whose weights start
                                        # the run (fine-tuning, e.g. on aggregated data); "": the recipe's init
 
@@ -387,9 +390,10 @@ def _load_init(model: torch.nn.Module, kind: str, path: Path) -> None:
 
 
 def run_key(recipe: Recipe, config: TrainConfig) -> str:
-    """What makes two runs the same run: model config, training config (less device, threads and
-    the time cap) and the data."""
-    train = {k: v for k, v in to_dict(config).items() if k not in ("device", "threads", "max_time_s", "init")}
+    """What makes two runs the same run: model config, training config (less how it executes: device,
+    threads, memory format, compilation, and the time cap) and the data."""
+    execution = ("device", "threads", "channels_last", "compile", "max_time_s", "init")
+    train = {k: v for k, v in to_dict(config).items() if k not in execution}
     if config.init:  # the starting weights, by digest (not path), are part of the run; absent keeps old keys
         from vismpc.checkpoint import weights_digest
 
@@ -442,7 +446,8 @@ def _train(recipe: Recipe, out: Path | None, config: TrainConfig, progress: bool
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(config.seed)
         model = recipe.build()
-    model = model.to(device)
+    model = model.to(device, memory_format=torch.channels_last if config.channels_last else torch.preserve_format)
+    step_model = torch.compile(model, dynamic=False) if config.compile else model  # shares model's parameters
     params = [p for p in model.parameters() if p.requires_grad]
     opt = torch.optim.Adam(params, lr=config.lr, weight_decay=config.weight_decay)
     spe = max(1, recipe.steps_per_epoch(config.batch_size))
@@ -495,7 +500,7 @@ def _train(recipe: Recipe, out: Path | None, config: TrainConfig, progress: bool
                 group["lr"] = _lr(config, step, total)
             batch = recipe.batch(ctx)
             with autocast(config.precision, device):
-                loss, parts = recipe.loss(model, batch, ctx)
+                loss, parts = recipe.loss(step_model, batch, ctx)
             if not torch.isfinite(loss.detach()):
                 kept = f"; the last resume state in {out} is kept" if out is not None else ""
                 raise TrainingError(f"{recipe.kind}: the loss became {float(loss)} at step {step + 1}{kept} "
