@@ -141,6 +141,8 @@ def cem_step(model_path: str, states: int, settings: PlanSettings) -> dict:
     out["cem_step_s"] = out["cem_step_s_new_auto_2threads_cl"]
     out["cem_step_speedup"] = round(out["cem_step_s_today_fp32_1thread"] / out["cem_step_s"], 3)
     out["plan_agreement"] = out["plan_agreement_new_auto_2threads_cl"]
+    out["cem_step_speedup_compiled"] = round(out["cem_step_s_today_fp32_1thread"]
+                                             / out["cem_step_s_compiled_auto_2threads"], 3)
     return out
 
 
@@ -168,6 +170,8 @@ def markdown(res: dict) -> str:
     for name in PATHS:
         lines.append(f"| CEM step, {name} (s) | {res[f'cem_step_s_{name}']} | |")
     lines += [f"| `cem_step_speedup` (today / new) | {res['cem_step_speedup']}x | >= 3 |",
+              f"| `cem_step_speedup_compiled` (today / compiled_auto_2threads, the benchmarks' `--compile`) "
+              f"| {res['cem_step_speedup_compiled']}x | |",
               f"| `plan_agreement` (new vs today, relative cost) | {res['plan_agreement']} | <= 0.01 |",
               f"| plan agreement, forced bf16 | {res['plan_agreement_bf16_2threads_cl']} | |", ""]
     return "\n".join(lines) + "\n"
