@@ -17,7 +17,7 @@ The simulated curve (Appendix A.0.1): `curve` tasks (paper-distance pushes, 20-3
 real steps, the fraction within each distance threshold, for registration, propagation and oracle.
 
 Configurations run on Ray workers and are cached one JSON line each (`--cache`), so a stopped run
-resumes. Writes results/registration_push.{json,md} and results/registration_curve.png.
+resumes. Writes results/registration_push.{json,md} and, with the curve, registration_curve.png beside them.
 """
 
 from __future__ import annotations
