@@ -66,7 +66,7 @@ def plan_checkpoint(checkpoint: str | Path, out_gif: str | Path, *, scene: str =
 
     Pixels are (row, col): `start_pixels` and `goal_pixels` one each, or one per view for 'grasp'.
     `env` may be a `GymEnvSpec` (made here; `recorded_env`: as the model's dataset was collected,
-    when that is on disk, `plan_env`). `changes`: PlanSettings fields to change (e.g. plans, cost,
+    `plan_env`). `changes`: PlanSettings fields to change (e.g. plans, cost,
     planner, planner_options; validated). Returns the task's figures, a one-line `summary` and
     `notes` (what was chosen for the user)."""
     pusher_scene = scene == "angled" and env is None and goal_images is None
@@ -116,21 +116,22 @@ def plan_checkpoint(checkpoint: str | Path, out_gif: str | Path, *, scene: str =
 
 def plan_env(checkpoint: str | Path, spec, recorded: bool = True):
     """The external env `spec` (a `GymEnvSpec`) to plan in with `checkpoint`: with `recorded`, the
-    one its dataset was collected with (same env id, the dataset still on disk), so `plan` runs the
-    env as it was collected; returns (spec, a note saying so or None)."""
-    import json
-
+    one its dataset was collected with (same env id; the dataset found by `checkpoint_dataset`, from
+    any working directory), so `plan` runs the env as it was collected; returns (spec, a note saying
+    so or None). A recorded dataset that is not found is a one-line error: its options are unknown."""
+    from vismpc.checkpoint import checkpoint_dataset
     from vismpc.data.store import EpisodeStore
     from vismpc.envs.adapters import GymEnvSpec
-    from vismpc.errors import VismpcError
+    from vismpc.errors import DatasetError
 
     if not recorded:
         return spec, None
     try:
-        dataset = json.loads((Path(checkpoint) / "config.json").read_text()).get("dataset")
-        found = EpisodeStore.open(dataset).attrs.get("gym") if dataset else None
-    except (OSError, ValueError, VismpcError):
-        return spec, None
+        dataset = checkpoint_dataset(checkpoint)
+    except DatasetError as exc:
+        raise ConfigError(f"{exc}: the env options it was collected with are unknown; give them (--env-kwargs "
+                          f"'{{}}' for none) or run from where it was trained") from exc
+    found = EpisodeStore.open(dataset).attrs.get("gym") if dataset is not None else None
     if not found or found.get("id") != spec.id:
         return spec, None
     found = GymEnvSpec.from_dict(found)

@@ -5,12 +5,18 @@ vismpc version, the dataset fingerprint, metrics, how it was trained (`training`
 and the SHA-256 of the other two files; it is written last, so loading detects a folder whose files
 come from two different writes. Loading checks schema, kind and hashes and fails with a
 CheckpointError naming the file.
+
+A config's `dataset` path is as the trainer was given it (relative to the folder it ran in); meta.json
+also records where that is (`dataset_location`: absolute, and relative to the checkpoint folder),
+so `checkpoint_dataset` finds the dataset from any working directory, and after the checkpoint and
+its dataset moved together.
 """
 
 from __future__ import annotations
 
 import hashlib
 import json
+import os
 from collections.abc import Callable
 from pathlib import Path
 
@@ -20,7 +26,7 @@ from safetensors.torch import save as save_tensors
 
 from vismpc import __version__
 from vismpc.atomic import atomic_path
-from vismpc.errors import CheckpointError
+from vismpc.errors import CheckpointError, DatasetError
 
 SCHEMA_VERSION = 2  # 2: config.json is {'model': ..., ...} with strict keys; meta.json holds file hashes
 
@@ -41,8 +47,9 @@ def save_checkpoint(path: str | Path, tensors: dict[str, torch.Tensor] | torch.n
     config_text = json.dumps(json.loads(json.dumps(config)), indent=2).encode()
     files = {"model.safetensors": hashlib.sha256(weights).hexdigest(),
              "config.json": hashlib.sha256(config_text).hexdigest()}
+    meta = {**(meta or {}), **dataset_location(config.get("dataset"), path)}
     meta_text = json.dumps({"schema_version": SCHEMA_VERSION, "kind": kind, "vismpc_version": __version__,
-                            **json.loads(json.dumps(meta or {})), "files_sha256": files}, indent=2).encode()
+                            **json.loads(json.dumps(meta)), "files_sha256": files}, indent=2).encode()
     # renamed in the reverse order of entry: the weights, the config, then meta.json (the commit)
     with (atomic_path(path / "meta.json") as meta_tmp, atomic_path(path / "config.json") as config_tmp,
           atomic_path(path / "model.safetensors") as weights_tmp):
@@ -50,6 +57,53 @@ def save_checkpoint(path: str | Path, tensors: dict[str, torch.Tensor] | torch.n
         config_tmp.write_bytes(config_text)
         meta_tmp.write_bytes(meta_text)
     return path
+
+
+def dataset_location(dataset, folder: Path) -> dict:
+    """meta.json's `dataset_location` for a config's `dataset` path (none for no path): the absolute
+    path and the path relative to the checkpoint `folder` (where one exists)."""
+    if not isinstance(dataset, (str, Path)) or not str(dataset):
+        return {}
+    absolute = Path(dataset).resolve()
+    try:
+        relative = os.path.relpath(absolute, Path(folder).resolve())
+    except ValueError:  # another drive
+        relative = None
+    return {"dataset_location": {"absolute": str(absolute), "from_checkpoint": relative}}
+
+
+def checkpoint_dataset(path: str | Path) -> Path | None:
+    """The dataset a checkpoint was trained on, wherever this process runs: beside the checkpoint as
+    recorded, at its absolute path, as given to the trainer (from here), or, for checkpoints recorded
+    before `dataset_location`, relative to a folder above the checkpoint (the same fingerprint). None
+    if the config records no dataset; a one-line DatasetError naming the cause if it is not found."""
+    path = Path(path)
+    recorded = _read_json(path / "config.json").get("dataset")
+    if not isinstance(recorded, str) or not recorded:
+        return None
+    meta = load_checkpoint_meta(path)
+    where = meta.get("dataset_location") or {}
+    located = [path / where["from_checkpoint"]] if where.get("from_checkpoint") else []
+    located += [Path(where["absolute"])] if where.get("absolute") else []
+    for candidate in [*located, Path(recorded)]:
+        if candidate.exists():
+            return candidate
+    if not where and not Path(recorded).is_absolute():
+        for folder in path.resolve().parents:
+            if (folder / recorded).exists() and _fingerprint(folder / recorded) == meta.get("dataset_fingerprint"):
+                return folder / recorded
+    said = where.get("absolute") or f"{recorded} (relative to the folder it was trained from, not recorded)"
+    raise DatasetError(f"{path}: its dataset {said} is not found from {Path.cwd()} (moved or deleted?)")
+
+
+def _fingerprint(dataset: Path) -> str | None:
+    from vismpc.data.store import EpisodeStore
+    from vismpc.errors import VismpcError
+
+    try:
+        return EpisodeStore.open(dataset).fingerprint()
+    except (OSError, ValueError, VismpcError):
+        return None
 
 
 def _read_json(path: Path) -> dict:

@@ -6,9 +6,7 @@ Import order: `foresight_metric` <- `model` <- this module; nothing imports back
 
 from __future__ import annotations
 
-import json
-from pathlib import Path
-
+from vismpc.checkpoint import checkpoint_dataset
 from vismpc.methods.video.foresight_metric import (
     CLASSES,
     MOVED_M,
@@ -27,7 +25,7 @@ def checkpoint_foresight(path, device="cpu", per_class: int = 32, seed: int = 0)
     """`foresight_error` of a video checkpoint on its own dataset's held-out episodes (the windows
     its training evaluated, for the same `per_class` and `seed`)."""
     model = load_video_model(path, device)
-    dataset = json.loads((Path(path) / "config.json").read_text())["dataset"]
+    dataset = checkpoint_dataset(path)
     data = VideoSequences(dataset, model.config)
     windows = ForesightWindows(data, dataset, model.config.camera, model.config.context, per_class, seed)
     return foresight_error(model, data, windows, device)

@@ -37,7 +37,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from vismpc.checkpoint import load_model
+from vismpc.checkpoint import checkpoint_dataset, load_model
 from vismpc.config import Presets, to_dict
 from vismpc.data.frame_pairs import FramePairs
 from vismpc.errors import ConfigError
@@ -265,8 +265,9 @@ def checkpoint_registration(path: str | Path, device="cpu", seed: int = 0) -> di
     from vismpc.train import describe_training
 
     net = load_registration(path, device)
-    dataset = json.loads((Path(path) / "config.json").read_text())["dataset"]
-    data = FramePairs(dataset, net.config.camera, (net.config.height, net.config.width), net.config.val_fraction)
+    dataset = json.loads((Path(path) / "config.json").read_text())["dataset"]  # as recorded, for the report
+    data = FramePairs(checkpoint_dataset(path), net.config.camera, (net.config.height, net.config.width),
+                      net.config.val_fraction)
     pairs = data.pairs(np.random.default_rng(seed), net.config.eval_pairs, net.config.max_gap, True)
     return {"checkpoint": str(path), "dataset": dataset, "training": describe_training(net.meta),
             **{k: round(v, 5) for k, v in registration_metrics(net, data, pairs, device).items()}}
