@@ -27,7 +27,7 @@ run under autocast; flows, mask softmax, warping and distribution normalisation 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -64,7 +64,7 @@ class VideoConfig:
     model: str = "sna"
     camera: str = "angled_south"           # '': the dataset's first camera
     cameras: tuple[str, ...] = ()          # two or more views, in order (overrides camera; VF §7)
-    height: int = 64
+    height: int = 64                       # height and width 0: the dataset's size (`data_size`)
     width: int = 64
     context: int = 2
     channels: tuple[int, int] = (32, 64)   # ConvLSTM widths at 1/2 and 1/4 resolution
@@ -93,10 +93,11 @@ class VideoConfig:
     def __post_init__(self) -> None:
         if self.model not in MODELS:
             raise ConfigError(f"unknown video model {self.model!r}: choose one of {', '.join(MODELS)}")
-        if min(self.height, self.width) < 8 or min(self.channels) < 1 or min(self.action_dim, self.robot_dim) < 0:
-            raise ConfigError(f"video model needs height, width >= 8, channels >= 1 and action_dim, robot_dim >= 0, "
-                              f"got {self.height}x{self.width}, {list(self.channels)}, {self.action_dim}, "
-                              f"{self.robot_dim}")
+        size = (8, 8) if (self.height, self.width) == (0, 0) else (self.height, self.width)  # 0x0: the data's
+        if min(size) < 8 or min(self.channels) < 1 or min(self.action_dim, self.robot_dim) < 0:
+            raise ConfigError(f"video model needs height, width >= 8 (both 0: the dataset's), channels >= 1 and "
+                              f"action_dim, robot_dim >= 0, got {self.height}x{self.width}, {list(self.channels)}, "
+                              f"{self.action_dim}, {self.robot_dim}")
         if self.height % 4 or self.width % 4:
             raise ConfigError(f"video model image size must be divisible by 4, got {self.height}x{self.width}")
         if self.context < 1 or self.horizon < 1:
@@ -167,10 +168,13 @@ _CPU = {**_SMALL, "model.channels": (24, 48), "model.horizon": 10, "model.eval_w
 # twice the cpu preset's cost per step, so a resume state every 100 steps (about 10 min here)
 _GRASP = {**_CPU, "model.cameras": ("front", "side"), "model.action_dim": 4, "model.robot_dim": 8,
           "model.action_from_robot": (3, 4, 5, 7), "model.foresight_windows": 0, "train.checkpoint_every": 100}
-# external: any env's dataset (vismpc.envs.adapters): the cpu preset's size, its first camera, dims and
-# per-dimension normalisation from the data, the previous action from observations' last_action
-_EXTERNAL = {**_CPU, "model.camera": "", "model.action_dim": 0, "model.robot_dim": 0, "model.normalise": "data",
-             "model.action_from_robot": (), "model.foresight_windows": 0}
+# external: any env's dataset (vismpc.envs.adapters): the cpu preset's widths and budget at the data's own
+# image size (longest side at most 64 px: `data_size`; what the user rendered, and clicks pixels in), its
+# first camera, dims and per-dimension normalisation from the data, the previous action from observations'
+# last_action; max_flow as the 64x64 model's (cpu64), in pixels per step at model resolution
+_EXTERNAL = {**_CPU, "model.height": 0, "model.width": 0, "model.max_flow": 3.0, "model.camera": "",
+             "model.action_dim": 0, "model.robot_dim": 0, "model.normalise": "data", "model.action_from_robot": (),
+             "model.foresight_windows": 0}
 PRESETS = Presets(VideoTraining(), {
     "small": _SMALL,                                                            # the demo's model, minutes on one core
     "cpu": _CPU,
@@ -374,6 +378,27 @@ def video_loss(out: VideoOutput, images: Tensor, robot: Tensor, config: VideoCon
 
 
 # ---- data ------------------------------------------------------------------------------------
+DATA_SIZE_MAX = 64  # model.height = model.width = 0: the dataset's size, its longest side at most this (px)
+
+
+def data_size(height: int, width: int, longest: int = DATA_SIZE_MAX) -> tuple[int, int]:
+    """The model size for a dataset's `height`x`width` images (model size 0x0): theirs, shrunk so
+    the longer side is at most `longest`, each side rounded down to a multiple of 4 (at least 8)."""
+    scale = min(1.0, longest / max(height, width))
+    return tuple(max(8, int(round(x * scale)) // 4 * 4) for x in (height, width))
+
+
+def size_note(config: VideoConfig, source: tuple[int, int]) -> str:
+    """One line: the size a video model sees, from which of the dataset's images, and how to change it."""
+    h, w = source
+    how = ("" if (config.height, config.width) == (h, w) else
+           ", downscaled (area averaging)" if config.height * config.width < h * w else ", resized")
+    cams = ", ".join(repr(c) for c in config.views)
+    return (f"{config.model} trains at {config.height}x{config.width}: the dataset's {h}x{w} images of camera "
+            f"{cams}{how}; --set model.height=H --set model.width=W trains at another size (both 0: the data's, "
+            f"longest side at most {DATA_SIZE_MAX})")
+
+
 class VideoSequences:
     """Training windows of `context + horizon` frames from an episode store, resized to the model
     size once at load (area averaging). Episodes are split into train and held-out by the one rule
@@ -384,14 +409,15 @@ class VideoSequences:
     def __init__(self, dataset_path: str | Path, config: VideoConfig):
         store = EpisodeStore.open(dataset_path)
         if not config.cameras and not config.camera:  # '': the dataset's first camera
-            from dataclasses import replace
-
             config = replace(config, camera=store.camera_names[0])
         self.ground_truth = "object_points" in store.specs  # simulator truth for the foresight metric
         missing = [c for c in config.views if c not in store.camera_names]
         if missing:
             raise DatasetError(f"{dataset_path}: no camera {missing[0]!r} (has {', '.join(store.camera_names)}; "
                                f"choose one with --camera)")
+        self.source_size = tuple(int(x) for x in store.array(f"rgb/{config.views[0]}").shape[1:3])  # (h, w)
+        if (config.height, config.width) == (0, 0):
+            config = replace(config, **dict(zip(("height", "width"), data_size(*self.source_size), strict=True)))
         self.fingerprint = store.fingerprint()
         self.length = config.context + config.horizon
         views = [resize_images(torch.from_numpy(np.asarray(store.array(f"rgb/{cam}"))), config.height, config.width)
@@ -446,8 +472,6 @@ def resolve_from_data(config: VideoConfig, actions: Tensor, robot: Tensor, n_tra
             mean, std = x.double().mean(0), x.double().std(0)
             std = torch.where(std > 1e-6 * (1 + mean.abs()), std, torch.ones_like(std))
             updates[f"{name}_mean"], updates[f"{name}_std"] = tuple(mean.tolist()), tuple(std.tolist())
-    from dataclasses import replace
-
     return replace(config, **updates) if updates else config
 
 
@@ -565,12 +589,13 @@ def train_video(dataset_path: str | Path, out_dir: str | Path, training: VideoTr
     model = training.model
     if training.train.init and model.normalise == "data" and not model.action_std:
         import json  # fine-tuning keeps the normalisation statistics the init's weights were trained with
-        from dataclasses import replace
 
         init = json.loads((Path(training.train.init) / "config.json").read_text()).get("model", {})
         stats = ("action_mean", "action_std", "robot_mean", "robot_std")
         model = replace(model, **{k: tuple(init[k]) for k in stats if init.get(k)})
     recipe = VideoRecipe(dataset_path, model, training.train.seed)
+    if progress:
+        print(size_note(recipe.config, recipe.data.source_size), flush=True)
     return train(recipe, out_dir, training.train, progress=progress, overwrite=overwrite)
 
 
