@@ -65,7 +65,7 @@ def _gym_options(env: str, env_kwargs: str | None, image: str, proprio: str | No
     given = [n for n, v in (("--env-kwargs", env_kwargs), ("--proprio", proprio), ("--distance-key", distance_key),
                             ("--ground-truth-bodies", ground_truth_bodies)) if v]
     if not is_gym_name(env):
-        if given or image != "render" or absolute_actions:
+        if given or image != "auto" or absolute_actions:
             raise ConfigError(f"{', '.join(given) or 'the external-env options'}: only for --env gym:<id>")
         return None
     try:
@@ -82,9 +82,10 @@ def _gym_options(env: str, env_kwargs: str | None, image: str, proprio: str | No
 
 EnvKwargsOption = Annotated[str | None, typer.Option(rich_help_panel=_EXTERNAL, help="gym.make keyword arguments as "
                             "JSON, e.g. '{\"width\": 64, \"height\": 64}'.")]
-ImageOption = Annotated[str, typer.Option(rich_help_panel=_EXTERNAL, help="Where images come from: render "
-                        "(env.render() in rgb_array mode), observation (the observation is the image) or "
-                        "comma-separated keys of a Dict observation (one camera each).")]
+ImageOption = Annotated[str, typer.Option(rich_help_panel=_EXTERNAL, help="Where images come from: auto (the "
+                        "env's image observations where it has them, else render), render (env.render() in "
+                        "rgb_array mode), observation (the observation is the image) or comma-separated keys of a "
+                        "Dict observation (one camera each).")]
 ProprioOption = Annotated[str | None, typer.Option(rich_help_panel=_EXTERNAL, help="Proprioceptive vector: a slice of "
                           "a Box observation (0:14), a Dict key (qpos) or both (state[0:7]); default: the last "
                           "action.")]
@@ -100,7 +101,9 @@ AbsoluteOption = Annotated[bool, typer.Option(rich_help_panel=_EXTERNAL, help="A
 @app.command()
 def collect(
     env: Annotated[str, typer.Option(help="Env variant (see `vismpc envs`), its Gymnasium id, or gym:<id> for any "
-                                          "Gymnasium env with image observations.")] = "top-down",
+                                          "Gymnasium env with image observations (gym:namespace/Env-v0 imports "
+                                          "the module of its namespace when nothing registered it; "
+                                          "gym:module:<id> names the module).")] = "top-down",
     episodes: Annotated[int, typer.Option(min=1, help="Total episodes the dataset should hold.")] = 500,
     length: Annotated[int, typer.Option(min=2, help="Frames per episode (10 Hz in vismpc's scenes; an external "
                                                     "env's own rate).")] = 40,
@@ -115,7 +118,7 @@ def collect(
         "--grasp-reflex/--no-grasp-reflex", help="Gripper envs (grasp): the gripper closes by itself when its "
         "fingertips come near the table (VF §7; default on). Without it, the close command is random.")] = None,
     env_kwargs: EnvKwargsOption = None,
-    image: ImageOption = "render",
+    image: ImageOption = "auto",
     proprio: ProprioOption = None,
     success_key: SuccessKeyOption = "success",
     distance_key: DistanceKeyOption = None,
@@ -365,7 +368,8 @@ def plan(
     env: Annotated[str, typer.Option(help="vismpc's benchmark scene (angled), the gripper scene (grasp: a "
                                           "two-view model, `vismpc train sna --preset grasp`), or gym:<id> for "
                                           "any Gymnasium env with image observations (without options: those "
-                                          "the model's dataset was collected with, when it is still on disk).")
+                                          "the model's dataset was collected with, found from any folder; an "
+                                          "error if it is gone).")
                    ] = "angled",
     task: Annotated[str, typer.Option(help="grasp scene without pixels: the benchmark task sampled from --seed, "
                                            "relocate (object 0 to a table target 10-18 cm away) or lift (10 cm "
@@ -386,7 +390,7 @@ def plan(
                                                   "(closes below 1.2 cm whatever the plan says; the rollouts "
                                                   "apply the same rule, as in the reflex data).")] = False,
     env_kwargs: EnvKwargsOption = None,
-    image: ImageOption = "render",
+    image: ImageOption = "auto",
     proprio: ProprioOption = None,
     success_key: SuccessKeyOption = "success",
     distance_key: DistanceKeyOption = None,
@@ -425,7 +429,7 @@ def plan(
         check_gif_path(out)  # before the episode runs
     _check_record(record)
     spec = _gym_options(env, env_kwargs, image, proprio, success_key, distance_key, None, absolute_actions)
-    recorded = not (env_kwargs or proprio or distance_key or absolute_actions) and image == "render"
+    recorded = not (env_kwargs or proprio or distance_key or absolute_actions) and image == "auto"
     if show:
         r = api.show_plan_scene(model, out, seed, env, spec, recorded)
         for note in r["notes"]:

@@ -21,7 +21,14 @@ import numpy as np
 
 from vismpc.data.store import EpisodeStore, append_frame
 from vismpc.envs import TabletopPushEnv, make_env
-from vismpc.envs.adapters import CorrelatedNoiseConfig, CorrelatedNoisePolicy, GymEnvSpec, PixelEnv, is_gym_name
+from vismpc.envs.adapters import (
+    CorrelatedNoiseConfig,
+    CorrelatedNoisePolicy,
+    GymEnvSpec,
+    PixelEnv,
+    is_gym_name,
+    size_hint,
+)
 from vismpc.envs.policy import RandomGraspConfig, RandomPushConfig, RandomPushPolicy, random_policy
 from vismpc.envs.registration import variant_name
 from vismpc.envs.tabletop import variant_config
@@ -130,9 +137,9 @@ def _open_or_create(out: Path, settings: CollectSettings) -> EpisodeStore:
                 from vismpc.errors import VismpcWarning
 
                 sizes = ", ".join(f"{k} {h}x{w}" for k, (h, w) in big.items())
-                warnings.warn(VismpcWarning(f"{settings.env_name} renders {sizes}: "
-                              f"vismpc's models run at 32-64 px and every frame is stored at full size; render "
-                              f"small, e.g. --env-kwargs '{{\"width\": 64, \"height\": 64}}'"), stacklevel=2)
+                warnings.warn(VismpcWarning(f"{settings.env_name} renders {sizes}: vismpc's models run at 32-64 px "
+                                            f"and every frame is stored at full size; "
+                                            f"{size_hint(env, settings.env, next(iter(big)))}"), stacklevel=2)
             return EpisodeStore.create(out, cameras=env.camera_params(), action_dim=env.spec_actions.size,
                                        robot_dim=int(np.size(obs["robot"])), n_objects=0, depth="depth" in obs,
                                        episode_length=settings.length, attrs=attrs)
@@ -186,6 +193,7 @@ def collect(env: str | GymEnvSpec, out: str | Path, episodes: int, length: int =
         if env_overrides or grasp_reflex is not None:
             raise ConfigError(f"{spec.name} is an external env: scene options and the grasp reflex do not apply "
                               f"(give gym.make keyword arguments as --env-kwargs)")
+        spec = spec.resolved()  # "auto" images: the dataset records the sources they came from
         settings = CollectSettings(spec, length, seed, (), policy or CorrelatedNoiseConfig())
     else:
         env = variant_name(env)  # a Gymnasium id names its variant

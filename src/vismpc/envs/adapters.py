@@ -7,9 +7,11 @@
 
 - images come from `env.render()` in `rgb_array` mode (camera "render"), from the observation itself
   when it is an image (camera "observation", e.g. Gymnasium's `AddRenderObservation(env,
-  render_only=True)`), or from image entries of a Dict observation (each key a camera); names and
-  sizes are read from the first observation and must not change (a different size later is an
-  error, never a resize);
+  render_only=True)`), or from image entries of a Dict observation (each key a camera); "auto" (a
+  `GymEnvSpec`'s default) takes the env's image observations where its observation space has them
+  (what the env means an agent to see) and `render()` only otherwise (a human's view, often large
+  and with overlays; `image_sources`); names and sizes are read from the first observation and must
+  not change (a different size later is an error, never a resize);
 - "robot" is the proprioceptive vector (`proprio`: a slice of a Box observation such as "0:14", a
   Dict key, or "key[0:7]"); without one it is the last action, so the video model still sees its
   own command;
@@ -21,7 +23,9 @@
   of `ground_truth_units`); models never see it.
 
 `GymEnvSpec` names how to build and wrap an env by its Gymnasium id, picklable for Ray workers and
-JSON-able for a dataset's attributes: `vismpc collect --env gym:Pusher-v5` builds one. MuJoCo envs
+JSON-able for a dataset's attributes: `vismpc collect --env gym:Pusher-v5` builds one. A namespaced
+id (`namespace/Env-v0`) whose namespace nothing has registered yet imports the module of that name
+first (`import_namespace`), as `module:namespace/Env-v0` would. MuJoCo envs
 (Gymnasium's `MujocoEnv`) rendered from their free camera also get camera parameters (K and
 world_from_camera, the convention of `vismpc.envs.cameras`), so simulator points can be projected
 to pixels for scoring.
@@ -29,10 +33,13 @@ to pixels for scoring.
 
 from __future__ import annotations
 
+import importlib
+import importlib.util
+import inspect
 import json
 import re
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 
 import gymnasium as gym
 import numpy as np
@@ -43,6 +50,7 @@ from vismpc.errors import ConfigError
 GYM_PREFIX = "gym:"
 RENDER = "render"  # the camera name of images from env.render()
 OBSERVATION = "observation"  # the camera name of an observation that is itself the image (a Box [h,w,3])
+AUTO = "auto"  # image observations where the env has them, else render() (`image_sources`)
 
 
 def parse_proprio(text: str | None) -> tuple[str | None, slice | None]:
@@ -305,6 +313,103 @@ def mujoco_body_positions(*bodies: str) -> Callable[[gym.Env], dict]:
     return positions
 
 
+def _is_image_space(space: gym.Space) -> bool:
+    """A Box of RGB(A) images `[h,w,3|4]`: uint8, or float within [0,1]."""
+    if not isinstance(space, gym.spaces.Box) or len(space.shape) != 3 or space.shape[-1] not in (3, 4):
+        return False
+    return space.dtype == np.uint8 or (np.issubdtype(space.dtype, np.floating) and space.low.min() >= 0
+                                       and space.high.max() <= 1)
+
+
+def image_sources(space: gym.Space) -> tuple[str, ...]:
+    """What `images="auto"` reads from an env with observation space `space`: ("observation",) for
+    an image observation, a Dict's image keys (each a camera), else ("render",)."""
+    if _is_image_space(space):
+        return (OBSERVATION,)
+    if isinstance(space, gym.spaces.Dict):
+        keys = tuple(k for k, s in space.spaces.items() if _is_image_space(s))
+        if keys:
+            return keys
+    return (RENDER,)
+
+
+def import_namespace(env_id: str) -> None:
+    """Makes a namespaced id (`namespace/Env-v0`) known to Gymnasium: when no env of its namespace is
+    registered yet, imports the module of that name (also lower-case, '-' as '_'), as a
+    `module:namespace/Env-v0` id would; a one-line error if none is importable or registers it."""
+    if ":" in env_id:  # Gymnasium imports the named module itself
+        return
+    try:
+        namespace = gym.envs.registration.parse_env_id(env_id)[0]
+    except gym.error.Error as exc:
+        raise ConfigError(f"cannot make Gymnasium env {env_id!r}: {exc}") from exc
+    known = lambda: any(s.namespace == namespace for s in gym.registry.values())  # noqa: E731
+    if namespace is None or known():
+        return
+    names = dict.fromkeys((namespace, namespace.replace("-", "_"), namespace.lower().replace("-", "_")))
+    modules = [m for m in names if m.isidentifier() and importlib.util.find_spec(m) is not None]
+    for module in modules:
+        importlib.import_module(module)
+        if known():
+            return
+    found = f"importing {', '.join(modules)} registered no env in it" if modules else \
+        f"no module named {namespace!r} is installed"
+    raise ConfigError(f"cannot make Gymnasium env {env_id!r}: namespace {namespace!r} is not registered and {found}; "
+                      f"install the package that registers it, or name that module: gym:MODULE:{env_id}")
+
+
+def _size_arguments(env: gym.Env) -> list[str]:
+    """The names of the env's constructor arguments (and the kwargs it was made with)."""
+    base = env.unwrapped
+    creator = getattr(base.spec, "entry_point", None) if base.spec is not None else None
+    try:
+        if isinstance(creator, str):
+            creator = gym.envs.registration.load_env_creator(creator)
+        params = inspect.signature(creator or type(base)).parameters.values()
+        names = [p.name for p in params if p.kind not in (p.VAR_POSITIONAL, p.VAR_KEYWORD)]
+    except (TypeError, ValueError, ImportError, AttributeError):
+        names = []
+    return list(dict.fromkeys(names + list(base.spec.kwargs if base.spec is not None else {})))
+
+
+def size_kwargs(env: gym.Env, camera: str, height: int, width: int) -> dict | None:
+    """`gym.make` keyword arguments that would make `camera`'s images `height`x`width`, read from the
+    env's own constructor: a width/height pair (width, height; render_width, render_height; ...) or
+    one size argument (render_size, image_size, resolution, ...: an int, or a pair in the order it
+    has now); arguments named for the camera's source (render or observation) first. None if it has none."""
+    names = _size_arguments(env)
+    current = env.unwrapped.spec.kwargs if env.unwrapped.spec is not None else {}
+    words = ("render",) if camera == RENDER else ("obs", "observation", "image", "img", "pixel", camera.lower())
+    rank = lambda name: (not any(w in name.lower() for w in words), len(name))  # noqa: E731
+    pairs = [(n, n.lower().replace("width", "height")) for n in names if "width" in n.lower()]
+    pairs = [(w, next(n for n in names if n.lower() == h)) for w, h in pairs if h in map(str.lower, names)]
+    if pairs:
+        w_name, h_name = min(pairs, key=lambda p: rank(p[0]))
+        return {w_name: width, h_name: height}
+    singles = [n for n in names if re.search(r"(^|_)(size|resolution|res)$", n.lower())]
+    if not singles:
+        return None
+    name = min(singles, key=rank)
+    now, pixel = current.get(name), find_pixel_env(env)
+    if isinstance(now, (list, tuple)) and len(now) == 2:
+        h, w = pixel.sizes[camera] if pixel is not None and pixel.sizes else (None, None)
+        return {name: [width, height] if now[0] != now[1] and list(now) == [w, h] else [height, width]}
+    return {name: max(height, width)}
+
+
+def size_hint(env: PixelEnv, spec: GymEnvSpec | None, camera: str, longest: int = 64) -> str:
+    """How to make `camera`'s images small (longest side `longest`): the env's own size arguments
+    as a full `--env-kwargs` value (the spec's kwargs kept), or that vismpc finds none."""
+    h, w = env.sizes[camera]
+    scale = longest / max(h, w)
+    found = size_kwargs(env, camera, max(8, round(h * scale)), max(8, round(w * scale)))
+    if found is None:
+        return ("its constructor takes no width/height or size argument vismpc can find: make it render smaller "
+                "(or give image observations: --image KEY)")
+    kwargs = {**(spec.kwargs if spec is not None else {}), **found}
+    return f"render small with its own arguments, e.g. --env-kwargs '{json.dumps(kwargs)}'"
+
+
 @dataclass(frozen=True)
 class GymEnvSpec:
     """How to make and wrap an external env: the Gymnasium id, `gym.make` keyword arguments (JSON
@@ -312,7 +417,7 @@ class GymEnvSpec:
 
     id: str
     kwargs: dict = field(default_factory=dict)
-    images: tuple[str, ...] = (RENDER,)
+    images: tuple[str, ...] = (AUTO,)
     proprio: str | None = None
     depth: tuple[str, ...] = ()
     success_key: str | None = "success"
@@ -335,28 +440,50 @@ class GymEnvSpec:
     def name(self) -> str:
         return GYM_PREFIX + self.id
 
-    def make(self) -> PixelEnv:
-        """The wrapped env (images by render() get render_mode='rgb_array')."""
+    def _gym_make(self, kwargs: dict) -> gym.Env:
         import vismpc.envs  # noqa: F401  (registers vismpc's own ids too)
 
-        kwargs = dict(self.kwargs)
-        if RENDER in self.images:
-            kwargs.setdefault("render_mode", "rgb_array")
+        import_namespace(self.id)
         try:
-            env = gym.make(self.id, **kwargs)
+            return gym.make(self.id, **kwargs)
         except gym.error.Error as exc:
             raise ConfigError(f"cannot make Gymnasium env {self.id!r}: {exc}") from exc
         except TypeError as exc:
             raise ConfigError(f"Gymnasium env {self.id!r} rejected its kwargs {kwargs}: {exc}") from exc
+
+    def make(self) -> PixelEnv:
+        """The wrapped env (images by render() get render_mode='rgb_array'; "auto" images:
+        `image_sources` of the env's observation space)."""
+        kwargs, images, env = dict(self.kwargs), self.images, None
+        if images == (AUTO,):
+            env = self._gym_make(kwargs)
+            images = image_sources(env.observation_space)
+            if RENDER in images and "render_mode" not in kwargs:
+                env.close()
+                env = None  # made again below, to render
+        if RENDER in images:
+            kwargs.setdefault("render_mode", "rgb_array")
+        if env is None:
+            env = self._gym_make(kwargs)
         gt = mujoco_body_positions(*self.ground_truth_bodies) if self.ground_truth_bodies else None
-        wrapped = PixelEnv(env, self.images, self.proprio, self.depth, self.success_key, self.distance_key, gt,
+        wrapped = PixelEnv(env, images, self.proprio, self.depth, self.success_key, self.distance_key, gt,
                            {b: "m" for b in self.ground_truth_bodies}, absolute_actions=self.absolute_actions)
-        if RENDER in self.images:
+        if RENDER in images:
             # Gymnasium's MuJoCo renderer aims its free camera (where default_camera_config leaves it open)
             # at the scene of the first render: render a fixed scene first, so that every process (1 or
             # N collection workers, a later `plan`) sees through the same camera
             wrapped.reset(seed=0)
         return wrapped
+
+    def resolved(self) -> GymEnvSpec:
+        """This spec with "auto" images replaced by the sources the env gives (made once to see)."""
+        if self.images != (AUTO,):
+            return self
+        env = self.make()
+        try:
+            return replace(self, images=tuple(env.images))
+        finally:
+            env.close()
 
     def to_dict(self) -> dict:
         return json.loads(json.dumps(asdict(self)))
