@@ -95,7 +95,8 @@ DistanceKeyOption = Annotated[str | None, typer.Option(rich_help_panel=_EXTERNAL
 BodiesOption = Annotated[str | None, typer.Option(rich_help_panel=_EXTERNAL, help="MuJoCo envs: comma-separated "
                          "bodies whose positions are ground truth for scoring (metres), e.g. object,goal.")]
 AbsoluteOption = Annotated[bool, typer.Option(rich_help_panel=_EXTERNAL, help="Actions are position targets (the "
-                           "planner's warm start holds the last target).")]
+                           "planner's warm start holds the last target; holding still is the current position, "
+                           "read from --proprio when it has as many values as the action).")]
 
 
 @app.command()

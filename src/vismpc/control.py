@@ -35,7 +35,8 @@ Prediction = Any  # a small dataclass of predicted tensors, e.g. latents [B,H,D]
 Goal = Any  # whatever the cost compares against: goal pixels [P,2], a latent [D], a reference [H,D]
 
 __all__ = ["Cost", "EpisodeRecord", "GoalConditionedWorldModel", "Hook", "MPCController", "PlanEvent", "PlanProgress",
-           "PlanRecord", "Planner", "StepEvent", "StepRecord", "StopFlag", "WorldModel", "run_episode"]
+           "PlanRecord", "Planner", "PolicyController", "StepEvent", "StepRecord", "StopFlag", "WorldModel",
+           "run_episode"]
 
 
 class WorldModel(Protocol):
@@ -241,17 +242,46 @@ class MPCController:
         return first_action(record)
 
 
+class PolicyController:
+    """Runs a policy through `run_episode` in place of an MPC controller, for baselines
+    (`vismpc.envs.baselines`): `factory(env, rng)` makes the policy `(obs, info) -> action [A]` at
+    each episode's start; each plan is its action for the latest observation (a one-step plan of
+    cost NaN; the policy is given no info)."""
+
+    def __init__(self, factory: Callable, env, spec: ActionSpec, seed: int = 0) -> None:
+        self.factory, self.env, self.spec = factory, env, spec
+        self.rng = np.random.default_rng(seed)
+        self.reset()
+
+    def reset(self) -> None:
+        """A fresh policy for a new episode."""
+        self.policy, self.obs = self.factory(self.env, self.rng), None
+
+    def observe(self, obs: Observation) -> None:
+        self.obs = obs
+
+    def plan(self, goal: Goal, step: int = 0) -> tuple[PlanRecord, None]:
+        """The policy's action for the latest observation, as a plan `[1,A]` (`goal` is ignored)."""
+        if self.obs is None:
+            raise ConfigError("the controller has no observation yet: observe(obs) before plan(goal)")
+        start = time.perf_counter()
+        action = np.asarray(self.policy(self.obs, {}), np.float32).reshape(1, self.spec.size)
+        return PlanRecord(step, torch.from_numpy(action), float("nan"), time.perf_counter() - start,
+                          np.zeros((0, self.spec.size), np.float32)), None
+
+
 def first_action(record: PlanRecord) -> np.ndarray:
     """The action `[A]` float32 a plan executes first."""
     return record.plan[0].numpy().astype(np.float32)
 
 
 # ---- the episode runner ------------------------------------------------------------------------
-def run_episode(env, controller: MPCController, goal: Goal | None = None, steps: int = 100, *, repeat: int = 1,
-                hooks: Iterable[Hook] = (), seed: int | None = None, options: dict | None = None,
+def run_episode(env, controller: MPCController | PolicyController, goal: Goal | None = None, steps: int = 100, *,
+                repeat: int = 1, hooks: Iterable[Hook] = (), seed: int | None = None, options: dict | None = None,
                 goal_fn: Callable[[int], Goal] | None = None) -> EpisodeRecord:
-    """Runs `controller` in the Gymnasium `env` for at most `steps` real steps (fewer if the env
-    terminates or truncates) and returns the record.
+    """Runs `controller` (an `MPCController`, or a `PolicyController` for baselines) in the
+    Gymnasium `env` for at most `steps` real steps (fewer if the env terminates or truncates) and
+    returns the record.
 
     env.reset(seed, options) starts the episode. Each plan's first action is executed `repeat` real
     steps (Visual Foresight's action blocks; the planner's horizon counts blocks), and every
@@ -271,8 +301,8 @@ def run_episode(env, controller: MPCController, goal: Goal | None = None, steps:
         raise
 
 
-def _episode(env, controller: MPCController, goal, steps: int, repeat: int, hooks: list[Hook], seed, options,
-             goal_fn) -> EpisodeRecord:
+def _episode(env, controller: MPCController | PolicyController, goal, steps: int, repeat: int, hooks: list[Hook],
+             seed, options, goal_fn) -> EpisodeRecord:
     """`run_episode`'s loop."""
     controller.reset()
     obs, info = env.reset(seed=seed, options=options)

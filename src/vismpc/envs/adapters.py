@@ -43,6 +43,7 @@ from dataclasses import asdict, dataclass, field, replace
 
 import gymnasium as gym
 import numpy as np
+import torch
 
 from vismpc.actions import ActionSpec
 from vismpc.errors import ConfigError
@@ -227,6 +228,9 @@ class PixelEnv(gym.Wrapper):
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         obs, info = self.env.reset(seed=seed, options=options)
         self._last_action = np.zeros(self.spec_actions.size, np.float32)
+        position = self._position(self._robot(obs)) if self.absolute_actions else None
+        if position is not None:  # "no command yet" is the target it stands at, not a target of 0
+            self._last_action = position
         out = self._convert(obs)
         if self.observation_space is None:
             self.observation_space = self._space(out)
@@ -240,6 +244,34 @@ class PixelEnv(gym.Wrapper):
         obs, reward, terminated, truncated, info = self.env.step(inner)
         self._last_action = flat
         return self._convert(obs), reward, terminated, truncated, self._info(info)
+
+    def _position(self, robot: np.ndarray) -> np.ndarray | None:
+        """The current position in action coordinates: the robot vector where a proprio gives as many
+        values as the action (clipped into the bounds), else None."""
+        robot = np.asarray(robot, np.float32).reshape(-1)
+        return self._clip(robot) if self.proprio != (None, None) and robot.size == self.spec_actions.size else None
+
+    def hold(self, obs: dict) -> np.ndarray:
+        """The action `[A]` that changes nothing, for a schema observation `obs`: with position targets
+        (`absolute_actions`) the current position (the robot vector: give a proprio of as many values
+        as the action); else 0 in continuous dimensions (clipped into the bounds) and the last
+        action's value in discrete ones."""
+        if self.absolute_actions:
+            position = self._position(obs["robot"])
+            if position is None:
+                given = ("no --proprio is given" if self.proprio == (None, None)
+                         else f"the robot vector has {np.size(obs['robot'])} values")
+                raise ConfigError(f"holding position-target actions needs the current position: give --proprio the "
+                                  f"observation entry holding it, {self.spec_actions.size} values in action "
+                                  f"coordinates ({given})")
+            return position
+        action = np.zeros(self.spec_actions.size, np.float32)
+        idx = self.spec_actions.discrete_index
+        action[idx] = np.asarray(obs["last_action"], np.float32)[idx]
+        return self._clip(action)
+
+    def _clip(self, action) -> np.ndarray:
+        return self.spec_actions.clip(torch.as_tensor(np.asarray(action, np.float32))).numpy()
 
     def observation(self, raw) -> dict:
         """The schema observation of the env's raw observation `raw` as things stand now (images
