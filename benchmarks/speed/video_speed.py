@@ -62,6 +62,7 @@ TRAIN_PATHS = {
     "compiled_auto_all_threads_cl": {"precision": "auto", "threads": 0, "channels_last": True, "compile": True},
 }
 EXECUTION = ("precision", "threads", "channels_last", "compile")
+DEFAULT_THREADS = torch.get_num_threads()  # what train.threads = 0 leaves in a fresh process (before main sets 1)
 
 
 def training_speed(model_path: str, data: str, steps: int, rounds: int, preset: str) -> dict:
@@ -75,7 +76,8 @@ def training_speed(model_path: str, data: str, steps: int, rounds: int, preset: 
     model = load_video_model(model_path)
     cfg = from_dict(TrainConfig, model.meta["training"]["config"], "training config")
     default = {k: getattr(PRESETS.make(preset).train, k) for k in EXECUTION}
-    paths = {**TRAIN_PATHS, "new_default": default}
+    paths = {name: {**changes, "threads": changes["threads"] or DEFAULT_THREADS}  # 0: a fresh process's threads
+             for name, changes in {**TRAIN_PATHS, "new_default": default}.items()}
     recipe = VideoRecipe(data, replace(model.config, eval_windows=4, foresight_windows=0))
 
     def seconds(n: int, changes: dict) -> float:
