@@ -79,7 +79,8 @@ def test_pusher_collects_trains_and_plans_through_the_runner(tmp_path):
     store = collect(PUSHER, tmp_path / "pusher.zarr", episodes=3, length=8, progress=False)
     info = store.info()
     assert info["env"] == "gym:Pusher-v5" and info["arrays"]["robot"] == [14] and info["arrays"]["action"] == [7]
-    assert "object_pose" not in info["arrays"] and 0 < info["image_motion_fraction"] <= 1
+    assert "object_pose" not in info["arrays"] and info["arrays"]["object_pixels"] == [2, 2]  # the bodies, projected
+    assert info["object_motion_from"] == "object_pixels" and 0 <= info["object_motion_fraction"] <= 1
     result = _train(tmp_path / "pusher.zarr", tmp_path / "sna")
     assert np.isfinite(result.metrics["val_l2"])
     settings = replace(QUICK, population=8, elites=2, iterations=1, blocks=2, repeat=2, plans=2)

@@ -66,7 +66,8 @@ def collect_episode(env, seed: int, length: int, policy: PolicyConfig | PolicyFa
                     ) -> dict[str, np.ndarray]:
     """One episode of `length` frames; returns the store's arrays, each [length,...]. env: a vismpc
     scene or a `PixelEnv`; policy: a config of the env's default policy, or a factory (see the
-    module docstring). Simulator ground truth (`GROUND_TRUTH_KEYS`) is recorded where the info has it."""
+    module docstring). Ground truth (`GROUND_TRUTH_KEYS`: the simulator's, or an external env's object
+    pixels from its ground-truth hook) is recorded where the info has it."""
     if length < 2:
         raise ConfigError(f"episode length must be at least 2 frames, got {length}")
     obs, info = env.reset(seed=seed)
@@ -128,8 +129,8 @@ def _open_or_create(out: Path, settings: CollectSettings) -> EpisodeStore:
         return store
     env = settings.make_env()
     try:
-        obs, _ = env.reset(seed=settings.seed)
-        if isinstance(env, PixelEnv):  # an external env: sizes from its first observation, no ground truth
+        obs, info = env.reset(seed=settings.seed)
+        if isinstance(env, PixelEnv):  # an external env: sizes from its first observation; ground truth: its hook's
             big = {k: v for k, v in env.sizes.items() if max(v) > 256}
             if big:
                 import warnings
@@ -142,7 +143,8 @@ def _open_or_create(out: Path, settings: CollectSettings) -> EpisodeStore:
                                             f"{size_hint(env, settings.env, next(iter(big)))}"), stacklevel=2)
             return EpisodeStore.create(out, cameras=env.camera_params(), action_dim=env.spec_actions.size,
                                        robot_dim=int(np.size(obs["robot"])), n_objects=0, depth="depth" in obs,
-                                       episode_length=settings.length, attrs=attrs)
+                                       episode_length=settings.length, attrs=attrs,
+                                       object_pixels=len(info.get("object_pixels", ())))
         config = env.config
         return EpisodeStore.create(
             out, cameras=env.camera_params(), action_dim=4 if env.gripper else 2, robot_dim=env.robot_dim,

@@ -11,8 +11,12 @@ Layout (N steps in all, E episodes, O objects):
                                    evaluation only, absent from datasets collected before it existed
   data/object_lifted     [N,O]     uint8, ground truth, gripper scenes only: the object is off the
                                    table and held by both fingers (a grasp); evaluation only
+  data/object_pixels     [N,O,2]   float32, ground truth of an external env (its ground-truth hook,
+                                   `vismpc.envs.ground_truth`): each object's (row, col) in the first
+                                   camera's image; evaluation only
   (the object_* arrays are optional: a store of an external env without simulator ground truth,
-  `n_objects=0`, has none; `ground_truth_keys` lists those present)
+  `n_objects=0`, has none of the first four, and object_pixels only with a hook;
+  `ground_truth_keys` lists those present)
   meta/episode_ends      [E]       int64, exclusive end step of each episode
   meta/episode_seeds     [E]       int64, seed each episode was collected with
 Root attributes: schema version, env config, camera parameters, collection settings.
@@ -43,7 +47,8 @@ from vismpc.errors import DatasetError, WriteError
 
 SCHEMA_VERSION = 1
 STORE_KIND = "vismpc-episodes"
-GROUND_TRUTH_KEYS = ("object_pose", "object_points", "object_contacts", "object_lifted")
+GROUND_TRUTH_KEYS = ("object_pose", "object_points", "object_contacts", "object_lifted", "object_pixels")
+PIXEL_MOTION_PX = 0.5  # an object "moves" in a step when its ground-truth pixel moves more than this
 _UNCOMMITTED = -1  # fill value of meta arrays: a slot whose write never finished
 INTEGRITY = 1  # attribute `integrity`: chunks checksummed and always written (see the module docstring)
 
@@ -55,7 +60,7 @@ def _ensure_capacity(arr: zarr.Array, rows: int) -> None:
 
 
 def _array_specs(cameras: list[dict], action_dim: int, robot_dim: int, n_objects: int,
-                 depth: bool, grasp: bool = False) -> dict[str, tuple[tuple[int, ...], str]]:
+                 depth: bool, grasp: bool = False, object_pixels: int = 0) -> dict[str, tuple[tuple[int, ...], str]]:
     """Per-step array name -> (shape of one step, dtype)."""
     specs = {}
     for cam in cameras:
@@ -70,6 +75,8 @@ def _array_specs(cameras: list[dict], action_dim: int, robot_dim: int, n_objects
         specs["object_contacts"] = ((n_objects, 2), "uint8")
         if grasp:
             specs["object_lifted"] = ((n_objects,), "uint8")
+    if object_pixels > 0:  # an external env's ground-truth hook
+        specs["object_pixels"] = ((object_pixels, 2), "float32")
     return specs
 
 
@@ -117,15 +124,17 @@ class EpisodeStore:
     # ---- construction ------------------------------------------------------------------------
     @classmethod
     def create(cls, path: str | Path, *, cameras: list[dict], action_dim: int, robot_dim: int, n_objects: int,
-               depth: bool, episode_length: int, attrs: dict, grasp: bool = False) -> EpisodeStore:
-        """A new, empty store; `attrs` (JSON-able: env config, collection settings) is kept with it.
+               depth: bool, episode_length: int, attrs: dict, grasp: bool = False,
+               object_pixels: int = 0) -> EpisodeStore:
+        """A new, empty store; `attrs` (JSON-able: env config, collection settings) is kept with it;
+        `object_pixels`: objects a ground-truth hook gives (`data/object_pixels`; 0: none).
 
         Built in a hidden sibling folder and renamed into place, so `path` never holds a half-made store
         (a crash during creation leaves nothing there to open or resume)."""
         path = Path(path)
         if path.exists():
             raise DatasetError(f"{path}: already exists; open it to append or choose another path")
-        specs = _array_specs(cameras, action_dim, robot_dim, n_objects, depth, grasp)
+        specs = _array_specs(cameras, action_dim, robot_dim, n_objects, depth, grasp, object_pixels)
         building = path.with_name(f".{path.name}.creating-{os.getpid()}")
         shutil.rmtree(building, ignore_errors=True)
         codec = {"compressors": zarr.codecs.ZstdCodec(level=3, checksum=True), "config": {"write_empty_chunks": True}}
@@ -344,16 +353,31 @@ class EpisodeStore:
         self.episode_ends = np.append(self.episode_ends, start + t)
 
     # ---- summary -----------------------------------------------------------------------------
-    def object_motion_fraction(self, pos_tol: float = 0.002, angle_tol_deg: float = 1.0) -> float:
-        """Fraction of transitions in which any object moved > pos_tol metres or turned > angle_tol."""
-        pose = self.array("object_pose").astype(np.float64)
+    @property
+    def object_motion_source(self) -> str | None:
+        """The ground truth object motion is counted from: object_pose (vismpc's scenes),
+        object_pixels (an external env's hook) or None (the store has neither)."""
+        return next((k for k in ("object_pose", "object_pixels") if k in self.specs), None)
+
+    def object_motion_fraction(self, pos_tol: float = 0.002, angle_tol_deg: float = 1.0,
+                               pixel_tol: float = PIXEL_MOTION_PX) -> float:
+        """Fraction of transitions in which any object moved, from ground truth (`object_motion_source`):
+        > pos_tol metres or turned > angle_tol (object_pose), or its pixel moved > pixel_tol px
+        (object_pixels). The robot's own motion never counts."""
+        source = self.object_motion_source
+        if source is None:
+            raise DatasetError(f"{self.path}: no ground truth of the objects (object_pose or object_pixels)")
+        gt = self.array(source).astype(np.float64)
         moved, total = 0, 0
         for k in range(self.n_episodes):
-            p = pose[self.episode_slice(k)]
-            dpos = np.linalg.norm(np.diff(p[..., :3], axis=0), axis=-1)
-            dot = np.abs(np.sum(p[1:, :, 3:] * p[:-1, :, 3:], axis=-1)).clip(0, 1)
-            dang = np.degrees(2 * np.arccos(dot))
-            moved += int(np.sum(np.any((dpos > pos_tol) | (dang > angle_tol_deg), axis=-1)))
+            p = gt[self.episode_slice(k)]
+            if source == "object_pixels":
+                step = np.linalg.norm(np.diff(p, axis=0), axis=-1) > pixel_tol  # [T-1,O]
+            else:
+                dpos = np.linalg.norm(np.diff(p[..., :3], axis=0), axis=-1)
+                dot = np.abs(np.sum(p[1:, :, 3:] * p[:-1, :, 3:], axis=-1)).clip(0, 1)
+                step = (dpos > pos_tol) | (np.degrees(2 * np.arccos(dot)) > angle_tol_deg)
+            moved += int(np.sum(np.any(step, axis=-1)))
             total += len(p) - 1
         return moved / total if total else 0.0
 
@@ -378,15 +402,16 @@ class EpisodeStore:
         return float(np.mean(hits)) if hits else 0.0
 
     def info(self) -> dict:
-        """A JSON-able summary: episodes, steps, cameras, sizes, the object-motion fraction (image
-        motion when the store has no ground truth)."""
+        """A JSON-able summary: episodes, steps, cameras, sizes, the object-motion fraction from ground
+        truth and where it came from (`object_motion_from`; image motion when the store has none)."""
         size = sum(f.stat().st_size for f in self.path.rglob("*") if f.is_file())
         return {"path": str(self.path), "episodes": self.n_episodes, "steps": self.n_steps,
                 "env": self.attrs.get("env"), "cameras": [
                     {"name": c["name"], "height": c["height"], "width": c["width"]} for c in self.attrs["cameras"]],
                 "arrays": {k: [*s] for k, (s, _) in self.specs.items()},
                 "episode_length": self.attrs.get("episode_length"),
-                **({"object_motion_fraction": round(self.object_motion_fraction(), 4)} if "object_pose" in self.specs
+                **({"object_motion_fraction": round(self.object_motion_fraction(), 4),
+                    "object_motion_from": self.object_motion_source} if self.object_motion_source
                    else {"image_motion_fraction": round(self.image_motion_fraction(), 4)}),
                 **({"grasp_episode_fraction": round(self.grasp_episode_fraction(), 4)}
                    if "object_lifted" in self.specs else {}),

@@ -19,8 +19,10 @@
   read the actions between their context frames from it;
 - `info["success"]` is mapped from the env's own key (`success_key`), `info["distance"]` from an
   info entry holding a distance or a negated one (`distance_key`, "-reward_dist" for Pusher);
-- `info["ground_truth"]` holds what `ground_truth(env)` returns (for evaluation only, in the units
-  of `ground_truth_units`); models never see it.
+- `info["ground_truth"]` holds what the ground-truth hook `ground_truth(env)` returns (in the units
+  of `ground_truth_units`) and `info["object_pixels"]` the objects' `[O,2]` (row, col) in the first
+  camera's image, whatever form the hook gives (`vismpc.envs.ground_truth`): for evaluation only,
+  models never see them.
 
 `GymEnvSpec` names how to build and wrap an env by its Gymnasium id, picklable for Ray workers and
 JSON-able for a dataset's attributes: `vismpc collect --env gym:Pusher-v5` builds one. A namespaced
@@ -46,6 +48,7 @@ import numpy as np
 import torch
 
 from vismpc.actions import ActionSpec
+from vismpc.envs.ground_truth import as_arrays, hook_name, make_hook, object_pixels
 from vismpc.errors import ConfigError
 
 GYM_PREFIX = "gym:"
@@ -115,7 +118,8 @@ class PixelEnv(gym.Wrapper):
     holding images (each a camera); proprio: see
     `parse_proprio` (None: the last action); depth: Dict keys of depth images, one per image key
     (optional); success_key / distance_key: info entries (a leading "-" negates); ground_truth:
-    `env -> {name: array}` for evaluation, units in ground_truth_units; camera_params: `env ->
+    `env -> object positions` for evaluation (the forms of `vismpc.envs.ground_truth`), units in
+    ground_truth_units; camera_params: `env ->
     [camera records]` (name, height, width and optionally K, world_from_camera), default for MuJoCo
     envs rendered from their free camera; absolute_actions: actions are position targets (the
     planners' warm start then holds the last target instead of padding with the centre).
@@ -123,7 +127,7 @@ class PixelEnv(gym.Wrapper):
 
     def __init__(self, env: gym.Env, images: tuple[str, ...] = (RENDER,), proprio: str | None = None,
                  depth: tuple[str, ...] = (), success_key: str | None = "success", distance_key: str | None = None,
-                 ground_truth: Callable[[gym.Env], dict] | None = None, ground_truth_units: dict | None = None,
+                 ground_truth: Callable[[gym.Env], object] | None = None, ground_truth_units: dict | None = None,
                  camera_params: Callable[[gym.Env], list[dict]] | None = None, absolute_actions: bool = False):
         super().__init__(env)
         self.images, self.depth_keys = tuple(images), tuple(depth)
@@ -137,6 +141,7 @@ class PixelEnv(gym.Wrapper):
         self.proprio = parse_proprio(proprio)
         self.success_key, self.distance_key = success_key, distance_key
         self._ground_truth, self.ground_truth_units = ground_truth, dict(ground_truth_units or {})
+        self._n_objects: int | None = None  # how many objects the ground truth gives (fixed by its first call)
         self._camera_params = camera_params
         self.inner_action_space = env.action_space
         self.spec_actions = ActionSpec.from_space(env.action_space, absolute=absolute_actions)
@@ -201,7 +206,7 @@ class PixelEnv(gym.Wrapper):
 
     def _info(self, info: dict, after_reset: bool = False) -> dict:
         """The env's info plus success, distance (absent after a reset whose info lacks it: many envs
-        report it from the first step on) and ground truth."""
+        report it from the first step on) and ground truth (its hook's value and the object pixels)."""
         info = dict(info)
         if self.success_key and self.success_key in info:
             info["success"] = bool(info[self.success_key])
@@ -212,8 +217,21 @@ class PixelEnv(gym.Wrapper):
             elif not after_reset:
                 raise ConfigError(f"distance key {key!r} is not in the env's info (it has {sorted(info)})")
         if self._ground_truth is not None:
-            info["ground_truth"] = {k: np.asarray(v) for k, v in self._ground_truth(self.env).items()}
+            value = self._ground_truth(self.env)
+            info["ground_truth"], info["object_pixels"] = as_arrays(value), self._object_pixels(value)
         return info
+
+    def _object_pixels(self, value) -> np.ndarray:
+        """`[O,2]` pixels of a ground-truth value (`vismpc.envs.ground_truth.object_pixels`), the same
+        number of objects at every call."""
+        name = hook_name(self._ground_truth)
+        pixels = object_pixels(value, lambda: self.camera_params()[0], name)
+        if self._n_objects is None:
+            self._n_objects = len(pixels)
+        elif len(pixels) != self._n_objects:
+            raise ConfigError(f"ground truth {name} returned {len(pixels)} objects after {self._n_objects}: give "
+                              f"the same objects at every step")
+        return pixels
 
     def _space(self, obs: dict) -> gym.spaces.Dict:
         rgb = gym.spaces.Dict({k: gym.spaces.Box(0, 255, v.shape, np.uint8) for k, v in obs["rgb"].items()})
@@ -294,6 +312,11 @@ class PixelEnv(gym.Wrapper):
         """The ground-truth hook's values now ({} without one): evaluation only."""
         return {} if self._ground_truth is None else self._ground_truth(self.env)
 
+    def object_pixels(self) -> np.ndarray | None:
+        """`[O,2]` (row, col) of the ground-truth objects in the first camera's image now (None
+        without a hook; needs a reset first): evaluation only."""
+        return None if self._ground_truth is None else self._object_pixels(self._ground_truth(self.env))
+
 
 def env_action_spec(env: gym.Env) -> ActionSpec:
     """The action spec planners use for `env`: a `PixelEnv`'s (discrete dimensions and position
@@ -335,14 +358,6 @@ def mujoco_render_camera(env: gym.Env, height: int, width: int) -> dict | None:
     spec = CameraSpec(RENDER, tuple(lookat - cam.distance * forward), tuple(lookat), tuple(up),
                       float(base.model.vis.global_.fovy))
     return camera_params(spec, height, width)
-
-
-def mujoco_body_positions(*bodies: str) -> Callable[[gym.Env], dict]:
-    """A ground-truth hook for MuJoCo envs: the world positions `[3]` (metres) of the named bodies."""
-    def positions(env: gym.Env) -> dict:
-        data = env.unwrapped.data
-        return {b: np.array(data.body(b).xpos, dtype=np.float64) for b in bodies}
-    return positions
 
 
 def _is_image_space(space: gym.Space) -> bool:
@@ -456,8 +471,11 @@ class GymEnvSpec:
     distance_key: str | None = None
     ground_truth_bodies: tuple[str, ...] = ()  # MuJoCo bodies whose positions are ground truth (metres)
     absolute_actions: bool = False
+    ground_truth: str | None = None  # a ground-truth hook, module:function (`vismpc.envs.ground_truth`)
 
     def __post_init__(self) -> None:
+        if self.ground_truth and self.ground_truth_bodies:
+            raise ConfigError("give --ground-truth or --ground-truth-bodies, not both")
         try:
             json.dumps(self.kwargs)
         except TypeError as exc:
@@ -497,7 +515,7 @@ class GymEnvSpec:
             kwargs.setdefault("render_mode", "rgb_array")
         if env is None:
             env = self._gym_make(kwargs)
-        gt = mujoco_body_positions(*self.ground_truth_bodies) if self.ground_truth_bodies else None
+        gt = make_hook(self.ground_truth, self.ground_truth_bodies)
         wrapped = PixelEnv(env, images, self.proprio, self.depth, self.success_key, self.distance_key, gt,
                            {b: "m" for b in self.ground_truth_bodies}, absolute_actions=self.absolute_actions)
         if RENDER in images:
@@ -518,7 +536,11 @@ class GymEnvSpec:
             env.close()
 
     def to_dict(self) -> dict:
-        return json.loads(json.dumps(asdict(self)))
+        """JSON values; `ground_truth` only where set (so datasets recorded before it still resume)."""
+        d = json.loads(json.dumps(asdict(self)))
+        if d["ground_truth"] is None:
+            del d["ground_truth"]
+        return d
 
     @classmethod
     def from_dict(cls, d: dict) -> GymEnvSpec:
