@@ -7,6 +7,8 @@ runs one task's episode from `vismpc.mpc` with hooks that draw its GIF while the
 - `plan_gripper_task`, `plan_in_env`, `plan_with_goal_images`: the gripper scene, any pixel env,
   goals given by example images.
 - `plan_keypoint_task`: a keypoint model pushes the box to a goal image.
+- `evaluate_env`: a video model's planner beside the baselines on an external env's tasks, scored
+  by its ground truth (`vismpc evaluate --env gym:<id>`).
 - `video_demo`, `keypoint_demo`: the demos, with the small models shipped in `assets/demo/`
   (trained by this project's benchmarks) or, when those are missing or `retrain` is set, small
   ones trained under the output folder and reused on the next run.
@@ -66,8 +68,8 @@ def plan_checkpoint(checkpoint: str | Path, out_gif: str | Path, *, scene: str =
 
     Pixels are (row, col): `start_pixels` and `goal_pixels` one each, or one per view for 'grasp'.
     `env` may be a `GymEnvSpec` (made here; `recorded_env`: as the model's dataset was collected,
-    `plan_env`). `changes`: PlanSettings fields to change (e.g. plans, cost,
-    planner, planner_options; validated). Returns the task's figures, a one-line `summary` and
+    `plan_env`, with `env`'s ground truth where it names one). `changes`: PlanSettings fields to
+    change (e.g. plans, cost, planner, planner_options; validated). Returns the task's figures, a one-line `summary` and
     `notes` (what was chosen for the user)."""
     pusher_scene = scene == "angled" and env is None and goal_images is None
     if settings is None and pusher_scene and method_of(checkpoint).family == "video":
@@ -102,7 +104,7 @@ def plan_checkpoint(checkpoint: str | Path, out_gif: str | Path, *, scene: str =
         note = None
         if hasattr(env, "make"):  # a GymEnvSpec
             spec, note = plan_env(checkpoint, env, recorded_env)
-            env = spec.make()
+            env = with_ground_truth(spec, env).make()
         try:
             out = plan_in_env(checkpoint, env, start_pixels, goal_pixels, out_gif, seed, settings, record=record,
                               **common)
@@ -136,6 +138,52 @@ def plan_env(checkpoint: str | Path, spec, recorded: bool = True):
         return spec, None
     found = GymEnvSpec.from_dict(found)
     return found, f"{found.name}: the options the model's dataset was collected with ({found.to_dict()})"
+
+
+def with_ground_truth(spec, given):
+    """`spec` (e.g. the recorded one) with the ground truth of `given` (a `GymEnvSpec`) where it
+    names one (`--ground-truth` or `--ground-truth-bodies`), else as it is."""
+    if not (given.ground_truth or given.ground_truth_bodies):
+        return spec
+    return replace(spec, ground_truth=given.ground_truth, ground_truth_bodies=given.ground_truth_bodies)
+
+
+def evaluate_env(checkpoint: str | Path, spec, out: str | Path, *, sampler: str | None = None, start_pixels=(),
+                 goal_pixels=(), tasks: int = 10, seed: int = 0, changes: dict | None = None,
+                 success_px: float | None = None, workers: int = 1, ray_address: str | None = None,
+                 device: str = "auto", recorded_env: bool = False) -> dict:
+    """`vismpc evaluate --env gym:<id>`: the video `checkpoint`'s planner and the random,
+    collection_policy and hold baselines in closed loop on the same tasks of the external env
+    `spec` (a `GymEnvSpec` with a ground-truth hook; `recorded_env`: as the model's dataset was
+    collected, its ground truth replaced by `spec`'s where given), scored from ground truth
+    (`vismpc.evaluate.external`). Tasks: `tasks` from the sampler hook `module:function` (seeds
+    `seed`..), or the (row, col) pixel pairs in the scene of `seed`. `changes`: PlanSettings fields
+    (e.g. plans, planner, planner_options); `success_px`: the success distance where the env reports
+    no success (default: a tenth of the image's shorter side). Writes `<out>.json` and `<out>.md`;
+    returns the report with `notes` and the paths written (`written`)."""
+    from vismpc.evaluate.external import (
+        SUCCESS_FRACTION,
+        ExternalSuite,
+        make_tasks,
+        run_external_suite,
+        write_external_report,
+    )
+
+    method, settings = plan_settings(checkpoint, None, {"seed": seed, **(changes or {})}, seed)
+    if method.family != "video":
+        raise ConfigError(f"{checkpoint}: a {method.label} model; evaluate --env gym:<id> pushes designated pixels "
+                          f"with a video model (dna, sna)")
+    if success_px is not None and not success_px > 0:
+        raise ConfigError(f"--success-px must be > 0, got {success_px}")
+    env, note = plan_env(checkpoint, spec, recorded_env)
+    env = with_ground_truth(env, spec)
+    task_list, (h, w) = make_tasks(env, sampler, start_pixels, goal_pixels, tasks, seed)
+    suite = ExternalSuite(env, str(checkpoint), method.name, settings, tuple(task_list),
+                          success_px if success_px is not None else round(SUCCESS_FRACTION * min(h, w), 2),
+                          device=device, workers=workers, ray_address=ray_address)
+    result = run_external_suite(suite)
+    written = write_external_report(result, out)
+    return {**result, "notes": [note] if note else [], "written": [str(p) for p in written]}
 
 
 def _progress(plans: int, desc: str, enabled: bool, measure=None) -> list[Hook]:
@@ -418,46 +466,27 @@ def plan_in_env(checkpoint: str | Path, env, designated, goals, out_gif: str | P
     `settings.plans` MPC steps (default 15) of `settings.repeat` real steps. Writes a GIF of the
     predictions and heatmaps when `out_gif` is given. Returns the episode's record, the believed
     final distances (px), the env's distance measure (info "distance") after the first and last
-    steps, its success flag and the mean planning time. gif_steps: predicted steps of each plan shown
-    in the GIF (None: all; 1: one frame per plan, a small GIF); record: a `.rrd` Rerun recording."""
-    from vismpc.control import run_episode
-    from vismpc.envs.adapters import env_action_spec, find_pixel_env
+    steps, its success flag, the mean planning time and, where the env has a ground-truth hook
+    (`vismpc.envs.ground_truth`), the true distances at the start and the end (`true_dist_px`).
+    gif_steps: predicted steps of each plan shown in the GIF (None: all; 1: one frame per plan, a
+    small GIF); record: a `.rrd` Rerun recording."""
     from vismpc.envs.visual_tasks import PAPER_PLANS
     from vismpc.methods.video.viz import VideoPanels
-    from vismpc.methods.video.world import DesignatedPixelPropagation
-    from vismpc.mpc import pixel_controller
+    from vismpc.mpc import check_env_pixels, env_world, run_env_pixel_task
 
     settings = settings or QUICK
-    pixel = find_pixel_env(env)
-    if pixel is None:
-        raise ConfigError("plan_in_env needs an env with image observations in vismpc's schema: wrap it in "
-                          "vismpc.envs.adapters.PixelEnv")
-    if pixel.sizes is None:
-        env.reset(seed=seed)  # the sizes of its images come from its first observation
-    world = load_world(checkpoint, settings, device)
-    camera = world.config.camera
-    if camera not in pixel.sizes:
-        raise ConfigError(f"the model sees camera {camera!r}; the env has {', '.join(pixel.sizes)}")
-    world.obs_size = tuple(pixel.sizes[camera])
-    goals = np.asarray(goals, float).reshape(-1, 2)
-    weights = (1.0,) * len(goals) if weights is None else tuple(weights)
-    h, w = world.obs_size
-    if not callable(designated) and np.asarray(designated).shape != goals.shape:
-        raise ConfigError(f"give one goal pixel per designated pixel, got {np.shape(designated)} and {goals.shape}")
-    if any(not (0 <= r < h and 0 <= c < w) for r, c in goals):
-        raise ConfigError(f"goal pixels must lie in the {h}x{w} image as row,col, got {goals.tolist()}")
-    controller = pixel_controller(world, settings, weights, env_action_spec(env), world.device)
+    world = env_world(checkpoint, settings, env, device, seed)
+    goals = check_env_pixels(world, designated, goals)
     panels = VideoPanels(world, goals) if out_gif is not None else None
     plans = PAPER_PLANS if settings.plans is None else settings.plans
-    hooks = [DesignatedPixelPropagation(world, designated), *([panels] if panels else []), *hooks,
+    hooks = [*([panels] if panels else []), *hooks,
              *_progress(plans, "plan", progress, lambda info: info.get("distance"))]
     if record is not None:
         from vismpc.methods.video.viz import record_views
         from vismpc.recording import RerunRecorder
 
         hooks.append(RerunRecorder(record, record_views(world, goals), app_id="vismpc-plan"))
-    episode = run_episode(env, controller, world.to_model(goals).to(world.device), plans * settings.repeat,
-                          repeat=settings.repeat, hooks=hooks, seed=seed)
+    episode = run_env_pixel_task(env, world, designated, goals, settings, weights, hooks, seed=seed)
     belief = world.designated_mean().numpy()
     out = {"episode": episode, "believed_final_dist_px": np.linalg.norm(belief - goals, axis=1).tolist(),
            "distance": [episode.steps[0].info.get("distance"), episode.final_info.get("distance")],
@@ -469,8 +498,18 @@ def plan_in_env(checkpoint: str | Path, env, designated, goals, out_gif: str | P
         out["gif"] = str(write_gif(out_gif, np.stack(frames), fps=4 if gif_steps is None else 2))
     d0, d1 = out["distance"]
     measure = "" if d1 is None else f"; the env's distance {d0:.3f} -> {d1:.3f}"
-    out["summary"] = (f"the model believes the designated pixel ends {out['believed_final_dist_px'][0]:.1f} px from "
-                      f"its goal{measure}; success {out['success']} ({1000 * out['plan_time_s']:.0f} ms per plan)")
+    truth = ""
+    if not callable(designated) and "object_pixels" in episode.final_info:  # the env's ground-truth hook
+        from vismpc.envs.ground_truth import pixel_task_truth
+
+        scores = pixel_task_truth(designated, goals, episode.initial_info["object_pixels"],
+                                  episode.final_info["object_pixels"])
+        out["true_dist_px"] = [scores["start_dist_px"].tolist(), scores["final_dist_px"].tolist()]
+        truth = (f"designated pixel to goal (ground truth): {scores['start_dist_px'][0]:.1f} px -> "
+                 f"{scores['final_dist_px'][0]:.1f} px; ")
+    out["summary"] = (f"{truth}the model believes the designated pixel ends {out['believed_final_dist_px'][0]:.1f} "
+                      f"px from its goal{measure}; success {out['success']} ({1000 * out['plan_time_s']:.0f} ms "
+                      f"per plan)")
     return out
 
 

@@ -56,14 +56,15 @@ _EXTERNAL = "External Gymnasium envs (--env gym:<id>)"
 
 
 def _gym_options(env: str, env_kwargs: str | None, image: str, proprio: str | None, success_key: str | None,
-                 distance_key: str | None, ground_truth_bodies: str | None, absolute_actions: bool):
+                 distance_key: str | None, ground_truth_bodies: str | None, absolute_actions: bool,
+                 ground_truth: str | None = None):
     """A `GymEnvSpec` for `--env gym:<id>` and its options (None for vismpc's own scenes, where
     the options must be left at their defaults)."""
     from vismpc.envs.adapters import GymEnvSpec, is_gym_name
     from vismpc.errors import ConfigError
 
     given = [n for n, v in (("--env-kwargs", env_kwargs), ("--proprio", proprio), ("--distance-key", distance_key),
-                            ("--ground-truth-bodies", ground_truth_bodies)) if v]
+                            ("--ground-truth-bodies", ground_truth_bodies), ("--ground-truth", ground_truth)) if v]
     if not is_gym_name(env):
         if given or image != "auto" or absolute_actions:
             raise ConfigError(f"{', '.join(given) or 'the external-env options'}: only for --env gym:<id>")
@@ -77,7 +78,14 @@ def _gym_options(env: str, env_kwargs: str | None, image: str, proprio: str | No
     split = lambda text: tuple(t for t in (text or "").split(",") if t)  # noqa: E731
     return GymEnvSpec.parse(env, kwargs=kwargs, images=split(image), proprio=proprio, success_key=success_key or None,
                             distance_key=distance_key, ground_truth_bodies=split(ground_truth_bodies),
-                            absolute_actions=absolute_actions)
+                            absolute_actions=absolute_actions, ground_truth=ground_truth or None)
+
+
+def _uses_recorded_env(env_kwargs: str | None, image: str, proprio: str | None, distance_key: str | None,
+                       absolute_actions: bool) -> bool:
+    """Whether `--env gym:<id>` came without env options, so the model's dataset's are used (its
+    ground truth may still be given: it is for scoring only)."""
+    return not (env_kwargs or proprio or distance_key or absolute_actions) and image == "auto"
 
 
 EnvKwargsOption = Annotated[str | None, typer.Option(rich_help_panel=_EXTERNAL, help="gym.make keyword arguments as "
@@ -93,7 +101,13 @@ SuccessKeyOption = Annotated[str, typer.Option(rich_help_panel=_EXTERNAL, help="
 DistanceKeyOption = Annotated[str | None, typer.Option(rich_help_panel=_EXTERNAL, help="The env's info key of its "
                               "distance to the goal; a leading - negates (Pusher: -reward_dist).")]
 BodiesOption = Annotated[str | None, typer.Option(rich_help_panel=_EXTERNAL, help="MuJoCo envs: comma-separated "
-                         "bodies whose positions are ground truth for scoring (metres), e.g. object,goal.")]
+                         "bodies whose positions are ground truth for scoring (metres, projected through the "
+                         "env's camera), e.g. object,goal.")]
+GroundTruthOption = Annotated[str | None, typer.Option(rich_help_panel=_EXTERNAL, help="Ground-truth hook "
+                              "module:function, (env) -> object positions (not the robot): [O,2] row,col pixels of "
+                              "the first camera's image, [O,3] world points (projected through the env's camera, "
+                              "or return (points, {'K': ..., 'world_from_camera': ...})) or {name: position}. For "
+                              "scoring only (evaluate, plan, dataset info's object motion); models never see it.")]
 AbsoluteOption = Annotated[bool, typer.Option(rich_help_panel=_EXTERNAL, help="Actions are position targets (the "
                            "planner's warm start holds the last target; holding still is the current position, "
                            "read from --proprio when it has as many values as the action).")]
@@ -124,19 +138,25 @@ def collect(
     success_key: SuccessKeyOption = "success",
     distance_key: DistanceKeyOption = None,
     ground_truth_bodies: BodiesOption = None,
+    ground_truth: GroundTruthOption = None,
     absolute_actions: AbsoluteOption = False,
 ) -> None:
     """Collect random-policy episodes into a crash-safe dataset (re-run the same command to resume).
 
     vismpc's scenes use their scripted random pusher or gripper; an external env (gym:<id>) gets
-    temporally correlated random actions."""
+    temporally correlated random actions (with --ground-truth, the objects' pixels are recorded
+    too, for `dataset info` and evaluation only)."""
     from vismpc.data.collect import collect as run_collect
 
     spec = _gym_options(env, env_kwargs, image, proprio, success_key, distance_key, ground_truth_bodies,
-                        absolute_actions)
+                        absolute_actions, ground_truth)
     store = run_collect(spec or env, out, episodes, length, workers, seed, ray_address, _parse_overrides(set_),
                         grasp_reflex=grasp_reflex)
     _print_info(store.info())
+
+
+_MOTION_FROM = {"object_pose": "ground truth: the objects' poses",
+                "object_pixels": "ground truth: the objects' pixels from the env's ground-truth hook"}
 
 
 def _print_info(info: dict) -> None:
@@ -144,10 +164,13 @@ def _print_info(info: dict) -> None:
     typer.echo(f"dataset   {info['path']}\nenv       {info['env']}\nepisodes  {info['episodes']}\n"
                f"steps     {info['steps']} ({info['episode_length']} per episode)\ncameras   {cams}\n"
                f"arrays    " + ", ".join(f"{k} {v}" for k, v in info["arrays"].items()) + "\n"
-               + (f"motion    an object moves in {100 * info['object_motion_fraction']:.1f}% of steps\n"
+               + (f"motion    an object moves in {100 * info['object_motion_fraction']:.1f}% of steps "
+                  f"({_MOTION_FROM.get(info.get('object_motion_from'), 'ground truth')}; the robot's own motion "
+                  f"does not count)\n"
                   if "object_motion_fraction" in info else
                   f"motion    the image changes in {100 * info['image_motion_fraction']:.1f}% of steps (no ground "
-                  f"truth: the robot's own motion counts)\n")
+                  f"truth: the robot's own motion counts; collect with --ground-truth module:function to count "
+                  f"the objects' motion)\n")
                + (f"grasps    an object is lifted in {100 * info['grasp_episode_fraction']:.1f}% of episodes\n"
                   if "grasp_episode_fraction" in info else "") +
                f"disk      {info['disk_mb']} MB")
@@ -159,7 +182,9 @@ def dataset_info(
     as_json: Annotated[bool, typer.Option("--json", help="Print JSON instead of text.")] = False,
     verify: Annotated[bool, typer.Option(help="Read every chunk to check for corruption.")] = False,
 ) -> None:
-    """Episodes, steps, cameras, sizes and the fraction of steps in which an object moves."""
+    """Episodes, steps, cameras, sizes and the fraction of steps in which an object moves (from ground
+    truth: object poses, or the pixels of an external env's --ground-truth hook; without it, how often
+    the image changes)."""
     from vismpc.data.store import EpisodeStore
 
     store = EpisodeStore.open(path)
@@ -396,6 +421,8 @@ def plan(
     success_key: SuccessKeyOption = "success",
     distance_key: DistanceKeyOption = None,
     absolute_actions: AbsoluteOption = False,
+    ground_truth: GroundTruthOption = None,
+    ground_truth_bodies: BodiesOption = None,
     show: Annotated[bool, typer.Option(help="Only write the first camera image of the scene (--seed; both "
                                             "cameras for --env grasp) with a (row, col) grid to pick pixels "
                                             "from, as --out with .png (a .gif suffix becomes .png), and exit.")
@@ -415,7 +442,9 @@ def plan(
 ) -> None:
     """Plan one task in closed loop with any world model: Visual Foresight pushes a clicked pixel to a
     clicked goal; a keypoint model pushes the box to a goal image. A progress bar shows each MPC
-    step; Ctrl-C or SIGTERM stops after the current step and still writes the GIF and the summary."""
+    step; Ctrl-C or SIGTERM stops after the current step and still writes the GIF and the summary.
+    In an external env with ground truth (--ground-truth, or recorded with the model's dataset) the
+    summary gives the designated pixel's true distance beside the model's belief."""
     from vismpc import api
     from vismpc.viz import check_gif_path
 
@@ -429,8 +458,9 @@ def plan(
     else:
         check_gif_path(out)  # before the episode runs
     _check_record(record)
-    spec = _gym_options(env, env_kwargs, image, proprio, success_key, distance_key, None, absolute_actions)
-    recorded = not (env_kwargs or proprio or distance_key or absolute_actions) and image == "auto"
+    spec = _gym_options(env, env_kwargs, image, proprio, success_key, distance_key, ground_truth_bodies,
+                        absolute_actions, ground_truth)
+    recorded = _uses_recorded_env(env_kwargs, image, proprio, distance_key, absolute_actions)
     if show:
         r = api.show_plan_scene(model, out, seed, env, spec, recorded)
         for note in r["notes"]:
@@ -564,11 +594,16 @@ def _read_rgb(path: Path, name: str, size: tuple[int, int] | None = None):
 
 @app.command()
 def evaluate(
-    suite: Annotated[str, typer.Option(help="Benchmark suite: keypoints-push.")] = "keypoints-push",
+    suite: Annotated[str, typer.Option(help="Benchmark suite: keypoints-push (ignored with --env gym:<id>).")] = \
+        "keypoints-push",
     task: Annotated[str, typer.Option(help="top-down, angled, occlusions or mugs (the category task: held-out "
                                            "mug shapes).")] = "top-down",
-    pairs: Annotated[int, typer.Option(min=1, help="Init/goal pairs (paper: 200; fewer is labelled quick).")] = 200,
-    steps: Annotated[int | None, typer.Option(min=1, help="MPC steps per pair (default: the paper's 30).")] = None,
+    pairs: Annotated[int | None, typer.Option(min=1, help="Init/goal pairs (keypoints-push; paper: 200, the "
+                                                          "default; fewer is labelled quick), or tasks drawn from "
+                                                          "--task-sampler (gym:<id>; default 10).")] = None,
+    steps: Annotated[int | None, typer.Option(min=1, help="MPC steps per pair (default: the paper's 30; gym:<id>: "
+                                                          "15 plans of 3 env steps, the baselines acting the same "
+                                                          "number of env steps).")] = None,
     task_start: Annotated[str, typer.Option(help="Init states: contact (once the random pusher reaches the object, "
                                             "the paper's displacement) or reset.")] = "contact",
     methods: Annotated[str, typer.Option(help="Comma-separated subset of GT-3D,DS,SDS,WDS,WSDS,SDS-2D and "
@@ -579,43 +614,137 @@ def evaluate(
     image_size: Annotated[int, typer.Option(min=8, help="Camera images of the data and the evaluation (height = "
                                                          "width); another than 64 collects its own dataset and "
                                                          "models (runs/{data,models}/<task>-<N>px).")] = 64,
-    out: Annotated[Path, typer.Option(help="Report prefix: writes <out>.json and <out>.md.")] = Path(
-        "runs/evaluate/keypoints_push"),
+    out: Annotated[Path | None, typer.Option(help="Report prefix: writes <out>.json and <out>.md (default "
+                                                  "runs/evaluate/keypoints_push; gym:<id>: runs/evaluate/<id>).")
+                   ] = None,
     precision: Annotated[str, typer.Option(help="MPPI rollout precision: auto (bf16 where native), fp32 "
                                                 "or bf16.")] = "auto",
     merge: Annotated[bool, typer.Option(help="Keep the other tasks already in <out>.json (one table per "
                                              "task).")] = False,
-    workers: Annotated[int, typer.Option(min=1, help="Ray workers for collection and the closed-loop episodes "
-                                         "(1: in this process); results do not depend on it.")] = 2,
+    workers: Annotated[int | None, typer.Option(min=1, help="Ray workers for collection and the closed-loop "
+                                                "episodes (1: in this process; default 2, gym:<id> 1: its hooks "
+                                                "must be importable by Ray's workers); results do not depend on "
+                                                "it.")] = None,
     ray_address: Annotated[str | None, typer.Option(help="Run the workers on this Ray cluster.")] = None,
     record: Annotated[Path | None, typer.Option(help="Rerun recordings of pair 0 of each method: FILE.rrd becomes "
                                                      "FILE_<method>.rrd (keypoints in 2-D and 3-D, the planned "
                                                      "pusher path, costs; pip install 'vismpc[record]').")] = None,
-    planner: Annotated[str, typer.Option(help="Planner by name (the paper's: mppi; or cem, random, gradient, "
-                                              "uniform, any registered one).")] = "mppi",
+    planner: Annotated[str | None, typer.Option(help="Planner by name (keypoints-push: the paper's mppi; gym:<id>: "
+                                                     "the video model's cem; or icem, random, gradient, uniform, "
+                                                     "any registered one).")] = None,
     set_: Annotated[list[str] | None, typer.Option("--set", help="planner.FIELD=VALUE: a field of the planner's "
                                                                  "config (e.g. planner.samples=500); repeatable.")
                     ] = None,
+    env: Annotated[str | None, typer.Option(rich_help_panel=_EXTERNAL, help="gym:<id>: evaluate on your own env "
+                                            "instead of a paper's suite: the --model video planner and the "
+                                            "random, collection_policy and hold baselines on the same tasks, "
+                                            "scored from its ground truth (--ground-truth). Without env options, "
+                                            "those the model's dataset was collected with.")] = None,
+    model: Annotated[Path | None, typer.Option(rich_help_panel=_EXTERNAL, help="gym:<id>: the video model "
+                                               "checkpoint (`vismpc train sna --preset external`).")] = None,
+    task_sampler: Annotated[str | None, typer.Option(rich_help_panel=_EXTERNAL, help="gym:<id>: tasks from a hook "
+                                                     "module:function, (env, seed) -> {'designated': [P,2], "
+                                                     "'goals': [P,2]} row,col pixels (optional 'options' for "
+                                                     "env.reset), called after env.reset(seed); e.g. "
+                                                     "vismpc.envs.ground_truth:random_object_goal.")] = None,
+    start_pixel: Annotated[list[str] | None, typer.Option(rich_help_panel=_EXTERNAL, help="gym:<id>: a designated "
+                                                          "pixel row,col in the scene of --seed (repeatable; each "
+                                                          "with its --goal-pixel is one task).")] = None,
+    goal_pixel: Annotated[list[str] | None, typer.Option(rich_help_panel=_EXTERNAL, help="gym:<id>: where that "
+                                                         "pixel should go, row,col.")] = None,
+    success_px: Annotated[float | None, typer.Option(rich_help_panel=_EXTERNAL, help="gym:<id>: success is the "
+                                                     "env's info 'success' where it reports one, else the final "
+                                                     "distance within this many pixels (default: a tenth of the "
+                                                     "image's shorter side).")] = None,
+    env_kwargs: EnvKwargsOption = None,
+    image: ImageOption = "auto",
+    proprio: ProprioOption = None,
+    success_key: SuccessKeyOption = "success",
+    distance_key: DistanceKeyOption = None,
+    ground_truth: GroundTruthOption = None,
+    ground_truth_bodies: BodiesOption = None,
+    absolute_actions: AbsoluteOption = False,
     device: DeviceOption = "auto",
     seed: SeedOption = 0,
 ) -> None:
-    """Run a paper's benchmark end to end (collect, train, closed-loop MPC) and write its table."""
+    """Run a paper's benchmark end to end (collect, train, closed-loop MPC) and write its table; or,
+    with --env gym:<id>, a closed-loop suite on your own env: the --model video planner beside the
+    random, collection_policy and hold baselines, each row's success rate, true gain toward the
+    goal, the belief's error and plan time from the env's ground truth."""
     from vismpc.errors import ConfigError
+
+    if precision not in ("auto", "fp32", "bf16"):
+        raise ConfigError(f"unknown precision {precision!r}: auto, fp32 or bf16")
+    if env is not None:
+        keypoint_only = [n for n, v in (("--task", task != "top-down"), ("--task-start", task_start != "contact"),
+                                        ("--methods", methods != "GT-3D,DS,SDS,WDS,WSDS"), ("--models", models),
+                                        ("--image-size", image_size != 64), ("--merge", merge),
+                                        ("--record", record)) if v]
+        if keypoint_only:
+            raise ConfigError(f"{', '.join(keypoint_only)}: only for --suite keypoints-push, not --env {env}")
+        _evaluate_env(env, model, out, pairs, steps, planner, set_, precision, task_sampler, start_pixel, goal_pixel,
+                      success_px, (env_kwargs, image, proprio, success_key, distance_key, ground_truth_bodies,
+                                   absolute_actions, ground_truth), workers or 1, ray_address, device, seed)
+        return
+    external = [n for n, v in (("--model", model), ("--task-sampler", task_sampler), ("--start-pixel", start_pixel),
+                               ("--goal-pixel", goal_pixel), ("--success-px", success_px)) if v]
+    if external:
+        raise ConfigError(f"{', '.join(external)}: only with --env gym:<id>")
+    _gym_options("keypoints-push", env_kwargs, image, proprio, success_key, distance_key, ground_truth_bodies,
+                 absolute_actions, ground_truth)  # env options without --env: one line
     from vismpc.evaluate.keypoints_suite import KeypointsPushSuite, run_suite, write_reports
 
     if suite != "keypoints-push":
         raise ConfigError(f"unknown suite {suite!r}: keypoints-push")
-    if precision not in ("auto", "fp32", "bf16"):
-        raise ConfigError(f"unknown precision {precision!r}: auto, fp32 or bf16")
     _check_record(record)
-    cfg = KeypointsPushSuite(task=task, n_pairs=pairs, task_start=task_start, **({"mpc_steps": steps} if steps else {}),
+    out = out or Path("runs/evaluate/keypoints_push")
+    cfg = KeypointsPushSuite(task=task, n_pairs=pairs or 200, task_start=task_start,
+                             **({"mpc_steps": steps} if steps else {}),
                              methods=tuple(methods.split(",")),
                              models_dir=str(models) if models else None, precision=precision, device=device,
-                             seed=seed, workers=workers, ray_address=ray_address, image_size=image_size,
-                             record=None if record is None else str(record), planner=planner,
+                             seed=seed, workers=workers or 2, ray_address=ray_address, image_size=image_size,
+                             record=None if record is None else str(record), planner=planner or "mppi",
                              planner_options=tuple(_planner_options(set_).items()))
     write_reports([run_suite(cfg, out.parent / f"{out.name}_{task}")], out, merge=merge)
     typer.echo(out.with_suffix(".md").read_text())
+
+
+def _evaluate_env(env: str, model: Path | None, out: Path | None, tasks: int | None, steps: int | None,
+                  planner: str | None, set_: list[str] | None, precision: str, sampler: str | None,
+                  start_pixel: list[str] | None, goal_pixel: list[str] | None, success_px: float | None,
+                  env_options: tuple, workers: int, ray_address: str | None, device: str, seed: int) -> None:
+    """`vismpc evaluate --env gym:<id>`: parses its options, runs `api.evaluate_env`, prints the table."""
+    import re
+
+    from vismpc import api
+    from vismpc.envs.adapters import is_gym_name
+
+    if not is_gym_name(env):
+        raise typer.BadParameter(f"{env!r}: evaluate runs your own env as gym:<id> (vismpc's scenes: --suite)",
+                                 param_hint="--env")
+    if model is None:
+        raise typer.BadParameter("give the video model to evaluate (a `vismpc train sna` checkpoint)",
+                                 param_hint="--model")
+    env_kwargs, image, proprio, _, distance_key, _, absolute_actions, _ = env_options
+    spec = _gym_options(env, *env_options)
+    recorded = _uses_recorded_env(env_kwargs, image, proprio, distance_key, absolute_actions)
+    start = [_pixel(p, "--start-pixel") for p in start_pixel or []]
+    goal = [_pixel(p, "--goal-pixel") for p in goal_pixel or []]
+    if len(start) != len(goal):
+        raise typer.BadParameter("give as many --goal-pixel as --start-pixel", param_hint="--goal-pixel")
+    if tasks is not None and not sampler:
+        raise typer.BadParameter("--pairs counts the tasks of --task-sampler (pixel pairs: one task each)",
+                                 param_hint="--pairs")
+    out = out or Path("runs/evaluate") / re.sub(r"[^A-Za-z0-9_-]+", "_", spec.id)
+    changes = {"plans": steps, "planner": planner, "planner_options": _planner_options(set_) or None,
+               "precision": precision}
+    r = api.evaluate_env(model, spec, out, sampler=sampler, start_pixels=start, goal_pixels=goal,
+                         tasks=tasks or 10, seed=seed, changes=changes, success_px=success_px, workers=workers,
+                         ray_address=ray_address, device=device, recorded_env=recorded)
+    for note in r["notes"]:
+        typer.echo(note)
+    typer.echo(Path(r["written"][1]).read_text())
+    typer.echo(f"wrote {', '.join(r['written'])}")
 
 
 @app.command()

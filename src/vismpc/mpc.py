@@ -33,6 +33,7 @@ from vismpc.actions import ActionSpec
 from vismpc.control import Cost, FrameRecorder, GoalConditionedWorldModel, Hook, MPCController, run_episode
 from vismpc.costs import PixelDistanceCost, ReachingPixelCost
 from vismpc.envs import TabletopPushEnv
+from vismpc.envs.adapters import env_action_spec, find_pixel_env
 from vismpc.envs.grasp_tasks import scripted_episode
 from vismpc.envs.reflex import ReflexActions
 from vismpc.envs.tasks import PushTask, pose_error
@@ -302,6 +303,53 @@ def run_pixel_task(env: TabletopPushEnv, task: Task, world: VideoWorldModel, set
     if task.goal_point is None:
         return result
     return gripper_outcome(result, task, episode.initial_info, [s.info for s in episode.steps])
+
+
+def env_world(checkpoint: str | Path, settings: PlanSettings, env, device: str = "cpu", seed: int = 0
+              ) -> VideoWorldModel:
+    """A video checkpoint's world model for an external env with image observations (a `PixelEnv`,
+    reset with `seed` here if it never was): its camera one of the env's, pixels in that camera's
+    stored image size."""
+    pixel = find_pixel_env(env)
+    if pixel is None:
+        raise ConfigError("an external env needs image observations in vismpc's schema: wrap it in "
+                          "vismpc.envs.adapters.PixelEnv")
+    if pixel.sizes is None:
+        env.reset(seed=seed)  # the sizes of its images come from its first observation
+    world = load_world(checkpoint, settings, device)
+    camera = world.config.camera
+    if camera not in pixel.sizes:
+        raise ConfigError(f"the model sees camera {camera!r}; the env has {', '.join(pixel.sizes)}")
+    world.obs_size = tuple(pixel.sizes[camera])
+    return world
+
+
+def check_env_pixels(world: VideoWorldModel, designated, goals) -> np.ndarray:
+    """The goal pixels as `[P,2]` floats, after checking them against the designated pixels `[P,2]`
+    (unless a function) and the model camera's image (`world.obs_size`); one line if wrong."""
+    goals = np.asarray(goals, float).reshape(-1, 2)
+    h, w = world.obs_size
+    if not callable(designated) and np.asarray(designated).shape != goals.shape:
+        raise ConfigError(f"give one goal pixel per designated pixel, got {np.shape(designated)} and {goals.shape}")
+    if any(not (0 <= r < h and 0 <= c < w) for r, c in goals):
+        raise ConfigError(f"goal pixels must lie in the {h}x{w} image as row,col, got {goals.tolist()}")
+    return goals
+
+
+def run_env_pixel_task(env, world: VideoWorldModel, designated, goals, settings: PlanSettings, weights=None,
+                       hooks: Sequence[Hook] = (), seed: int | None = None, options: dict | None = None):
+    """One Visual Foresight episode in an external env (`env_world`'s `world`): after
+    `env.reset(seed, options)` the designated pixels `[P,2]` (or `(obs, info) -> [P,2]`) are pushed
+    towards `goals [P,2]` (row, col in the model camera's image) for `settings.plans` MPC steps
+    (default PAPER_PLANS) of `settings.repeat` real steps, with predictor propagation. Returns the
+    `EpisodeRecord`; the belief at the end is `world.designated_mean()`."""
+    goals = np.asarray(goals, float).reshape(-1, 2)
+    weights = (1.0,) * len(goals) if weights is None else tuple(weights)
+    controller = pixel_controller(world, settings, weights, env_action_spec(env), world.device)
+    plans = PAPER_PLANS if settings.plans is None else settings.plans
+    return run_episode(env, controller, world.to_model(goals).to(world.device), plans * settings.repeat,
+                       repeat=settings.repeat, hooks=[DesignatedPixelPropagation(world, designated), *hooks],
+                       seed=seed, options=options)
 
 
 def gripper_outcome(result: PixelTaskResult, task: Task, initial_info: dict, infos: Sequence[dict]) -> PixelTaskResult:
