@@ -58,8 +58,9 @@ TRAIN_PATHS = {
     "auto_1thread": {"precision": "auto", "threads": 1, "channels_last": False, "compile": False},
     "auto_1thread_cl": {"precision": "auto", "threads": 1, "channels_last": True, "compile": False},
     "fp32_all_threads": {"precision": "fp32", "threads": 0, "channels_last": False, "compile": False},
+    "auto_all_threads": {"precision": "auto", "threads": 0, "channels_last": False, "compile": False},
     "auto_all_threads_cl": {"precision": "auto", "threads": 0, "channels_last": True, "compile": False},
-    "compiled_auto_all_threads_cl": {"precision": "auto", "threads": 0, "channels_last": True, "compile": True},
+    "compiled_auto_all_threads": {"precision": "auto", "threads": 0, "channels_last": False, "compile": True},
 }
 EXECUTION = ("precision", "threads", "channels_last", "compile")
 DEFAULT_THREADS = torch.get_num_threads()  # what train.threads = 0 leaves in a fresh process (before main sets 1)
@@ -99,7 +100,8 @@ def training_speed(model_path: str, data: str, steps: int, rounds: int, preset: 
            "train_paths": paths, "train_default_preset": preset,
            **{f"train_steps_per_s_{k}": round(v, 4) for k, v in best.items()}}
     out["train_speedup"] = round(best["new_default"] / best["today_fp32_1thread"], 3)
-    out["train_compile_speedup"] = round(best["compiled_auto_all_threads_cl"] / best["auto_all_threads_cl"], 3)
+    out["train_compile_speedup"] = round(best["compiled_auto_all_threads"] / best["auto_all_threads"], 3)
+    out["train_channels_last_speedup"] = round(best["auto_all_threads_cl"] / best["auto_all_threads"], 3)
     return out
 
 
@@ -167,8 +169,10 @@ def markdown(res: dict) -> str:
                      f"| {res[f'train_steps_per_s_{name}']} | |")
     lines += [f"| `train_speedup` (new_default = the `{res['train_default_preset']}` preset's execution, vs "
               f"today_fp32_1thread) | {res['train_speedup']}x | >= 2 |",
-              f"| torch.compile of the training step (compiled vs eager, both auto, all threads, channels-last) "
-              f"| {res['train_compile_speedup']}x | |"]
+              f"| `train_compile_speedup`: torch.compile of the training step (compiled vs eager, both auto, all "
+              f"threads) | {res['train_compile_speedup']}x | |",
+              f"| `train_channels_last_speedup` (channels-last vs NCHW, both auto, all threads) "
+              f"| {res['train_channels_last_speedup']}x | |"]
     for name in PATHS:
         lines.append(f"| CEM step, {name} (s) | {res[f'cem_step_s_{name}']} | |")
     lines += [f"| `cem_step_speedup` (today / new) | {res['cem_step_speedup']}x | >= 3 |",

@@ -158,12 +158,13 @@ _SMALL = {"model.height": 32, "model.width": 32, "model.channels": (12, 24), "mo
 # MPC step) costs ~6x more at 64x64 than at 32x32 for the same widths, and the small models controlled
 # alike at both sizes (experiments/2026-12-13-video-push-small-models/), so the budget goes into width (24/48),
 # horizon (10 steps; plans look 15 ahead) and contact-rich data rather than resolution.
-# Its training runs on every core, channels-last, bf16 only where the CPU has it natively (the preset's
-# `auto`); torch.compile of the step is off: the step is ~83% oneDNN convolutions, which inductor calls
-# alike (results/video_speed.json: train_speedup, train_compile_speedup). Beside other work: train.threads=1.
+# Its training runs on every core (train.threads 0), bf16 only where the CPU has it natively (the preset's
+# `auto`), NCHW and eager: channels-last measured 13-15% slower here and torch.compile of the step within a
+# few % (the step is ~83% oneDNN convolutions, which inductor calls alike; results/video_speed.json).
+# Beside other work: --set train.threads=1.
 _CPU = {**_SMALL, "model.channels": (24, 48), "model.horizon": 10, "model.eval_windows": 64,
         "train.batch_size": 12, "train.steps": 3000, "train.eval_every": 500, "train.schedule": "cosine",
-        "train.threads": 0, "train.channels_last": True}
+        "train.threads": 0}
 # grasp: the two-view model of the gripper scene (front and side cameras, x-y-z velocity + close command);
 # twice the cpu preset's cost per step, so a resume state every 100 steps (about 10 min here)
 _GRASP = {**_CPU, "model.cameras": ("front", "side"), "model.action_dim": 4, "model.robot_dim": 8,
