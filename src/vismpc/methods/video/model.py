@@ -159,8 +159,8 @@ _SMALL = {"model.height": 32, "model.width": 32, "model.channels": (12, 24), "mo
 # alike at both sizes (experiments/2026-12-13-video-push-small-models/), so the budget goes into width (24/48),
 # horizon (10 steps; plans look 15 ahead) and contact-rich data rather than resolution.
 # Its training runs on every core (train.threads 0), bf16 only where the CPU has it natively (the preset's
-# `auto`), NCHW and eager: channels-last measured 13-15% slower here and torch.compile of the step within a
-# few % (the step is ~83% oneDNN convolutions, which inductor calls alike; results/video_speed.json).
+# `auto`), NCHW and eager: channels-last and torch.compile of the step measured within the run-to-run noise
+# (about +-10% here; the step is ~83% oneDNN convolutions, which inductor calls alike; results/video_speed.json).
 # Beside other work: --set train.threads=1.
 _CPU = {**_SMALL, "model.channels": (24, 48), "model.horizon": 10, "model.eval_windows": 64,
         "train.batch_size": 12, "train.steps": 3000, "train.eval_every": 500, "train.schedule": "cosine",
