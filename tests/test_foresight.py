@@ -10,6 +10,7 @@ from vismpc.envs import make_env
 from vismpc.envs.policy import RandomPushConfig, RandomPushPolicy
 from vismpc.envs.tabletop import PUSHER_RADIUS
 from vismpc.methods.video.foresight import STEPS, ForesightWindows, describe_foresight, foresight_error
+from vismpc.methods.video.foresight_metric import motion_ratio
 from vismpc.methods.video.model import VideoConfig, VideoPredictor, VideoSequences
 
 pytestmark = pytest.mark.slow  # every test here collects data or simulates contacts
@@ -49,7 +50,7 @@ def test_store_records_contacts(dataset):
 
 def test_foresight_of_a_still_model_is_the_true_motion(dataset):
     """A model that predicts no motion keeps each designated pixel where it was: its error is zero
-    on still objects and equals the object's true displacement on moved ones."""
+    on still objects and equals the object's true displacement on moved ones, its motion ratio 0."""
     cfg = VideoConfig(model="dna", camera="angled_south", height=16, width=16, channels=(2, 4), horizon=2,
                       val_fraction=0.5)
     model = VideoPredictor(cfg)
@@ -66,6 +67,15 @@ def test_foresight_of_a_still_model_is_the_true_motion(dataset):
         for t in STEPS:
             assert m[f"step{t}_px"][0] == pytest.approx(displacement[sel, t - 1].mean(), abs=0.3)
             assert m[f"no_motion_step{t}_px"][0] == pytest.approx(displacement[sel, t - 1].mean(), abs=1e-3)
+            assert m[f"pred_motion_step{t}_px"][0] < 0.3  # it moves nothing, so it predicts no motion:
+            if name != "still":                           # a ratio of predicted to true motion of about 0
+                assert m[f"motion_ratio_step{t}"] < 0.3 / displacement[sel, t - 1].mean()
     if "still" in metrics:
         assert metrics["still"]["step15_px"][0] < 0.5
     assert "after 5 / 10 / 15 predicted steps" in describe_foresight(metrics)
+
+
+def test_motion_ratio_is_predicted_over_true_mean_displacement():
+    assert motion_ratio(np.array([1.0, 3.0]), np.array([4.0, 4.0])) == 0.5
+    assert motion_ratio(np.array([2.0]), np.array([2.0])) == 1.0
+    assert motion_ratio(np.array([1.0]), np.array([0.0])) is None  # nothing moved: no ratio

@@ -10,6 +10,10 @@ dataset's camera image) between the distribution's mean and the object's true pr
   object:  it moved, touched another object and never the pusher: a push passed on by an object
   still:   it did not move (the model should keep it in place)
 
+Beside the error: how far the model moves the pixel against how far the object really went, the
+ratio of predicted to true motion (`motion_ratio_step{t}`, 1: as far, below 1: the model holds the
+object back; read it on the moved classes, a still object's true motion is about 0).
+
 Contacts come from the dataset's `object_contacts` (MuJoCo's contacts at each frame); datasets
 collected before it existed only separate `moved` from `still`.
 
@@ -90,11 +94,13 @@ def _label(moved: bool, contacts: np.ndarray | None) -> str | None:
 def foresight_error(model, data, windows: ForesightWindows, device, chunk: int = 64) -> dict:
     """Per class: mean and std of the propagated designated-pixel mean's error (px) after each of
     `STEPS` predicted steps, the same for a model that predicts no motion (`no_motion_*`: the
-    true displacement), and the number of windows. `model` a VideoPredictor, `data` the
+    true displacement), the predicted displacement from I_0 (`pred_motion_*`), the ratio of
+    predicted to true motion (`motion_ratio_step{t}`: means over the class's windows) and the
+    number of windows. `model` a VideoPredictor, `data` the
     `VideoSequences` the windows came from (model-size images)."""
     cfg = model.config
     scale = torch.tensor([cfg.height / windows.obs_size[0], cfg.width / windows.obs_size[1]])
-    errors = []
+    means = []
     was_training = model.training
     model.eval()
     for part in np.array_split(np.arange(len(windows)), max(1, -(-len(windows) // chunk))):
@@ -105,10 +111,11 @@ def foresight_error(model, data, windows: ForesightWindows, device, chunk: int =
         pts = (torch.as_tensor(windows.first[part], dtype=torch.float32) + 0.5) * scale - 0.5  # [B,2] model px
         dists = point_distribution(pts[:, None], cfg.height, cfg.width).to(device)  # [B,1,h,w]
         out = model(batch["images"][:, :c], batch["robot"][:, :c], batch["actions"], dists=dists)
-        mean = (expected_position(out.pixel_dists[:, :, 0]).float().cpu() + 0.5) / scale - 0.5  # [B,H,2]
-        errors.append(np.linalg.norm(mean.numpy() - windows.truth[part], axis=-1))
+        means.append((expected_position(out.pixel_dists[:, :, 0]).float().cpu() + 0.5) / scale - 0.5)  # [B,H,2]
     model.train(was_training)
-    err = np.concatenate(errors) if errors else np.zeros((0, windows.horizon))
+    mean = torch.cat(means).numpy() if means else np.zeros((0, windows.horizon, 2))
+    err = np.linalg.norm(mean - windows.truth, axis=-1)  # [W,H]
+    moved = np.linalg.norm(mean - windows.first[:, None], axis=-1)  # [W,H] predicted displacement from I_0
     still = np.linalg.norm(windows.truth - windows.first[:, None], axis=-1)  # [W,H] error of predicting no motion
     labels = np.array(windows.labels)
     out = {}
@@ -116,8 +123,18 @@ def foresight_error(model, data, windows: ForesightWindows, device, chunk: int =
         sel = labels == name if len(labels) else np.zeros(0, bool)
         if sel.any():
             out[name] = {"n": int(sel.sum()), **{f"step{t}_px": mean_std(err[sel, t - 1]) for t in STEPS},
-                         **{f"no_motion_step{t}_px": mean_std(still[sel, t - 1]) for t in STEPS}}
+                         **{f"no_motion_step{t}_px": mean_std(still[sel, t - 1]) for t in STEPS},
+                         **{f"pred_motion_step{t}_px": mean_std(moved[sel, t - 1]) for t in STEPS},
+                         **{f"motion_ratio_step{t}": motion_ratio(moved[sel, t - 1], still[sel, t - 1])
+                            for t in STEPS}}
     return out
+
+
+def motion_ratio(predicted, true) -> float | None:
+    """Mean predicted over mean true displacement `[W]` (px) of a class after one step count: 1 when the
+    model moves objects as far as they go, below 1 when it under-predicts motion (None: nothing moved)."""
+    total = float(np.mean(true))
+    return round(float(np.mean(predicted)) / total, 4) if total > 1e-6 else None
 
 
 def describe_foresight(metrics: dict | None) -> str:
