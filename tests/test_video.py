@@ -163,3 +163,29 @@ def test_fine_tuning_on_other_data_keeps_the_inits_normalisation(tmp_path):
     a, b, t = (load_video_model(p).config for p in (first, other, tuned))
     assert a.action_std != b.action_std  # other data, other statistics
     assert (t.action_mean, t.action_std, t.robot_std) == (a.action_mean, a.action_std, a.robot_std)
+
+
+@pytest.mark.slow
+def test_train_episodes_keeps_the_first_training_episodes_and_the_held_out_ones(tmp_path):
+    from vismpc.data.collect import collect
+    from vismpc.data.windows import window_starts
+    from vismpc.errors import DatasetError
+    from vismpc.methods.video.model import VideoRecipe, VideoSequences
+
+    collect("l-shape", tmp_path / "d.zarr", episodes=4, length=8, seed=0, progress=False,
+            env_overrides={"height": 16, "width": 16, "depth": False})
+    cfg = VideoConfig(model="sna", camera="top", height=16, width=16, channels=(4, 8), horizon=3, val_fraction=0.25)
+    full, part = VideoSequences(tmp_path / "d.zarr", cfg), VideoSequences(tmp_path / "d.zarr",
+                                                                          replace(cfg, train_episodes=2))
+    ends = [8, 16, 24, 32]
+    assert np.array_equal(full.train, window_starts(ends, 5, np.arange(3)))
+    assert np.array_equal(part.train, window_starts(ends, 5, np.arange(2)))  # episodes 0 and 1
+    assert np.array_equal(part.val, full.val) and np.array_equal(part.val_bounds, full.val_bounds)  # episode 3
+    with pytest.raises(DatasetError, match="train_episodes 4, but the dataset has 3 training episodes"):
+        VideoSequences(tmp_path / "d.zarr", replace(cfg, train_episodes=4))
+    with pytest.raises(ConfigError, match="train_episodes must be >= 0"):
+        replace(cfg, train_episodes=-1)
+    # left out of config.json (so of the run key) at its default: runs started before it existed still resume
+    assert "train_episodes" not in VideoRecipe(tmp_path / "d.zarr", cfg).checkpoint_config()["model"]
+    assert VideoRecipe(tmp_path / "d.zarr", replace(cfg, train_episodes=2)).checkpoint_config()["model"][
+        "train_episodes"] == 2

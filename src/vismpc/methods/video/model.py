@@ -84,6 +84,9 @@ class VideoConfig:
     robot_weight: float = 1.0              # weight of the pusher-state prediction loss
     ss_k: float = 900.0                    # scheduled sampling: teacher prob k / (k + exp(step / k))
     val_fraction: float = 0.1
+    train_episodes: int = 0                # train on the first this many training episodes (0: all of them); the
+    #                                        held-out episodes stay the whole dataset's (a data-size study's cells
+    #                                        are evaluated on the same windows)
     eval_windows: int = 64
     foresight_windows: int = 32            # held-out windows per class for the foresight metric (0: off)
     action_from_robot: tuple[int, ...] = (2, 3)  # robot-state entries equal to the previous action
@@ -104,6 +107,8 @@ class VideoConfig:
             raise ConfigError(f"need context >= 1 and horizon >= 1, got {self.context} and {self.horizon}")
         if self.max_sources < 2:
             raise ConfigError(f"max_sources must be at least 2, got {self.max_sources}")
+        if self.train_episodes < 0:
+            raise ConfigError(f"train_episodes must be >= 0 (0: all), got {self.train_episodes}")
         if len(self.cameras) == 1 or len(set(self.cameras)) != len(self.cameras):
             raise ConfigError(f"cameras lists two or more distinct views (one view: camera), got {self.cameras}")
         if self.action_from_robot and self.resolved and (
@@ -404,7 +409,8 @@ class VideoSequences:
     """Training windows of `context + horizon` frames from an episode store, resized to the model
     size once at load (area averaging). Episodes are split into train and held-out by the one rule
     of `vismpc.data.windows.split_store` (the last `val_fraction` of the original episodes; an
-    aggregate's appended episodes train). `train`, `val`, `appended`: window starts; `val_bounds`:
+    aggregate's appended episodes train); `config.train_episodes` keeps the first that many training
+    episodes (the held-out ones unchanged). `train`, `val`, `appended`: window starts; `val_bounds`:
     the held-out episodes' (starts, ends)."""
 
     def __init__(self, dataset_path: str | Path, config: VideoConfig):
@@ -428,6 +434,11 @@ class VideoSequences:
         self.robot = torch.from_numpy(np.asarray(store.array("robot"), dtype=np.float32))
         ends = np.asarray(store.episode_ends)
         train_ep, val_ep = split_store(store, config.val_fraction)
+        if config.train_episodes:
+            if config.train_episodes > len(train_ep):
+                raise DatasetError(f"{dataset_path}: model.train_episodes {config.train_episodes}, but the dataset has "
+                                   f"{len(train_ep)} training episodes (0: all of them)")
+            train_ep = train_ep[:config.train_episodes]
         if not len(val_ep):  # nothing held out (one episode): select on the training episodes
             val_ep = train_ep
         train, self.val_bounds = episode_bounds(ends, train_ep), episode_bounds(ends, val_ep)
@@ -444,7 +455,7 @@ class VideoSequences:
         self.val = window_starts(ends, self.length, val_ep) if val_ep is not train_ep else self.train
         first = original_episodes(store)  # an aggregate's original episode count (None: plain store)
         # windows of the episodes appended to an aggregate (the planner's own; they train): empty otherwise
-        self.appended = (window_starts(ends, self.length, np.arange(min(first, len(ends)), len(ends)))
+        self.appended = (window_starts(ends, self.length, train_ep[train_ep >= first])
                          if first is not None else np.zeros(0, np.int64))
         if len(self.train) == 0:
             raise DatasetError(f"{dataset_path}: no episode has {self.length} frames for context + horizon")
@@ -579,7 +590,13 @@ class VideoRecipe:
         return metrics
 
     def checkpoint_config(self) -> dict:
-        return {"model": to_dict(self.config), "dataset": self.dataset}
+        model = {k: v for k, v in to_dict(self.config).items() if k not in _LATER_DEFAULTS or v != _LATER_DEFAULTS[k]}
+        return {"model": model, "dataset": self.dataset}
+
+
+# config fields added after checkpoints and resume states were written: at their defaults they are left out of
+# config.json and so of the run key (`vismpc.train.run_key`), so those runs still resume and stay finished
+_LATER_DEFAULTS = {"train_episodes": 0}
 
 
 def train_video(dataset_path: str | Path, out_dir: str | Path, training: VideoTraining | None = None,
