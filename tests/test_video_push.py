@@ -234,3 +234,18 @@ def test_retrying_relocalises_designated_pixels_before_every_plan(env):
     result = run_pixel_task(env, task, world, settings, record=True, tracker=tracker)
     assert world.dists.shape[0] == 2  # the start image's and the goal image's estimate of the one pixel
     assert len(tracker.panels()) == 2 and result.frames.shape[2] == 3 * 64 * (2 + 2 + 2)
+
+
+def test_suite_success_counts_objects_brought_within_a_third_and_the_obstacle_kept():
+    from vismpc.evaluate.video_push import summarize_suite
+    from vismpc.mpc import PixelTaskResult
+
+    def task(start, final):
+        return PixelTaskResult(start_dist_px=start, final_dist_px=final, plan_times_s=[0.1],
+                               tracking_error_px=[0.0] * len(start))
+
+    push = summarize_suite("pushing", [task([30.0], [9.0]), task([30.0], [12.0]), task([30.0], [31.0])])
+    assert push["success"] == pytest.approx(1 / 3) and push["halved"] == pytest.approx(2 / 3)
+    # multi: the obstacle (goal = its start pixel) may drift at most 2 px
+    multi = summarize_suite("multi", [task([30.0, 0.5], [5.0, 2.0]), task([30.0, 0.5], [5.0, 3.0])])
+    assert multi["success"] == 0.5 and multi["halved"] == 0.5

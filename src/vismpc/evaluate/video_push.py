@@ -236,8 +236,16 @@ def run_suite(kind: str, checkpoint: str | Path, n: int, settings: PlanSettings,
     return summarize_suite(kind, results)
 
 
+# a task's success: the (moved) object ends within this fraction of its start distance to the goal (the reach
+# issue's rule, results/reach_push); on 'multi' also the stationary object within STATIONARY_PX of its start
+SUCCESS_FRACTION = 1 / 3
+STATIONARY_PX = 2.0
+
+
 def summarize_suite(kind: str, results: Sequence[PixelTaskResult]) -> dict:
-    """Per-task and aggregate figures of one suite's results."""
+    """Per-task and aggregate figures of one suite's results, with `success` and `halved`: the
+    fractions of tasks whose (moved) object ends within 1/3 and 1/2 of its start distance (on
+    'multi' with the stationary object's improvement >= -`STATIONARY_PX` as well)."""
     imp = np.array([r.improvement_px for r in results])  # [n,P]
     final = np.array([r.final_dist_px for r in results])
     times = [t for r in results for t in r.plan_times_s]
@@ -246,8 +254,12 @@ def summarize_suite(kind: str, results: Sequence[PixelTaskResult]) -> dict:
            "tracking_error_px": [mean_std(track[:, p]) for p in range(track.shape[1])],
            "tasks": [{"start": r.start_dist_px, "final": r.final_dist_px, "tracking_error": r.tracking_error_px}
                      for r in results]}
+    start = np.array([r.start_dist_px for r in results])
+    kept = imp[:, 1] >= -STATIONARY_PX if kind == "multi" else np.ones(len(results), bool)
+    out.update(success=float(np.mean((final[:, 0] <= SUCCESS_FRACTION * start[:, 0]) & kept)),
+               halved=float(np.mean((final[:, 0] <= start[:, 0] / 2) & kept)))
     if kind.startswith("pushing"):
-        out.update(start_dist_px=mean_std(np.array([r.start_dist_px for r in results])[:, 0]),
+        out.update(start_dist_px=mean_std(start[:, 0]),
                    final_dist_px=mean_std(final[:, 0]), improvement_px=mean_std(imp[:, 0]))
     else:
         out.update(moved_improvement_px=mean_std(imp[:, 0]), stationary_improvement_px=mean_std(imp[:, 1]))
