@@ -306,3 +306,31 @@ def test_a_compiled_training_step_trains_the_eager_steps_weights(video_data, tmp
     compiled = weights(_tiny_video(video_data, tmp_path, "compiled", compile=True).path)
     for k in eager:
         assert torch.allclose(eager[k], compiled[k], rtol=1e-3, atol=1e-5), k
+
+
+def test_the_same_run_named_by_another_path_to_its_data_is_the_same_run(video_data, tmp_path, monkeypatch):
+    """The run key holds the data by fingerprint, not by the path it was given by: the same command
+    from another folder finds its finished checkpoint; a key written with the path (before) still does."""
+    from vismpc.checkpoint import load_checkpoint_meta
+    from vismpc.methods.video.model import VideoConfig, VideoRecipe
+    from vismpc.train import run_key, train
+
+    cfg = VideoConfig(model="sna", camera="top", height=16, width=16, channels=(4, 8), horizon=3, eval_windows=4,
+                      val_fraction=0.25, ss_k=20.0, foresight_windows=0)
+    run = TrainConfig(steps=2, batch_size=4, eval_every=2, precision="fp32", device="cpu", threads=1)
+    out = tmp_path / "ckpt"
+    first = train(VideoRecipe(video_data, cfg), out, run, progress=False)
+    monkeypatch.chdir(video_data.parent)
+    relative = VideoRecipe(Path(video_data.name), cfg)
+    assert run_key(relative, run) == first.meta["training"]["run_key"]
+    again = train(relative, out, run, progress=False)  # nothing to do: the same finished run
+    assert again.meta["training"]["train_time_s"] == first.meta["training"]["train_time_s"]
+    meta_path = out / "meta.json"
+    meta = json.loads(meta_path.read_text())
+    meta["training"]["run_key"] = run_key(VideoRecipe(video_data, cfg), run, legacy=True)  # as written before
+    meta_path.write_text(json.dumps(meta))
+    load_checkpoint_meta(out)  # still a valid checkpoint
+    assert train(VideoRecipe(video_data, cfg), out, run, progress=False).meta["training"]["run_key"] == \
+        meta["training"]["run_key"]
+    with pytest.raises(ConfigError, match="another configuration"):
+        train(VideoRecipe(video_data, cfg), out, override(run, {"lr": 5e-4}), progress=False)

@@ -389,17 +389,27 @@ def _load_init(model: torch.nn.Module, kind: str, path: Path) -> None:
     model.load_state_dict(tensors)  # copied onto the model's device
 
 
-def run_key(recipe: Recipe, config: TrainConfig) -> str:
+def run_key(recipe: Recipe, config: TrainConfig, legacy: bool = False) -> str:
     """What makes two runs the same run: model config, training config (less how it executes: device,
-    threads, memory format, compilation, and the time cap) and the data."""
+    threads, memory format, compilation, and the time cap) and the data, by its fingerprint rather
+    than the path it was named by, so the same command from another folder is the same run.
+    `legacy`: the key as written before 2026-12-21 (with the dataset's path as given), still accepted."""
     execution = ("device", "threads", "channels_last", "compile", "max_time_s", "init")
     train = {k: v for k, v in to_dict(config).items() if k not in execution}
     if config.init:  # the starting weights, by digest (not path), are part of the run; absent keeps old keys
         from vismpc.checkpoint import weights_digest
 
         train["init"] = weights_digest(config.init)
-    return json.dumps({"kind": recipe.kind, "config": recipe.checkpoint_config(), "train": train,
-                       "data": recipe.fingerprint}, sort_keys=True)
+    model = recipe.checkpoint_config()
+    if recipe.fingerprint and not legacy:
+        model = {k: v for k, v in model.items() if k != "dataset"}
+    return json.dumps({"kind": recipe.kind, "config": model, "train": train, "data": recipe.fingerprint},
+                      sort_keys=True)
+
+
+def same_run(stored: str | None, recipe: Recipe, config: TrainConfig) -> bool:
+    """Whether a run key from a checkpoint or resume state is this run's (its current or legacy form)."""
+    return stored is not None and stored in (run_key(recipe, config), run_key(recipe, config, legacy=True))
 
 
 def finished_meta(out: Path) -> dict | None:
@@ -437,7 +447,7 @@ def _train(recipe: Recipe, out: Path | None, config: TrainConfig, progress: bool
     key = run_key(recipe, config)
     finished = finished_meta(out) if out is not None else None
     if finished is not None and not overwrite:
-        if finished["training"].get("run_key") == key:
+        if same_run(finished["training"].get("run_key"), recipe, config):
             return TrainResult(out, finished)
         raise ConfigError(f"{out} holds a finished {finished.get('kind')} checkpoint of another configuration: "
                           f"choose another --out, or --overwrite (the old one is kept until the new run finishes)")
@@ -458,7 +468,7 @@ def _train(recipe: Recipe, out: Path | None, config: TrainConfig, progress: bool
     step, best, history, elapsed, best_tensors = 0, None, [], 0.0, None
     if state_path is not None and state_path.exists():
         tensors, info = _read_state(state_path)
-        if info.get("run_key") != key:
+        if not same_run(info.get("run_key"), recipe, config):
             raise ConfigError(f"{state_path} belongs to an unfinished run of another configuration or dataset: "
                               f"use another --out, or delete that file to start over")
         model.load_state_dict({k[6:]: v for k, v in tensors.items() if k.startswith("model.")}, strict=True)
