@@ -140,19 +140,52 @@ def collect(
     ground_truth_bodies: BodiesOption = None,
     ground_truth: GroundTruthOption = None,
     absolute_actions: AbsoluteOption = False,
+    policy: Annotated[str, typer.Option(help="random: the env's random policy (vismpc's scripted pusher or "
+                                             "gripper; correlated noise for gym:<id>); seeking: interaction-seeking "
+                                             "MPC with --model, preferring actions the model predicts to move "
+                                             "things other than the robot (vismpc.seeking; its options as --set "
+                                             "policy.FIELD=VALUE, e.g. policy.population=64).")] = "random",
+    model: Annotated[Path | None, typer.Option(help="--policy seeking: the video model (dna/sna) it plans with, "
+                                                    "trained on this env's data (e.g. random episodes); the robot's "
+                                                    "region is learned from that model's dataset.")] = None,
+    device: DeviceOption = "auto",
 ) -> None:
-    """Collect random-policy episodes into a crash-safe dataset (re-run the same command to resume).
+    """Collect episodes into a crash-safe dataset (re-run the same command to resume).
 
     vismpc's scenes use their scripted random pusher or gripper; an external env (gym:<id>) gets
     temporally correlated random actions (with --ground-truth, the objects' pixels are recorded
-    too, for `dataset info` and evaluation only)."""
+    too, for `dataset info` and evaluation only). --policy seeking --model CKPT collects data that
+    touches things instead, for any env."""
     from vismpc.data.collect import collect as run_collect
 
     spec = _gym_options(env, env_kwargs, image, proprio, success_key, distance_key, ground_truth_bodies,
                         absolute_actions, ground_truth)
-    store = run_collect(spec or env, out, episodes, length, workers, seed, ray_address, _parse_overrides(set_),
-                        grasp_reflex=grasp_reflex)
+    sets = _parse_overrides(set_)
+    chosen = _collection_policy(policy, model, {k: v for k, v in sets.items() if k.startswith("policy.")}, device)
+    store = run_collect(spec or env, out, episodes, length, workers, seed, ray_address,
+                        {k: v for k, v in sets.items() if not k.startswith("policy.")}, grasp_reflex=grasp_reflex,
+                        policy=chosen)
     _print_info(store.info())
+
+
+def _collection_policy(name: str, model: Path | None, sets: dict, device: str):
+    """The policy `collect` takes for `--policy NAME` (None: the env's random one), or one line on
+    options that do not go with it."""
+    from vismpc.errors import ConfigError
+
+    if name == "random":
+        given = [n for n, v in (("--model", model), ("--set policy.*", sets)) if v]
+        if given:
+            raise ConfigError(f"{' and '.join(given)}: only for --policy seeking")
+        return None
+    if name != "seeking":
+        raise ConfigError(f"unknown collection policy {name!r}: choose random or seeking")
+    if model is None:
+        raise ConfigError("--policy seeking plans with a video model: give --model CKPT (e.g. an sna trained on "
+                          "this env's random data)")
+    from vismpc.seeking import seeking_config
+
+    return seeking_config(model, {k.removeprefix("policy."): v for k, v in sets.items()}, device)
 
 
 _MOTION_FROM = {"object_pose": "ground truth: the objects' poses",

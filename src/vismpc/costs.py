@@ -129,6 +129,25 @@ def classifier_cost(success_prob: Tensor) -> Tensor:
     return -(p.sum(1) if p.dim() == 2 else p)
 
 
+
+# ---- interaction-seeking exploration (ours, `vismpc.seeking`) ----------------------------------
+def interaction_cost(images: Tensor, robot_masks: Tensor, image: Tensor, robot_mask: Tensor, attraction: Tensor,
+                     change: float = 1.0, contact: float = 1.0, tol: float = 0.05) -> Tensor:
+    """Interaction-seeking collection's cost (ours), `[B]`, lower is better:
+
+        -(change · mean_{t,p} relu(|Î_t(p) - I(p)|_∞ - tol) (1 - m(p)) (1 - m̂_t(p))
+          + contact · mean_{t,p} m̂_t(p) F(p))
+
+    The first term is the predicted change of the pixels that are the robot's neither now (m) nor at
+    step t (m̂_t), i.e. what the plan moves other than the robot; the second the predicted robot's
+    overlap with the attraction map F (the objects now, blurred), i.e. reaching them, which comes
+    before every push and which a model trained on random data predicts well (the robot's own motion
+    is most of what it saw). images `[B,H,3,h,w]` predicted, in [0,1]; robot_masks `[B,H,h,w]`;
+    image `[3,h,w]` now; robot_mask `[h,w]` now; attraction `[h,w]`; tol: changes below it (of 1)
+    are the model's blur."""
+    moved = ((images - image).abs().amax(2) - tol).clamp_min(0) * (1 - robot_mask) * (1 - robot_masks)
+    return -(change * moved.mean((1, 2, 3)) + contact * (robot_masks * attraction).mean((1, 2, 3)))
+
 # ---- Cost-protocol adapters ---------------------------------------------------------------------
 @dataclass
 class PixelDistanceCost:
@@ -198,6 +217,33 @@ class ClassifierCost:
 
     def __call__(self, pred, goal) -> Tensor:
         return classifier_cost(self.classifier(pred, goal))
+
+
+@dataclass
+class InteractionGoal:
+    """What `InteractionCost` compares a plan's predictions with: the image now `[3,h,w]`, the robot's
+    mask now `[h,w]` and the attraction map `[h,w]` (`interaction_cost`)."""
+
+    image: Tensor
+    robot_mask: Tensor
+    attraction: Tensor
+
+
+@dataclass
+class InteractionCost:
+    """`interaction_cost` on `pred.images [B,H,3,h,w]`, with the robot's masks `region(pred.robot)`
+    (`region`: robot vectors `[...,R]` -> masks `[...,h,w]`, e.g. `vismpc.data.robot_region.RobotRegion`);
+    goal: an `InteractionGoal`."""
+
+    region: Callable
+    change: float = 1.0
+    contact: float = 1.0
+    tol: float = 0.05
+
+    def __call__(self, pred, goal: InteractionGoal) -> Tensor:
+        masks = self.region(pred.robot).to(pred.images)
+        return interaction_cost(pred.images, masks, goal.image.to(pred.images), goal.robot_mask.to(pred.images),
+                                goal.attraction.to(pred.images), self.change, self.contact, self.tol)
 
 
 @dataclass

@@ -6,7 +6,8 @@ A policy is `(obs, info) -> action [A]`, made per episode by a factory `(env, rn
 Defaults: vismpc's scenes use their scripted random pusher or gripper (`vismpc.envs.policy`, kept
 there so that task sampling needs nothing from `vismpc.data`; it reads object positions from the
 simulator, as the papers' scripted collectors do); an external env gets temporally correlated
-noise (`CorrelatedNoisePolicy`). Pass your own factory to collect with a scripted policy.
+noise (`CorrelatedNoisePolicy`). Pass your own factory to collect with a scripted policy, or
+`vismpc.seeking.SeekingConfig` (a callable config: a factory) for interaction-seeking MPC.
 """
 
 from __future__ import annotations
@@ -51,7 +52,7 @@ def episode_seed(seed: int, index: int) -> int:
 def make_policy(env, policy: PolicyConfig | PolicyFactory | None, rng: np.random.Generator) -> Policy:
     """The episode's policy `(obs, info) -> action`: a factory's, or the default one for `env` with
     `policy` as its config (None: defaults)."""
-    if callable(policy) and not is_dataclass(policy):
+    if callable(policy):  # a factory (configs are not callable; a callable config is one, e.g. vismpc.seeking's)
         return policy(env, rng)
     if isinstance(env.unwrapped, TabletopPushEnv):
         scripted = random_policy(env.unwrapped, policy, rng)
@@ -200,6 +201,8 @@ def collect(env: str | GymEnvSpec, out: str | Path, episodes: int, length: int =
     else:
         env = variant_name(env)  # a Gymnasium id names its variant
         config = variant_config(env, **(env_overrides or {}))  # fails fast on an unknown env or option
+        if grasp_reflex is not None and policy is not None:
+            raise ConfigError("the grasp reflex is the random gripper policy's option; give a policy or the reflex")
         if config.robot == "gripper" and policy is None:
             policy = RandomGraspConfig(reflex=True if grasp_reflex is None else grasp_reflex)
         elif grasp_reflex is not None and config.robot != "gripper":
