@@ -65,11 +65,26 @@ PRESET = "cpu"
 SUITES = {"table1": "pushing", "table2": "multi"}
 GRID_KEYS = ("model.model", "model.channels", "model.train_episodes", "train.steps", "train.epochs")
 EXECUTION = ("device", "threads", "channels_last", "compile", "max_time_s")  # not part of a run (`run_key`)
-# before any cell of a width has finished: seconds per training step of the cpu preset's SNA (24/48) from the
-# shipped checkpoint (assets/demo/sna-angled: 3000 steps in 3581 s, fp32, beside a second training) and per
-# quick-CEM MPC step (results/video_push.json full mode, 61 s for 600 rollouts, times QUICK's 128), both scaled
-# by width²; measured cells of the same width replace them
-REFERENCE = {"width": 48, "step_s": 3581.0 / 3000, "plan_s": 61.1 * 128 / 600, "env_s_per_plan": 0.5}
+# before any cell of a width has finished, the cost of the cpu preset's SNA (24/48) is read from
+# results/video_speed.json (its machine named): seconds per training step of the preset's default execution,
+# and per quick-CEM MPC step on one thread (a Ray worker's) as the paper CEM's times QUICK's share of its
+# rollouts; without it, the shipped checkpoint's 3000 steps in 3581 s (fp32, beside a second training) and 13 s.
+# Both are scaled by width²; measured cells of the nearest width replace them.
+SPEED = Path(__file__).resolve().parents[2] / "results" / "video_speed.json"
+FALLBACK = {"width": 48, "step_s": 3581.0 / 3000, "plan_s": 13.0, "env_s_per_plan": 0.5, "source": "constants"}
+
+
+def reference() -> dict:
+    """The per-step costs of the 24/48 SNA the estimate starts from (see `SPEED`)."""
+    try:
+        speed = json.loads(SPEED.read_text())
+        cem = speed["cem_setting"]
+        share = QUICK.population * QUICK.iterations / (cem["population"] * cem["iterations"])
+        return {**FALLBACK, "step_s": 1.0 / speed["train_steps_per_s_new_default"],
+                "plan_s": speed["cem_step_s_auto_1thread_cl"] * share,
+                "source": f"results/video_speed.json on {speed['machine']['cpu']} ({speed.get('date', 'undated')})"}
+    except (OSError, KeyError, TypeError, ValueError, ZeroDivisionError):
+        return FALLBACK
 
 
 @dataclass(frozen=True)
@@ -266,15 +281,16 @@ def budget_choice(rows: list[dict], budget_h: float) -> dict:
 
 # ---- cost estimate (--dry-run) --------------------------------------------------------------------
 def estimate(cells: list[Cell], statuses: list[tuple[str, int]], rows: list[dict], tasks: int,
-             settings: PlanSettings, cached: list[int]) -> list[dict]:
-    """Per cell: training and evaluation seconds still to spend, from measured cells of its width
-    (else of the nearest width, else `REFERENCE`), scaled by width²."""
-    done = [r for r in rows if r["status"] == "finished"]
+             settings: PlanSettings, cached: list[int], workers: int = 1) -> list[dict]:
+    """Per cell: training and planning seconds still to spend (planning on `workers` Ray workers of one
+    thread each), from measured cells of its width
+    (else of the nearest width, else `reference()`), scaled by width²."""
+    done, ref = [r for r in rows if r["status"] == "finished"], reference()
 
     def per(width: int, key, reference: str) -> float:
         pts = [(r["width"], v) for r in done if (v := key(r)) is not None]
         if not pts:
-            ref_w, value = REFERENCE["width"], REFERENCE[reference]
+            ref_w, value = ref["width"], ref[reference]
         else:
             ref_w = min({w for w, _ in pts}, key=lambda w: abs(np.log(w / width)))
             value = float(np.mean([v for w, v in pts if w == ref_w]))
@@ -292,7 +308,7 @@ def estimate(cells: list[Cell], statuses: list[tuple[str, int]], rows: list[dict
     for cell, (state, step), n_cached in zip(cells, statuses, cached, strict=True):
         train_s = 0.0 if state == "finished" else (cell.steps - step) * per(cell.width, step_s, "step_s")
         left = plans * (1 - n_cached / (2 * tasks))
-        eval_s = left * (per(cell.width, plan_s, "plan_s") + REFERENCE["env_s_per_plan"])
+        eval_s = left * (per(cell.width, plan_s, "plan_s") + ref["env_s_per_plan"]) / workers
         out.append({"cell": cell.name, "status": state, "steps_done": step, "train_s": round(train_s),
                     "eval_s": round(eval_s)})
     return out
@@ -512,14 +528,16 @@ def study(args) -> dict | None:
         cached = [sum(job_key(j) in cache.results for jobs in cell_jobs(runs / r["name"], args.tasks, settings,
                                                                           args.seed).values() for j in jobs)
                   if r["status"] == "finished" else 0 for r in rows]
-        est = estimate(cells, [(r["status"], r["steps_done"]) for r in rows], rows, args.tasks, settings, cached)
+        est = estimate(cells, [(r["status"], r["steps_done"]) for r in rows], rows, args.tasks, settings, cached,
+                       args.workers)
         for e in est:
             print(f"{e['cell']:32s} {e['status']:10s} {e['steps_done']:6d} steps done   "
                   f"train ~{e['train_s'] / 3600:6.2f} h   plan ~{e['eval_s'] / 3600:5.2f} h")
         total = sum(e["train_s"] + e["eval_s"] for e in est)
+        print(f"costs from measured cells of the nearest width, else {reference()['source']}, scaled by width²")
         print(f"{len(cells)} cells; estimated {total / 3600:.1f} h to go (training "
               f"{sum(e['train_s'] for e in est) / 3600:.1f} h in this process, planning "
-              f"{sum(e['eval_s'] for e in est) / 3600:.1f} h on one worker; divide it by --workers)"
+              f"{sum(e['eval_s'] for e in est) / 3600:.1f} h on {args.workers} worker(s))"
               + ("" if store is not None else f"; {data} does not exist yet"))
         return None
 
