@@ -190,6 +190,7 @@ def cell_result(cell: Cell, folder: Path, status: tuple[str, int], cache: JobCac
     t, metrics = meta["training"], meta["metrics"]
     psnr = metrics.get("psnr_per_step", [])
     row.update(train_time_s=t["train_time_s"], epochs=t["epochs"], precision=t.get("precision"),
+               cut_short=t.get("cut_short"),
                best_step=t.get("best_step"), steps_per_s=round(t["steps"] / max(t["train_time_s"], 1e-9), 4),
                psnr_per_step=psnr, psnr_mean=round(float(np.mean(psnr)), 3) if psnr else None,
                foresight=metrics.get("foresight", {}))
@@ -346,7 +347,8 @@ def markdown(res: dict) -> str:
             continue
         t1, t2 = r["table1"], r["table2"]
         psnr = f"{fmt(r['psnr_mean'])} / {fmt(r['psnr_per_step'][-1] if r['psnr_per_step'] else None)}"
-        lines.append(f"| {r['name']} | {r['channels']} | {r['train_episodes']} | {r['steps']} | finished "
+        status = f"CUT SHORT: {r['cut_short']}" if r.get("cut_short") else "finished"
+        lines.append(f"| {r['name']} | {r['channels']} | {r['train_episodes']} | {r['steps']} | {status} "
                      f"| {r['train_time_s'] / 60:.1f} | {r['epochs']:g} | {r['steps_per_s']:.3f} | {psnr} "
                      f"| {fmt(t1.get('success'))} (n={t1['n']}) | {fmt(t1.get('improvement_px'))} "
                      f"| {fmt(t2.get('success'))} (n={t2['n']}) | {fmt(t2.get('moved_improvement_px'))} / "
