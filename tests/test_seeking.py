@@ -18,6 +18,7 @@ from vismpc.data.collect import collect
 from vismpc.data.robot_region import RobotRegion
 from vismpc.data.store import EpisodeStore
 from vismpc.envs.adapters import GymEnvSpec, env_action_spec
+from vismpc.errors import VismpcWarning
 from vismpc.seeking import POOR_REGION_IOU, SeekingPolicy, attraction_map, object_motion
 
 SIZE, STEP = 20, 1.5  # image side (px); robot motion per unit action and step (px)
@@ -232,9 +233,27 @@ def test_collect_with_the_seeking_policy_runs_end_to_end_and_resumes(tiny_model,
     assert code == 0, err
     store = EpisodeStore.open(out)
     assert store.n_episodes == 2 and np.array_equal(store.array("action")[:5], first)
+    fresh = [a if a != str(out) else str(tmp_path / "fresh.zarr") for a in args]  # both episodes at once
+    assert run_cli(monkeypatch, capsys, *fresh)[0] == 0
+    assert np.array_equal(EpisodeStore.open(tmp_path / "fresh.zarr").array("action"), store.array("action"))
     other = [a.replace("population=8", "population=16") for a in args]  # another policy: not this dataset's
     code, stdout, err = run_cli(monkeypatch, capsys, *other)
     assert code == 1 and "exists with other collection settings" in err
+
+
+def test_seeking_collects_in_vismpcs_own_scenes(tmp_path):
+    from vismpc.api import train_method
+    from vismpc.seeking import seeking_config
+
+    small = {"height": 32, "width": 32}
+    collect("top-down", tmp_path / "r.zarr", episodes=2, length=6, env_overrides=small, progress=False)
+    train_method("sna", tmp_path / "r.zarr", tmp_path / "sna", "small", {**TINY, "model.camera": "top"}, progress=False)
+    policy = seeking_config(tmp_path / "sna", {k.removeprefix("policy."): v for k, v in CHEAP.items()}, "cpu")
+    with pytest.warns(VismpcWarning, match="locates the robot poorly"):  # two 6-frame episodes: too little motion
+        store = collect("top-down", tmp_path / "s.zarr", episodes=1, length=5, env_overrides=small, policy=policy,
+                        progress=False)
+    assert store.n_steps == 5 and 0 <= store.object_motion_fraction() <= 1
+    assert store.attrs["collection"]["policy"]["model"] == str((tmp_path / "sna").resolve())
 
 
 def test_compare_collection_gives_both_fractions(tiny_model, tmp_path):

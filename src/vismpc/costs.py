@@ -129,7 +129,6 @@ def classifier_cost(success_prob: Tensor) -> Tensor:
     return -(p.sum(1) if p.dim() == 2 else p)
 
 
-
 # ---- interaction-seeking exploration (ours, `vismpc.seeking`) ----------------------------------
 def interaction_cost(images: Tensor, robot_masks: Tensor, image: Tensor, robot_mask: Tensor, attraction: Tensor,
                      change: float = 1.0, contact: float = 1.0, tol: float = 0.05) -> Tensor:

@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import math
 import warnings
+import weakref
 from collections.abc import Mapping
 from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
@@ -186,15 +187,15 @@ def attraction_map(image: Tensor, background: Tensor, robot_mask: Tensor, sigma:
     return torch.maximum(objects, blurred / blurred.max())
 
 
-_LOADED: dict = {}  # (config, id(env)) -> (world, region, spec): loaded once per worker env
+_LOADED: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()  # env -> {config: (world, region, spec)}
 
 
 def _loaded(config: SeekingConfig, env):
     """The world model (for `env`'s images), the robot region (at the model's size, from
     `config.data`) and the env's action spec, loaded once per env; one line on a mismatch."""
-    key = (config, id(env))
-    if key in _LOADED:
-        return _LOADED[key]
+    loaded = _LOADED.setdefault(env, {})
+    if config in loaded:
+        return loaded[config]
     from vismpc.data.store import EpisodeStore
     from vismpc.envs.adapters import env_action_spec, find_pixel_env
     from vismpc.mpc import env_world, load_world
@@ -212,12 +213,13 @@ def _loaded(config: SeekingConfig, env):
     region = RobotRegion.fit(store, world.size, world.config.camera, k=config.k)
     if region.quality < POOR_REGION_IOU:
         warnings.warn(VismpcWarning(
-            f"the robot vector says poorly where the robot is in {store.path.name}'s images (held-out IoU "
-            f"{region.quality:.2f}): the seeking policy may take the robot for an object; give --proprio the "
-            f"observation entry of the robot's position or joint angles"), stacklevel=2)
-    _LOADED.clear()  # one env per worker: drop another's
-    _LOADED[key] = (world, region, spec)
-    return _LOADED[key]
+            f"the robot region learned from {store.path.name} locates the robot poorly (held-out IoU "
+            f"{region.quality:.2f}), so the seeking policy may take the robot for an object: its robot vector must "
+            f"say where the robot is (an external env: give --proprio the robot's position or joint angles) and "
+            f"its episodes must move the robot"), stacklevel=2)
+    loaded.clear()  # one policy per env at a time: drop another's model
+    loaded[config] = (world, region, spec)
+    return loaded[config]
 
 
 # ---- what it buys ---------------------------------------------------------------------------------
