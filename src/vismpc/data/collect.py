@@ -179,12 +179,15 @@ class EpisodeWorker:
 def collect(env: str | GymEnvSpec, out: str | Path, episodes: int, length: int = 40, workers: int = 1,
             seed: int = 0, ray_address: str | None = None, env_overrides: dict | None = None, progress: bool = True,
             grasp_reflex: bool | None = None, policy: PolicyConfig | PolicyFactory | None = None) -> EpisodeStore:
-    """Collects random-policy episodes into `out`, resuming an interrupted run of the same settings.
+    """Collects episodes (the env's random policy, or `policy`) into `out`, resuming an interrupted run
+    of the same settings.
 
     env: a vismpc variant or Gymnasium id of one ('top-down', 'vismpc/TopDownPush-v0'), an external
     env as 'gym:<id>' or a `GymEnvSpec` (`vismpc.envs.adapters`). grasp_reflex: for a gripper
     scene, whether the gripper closes by itself near the table (§7; None: on); an error otherwise.
-    policy: the default policy's config or a factory `(env, rng) -> (obs, info) -> action`.
+    policy: the default policy's config or a factory `(env, rng) -> (obs, info) -> action` (e.g.
+    `vismpc.seeking.SeekingConfig`, interaction-seeking MPC; a factory's config is recorded when it is
+    a dataclass, so a resumed run must give the same).
 
     Finishes with exactly `episodes` episodes, none duplicated: episode i always has the seed
     `episode_seed(seed, i)`, whichever worker collects it.
