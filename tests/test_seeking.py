@@ -75,9 +75,9 @@ class Nudge(gym.Env):
         return self._obs(), 0.0, False, False, {}
 
 
-if "VismpcNudge-v0" not in gym.registry:
-    gym.register("VismpcNudge-v0", entry_point=Nudge)
-NUDGE = GymEnvSpec("VismpcNudge-v0", images=("image",), proprio="position", ground_truth=HOOK)
+if "VismpcSeekNudge-v0" not in gym.registry:
+    gym.register("VismpcSeekNudge-v0", entry_point=Nudge)
+NUDGE = GymEnvSpec("VismpcSeekNudge-v0", images=("image",), proprio="position", ground_truth=HOOK)
 
 
 def block_pixel(env):
@@ -163,7 +163,7 @@ def test_the_robot_region_is_learned_from_random_data_without_labels(random_data
     assert mask[5, 12] > 0.8 and mask[15, 3] < 0.05 and mask.sum() < 40  # the 3x3 robot, grown by 1 px
     assert region.background.abs().max() < 0.05  # the floor: robot and blocks gone from the median
     # without a proprio the robot vector is the last action: it cannot say where the robot is
-    blind = collect(GymEnvSpec("VismpcNudge-v0", images=("image",)), tmp_path / "b.zarr", episodes=12, length=20,
+    blind = collect(GymEnvSpec("VismpcSeekNudge-v0", images=("image",)), tmp_path / "b.zarr", episodes=12, length=20,
                     progress=False)
     assert RobotRegion.fit(blind, (SIZE, SIZE)).quality < POOR_REGION_IOU
 
@@ -217,7 +217,7 @@ def tiny_model(random_data):
 
 def test_collect_with_the_seeking_policy_runs_end_to_end_and_resumes(tiny_model, tmp_path, monkeypatch, capsys):
     out = tmp_path / "seek.zarr"
-    args = ["collect", "--env", "gym:VismpcNudge-v0", "--image", "image", "--proprio", "position", "--ground-truth",
+    args = ["collect", "--env", "gym:VismpcSeekNudge-v0", "--image", "image", "--proprio", "position", "--ground-truth",
             HOOK, "--policy", "seeking", "--model", str(tiny_model), "--episodes", "1", "--length", "5", "--device",
             "cpu", "--out", str(out), *[f"--set={k}={v}" for k, v in CHEAP.items()]]
     code, stdout, err = run_cli(monkeypatch, capsys, *args)
@@ -280,7 +280,7 @@ def test_compare_collection_gives_both_fractions(tiny_model, tmp_path):
 ])
 def test_bad_seeking_options_are_one_line(tiny_model, tmp_path, monkeypatch, capsys, extra, message):
     extra = [str(tiny_model) if a == "MODEL" else a for a in extra]
-    code, out, err = run_cli(monkeypatch, capsys, "collect", "--env", "gym:VismpcNudge-v0", "--image", "image",
+    code, out, err = run_cli(monkeypatch, capsys, "collect", "--env", "gym:VismpcSeekNudge-v0", "--image", "image",
                              "--episodes", "1", "--length", "3", "--out", str(tmp_path / "d.zarr"), *extra)
     assert code == 1 and len(err.strip().splitlines()) == 1 and err.startswith("vismpc: error: "), err
     assert re.search(message, err), err
