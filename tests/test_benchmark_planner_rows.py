@@ -34,3 +34,22 @@ def test_variant_rows_get_the_paper_column_and_their_own_claims():
     assert "gains >= 8.3 px (the paper's Table 1) from the paper's start distance: holds on the means here (12.50" \
         in claims[1]
     assert "Rows `ROW/icem_reach` (ours, issue 41)" in text
+
+
+def test_registration_push_reports_a_subset_of_its_rows():
+    """Table 3 with `--rows` (e.g. a second seed's new rows only): the tables and the claims the rows
+    can tell, and no claim about rows it does not have."""
+    spec = importlib.util.spec_from_file_location("registration_push_bench",
+                                                  ROOT / "benchmarks/paper/registration_push.py")
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    res = json.loads((ROOT / "results/registration_push.json").read_text())
+    for key in ("long", "short"):
+        res[key]["rows"] = {k: v for k, v in res[key]["rows"].items() if k.endswith("/icem_reach")}
+    res["rows_subset"] = sorted(res["long"]["rows"])
+    res["claims"] = bench.claims(res)
+    assert not any(c.startswith("Long pushes: registration > MIL") for c in res["claims"])
+    assert any(c.startswith("With icem_reach (ours): registration > MIL > propagation") for c in res["claims"])
+    text = bench.markdown(res)
+    assert "**Rows run**: only mil/icem_reach, oracle/icem_reach" in text
+    assert "| propagation | " not in text and "| propagation/icem_reach | " in text

@@ -115,6 +115,9 @@ def markdown(res: dict) -> str:
                   + (" (iCEM 100 -> 80 -> 64 samples, 0.41x the paper's rollouts; reach: the pusher's predicted "
                      "pixel drawn to a spot behind the object)" if v == "icem_reach" else "")
                   + f"; {'torch.compile-d model core (cached apart)' if res.get('compile_variants') else 'eager'}.", ""]
+    if res.get("rows_subset"):
+        lines += [f"**Rows run**: only {', '.join(res['rows_subset'])} (`--rows`); the claims below test what "
+                  "these rows can tell.", ""]
     if res.get("partial"):
         lines += ["**Partial**: written from the cache of a run still in progress; each section covers only the "
                   "tasks that every row has finished (n below), so the figures will change.", ""]
@@ -160,12 +163,15 @@ def claims(res: dict) -> list[str]:
     long = res["long"]["rows"]
     s = {k: long[k]["success"] for k in long}
     t = {k: long[k]["tracking_error_px"][0] for k in long}
-    out = [f"Long pushes: registration > MIL > propagation (paper 0.66 / 0.45 / 0.20): "
-           f"{'holds' if s['registration'] > s['mil'] > s['propagation'] else 'does not hold'} here "
-           f"({s['registration']:.2f} / {s['mil']:.2f} / {s['propagation']:.2f}; oracle {s['oracle']:.2f}; "
-           f"end-of-episode tracking error {t['registration']:.2f} / {t['mil']:.2f} / {t['propagation']:.2f} px).",
-           f"Registration close to the oracle on long pushes: {s['registration']:.2f} vs {s['oracle']:.2f} "
-           f"(gap {s['oracle'] - s['registration']:+.2f})."]
+    out = []
+    if set(TABLE_ROWS) <= set(s):
+        out += [f"Long pushes: registration > MIL > propagation (paper 0.66 / 0.45 / 0.20): "
+                f"{'holds' if s['registration'] > s['mil'] > s['propagation'] else 'does not hold'} here "
+                f"({s['registration']:.2f} / {s['mil']:.2f} / {s['propagation']:.2f}; oracle {s['oracle']:.2f}; "
+                f"end-of-episode tracking error {t['registration']:.2f} / {t['mil']:.2f} / {t['propagation']:.2f} "
+                f"px).",
+                f"Registration close to the oracle on long pushes: {s['registration']:.2f} vs {s['oracle']:.2f} "
+                f"(gap {s['oracle'] - s['registration']:+.2f})."]
     for variant in sorted({n.partition("/")[2] for n in long} - {""}):
         v = {k: s.get(f"{k}/{variant}") for k in ("registration", "mil", "propagation", "oracle")}
         if None in v.values():
@@ -252,8 +258,9 @@ def main() -> None:
                     "registration: the real image warped onto the start and the goal image | prediction | heatmaps)")
     ap.add_argument("--partial", action="store_true", help="run nothing: write the tables from the cache, each "
                     "section over the tasks that every row has finished (labelled partial)")
-    ap.add_argument("--rows", default=None, help="comma-separated subset of the rows to run now (the others are "
-                    "read from the cache; e.g. the baselines while R trains)")
+    ap.add_argument("--rows", default=None, help="run and report only these rows, comma-separated (e.g. the baselines "
+                    "while R trains, or a second seed's new rows); the report names them and its claims test only "
+                    "what they can tell")
     ap.add_argument("--planner-rows", default="", help="also the table's rows with our planners (issue 41), "
                     f"named TRACKER/VARIANT, comma-separated variants of {', '.join(PLANNER_ROWS)} (the paper's rows "
                     "unchanged)")
@@ -319,12 +326,8 @@ def main() -> None:
                        precision=resolve_precision(curve_base.precision, resolve_device(args.device)))
             summary["fraction_within"] = curve(summary["final"])
         sec["rows"][name] = summary
-    if args.rows:  # a part of the benchmark: its rows are cached, the tables need all of them
-        for key in (k for k in ("long", "short", "curve") if k in res):
-            for name, r in res[key]["rows"].items():
-                print(f"{key} {name}: success {r['success']:.2f}, final {r['final_dist_px'][0]:.2f} px")
-        print(f"cached in {cache}; run without --rows to write the tables")
-        return
+    if args.rows:  # a part of the benchmark: its tables say so, and its claims test only the rows it has
+        res["rows_subset"] = sorted(set(args.rows.split(",")))
     res["registration_quality"] = registration_quality(args.registration)
     res["claims"] = claims(res)
     out = Path(args.out)
