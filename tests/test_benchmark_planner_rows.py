@@ -22,7 +22,7 @@ def test_variant_rows_get_the_paper_column_and_their_own_claims():
     res["planner_rows"] = ["icem_reach"]
     for key in ("pushing", "multi_objective"):
         rows = res[key]["rows"]
-        for name in list(rows):
+        for name in [n for n in rows if "/" not in n]:  # the paper's rows, copied as the variant's
             rows[f"{name}/icem_reach"] = copy.deepcopy(rows[name])
     # the variant's SNA pushes further than the paper's row, so its claim line differs
     res["pushing"]["rows"]["dna_expected/icem_reach"]["improvement_px"] = [12.5, 3.0]
