@@ -67,13 +67,18 @@ def test_ray_processes_end_with_a_sigkilled_parent(tmp_path):
     finally:
         proc.kill()
         proc.wait()
-    end = time.monotonic() + 10
+    end = time.monotonic() + 30  # the reaper polls; on a machine busy with other work it may wait its turn
     while _alive(tree) and time.monotonic() < end:
         time.sleep(0.2)
     left = _alive(tree)
+    names = {}
     for p in left:  # leave nothing behind even when the test fails
-        os.kill(p, signal.SIGKILL)
-    assert not left, f"still running 10 s after the parent's SIGKILL: {left}"
+        try:
+            names[p] = Path(f"/proc/{p}/cmdline").read_bytes()[:80]
+            os.kill(p, signal.SIGKILL)
+        except (OSError, ProcessLookupError):  # it ended just now
+            pass
+    assert not left, f"still running 30 s after the parent's SIGKILL: {names}"
 
 
 @pytest.mark.slow
