@@ -1,6 +1,9 @@
 """Bring your own env: Gymnasium's MuJoCo Pusher-v5 rendered to pixels and a fake Dict-image env
-with position-target actions go through collection, training and the closed-loop runner."""
+with position-target actions go through collection, training and the closed-loop runner; the
+benchmark's two external envs (benchmarks/paper/byo_env.py): PyBullet's camera in vismpc's convention,
+panda-gym's ground-truth hook and sampler, and every step of the benchmark at toy sizes."""
 
+import json
 from dataclasses import replace
 
 import gymnasium as gym
@@ -268,3 +271,131 @@ def test_collecting_large_renders_warns_once_with_the_fix(tmp_path):
     with pytest.warns(VismpcWarning, match="render 300x300.*width"):
         collect(GymEnvSpec("Pusher-v5", kwargs={"width": 300, "height": 300}), tmp_path / "big.zarr", 1, 2,
                 progress=False)
+
+
+# ---- benchmarks/paper/byo_env.py: two external envs, Pusher-v5 and panda-gym's PandaPush-v3 -----------
+def _byo():
+    """benchmarks/paper/byo_env.py as a module (it puts benchmarks/paper on sys.path: byo_hooks)."""
+    import importlib.util
+    import sys
+    from pathlib import Path
+
+    if "byo_env_bench" not in sys.modules:  # registered first: its dataclasses look their module up
+        root = Path(__file__).resolve().parents[1]
+        spec = importlib.util.spec_from_file_location("byo_env_bench", root / "benchmarks/paper/byo_env.py")
+        module = importlib.util.module_from_spec(spec)
+        sys.modules[spec.name] = module
+        spec.loader.exec_module(module)
+    return sys.modules["byo_env_bench"]
+
+
+def _look_at_view(eye, target, up):
+    """gluLookAt's view matrix (world -> OpenGL eye), column-major 16 floats as PyBullet gives it."""
+    f = np.subtract(target, eye) / np.linalg.norm(np.subtract(target, eye))
+    s = np.cross(f, up) / np.linalg.norm(np.cross(f, up))
+    u = np.cross(s, f)
+    m = np.eye(4)
+    m[0, :3], m[1, :3], m[2, :3] = s, u, -f
+    m[:3, 3] = -m[:3, :3] @ np.asarray(eye, float)
+    return m.T.reshape(-1)
+
+
+def _perspective(fovy_deg, aspect, near=0.1, far=100.0):
+    f = 1 / np.tan(np.deg2rad(fovy_deg) / 2)
+    m = np.zeros((4, 4))
+    m[0, 0], m[1, 1] = f / aspect, f
+    m[2, 2], m[2, 3], m[3, 2] = (far + near) / (near - far), 2 * far * near / (near - far), -1
+    return m.T.reshape(-1)
+
+
+def test_opengl_camera_matches_vismpcs_own_camera_of_the_same_pose():
+    from vismpc.envs.cameras import CameraSpec, extrinsics, intrinsics
+    from vismpc.envs.pybullet_truth import opengl_camera
+
+    eye, target, up = (0.8, -0.3, 0.9), (0.0, 0.1, 0.0), (0.0, 0.0, 1.0)
+    cam = opengl_camera(_look_at_view(eye, target, up), _perspective(60, 64 / 48), 48, 64)
+    spec = CameraSpec("c", eye, target, up, fovy_deg=60)
+    assert np.allclose(cam["K"], intrinsics(60, 48, 64)) and np.allclose(cam["world_from_camera"], extrinsics(spec))
+    with pytest.raises(ConfigError, match="16 finite numbers"):
+        opengl_camera(np.zeros(9), _perspective(60, 1), 8, 8)
+
+
+def _green(pixel) -> bool:
+    r, g, b = (int(v) for v in pixel)
+    return g > 120 and g > r + 60 and g > b + 60
+
+
+def test_panda_hook_projects_the_cube_and_the_goal_onto_their_green_pixels():
+    pytest.importorskip("panda_gym")
+    byo = _byo()
+    from vismpc.envs.adapters import RENDER
+
+    for width, height in ((64, 64), (80, 48)):  # a wider image too: the aspect and both principal points
+        spec = replace(byo.PANDA, kwargs={**byo.PANDA.kwargs, "render_width": width, "render_height": height})
+        env = spec.make()
+        for seed in (1, 2, 5):
+            obs, info = env.reset(seed=seed)
+            image = obs["rgb"][RENDER]
+            assert image.shape == (height, width, 3)
+            for r, c in info["object_pixels"]:  # the cube, then the goal marker (drawn opaque by Tiny)
+                assert _green(image[int(round(r)), int(round(c))]), (width, seed, r, c)
+            assert not _green(image[0, 0])
+        env.close()
+
+
+def test_panda_continuing_env_runs_past_success_and_its_sampler_clicks_cube_and_goal():
+    pytest.importorskip("panda_gym")
+    byo = _byo()
+    import byo_hooks
+
+    env = byo.PANDA.make()
+    seed = next(s for s in range(200) if env.reset(seed=s)[1]["is_success"])  # a scene that starts solved
+    env.reset(seed=seed)
+    _, _, terminated, truncated, info = env.step(np.zeros(3, np.float32))
+    assert info["success"] and not terminated and not truncated  # PandaPush-v3 would have ended here
+    env.reset(seed=3)
+    task = byo_hooks.object_to_marker(env, 3)
+    assert np.allclose(task["designated"], [env.object_pixels()[0]]) and np.allclose(task["goals"],
+                                                                                     [env.object_pixels()[1]])
+    env.close()
+
+
+def _check_env_entry(entry: dict, rows=("video", "video_retrying", "random", "collection_policy", "hold")):
+    assert tuple(entry["rows"]) == rows
+    for row in rows:
+        r = entry["rows"][row]
+        for k in ("final_dist", "gain", "plan_s", "final_dist_m", "gain_m"):
+            assert len(r[k]) == 2 and all(np.isfinite(r[k])), (row, k)
+        assert 0 <= r["success_rate"] <= 1 and r["n"] == 1
+        assert (r["belief_error"] is None) == (row not in ("video", "video_retrying"))
+    assert set(entry["object_motion"]) == {"random", "seeking"}
+    assert all(0 <= v <= 1 for v in entry["object_motion"].values())
+    assert all(t["seed"] >= 50_000 for t in entry["tasks"])
+
+
+@pytest.mark.slow
+def test_byo_env_runs_every_step_on_pusher_at_toy_sizes_and_resumes(tmp_path):
+    byo = _byo()
+    cache = tmp_path / "tasks.jsonl"
+    result = byo.run(["Pusher-v5"], byo.SMOKE, tmp_path / "work", tmp_path / "byo_env", cache, progress=False)
+    entry = result["envs"]["Pusher-v5"]
+    _check_env_entry(entry)
+    assert entry["rows"]["video"]["env_final_distance"] and "reward_dist" in entry["success"]
+    assert entry["settings"]["video"]["planner"] == "icem" and entry["settings"]["video"]["reach"] == 0
+    assert entry["settings"]["video_retrying"]["tracker"] == "registration"
+    written = json.loads((tmp_path / "byo_env.json").read_text())
+    assert set(written["envs"]) == {"Pusher-v5"} and "commit" in written
+    assert len(cache.read_text().splitlines()) == 5  # one line per (row, task)
+    again = byo.run(["Pusher-v5"], byo.SMOKE, tmp_path / "work", None, cache, progress=False)
+    assert again["envs"]["Pusher-v5"]["rows"] == entry["rows"] and len(cache.read_text().splitlines()) == 5
+
+
+@pytest.mark.slow
+def test_byo_env_runs_every_step_on_panda_push_at_toy_sizes(tmp_path):
+    pytest.importorskip("panda_gym")
+    byo = _byo()
+    result = byo.run(["PandaPush-v3"], byo.SMOKE, tmp_path / "work", None, tmp_path / "tasks.jsonl", progress=False)
+    entry = result["envs"]["PandaPush-v3"]
+    _check_env_entry(entry)
+    assert entry["settings"]["video"]["reach"] > 0 and "is_success" in entry["success"]
+    assert all(s["success_from_env"] for scores in entry["episodes"].values() for s in scores)

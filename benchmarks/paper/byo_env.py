@@ -1,254 +1,571 @@
-"""Bring your own env: Visual Foresight on Gymnasium's MuJoCo `Pusher-v5`, rendered to pixels through
-`vismpc.envs.adapters`, from random data to closed-loop control, against random actions.
+"""Bring your own env (issue 43): Visual Foresight on two external envs, Gymnasium's MuJoCo
+`Pusher-v5` and panda-gym's PyBullet `PandaPush-v3`, from random data to closed-loop control through
+the user-facing path only, scored from each env's ground truth against the random, collection-policy
+and hold baselines.
 
-What it does, all through the user-facing path (`collect`, `train_method("sna", preset="external")`,
-`vismpc.api.plan_in_env`):
-  1. collects `--episodes` random episodes (temporally correlated noise on the 7 joint torques,
-     `--length` frames each) of Pusher-v5 rendered from a top-down free camera at 64x64, with the
-     arm's joint positions and velocities (observation[0:14]) as the proprioceptive vector;
-  2. trains an SNA with the `external` preset (the `cpu` preset's size, dims and per-dimension
-     normalisation from the data) for `--steps` optimiser steps;
-  3. on `--tasks` held-out seeds, clicks the designated pixel on the object and the goal pixel on
-     the goal marker (both projected from the simulator with the camera's parameters: the adapter
-     computes them for MuJoCo's free camera) and runs the quick CEM (64 samples, 2 iterations, 5
-     blocks of 3 steps) for 15 MPC steps (45 env steps) with predictor propagation; the `random`
-     row runs uniformly random actions on the same tasks.
-Scores are the env's own distance measure, -info["reward_dist"] (metres, object to goal, 3-D
-between body origins, so it never goes below the 4.8 cm height offset of the two bodies), at the
-end of the episode; success: that distance below 0.10 m (fixed before any run). The
-`keypoints_2d` row (with `--keypoints`) is the depth-free keypoint variant: `descriptors2d`
-(descriptors from synthetic warps of the one camera) and `sds2d` (image-plane keypoints + the
-dynamics MLP) with MPPI towards a goal image of the same scene with the object moved onto the goal
-(set through the simulator: Pusher's object slide joints), latent L2 cost, 45 steps.
+Per env, all resumable (the datasets and the trainings resume; every finished (row, task) is one
+cached JSON line, `runs/cache/byo_env.tasks.jsonl`):
+  1. `random.zarr`: `--episodes` episodes of `--length` frames of the collector's default policy for
+     external envs (temporally correlated noise, `vismpc.data.collect.collect`, what `vismpc collect
+     --env gym:<id>` runs), seed 0; an SNA trained on it with the `external` preset at 32x32
+     (MODEL_SIZE, below) for `--steps` steps (`vismpc.api.train_method`, what `vismpc train sna
+     --preset external --set model.height=32 --set model.width=32` runs);
+  2. `seeking.zarr`: as many episodes, the same seeds, collected by the interaction-seeking policy
+     over that SNA at its default settings (`vismpc.seeking.compare_collection`, `vismpc collect
+     --policy seeking --model`); `object_motion`: the fraction of collected steps that move an
+     object, from ground truth, random vs seeking (the issue's goal: seeking >= 3x random);
+  3. the final SNA *continues training* (`train.init`; the `external` preset and its cosine schedule
+     again) from the step-1 SNA for `--finetune-steps` steps on `mixed.zarr`, the random data with the
+     seeking episodes appended (`vismpc.data.aggregate`; the held-out episodes stay the random
+     data's); continuing rather than training afresh gives the model more steps for the same time and
+     is the next round the seeking policy's docs describe. The registration network R (`vismpc train
+     registration`, preset cpu, `--registration-steps` steps) on `mixed.zarr` at the data's 64x64;
+  4. `--tasks` held-out tasks: seeds from TASK_SEED = 50,000 on, asserted disjoint from every collected
+     episode's seed, a seed skipped if its object starts within MIN_START_M = 0.10 m of its goal (no
+     task is done by standing still); the designated pixel on the object, its goal pixel on the env's
+     own goal marker (`byo_hooks.object_to_marker`); 15 MPC steps of 3 env steps (45 env steps, every
+     row alike). Rows: `video`, the best planner the library has for the env: iCEM
+     (`vismpc.mpc.ANYWHERE`: 100 -> 80 -> 64 samples, 3 iterations, 5 blocks of 3 steps) with the
+     reach term where the env gives a robot pixel (PandaPush: the end effector's x-y from the proprio,
+     projected at the cube's centre height through the ground truth's camera, `vismpc.mpc.ProjectedRobot`;
+     Pusher's proprio is joint angles and velocities, so no robot pixel: iCEM alone), predictor
+     propagation; `video_retrying`, the same planner with `tracker="registration"` (Visual Foresight's
+     retrying: R re-finds the designated pixel in the real image before every plan; there is no goal
+     image, so only its start-image source); and the baselines `random`, `collection_policy`, `hold`
+     (`vismpc.envs.baselines`). Each task's scores are `vismpc.evaluate.external.score`'s (what
+     `vismpc evaluate --env gym:<id>` reports: the designated pixel's true distance to its goal at the
+     start and the end, the gain, success, the belief's error, plan time), with keys added: the
+     object's distance to the goal in metres from the ground truth (`start_dist_m`, `final_dist_m`),
+     the distance the model believes is left (`believed_final_dist`, px), and the env's success rule.
 
-Run:  python benchmarks/paper/byo_env.py [--episodes 200 --steps 1000 --tasks 10]
-Resumable: the dataset and the training resume, and each finished task is one cached JSON line
-(`runs/cache/byo_env.jobs.jsonl`). Writes results/byo_env.{json,md} and docs/byo_pusher.gif.
+The envs (settings fixed before any training; the results will also be checked on envs no benchmark
+of ours uses):
+- `Pusher-v5`: the top-down free camera at 64x64 (`PUSHER`), the arm's joint positions and velocities
+  as proprio, ground truth the MuJoCo bodies object and goal. Success: the env's own distance,
+  -info["reward_dist"] (3-D between the body origins, never below their 4.8 cm height offset), below
+  SUCCESS_M = 0.10 m after the last step (the env has no success flag; the suite's success_px is not
+  used for it).
+- `PandaPush-v3` (`PANDA`; `pip install vismpc[panda]`), made as `byo_hooks`'s
+  `PandaPushContinuing-v3`: the same env with its episodes run to the 50-step time limit instead of
+  ended at success (vismpc's store holds fixed-length episodes, and panda-gym's reset puts about 8% of
+  its cubes within the success distance already). Rendered on the CPU by PyBullet's Tiny renderer at
+  64x64 from yaw 90, pitch -55, distance 0.6 m, looking at the table's centre [0, 0, 0] (PANDA_VIEW):
+  from the front, across the table towards the robot, so the arm comes in from the top of the image
+  and stays behind the cube, not in front of it; at -55 degrees the hand at its start height (0.2 m)
+  covers the table only ~0.14 m behind its own footprint (a top-down view hides the cube under the
+  hand, and panda-gym's default view, 1.4 m at yaw 45, shows the 4 cm cube as ~2 px); the 0.3 m square
+  the cube and goal are drawn in spans about 35 px across and 24 px deep, the cube ~4 px. Chosen once,
+  from renders of eight reset scenes, before any data was collected. Proprio `observation[0:6]`: the end effector's
+  position and velocity; actions: its displacement (x 5 cm). Ground truth `byo_hooks:panda_objects`
+  (cube and goal as world points, with the camera from `vismpc.envs.pybullet_truth`). Success: the
+  env's own `info["is_success"]` (cube within 5 cm of the goal) after the last step. The Tiny renderer
+  draws the translucent goal cube opaque: in the image it looks like a second cube.
+
+The SNA works at 32x32 (MODEL_SIZE; the env's images, the clicks, the scores and R stay at 64x64): at
+the data's 64x64 the seeking policy's default planner measured 1.44 CPU-s per env step on one thread
+against 0.43 at 32x32 (~1.5 h per seeking dataset against ~25 min on two cores), and iCEM would take
+~11 s per MPC step against a measured 5-6 s (estimated from the earlier run's quick CEM at 64x64, 5.8 s
+for half iCEM's rollouts), past a 2-3 h budget per env; 32x32 is the library's own `cpu` preset size.
+The cost: the ~4 px objects are ~2 px in the model's image.
+
+What does not work, said rather than faked: the reach term needs a robot pixel, so Pusher's video row
+has none (its proprio holds no fingertip position); retrying without a goal image registers to the
+start image only.
+
+Run:  python benchmarks/paper/byo_env.py   (both envs at the defaults below, about 2.1-2.3 h per env on
+      2 quiet CPU cores, see --help; `--smoke` runs every step at toy sizes into runs/byo-smoke)
+Writes results/byo_env.{json,md}.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
-from dataclasses import asdict, replace
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
 
-from vismpc.data.collect import collect
-from vismpc.data.store import EpisodeStore
-from vismpc.envs.adapters import GymEnvSpec
-from vismpc.envs.cameras import project
-from vismpc.evaluate.report import write_report
-from vismpc.evaluate.video_push import _weights_digest
-from vismpc.metrics import mean_std
-from vismpc.mpc import QUICK
-
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # benchmarks/: provenance.py
-from provenance import stamp  # noqa: E402
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # benchmarks/paper/: byo_hooks (also for gym.make ids)
+
+from vismpc.envs.adapters import GymEnvSpec  # noqa: E402
+from vismpc.metrics import mean_std  # noqa: E402
+from vismpc.mpc import ANYWHERE, PlanSettings  # noqa: E402
 
 CAMERA = {"distance": 1.4, "elevation": -89.0, "azimuth": 90.0, "lookat": [0.25, -0.25, -0.3]}
 PUSHER = GymEnvSpec("Pusher-v5", kwargs={"width": 64, "height": 64, "default_camera_config": CAMERA},
                     proprio="0:14", distance_key="-reward_dist", ground_truth_bodies=("object", "goal"))
-SUCCESS_M = 0.10
-TASK_SEED = 50_000  # far from the collector's episode seeds
+PANDA_VIEW = {"render_distance": 0.6, "render_yaw": 90, "render_pitch": -55, "render_target_position": [0, 0, 0]}
+PANDA = GymEnvSpec("byo_hooks:PandaPushContinuing-v3",
+                   kwargs={"renderer": "Tiny", "render_width": 64, "render_height": 64, **PANDA_VIEW},
+                   images=("render",), proprio="observation[0:6]", success_key="is_success",
+                   ground_truth="byo_hooks:panda_objects")
+
+SUCCESS_M = 0.10            # Pusher: the env's distance below this after the last step
+MIN_START_M = 0.10          # tasks whose object starts nearer its goal are skipped (never success at the start)
+TASK_SEED = 50_000          # held-out task seeds from here on
+COLLECT_SEED = 0            # collection: episode i has seed episode_seed(0, i), a 32-bit hash
+SAMPLER = "byo_hooks:object_to_marker"
+PLANS = 15                  # MPC steps per task (x repeat 3 = 45 env steps, every row)
+REACH_SPOT_M = 0.03         # PandaPush's pushing spot behind the cube: its half-size + a fingertip
+PANDA_PUSH_HEIGHT = 0.02    # the cube's centre height: where the projected end effector pushes
+RETRYING = "video_retrying"
+MODEL_SIZE = {"model.height": 32, "model.width": 32}  # the SNA's image (`external` preset + this); data, clicks,
+                                                      # scores and R stay at the env's 64x64
 
 
-def task_pixels(env, seed: int) -> tuple[np.ndarray, np.ndarray, float]:
-    """(designated [1,2], goal [1,2]) pixels of the object and the goal marker after `reset(seed)`,
-    and the start distance (m, the env's measure)."""
-    _, info = env.reset(seed=seed)
-    cam = env.camera_params()[0]
+@dataclass(frozen=True)
+class EnvSetup:
+    """One env of the benchmark: its spec, the folder name, how success is decided and whether the
+    planner gets the reach term (a robot pixel from the proprio)."""
+
+    key: str
+    spec: GymEnvSpec
+    folder: str
+    success: str              # "env_flag": info["success"]; "distance": info["distance"] < SUCCESS_M
+    reach: bool
+
+
+ENVS = {"Pusher-v5": EnvSetup("Pusher-v5", PUSHER, "pusher", "distance", reach=False),
+        "PandaPush-v3": EnvSetup("PandaPush-v3", PANDA, "panda", "env_flag", reach=True)}
+
+
+@dataclass(frozen=True)
+class Sizes:
+    """The budget (fixed before any result: the defaults are the real run's)."""
+
+    episodes: int = 200
+    length: int = 30
+    steps: int = 3000               # SNA on the random data (the `external` preset's own budget)
+    finetune_steps: int = 1500      # the SNA continued on random + seeking data
+    registration_steps: int = 1500
+    tasks: int = 20
+    sna: dict = field(default_factory=dict)            # more `external` preset overrides (smoke: a toy model)
+    registration: dict = field(default_factory=dict)   # more registration overrides
+    seeking: dict = field(default_factory=dict)        # seeking policy options (default: its defaults)
+    planner: dict = field(default_factory=dict)        # PlanSettings changes (smoke: a toy budget)
+
+
+SMOKE = Sizes(episodes=2, length=6, steps=2, finetune_steps=2, registration_steps=2, tasks=1,
+              sna={"model.channels": (4, 8), "model.horizon": 2, "model.eval_windows": 4, "train.batch_size": 2,
+                   "train.eval_every": 2, "train.threads": 1},
+              registration={"model.channels": (4, 8, 8), "train.batch_size": 2, "train.eval_every": 2,
+                            "model.eval_pairs": 4},
+              seeking={"population": 8, "elites": 2, "iterations": 1, "blocks": 2},
+              planner={"population": 8, "elites": 2, "iterations": 1, "blocks": 2, "plans": 1})
+
+
+def video_settings(setup: EnvSetup, sizes: Sizes) -> PlanSettings:
+    """The video row's planner: ANYWHERE's iCEM, the reach term only where the env gives a robot pixel."""
+    changes = {"plans": PLANS, "reach": ANYWHERE.reach if setup.reach else 0.0, **sizes.planner}
+    return replace(ANYWHERE, **changes)
+
+
+# ---- timing, kept across resumed sessions -----------------------------------------------------------
+class Timings:
+    """Seconds spent per phase, summed over the sessions of a resumed run (`<work>/timing.json`): wall
+    time as `<phase>_s`, this process's CPU time (all its threads) as `<phase>_cpu_s`."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        self.values = json.loads(path.read_text()) if path.is_file() else {}
+
+    def add(self, phase: str, seconds: float, cpu_seconds: float | None = None) -> None:
+        self.values[f"{phase}_s"] = round(self.values.get(f"{phase}_s", 0.0) + seconds, 1)
+        if cpu_seconds is not None:
+            self.values[f"{phase}_cpu_s"] = round(self.values.get(f"{phase}_cpu_s", 0.0) + cpu_seconds, 1)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self.path.write_text(json.dumps(self.values, indent=1))
+
+
+def timed(timings: Timings, phase: str, fn, *args, **kwargs):
+    t0, c0 = time.perf_counter(), time.process_time()
+    out = fn(*args, **kwargs)
+    timings.add(phase, time.perf_counter() - t0, time.process_time() - c0)
+    return out
+
+
+# ---- steps 1-3: data and models ------------------------------------------------------------------
+def mixed_dataset(random_path: Path, seeking_path: Path, out: Path):
+    """`out`: the random store with the seeking store's episodes appended (`vismpc.data.aggregate`),
+    resuming where an earlier run stopped."""
+    from vismpc.data.aggregate import aggregate
+    from vismpc.data.store import EpisodeStore
+
+    base, seeking = EpisodeStore.open(random_path), EpisodeStore.open(seeking_path)
+    have = EpisodeStore.open(out).n_episodes - base.n_episodes if out.exists() else 0
+    seeds = seeking.episode_seeds
+    return aggregate(random_path, out, ((int(seeds[k]), seeking.episode(k)) for k in range(have, seeking.n_episodes)))
+
+
+def build(setup: EnvSetup, sizes: Sizes, work: Path, timings: Timings, progress: bool = True) -> dict:
+    """Steps 1-3 for one env: datasets, object motion, the final SNA and R; returns their paths and figures."""
+    from vismpc.api import train_method
+    from vismpc.data.collect import collect
+    from vismpc.seeking import compare_collection
+
+    spec = setup.spec
+    store = timed(timings, "collect_random", collect, spec, work / "random.zarr", sizes.episodes, sizes.length,
+                  seed=COLLECT_SEED, progress=progress)
+    timed(timings, "train_sna", train_method, "sna", store.path, work / "sna_random", "external",
+          {"train.steps": sizes.steps, **MODEL_SIZE, **sizes.sna}, progress=progress)
+    motion = timed(timings, "collect_seeking", compare_collection, spec, work / "sna_random", work, sizes.episodes,
+                   sizes.length, seed=COLLECT_SEED, options=sizes.seeking or None, device="cpu", progress=progress)
+    mixed = timed(timings, "aggregate", mixed_dataset, work / "random.zarr", work / "seeking.zarr",
+                  work / "mixed.zarr")
+    # the init's dims given: `train_video` copies the init's normalisation into a config whose `external`
+    # dims are still 0 (read from the data later), which its check refuses
+    dims = json.loads((work / "sna_random" / "config.json").read_text())["model"]
+    timed(timings, "finetune_sna", train_method, "sna", mixed.path, work / "sna", "external",
+          {"train.steps": sizes.finetune_steps, "train.init": str((work / "sna_random").resolve()),
+           "model.action_dim": dims["action_dim"], "model.robot_dim": dims["robot_dim"], **MODEL_SIZE, **sizes.sna},
+          progress=progress)
+    timed(timings, "train_registration", train_method, "registration", mixed.path, work / "registration", "cpu",
+          {"model.camera": spec.resolved().images[0], "train.steps": sizes.registration_steps, **sizes.registration},
+          progress=progress)
+    return {"motion": motion, "model": work / "sna", "registration": work / "registration",
+            "collected_seeds": {int(s) for s in np.concatenate([store.episode_seeds, mixed.episode_seeds])},
+            "steps_per_dataset": store.n_steps, "episodes": store.n_episodes}
+
+
+# ---- step 4: the closed loop -----------------------------------------------------------------------
+def held_out_tasks(setup: EnvSetup, n: int, collected: set[int]):
+    """The first `n` task seeds from TASK_SEED on whose object starts MIN_START_M or more from its goal
+    (none a collection seed), with the sampler's pixels."""
+    from vismpc.envs.ground_truth import load_hook
+    from vismpc.evaluate.external import sample_task
+
+    sampler, env, tasks, seed = load_hook(SAMPLER, "task sampler"), setup.spec.make(), [], TASK_SEED
+    try:
+        while len(tasks) < n:
+            if seed in collected:
+                raise AssertionError(f"task seed {seed} is a collection seed")
+            _, info = env.reset(seed=seed)
+            if object_goal_m(info) >= MIN_START_M:
+                tasks.append(sample_task(sampler, env, seed, SAMPLER))
+            seed += 1
+        size = tuple(env.sizes[env.camera_names[0]])
+    finally:
+        env.close()
+    return tasks, size
+
+
+def object_goal_m(info: dict) -> float:
+    """The object's distance to the goal (m), objects 0 and 1 of the ground truth's world points."""
     gt = info["ground_truth"]
-    pix = project(np.stack([gt["object"], gt["goal"]]), np.array(cam["K"]), np.array(cam["world_from_camera"]))
-    return pix[:1, :2], pix[1:, :2], float(np.linalg.norm(gt["object"] - gt["goal"]))
+    points = np.stack([np.asarray(v, float) for v in gt.values()]) if isinstance(gt, dict) else np.asarray(gt, float)
+    return float(np.linalg.norm(points[0] - points[1]))
 
 
-def run_row(row: str, model: Path, seed: int, gif: Path | None) -> dict:
-    from vismpc.api import plan_in_env
+def robot_pixel(env, world):
+    """PandaPush's robot pixel for the reach term: `vismpc.mpc.ProjectedRobot` of the end effector's
+    predicted x-y (robot[..., :2], m) at the cube's centre height, through the ground truth's camera;
+    and the pushing spot's offset (px of the model's image)."""
+    import torch
 
-    env = PUSHER.make()
-    designated, goal, start = task_pixels(env, seed)
-    settings = replace(QUICK, plans=15, planner="uniform" if row == "random" else "cem")
-    out = plan_in_env(model, env, designated, goal, gif, seed=seed, settings=settings, device="cpu", gif_steps=1)
-    env.close()
-    final = out["distance"][1]
-    return {"start_dist": start, "final_dist": final, "success": bool(final < SUCCESS_M),
-            "plan_s": out["plan_time_s"], "believed_final_px": out["believed_final_dist_px"][0]}
+    from vismpc.envs.cameras import project
+    from vismpc.envs.pybullet_truth import panda_gym_camera
+    from vismpc.mpc import ProjectedRobot
 
-
-def goal_observation(env, seed: int) -> dict:
-    """The observation after `reset(seed)` with Pusher's object moved onto the goal (its two slide
-    joints, qpos[-4:-2]; the arm where it starts): the goal image of the keypoint row."""
-    import mujoco
-
-    env.reset(seed=seed)
-    base = env.unwrapped
-    qpos, qvel = base.data.qpos.copy(), base.data.qvel.copy()
-    origin = base.data.body("object").xpos[:2] - qpos[-4:-2]  # the object body's frame origin
-    qpos[-4:-2] = base.data.body("goal").xpos[:2] - origin
-    base.set_state(qpos, qvel)
-    mujoco.mj_forward(base.model, base.data)
-    return env.observation(base._get_obs())
+    cam = panda_gym_camera(env)
+    K, pose = np.asarray(cam["K"]), np.asarray(cam["world_from_camera"])
+    scale = torch.tensor([m / o for m, o in zip(world.size, world.obs_size, strict=True)], dtype=torch.float32)
+    robot = ProjectedRobot(torch.tensor(K, dtype=torch.float32), torch.tensor(pose, dtype=torch.float32),
+                           PANDA_PUSH_HEIGHT, 1.0, scale)
+    depth = project(np.array([0.0, 0.0, PANDA_PUSH_HEIGHT]), K, pose)[2]  # the cube's start region's depth
+    return robot, float(K[1, 1] * REACH_SPOT_M / depth * scale[1])
 
 
-def run_keypoints(folder: Path, seed: int) -> dict:
-    """The keypoints_2d row on one task: sds2d + MPPI to the goal image, 45 env steps."""
-    from vismpc.control import run_episode
-    from vismpc.envs.adapters import env_action_spec
-    from vismpc.mpc import KEYPOINT, load_world, make_controller
+def make_worker_class():
+    from vismpc.evaluate.external import SuiteWorker
 
-    env = PUSHER.make()
-    goal_obs = goal_observation(env, seed)
-    _, _, start = task_pixels(env, seed)
-    model = load_world(folder, replace(KEYPOINT, precision="fp32"), "cpu", env)  # the registry: sds2d's world model
-    controller = make_controller(model, KEYPOINT, env_action_spec(env), model.default_cost())
-    episode = run_episode(env, controller, model.encode_goal(goal_obs), 45, seed=seed)
-    env.close()
-    final = episode.final_info["distance"]
-    return {"start_dist": start, "final_dist": final, "success": bool(final < SUCCESS_M),
-            "plan_s": float(np.mean(episode.plan_times_s))}
+    class ByoWorker(SuiteWorker):
+        """The suite's worker with the reach term and the retrying row: `worker((row, i))` -> scores."""
+
+        def __init__(self, suite, setup: EnvSetup, retrying: PlanSettings) -> None:
+            super().__init__(suite)
+            self.setup, self.retrying, self.loaded = setup, retrying, {}
+
+        def __call__(self, job: tuple[str, int]) -> dict:
+            from vismpc.control import PolicyController, run_episode
+            from vismpc.envs.adapters import env_action_spec
+            from vismpc.envs.baselines import baseline
+            from vismpc.evaluate.external import VIDEO, score
+
+            row, i = job
+            task, s = self.suite.tasks[i], self.suite
+            belief = None
+            if row in (VIDEO, RETRYING):
+                episode, belief = self.video(task, s.settings if row == VIDEO else self.retrying)
+            else:
+                controller = PolicyController(baseline(row), self.env, env_action_spec(self.env), seed=task.seed)
+                episode = run_episode(self.env, controller, None, s.steps, seed=task.seed, options=task.options)
+            out = score(episode, task, s.success_px, belief)
+            out["start_dist_m"], out["final_dist_m"] = (object_goal_m(episode.initial_info),
+                                                        object_goal_m(episode.final_info))
+            if self.setup.success == "distance":
+                out["success"] = bool(out["env_distance"] < SUCCESS_M)
+            out["believed_final_dist"] = None if belief is None else float(
+                np.linalg.norm(np.asarray(belief) - np.asarray(task.goals), axis=1).mean())
+            return out
+
+        def video(self, task, settings: PlanSettings):
+            """One video episode: the suite's own (`run_env_pixel_task`) for propagation without reach,
+            else the same loop with the reach cost and/or the registration tracker."""
+            from vismpc.control import run_episode
+            from vismpc.costs import ReachingPixelCost
+            from vismpc.envs.adapters import env_action_spec
+            from vismpc.methods.video.tracking import RegistrationTracker, Relocalisation
+            from vismpc.methods.video.world import DesignatedPixelPropagation
+            from vismpc.mpc import check_env_pixels, make_controller, pixel_cost, run_env_pixel_task
+
+            world = self._world()
+            designated = np.asarray(task.designated)
+            goals = check_env_pixels(world, designated, task.goals)
+            if settings.reach == 0 and settings.tracker == "propagation":
+                episode = run_env_pixel_task(self.env, world, designated, goals, settings, seed=task.seed,
+                                             options=task.options)
+                return episode, world.designated_mean().numpy()
+            weights = (1.0,) * len(goals)
+            cost = pixel_cost(settings.cost, weights)
+            if settings.reach > 0:
+                robot, offset = robot_pixel(self.env, world)
+                cost = ReachingPixelCost(cost.weights, cost.kind, final_only=cost.final_only, reach=settings.reach,
+                                         robot=robot, offset=offset)
+            controller = make_controller(world, settings, env_action_spec(self.env), cost, world.device)
+            goal_fn = None
+            if settings.tracker == "registration":
+                from vismpc.methods.video.registration import Registration
+
+                if settings.registration not in self.loaded:
+                    self.loaded[settings.registration] = Registration.load(settings.registration, world.device)
+                tracker = RegistrationTracker(self.loaded[settings.registration], world.config.camera)
+                belief = Relocalisation(world, tracker, controller.cost, designated, goals, weights)
+                goal_fn = belief.goal
+            else:
+                belief = DesignatedPixelPropagation(world, designated)
+            episode = run_episode(self.env, controller, world.to_model(goals).to(world.device),
+                                  settings.plans * settings.repeat, repeat=settings.repeat, hooks=[belief],
+                                  seed=task.seed, options=task.options, goal_fn=goal_fn)
+            final = belief.final if settings.tracker == "registration" else world.designated_mean().numpy()
+            return episode, final
+
+    return ByoWorker
 
 
-def data_check(n: int, length: int) -> dict:
-    """What the random data can teach: over `n` episodes of the collection policy (same seeds as
-    the dataset's first `n`, rendered at 16x16 only for speed), the fraction in which the object
-    moved more than 1 cm and the median closest fingertip-object distance (m), from the simulator."""
-    from vismpc.data.collect import episode_seed, make_policy
+class TaskCache:
+    """Finished (row, task) scores, one JSON line each, appended and fsynced as each finishes; a torn
+    last line (a run killed mid-write) is dropped."""
 
-    env = replace(PUSHER, kwargs={**PUSHER.kwargs, "width": 16, "height": 16}).make()
-    moved, closest = [], []
-    for k in range(n):
-        seed = episode_seed(0, k)
-        obs, info = env.reset(seed=seed)
-        act = make_policy(env, None, np.random.default_rng(seed))
-        data = env.unwrapped.data
-        start, near = data.body("object").xpos[:2].copy(), np.inf
-        for _ in range(length - 1):
-            obs, _, _, _, info = env.step(act(obs, info))
-            near = min(near, float(np.linalg.norm(data.body("tips_arm").xpos[:2] - data.body("object").xpos[:2])))
-        moved.append(float(np.linalg.norm(data.body("object").xpos[:2] - start)) > 0.01)
-        closest.append(near)
-    env.close()
-    return {"episodes": n, "object_moved_fraction": round(float(np.mean(moved)), 3),
-            "median_closest_tip_object_m": round(float(np.median(closest)), 3)}
+    def __init__(self, path: Path) -> None:
+        self.path, self.results = path, {}
+        lines = path.read_text().splitlines() if path.is_file() else []
+        for n, line in enumerate(lines, 1):
+            try:
+                row = json.loads(line)
+                self.results[row["key"]] = row["result"]
+            except (json.JSONDecodeError, KeyError, TypeError):
+                if n < len(lines):
+                    raise
+                with path.open("r+") as f:
+                    f.truncate(len("".join(x + "\n" for x in lines[:-1]).encode()))
+
+    def add(self, key: str, result: dict) -> None:
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        with self.path.open("a") as f:
+            f.write(json.dumps({"key": key, "result": result}) + "\n")
+            f.flush()
+            os.fsync(f.fileno())
+        self.results[key] = result
 
 
-def summarize(results: list[dict]) -> dict:
-    return {"final_dist": mean_std([r["final_dist"] for r in results]),
-            "start_dist": mean_std([r["start_dist"] for r in results]),
-            "improvement": mean_std([r["start_dist"] - r["final_dist"] for r in results]),
-            "success_rate": round(float(np.mean([r["success"] for r in results])), 3),
-            "plan_s": mean_std([r["plan_s"] for r in results]), "n": len(results)}
+ROWS = ("video", RETRYING, "random", "collection_policy", "hold")
+
+
+def evaluate(setup: EnvSetup, sizes: Sizes, built: dict, cache: TaskCache, timings: Timings,
+             progress: bool = True) -> dict:
+    """Step 4 for one env: every row on every held-out task (cached), the rows summarised."""
+    from tqdm import tqdm
+
+    from vismpc.evaluate.external import SUCCESS_FRACTION, ExternalSuite, summarize
+    from vismpc.evaluate.video_push import _weights_digest
+    from vismpc.registry import method_of
+
+    model, registration = built["model"], built["registration"]
+    tasks, (h, w) = held_out_tasks(setup, sizes.tasks, built["collected_seeds"])
+    settings = video_settings(setup, sizes)
+    retrying = replace(settings, tracker="registration", registration=str(registration))
+    suite = ExternalSuite(setup.spec, str(model), method_of(model).name, settings, tuple(tasks),
+                          round(SUCCESS_FRACTION * min(h, w), 2))
+    digests = {"model": _weights_digest(model), "registration": _weights_digest(registration)}
+    key = lambda row, task: json.dumps([setup.key, row, task.to_dict(), digests["model"],  # noqa: E731
+                                        digests["registration"] if row == RETRYING else None,
+                                        asdict(retrying if row == RETRYING else settings), suite.steps,
+                                        setup.success])
+    worker = None
+    jobs = [(row, i) for i in range(len(tasks)) for row in ROWS]
+    try:
+        for row, i in tqdm(jobs, desc=f"byo {setup.key} tasks", disable=not progress):
+            k = key(row, tasks[i])
+            if k in cache.results:
+                continue
+            worker = worker or make_worker_class()(suite, setup, retrying)
+            t0, c0 = time.perf_counter(), time.process_time()
+            cache.add(k, worker((row, i)))
+            timings.add(f"evaluate_{row}", time.perf_counter() - t0, time.process_time() - c0)
+    finally:
+        if worker is not None:
+            worker.close()
+    episodes = {row: [cache.results[key(row, t)] for t in tasks] for row in ROWS}
+    rows = {}
+    for row, scores in episodes.items():
+        r = summarize(scores)
+        r["start_dist_m"], r["final_dist_m"] = (mean_std([s[k] for s in scores]) for k in ("start_dist_m",
+                                                                                            "final_dist_m"))
+        r["gain_m"] = mean_std([s["start_dist_m"] - s["final_dist_m"] for s in scores])
+        believed = [s["believed_final_dist"] for s in scores if s["believed_final_dist"] is not None]
+        r["believed_final_dist"] = mean_std(believed) if believed else None
+        rows[row] = r
+    success = ("the env's own info['is_success'] after the last step (cube within 5 cm of the goal)"
+               if setup.success == "env_flag" else
+               f"the env's distance -info['reward_dist'] below {SUCCESS_M} m after the last step")
+    return {"rows": rows, "tasks": [t.to_dict() for t in tasks], "episodes": episodes, "success": success,
+            "settings": {"video": asdict(settings), RETRYING: asdict(retrying)}, "steps": suite.steps,
+            "units": "px (the 64x64 camera image); *_m: metres", "planner": planner_label(settings)}
+
+
+def planner_label(settings: PlanSettings) -> str:
+    reach = f" + reach (weight {settings.reach:g})" if settings.reach > 0 else ""
+    return (f"{settings.planner}{reach}: population {settings.population}, {settings.iterations} iterations, "
+            f"{settings.blocks} blocks of {settings.repeat} steps, {settings.plans} MPC steps")
+
+
+# ---- the report -------------------------------------------------------------------------------------
+def run_env(setup: EnvSetup, sizes: Sizes, work: Path, cache: TaskCache, progress: bool = True) -> dict:
+    """Steps 1-4 for one env; its entry of results/byo_env.json."""
+    from vismpc.checkpoint import load_checkpoint_meta
+
+    folder = work / setup.folder
+    timings = Timings(folder / "timing.json")
+    built = build(setup, sizes, folder, timings, progress)
+    result = evaluate(setup, sizes, built, cache, timings, progress)
+    motion = built["motion"]
+    ratio = motion["seeking"] / motion["random"] if motion["random"] > 0 else None
+    train_s = {name: load_checkpoint_meta(folder / name)["training"].get("train_time_s")
+               for name in ("sna_random", "sna", "registration")}
+    steps = built["steps_per_dataset"]
+    t = timings.values
+    per_step = {"collect_random_s_per_env_step": _per(t.get("collect_random_s"), steps),
+                "collect_seeking_s_per_env_step": _per(t.get("collect_seeking_s"), steps),
+                "sna_s_per_train_step": _per(train_s["sna_random"], sizes.steps),
+                "finetune_s_per_train_step": _per(train_s["sna"], sizes.finetune_steps),
+                "registration_s_per_train_step": _per(train_s["registration"], sizes.registration_steps)}
+    return {"gym_id": setup.spec.id, "env_spec": setup.spec.to_dict(), "planner": result.pop("planner"),
+            "rows": result.pop("rows"),
+            "object_motion": {"random": motion["random"], "seeking": motion["seeking"]},
+            "object_motion_ratio": None if ratio is None else round(ratio, 2),
+            "object_motion_goal_met": None if ratio is None else bool(ratio >= 3),
+            "seeking_policy": motion["seeking_policy"],
+            "data": {"episodes": built["episodes"], "length": sizes.length, "steps_per_dataset": steps},
+            "training": {"sna_random_steps": sizes.steps, "finetune_steps": sizes.finetune_steps,
+                         "registration_steps": sizes.registration_steps, "train_time_s": train_s},
+            "timing_s": dict(t), "per_step_s": per_step, **result}
+
+
+def _per(total, n):
+    return None if total is None or not n else round(total / n, 4)
 
 
 def markdown(result: dict) -> str:
-    lines = [f"# Bring your own env: {result['env']}\n",
-             f"Visual Foresight (SNA, `external` preset) trained on {result['episodes']} random episodes of "
-             f"{result['length']} frames ({result['train_steps']} steps, {result['train_s'] / 60:.1f} min of training; "
-             f"collection {(result['collect_s'] or float('nan')) / 60:.1f} min) on this machine: {result['machine']}. "
-             f"{result['n_tasks']} held-out tasks (seeds {TASK_SEED}+), 15 MPC steps of 3 env steps, quick CEM. "
-             f"Distances: the env's own measure, -reward_dist, in metres (object to goal; 0.048 m at best). "
-             f"Success: final distance < {SUCCESS_M} m."
-             + (f" keypoints_2d: descriptors2d + sds2d trained in {result['keypoints_train_s'] / 60:.1f} min, MPPI "
-                f"to a goal image, 45 steps." if result.get("keypoints_train_s") else "") + "\n",
-             "| row | start (m) | final (m) | improvement (m) | success | plan time (s) |",
-             "| --- | --- | --- | --- | --- | --- |"]
-    for name, r in result["rows"].items():
-        if "final_dist" not in r:
-            lines.append(f"| {name} | {r.get('note', 'not run')} | | | | |")
-            continue
-        f = lambda ms: f"{ms[0]:.3f} ± {ms[1]:.3f}"  # noqa: E731
-        lines.append(f"| {name} | {f(r['start_dist'])} | {f(r['final_dist'])} | {f(r['improvement'])} | "
-                     f"{r['success_rate']:.2f} | {r['plan_s'][0]:.2f} |")
-    c = result["data_check"]
-    moved, near = 100 * c["object_moved_fraction"], c["median_closest_tip_object_m"]
-    lines.append(f"\nWhat the random data holds (the collection policy replayed in the simulator, first "
-                 f"{c['episodes']} episodes): the object moved more than 1 cm in {moved:.0f}% of them; the "
-                 f"fingertip came no closer to it than {near:.2f} m (median).")
-    lines.append(f"\nRerun: `{result['command']}`\n")
+    def cell(v, digits=1):
+        return "n/a" if v is None else f"{v[0]:.{digits}f} ± {v[1]:.{digits}f}"
+
+    lines = ["# Bring your own env: Visual Foresight on two external envs\n",
+             "Each env: random data, an SNA (`external` preset), interaction-seeking data from it, the SNA "
+             "continued on both and a registration network, then closed loop on held-out tasks (designated "
+             "pixel on the object, goal pixel on the env's goal marker), every row the same env steps. Pixel "
+             "distances are the designated pixel's true position (ground truth, which no model sees) to its goal "
+             "in the 64x64 image; metres the object's to the goal.\n"]
+    for name, env in result["envs"].items():
+        m = env["object_motion"]
+        lines += [f"## {name}\n",
+                  f"{len(env['tasks'])} tasks, {env['steps']} env steps each; video: {env['planner']}. "
+                  f"Success: {env['success']}.\n",
+                  "| row | n | start (px) | final (px) | gain (px) | final (m) | gain (m) | success "
+                  "| belief error (px) | believed left (px) | plan time (s) |",
+                  "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+        for row, r in env["rows"].items():
+            lines.append(f"| {row} | {r['n']} | {cell(r['start_dist'])} | {cell(r['final_dist'])} | {cell(r['gain'])} "
+                         f"| {cell(r['final_dist_m'], 3)} | {cell(r['gain_m'], 3)} | {r['success_rate']:.2f} | "
+                         f"{cell(r['belief_error'])} | {cell(r['believed_final_dist'])} | {cell(r['plan_s'], 2)} |")
+        ratio = env["object_motion_ratio"]
+        lines.append(f"\nSteps that move an object (ground truth), {env['data']['episodes']} episodes of "
+                     f"{env['data']['length']} frames each: random {100 * m['random']:.1f}%, seeking "
+                     f"{100 * m['seeking']:.1f}%" + ("" if ratio is None else f" ({ratio:.1f}x)") + ".\n")
+    lines.append(f"Rerun: `{result.get('command', 'python benchmarks/paper/byo_env.py')}`\n")
     return "\n".join(lines)
 
 
+def run(envs: list[str], sizes: Sizes, work: Path, out: Path | None, cache_path: Path,
+        progress: bool = True) -> dict:
+    """Every env of `envs` (keys of ENVS), then the report (`out`: written there, None: not written)."""
+    cache = TaskCache(cache_path)
+    result = {"envs": {name: run_env(ENVS[name], sizes, work, cache, progress) for name in envs},
+              "sizes": asdict(sizes), "task_seed": TASK_SEED, "min_start_m": MIN_START_M,
+              "collect_seed": COLLECT_SEED, "sampler": SAMPLER}
+    if out is not None:
+        from provenance import stamp
+        from vismpc.evaluate.report import write_report
+
+        result = stamp(result)
+        write_report(out, result, markdown(result))
+    return result
+
+
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--episodes", type=int, default=200)
-    ap.add_argument("--length", type=int, default=30)
-    ap.add_argument("--steps", type=int, default=1000, help="training steps of the SNA")
-    ap.add_argument("--tasks", type=int, default=10)
-    ap.add_argument("--workers", type=int, default=1, help="collection workers")
-    ap.add_argument("--keypoints", action="store_true", help="also the depth-free keypoint row (descriptors2d + "
-                    "sds2d + MPPI)")
-    ap.add_argument("--descriptor-steps", type=int, default=500)
-    ap.add_argument("--dynamics-epochs", type=int, default=120)
-    ap.add_argument("--work", type=Path, default=Path("runs/byo"), help="dataset and model folder")
-    ap.add_argument("--out", type=Path, default=Path("results/byo_env"))
-    ap.add_argument("--gif", type=Path, default=Path("docs/byo_pusher.gif"))
+    d = Sizes()
+    ap = argparse.ArgumentParser(
+        description=__doc__.split("\n\n")[0],
+        epilog="Time at the defaults on 2 quiet CPU cores (AMD EPYC), from short runs of this script at real model "
+               "sizes (Pusher / PandaPush): random collection 0.12 / 0.06 s per env step (12 / 6 min), SNA ~0.4 s "
+               "per step at 32x32 (~21 min), seeking collection 0.25 s per env step (~25 min), the continued SNA "
+               "(~10 min), R 0.35-0.45 s per step (~9-11 min), the closed loop ~55-60 min for 20 tasks (iCEM 5-6 s "
+               "per MPC step, 15 per task, for video and for video_retrying; the baselines ~10 s per task); about "
+               "2.1-2.3 h per env, 4.5 h for both.")
+    ap.add_argument("--envs", default=",".join(ENVS), help=f"comma-separated subset of {', '.join(ENVS)} "
+                    "(default: both)")
+    ap.add_argument("--episodes", type=int, default=d.episodes, help="episodes per dataset, random and seeking "
+                    "(default %(default)s)")
+    ap.add_argument("--length", type=int, default=d.length, help="frames per episode (default %(default)s)")
+    ap.add_argument("--steps", type=int, default=d.steps, help="SNA training steps on the random data (default "
+                    "%(default)s)")
+    ap.add_argument("--finetune-steps", type=int, default=d.finetune_steps, help="SNA steps continued on "
+                    "random + seeking data (default %(default)s)")
+    ap.add_argument("--registration-steps", type=int, default=d.registration_steps, help="registration network "
+                    "steps (default %(default)s)")
+    ap.add_argument("--tasks", type=int, default=d.tasks, help="held-out tasks per env (default %(default)s)")
+    ap.add_argument("--smoke", action="store_true", help="toy sizes and models into runs/byo-smoke (checks that "
+                    "every step runs; writes runs/byo-smoke/byo_env.{json,md}, never results/)")
+    ap.add_argument("--work", type=Path, default=None, help="datasets and models (default runs/byo)")
+    ap.add_argument("--out", type=Path, default=None, help="report prefix (default results/byo_env)")
     args = ap.parse_args()
-    import os
-    import platform
-
-    from vismpc.api import train_method
-
-    previous = json.loads(args.out.with_suffix(".json").read_text()) if args.out.with_suffix(".json").exists() else {}
-    had = EpisodeStore.open(args.work / "pusher.zarr").n_episodes if (args.work / "pusher.zarr").exists() else 0
-    t0 = time.perf_counter()
-    store = collect(PUSHER, args.work / "pusher.zarr", args.episodes, args.length, workers=args.workers)
-    collect_s = time.perf_counter() - t0 if had == 0 else previous.get("collect_s")  # a resumed run: the first's
-    t0 = time.perf_counter()
-    trained = train_method("sna", store.path, args.work / "sna", "external", {"train.steps": args.steps})
-    train_s = float(trained.meta["training"].get("train_time_s", time.perf_counter() - t0))
-    cache = Path("runs/cache") / args.out.with_suffix(".jobs.jsonl").name
-    done = {}
-    if cache.exists():
-        for line in cache.read_text().splitlines():
-            d = json.loads(line)
-            done[d["key"]] = d["result"]
-    from tqdm import tqdm
-
-    check = data_check(min(50, args.episodes), args.length)
-    row_names = ["video", "random"]
-    digests = {"video": _weights_digest(args.work / "sna")}
-    digests["random"] = digests["video"]
-    kp_s = None
-    if args.keypoints:
-        train_method("descriptors2d", store.path, args.work / "kp2d" / "descriptors", None,
-                     {"train.steps": args.descriptor_steps})
-        train_method("sds2d", store.path, args.work / "kp2d", None, {"train.epochs": args.dynamics_epochs},
-                     descriptors=args.work / "kp2d" / "descriptors")
-        kp_s = round(sum(json.loads((args.work / "kp2d" / part / "meta.json").read_text())["training"]["train_time_s"]
-                         for part in ("descriptors", "dynamics")), 1)  # as trained, also when resumed
-        row_names.append("keypoints_2d")
-        digests["keypoints_2d"] = _weights_digest(args.work / "kp2d" / "dynamics")
-    key_of = lambda row, i: json.dumps([row, i, digests[row], asdict(QUICK)])  # noqa: E731
-    jobs = [(row, i) for i in range(args.tasks) for row in row_names]
-    for row, i in tqdm(jobs, desc="byo tasks"):
-        key = key_of(row, i)
-        if key in done:
-            continue
-        if row == "keypoints_2d":
-            done[key] = run_keypoints(args.work / "kp2d", TASK_SEED + i)
-        else:
-            done[key] = run_row(row, args.work / "sna", TASK_SEED + i, args.gif if (row, i) == ("video", 0) else None)
-        with cache.open("a") as f:
-            f.write(json.dumps({"key": key, "result": done[key]}) + "\n")
-    rows = {row: summarize([done[key_of(row, i)] for i in range(args.tasks)]) for row in row_names}
-    if not args.keypoints:
-        rows["keypoints_2d"] = {"note": "not run (--keypoints)"}
-    kp_flags = (f" --keypoints --descriptor-steps {args.descriptor_steps} --dynamics-epochs {args.dynamics_epochs}"
-                if args.keypoints else "")
-    result = {"env": "Pusher-v5", "episodes": store.n_episodes, "length": args.length, "train_steps": args.steps,
-              "train_s": round(train_s, 1), "keypoints_train_s": kp_s,
-              "collect_s": None if collect_s is None else round(collect_s, 1),
-              "n_tasks": args.tasks,
-              "distance_unit": "m", "success_below": SUCCESS_M, "rows": rows,
-              "data_check": check,
-              "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores",
-              "command": f"python benchmarks/paper/byo_env.py --episodes {args.episodes} --steps {args.steps} "
-                         f"--tasks {args.tasks}" + kp_flags}
-    write_report(args.out, stamp(result), markdown(result))
+    envs = [e.strip() for e in args.envs.split(",") if e.strip()]
+    unknown = [e for e in envs if e not in ENVS]
+    if unknown:
+        ap.error(f"unknown envs {unknown}: choose from {', '.join(ENVS)}")
+    if args.smoke:
+        sizes, work = SMOKE, args.work or Path("runs/byo-smoke")
+        out = args.out or work / "byo_env"
+    else:
+        sizes = replace(d, episodes=args.episodes, length=args.length, steps=args.steps,
+                        finetune_steps=args.finetune_steps, registration_steps=args.registration_steps,
+                        tasks=args.tasks)
+        work, out = args.work or Path("runs/byo"), args.out or Path("results/byo_env")
+    run(envs, sizes, work, out, work / "tasks.jsonl" if args.smoke else Path("runs/cache") / f"{out.name}.tasks.jsonl")
 
 
 if __name__ == "__main__":
