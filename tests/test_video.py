@@ -160,9 +160,15 @@ def test_fine_tuning_on_other_data_keeps_the_inits_normalisation(tmp_path):
     other = train_video(tmp_path / "b.zarr", tmp_path / "b", VideoTraining(cfg, run), progress=False).path
     tuned = train_video(tmp_path / "b.zarr", tmp_path / "tuned", VideoTraining(cfg, replace(run, init=str(first))),
                         progress=False).path
-    a, b, t = (load_video_model(p).config for p in (first, other, tuned))
+    # the `external` preset's way: dims 0, read from the data; the init's statistics come with their dims
+    from_data = replace(cfg, action_dim=0, robot_dim=0)
+    tuned_dims = train_video(tmp_path / "b.zarr", tmp_path / "tuned_dims",
+                             VideoTraining(from_data, replace(run, init=str(first))), progress=False).path
+    a, b, t, d = (load_video_model(p).config for p in (first, other, tuned, tuned_dims))
     assert a.action_std != b.action_std  # other data, other statistics
     assert (t.action_mean, t.action_std, t.robot_std) == (a.action_mean, a.action_std, a.robot_std)
+    assert (d.action_dim, d.robot_dim, d.action_std, d.robot_std) == (a.action_dim, a.robot_dim, a.action_std,
+                                                                      a.robot_std)
 
 
 @pytest.mark.slow

@@ -217,13 +217,9 @@ def build(setup: EnvSetup, sizes: Sizes, work: Path, timings: Timings, progress:
                    sizes.length, seed=COLLECT_SEED, options=sizes.seeking or None, device="cpu", progress=progress)
     mixed = timed(timings, "aggregate", mixed_dataset, work / "random.zarr", work / "seeking.zarr",
                   work / "mixed.zarr")
-    # the init's dims given: `train_video` copies the init's normalisation into a config whose `external`
-    # dims are still 0 (read from the data later), which its check refuses
-    dims = json.loads((work / "sna_random" / "config.json").read_text())["model"]
     timed(timings, "finetune_sna", train_method, "sna", mixed.path, work / "sna", "external",
           {"train.steps": sizes.finetune_steps, "train.init": str((work / "sna_random").resolve()),
-           "model.action_dim": dims["action_dim"], "model.robot_dim": dims["robot_dim"], **MODEL_SIZE, **sizes.sna},
-          progress=progress)
+           **MODEL_SIZE, **sizes.sna}, progress=progress)
     timed(timings, "train_registration", train_method, "registration", mixed.path, work / "registration", "cpu",
           {"model.camera": spec.resolved().images[0], "train.steps": sizes.registration_steps, **sizes.registration},
           progress=progress)

@@ -610,7 +610,10 @@ def train_video(dataset_path: str | Path, out_dir: str | Path, training: VideoTr
 
         init = json.loads((Path(training.train.init) / "config.json").read_text()).get("model", {})
         stats = ("action_mean", "action_std", "robot_mean", "robot_std")
-        model = replace(model, **{k: tuple(init[k]) for k in stats if init.get(k)})
+        # with the statistics go the dims they are sized by, where this config reads them from the data (0);
+        # the recipe still checks them against the dataset
+        dims = {k: int(init[k]) for k in ("action_dim", "robot_dim") if not getattr(model, k) and init.get(k)}
+        model = replace(model, **dims, **{k: tuple(init[k]) for k in stats if init.get(k)})
     recipe = VideoRecipe(dataset_path, model, training.train.seed)
     if progress:
         print(size_note(recipe.config, recipe.data.source_size), flush=True)
