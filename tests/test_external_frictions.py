@@ -131,6 +131,23 @@ def test_namespaced_ids_import_their_namespace_or_say_why_not(tmp_path, monkeypa
         GymEnvSpec("nosuch_ns_zz/Env-v0").make()
 
 
+def test_a_module_id_finds_its_module_in_the_current_folder_as_hooks_do(tmp_path, monkeypatch):
+    # the console script's sys.path holds no current folder; Gymnasium's own import would not find the file
+    monkeypatch.setattr(sys, "path", [p for p in sys.path if p not in ("", ".", str(tmp_path))])
+    monkeypatch.delitem(sys.modules, "vismpc_probe_mod", raising=False)
+    (tmp_path / "vismpc_probe_mod.py").write_text(
+        "import gymnasium as gym\n"
+        "gym.register('VismpcProbeMod-v0', entry_point='test_external_frictions:Slider')\n")
+    monkeypatch.chdir(tmp_path)
+    env = GymEnvSpec("vismpc_probe_mod:VismpcProbeMod-v0", proprio="agent_pos").make()
+    try:
+        assert env.camera_names == ["pixels"]
+    finally:
+        env.close()
+    with pytest.raises(ConfigError, match="cannot import 'nosuch_mod_zz'.*run from its folder"):
+        GymEnvSpec("nosuch_mod_zz:Env-v0").make()
+
+
 def test_a_checkpoint_finds_its_dataset_from_any_folder_and_says_when_it_cannot(tmp_path, monkeypatch):
     from vismpc.api import plan_env, train_method
     from vismpc.checkpoint import checkpoint_dataset

@@ -383,8 +383,17 @@ def image_sources(space: gym.Space) -> tuple[str, ...]:
 def import_namespace(env_id: str) -> None:
     """Makes a namespaced id (`namespace/Env-v0`) known to Gymnasium: when no env of its namespace is
     registered yet, imports the module of that name (also lower-case, '-' as '_'), as a
-    `module:namespace/Env-v0` id would; a one-line error if none is importable or registers it."""
-    if ":" in env_id:  # Gymnasium imports the named module itself
+    `module:namespace/Env-v0` id would; a one-line error if none is importable or registers it. A
+    `module:Env-v0` id's module is imported as a hook's is (a file in the current folder found too)."""
+    if ":" in env_id:  # `module:Env-v0`: the module imported here, so that one in the current folder is found
+        from vismpc.envs.ground_truth import import_user_module
+
+        module = env_id.split(":")[0]
+        try:
+            import_user_module(module)
+        except ImportError as exc:
+            raise ConfigError(f"cannot make Gymnasium env {env_id!r}: cannot import {module!r} ({exc}); install it, "
+                              f"put it on PYTHONPATH or run from its folder") from exc
         return
     try:
         namespace = gym.envs.registration.parse_env_id(env_id)[0]

@@ -58,7 +58,7 @@ def load_hook(path: str, what: str = "ground truth") -> Callable:
     if not sep or not module_name or not attr:
         raise ConfigError(f"{what} hook {path!r}: name it as module:function, e.g. mypkg.gt:object_pixels")
     try:
-        module = _import(module_name)
+        module = import_user_module(module_name)
     except ImportError as exc:
         raise ConfigError(f"{what} hook {path!r}: cannot import {module_name!r} ({exc}); install it, put it on "
                           f"PYTHONPATH or run from its folder") from exc
@@ -72,9 +72,10 @@ def load_hook(path: str, what: str = "ground truth") -> Callable:
     return fn
 
 
-def _import(module_name: str):
-    """Imports `module_name`; when it is not found, once more with the current folder on sys.path
-    (as `python -m` would have it), where a module file or package of that name is there."""
+def import_user_module(module_name: str):
+    """Imports `module_name` (a user's hooks, or the module of a `module:Env-v0` id); when it is not
+    found, once more with the current folder on sys.path (as `python -m` would have it), where a module
+    file or package of that name is there."""
     try:
         return importlib.import_module(module_name)
     except ModuleNotFoundError as exc:
