@@ -91,6 +91,17 @@ def near_block(env, seed):
     return {"designated": [[r, c]], "goals": [[r, min(c + 3.0, 15.0)]]}
 
 
+def action_pixel(env, world):
+    """A robot-pixel hook: the robot's pixel from the predicted robot state (Block's: the last action, in
+    [-1,1]^2) spread over the model's image; the pushing spot 1 px behind the block."""
+    size = world.size[0]
+    return (lambda pred: (pred.robot[..., :2].float() + 1) * (size - 1) / 2), 1.0
+
+
+def no_offset(env, world):
+    return lambda pred: pred.robot[..., :2], float("nan")
+
+
 @pytest.fixture(scope="module")
 def trained(tmp_path_factory):
     """A tiny SNA on Block episodes collected without ground truth (evaluate adds it)."""
@@ -207,6 +218,52 @@ def test_evaluate_says_in_one_line_what_is_missing(trained, monkeypatch, capsys)
         assert code != 0 and len(err.strip().splitlines()) == 1 and message in err, (extra, err)
     code, out, err = run_cli(monkeypatch, capsys, "evaluate", "--model", model)
     assert code == 1 and "--model: only with --env gym:<id>" in err
+
+
+def test_evaluate_retries_with_registration_and_reaches_through_a_robot_pixel_hook(trained, monkeypatch, capsys):
+    registration = trained / "registration"
+    train = ["train", "registration", "--data", str(trained / "block.zarr"), "--out", str(registration), "--steps",
+             "2", "--set", "model.channels=[4,8,8]", "--set", "train.batch_size=2", "--set", "train.eval_every=2",
+             "--set", "model.eval_pairs=4"]
+    code, _, err = run_cli(monkeypatch, capsys, *train)
+    assert code != 0 and "no camera 'angled_south' (has " in err and "choose one with --camera" in err
+    code, _, err = run_cli(monkeypatch, capsys, *train, "--camera", BLOCK.resolved().images[0])
+    assert code == 0, err
+    base = ["evaluate", "--env", "gym:VismpcBlock-v0", "--model", str(trained / "sna"), "--ground-truth", HOOK,
+            "--task-sampler", "test_external_evaluate:near_block", "--pairs", "1", "--steps", "2",
+            "--set", "planner.population=8", "--set", "planner.elites=2", "--device", "cpu"]
+    out = trained / "retrying"
+    code, stdout, err = run_cli(monkeypatch, capsys, *base, "--tracker", "registration", "--registration",
+                                str(registration), "--reach", "1", "--robot-pixel", "test_external_evaluate:action_pixel",
+                                "--out", str(out))
+    assert code == 0, err
+    report = json.loads(out.with_suffix(".json").read_text())
+    settings = report["settings"]
+    assert (settings["tracker"], settings["registration"], settings["reach"]) == ("registration", str(registration),
+                                                                                 1.0)
+    assert report["rows"]["video"]["belief_error"] is not None  # registration's estimate, scored against the truth
+    for extra, message in (
+            (["--reach", "1"], "the reach term on an external env needs where the robot is in the image"),
+            (["--tracker", "registration"], "tracker 'registration' needs a registration network trained on the env"),
+            (["--tracker", "oracle"], "tracker 'oracle' on an external env: choose one of propagation, registration"),
+            (["--reach", "1", "--robot-pixel", "test_external_evaluate:no_offset"],
+             "robot pixel hook test_external_evaluate:no_offset: the offset must be a finite number")):
+        code, _, err = run_cli(monkeypatch, capsys, *base, *extra, "--out", str(trained / "bad"))
+        errors = [line for line in err.splitlines() if "error" in line]  # (the hook's answer: after the bar starts)
+        assert code != 0 and len(errors) == 1 and message in errors[0], (extra, err)
+    code, _, err = run_cli(monkeypatch, capsys, *base, "--reach", "1", "--robot-pixel", "test_external_evaluate:nosuch")
+    assert code != 0 and len(err.strip().splitlines()) == 1 and "has no 'nosuch'" in err  # before any episode
+    code, stdout, err = run_cli(  # `plan` retries the same way
+        monkeypatch, capsys, "plan", "--env", "gym:VismpcBlock-v0", "--model", str(trained / "sna"), "--ground-truth",
+        HOOK, "--start-pixel", "8,8", "--goal-pixel", "8,11", "--seed", "0", "--plans", "1", "--tracker",
+        "registration", "--registration", str(registration), "--set", "planner.population=8", "--set",
+        "planner.elites=2", "--device", "cpu", "--out", str(trained / "plan.gif"))
+    assert code == 0 and (trained / "plan.gif").is_file(), err
+    code, _, err = run_cli(monkeypatch, capsys, "plan", "--env", "gym:VismpcBlock-v0", "--model", str(trained / "sna"),
+                           "--start-pixel", "8,8", "--goal-pixel", "8,11", "--tracker", "registration")
+    assert code != 0 and "needs a registration network trained on the env's data" in err  # not the shipped one
+    code, _, err = run_cli(monkeypatch, capsys, "evaluate", "--tracker", "registration")
+    assert code == 1 and "--tracker: only with --env gym:<id>" in err
 
 
 def test_success_is_the_envs_own_flag_where_it_reports_one():

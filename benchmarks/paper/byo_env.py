@@ -26,14 +26,16 @@ cached JSON line, `runs/cache/byo_env.tasks.jsonl`):
      own goal marker (`byo_hooks.object_to_marker`); 15 MPC steps of 3 env steps (45 env steps, every
      row alike). Rows: `video`, the best planner the library has for the env: iCEM
      (`vismpc.mpc.ANYWHERE`: 100 -> 80 -> 64 samples, 3 iterations, 5 blocks of 3 steps) with the
-     reach term where the env gives a robot pixel (PandaPush: the end effector's x-y from the proprio,
-     projected at the cube's centre height through the ground truth's camera, `vismpc.mpc.ProjectedRobot`;
-     Pusher's proprio is joint angles and velocities, so no robot pixel: iCEM alone), predictor
-     propagation; `video_retrying`, the same planner with `tracker="registration"` (Visual Foresight's
+     reach term where the env gives a robot pixel (PandaPush: the hook `byo_hooks:panda_robot_pixel`,
+     the end effector's x-y from the proprio projected at the cube's centre height through the ground
+     truth's camera; Pusher's proprio is joint angles and velocities, so no robot pixel: iCEM alone),
+     predictor propagation; `video_retrying`, the same planner with `tracker="registration"` (Visual Foresight's
      retrying: R re-finds the designated pixel in the real image before every plan; there is no goal
      image, so only its start-image source); and the baselines `random`, `collection_policy`, `hold`
-     (`vismpc.envs.baselines`). Each task's scores are `vismpc.evaluate.external.score`'s (what
-     `vismpc evaluate --env gym:<id>` reports: the designated pixel's true distance to its goal at the
+     (`vismpc.envs.baselines`). Every row runs through `vismpc.evaluate.external.SuiteWorker`, what
+     `vismpc evaluate --env gym:<id>` runs (its `--reach 1 --robot-pixel byo_hooks:panda_robot_pixel`,
+     `--tracker registration --registration R`). Each task's scores are
+     `vismpc.evaluate.external.score`'s (what it reports: the designated pixel's true distance to its goal at the
      start and the end, the gain, success, the belief's error, plan time), with keys added: the
      object's distance to the goal in metres from the ground truth (`start_dist_m`, `final_dist_m`),
      the distance the model believes is left (`believed_final_dist`, px), and the env's success rule.
@@ -110,9 +112,8 @@ MIN_START_M = 0.10          # tasks whose object starts nearer its goal are skip
 TASK_SEED = 50_000          # held-out task seeds from here on
 COLLECT_SEED = 0            # collection: episode i has seed episode_seed(0, i), a 32-bit hash
 SAMPLER = "byo_hooks:object_to_marker"
+ROBOT_PIXEL = "byo_hooks:panda_robot_pixel"  # PandaPush's robot pixel for the reach term
 PLANS = 15                  # MPC steps per task (x repeat 3 = 45 env steps, every row)
-REACH_SPOT_M = 0.03         # PandaPush's pushing spot behind the cube: its half-size + a fingertip
-PANDA_PUSH_HEIGHT = 0.02    # the cube's centre height: where the projected end effector pushes
 RETRYING = "video_retrying"
 MODEL_SIZE = {"model.height": 32, "model.width": 32}  # the SNA's image (`external` preset + this); data, clicks,
                                                       # scores and R stay at the env's 64x64
@@ -257,34 +258,16 @@ def object_goal_m(info: dict) -> float:
     return float(np.linalg.norm(points[0] - points[1]))
 
 
-def robot_pixel(env, world):
-    """PandaPush's robot pixel for the reach term: `vismpc.mpc.ProjectedRobot` of the end effector's
-    predicted x-y (robot[..., :2], m) at the cube's centre height, through the ground truth's camera;
-    and the pushing spot's offset (px of the model's image)."""
-    import torch
-
-    from vismpc.envs.cameras import project
-    from vismpc.envs.pybullet_truth import panda_gym_camera
-    from vismpc.mpc import ProjectedRobot
-
-    cam = panda_gym_camera(env)
-    K, pose = np.asarray(cam["K"]), np.asarray(cam["world_from_camera"])
-    scale = torch.tensor([m / o for m, o in zip(world.size, world.obs_size, strict=True)], dtype=torch.float32)
-    robot = ProjectedRobot(torch.tensor(K, dtype=torch.float32), torch.tensor(pose, dtype=torch.float32),
-                           PANDA_PUSH_HEIGHT, 1.0, scale)
-    depth = project(np.array([0.0, 0.0, PANDA_PUSH_HEIGHT]), K, pose)[2]  # the cube's start region's depth
-    return robot, float(K[1, 1] * REACH_SPOT_M / depth * scale[1])
-
-
 def make_worker_class():
     from vismpc.evaluate.external import SuiteWorker
 
     class ByoWorker(SuiteWorker):
-        """The suite's worker with the reach term and the retrying row: `worker((row, i))` -> scores."""
+        """The suite's worker with the retrying row, the metres and the env's success rule: `worker((row, i))`
+        -> scores."""
 
         def __init__(self, suite, setup: EnvSetup, retrying: PlanSettings) -> None:
             super().__init__(suite)
-            self.setup, self.retrying, self.loaded = setup, retrying, {}
+            self.setup, self.retrying = setup, retrying
 
         def __call__(self, job: tuple[str, int]) -> dict:
             from vismpc.control import PolicyController, run_episode
@@ -308,47 +291,6 @@ def make_worker_class():
             out["believed_final_dist"] = None if belief is None else float(
                 np.linalg.norm(np.asarray(belief) - np.asarray(task.goals), axis=1).mean())
             return out
-
-        def video(self, task, settings: PlanSettings):
-            """One video episode: the suite's own (`run_env_pixel_task`) for propagation without reach,
-            else the same loop with the reach cost and/or the registration tracker."""
-            from vismpc.control import run_episode
-            from vismpc.costs import ReachingPixelCost
-            from vismpc.envs.adapters import env_action_spec
-            from vismpc.methods.video.tracking import RegistrationTracker, Relocalisation
-            from vismpc.methods.video.world import DesignatedPixelPropagation
-            from vismpc.mpc import check_env_pixels, make_controller, pixel_cost, run_env_pixel_task
-
-            world = self._world()
-            designated = np.asarray(task.designated)
-            goals = check_env_pixels(world, designated, task.goals)
-            if settings.reach == 0 and settings.tracker == "propagation":
-                episode = run_env_pixel_task(self.env, world, designated, goals, settings, seed=task.seed,
-                                             options=task.options)
-                return episode, world.designated_mean().numpy()
-            weights = (1.0,) * len(goals)
-            cost = pixel_cost(settings.cost, weights)
-            if settings.reach > 0:
-                robot, offset = robot_pixel(self.env, world)
-                cost = ReachingPixelCost(cost.weights, cost.kind, final_only=cost.final_only, reach=settings.reach,
-                                         robot=robot, offset=offset)
-            controller = make_controller(world, settings, env_action_spec(self.env), cost, world.device)
-            goal_fn = None
-            if settings.tracker == "registration":
-                from vismpc.methods.video.registration import Registration
-
-                if settings.registration not in self.loaded:
-                    self.loaded[settings.registration] = Registration.load(settings.registration, world.device)
-                tracker = RegistrationTracker(self.loaded[settings.registration], world.config.camera)
-                belief = Relocalisation(world, tracker, controller.cost, designated, goals, weights)
-                goal_fn = belief.goal
-            else:
-                belief = DesignatedPixelPropagation(world, designated)
-            episode = run_episode(self.env, controller, world.to_model(goals).to(world.device),
-                                  settings.plans * settings.repeat, repeat=settings.repeat, hooks=[belief],
-                                  seed=task.seed, options=task.options, goal_fn=goal_fn)
-            final = belief.final if settings.tracker == "registration" else world.designated_mean().numpy()
-            return episode, final
 
     return ByoWorker
 
@@ -396,7 +338,7 @@ def evaluate(setup: EnvSetup, sizes: Sizes, built: dict, cache: TaskCache, timin
     settings = video_settings(setup, sizes)
     retrying = replace(settings, tracker="registration", registration=str(registration))
     suite = ExternalSuite(setup.spec, str(model), method_of(model).name, settings, tuple(tasks),
-                          round(SUCCESS_FRACTION * min(h, w), 2))
+                          round(SUCCESS_FRACTION * min(h, w), 2), robot_pixel=ROBOT_PIXEL if setup.reach else None)
     digests = {"model": _weights_digest(model), "registration": _weights_digest(registration)}
     key = lambda row, task: json.dumps([setup.key, row, task.to_dict(), digests["model"],  # noqa: E731
                                         digests["registration"] if row == RETRYING else None,

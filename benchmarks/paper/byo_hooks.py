@@ -17,6 +17,11 @@ it on PYTHONPATH).
   on the goal marker (object 0 to object 1 of the ground truth: also right for Pusher-v5 with
   `--ground-truth-bodies object,goal`). The env samples its own goal, so success is the env's own
   `is_success` and the distance the cube's to the goal.
+- `panda_robot_pixel(env, world)`: the robot-pixel hook of the reach term (`vismpc evaluate
+  --robot-pixel`, `vismpc.mpc.robot_pixel_hook`): the end effector's predicted x-y (the proprio's
+  first two entries, `observation[0:6]`, metres) at the cube's centre height, projected through the
+  render camera (`vismpc.mpc.ProjectedRobot`), and the pushing spot REACH_SPOT_M behind the cube in
+  the model's pixels.
 """
 
 from __future__ import annotations
@@ -27,6 +32,8 @@ import numpy as np
 from vismpc.envs.pybullet_truth import panda_gym_camera
 
 CONTINUING = "PandaPushContinuing-v3"
+REACH_SPOT_M = 0.03         # the pushing spot behind the cube: its half-size + a fingertip
+PANDA_PUSH_HEIGHT = 0.02    # the cube's centre height: where the projected end effector pushes
 
 
 class ContinueAfterSuccess(gym.Wrapper):
@@ -63,3 +70,19 @@ def object_to_marker(env, seed: int) -> dict:
     if pixels is None or len(pixels) < 2:
         raise ValueError("object_to_marker needs ground truth of two objects: the object and the goal marker")
     return {"designated": [pixels[0].tolist()], "goals": [pixels[1].tolist()]}
+
+
+def panda_robot_pixel(env, world):
+    """`(robot, offset)`: a robot-pixel hook (`vismpc.mpc.robot_pixel_hook`), see the module docstring."""
+    import torch
+
+    from vismpc.envs.cameras import project
+    from vismpc.mpc import ProjectedRobot
+
+    cam = panda_gym_camera(env)
+    K, pose = np.asarray(cam["K"]), np.asarray(cam["world_from_camera"])
+    scale = torch.tensor([m / o for m, o in zip(world.size, world.obs_size, strict=True)], dtype=torch.float32)
+    robot = ProjectedRobot(torch.tensor(K, dtype=torch.float32), torch.tensor(pose, dtype=torch.float32),
+                           PANDA_PUSH_HEIGHT, 1.0, scale)
+    depth = project(np.array([0.0, 0.0, PANDA_PUSH_HEIGHT]), K, pose)[2]  # the cube's start region's depth
+    return robot, float(K[1, 1] * REACH_SPOT_M / depth * scale[1])

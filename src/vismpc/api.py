@@ -34,6 +34,7 @@ from vismpc.mpc import (
     KEYPOINT_STEPS,
     QUICK,
     PlanSettings,
+    check_env_settings,
     load_world,
     make_controller,
     plan_settings,
@@ -55,7 +56,7 @@ def plan_checkpoint(checkpoint: str | Path, out_gif: str | Path, *, scene: str =
          registration: str | Path | None = None, goal_image: np.ndarray | None = None, goal_images=None,
          classifier: str | Path | None = SHIPPED_CLASSIFIER, scorer: str = "caml", settings: PlanSettings | None = None,
          changes: dict | None = None, device: str = "auto", record: str | Path | None = None, hooks=(),
-         progress: bool = False, recorded_env: bool = False) -> dict:
+         progress: bool = False, recorded_env: bool = False, robot_pixel: str | None = None) -> dict:
     """Plans one task with `checkpoint`, whichever registered method trained it
     (`vismpc.registry.method_of`), with `settings` (default: the method's, `mpc.plan_settings`):
 
@@ -68,7 +69,8 @@ def plan_checkpoint(checkpoint: str | Path, out_gif: str | Path, *, scene: str =
 
     Pixels are (row, col): `start_pixels` and `goal_pixels` one each, or one per view for 'grasp'.
     `env` may be a `GymEnvSpec` (made here; `recorded_env`: as the model's dataset was collected,
-    `plan_env`, with `env`'s ground truth where it names one). `changes`: PlanSettings fields to
+    `plan_env`, with `env`'s ground truth where it names one; `tracker` propagation, registration or
+    mil; `robot_pixel`: the reach term's hook, `vismpc.mpc.robot_pixel_hook`). `changes`: PlanSettings fields to
     change (e.g. plans, cost, planner, planner_options; validated). Returns the task's figures, a one-line `summary` and
     `notes` (what was chosen for the user)."""
     pusher_scene = scene == "angled" and env is None and goal_images is None
@@ -98,16 +100,19 @@ def plan_checkpoint(checkpoint: str | Path, out_gif: str | Path, *, scene: str =
     if len(start_pixels) > 1 or len(goal_pixels) > 1:
         raise ConfigError("give one start and one goal pixel (several only for the two views of the grasp scene)")
     if env is not None:
-        if not start_pixels or not goal_pixels or tracker != "propagation" or goal_image is not None:
-            raise ConfigError("an external env needs a start and a goal pixel (row,col in its camera image) and "
-                              "plans with predictor propagation (no tracker, goal image)")
+        if not start_pixels or not goal_pixels or goal_image is not None:
+            raise ConfigError("an external env needs a start and a goal pixel (row,col in its camera image), no "
+                              "goal image")
+        settings = replace(settings, tracker=tracker,
+                           registration=None if registration is None else str(registration))
+        check_env_settings(settings, bool(robot_pixel))
         note = None
         if hasattr(env, "make"):  # a GymEnvSpec
             spec, note = plan_env(checkpoint, env, recorded_env)
             env = with_ground_truth(spec, env).make()
         try:
             out = plan_in_env(checkpoint, env, start_pixels, goal_pixels, out_gif, seed, settings, record=record,
-                              **common)
+                              robot_pixel=robot_pixel, **common)
         finally:
             env.close()
         return {**out, "notes": [note] if note else []}
@@ -151,7 +156,7 @@ def with_ground_truth(spec, given):
 def evaluate_env(checkpoint: str | Path, spec, out: str | Path, *, sampler: str | None = None, start_pixels=(),
                  goal_pixels=(), tasks: int = 10, seed: int = 0, changes: dict | None = None,
                  success_px: float | None = None, workers: int = 1, ray_address: str | None = None,
-                 device: str = "auto", recorded_env: bool = False) -> dict:
+                 device: str = "auto", recorded_env: bool = False, robot_pixel: str | None = None) -> dict:
     """`vismpc evaluate --env gym:<id>`: the video `checkpoint`'s planner and the random,
     collection_policy and hold baselines in closed loop on the same tasks of the external env
     `spec` (a `GymEnvSpec` with a ground-truth hook; `recorded_env`: as the model's dataset was
@@ -159,7 +164,8 @@ def evaluate_env(checkpoint: str | Path, spec, out: str | Path, *, sampler: str 
     (`vismpc.evaluate.external`). Tasks: `tasks` from the sampler hook `module:function` (seeds
     `seed`..), or the (row, col) pixel pairs in the scene of `seed`. `changes`: PlanSettings fields
     (e.g. plans, planner, planner_options); `success_px`: the success distance where the env reports
-    no success (default: a tenth of the image's shorter side). Writes `<out>.json` and `<out>.md`;
+    no success (default: a tenth of the image's shorter side); `robot_pixel`: the reach term's hook
+    (`vismpc.mpc.robot_pixel_hook`). Writes `<out>.json` and `<out>.md`;
     returns the report with `notes` and the paths written (`written`)."""
     from vismpc.evaluate.external import (
         SUCCESS_FRACTION,
@@ -175,12 +181,17 @@ def evaluate_env(checkpoint: str | Path, spec, out: str | Path, *, sampler: str 
                           f"with a video model (dna, sna)")
     if success_px is not None and not success_px > 0:
         raise ConfigError(f"--success-px must be > 0, got {success_px}")
+    check_env_settings(settings, bool(robot_pixel))
+    if robot_pixel:
+        from vismpc.envs.ground_truth import load_hook
+
+        load_hook(robot_pixel, "robot pixel")  # importable, before any episode
     env, note = plan_env(checkpoint, spec, recorded_env)
     env = with_ground_truth(env, spec)
     task_list, (h, w) = make_tasks(env, sampler, start_pixels, goal_pixels, tasks, seed)
     suite = ExternalSuite(env, str(checkpoint), method.name, settings, tuple(task_list),
                           success_px if success_px is not None else round(SUCCESS_FRACTION * min(h, w), 2),
-                          device=device, workers=workers, ray_address=ray_address)
+                          device=device, workers=workers, ray_address=ray_address, robot_pixel=robot_pixel)
     result = run_external_suite(suite)
     written = write_external_report(result, out)
     return {**result, "notes": [note] if note else [], "written": [str(p) for p in written]}
@@ -458,11 +469,13 @@ def pixels_off_objects(env, pixels) -> list[tuple[float, float]]:
 
 def plan_in_env(checkpoint: str | Path, env, designated, goals, out_gif: str | Path | None = None, seed: int = 0,
                 settings=None, device: str = "auto", weights=None, hooks=(), gif_steps: int | None = None,
-                record: str | Path | None = None, progress: bool = False) -> dict:
+                record: str | Path | None = None, progress: bool = False, robot_pixel: str | None = None) -> dict:
     """Visual Foresight in any env with image observations (`vismpc.envs.adapters.PixelEnv`, e.g.
     `GymEnvSpec("Pusher-v5", ...).make()`): after `env.reset(seed)`, designated pixels `[P,2]`
     (row, col in the model camera's image, or `(obs, info) -> [P,2]`) are pushed towards `goals
-    [P,2]` through the DNA/SNA `checkpoint` in closed loop (predictor propagation), for
+    [P,2]` through the DNA/SNA `checkpoint` in closed loop (found before each plan by
+    `settings.tracker`; `settings.reach` > 0 with the robot-pixel hook `robot_pixel`: see
+    `vismpc.mpc.run_env_pixel_task`), for
     `settings.plans` MPC steps (default 15) of `settings.repeat` real steps. Writes a GIF of the
     predictions and heatmaps when `out_gif` is given. Returns the episode's record, the believed
     final distances (px), the env's distance measure (info "distance") after the first and last
@@ -472,7 +485,7 @@ def plan_in_env(checkpoint: str | Path, env, designated, goals, out_gif: str | P
     small GIF); record: a `.rrd` Rerun recording."""
     from vismpc.envs.visual_tasks import PAPER_PLANS
     from vismpc.methods.video.viz import VideoPanels
-    from vismpc.mpc import check_env_pixels, env_world, run_env_pixel_task
+    from vismpc.mpc import check_env_pixels, env_world, robot_pixel_hook, run_env_pixel_task
 
     settings = settings or QUICK
     world = env_world(checkpoint, settings, env, device, seed)
@@ -486,8 +499,9 @@ def plan_in_env(checkpoint: str | Path, env, designated, goals, out_gif: str | P
         from vismpc.recording import RerunRecorder
 
         hooks.append(RerunRecorder(record, record_views(world, goals), app_id="vismpc-plan"))
-    episode = run_env_pixel_task(env, world, designated, goals, settings, weights, hooks, seed=seed)
-    belief = world.designated_mean().numpy()
+    robot = robot_pixel_hook(robot_pixel, env, world) if settings.reach > 0 and robot_pixel else None
+    episode, belief = run_env_pixel_task(env, world, designated, goals, settings, weights, hooks, seed=seed,
+                                         robot=robot)
     out = {"episode": episode, "believed_final_dist_px": np.linalg.norm(belief - goals, axis=1).tolist(),
            "distance": [episode.steps[0].info.get("distance"), episode.final_info.get("distance")],
            "success": episode.success, "plan_time_s": float(np.mean(episode.plan_times_s)),

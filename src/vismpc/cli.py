@@ -335,8 +335,8 @@ def train_cmd(
     precision: Annotated[str | None, typer.Option(help="auto (bf16 where the hardware has it natively: AMX, "
                                                        "AVX512-BF16, CUDA; else fp32), fp32 or bf16.")] = None,
     descriptors: Annotated[Path | None, typer.Option(help="Descriptor checkpoint (ds, sds, wds, wsds).")] = None,
-    camera: Annotated[str | None, typer.Option(help="The camera a video model sees (= --set model.camera; the "
-                                                    "dataset's cameras: `vismpc dataset info`).")] = None,
+    camera: Annotated[str | None, typer.Option(help="The camera a video model or R sees (= --set model.camera; "
+                                                    "the dataset's cameras: `vismpc dataset info`).")] = None,
     overwrite: Annotated[bool, typer.Option(help="Replace a finished checkpoint of another configuration in --out "
                                                  "(kept until the new run finishes).")] = False,
     device: DeviceOption = "auto",
@@ -368,8 +368,8 @@ def train_cmd(
     if precision is not None:
         overrides["train.precision"] = precision
     if camera is not None:
-        if method not in ("dna", "sna", "sna_all"):
-            raise ConfigError(f"--camera is for the video models (dna, sna, sna_all), not {method}")
+        if method not in ("dna", "sna", "sna_all", "registration"):
+            raise ConfigError(f"--camera is for the video models (dna, sna, sna_all) and registration, not {method}")
         overrides["model.camera"] = camera
     from vismpc.api import train_method
 
@@ -419,8 +419,14 @@ def plan(
                                               "(the model's own prediction), registration (the registration "
                                               "network, to the start and the goal image: retrying), mil (OpenCV's "
                                               "tracker) or oracle (the simulator's truth).")] = "propagation",
-    registration: Annotated[Path, typer.Option(help="Registration checkpoint (`vismpc train registration`).")] = Path(
-        "assets/demo/registration-angled"),
+    registration: Annotated[Path | None, typer.Option(help="Registration checkpoint (`vismpc train registration`; "
+                                                          "default for vismpc's scene: the shipped "
+                                                          "assets/demo/registration-angled; gym:<id>: one trained "
+                                                          "on its data).")] = None,
+    robot_pixel: Annotated[str | None, typer.Option(help="gym:<id>: the reach term's hook module:function, (env, "
+                                                         "world) -> (robot, offset): the model's predicted robot "
+                                                         "in pixels and the pushing spot's offset (see "
+                                                         "docs/own_env.md).")] = None,
     goal_image: Annotated[Path | None, typer.Option(help="A PNG of the camera's view with the object at its goal; "
                                                          "--goal-pixel is clicked in it (registration uses "
                                                          "both images).")] = None,
@@ -440,7 +446,8 @@ def plan(
                                                   "the plan; the default), goal_point (eq. 6) or expected_final (eq. "
                                                   "5 at the plan's last step only; ours, the gripper's benchmarks "
                                                   "use it).")] = None,
-    reach: Annotated[float | None, typer.Option(min=0.0, help="Video models in vismpc's pusher scene: weight of "
+    reach: Annotated[float | None, typer.Option(min=0.0, help="Video models in vismpc's pusher scene (gym:<id>: "
+                                                    "with --robot-pixel): weight of "
                                                     "the reach term (ours; 0: the paper's cost alone): the model's "
                                                     "predicted pusher is drawn to a spot behind the object, away "
                                                     "from its goal, so a pusher far from the object still plans a "
@@ -479,6 +486,7 @@ def plan(
     In an external env with ground truth (--ground-truth, or recorded with the model's dataset) the
     summary gives the designated pixel's true distance beside the model's belief."""
     from vismpc import api
+    from vismpc.api import SHIPPED_REGISTRATION
     from vismpc.viz import check_gif_path
 
     if run_reflex and env != "grasp":
@@ -525,7 +533,9 @@ def plan(
     with stop:
         r = api.plan_checkpoint(
             model, out, scene=env if spec is None else "gym", env=spec, seed=seed, start_pixels=start,
-            goal_pixels=goal, task=task, tracker=tracker, registration=registration,
+            goal_pixels=goal, task=task, tracker=tracker,
+            registration=registration if registration or spec is not None else SHIPPED_REGISTRATION,
+            robot_pixel=robot_pixel,
             goal_image=None if goal_image is None else _read_rgb(goal_image, "--goal-image", camera),
             goal_images=[_read_goal_folder(f, camera) for f in goal_images] if goal_images else None,
             classifier=classifier, scorer=goal_scorer, device=device, record=record, hooks=[stop.flag],
@@ -689,6 +699,18 @@ def evaluate(
                                                      "env's info 'success' where it reports one, else the final "
                                                      "distance within this many pixels (default: a tenth of the "
                                                      "image's shorter side).")] = None,
+    tracker: Annotated[str, typer.Option(rich_help_panel=_EXTERNAL, help="gym:<id>: how the video row finds the "
+                                         "designated pixel before each plan: propagation (the model's own "
+                                         "prediction) or registration (retrying: --registration re-finds it in "
+                                         "the real image) or mil.")] = "propagation",
+    registration: Annotated[Path | None, typer.Option(rich_help_panel=_EXTERNAL, help="gym:<id>: the "
+                                                      "registration network for --tracker registration, trained "
+                                                      "on the env's data (`vismpc train registration`).")] = None,
+    reach: Annotated[float | None, typer.Option(min=0.0, rich_help_panel=_EXTERNAL, help="gym:<id>: weight of the "
+                                                "reach term (with --robot-pixel; default 0).")] = None,
+    robot_pixel: Annotated[str | None, typer.Option(rich_help_panel=_EXTERNAL, help="gym:<id>: the reach term's "
+                                                    "hook module:function, (env, world) -> (robot, offset) (see "
+                                                    "docs/own_env.md).")] = None,
     env_kwargs: EnvKwargsOption = None,
     image: ImageOption = "auto",
     proprio: ProprioOption = None,
@@ -717,10 +739,13 @@ def evaluate(
             raise ConfigError(f"{', '.join(keypoint_only)}: only for --suite keypoints-push, not --env {env}")
         _evaluate_env(env, model, out, pairs, steps, planner, set_, precision, task_sampler, start_pixel, goal_pixel,
                       success_px, (env_kwargs, image, proprio, success_key, distance_key, ground_truth_bodies,
-                                   absolute_actions, ground_truth), workers or 1, ray_address, device, seed)
+                                   absolute_actions, ground_truth), workers or 1, ray_address, device, seed,
+                      (tracker, registration, reach, robot_pixel))
         return
     external = [n for n, v in (("--model", model), ("--task-sampler", task_sampler), ("--start-pixel", start_pixel),
-                               ("--goal-pixel", goal_pixel), ("--success-px", success_px)) if v]
+                               ("--goal-pixel", goal_pixel), ("--success-px", success_px),
+                               ("--tracker", tracker != "propagation"), ("--registration", registration),
+                               ("--reach", reach), ("--robot-pixel", robot_pixel)) if v]
     if external:
         raise ConfigError(f"{', '.join(external)}: only with --env gym:<id>")
     _gym_options("keypoints-push", env_kwargs, image, proprio, success_key, distance_key, ground_truth_bodies,
@@ -745,8 +770,10 @@ def evaluate(
 def _evaluate_env(env: str, model: Path | None, out: Path | None, tasks: int | None, steps: int | None,
                   planner: str | None, set_: list[str] | None, precision: str, sampler: str | None,
                   start_pixel: list[str] | None, goal_pixel: list[str] | None, success_px: float | None,
-                  env_options: tuple, workers: int, ray_address: str | None, device: str, seed: int) -> None:
-    """`vismpc evaluate --env gym:<id>`: parses its options, runs `api.evaluate_env`, prints the table."""
+                  env_options: tuple, workers: int, ray_address: str | None, device: str, seed: int,
+                  video: tuple = ("propagation", None, None, None)) -> None:
+    """`vismpc evaluate --env gym:<id>`: parses its options, runs `api.evaluate_env`, prints the table.
+    `video`: the video row's tracker, registration network, reach weight and robot-pixel hook."""
     import re
 
     from vismpc import api
@@ -769,11 +796,13 @@ def _evaluate_env(env: str, model: Path | None, out: Path | None, tasks: int | N
         raise typer.BadParameter("--pairs counts the tasks of --task-sampler (pixel pairs: one task each)",
                                  param_hint="--pairs")
     out = out or Path("runs/evaluate") / re.sub(r"[^A-Za-z0-9_-]+", "_", spec.id)
+    tracker, registration, reach, robot_pixel = video
     changes = {"plans": steps, "planner": planner, "planner_options": _planner_options(set_) or None,
-               "precision": precision}
+               "precision": precision, "tracker": tracker, "reach": reach,
+               "registration": None if registration is None else str(registration)}
     r = api.evaluate_env(model, spec, out, sampler=sampler, start_pixels=start, goal_pixels=goal,
                          tasks=tasks or 10, seed=seed, changes=changes, success_px=success_px, workers=workers,
-                         ray_address=ray_address, device=device, recorded_env=recorded)
+                         ray_address=ray_address, device=device, recorded_env=recorded, robot_pixel=robot_pixel)
     for note in r["notes"]:
         typer.echo(note)
     typer.echo(Path(r["written"][1]).read_text())

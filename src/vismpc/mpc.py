@@ -336,20 +336,84 @@ def check_env_pixels(world: VideoWorldModel, designated, goals) -> np.ndarray:
     return goals
 
 
+ENV_TRACKERS = ("propagation", "registration", "mil")  # the trackers an external env can use (no simulator truth)
+
+
 def run_env_pixel_task(env, world: VideoWorldModel, designated, goals, settings: PlanSettings, weights=None,
-                       hooks: Sequence[Hook] = (), seed: int | None = None, options: dict | None = None):
+                       hooks: Sequence[Hook] = (), seed: int | None = None, options: dict | None = None,
+                       robot: tuple | None = None, loaded: dict | None = None):
     """One Visual Foresight episode in an external env (`env_world`'s `world`): after
-    `env.reset(seed, options)` the designated pixels `[P,2]` (or `(obs, info) -> [P,2]`) are pushed
-    towards `goals [P,2]` (row, col in the model camera's image) for `settings.plans` MPC steps
-    (default PAPER_PLANS) of `settings.repeat` real steps, with predictor propagation. Returns the
-    `EpisodeRecord`; the belief at the end is `world.designated_mean()`."""
+    `env.reset(seed, options)` the designated pixels `[P,2]` are pushed towards `goals [P,2]` (row,
+    col in the model camera's image) for `settings.plans` MPC steps (default PAPER_PLANS) of
+    `settings.repeat` real steps. `settings.tracker` finds the designated pixels before each plan:
+    'propagation' (the model's own prediction; `designated` may be `(obs, info) -> [P,2]`),
+    'registration' (retrying, §4.2: the network `settings.registration`, trained on the env's data,
+    registers the real image to the start image; an external task has no goal image) or 'mil'.
+    `settings.reach > 0` adds the reach term and needs `robot`, the env's `(robot, offset)`: `robot`
+    maps the model's prediction to the predicted robot's pixels `[B,H,2]` of the model's image (e.g.
+    a `ProjectedRobot`), `offset` the pushing spot's distance behind the designated pixels (model px);
+    a robot-pixel hook gives both (`robot_pixel_hook`). `loaded`: registration networks by path, kept
+    between tasks. Returns the `EpisodeRecord` and where the tracker (or propagation) believes the
+    designated pixels are at the end, `[P,2]` image px."""
+    check_env_settings(settings, robot is not None)
     goals = np.asarray(goals, float).reshape(-1, 2)
     weights = (1.0,) * len(goals) if weights is None else tuple(weights)
-    controller = pixel_controller(world, settings, weights, env_action_spec(env), world.device)
+    cost = pixel_cost(settings.cost, weights)
+    if settings.reach > 0:
+        projected, offset = robot
+        cost = ReachingPixelCost(cost.weights, cost.kind, final_only=cost.final_only, reach=settings.reach,
+                                 robot=projected, offset=offset)
+    controller = make_controller(world, settings, env_action_spec(env), cost, world.device)
+    tracker = make_tracker(settings, None, env, world.config.camera, world.device, loaded)
+    goal_fn = None
+    if tracker is None:
+        belief = DesignatedPixelPropagation(world, designated)
+    else:
+        if callable(designated):
+            raise ConfigError(f"tracker {settings.tracker!r} re-finds given pixels: give the designated pixels as "
+                              f"[P,2] (row, col)")
+        belief = Relocalisation(world, tracker, controller.cost, designated, goals, weights)
+        goal_fn = belief.goal
     plans = PAPER_PLANS if settings.plans is None else settings.plans
-    return run_episode(env, controller, world.to_model(goals).to(world.device), plans * settings.repeat,
-                       repeat=settings.repeat, hooks=[DesignatedPixelPropagation(world, designated), *hooks],
-                       seed=seed, options=options)
+    episode = run_episode(env, controller, world.to_model(goals).to(world.device), plans * settings.repeat,
+                          repeat=settings.repeat, hooks=[belief, *hooks], seed=seed, options=options, goal_fn=goal_fn)
+    return episode, world.designated_mean().numpy() if tracker is None else belief.final
+
+
+def check_env_settings(settings: PlanSettings, robot: bool) -> None:
+    """One line, before any episode, where `settings` cannot run on an external env (`robot`: a
+    robot pixel, or its hook, is given)."""
+    if settings.tracker not in ENV_TRACKERS:
+        raise ConfigError(f"tracker {settings.tracker!r} on an external env: choose one of {', '.join(ENV_TRACKERS)} "
+                          f"(oracle is the truth of vismpc's own scenes)")
+    if settings.tracker == "registration" and not settings.registration:
+        raise ConfigError("tracker 'registration' needs a registration network trained on the env's data "
+                          "(`vismpc train registration`, --registration)")
+    if settings.reach > 0 and not robot:
+        raise ConfigError("the reach term on an external env needs where the robot is in the image: give a "
+                          "robot-pixel hook (--robot-pixel module:function), or --reach 0")
+
+
+def robot_pixel_hook(name: str, env, world: VideoWorldModel) -> tuple:
+    """The robot-pixel hook `module:function` for the reach term on an external env, called as
+    `hook(env, world) -> (robot, offset)` (see `run_env_pixel_task`; `vismpc.mpc.ProjectedRobot`
+    projects a predicted end-effector x-y through a camera); one line naming the hook if its answer
+    is not that."""
+    from vismpc.envs.ground_truth import load_hook
+
+    try:
+        answer = load_hook(name, "robot pixel")(env, world)
+    except ConfigError:
+        raise
+    except Exception as exc:
+        raise ConfigError(f"robot pixel hook {name} raised {type(exc).__name__}: {exc}") from exc
+    if not (isinstance(answer, tuple) and len(answer) == 2 and callable(answer[0])):
+        raise ConfigError(f"robot pixel hook {name} must return (robot, offset): a function of the model's "
+                          f"prediction to pixels [B,H,2] and the pushing spot's offset (px)")
+    offset = float(answer[1])
+    if not np.isfinite(offset) or offset < 0:
+        raise ConfigError(f"robot pixel hook {name}: the offset must be a finite number >= 0, got {answer[1]!r}")
+    return answer[0], offset
 
 
 def gripper_outcome(result: PixelTaskResult, task: Task, initial_info: dict, infos: Sequence[dict]) -> PixelTaskResult:

@@ -26,7 +26,8 @@ class FramePairs:
                  val_fraction: float = 0.1):
         store = EpisodeStore.open(dataset_path)
         if camera not in store.camera_names:
-            raise DatasetError(f"{dataset_path}: no camera {camera!r} (has {', '.join(store.camera_names)})")
+            raise DatasetError(f"{dataset_path}: no camera {camera!r} (has {', '.join(store.camera_names)}; choose "
+                               f"one with --camera)")
         self.fingerprint = store.fingerprint()
         self.camera = next(c for c in store.attrs["cameras"] if c["name"] == camera)
         rgb = torch.from_numpy(np.asarray(store.array(f"rgb/{camera}")))

@@ -41,7 +41,7 @@ from vismpc.envs.visual_tasks import PAPER_PLANS
 from vismpc.errors import ConfigError
 from vismpc.evaluate.report import write_report
 from vismpc.metrics import mean_std
-from vismpc.mpc import PlanSettings, check_env_pixels, env_world, run_env_pixel_task
+from vismpc.mpc import PlanSettings, check_env_pixels, env_world, robot_pixel_hook, run_env_pixel_task
 from vismpc.parallel import parallel_map
 
 VIDEO = "video"
@@ -160,6 +160,7 @@ class ExternalSuite:
     device: str = "cpu"
     workers: int = 1
     ray_address: str | None = None
+    robot_pixel: str | None = None  # the reach term's robot-pixel hook, module:function (`vismpc.mpc.robot_pixel_hook`)
 
     def __post_init__(self) -> None:
         unknown = [r for r in self.rows if r not in ROWS]
@@ -181,22 +182,29 @@ class SuiteWorker:
     in that row (a `vismpc.parallel` worker)."""
 
     def __init__(self, suite: ExternalSuite) -> None:
-        self.suite, self.env, self.world = suite, suite.env.make(), None
+        self.suite, self.env, self.world, self.loaded = suite, suite.env.make(), None, {}
 
     def __call__(self, job: tuple[str, int]) -> dict:
         row, i = job
         task, s = self.suite.tasks[i], self.suite
         belief = None
         if row == VIDEO:
-            world = self._world()
-            goals = check_env_pixels(world, task.designated, task.goals)
-            episode = run_env_pixel_task(self.env, world, np.asarray(task.designated), goals, s.settings,
-                                         seed=task.seed, options=task.options)
-            belief = world.designated_mean().numpy()
+            episode, belief = self.video(task, s.settings)
         else:
             controller = PolicyController(baseline(row), self.env, env_action_spec(self.env), seed=task.seed)
             episode = run_episode(self.env, controller, None, s.steps, seed=task.seed, options=task.options)
         return score(episode, task, s.success_px, belief)
+
+    def video(self, task: PixelGoalTask, settings: PlanSettings):
+        """One video episode of `task` with `settings` (its tracker; the reach term through the suite's
+        robot-pixel hook): `(EpisodeRecord, belief [P,2])`."""
+        world = self._world()
+        goals = check_env_pixels(world, task.designated, task.goals)
+        robot = None
+        if settings.reach > 0 and self.suite.robot_pixel:
+            robot = robot_pixel_hook(self.suite.robot_pixel, self.env, world)
+        return run_env_pixel_task(self.env, world, np.asarray(task.designated), goals, settings, seed=task.seed,
+                                  options=task.options, robot=robot, loaded=self.loaded)
 
     def _world(self):
         if self.world is None:
