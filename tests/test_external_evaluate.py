@@ -242,6 +242,7 @@ def test_evaluate_retries_with_registration_and_reaches_through_a_robot_pixel_ho
     assert (settings["tracker"], settings["registration"], settings["reach"]) == ("registration", str(registration),
                                                                                  1.0)
     assert report["rows"]["video"]["belief_error"] is not None  # registration's estimate, scored against the truth
+    assert "| video (sna + cem + reach, registration) |" in stdout
     for extra, message in (
             (["--reach", "1"], "the reach term on an external env needs where the robot is in the image"),
             (["--tracker", "registration"], "tracker 'registration' needs a registration network trained on the env"),

@@ -273,7 +273,13 @@ def run_external_suite(suite: ExternalSuite) -> dict:
 
 
 def row_label(result: dict, row: str) -> str:
-    return f"video ({result['method']} + {result['settings']['planner']})" if row == VIDEO else row
+    """`video (sna + icem + reach, registration)`: the model, planner, reach term and tracker; baselines by name."""
+    if row != VIDEO:
+        return row
+    s = result["settings"]
+    reach = " + reach" if s.get("reach", 0) > 0 else ""
+    tracker = "" if s.get("tracker", "propagation") == "propagation" else f", {s['tracker']}"
+    return f"video ({result['method']} + {s['planner']}{reach}{tracker})"
 
 
 def markdown(result: dict) -> str:
