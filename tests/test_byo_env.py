@@ -343,6 +343,40 @@ def test_panda_hook_projects_the_cube_and_the_goal_onto_their_green_pixels():
         env.close()
 
 
+@pytest.mark.parametrize("env_key", ["Pusher-v5", "PandaPush-v3"])
+def test_robot_pixel_hooks_project_the_end_effectors_x_y_at_the_objects_height(env_key):
+    from types import SimpleNamespace
+
+    from vismpc.envs.cameras import project
+    from vismpc.mpc import robot_pixel_hook
+
+    if env_key == "PandaPush-v3":
+        pytest.importorskip("panda_gym")
+    byo = _byo()
+    import byo_hooks
+
+    setup = byo.ENVS[env_key]
+    env = setup.spec.make()
+    try:
+        obs, _ = env.reset(seed=3)
+        world = SimpleNamespace(size=(32, 32), obs_size=tuple(env.sizes[env.camera_names[0]]))  # the model at 32x32
+        robot, offset = robot_pixel_hook(setup.robot_pixel, env, world)
+        state = np.asarray(obs["robot"], float)
+        if env_key == "Pusher-v5":  # proprio 0:17: the fingertip's world position is entries 14-16
+            tip = env.unwrapped.get_body_com("tips_arm")
+            assert np.allclose(state[14:17], tip, atol=1e-6)
+            point, cam = [tip[0], tip[1], byo_hooks.PUSHER_OBJECT_HEIGHT], env.camera_params()[0]
+        else:  # the end effector's position is entries 0-2
+            point = [state[0], state[1], byo_hooks.PANDA_PUSH_HEIGHT]
+            cam = byo_hooks.panda_gym_camera(env)
+        expected = (project(np.asarray(point), np.asarray(cam["K"]), np.asarray(cam["world_from_camera"]))[:2] + 0.5) \
+            * 32 / world.obs_size[0] - 0.5
+        got = robot(SimpleNamespace(robot=torch.tensor(state, dtype=torch.float32)[None, None]))[0, 0].numpy()
+        assert np.allclose(got, expected, atol=1e-3) and 0 < offset < 16
+    finally:
+        env.close()
+
+
 def test_panda_continuing_env_runs_past_success_and_its_sampler_clicks_cube_and_goal():
     pytest.importorskip("panda_gym")
     byo = _byo()
@@ -381,7 +415,7 @@ def test_byo_env_runs_every_step_on_pusher_at_toy_sizes_and_resumes(tmp_path):
     entry = result["envs"]["Pusher-v5"]
     _check_env_entry(entry)
     assert entry["rows"]["video"]["env_final_distance"] and "reward_dist" in entry["success"]
-    assert entry["settings"]["video"]["planner"] == "icem" and entry["settings"]["video"]["reach"] == 0
+    assert entry["settings"]["video"]["planner"] == "icem" and entry["settings"]["video"]["reach"] > 0
     assert entry["settings"]["video_retrying"]["tracker"] == "registration"
     written = json.loads((tmp_path / "byo_env.json").read_text())
     assert set(written["envs"]) == {"Pusher-v5"} and "commit" in written

@@ -234,8 +234,8 @@ def test_evaluate_retries_with_registration_and_reaches_through_a_robot_pixel_ho
             "--set", "planner.population=8", "--set", "planner.elites=2", "--device", "cpu"]
     out = trained / "retrying"
     code, stdout, err = run_cli(monkeypatch, capsys, *base, "--tracker", "registration", "--registration",
-                                str(registration), "--reach", "1", "--robot-pixel", "test_external_evaluate:action_pixel",
-                                "--out", str(out))
+                                str(registration), "--reach", "1", "--robot-pixel",
+                                "test_external_evaluate:action_pixel", "--out", str(out))
     assert code == 0, err
     report = json.loads(out.with_suffix(".json").read_text())
     settings = report["settings"]

@@ -26,14 +26,14 @@ cached JSON line, `runs/cache/byo_env.tasks.jsonl`):
      own goal marker (`byo_hooks.object_to_marker`); 15 MPC steps of 3 env steps (45 env steps, every
      row alike). Rows: `video`, the best planner the library has for the env: iCEM
      (`vismpc.mpc.ANYWHERE`: 100 -> 80 -> 64 samples, 3 iterations, 5 blocks of 3 steps) with the
-     reach term where the env gives a robot pixel (PandaPush: the hook `byo_hooks:panda_robot_pixel`,
-     the end effector's x-y from the proprio projected at the cube's centre height through the ground
-     truth's camera; Pusher's proprio is joint angles and velocities, so no robot pixel: iCEM alone),
-     predictor propagation; `video_retrying`, the same planner with `tracker="registration"` (Visual Foresight's
-     retrying: R re-finds the designated pixel in the real image before every plan; there is no goal
-     image, so only its start-image source); and the baselines `random`, `collection_policy`, `hold`
+     reach term (the hooks `byo_hooks:panda_robot_pixel` and `byo_hooks:pusher_robot_pixel`: the end
+     effector's predicted x-y from the proprio, projected at the object's centre height through the
+     env's camera), predictor propagation; `video_retrying`, the same planner with
+     `tracker="registration"` (Visual Foresight's retrying: R re-finds the designated pixel in the
+     real image before every plan; there is no goal image, so only its start-image source);
+     and the baselines `random`, `collection_policy`, `hold`
      (`vismpc.envs.baselines`). Every row runs through `vismpc.evaluate.external.SuiteWorker`, what
-     `vismpc evaluate --env gym:<id>` runs (its `--reach 1 --robot-pixel byo_hooks:panda_robot_pixel`,
+     `vismpc evaluate --env gym:<id>` runs (its `--reach 1 --robot-pixel byo_hooks:<env>_robot_pixel`,
      `--tracker registration --registration R`). Each task's scores are
      `vismpc.evaluate.external.score`'s (what it reports: the designated pixel's true distance to its goal at the
      start and the end, the gain, success, the belief's error, plan time), with keys added: the
@@ -70,9 +70,10 @@ against 0.43 at 32x32 (~1.5 h per seeking dataset against ~25 min on two cores),
 for half iCEM's rollouts), past a 2-3 h budget per env; 32x32 is the library's own `cpu` preset size.
 The cost: the ~4 px objects are ~2 px in the model's image.
 
-What does not work, said rather than faked: the reach term needs a robot pixel, so Pusher's video row
-has none (its proprio holds no fingertip position); retrying without a goal image registers to the
-start image only.
+Pusher-v5's proprio is `0:17`, the joint angles and velocities and the fingertip's position (the
+robot's own state, its forward kinematics; the object and goal entries 17:23 are never fed to a model),
+so that the reach term has a robot pixel there too. What does not work, said rather than faked:
+retrying without a goal image registers to the start image only.
 
 Run:  python benchmarks/paper/byo_env.py   (both envs at the defaults below, about 2.1-2.3 h per env on
       2 quiet CPU cores, see --help; `--smoke` runs every step at toy sizes into runs/byo-smoke)
@@ -100,7 +101,7 @@ from vismpc.mpc import ANYWHERE, PlanSettings  # noqa: E402
 
 CAMERA = {"distance": 1.4, "elevation": -89.0, "azimuth": 90.0, "lookat": [0.25, -0.25, -0.3]}
 PUSHER = GymEnvSpec("Pusher-v5", kwargs={"width": 64, "height": 64, "default_camera_config": CAMERA},
-                    proprio="0:14", distance_key="-reward_dist", ground_truth_bodies=("object", "goal"))
+                    proprio="0:17", distance_key="-reward_dist", ground_truth_bodies=("object", "goal"))
 PANDA_VIEW = {"render_distance": 0.6, "render_yaw": 90, "render_pitch": -55, "render_target_position": [0, 0, 0]}
 PANDA = GymEnvSpec("byo_hooks:PandaPushContinuing-v3",
                    kwargs={"renderer": "Tiny", "render_width": 64, "render_height": 64, **PANDA_VIEW},
@@ -112,7 +113,6 @@ MIN_START_M = 0.10          # tasks whose object starts nearer its goal are skip
 TASK_SEED = 50_000          # held-out task seeds from here on
 COLLECT_SEED = 0            # collection: episode i has seed episode_seed(0, i), a 32-bit hash
 SAMPLER = "byo_hooks:object_to_marker"
-ROBOT_PIXEL = "byo_hooks:panda_robot_pixel"  # PandaPush's robot pixel for the reach term
 PLANS = 15                  # MPC steps per task (x repeat 3 = 45 env steps, every row)
 RETRYING = "video_retrying"
 MODEL_SIZE = {"model.height": 32, "model.width": 32}  # the SNA's image (`external` preset + this); data, clicks,
@@ -122,17 +122,17 @@ MODEL_SIZE = {"model.height": 32, "model.width": 32}  # the SNA's image (`extern
 @dataclass(frozen=True)
 class EnvSetup:
     """One env of the benchmark: its spec, the folder name, how success is decided and whether the
-    planner gets the reach term (a robot pixel from the proprio)."""
+    hook giving the reach term its robot pixel (None: no reach term)."""
 
     key: str
     spec: GymEnvSpec
     folder: str
     success: str              # "env_flag": info["success"]; "distance": info["distance"] < SUCCESS_M
-    reach: bool
+    robot_pixel: str | None
 
 
-ENVS = {"Pusher-v5": EnvSetup("Pusher-v5", PUSHER, "pusher", "distance", reach=False),
-        "PandaPush-v3": EnvSetup("PandaPush-v3", PANDA, "panda", "env_flag", reach=True)}
+ENVS = {"Pusher-v5": EnvSetup("Pusher-v5", PUSHER, "pusher", "distance", "byo_hooks:pusher_robot_pixel"),
+        "PandaPush-v3": EnvSetup("PandaPush-v3", PANDA, "panda", "env_flag", "byo_hooks:panda_robot_pixel")}
 
 
 @dataclass(frozen=True)
@@ -161,8 +161,8 @@ SMOKE = Sizes(episodes=2, length=6, steps=2, finetune_steps=2, registration_step
 
 
 def video_settings(setup: EnvSetup, sizes: Sizes) -> PlanSettings:
-    """The video row's planner: ANYWHERE's iCEM, the reach term only where the env gives a robot pixel."""
-    changes = {"plans": PLANS, "reach": ANYWHERE.reach if setup.reach else 0.0, **sizes.planner}
+    """The video row's planner: ANYWHERE's iCEM, the reach term where the env has a robot-pixel hook."""
+    changes = {"plans": PLANS, "reach": ANYWHERE.reach if setup.robot_pixel else 0.0, **sizes.planner}
     return replace(ANYWHERE, **changes)
 
 
@@ -338,7 +338,7 @@ def evaluate(setup: EnvSetup, sizes: Sizes, built: dict, cache: TaskCache, timin
     settings = video_settings(setup, sizes)
     retrying = replace(settings, tracker="registration", registration=str(registration))
     suite = ExternalSuite(setup.spec, str(model), method_of(model).name, settings, tuple(tasks),
-                          round(SUCCESS_FRACTION * min(h, w), 2), robot_pixel=ROBOT_PIXEL if setup.reach else None)
+                          round(SUCCESS_FRACTION * min(h, w), 2), robot_pixel=setup.robot_pixel)
     digests = {"model": _weights_digest(model), "registration": _weights_digest(registration)}
     key = lambda row, task: json.dumps([setup.key, row, task.to_dict(), digests["model"],  # noqa: E731
                                         digests["registration"] if row == RETRYING else None,

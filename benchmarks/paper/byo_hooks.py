@@ -17,10 +17,11 @@ it on PYTHONPATH).
   on the goal marker (object 0 to object 1 of the ground truth: also right for Pusher-v5 with
   `--ground-truth-bodies object,goal`). The env samples its own goal, so success is the env's own
   `is_success` and the distance the cube's to the goal.
-- `panda_robot_pixel(env, world)`: the robot-pixel hook of the reach term (`vismpc evaluate
-  --robot-pixel`, `vismpc.mpc.robot_pixel_hook`): the end effector's predicted x-y (the proprio's
-  first two entries, `observation[0:6]`, metres) at the cube's centre height, projected through the
-  render camera (`vismpc.mpc.ProjectedRobot`), and the pushing spot REACH_SPOT_M behind the cube in
+- `panda_robot_pixel(env, world)`, `pusher_robot_pixel(env, world)`: the robot-pixel hooks of the
+  reach term (`vismpc evaluate --robot-pixel`, `vismpc.mpc.robot_pixel_hook`): the end effector's
+  predicted x-y (PandaPush: the proprio's first two entries, `observation[0:6]`; Pusher-v5: entries
+  14-15 of the proprio `0:17`, the fingertip; metres) at the object's centre height, projected
+  through the env's camera (`vismpc.mpc.ProjectedRobot`), and the pushing spot behind the object in
   the model's pixels.
 """
 
@@ -32,8 +33,10 @@ import numpy as np
 from vismpc.envs.pybullet_truth import panda_gym_camera
 
 CONTINUING = "PandaPushContinuing-v3"
-REACH_SPOT_M = 0.03         # the pushing spot behind the cube: its half-size + a fingertip
-PANDA_PUSH_HEIGHT = 0.02    # the cube's centre height: where the projected end effector pushes
+REACH_SPOT_M = 0.03         # PandaPush: the pushing spot behind the cube, its half-size + a fingertip
+PANDA_PUSH_HEIGHT = 0.02    # PandaPush: the cube's centre height, where the projected end effector pushes
+PUSHER_SPOT_M = 0.06        # Pusher-v5: the pushing spot behind the object, its 5 cm radius + a fingertip
+PUSHER_OBJECT_HEIGHT = -0.275  # Pusher-v5: the object's centre height (its body origin, m)
 
 
 class ContinueAfterSuccess(gym.Wrapper):
@@ -72,17 +75,36 @@ def object_to_marker(env, seed: int) -> dict:
     return {"designated": [pixels[0].tolist()], "goals": [pixels[1].tolist()]}
 
 
-def panda_robot_pixel(env, world):
-    """`(robot, offset)`: a robot-pixel hook (`vismpc.mpc.robot_pixel_hook`), see the module docstring."""
+def projected_robot_pixel(K, world_from_camera, world, height: float, spot_m: float, index: int = 0,
+                          workspace: float = 1.0):
+    """`(robot, offset)` of a robot-pixel hook for an end effector whose world x-y is the robot state's
+    entries `index:index+2`: `vismpc.mpc.ProjectedRobot` at `height` (m) through the camera, and the
+    pushing spot `spot_m` behind the object in the model's pixels (at the depth of the world origin's
+    point at `height`, the table's centre for both envs)."""
     import torch
 
     from vismpc.envs.cameras import project
     from vismpc.mpc import ProjectedRobot
 
-    cam = panda_gym_camera(env)
-    K, pose = np.asarray(cam["K"]), np.asarray(cam["world_from_camera"])
+    K, pose = np.asarray(K, float), np.asarray(world_from_camera, float)
     scale = torch.tensor([m / o for m, o in zip(world.size, world.obs_size, strict=True)], dtype=torch.float32)
-    robot = ProjectedRobot(torch.tensor(K, dtype=torch.float32), torch.tensor(pose, dtype=torch.float32),
-                           PANDA_PUSH_HEIGHT, 1.0, scale)
-    depth = project(np.array([0.0, 0.0, PANDA_PUSH_HEIGHT]), K, pose)[2]  # the cube's start region's depth
-    return robot, float(K[1, 1] * REACH_SPOT_M / depth * scale[1])
+    robot = ProjectedRobot(torch.tensor(K, dtype=torch.float32), torch.tensor(pose, dtype=torch.float32), height,
+                           workspace, scale, index)
+    depth = project(np.array([0.0, 0.0, height]), K, pose)[2]
+    return robot, float(K[1, 1] * spot_m / depth * scale[1])
+
+
+def panda_robot_pixel(env, world):
+    """PandaPush's robot-pixel hook: the end effector's x-y (proprio `observation[0:6]`, entries 0-1)
+    at the cube's centre height through the render camera; the spot REACH_SPOT_M behind the cube."""
+    cam = panda_gym_camera(env)
+    return projected_robot_pixel(cam["K"], cam["world_from_camera"], world, PANDA_PUSH_HEIGHT, REACH_SPOT_M)
+
+
+def pusher_robot_pixel(env, world):
+    """Pusher-v5's robot-pixel hook: the fingertip's x-y (proprio `0:17`: joint angles, velocities and
+    the fingertip `tips_arm` position, entries 14-15) at the object's centre height through the free
+    camera (vismpc's MuJoCo camera, `env.camera_params()`); the spot PUSHER_SPOT_M behind the object."""
+    cam = env.camera_params()[0]
+    return projected_robot_pixel(cam["K"], cam["world_from_camera"], world, PUSHER_OBJECT_HEIGHT, PUSHER_SPOT_M,
+                                 index=14, workspace=2.0)

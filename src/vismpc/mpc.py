@@ -179,8 +179,8 @@ def pixel_cost(name: str, weights) -> PixelDistanceCost:
 
 @dataclass
 class ProjectedRobot:
-    """`pred -> [B,H,2]`: the model's predicted pusher x-y (`pred.robot[..., :2]`, m, kept in the
-    workspace) at the pusher's top height, projected through the scene's camera `K [3,3]`,
+    """`pred -> [B,H,2]`: the model's predicted pusher x-y (`pred.robot[..., index:index+2]`, m, kept
+    in the workspace) at the pusher's top height, projected through the scene's camera `K [3,3]`,
     `world_from_camera [4,4]` into (row, col) of the model's image (`scale`: model / observation size)."""
 
     K: torch.Tensor
@@ -188,11 +188,12 @@ class ProjectedRobot:
     height: float
     workspace: float
     scale: torch.Tensor
+    index: int = 0             # where the x-y starts in the robot state (an external env's end effector)
 
     def __call__(self, pred) -> torch.Tensor:
         from vismpc.ops import project_points
 
-        xy = pred.robot[..., :2].float().clamp(-self.workspace, self.workspace)  # [B,H,2]
+        xy = pred.robot[..., self.index:self.index + 2].float().clamp(-self.workspace, self.workspace)  # [B,H,2]
         pts = torch.cat([xy, torch.full_like(xy[..., :1], self.height)], -1)
         pix, _ = project_points(pts.reshape(1, -1, 3), self.K[None], self.world_from_camera[None])
         return (pix.reshape(*xy.shape[:-1], 2) + 0.5) * self.scale.to(pix) - 0.5
