@@ -422,6 +422,13 @@ def test_byo_env_runs_every_step_on_pusher_at_toy_sizes_and_resumes(tmp_path):
     assert len(cache.read_text().splitlines()) == 5  # one line per (row, task)
     again = byo.run(["Pusher-v5"], byo.SMOKE, tmp_path / "work", None, cache, progress=False)
     assert again["envs"]["Pusher-v5"]["rows"] == entry["rows"] and len(cache.read_text().splitlines()) == 5
+    assert written["envs"]["Pusher-v5"]["provenance"]["commit"] == written["commit"]
+    written["envs"]["Earlier-v0"] = written["envs"]["Pusher-v5"]  # an env run in an earlier session
+    (tmp_path / "byo_env.json").write_text(json.dumps(written))
+    byo.run(["Pusher-v5"], byo.SMOKE, tmp_path / "work", tmp_path / "byo_env", cache, progress=False, merge=True)
+    merged = json.loads((tmp_path / "byo_env.json").read_text())
+    assert list(merged["envs"]) == ["Earlier-v0", "Pusher-v5"]
+    assert "## Earlier-v0" in (tmp_path / "byo_env.md").read_text()
 
 
 @pytest.mark.slow

@@ -444,13 +444,20 @@ def markdown(result: dict) -> str:
         lines.append(f"\nSteps that move an object (ground truth), {env['data']['episodes']} episodes of "
                      f"{env['data']['length']} frames each: random {100 * m['random']:.1f}%, seeking "
                      f"{100 * m['seeking']:.1f}%" + ("" if ratio is None else f" ({ratio:.1f}x)") + ".\n")
+        p = env.get("provenance")
+        if p:
+            cpu = p["machine"].get("cpu", "?") if isinstance(p.get("machine"), dict) else p.get("machine")
+            lines.append(f"Made {p.get('date', '?')} at commit {str(p.get('commit', '?'))[:7]} on {cpu}: "
+                         f"`{p.get('command', '?')}`\n")
     lines.append(f"Rerun: `{result.get('command', 'python benchmarks/paper/byo_env.py')}`\n")
     return "\n".join(lines)
 
 
 def run(envs: list[str], sizes: Sizes, work: Path, out: Path | None, cache_path: Path,
-        progress: bool = True) -> dict:
-    """Every env of `envs` (keys of ENVS), then the report (`out`: written there, None: not written)."""
+        progress: bool = True, merge: bool = False) -> dict:
+    """Every env of `envs` (keys of ENVS), then the report (`out`: written there, None: not written;
+    `merge`: the other envs of an existing `out.json` kept, each with its own provenance, so the envs can
+    be run in different sessions or on different machines)."""
     cache = TaskCache(cache_path)
     result = {"envs": {name: run_env(ENVS[name], sizes, work, cache, progress) for name in envs},
               "sizes": asdict(sizes), "task_seed": TASK_SEED, "min_start_m": MIN_START_M,
@@ -460,6 +467,13 @@ def run(envs: list[str], sizes: Sizes, work: Path, out: Path | None, cache_path:
         from vismpc.evaluate.report import write_report
 
         result = stamp(result)
+        provenance = {k: result[k] for k in ("commit", "commit_dirty", "machine", "command", "date") if k in result}
+        for entry in result["envs"].values():
+            entry["provenance"] = provenance
+        old = out.with_suffix(".json")
+        if merge and old.is_file():
+            kept = {k: v for k, v in json.loads(old.read_text())["envs"].items() if k not in result["envs"]}
+            result["envs"] = {**kept, **result["envs"]}
         write_report(out, result, markdown(result))
     return result
 
@@ -490,6 +504,8 @@ def main() -> None:
                     "every step runs; writes runs/byo-smoke/byo_env.{json,md}, never results/)")
     ap.add_argument("--work", type=Path, default=None, help="datasets and models (default runs/byo)")
     ap.add_argument("--out", type=Path, default=None, help="report prefix (default results/byo_env)")
+    ap.add_argument("--merge", action="store_true", help="keep the other envs already in <out>.json (each with "
+                    "its commit, machine and command): run the envs in separate sessions")
     args = ap.parse_args()
     envs = [e.strip() for e in args.envs.split(",") if e.strip()]
     unknown = [e for e in envs if e not in ENVS]
@@ -503,7 +519,8 @@ def main() -> None:
                         finetune_steps=args.finetune_steps, registration_steps=args.registration_steps,
                         tasks=args.tasks)
         work, out = args.work or Path("runs/byo"), args.out or Path("results/byo_env")
-    run(envs, sizes, work, out, work / "tasks.jsonl" if args.smoke else Path("runs/cache") / f"{out.name}.tasks.jsonl")
+    run(envs, sizes, work, out, work / "tasks.jsonl" if args.smoke else Path("runs/cache") / f"{out.name}.tasks.jsonl",
+        merge=args.merge)
 
 
 if __name__ == "__main__":
