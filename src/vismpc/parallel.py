@@ -260,8 +260,9 @@ def parallel_imap(make_worker: Callable[[], Callable[[J], R]], jobs: Iterable[J]
 
     workers 1 (and no ray_address): in this process (the worker's `close()`, if any, runs at the end).
     Otherwise `workers` Ray actors (one CPU and one torch thread each, see `init_ray`), killed when
-    the iterator finishes or is closed. progress: a tqdm label, or None; `done` jobs finished
-    before (a resumed run) start the bar. gpus_per_worker: each actor's Ray GPU share (`gpu_share`;
+    the iterator finishes or is closed. progress: a tqdm label, or None; the bar counts the results
+    yielded (in job order: what a caller storing them has kept), `done` jobs finished before (a resumed
+    run) start it. gpus_per_worker: each actor's Ray GPU share (`gpu_share`;
     Ray hides GPUs from actors without one).
     """
     from tqdm import tqdm
@@ -307,8 +308,8 @@ def parallel_imap(make_worker: Callable[[], Callable[[J], R]], jobs: Iterable[J]
                 free.append(pending.pop(ref))
                 index, result = ray.get(ref)
                 results[index] = result
+            while next_index in results:  # the bar counts what the caller has been given (e.g. stored), in order
                 bar.update(1)
-            while next_index in results:
                 yield results.pop(next_index)
                 next_index += 1
     finally:
