@@ -88,6 +88,7 @@ import os
 import sys
 import time
 from dataclasses import asdict, dataclass, field, replace
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -98,6 +99,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))  # benchmarks/paper/: b
 from vismpc.envs.adapters import GymEnvSpec  # noqa: E402
 from vismpc.metrics import mean_std  # noqa: E402
 from vismpc.mpc import ANYWHERE, PlanSettings  # noqa: E402
+from vismpc.parallel import parallel_imap  # noqa: E402
 
 CAMERA = {"distance": 1.4, "elevation": -89.0, "azimuth": 90.0, "lookat": [0.25, -0.25, -0.3]}
 PUSHER = GymEnvSpec("Pusher-v5", kwargs={"width": 64, "height": 64, "default_camera_config": CAMERA},
@@ -263,13 +265,17 @@ def make_worker_class():
 
     class ByoWorker(SuiteWorker):
         """The suite's worker with the retrying row, the metres and the env's success rule: `worker((row, i))`
-        -> scores."""
+        -> (scores, wall s, CPU s)."""
 
         def __init__(self, suite, setup: EnvSetup, retrying: PlanSettings) -> None:
             super().__init__(suite)
             self.setup, self.retrying = setup, retrying
 
-        def __call__(self, job: tuple[str, int]) -> dict:
+        def __call__(self, job: tuple[str, int]) -> tuple[dict, float, float]:
+            t0, c0 = time.perf_counter(), time.process_time()
+            return self.scores(job), time.perf_counter() - t0, time.process_time() - c0
+
+        def scores(self, job: tuple[str, int]) -> dict:
             from vismpc.control import PolicyController, run_episode
             from vismpc.envs.adapters import env_action_spec
             from vismpc.envs.baselines import baseline
@@ -325,10 +331,9 @@ ROWS = ("video", RETRYING, "random", "collection_policy", "hold")
 
 
 def evaluate(setup: EnvSetup, sizes: Sizes, built: dict, cache: TaskCache, timings: Timings,
-             progress: bool = True) -> dict:
-    """Step 4 for one env: every row on every held-out task (cached), the rows summarised."""
-    from tqdm import tqdm
-
+             progress: bool = True, workers: int = 1) -> dict:
+    """Step 4 for one env: every row on every held-out task (cached as each finishes, in job order), the rows
+    summarised; `workers` > 1: the tasks on that many Ray workers of one torch thread each."""
     from vismpc.evaluate.external import SUCCESS_FRACTION, ExternalSuite, summarize
     from vismpc.evaluate.video_push import _weights_digest
     from vismpc.registry import method_of
@@ -344,20 +349,17 @@ def evaluate(setup: EnvSetup, sizes: Sizes, built: dict, cache: TaskCache, timin
                                         digests["registration"] if row == RETRYING else None,
                                         asdict(retrying if row == RETRYING else settings), suite.steps,
                                         setup.success])
-    worker = None
     jobs = [(row, i) for i in range(len(tasks)) for row in ROWS]
+    todo = [job for job in jobs if key(job[0], tasks[job[1]]) not in cache.results]
+    make = partial(make_worker_class(), suite, setup, retrying)
+    it = parallel_imap(make, todo, workers, progress=f"byo {setup.key} tasks" if progress else None,
+                       done=len(jobs) - len(todo), unit="task")
     try:
-        for row, i in tqdm(jobs, desc=f"byo {setup.key} tasks", disable=not progress):
-            k = key(row, tasks[i])
-            if k in cache.results:
-                continue
-            worker = worker or make_worker_class()(suite, setup, retrying)
-            t0, c0 = time.perf_counter(), time.process_time()
-            cache.add(k, worker((row, i)))
-            timings.add(f"evaluate_{row}", time.perf_counter() - t0, time.process_time() - c0)
+        for (row, i), (scores, wall_s, cpu_s) in zip(todo, it):
+            cache.add(key(row, tasks[i]), scores)
+            timings.add(f"evaluate_{row}", wall_s, cpu_s)
     finally:
-        if worker is not None:
-            worker.close()
+        it.close()
     episodes = {row: [cache.results[key(row, t)] for t in tasks] for row in ROWS}
     rows = {}
     for row, scores in episodes.items():
@@ -383,14 +385,15 @@ def planner_label(settings: PlanSettings) -> str:
 
 
 # ---- the report -------------------------------------------------------------------------------------
-def run_env(setup: EnvSetup, sizes: Sizes, work: Path, cache: TaskCache, progress: bool = True) -> dict:
+def run_env(setup: EnvSetup, sizes: Sizes, work: Path, cache: TaskCache, progress: bool = True,
+            workers: int = 1) -> dict:
     """Steps 1-4 for one env; its entry of results/byo_env.json."""
     from vismpc.checkpoint import load_checkpoint_meta
 
     folder = work / setup.folder
     timings = Timings(folder / "timing.json")
     built = build(setup, sizes, folder, timings, progress)
-    result = evaluate(setup, sizes, built, cache, timings, progress)
+    result = evaluate(setup, sizes, built, cache, timings, progress, workers)
     motion = built["motion"]
     ratio = motion["seeking"] / motion["random"] if motion["random"] > 0 else None
     train_s = {name: load_checkpoint_meta(folder / name)["training"].get("train_time_s")
@@ -454,12 +457,13 @@ def markdown(result: dict) -> str:
 
 
 def run(envs: list[str], sizes: Sizes, work: Path, out: Path | None, cache_path: Path,
-        progress: bool = True, merge: bool = False) -> dict:
+        progress: bool = True, merge: bool = False, workers: int = 1) -> dict:
     """Every env of `envs` (keys of ENVS), then the report (`out`: written there, None: not written;
     `merge`: the other envs of an existing `out.json` kept, each with its own provenance, so the envs can
     be run in different sessions or on different machines)."""
     cache = TaskCache(cache_path)
-    result = {"envs": {name: run_env(ENVS[name], sizes, work, cache, progress) for name in envs},
+    result = {"envs": {name: run_env(ENVS[name], sizes, work, cache, progress, workers)
+                     for name in envs},
               "sizes": asdict(sizes), "task_seed": TASK_SEED, "min_start_m": MIN_START_M,
               "collect_seed": COLLECT_SEED, "sampler": SAMPLER}
     if out is not None:
@@ -506,7 +510,12 @@ def main() -> None:
     ap.add_argument("--out", type=Path, default=None, help="report prefix (default results/byo_env)")
     ap.add_argument("--merge", action="store_true", help="keep the other envs already in <out>.json (each with "
                     "its commit, machine and command): run the envs in separate sessions")
+    ap.add_argument("--workers", type=int, default=1, help="processes for the closed-loop tasks (Ray workers of one "
+                    "torch thread each; 1: in this process; the collections and trainings use this process's "
+                    "threads) (default %(default)s)")
     args = ap.parse_args()
+    if args.workers < 1:
+        ap.error(f"--workers must be at least 1, got {args.workers}")
     envs = [e.strip() for e in args.envs.split(",") if e.strip()]
     unknown = [e for e in envs if e not in ENVS]
     if unknown:
@@ -520,7 +529,7 @@ def main() -> None:
                         tasks=args.tasks)
         work, out = args.work or Path("runs/byo"), args.out or Path("results/byo_env")
     run(envs, sizes, work, out, work / "tasks.jsonl" if args.smoke else Path("runs/cache") / f"{out.name}.tasks.jsonl",
-        merge=args.merge)
+        merge=args.merge, workers=args.workers)
 
 
 if __name__ == "__main__":
