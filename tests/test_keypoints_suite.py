@@ -339,3 +339,14 @@ def test_training_in_parallel_gives_the_models_of_training_in_process(tmp_path):
         metas = [load_checkpoint_meta(Path(s.models_path) / m / "dynamics") for s in (serial, parallel)]
         assert all(meta["training"]["finished"] for meta in metas)
         assert metas[0]["files_sha256"] == metas[1]["files_sha256"], m
+
+
+def test_a_training_seed_reseeds_every_training_and_the_keypoints_not_the_data_or_pairs():
+    from vismpc.evaluate.keypoints_suite import dynamics_training, sample_tasks
+
+    base, other = KeypointsPushSuite(n_pairs=3), KeypointsPushSuite(n_pairs=3, train_seed=2)
+    assert base.training_seed == 0 and base.keypoint_set == base.keypoints  # unchanged without one
+    assert other.training_seed == 2 and other.keypoint_set.seed == 2
+    assert dynamics_training(other, "SDS").train.seed == 2 and dynamics_training(base, "SDS").train.seed == 0
+    assert other.data_path == base.data_path
+    assert [t.seed for t in sample_tasks(other)] == [t.seed for t in sample_tasks(base)]

@@ -46,7 +46,11 @@ def main() -> None:
     p.add_argument("--task-start", default="contact", choices=list(TASK_STARTS),
                    help="init state once the random pusher reaches the object (default) or right after reset")
     p.add_argument("--methods", default=",".join(ALL_METHODS))
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=0, help="the data, the init/goal pairs and the planners "
+                   "(default %(default)s)")
+    p.add_argument("--train-seed", type=int, default=None, help="every training and the keypoint selection "
+                   "(default: --seed): the same configuration retrained on the same data and pairs; needs its "
+                   "own --models-dir")
     p.add_argument("--precision", default="bf16", choices=["fp32", "bf16"])
     p.add_argument("--device", default="auto")
     p.add_argument("--out", type=Path, default=Path("results/keypoints_push"))
@@ -72,13 +76,16 @@ def main() -> None:
     a = p.parse_args()
     if a.models_dir and len(a.task or ["top-down"]) > 1:
         p.error("--models-dir holds one task's models: give one --task")
+    if a.train_seed is not None and not a.models_dir:
+        p.error("--train-seed trains other models: give them their own --models-dir")
     if a.selection != "confidence" and not a.models_dir:
         p.error("--selection spread trains other SDS / WSDS models: give them their own --models-dir")
     reports = []
     for task in a.task or ["top-down"]:
         suite = KeypointsPushSuite(task=task, n_pairs=50 if a.quick else a.pairs, mpc_steps=a.steps,
                                    task_start=a.task_start, methods=tuple(a.methods.split(",")), seed=a.seed,
-                                   precision=a.precision, device=a.device, workers=a.workers,
+                                   train_seed=a.train_seed, precision=a.precision, device=a.device,
+                                   workers=a.workers,
                                    ray_address=a.ray_address, dynamics_epochs=a.dynamics_epochs,
                                    autoencoder_steps=a.autoencoder_steps, models_dir=a.models_dir,
                                    image_size=a.image_size,

@@ -15,7 +15,7 @@ from __future__ import annotations
 import json
 import os
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -75,7 +75,9 @@ class KeypointsPushSuite:
     mpc_steps: int = KEYPOINT_STEPS
     task_start: str = "contact"        # where init states are taken (`vismpc.envs.tasks.sample_task`)
     methods: tuple[str, ...] = ALL_METHODS
-    seed: int = 0
+    seed: int = 0                      # the data, the init/goal pairs and the planners
+    train_seed: int | None = None      # every training and the keypoint selection (None: `seed`, and the keypoint
+                                       # set's own seed): retrain the same configuration on the same data and pairs
     precision: str = "auto"            # MPPI rollouts: bf16 where native (plans match fp32 within 0.1%), else fp32
     descriptor_steps: int = 1400       # ~10 min on the quiet 2-core CPU (the first wave's 600 s cap stopped near 1300)
     dynamics_epochs: int = 120         # ~9 min per method for SDS on one quiet core (the first wave's cap: 86-196)
@@ -107,6 +109,16 @@ class KeypointsPushSuite:
 
         if self.record is not None and not str(self.record).endswith(".rrd"):
             raise ConfigError(f"{self.record}: a recording file ends in .rrd")
+
+    @property
+    def training_seed(self) -> int:
+        """The seed of every training (`train_seed`, else `seed`)."""
+        return self.seed if self.train_seed is None else self.train_seed
+
+    @property
+    def keypoint_set(self) -> KeypointSetConfig:
+        """The keypoint selection's settings, seeded by `train_seed` when one is given."""
+        return self.keypoints if self.train_seed is None else replace(self.keypoints, seed=self.train_seed)
 
     @property
     def torch_device(self) -> str:
@@ -158,7 +170,7 @@ def ensure_descriptors(suite: KeypointsPushSuite, progress: bool = True):
     from vismpc.methods.keypoints.descriptors import PRESETS, load_descriptor_net, train_descriptors
 
     path = suite.models_path / "descriptors"
-    training = override(PRESETS.make("small"), {"train.steps": suite.descriptor_steps, "train.seed": suite.seed,
+    training = override(PRESETS.make("small"), {"train.steps": suite.descriptor_steps, "train.seed": suite.training_seed,
                                                 "train.device": suite.torch_device})
     train_descriptors(suite.data_path, path, training, progress=progress)
     return load_descriptor_net(path, suite.torch_device)
@@ -175,7 +187,7 @@ def ensure_transporter(suite: KeypointsPushSuite, store: EpisodeStore, progress:
     from vismpc.methods.transporter.model import PRESETS, train_transporter
 
     path = suite.models_path / "transporter"
-    training = PRESETS.make("cpu", {"train.steps": suite.transporter_steps, "train.seed": suite.seed,
+    training = PRESETS.make("cpu", {"train.steps": suite.transporter_steps, "train.seed": suite.training_seed,
                                     "train.device": suite.torch_device, "model.camera": store.camera_names[0]})
     train_transporter(suite.data_path, path, training, progress=progress)
     return path
@@ -187,7 +199,7 @@ def ensure_autoencoder(suite: KeypointsPushSuite, store: EpisodeStore, progress:
     from vismpc.methods.autoencoder.model import PRESETS, train_autoencoder
 
     path = suite.models_path / AUTOENCODER
-    training = PRESETS.make("cpu", {"train.steps": suite.autoencoder_steps, "train.seed": suite.seed,
+    training = PRESETS.make("cpu", {"train.steps": suite.autoencoder_steps, "train.seed": suite.training_seed,
                                     "train.device": suite.torch_device, "model.camera": store.camera_names[0]})
     train_autoencoder(suite.data_path, path, training, progress=progress)
     return {"dynamics": path}  # the joint checkpoint holds the dynamics (and its training record)
@@ -199,7 +211,7 @@ def dynamics_training(suite: KeypointsPushSuite, method: str | None = None):
     from vismpc.methods.keypoints.dynamics import PRESETS
 
     image = method is not None and TRANSPORTER_METHODS.get(method, keypoint_dims(method)) == 2
-    return PRESETS.make("cpu", {"train.epochs": suite.dynamics_epochs, "train.seed": suite.seed,
+    return PRESETS.make("cpu", {"train.epochs": suite.dynamics_epochs, "train.seed": suite.training_seed,
                                 "train.device": suite.torch_device, **({"model.augment": False} if image else {})})
 
 
@@ -210,7 +222,7 @@ def ensure_method(suite: KeypointsPushSuite, method: str, store: EpisodeStore, n
     if method == AUTOENCODER:
         return ensure_autoencoder(suite, store, progress)
     return train_keypoint_method(store, method, suite.models_path / method, dynamics_training(suite, method), net, eta,
-                                 suite.keypoints, progress=progress, transporter=transporter)
+                                 suite.keypoint_set, progress=progress, transporter=transporter)
 
 
 def training_phases(methods: tuple[str, ...]) -> list[list[str]]:
