@@ -26,8 +26,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # benchmarks/: pro
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "paper"))  # byo_env, byo_hooks
 from byo_env import PUSHER  # noqa: E402
 from byo_hooks import PUSHER_OBJECT_HEIGHT  # noqa: E402
-from provenance import stamp  # noqa: E402
 
+from provenance import stamp  # noqa: E402
 from vismpc.data.store import EpisodeStore  # noqa: E402
 from vismpc.envs.cameras import project  # noqa: E402
 from vismpc.evaluate.report import write_report  # noqa: E402

@@ -355,7 +355,7 @@ def evaluate(setup: EnvSetup, sizes: Sizes, built: dict, cache: TaskCache, timin
     it = parallel_imap(make, todo, workers, progress=f"byo {setup.key} tasks" if progress else None,
                        done=len(jobs) - len(todo), unit="task")
     try:
-        for (row, i), (scores, wall_s, cpu_s) in zip(todo, it):
+        for (row, i), (scores, wall_s, cpu_s) in zip(todo, it, strict=True):
             cache.add(key(row, tasks[i]), scores)
             timings.add(f"evaluate_{row}", wall_s, cpu_s)
     finally:
