@@ -170,8 +170,8 @@ def ensure_descriptors(suite: KeypointsPushSuite, progress: bool = True):
     from vismpc.methods.keypoints.descriptors import PRESETS, load_descriptor_net, train_descriptors
 
     path = suite.models_path / "descriptors"
-    training = override(PRESETS.make("small"), {"train.steps": suite.descriptor_steps, "train.seed": suite.training_seed,
-                                                "train.device": suite.torch_device})
+    training = override(PRESETS.make("small"), {"train.steps": suite.descriptor_steps,
+                                                "train.seed": suite.training_seed, "train.device": suite.torch_device})
     train_descriptors(suite.data_path, path, training, progress=progress)
     return load_descriptor_net(path, suite.torch_device)
 
