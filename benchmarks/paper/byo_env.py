@@ -75,8 +75,9 @@ robot's own state, its forward kinematics; the object and goal entries 17:23 are
 so that the reach term has a robot pixel there too. What does not work, said rather than faked:
 retrying without a goal image registers to the start image only.
 
-Run:  python benchmarks/paper/byo_env.py   (both envs at the defaults below, about 2.1-2.3 h per env on
-      2 quiet CPU cores, see --help; `--smoke` runs every step at toy sizes into runs/byo-smoke)
+Run:  python benchmarks/paper/byo_env.py --workers 2   (both envs at the defaults below, about 1.7-2 h per
+      env on 2 quiet CPU cores with the closed loop on two workers, see --help; `--envs Pusher-v5 --merge`
+      one env, keeping the other's entry; `--smoke` runs every step at toy sizes into runs/byo-smoke)
 Writes results/byo_env.{json,md}.
 """
 
