@@ -168,6 +168,28 @@ def test_the_robot_region_is_learned_from_random_data_without_labels(random_data
     assert RobotRegion.fit(blind, (SIZE, SIZE)).quality < POOR_REGION_IOU
 
 
+def test_novelty_is_about_one_for_visited_robot_states_and_grows_beyond_them(random_data):
+    from types import SimpleNamespace
+
+    from vismpc.costs import InteractionCost
+
+    _, _, region = random_data
+    visited = region.robot[:50] * region.std + region.mean  # the references themselves, in the env's units
+    far = region.mean + 10 * region.std  # ten standard deviations from the mean in every entry
+    nu_visited, nu_far = region.novelty(visited), region.novelty(far[None])
+    assert nu_visited.shape == (50,) and 0 < nu_visited.median() <= 1.5
+    assert nu_far[0] > 10 * nu_visited.median()
+    # the cost's term: a plan predicted into an unvisited state costs less, capped
+    images = torch.zeros(2, 1, 3, SIZE, SIZE)
+    goal = SimpleNamespace(image=torch.zeros(3, SIZE, SIZE), robot_mask=torch.zeros(SIZE, SIZE),
+                           attraction=torch.zeros(SIZE, SIZE))
+    pred = SimpleNamespace(images=images, robot=torch.stack([visited[:1], far[None]]))  # [2,1,R]
+    off, on = InteractionCost(region), InteractionCost(region, novelty=1.0, novelty_cap=3.0)
+    assert off(pred, goal).abs().max() < 1e-6  # no images moved, no contact, novelty off
+    cost = on(pred, goal)
+    assert cost[1] == pytest.approx(-3.0) and cost[0] > cost[1]
+
+
 def test_the_interaction_cost_by_hand():
     image, mask = torch.zeros(3, 2, 2), torch.tensor([[1.0, 0.0], [0.0, 0.0]])  # the robot at (0, 0) now
     attraction = torch.tensor([[0.0, 0.0], [0.0, 1.0]])  # an object at (1, 1)

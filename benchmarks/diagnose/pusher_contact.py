@@ -45,6 +45,19 @@ def tip_pixels(robot: np.ndarray, K: np.ndarray, pose: np.ndarray) -> np.ndarray
     return project(pts, K, pose)[:, :2]
 
 
+def camera() -> tuple[np.ndarray, np.ndarray, float]:
+    """(K [3,3], world_from_camera [4,4], the object's radius in px at its default place) of the benchmark's
+    Pusher-v5 camera."""
+    env = PUSHER.make()
+    env.reset(seed=0)
+    cam = env.camera_params()[0]
+    env.close()
+    K, pose = np.asarray(cam["K"], np.float64), np.asarray(cam["world_from_camera"], np.float64)
+    centre = project(np.array([[0.45, -0.05, PUSHER_OBJECT_HEIGHT],  # the object's place in pusher.xml
+                               [0.45 + OBJECT_RADIUS_M, -0.05, PUSHER_OBJECT_HEIGHT]]), K, pose)
+    return K, pose, float(np.linalg.norm(centre[1, :2] - centre[0, :2]))
+
+
 def measure(store: EpisodeStore, K: np.ndarray, pose: np.ndarray, radius_px: float) -> dict:
     start, closest, end, over, height = [], [], [], [], []
     for k in range(store.n_episodes):
@@ -86,14 +99,7 @@ def main() -> None:
     ap.add_argument("--work", type=Path, default=Path("runs/byo/pusher"), help="byo_env.py's Pusher folder")
     ap.add_argument("--out", type=Path, default=Path("experiments/2026-12-21-pusher-contact/pusher_contact"))
     args = ap.parse_args()
-    env = PUSHER.make()
-    env.reset(seed=0)
-    cam = env.camera_params()[0]
-    K, pose = np.asarray(cam["K"], np.float64), np.asarray(cam["world_from_camera"], np.float64)
-    env.close()
-    centre = project(np.array([[0.45, -0.05, PUSHER_OBJECT_HEIGHT], [0.45 + OBJECT_RADIUS_M, -0.05,
-                                                                       PUSHER_OBJECT_HEIGHT]]), K, pose)
-    radius_px = float(np.linalg.norm(centre[1, :2] - centre[0, :2]))
+    K, pose, radius_px = camera()
     datasets = {}
     for name in ("random", "seeking"):
         path = args.work / f"{name}.zarr"

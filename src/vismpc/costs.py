@@ -232,17 +232,25 @@ class InteractionGoal:
 class InteractionCost:
     """`interaction_cost` on `pred.images [B,H,3,h,w]`, with the robot's masks `region(pred.robot)`
     (`region`: robot vectors `[...,R]` -> masks `[...,h,w]`, e.g. `vismpc.data.robot_region.RobotRegion`);
-    goal: an `InteractionGoal`."""
+    goal: an `InteractionGoal`. With `novelty` > 0, minus `novelty · mean_t min(ν(r̂_t), cap)`: ν the
+    predicted robot state's distance from the states the data visited (`RobotRegion.novelty`), for what
+    a single image cannot show, e.g. a fingertip above an object under a top-down camera looks like one
+    touching it."""
 
     region: Callable
     change: float = 1.0
     contact: float = 1.0
     tol: float = 0.05
+    novelty: float = 0.0        # weight of exploring the robot's own state (`region.novelty`), 0: off
+    novelty_cap: float = 3.0    # novelty counts up to this many `spread`s (beyond, the model has not seen it)
 
     def __call__(self, pred, goal: InteractionGoal) -> Tensor:
         masks = self.region(pred.robot).to(pred.images)
-        return interaction_cost(pred.images, masks, goal.image.to(pred.images), goal.robot_mask.to(pred.images),
+        cost = interaction_cost(pred.images, masks, goal.image.to(pred.images), goal.robot_mask.to(pred.images),
                                 goal.attraction.to(pred.images), self.change, self.contact, self.tol)
+        if self.novelty:
+            cost = cost - self.novelty * self.region.novelty(pred.robot).clamp(max=self.novelty_cap).mean(1).to(cost)
+        return cost
 
 
 @dataclass

@@ -57,7 +57,8 @@ class SeekingConfig:
     """The seeking policy's settings (`--set policy.FIELD=VALUE`); a policy factory `(env, rng) ->
     (obs, info) -> action` for `vismpc.data.collect.collect`. model: a video (dna/sna) checkpoint of
     this env; data: the dataset the robot region is learned from (None: the model's); change,
-    contact, tol: `interaction_cost`'s weights and blur tolerance; reach: the attraction map's blur,
+    contact, tol: `interaction_cost`'s weights and blur tolerance; novelty: `InteractionCost`'s weight
+    of predicted robot states unlike the data's (0: off); reach: the attraction map's blur,
     a fraction of the image's shorter side; k: the robot region's neighbours; the planner and its
     budget as `vismpc.mpc.PlanSettings` (horizon `blocks` actions, each held `repeat` steps)."""
 
@@ -66,6 +67,7 @@ class SeekingConfig:
     change: float = 1.0
     contact: float = 1.0
     tol: float = 0.05
+    novelty: float = 0.0
     reach: float = 0.25
     k: int = 8
     planner: str = "cem"
@@ -78,7 +80,7 @@ class SeekingConfig:
     precision: str = "auto"
 
     def __post_init__(self) -> None:
-        bad = [f"{n} {getattr(self, n)}" for n in ("change", "contact", "tol", "reach")
+        bad = [f"{n} {getattr(self, n)}" for n in ("change", "contact", "tol", "novelty", "reach")
                if not (isinstance(getattr(self, n), (int, float)) and math.isfinite(getattr(self, n))
                        and getattr(self, n) >= 0)]
         bad += [f"{n} {getattr(self, n)}" for n in ("k", "population", "elites", "iterations", "blocks", "repeat")
@@ -99,7 +101,8 @@ class SeekingConfig:
         """A seeking policy for one episode in `env` (the model and robot region loaded once per env)."""
         world, region, spec = _loaded(self, env)
         return SeekingPolicy(world, region, world.config.camera, spec, self.plan_settings(int(rng.integers(2**31))),
-                             InteractionCost(region, self.change, self.contact, self.tol), self.reach, world.device)
+                             InteractionCost(region, self.change, self.contact, self.tol, self.novelty),
+                             self.reach, world.device)
 
 
 def seeking_config(model: str | Path, options: Mapping | None = None, device: str = "auto") -> SeekingConfig:

@@ -63,6 +63,7 @@ class RobotRegion:
     background: Tensor
     k: int = 8
     quality: float = float("nan")
+    spread: float = 1.0  # the references' median distance to their k-th nearest other reference (`novelty`'s unit)
 
     @property
     def size(self) -> tuple[int, int]:
@@ -81,6 +82,19 @@ class RobotRegion:
             idx = torch.cdist(part, self.robot).topk(k, largest=False).indices  # [Q,k]
             out.append(self.masks[idx].float().mean(1))
         return torch.cat(out).reshape(*lead, *self.size).to(robot.device)
+
+    def novelty(self, robot: Tensor) -> Tensor:
+        """`robot [...,R]` -> `[...]`: how far each robot vector is from the states the data visited, its
+        standardised distance to the k-th nearest reference in units of `spread` (about 1 for a state
+        like the data's, larger for one the data never reached: e.g. a fingertip lowered further than
+        any random episode took it)."""
+        robot = torch.as_tensor(robot, dtype=torch.float32)
+        lead, r = robot.shape[:-1], robot.shape[-1]
+        q = (robot.reshape(-1, r).cpu() - self.mean) / self.std
+        k = min(self.k, len(self.robot))
+        far = torch.cat([torch.cdist(part, self.robot).topk(k, largest=False).values[:, -1]
+                         for part in q.split(QUERY_CHUNK)])
+        return (far / self.spread).reshape(lead).to(robot.device)
 
     @classmethod
     def fit(cls, store, size: tuple[int, int], camera: str | None = None, k: int = 8, level: float = LEVEL,
@@ -122,7 +136,12 @@ class RobotRegion:
             robot, mask = robot[keep], mask[keep]
         mean, std = robot.mean(0), robot.std(0, unbiased=False)
         std = torch.where(std > 1e-6, std, torch.ones_like(std))
-        return cls((robot - mean) / std, mask, mean, std, background, k, quality)
+        ref = (robot - mean) / std
+        k_other = min(k + 1, len(ref))  # each reference is its own nearest: the k-th other is the (k+1)-th
+        far = torch.cat([torch.cdist(part, ref).topk(k_other, largest=False).values[:, -1]
+                         for part in ref.split(QUERY_CHUNK)])
+        spread = float(far.median()) if len(ref) > 1 else 1.0
+        return cls(ref, mask, mean, std, background, k, quality, spread if spread > 1e-6 else 1.0)
 
 
 def mask_iou(pred: Tensor, truth: Tensor) -> float:
