@@ -59,13 +59,14 @@ def camera() -> tuple[np.ndarray, np.ndarray, float]:
 
 
 def measure(store: EpisodeStore, K: np.ndarray, pose: np.ndarray, radius_px: float) -> dict:
-    start, closest, end, over, height = [], [], [], [], []
+    start, closest, end, over, height, z, z_min = [], [], [], [], [], [], []
     for k in range(store.n_episodes):
         ep = store.episode(k)
         robot, obj = np.asarray(ep["robot"], np.float64), np.asarray(ep["object_pixels"], np.float64)[:, 0]
         d = np.linalg.norm(tip_pixels(robot, K, pose) - obj, axis=1)
         j = int(d.argmin())
         start.append(d[0]), closest.append(d[j]), end.append(d[-1])
+        z.append(robot[:, TIP][:, 2].mean()), z_min.append(robot[:, TIP][:, 2].min())
         if d[j] <= radius_px:
             over.append(k)
             height.append(robot[j, TIP][2] - OBJECT_TOP_M)
@@ -73,7 +74,9 @@ def measure(store: EpisodeStore, K: np.ndarray, pose: np.ndarray, radius_px: flo
             "closest_px_p10": float(np.percentile(closest, 10)), "end_px": mean_std(end),
             "over_object_fraction": len(over) / store.n_episodes,
             "height_above_top_m_when_over": mean_std(height) if height else None,
-            "below_top_when_over": int(sum(h <= 0 for h in height))}
+            "below_top_when_over": int(sum(h <= 0 for h in height)),
+            "tip_height_above_top_m": mean_std(np.array(z) - OBJECT_TOP_M),
+            "lowest_tip_above_top_m": mean_std(np.array(z_min) - OBJECT_TOP_M)}
 
 
 def markdown(r: dict) -> str:
@@ -84,12 +87,14 @@ def markdown(r: dict) -> str:
              f"`{r['work']}`; the object's 5 cm radius is {r['radius_px']:.1f} px at its height; the camera looks "
              "straight down.\n",
              "| data | episodes | start (px) | closest (px) | closest p10 (px) | end (px) | over the object "
-             "| height above its top there (m) | of those at or below its top |",
-             "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+             "| height above its top there (m) | of those at or below its top | fingertip above the object's top "
+             "(m) | each episode's lowest (m) |",
+             "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     for name, m in r["datasets"].items():
         lines.append(f"| {name} | {m['episodes']} | {ms(m['start_px'])} | {ms(m['closest_px'])} | "
                      f"{m['closest_px_p10']:.1f} | {ms(m['end_px'])} | {100 * m['over_object_fraction']:.0f}% | "
-                     f"{ms(m['height_above_top_m_when_over'], 3)} | {m['below_top_when_over']} |")
+                     f"{ms(m['height_above_top_m_when_over'], 3)} | {m['below_top_when_over']} | "
+                     f"{ms(m['tip_height_above_top_m'], 3)} | {ms(m['lowest_tip_above_top_m'], 3)} |")
     lines.append(f"\nRerun: `{r.get('command', '')}`\n")
     return "\n".join(lines)
 

@@ -15,6 +15,7 @@ height). Collection seeds only: no held-out task is touched. Writes OUT.{json,md
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 import time
 from pathlib import Path
@@ -33,17 +34,22 @@ from vismpc.seeking import seeking_config  # noqa: E402
 
 
 def markdown(r: dict) -> str:
+    def ms(v):
+        return f"{v[0]:.3f} ± {v[1]:.3f}"
+
     lines = ["# Pusher-v5: the seeking policy's novelty term, a pilot (issue 43)\n",
              f"{r['episodes']} seeking episodes of {r['length']} frames per weight over `{r['model']}` (collection "
              "seeds; the seeking policy's defaults otherwise).\n",
              "| novelty weight | object moves (steps) | closest (px) | over the object | height above its top "
-             "there (m) | at or below its top | CPU s / episode |",
-             "| --- | --- | --- | --- | --- | --- | --- |"]
+             "there (m) | at or below its top | fingertip above the top (m) | each episode's lowest (m) "
+             "| CPU s / episode |",
+             "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     for w, m in r["weights"].items():
         h = m["height_above_top_m_when_over"]
         lines.append(f"| {w} | {100 * m['object_motion']:.1f}% | {m['closest_px'][0]:.1f} ± {m['closest_px'][1]:.1f} | "
                      f"{100 * m['over_object_fraction']:.0f}% | {'–' if h is None else f'{h[0]:.3f} ± {h[1]:.3f}'} | "
-                     f"{m['below_top_when_over']} | {m['cpu_s_per_episode']:.1f} |")
+                     f"{m['below_top_when_over']} | {ms(m['tip_height_above_top_m'])} | "
+                     f"{ms(m['lowest_tip_above_top_m'])} | {m['cpu_s_per_episode']:.1f} |")
     lines.append(f"\nRerun: `{r.get('command', '')}`\n")
     return "\n".join(lines)
 
@@ -61,6 +67,8 @@ def main() -> None:
         sys.exit(f"error: {args.model}: no such model (run benchmarks/paper/byo_env.py --envs Pusher-v5 first)")
     weights = [float(w) for w in args.weights.split(",")]
     K, pose, radius_px = camera()
+    old = args.out.with_suffix(".json")
+    earlier = json.loads(old.read_text())["weights"] if old.is_file() else {}  # CPU times of collections made before
     out = {}
     for w in weights:
         path = args.work / f"w{w:g}" / "seeking.zarr"
@@ -71,9 +79,10 @@ def main() -> None:
         cpu = (time.process_time() - c0) / max(1, args.episodes - done)
         out[f"{w:g}"] = {"object_motion": round(store.object_motion_fraction(), 4),
                          **measure(store, K, pose, radius_px),
-                         "cpu_s_per_episode": cpu if done < args.episodes else float("nan")}
+                         "cpu_s_per_episode": cpu if done < args.episodes
+                         else earlier.get(f"{w:g}", {}).get("cpu_s_per_episode", float("nan"))}
     result = stamp({"model": str(args.model), "episodes": args.episodes, "length": args.length, "weights": out,
-                    "note": "CPU s / episode: NaN where the episodes were collected by an earlier run"})
+                    "note": "CPU s / episode: the run that collected them (NaN if unknown)"})
     write_report(args.out, result, markdown(result))
     print(markdown(result))
 
