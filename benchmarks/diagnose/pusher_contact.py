@@ -79,22 +79,30 @@ def measure(store: EpisodeStore, K: np.ndarray, pose: np.ndarray, radius_px: flo
             "lowest_tip_above_top_m": mean_std(np.array(z_min) - OBJECT_TOP_M)}
 
 
-def markdown(r: dict) -> str:
-    def ms(v, d=1):
-        return "–" if v is None else f"{v[0]:.{d}f} ± {v[1]:.{d}f}"
+COLUMNS = ("closest (px) | over the object | height above its top there (m) | of those at or below its top | "
+           "fingertip above the object's top (m) | each episode's lowest (m)")  # `cells`' header, 6 columns
 
+
+def _ms(v, digits: int) -> str:
+    return "–" if v is None else f"{v[0]:.{digits}f} ± {v[1]:.{digits}f}"
+
+
+def cells(m: dict) -> str:
+    """The `COLUMNS` cells of one `measure` result."""
+    return (f"{_ms(m['closest_px'], 1)} | {100 * m['over_object_fraction']:.0f}% | "
+            f"{_ms(m['height_above_top_m_when_over'], 3)} | {m['below_top_when_over']} | "
+            f"{_ms(m['tip_height_above_top_m'], 3)} | {_ms(m['lowest_tip_above_top_m'], 3)}")
+
+
+def markdown(r: dict) -> str:
     lines = ["# Where the fingertip goes in Pusher-v5's data (issue 43)\n",
              f"`{r['work']}`; the object's 5 cm radius is {r['radius_px']:.1f} px at its height; the camera looks "
              "straight down.\n",
-             "| data | episodes | start (px) | closest (px) | closest p10 (px) | end (px) | over the object "
-             "| height above its top there (m) | of those at or below its top | fingertip above the object's top "
-             "(m) | each episode's lowest (m) |",
-             "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+             f"| data | episodes | start (px) | end (px) | closest p10 (px) | {COLUMNS} |",
+             "|" + " --- |" * 11]
     for name, m in r["datasets"].items():
-        lines.append(f"| {name} | {m['episodes']} | {ms(m['start_px'])} | {ms(m['closest_px'])} | "
-                     f"{m['closest_px_p10']:.1f} | {ms(m['end_px'])} | {100 * m['over_object_fraction']:.0f}% | "
-                     f"{ms(m['height_above_top_m_when_over'], 3)} | {m['below_top_when_over']} | "
-                     f"{ms(m['tip_height_above_top_m'], 3)} | {ms(m['lowest_tip_above_top_m'], 3)} |")
+        lines.append(f"| {name} | {m['episodes']} | {_ms(m['start_px'], 1)} | {_ms(m['end_px'], 1)} | "
+                     f"{m['closest_px_p10']:.1f} | {cells(m)} |")
     lines.append(f"\nRerun: `{r.get('command', '')}`\n")
     return "\n".join(lines)
 

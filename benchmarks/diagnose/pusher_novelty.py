@@ -24,7 +24,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))  # pusher_contact
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # provenance
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "paper"))  # byo_env
 from byo_env import COLLECT_SEED, PUSHER  # noqa: E402
-from pusher_contact import camera, measure  # noqa: E402
+from pusher_contact import COLUMNS, camera, cells, measure  # noqa: E402
 
 from provenance import stamp  # noqa: E402
 from vismpc.data.collect import collect  # noqa: E402
@@ -34,22 +34,13 @@ from vismpc.seeking import seeking_config  # noqa: E402
 
 
 def markdown(r: dict) -> str:
-    def ms(v):
-        return f"{v[0]:.3f} ± {v[1]:.3f}"
-
     lines = ["# Pusher-v5: the seeking policy's novelty term, a pilot (issue 43)\n",
              f"{r['episodes']} seeking episodes of {r['length']} frames per weight over `{r['model']}` (collection "
              "seeds; the seeking policy's defaults otherwise).\n",
-             "| novelty weight | object moves (steps) | closest (px) | over the object | height above its top "
-             "there (m) | at or below its top | fingertip above the top (m) | each episode's lowest (m) "
-             "| CPU s / episode |",
-             "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+             f"| novelty weight | object moves (steps) | {COLUMNS} | CPU s / episode |",
+             "|" + " --- |" * 9]
     for w, m in r["weights"].items():
-        h = m["height_above_top_m_when_over"]
-        lines.append(f"| {w} | {100 * m['object_motion']:.1f}% | {m['closest_px'][0]:.1f} ± {m['closest_px'][1]:.1f} | "
-                     f"{100 * m['over_object_fraction']:.0f}% | {'–' if h is None else f'{h[0]:.3f} ± {h[1]:.3f}'} | "
-                     f"{m['below_top_when_over']} | {ms(m['tip_height_above_top_m'])} | "
-                     f"{ms(m['lowest_tip_above_top_m'])} | {m['cpu_s_per_episode']:.1f} |")
+        lines.append(f"| {w} | {100 * m['object_motion']:.1f}% | {cells(m)} | {m['cpu_s_per_episode']:.1f} |")
     lines.append(f"\nRerun: `{r.get('command', '')}`\n")
     return "\n".join(lines)
 
