@@ -28,6 +28,11 @@ object, and still ones, and the ratio of predicted to true motion), training tim
 improvement, final distance) and Table 2 (`multi`: moved / stationary improvement) on `--tasks`
 configurations each; `success` is `summarize_suite`'s (the object within 1/3 of its start distance; on
 Table 2 with the obstacle kept within 2 px) and a cell's planning success is the mean of the two.
+Why the widths are 6/12, 12/24 (the `cpu` preset's half) and 24/48 (the preset's): a 48/96 SNA was the third width
+first, and the study's own estimate after its first cells (measured steps/s, scaled by width²) put its four cells
+at 33 h of training on the 2-core machine (12.5 h per 9000-step cell), more than the study's other eight cells
+together and past the 4-hour budget the choice is for (3000 steps of it alone: 4.2 h); the grid was changed on
+cost before any cell of width 48 or more had run, and the trend lines say how success extrapolates past 48.
 Compute is width² x steps with width the bottleneck ConvLSTM's (`channels[1]`). The 4-hour choice: each
 width's steps/s measured from its cells' training times (on this machine, under whatever else ran),
 the steps that fit the budget, and the best planning success among the cells within it; beside it,
@@ -110,7 +115,7 @@ class Cell:
 
 
 def parse_grid(widths: str, episodes: str, steps: str) -> list[Cell]:
-    """The cells of `--widths 12x24,24x48 --episodes 1500,all --steps 3000,9000`, cheapest first."""
+    """The cells of `--widths 6x12,24x48 --episodes 1500,all --steps 3000,9000`, cheapest first."""
     try:
         w = [tuple(int(x) for x in item.split("x")) for item in widths.split(",")]
         e = [0 if item == "all" else int(item) for item in episodes.split(",")]
@@ -454,7 +459,7 @@ def plot(res: dict, path: Path) -> None:
 # ---- the study ------------------------------------------------------------------------------------------
 def parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--widths", default="12x24,24x48,48x96", help="ConvLSTM widths (model.channels) A x B, "
+    ap.add_argument("--widths", default="6x12,12x24,24x48", help="ConvLSTM widths (model.channels) A x B, "
                     "comma-separated (default: %(default)s)")
     ap.add_argument("--episodes", default="1500,all", help="training episodes per cell: the first N of the "
                     "dataset's training episodes (model.train_episodes), or all (default: %(default)s)")
