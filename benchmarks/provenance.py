@@ -18,16 +18,12 @@ from __future__ import annotations
 
 import datetime
 import json
-import os
-import platform
 import shlex
 import subprocess
 import sys
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-FLAGS = ("sse4_2", "avx", "avx2", "fma", "f16c", "avx512f", "avx512bw", "avx512_vnni", "avx512_bf16",
-         "avx512_fp16", "amx_tile", "amx_bf16", "amx_int8")
 
 
 def _git(*args: str) -> str | None:
@@ -38,27 +34,11 @@ def _git(*args: str) -> str | None:
 
 
 def machine() -> dict:
-    """CPU model, its SIMD flags of interest, cores, GPU and torch version of this machine."""
-    try:
-        info = Path("/proc/cpuinfo").read_text()
-    except OSError:
-        info = ""
-    fields: dict[str, str] = {}
-    for line in info.splitlines():  # the first processor's entries
-        key, _, value = line.partition(":")
-        fields.setdefault(key.strip(), value.strip())
-    cpu = fields.get("model name") or platform.processor() or platform.machine()
-    flags = [f for f in FLAGS if f in set(fields.get("flags", "").split())]
-    gpu, version = None, None
-    try:
-        import torch
+    """CPU model, its SIMD flags of interest, cores, GPU and torch version of this machine
+    (`vismpc.device.describe_machine`, which the trainer also writes into every model's meta.json)."""
+    from vismpc.device import describe_machine
 
-        version = torch.__version__
-        if torch.cuda.is_available():
-            gpu = torch.cuda.get_device_name(0)
-    except ImportError:
-        pass
-    return {"cpu": cpu, "flags": flags, "cores": os.cpu_count(), "gpu": gpu, "torch": version}
+    return dict(describe_machine())
 
 
 def command(argv: list[str] | None = None) -> str:

@@ -256,6 +256,38 @@ def test_in_memory_training_fits_writes_nothing_and_leaves_the_global_rng(tmp_pa
     assert torch.equal(again.model.weight, result.model.weight)  # same seed, same fit
 
 
+class _ValleyRecipe(_LineRecipe):
+    """The line, validated by |step - 50|: best at step 50, worse after (a plateau that has turned)."""
+
+    def evaluate(self, model, log, step):
+        return {"loss": float(abs(step - 50))}
+
+
+def test_patience_stops_at_the_plateau_as_a_finished_run_that_names_its_machine(tmp_path):
+    from vismpc.checkpoint import load_checkpoint_meta
+    from vismpc.device import describe_machine
+    from vismpc.train import describe_training, run_key, train
+
+    config = TrainConfig(steps=200, batch_size=16, lr=0.05, eval_every=10, patience=3, device="cpu")
+    result = train(_ValleyRecipe(), tmp_path / "m", config, progress=False)
+    t = load_checkpoint_meta(tmp_path / "m")["training"]
+    assert t["finished"] and t["steps"] == 80 and t["best_step"] == 50 and t["total_steps"] == 200
+    assert "3 evaluations" in t["plateau"] and "step 80 of 200" in t["plateau"] and not t["cut_short"]
+    assert not (tmp_path / "m" / STATE_FILE).exists()
+    assert [m["cpu"] for m in t["machines"]] == [describe_machine()["cpu"]] and t["machines"][0]["device"] == "cpu"
+    assert "plateau" in describe_training(result.meta) and describe_machine()["cpu"] in describe_training(result.meta)
+    assert train(_ValleyRecipe(), tmp_path / "m", config, progress=False).meta["training"]["steps"] == 80  # done
+    # without patience the whole budget runs, and the run key is the one written before patience existed
+    full = train(_ValleyRecipe(), None, TrainConfig(steps=200, batch_size=16, lr=0.05, eval_every=10, device="cpu"),
+                 progress=False)
+    assert full.meta["training"]["steps"] == 200 and full.meta["training"]["plateau"] is None
+    assert "patience" not in run_key(_ValleyRecipe(), TrainConfig(steps=200))
+    assert run_key(_ValleyRecipe(), config) != run_key(_ValleyRecipe(), TrainConfig(steps=200, eval_every=10,
+                                                                                     batch_size=16, lr=0.05))
+    with pytest.raises(ConfigError, match="patience must be >= 0"):
+        TrainConfig(steps=1, patience=-1)
+
+
 @pytest.mark.slow
 def test_train_init_starts_from_a_finished_checkpoints_weights(push_data, tmp_path):
     train_gt3d(push_data, tmp_path / "a", 100)

@@ -34,7 +34,8 @@ at 33 h of training on the 2-core machine (12.5 h per 9000-step cell), more than
 together and past the 4-hour budget the choice is for (3000 steps of it alone: 4.2 h); the grid was changed on
 cost before any cell of width 48 or more had run, and the trend lines say how success extrapolates past 48.
 Compute is width² x steps with width the bottleneck ConvLSTM's (`channels[1]`). The 4-hour choice: each
-width's steps/s measured from its cells' training times (on this machine, under whatever else ran),
+width's steps/s measured from its fastest cell's training time (on this machine; the cells that shared it
+with other work ran slower),
 the steps that fit the budget, and the best planning success among the cells within it; beside it,
 each (width, data) line of success against log steps extrapolated to those steps.
 Writes results/video_scaling.{json,md} and docs/video_scaling.png.
@@ -61,7 +62,7 @@ from vismpc.evaluate.video_push import SUITE_PLANS, JobCache, job_key, run_jobs,
 from vismpc.methods.video.foresight_metric import STEPS
 from vismpc.methods.video.model import PRESETS, VideoTraining, train_video
 from vismpc.mpc import QUICK, PlanSettings
-from vismpc.train import STATE_FILE, finished_meta
+from vismpc.train import LATER_DEFAULTS, STATE_FILE, finished_meta
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # benchmarks/: provenance.py
 from provenance import stamp  # noqa: E402
@@ -138,7 +139,8 @@ def cell_training(cell: Cell, sets: dict) -> VideoTraining:
 def cell_record(training: VideoTraining, fingerprint: str | None) -> dict:
     """What `<cell>/cell.json` holds: the settings that make the run (less how it executes) and the data."""
     run = to_dict(training)
-    run["train"] = {k: v for k, v in run["train"].items() if k not in EXECUTION}
+    run["train"] = {k: v for k, v in run["train"].items()
+                    if k not in EXECUTION and not (k in LATER_DEFAULTS and v == LATER_DEFAULTS[k])}
     return {"training": run, "dataset_fingerprint": fingerprint}
 
 
@@ -249,13 +251,14 @@ def trends(rows: list[dict]) -> dict:
 
 
 def budget_choice(rows: list[dict], budget_h: float) -> dict:
-    """Each width's measured steps/s and the steps that fit `budget_h` hours; the best planning success
+    """Each width's measured steps/s (its fastest cell's: the one least slowed by other work on the
+    machine) and the steps that fit `budget_h` hours; the best planning success
     (then Table 1 improvement) among the cells within the budget; per (width, data) the success line
     against log steps extrapolated to the budget's steps."""
     done = [r for r in rows if r["status"] == "finished"]
     widths = {}
     for w in sorted({r["width"] for r in done}):
-        rate = float(np.mean([r["steps_per_s"] for r in done if r["width"] == w]))
+        rate = float(max(r["steps_per_s"] for r in done if r["width"] == w))  # the least disturbed by other work
         widths[w] = {"steps_per_s": round(rate, 4), "steps_in_budget": int(rate * budget_h * 3600)}
     score = lambda r: (r["planning_success"], measures(r)["table1_improvement_px"] or 0.0)  # noqa: E731
     evaluated = [r for r in done if r.get("planning_success") is not None]

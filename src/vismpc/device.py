@@ -7,11 +7,35 @@ of an older x86-64 CPU, testable on a newer one. Set it before torch runs its fi
 
 import functools
 import os
+import platform
 from pathlib import Path
 
 import torch
 
 from vismpc.errors import ConfigError
+
+
+# the SIMD flags that decide fp32/bf16 speed, as /proc/cpuinfo names them
+CPU_FLAGS = ("sse4_2", "avx", "avx2", "fma", "f16c", "avx512f", "avx512bw", "avx512_vnni", "avx512_bf16",
+             "avx512_fp16", "amx_tile", "amx_bf16", "amx_int8")
+
+
+@functools.cache
+def describe_machine() -> dict:
+    """{"cpu": model name, "flags": its `CPU_FLAGS`, "cores", "gpu": CUDA device or None, "torch": version}
+    of this machine: what every speed figure and trained model names as where it was made."""
+    try:
+        info = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        info = ""
+    fields: dict[str, str] = {}
+    for line in info.splitlines():  # the first processor's entries
+        key, _, value = line.partition(":")
+        fields.setdefault(key.strip(), value.strip())
+    cpu = fields.get("model name") or platform.processor() or platform.machine()
+    flags = [f for f in CPU_FLAGS if f in set(fields.get("flags", "").split())]
+    gpu = torch.cuda.get_device_name(0) if torch.cuda.is_available() else None
+    return {"cpu": cpu, "flags": flags, "cores": os.cpu_count(), "gpu": gpu, "torch": torch.__version__}
 
 
 def resolve_device(name: str = "auto") -> torch.device:

@@ -43,7 +43,7 @@ from torch import Tensor, nn
 
 from vismpc.checkpoint import load_checkpoint_meta, save_checkpoint
 from vismpc.config import to_dict
-from vismpc.device import resolve_device, resolve_precision
+from vismpc.device import describe_machine, resolve_device, resolve_precision
 from vismpc.errors import CheckpointError, ConfigError, TrainingError
 
 STATE_FILE = "train_state.safetensors"
@@ -55,8 +55,11 @@ class TrainConfig:
     """How to train; the defaults of each method's presets are its paper's settings where given.
 
     Budget: `steps` optimiser steps, or `epochs` passes over the recipe's data (steps = epochs x
-    the recipe's steps per epoch); exactly one is non-zero. `max_time_s` is only a safety cap: a
-    run it cuts short says so in meta.json (`training.cut_short`)."""
+    the recipe's steps per epoch); exactly one is non-zero. `patience` > 0 ends it earlier at a
+    plateau of the validation value (a finished run; meta.json's `training.plateau` says when and why;
+    with the cosine schedule the learning rate is then not yet decayed). `max_time_s` is only a safety
+    cap: a run it cuts short says so in meta.json (`training.cut_short`). meta.json's
+    `training.machines` names every machine (CPU, flags, cores, GPU, torch, device) that ran a part."""
 
     steps: int = 0
     epochs: int = 0
@@ -79,6 +82,8 @@ class TrainConfig:
                                        # through AOTAutograd); evaluation runs the same weights eagerly
     init: str = ""                     # a finished checkpoint of the same kind and shapes whose weights start
                                        # the run (fine-tuning, e.g. on aggregated data); "": the recipe's init
+    patience: int = 0                  # stop at a plateau: when `patience` evaluations in a row have not
+                                       # improved on the best validation value (0: train the whole budget)
 
     def __post_init__(self) -> None:
         if (self.steps > 0) == (self.epochs > 0) or self.steps < 0 or self.epochs < 0:
@@ -86,6 +91,8 @@ class TrainConfig:
                               f"epochs={self.epochs}")
         if self.batch_size < 1 or self.log_every < 1:
             raise ConfigError("train: batch_size and log_every must be >= 1")
+        if self.patience < 0:
+            raise ConfigError(f"train.patience must be >= 0 (0: no plateau stop), got {self.patience}")
         for name, low in (("lr", "> 0"), ("weight_decay", ">= 0"), ("grad_clip", ">= 0")):
             value = getattr(self, name)
             if not (math.isfinite(value) and (value > 0 if low == "> 0" else value >= 0)):
@@ -356,6 +363,11 @@ def _read_state(path: Path) -> tuple[dict[str, Tensor], dict]:
 
 
 # ---- the loop -----------------------------------------------------------------------------------
+# settings added after checkpoints existed: at these defaults they are left out of the run key, so those
+# checkpoints and resume states keep theirs
+LATER_DEFAULTS = {"patience": 0}
+
+
 def _lr(config: TrainConfig, step: int, total: int) -> float:
     if config.schedule == "constant":
         return config.lr
@@ -395,7 +407,8 @@ def run_key(recipe: Recipe, config: TrainConfig, legacy: bool = False) -> str:
     than the path it was named by, so the same command from another folder is the same run.
     `legacy`: the key as written before 2026-12-21 (with the dataset's path as given), still accepted."""
     execution = ("device", "threads", "channels_last", "compile", "max_time_s", "init")
-    train = {k: v for k, v in to_dict(config).items() if k not in execution}
+    train = {k: v for k, v in to_dict(config).items()
+             if k not in execution and not (k in LATER_DEFAULTS and v == LATER_DEFAULTS[k])}
     if config.init:  # the starting weights, by digest (not path), are part of the run; absent keeps old keys
         from vismpc.checkpoint import weights_digest
 
@@ -465,7 +478,7 @@ def _train(recipe: Recipe, out: Path | None, config: TrainConfig, progress: bool
     eval_every = config.eval_every or (spe if config.epochs else max(1, total // 10))
     ckpt_every = config.checkpoint_every or eval_every
 
-    step, best, history, elapsed, best_tensors = 0, None, [], 0.0, None
+    step, best, history, elapsed, best_tensors, machines = 0, None, [], 0.0, None, []
     if state_path is not None and state_path.exists():
         tensors, info = _read_state(state_path)
         if not same_run(info.get("run_key"), recipe, config):
@@ -476,18 +489,22 @@ def _train(recipe: Recipe, out: Path | None, config: TrainConfig, progress: bool
         best_tensors = {k[5:]: v for k, v in tensors.items() if k.startswith("best.")} or None
         torch.set_rng_state(tensors["rng.torch"])
         step, best, history, elapsed = info["step"], info["best"], info["history"], info["elapsed_s"]
+        machines = info.get("machines", [])
     elif config.init:
         _load_init(model, recipe.kind, Path(config.init))
     if step == 0:  # a fresh run: torch's global RNG (if a recipe uses it) starts from the seed
         torch.manual_seed(config.seed + 7919 * procs.rank)
 
+    here = {**describe_machine(), "device": str(device), "processes": procs.world}
+    if here not in machines:  # every machine that ran a part of it (a resumed run may move)
+        machines.append(here)
     main = procs.rank == 0
     if main and out is not None:
         out.mkdir(parents=True, exist_ok=True)
     log = Logger(out if main else None, purge_step=step + 1 if step else None)
     bar = tqdm(total=total, initial=step, desc=f"train {recipe.kind}", disable=not (progress and main),
                dynamic_ncols=True, unit="step")
-    start, cut_short, parts = time.perf_counter() - elapsed, None, {}
+    start, cut_short, plateau, parts = time.perf_counter() - elapsed, None, None, {}
 
     def save_state() -> None:
         if not main or state_path is None:
@@ -499,7 +516,8 @@ def _train(recipe: Recipe, out: Path | None, config: TrainConfig, progress: bool
             tensors.update({f"best.{k}": v for k, v in best_tensors.items()})
         tensors["rng.torch"] = torch.get_rng_state()
         _write_state(state_path, tensors, {"run_key": key, "step": step, "best": best, "history": history,
-                                           "elapsed_s": time.perf_counter() - start, "optimizer": opt_info})
+                                           "elapsed_s": time.perf_counter() - start, "optimizer": opt_info,
+                                           "machines": machines})
 
     model.train()
     try:
@@ -542,9 +560,13 @@ def _train(recipe: Recipe, out: Path | None, config: TrainConfig, progress: bool
                 if best is None or (math.isfinite(value) and value <= best["value"]):
                     best = {"value": value, "step": step, "metrics": metrics}
                     best_tensors = {k: v.detach().clone().cpu() for k, v in model.state_dict().items()}
-            if step % ckpt_every == 0 or step == total or cut_short:
+                since = sum(h["step"] > best["step"] for h in history)
+                if config.patience and since >= config.patience and step < total:
+                    plateau = (f"{recipe.select} had not improved on step {best['step']}'s {best['value']:.5g} for "
+                               f"{since} evaluations (patience {config.patience}): stopped at step {step} of {total}")
+            if step % ckpt_every == 0 or step == total or cut_short or plateau:
                 save_state()
-            if cut_short:
+            if cut_short or plateau:
                 break
     finally:
         bar.close()
@@ -554,7 +576,8 @@ def _train(recipe: Recipe, out: Path | None, config: TrainConfig, progress: bool
             "training": {"finished": True, "run_key": key, "config": to_dict(config), "steps": step,
                          "total_steps": total, "steps_per_epoch": spe, "epochs": round(step / spe, 3),
                          "best_step": best["step"] if best else None, "select": recipe.select,
-                         "cut_short": cut_short, "train_time_s": round(train_s, 1), "processes": procs.world,
+                         "cut_short": cut_short, "plateau": plateau, "train_time_s": round(train_s, 1),
+                         "processes": procs.world, "machines": machines,
                          "precision": resolve_precision(config.precision, device), "history": history}}
     if out is None:
         if best_tensors is not None:
@@ -575,4 +598,8 @@ def describe_training(meta: dict) -> str:
         return "trained before the shared trainer (no budget recorded)"
     line = f"{t['steps']} steps ({t['epochs']:g} epochs), {t['train_time_s'] / 60:.1f} min"
     line += f" in {t['precision']}" if t.get("precision") else ""
+    if machines := t.get("machines"):
+        line += " on " + " + ".join(dict.fromkeys(m["gpu"] if str(m.get("device", "")).startswith("cuda") and m["gpu"]
+                                                  else f"{m['cpu']} ({m['cores']} cores)" for m in machines))
+    line += f"; stopped at a plateau: {t['plateau']}" if t.get("plateau") else ""
     return line + (f"; CUT SHORT: {t['cut_short']}" if t.get("cut_short") else "")
