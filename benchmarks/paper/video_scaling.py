@@ -467,8 +467,9 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--episodes", default="1500,all", help="training episodes per cell: the first N of the "
                     "dataset's training episodes (model.train_episodes), or all (default: %(default)s)")
     ap.add_argument("--steps", default="3000,9000", help="training budgets in optimiser steps (default: %(default)s)")
-    ap.add_argument("--tasks", type=int, default=10, help="configurations of each of Table 1 and Table 2 per "
-                    "cell (default: %(default)s; the benchmark's full tables have 20 and 8)")
+    ap.add_argument("--tasks", type=int, default=20, help="configurations of each of Table 1 and Table 2 per "
+                    "cell (default: %(default)s, raised from 10 after the first two cells for the precision of a success rate: "
+                    "40 episodes per cell, standard error ~0.06 at 0.2; the first 10 are reused from the cache)")
     ap.add_argument("--plans", type=int, default=None, help="MPC steps per episode (default: the suites' own, "
                     "15 on Table 1 and 10 on Table 2)")
     ap.add_argument("--data", default="runs/data/angled-2l-contact-3k.zarr", help="the pushing dataset, collected "
