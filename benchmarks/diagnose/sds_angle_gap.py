@@ -41,7 +41,7 @@ import torch
 from vismpc.data.collect import collect
 from vismpc.envs.tabletop import variant_config
 from vismpc.envs.tasks import quat_yaw
-from vismpc.evaluate.keypoints_suite import EVAL_ENV
+from vismpc.evaluate.keypoints_suite import EVAL_ENV, SCENE_IMAGE_SIZE
 from vismpc.evaluate.report import write_report
 from vismpc.methods.keypoints.dynamics import make_latent, split_latent, window_starts
 from vismpc.methods.keypoints.keypoint_sets import ReferenceDescriptors, camera_dict, localize_frames
@@ -91,6 +91,8 @@ def main() -> None:
                     "dynamics), or with --method a keypoints_push models folder")
     ap.add_argument("--method", help="the method's models under --models (DS, SDS, WDS, WSDS)")
     ap.add_argument("--task", default="top-down", help="top-down (default), angled, occlusions, mugs")
+    ap.add_argument("--image-size", type=int, default=SCENE_IMAGE_SIZE, help="camera images (height = width): the "
+                    "size the models were trained at (keypoints_push.py --image-size; default %(default)s)")
     ap.add_argument("--training-objects", action="store_true", help="the training scene's objects (mugs 0-6) "
                     "instead of the evaluation protocol's held-out ones")
     ap.add_argument("--episodes", type=int, default=24)
@@ -107,6 +109,8 @@ def main() -> None:
     if not (method_dir / "dynamics").is_dir() or not (args.models / "descriptors").is_dir():
         raise SystemExit(f"error: {method_dir} holds no dynamics/ (or {args.models} no descriptors/)")
     eval_env = {} if args.training_objects else dict(EVAL_ENV.get(args.task, {}))
+    if args.image_size != SCENE_IMAGE_SIZE:
+        eval_env.update(height=args.image_size, width=args.image_size)
     per_episode = variant_config(args.task).objects == "mug"  # several shapes: a keypoint's place differs per mug
     with tempfile.TemporaryDirectory() as tmp:
         store = collect(args.task, Path(tmp) / "d.zarr", args.episodes, args.length, seed=TEST_SEED,

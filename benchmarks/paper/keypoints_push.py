@@ -30,7 +30,7 @@ import sys
 from pathlib import Path
 
 from vismpc.envs.tasks import TASK_STARTS
-from vismpc.evaluate.keypoints_suite import ALL_METHODS, KeypointsPushSuite, run_suite, write_reports
+from vismpc.evaluate.keypoints_suite import ALL_METHODS, KeypointsPushSuite, run_suite, train_suite, write_reports
 from vismpc.methods.keypoints.keypoint_sets import SPATIAL_SELECTIONS, KeypointSetConfig
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # benchmarks/: provenance.py
@@ -71,6 +71,8 @@ def main() -> None:
     p.add_argument("--image-size", type=int, default=KeypointsPushSuite.image_size,
                    help="camera images (height = width) of the data and the evaluation; another than 64 collects "
                    "and trains its own (runs/data/<task>-<N>px.zarr, runs/models/<task>-<N>px)")
+    p.add_argument("--train-only", action="store_true", help="collect and train what the methods need, then stop "
+                   "(no closed loop, no report): e.g. to measure the keypoints before the planning runs")
     p.add_argument("--models-dir", default=None, help="where models and finished results are cached "
                    "(default runs/models/<task>; one task only); the dataset stays runs/data/<task>.zarr")
     a = p.parse_args()
@@ -90,7 +92,13 @@ def main() -> None:
                                    autoencoder_steps=a.autoencoder_steps, models_dir=a.models_dir,
                                    image_size=a.image_size,
                                    keypoints=KeypointSetConfig(selection=a.selection))
+        if a.train_only:
+            for method, paths in train_suite(suite)[2].items():
+                print(f"{task} {method}: {', '.join(f'{k} {v}' for k, v in paths.items())}")
+            continue
         reports.append(run_suite(suite, Path("runs/keypoints_push") / task))
+    if a.train_only:
+        return
     write_reports(reports, a.out, merge=a.merge)
     stamp_file(a.out.with_suffix(".json"))
     print(a.out.with_suffix(".md").read_text())

@@ -14,7 +14,6 @@ import torch
 
 from vismpc.errors import ConfigError
 
-
 # the SIMD flags that decide fp32/bf16 speed, as /proc/cpuinfo names them
 CPU_FLAGS = ("sse4_2", "avx", "avx2", "fma", "f16c", "avx512f", "avx512bw", "avx512_vnni", "avx512_bf16",
              "avx512_fp16", "amx_tile", "amx_bf16", "amx_int8")

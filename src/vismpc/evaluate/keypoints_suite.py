@@ -439,6 +439,21 @@ def save_results(path: Path, key: str, results: list[PoseTaskResult], eval_s: fl
                                         "results": [r.to_dict() for r in results]}) + "\n")
 
 
+def train_suite(suite: KeypointsPushSuite, progress: bool = True) -> tuple:
+    """The suite's dataset and every model its methods need, collected and trained unless finished
+    (on `workers` Ray workers when > 1 on CPU); (descriptor network or None, Transporter folder or
+    None, {method: its checkpoint paths})."""
+    store = ensure_dataset(suite, progress)
+    if suite.workers > 1 and suite.torch_device == "cpu":  # then the in-process path below only loads them
+        train_in_parallel(suite, progress)
+    net, net_cfg = (ensure_descriptors(suite, progress) if any(map(needs_descriptors, suite.methods)) else (None, {}))
+    eta = float(net_cfg.get("loss", {}).get("eta", 1.0))
+    transporter = (ensure_transporter(suite, store, progress) if any(m in TRANSPORTER_METHODS for m in suite.methods)
+                   else None)
+    return net, transporter, {m: ensure_method(suite, m, store, net, eta, progress, transporter)
+                              for m in suite.methods}
+
+
 def run_suite(suite: KeypointsPushSuite, out_dir: str | Path, progress: bool = True) -> dict:
     """Runs the whole benchmark; writes report JSON/Markdown and GIFs to out_dir and returns the report.
     Each method's closed-loop results are kept under models_dir/results/ (`results_key`), so a
@@ -449,14 +464,7 @@ def run_suite(suite: KeypointsPushSuite, out_dir: str | Path, progress: bool = T
 
     start = time.perf_counter()
     out_dir = Path(out_dir)
-    store = ensure_dataset(suite, progress)
-    if suite.workers > 1 and suite.torch_device == "cpu":  # then the in-process path below only loads them
-        train_in_parallel(suite, progress)
-    net, net_cfg = (ensure_descriptors(suite, progress) if any(map(needs_descriptors, suite.methods)) else (None, {}))
-    eta = float(net_cfg.get("loss", {}).get("eta", 1.0))
-    transporter = (ensure_transporter(suite, store, progress) if any(m in TRANSPORTER_METHODS for m in suite.methods)
-                   else None)
-    paths = {m: ensure_method(suite, m, store, net, eta, progress, transporter) for m in suite.methods}
+    net, transporter, paths = train_suite(suite, progress)
     train_s = time.perf_counter() - start
     tasks = sample_tasks(suite)
     disp = np.array([t.displacement() for t in tasks])
