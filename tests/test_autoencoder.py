@@ -143,3 +143,28 @@ def test_the_autoencoder_world_model_plans_with_mppi_on_the_latent_l2(trained):
     decoded = frames[0, :, 66:130]
     assert decoded.std() > 0 and not np.array_equal(decoded, frames[0, :, :64])  # a decoding, not the image
     env.close()
+
+
+def test_ridge_probe_r2_is_one_for_a_linear_target_and_near_zero_for_noise():
+    from vismpc.metrics import ridge_r2
+
+    rng = np.random.default_rng(0)
+    x = rng.normal(size=(400, 8))
+    y = x @ rng.normal(size=(8, 2)) + 0.3
+    assert ridge_r2(x[:200], y[:200], x[200:], y[200:], alpha=1e-6).min() > 0.999
+    noise = rng.normal(size=(400, 2))
+    assert ridge_r2(x[:200], noise[:200], x[200:], noise[200:]).max() < 0.1
+
+
+def test_evaluation_reports_linear_probes_of_the_object_from_the_latent(tmp_path):
+    path = tmp_path / "d.zarr"
+    collect("top-down", path, episodes=8, length=10, env_overrides=SIZE, progress=False)
+    cfg = AutoencoderConfig(height=16, width=16, filters=(8, 8, 8, 16, 16, 16), eval_windows=8,
+                            dynamics=DynamicsConfig(hidden=(32, 32), horizon=3, val_fraction=0.25, augment=False))
+    recipe = AutoencoderRecipe(path, cfg)
+    frames, test, targets = recipe.probe
+    assert len(frames) == 20 and test.sum() == 10 and set(targets) == {"x", "y", "yaw"}
+    with torch.no_grad():
+        metrics = recipe.evaluate(recipe.build().eval(), None, 0)
+    assert {"val_probe_x_r2", "val_probe_y_r2", "val_probe_yaw_r2"} <= set(metrics)
+    assert all(np.isfinite(v) for v in metrics.values())

@@ -39,6 +39,7 @@ from vismpc.data.collect import collect
 from vismpc.envs.tasks import SUCCESS_ANGLE_DEG, SUCCESS_POS_CM, quat_yaw
 from vismpc.errors import ConfigError
 from vismpc.evaluate.report import write_report
+from vismpc.metrics import ridge_r2
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # benchmarks/: provenance.py
 from provenance import stamp  # noqa: E402
@@ -46,18 +47,6 @@ from provenance import stamp  # noqa: E402
 ROOT = Path(__file__).resolve().parents[2]
 TEST_SEED = 910_000  # episodes no training or benchmark run used (as benchmarks/diagnose/sds_angle_gap.py)
 CHANGE = 0.1         # a pixel "changes" where it is this far (any channel, [0, 1]) from the mean image
-
-
-def ridge_r2(x_fit: np.ndarray, y_fit: np.ndarray, x_test: np.ndarray, y_test: np.ndarray,
-             alpha: float = 1e-2) -> np.ndarray:
-    """Held-out R² `[D]` of a ridge regression from features `[N,F]` to targets `[N,D]`
-    (features standardised on the fit set; alpha relative to the fit set's size)."""
-    mu, sd = x_fit.mean(0), x_fit.std(0) + 1e-8
-    a, b = (x_fit - mu) / sd, (x_test - mu) / sd
-    a1, b1 = np.c_[a, np.ones(len(a))], np.c_[b, np.ones(len(b))]
-    w = np.linalg.solve(a1.T @ a1 + alpha * len(a) * np.eye(a1.shape[1]), a1.T @ y_fit)
-    resid = ((b1 @ w - y_test) ** 2).sum(0)
-    return 1.0 - resid / ((y_test - y_test.mean(0)) ** 2).sum(0)
 
 
 def spearman(a: np.ndarray, b: np.ndarray) -> float:

@@ -1,5 +1,6 @@
 """Image-quality metrics for video prediction: PSNR and SSIM of images `[...,C,h,w]` -> `[...]`;
-and `mean_std`, how every benchmark reports a set of figures.
+`mean_std`, how every benchmark reports a set of figures; and `ridge_r2`, the held-out R² of a
+linear probe (what a learnt latent carries of a ground-truth quantity).
 
 Both are pure, differentiable torch functions, batched over any leading dims, and compute in
 float32 (float64 if given float64) whatever the input dtype, so bf16 predictions are scored exactly.
@@ -15,7 +16,7 @@ from torch import Tensor
 
 from vismpc.errors import ConfigError
 
-__all__ = ["SSIM_WINDOW", "mean_std", "psnr", "ssim"]
+__all__ = ["SSIM_WINDOW", "mean_std", "psnr", "ridge_r2", "ssim"]
 
 SSIM_SIGMA = 1.5
 SSIM_RADIUS = int(3.5 * SSIM_SIGMA + 0.5)  # skimage: truncate=3.5 -> radius 5
@@ -82,3 +83,19 @@ def mean_std(xs) -> list[float]:
     import numpy as np
 
     return [round(float(np.mean(xs)), 3), round(float(np.std(xs)), 3)]
+
+
+def ridge_r2(x_fit, y_fit, x_test, y_test, alpha: float = 1e-2):
+    """Held-out R² `[D]` (numpy) of a ridge regression from features `[N,F]` to targets `[N,D]`, fit on
+    (x_fit, y_fit) and scored on (x_test, y_test); features standardised on the fit set, alpha
+    relative to its size. 1: the targets are a linear function of the features; <= 0: no better
+    than the test set's mean."""
+    import numpy as np
+
+    x_fit, y_fit, x_test, y_test = (np.asarray(v, dtype=np.float64) for v in (x_fit, y_fit, x_test, y_test))
+    mu, sd = x_fit.mean(0), x_fit.std(0) + 1e-8
+    a, b = (x_fit - mu) / sd, (x_test - mu) / sd
+    a1, b1 = np.c_[a, np.ones(len(a))], np.c_[b, np.ones(len(b))]
+    w = np.linalg.solve(a1.T @ a1 + alpha * len(a) * np.eye(a1.shape[1]), a1.T @ y_fit)
+    resid = ((b1 @ w - y_test) ** 2).sum(0)
+    return 1.0 - resid / np.maximum(((y_test - y_test.mean(0)) ** 2).sum(0), 1e-12)

@@ -41,6 +41,7 @@ from vismpc.methods.keypoints.dynamics import (
     multi_step_loss,
 )
 from vismpc.methods.keypoints.viz import LatentOverlay
+from vismpc.metrics import ridge_r2
 from vismpc.ops import to_float_images
 from vismpc.train import Logger, StepContext, TrainConfig, TrainResult, local_device, train
 from vismpc.viz import upscale
@@ -181,7 +182,11 @@ def autoencoder_loss(model: Autoencoder, images: Tensor, pusher: Tensor, actions
 class AutoencoderRecipe:
     """The trainer's recipe: windows of l+1+H frames of one camera (resized once), train/held-out
     split by episode by the one rule (`vismpc.data.windows.split_store`, `DynamicsConfig.val_fraction`);
-    the joint loss of `autoencoder_loss`; selected on the held-out joint loss."""
+    the joint loss of `autoencoder_loss`; selected on the held-out joint loss. Where the dataset has
+    ground truth (`object_pose`, vismpc's scenes), each evaluation also reports linear probes of the
+    first object's x, y and yaw (cos, sin) from z_object on the held-out frames (`ridge_r2`: fit on
+    the even held-out episodes, scored on the odd ones): what the latent carries of the object,
+    measured only, never trained on."""
 
     kind = KIND
     select = "val_loss"
@@ -214,6 +219,23 @@ class AutoencoderRecipe:
         val = val if len(val) else self.train_starts  # no held-out episodes: select on the training windows
         keep = np.unique(np.linspace(0, len(val) - 1, min(config.eval_windows, len(val))).round().astype(np.int64))
         self.val_starts = val[keep]
+        self.probe = self._probe_frames(store, ends, val_ep)
+
+    @staticmethod
+    def _probe_frames(store: EpisodeStore, ends: np.ndarray, val_ep) -> tuple | None:
+        """(frame indices `[M]`, whether each is a test frame `[M]`, targets {name: `[M,D]`}) of every frame
+        of the held-out episodes, or None without ground truth or with fewer than two held-out episodes."""
+        from vismpc.envs.tasks import quat_yaw
+
+        episodes = np.sort(np.asarray(val_ep, dtype=np.int64))
+        if "object_pose" not in store.specs or len(episodes) < 2:
+            return None
+        starts = np.r_[0, ends[:-1]]
+        frames = np.concatenate([np.arange(starts[e], ends[e]) for e in episodes])
+        test = np.concatenate([np.full(ends[e] - starts[e], k % 2 == 1) for k, e in enumerate(episodes)])
+        pose = np.asarray(store.array("object_pose"))[frames, 0].astype(np.float64)  # [M,7]
+        yaw = quat_yaw(pose[:, 3:7])
+        return frames, test, {"x": pose[:, :1], "y": pose[:, 1:2], "yaw": np.c_[np.cos(yaw), np.sin(yaw)]}
 
     def windows(self, starts: np.ndarray, device: torch.device) -> tuple[Tensor, Tensor, Tensor]:
         """Float images `[B,T,3,h,w]`, pusher `[B,T,2]` and actions `[B,T,A]` of windows starting at `starts [B]`."""
@@ -250,7 +272,15 @@ class AutoencoderRecipe:
         for part in np.array_split(self.val_starts, max(1, len(self.val_starts) // 32)):
             sums += len(part) * np.array([float(x) for x in autoencoder_loss(model, *self.windows(part, device))])
         total, eq1, recon = sums / len(self.val_starts)
-        return {"val_loss": float(total), "val_eq1": float(eq1), "val_reconstruction": float(recon)}
+        out = {"val_loss": float(total), "val_eq1": float(eq1), "val_reconstruction": float(recon)}
+        if self.probe is not None:
+            frames, test, targets = self.probe
+            idx = torch.as_tensor(frames, device=self.images.device)
+            z = torch.cat([model.encode(to_float_images(self.images[part], device, channels_last=False)).float().cpu()
+                           for part in idx.split(256)]).numpy()  # [M,L]
+            for name, t in targets.items():
+                out[f"val_probe_{name}_r2"] = float(ridge_r2(z[~test], t[~test], z[test], t[test]).mean())
+        return out
 
     def checkpoint_config(self) -> dict:
         return {"model": to_dict(self.config), "action_dim": int(self.actions.shape[1]), "dataset": self.dataset}
