@@ -64,6 +64,9 @@ def main() -> None:
     p.add_argument("--autoencoder-steps", type=int, default=KeypointsPushSuite.autoencoder_steps,
                    help="joint steps of the Autoencoder baseline (batch 8; ~0.9 epochs at the default); another "
                    "budget needs its own --models-dir")
+    p.add_argument("--autoencoder-patience", type=int, default=0, help="stop the Autoencoder's training once this "
+                   "many evaluations (250 steps each) in a row have not improved its held-out loss, "
+                   "--autoencoder-steps the most (default 0: the whole budget); needs its own --models-dir")
     p.add_argument("--selection", default="confidence", choices=list(SPATIAL_SELECTIONS),
                    help="how SDS / WSDS choose their keypoints among the candidates: the paper's (most confident, "
                    "min separation apart) or ours (farthest point among the more confident half); spread needs "
@@ -89,7 +92,8 @@ def main() -> None:
                                    train_seed=a.train_seed, precision=a.precision, device=a.device,
                                    workers=a.workers,
                                    ray_address=a.ray_address, dynamics_epochs=a.dynamics_epochs,
-                                   autoencoder_steps=a.autoencoder_steps, models_dir=a.models_dir,
+                                   autoencoder_steps=a.autoencoder_steps,
+                                   autoencoder_patience=a.autoencoder_patience, models_dir=a.models_dir,
                                    image_size=a.image_size,
                                    keypoints=KeypointSetConfig(selection=a.selection))
         if a.train_only:

@@ -83,6 +83,8 @@ class KeypointsPushSuite:
     dynamics_epochs: int = 120         # ~9 min per method for SDS on one quiet core (the first wave's cap: 86-196)
     transporter_steps: int = 1500      # Transporter 2D / 3D: the Transporter's (1.3 s a step on one busy core)
     autoencoder_steps: int = 1500      # Autoencoder, jointly with its dynamics (its `cpu` preset's budget)
+    autoencoder_patience: int = 0      # > 0: its training stops at a plateau (`TrainConfig.patience`, evaluations
+                                       # of its preset's 250 steps each), `autoencoder_steps` the most it trains
     keypoints: KeypointSetConfig = field(default_factory=KeypointSetConfig)
     image_size: int = SCENE_IMAGE_SIZE  # camera images (height = width) of training data and evaluation alike
     gifs: int = 3
@@ -195,11 +197,13 @@ def ensure_transporter(suite: KeypointsPushSuite, store: EpisodeStore, progress:
 
 def ensure_autoencoder(suite: KeypointsPushSuite, store: EpisodeStore, progress: bool = True) -> dict:
     """The Autoencoder baseline (`models_dir/Autoencoder`: autoencoder and dynamics in one
-    checkpoint), its `cpu` preset with `autoencoder_steps` steps on the first camera, unless finished."""
+    checkpoint), its `cpu` preset with `autoencoder_steps` steps on the first camera (to a plateau with
+    `autoencoder_patience`), unless finished."""
     from vismpc.methods.autoencoder.model import PRESETS, train_autoencoder
 
     path = suite.models_path / AUTOENCODER
     training = PRESETS.make("cpu", {"train.steps": suite.autoencoder_steps, "train.seed": suite.training_seed,
+                                    "train.patience": suite.autoencoder_patience,
                                     "train.device": suite.torch_device, "model.camera": store.camera_names[0]})
     train_autoencoder(suite.data_path, path, training, progress=progress)
     return {"dynamics": path}  # the joint checkpoint holds the dynamics (and its training record)
