@@ -25,7 +25,7 @@ Per cell: held-out PSNR per step, the foresight metric (`vismpc.methods.video.fo
 of the propagated designated pixel after 5 / 10 / 15 steps for objects pushed by the pusher, by another
 object, and still ones, and the ratio of predicted to true motion), training time, epochs and steps/s
 (meta.json), and quick-mode (`vismpc.mpc.QUICK` CEM) VF Table 1 (`pushing`, SNA + expected distance:
-improvement, final distance) and Table 2 (`multi`: moved / stationary improvement) on `--tasks`
+improvement, final distance) and Table 2 (`multi`: moved / stationary improvement) on `--tasks` (20)
 configurations each; `success` is `summarize_suite`'s (the object within 1/3 of its start distance; on
 Table 2 with the obstacle kept within 2 px) and a cell's planning success is the mean of the two.
 Why the widths are 6/12, 12/24 (the `cpu` preset's half) and 24/48 (the preset's): a 48/96 SNA was the third width
