@@ -2,18 +2,16 @@
 paper's, with the paper's column of the row they extend and the claims tested on them apart."""
 
 import copy
-import importlib.util
 import json
 from pathlib import Path
+
+from bench_loader import load_benchmark
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
 def load_script():
-    spec = importlib.util.spec_from_file_location("video_push_bench", ROOT / "benchmarks/paper/video_push.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_benchmark("paper/video_push")
 
 
 def test_variant_rows_get_the_paper_column_and_their_own_claims():
@@ -39,10 +37,7 @@ def test_variant_rows_get_the_paper_column_and_their_own_claims():
 def test_registration_push_reports_a_subset_of_its_rows():
     """Table 3 with `--rows` (e.g. a second seed's new rows only): the tables and the claims the rows
     can tell, and no claim about rows it does not have."""
-    spec = importlib.util.spec_from_file_location("registration_push_bench",
-                                                  ROOT / "benchmarks/paper/registration_push.py")
-    bench = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(bench)
+    bench = load_benchmark("paper/registration_push")
     res = json.loads((ROOT / "results/registration_push.json").read_text())
     for key in ("long", "short"):
         res[key]["rows"] = {k: v for k, v in res[key]["rows"].items() if k.endswith("/icem_reach")}

@@ -276,17 +276,9 @@ def test_collecting_large_renders_warns_once_with_the_fix(tmp_path):
 # ---- benchmarks/paper/byo_env.py: two external envs, Pusher-v5 and panda-gym's PandaPush-v3 -----------
 def _byo():
     """benchmarks/paper/byo_env.py as a module (it puts benchmarks/paper on sys.path: byo_hooks)."""
-    import importlib.util
-    import sys
-    from pathlib import Path
+    from bench_loader import load_benchmark
 
-    if "byo_env_bench" not in sys.modules:  # registered first: its dataclasses look their module up
-        root = Path(__file__).resolve().parents[1]
-        spec = importlib.util.spec_from_file_location("byo_env_bench", root / "benchmarks/paper/byo_env.py")
-        module = importlib.util.module_from_spec(spec)
-        sys.modules[spec.name] = module
-        spec.loader.exec_module(module)
-    return sys.modules["byo_env_bench"]
+    return load_benchmark("paper/byo_env")
 
 
 def _look_at_view(eye, target, up):

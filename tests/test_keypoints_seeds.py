@@ -1,18 +1,14 @@
 """benchmarks/paper/keypoints_seeds.py: the seeds' table (mean, std, the paired difference to GT-3D)."""
 
-import importlib.util
-from pathlib import Path
 
 import pytest
+
+from bench_loader import load_benchmark
 
 
 @pytest.fixture(scope="module")
 def seeds_bench():
-    path = Path(__file__).resolve().parents[1] / "benchmarks/paper/keypoints_seeds.py"
-    spec = importlib.util.spec_from_file_location("keypoints_seeds_bench", path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_benchmark("paper/keypoints_seeds")
 
 
 def report(gt, sds):

@@ -1,13 +1,12 @@
 """benchmarks/paper/video_plateau.py (issue 42, part 3): the study's chosen configuration trained for
 an epoch budget with a plateau stop, shipped when small, its curve reported; resumable by rerunning."""
 
-import importlib.util
 import json
-import sys
 from pathlib import Path
 
 import pytest
 
+from bench_loader import load_benchmark
 from vismpc.data.collect import collect
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -17,11 +16,7 @@ TINY = [x for kv in ("model.height=16", "model.width=16", "model.horizon=3", "mo
 
 
 def load_script():
-    spec = importlib.util.spec_from_file_location("video_plateau_bench", ROOT / "benchmarks/paper/video_plateau.py")
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module
-    spec.loader.exec_module(module)
-    return module
+    return load_benchmark("paper/video_plateau")
 
 
 @pytest.fixture(scope="module")

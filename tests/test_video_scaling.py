@@ -2,13 +2,12 @@
 planned with, end to end on a tiny dataset; a second invocation reruns nothing; the report from what
 has finished; the dry run."""
 
-import importlib.util
 import json
-import sys
 from pathlib import Path
 
 import pytest
 
+from bench_loader import load_benchmark
 from vismpc.data.collect import collect
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -23,11 +22,7 @@ pytestmark = pytest.mark.slow  # collects data, trains eight tiny models and pla
 
 
 def load_script():
-    spec = importlib.util.spec_from_file_location("video_scaling_bench", ROOT / "benchmarks/paper/video_scaling.py")
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module  # its dataclass looks its module up
-    spec.loader.exec_module(module)
-    return module
+    return load_benchmark("paper/video_scaling")
 
 
 @pytest.fixture(scope="module")
