@@ -207,6 +207,9 @@ def cell_result(cell: Cell, folder: Path, status: tuple[str, int], cache: JobCac
         row[table] = table_figures(SUITES[table], done) if done else {"n": 0}
     complete = all(row[t]["n"] == tasks for t in SUITES)
     row["planning_success"] = round(float(np.mean([row[t]["success"] for t in SUITES])), 4) if complete else None
+    if complete:  # binomial standard error over the cell's episodes of both tables
+        p, n = row["planning_success"], sum(row[t]["n"] for t in SUITES)
+        row["planning_success_se"] = round(float(np.sqrt(p * (1 - p) / n)), 4)
     return row
 
 
@@ -264,6 +267,9 @@ def budget_choice(rows: list[dict], budget_h: float) -> dict:
     evaluated = [r for r in done if r.get("planning_success") is not None]
     within = [r for r in evaluated if r["steps"] <= widths[r["width"]]["steps_in_budget"]]
     best = max(within, key=score) if within else None
+    se = lambda r: r.get("planning_success_se") or 0.0  # noqa: E731
+    tied = [r["name"] for r in within if best is not None and r is not best
+            and best["planning_success"] - r["planning_success"] < 2 * np.hypot(se(best), se(r))]
     lines = []
     for w, n in sorted({(r["width"], r["train_episodes"]) for r in evaluated}):
         pts = [r for r in evaluated if (r["width"], r["train_episodes"]) == (w, n)]
@@ -284,7 +290,8 @@ def budget_choice(rows: list[dict], budget_h: float) -> dict:
     top = max((x for x in lines if x["predicted_success"] is not None), key=lambda x: x["predicted_success"],
               default=None)
     return {"budget_hours": budget_h, "widths": {str(w): v for w, v in widths.items()}, "chosen": choice,
-            "cells_within_budget": [r["name"] for r in within], "extrapolation": lines,
+            "cells_within_budget": [r["name"] for r in within], "within_two_se_of_chosen": tied,
+            "extrapolation": lines,
             "extrapolated_best": top}
 
 
@@ -360,7 +367,9 @@ def markdown(res: dict) -> str:
                      f"| {r['train_time_s'] / 60:.1f} | {r['epochs']:g} | {r['steps_per_s']:.3f} | {psnr} "
                      f"| {fmt(t1.get('success'))} (n={t1['n']}) | {fmt(t1.get('improvement_px'))} "
                      f"| {fmt(t2.get('success'))} (n={t2['n']}) | {fmt(t2.get('moved_improvement_px'))} / "
-                     f"{fmt(t2.get('stationary_improvement_px'))} | {fmt(r.get('planning_success'))} |")
+                     f"{fmt(t2.get('stationary_improvement_px'))} | {fmt(r.get('planning_success'))}"
+                     + (f" ± {fmt(r['planning_success_se'])}" if r.get("planning_success_se") is not None else "")
+                     + " |")
     lines += ["", "## Foresight per cell", "", "Held-out error (px of the dataset's camera image) of the "
               "propagated designated pixel after 5 / 10 / 15 predicted steps, and the ratio of predicted to true "
               "motion after 15 steps (1: as far as the object went). `pusher`: pushed by the pusher; `object`: by "
@@ -388,7 +397,8 @@ def markdown(res: dict) -> str:
         lines.append(f"| {name} | {fmt(slopes['all_cells'], 3)} | {per or '-'} | {change} |")
     b = res["budget"]
     lines += ["", f"## The configuration for about {b['budget_hours']:g} hours of this CPU", "",
-              "Steps/s per width measured from its finished cells' training times (evaluations included): "
+              "Steps/s per width from its fastest finished cell's training time (evaluations included; cells that "
+              "shared the machine with other work ran slower): "
               + (", ".join(f"width {w}: {v['steps_per_s']:.3f} steps/s, {v['steps_in_budget']} steps in "
                            f"{b['budget_hours']:g} h" for w, v in b["widths"].items()) or "none finished yet") + "."]
     c = b["chosen"]
@@ -397,6 +407,10 @@ def markdown(res: dict) -> str:
                   f"steps** — the best planning success among the cells that fit the budget ({c['from_cell']}: "
                   f"{fmt(c['cell_planning_success'])}, Table 1 improvement {fmt(c['cell_table1_improvement_px'])} px), "
                   f"trained for the steps its width fits in {c['hours']:g} h."]
+        if b.get("within_two_se_of_chosen"):
+            lines += ["", f"Within two standard errors of it (planning success ± its binomial standard error above): "
+                      f"{', '.join(b['within_two_se_of_chosen'])}; planning success does not tell these apart at "
+                      f"{res['tasks']} configurations per table."]
     else:
         lines += ["", "No evaluated cell fits the budget yet."]
     if b["extrapolation"]:
@@ -468,8 +482,9 @@ def parser() -> argparse.ArgumentParser:
                     "dataset's training episodes (model.train_episodes), or all (default: %(default)s)")
     ap.add_argument("--steps", default="3000,9000", help="training budgets in optimiser steps (default: %(default)s)")
     ap.add_argument("--tasks", type=int, default=20, help="configurations of each of Table 1 and Table 2 per "
-                    "cell (default: %(default)s, raised from 10 after the first two cells for the precision of a success rate: "
-                    "40 episodes per cell, standard error ~0.06 at 0.2; the first 10 are reused from the cache)")
+                    "cell (default: %(default)s, raised from 10 after the first two cells for the precision of a "
+                    "success rate: 40 episodes per cell, standard error ~0.06 at 0.2; the first 10 are reused from "
+                    "the cache)")
     ap.add_argument("--plans", type=int, default=None, help="MPC steps per episode (default: the suites' own, "
                     "15 on Table 1 and 10 on Table 2)")
     ap.add_argument("--data", default="runs/data/angled-2l-contact-3k.zarr", help="the pushing dataset, collected "
