@@ -40,6 +40,14 @@ def test_a_two_view_model_predicts_every_view_and_each_view_sees_the_other():
         other[:, :, 1] = torch.rand(3, 2, 3, 16, 16, generator=g)  # change only the side view
         changed = net(other, robot, actions, dists=dists)
     assert not torch.allclose(changed.images[:, :, 0], out.images[:, :, 0])  # the front view noticed
+    with torch.no_grad():  # one shared context (planning) predicts what its copies do, view by view
+        same = actions.clone()
+        same[:, 0] = same[0, 0]
+        copies = net(ctx[:1].expand(3, -1, -1, -1, -1, -1), robot[:1].expand(3, -1, -1), same,
+                     dists=dists[:1].expand(3, -1, -1, -1, -1))
+        shared = net(ctx[:1], robot[:1], same, dists=dists[:1])
+    assert torch.allclose(shared.images, copies.images, atol=1e-5)
+    assert torch.allclose(shared.pixel_dists, copies.pixel_dists, atol=1e-6)
     with pytest.raises(ConfigError, match="2-view model needs context"):
         net(ctx[:, :, 0], robot, actions)
     with pytest.raises(ConfigError, match="two or more distinct views"):

@@ -19,6 +19,7 @@ from vismpc.methods.video.model import (
     video_loss,
 )
 from vismpc.metrics import psnr, ssim
+from vismpc.nn.convlstm import ConvLSTMCell
 from vismpc.nn.warp import point_distribution
 from vismpc.train import TrainConfig
 
@@ -46,6 +47,42 @@ def test_rollout_shapes_and_normalised_dists(model):
     assert torch.allclose(out.pixel_dists.sum((-2, -1)), torch.ones(3, 5, 2), atol=1e-4)
     assert (out.masks is None) == (model == "dna")
     assert out.images.min() >= 0 and out.images.max() <= 1
+
+
+@pytest.mark.parametrize("model", ["dna", "sna", "sna_all"])
+def test_one_shared_context_rolls_out_as_its_copies_do(model):
+    """Planning passes one context for every action sequence: its first c-1 steps run once, the same
+    predictions as B copies; differing actions between context frames are copied up front."""
+    torch.manual_seed(0)
+    net = VideoPredictor(replace(tiny(model, max_sources=3), context=3)).eval()
+    ctx, robot, actions, dists = inputs(b=4, c=3, h=4)
+    actions[:, :2] = actions[:1, :2]  # the same past actions: the planning case
+    with torch.no_grad():
+        for acts in (actions, actions + torch.tensor([[[0.0, 0.0]], [[0.0, 0.1]], [[0.0, 0.0]], [[0.0, 0.0]]])):
+            copies = net(ctx[:1].expand(4, -1, -1, -1, -1), robot[:1].expand(4, -1, -1), acts, dists=dists)
+            shared = net(ctx[:1], robot[:1], acts, dists=dists[:1])
+            assert torch.allclose(shared.images, copies.images, atol=1e-5)
+            assert torch.allclose(shared.pixel_dists, copies.pixel_dists, atol=1e-6)
+            assert torch.equal(shared.robot, copies.robot)
+    with pytest.raises(ConfigError, match="one sequence"):
+        net(ctx[:2], robot[:2], actions[:3])
+
+
+@pytest.mark.parametrize("channels_last", [False, True])
+def test_convlstm_gates_are_the_lstm_equations(channels_last):
+    """One sigmoid over all gates (tanh as 2 sigmoid(2x) - 1) is Shi et al.'s cell to float precision."""
+    torch.manual_seed(0)
+    cell = ConvLSTMCell(3, 5).eval()
+    x, h, c = torch.randn(2, 3, 6, 6), torch.randn(2, 5, 6, 6), torch.randn(2, 5, 6, 6)
+    if channels_last:
+        cell = cell.to(memory_format=torch.channels_last)
+        x, h, c = (t.contiguous(memory_format=torch.channels_last) for t in (x, h, c))
+    with torch.no_grad():
+        i, f, g, o = cell.gates(torch.cat([x, h], 1)).chunk(4, 1)
+        c_ref = torch.sigmoid(f) * c + torch.sigmoid(i) * torch.tanh(g)
+        h_ref = torch.sigmoid(o) * torch.tanh(cell.norm(c_ref))
+        h_new, (_, c_new) = cell(x, (h, c))
+    assert torch.allclose(c_new, c_ref, atol=1e-6) and torch.allclose(h_new, h_ref, atol=1e-6)
 
 
 def test_sna_with_all_first_image_mask_reproduces_i0():

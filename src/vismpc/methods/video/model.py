@@ -255,8 +255,10 @@ class VideoPredictor(nn.Module):
             parts.insert(1, e2.unflatten(0, (-1, v)).mean(1).repeat_interleave(v, dim=0))
         h2, st[1] = self.lstm2(torch.cat(parts, dim=1), st[1])
         h3, st[2] = self.lstm3(torch.cat([F.interpolate(h2, scale_factor=2.0), h1], dim=1), st[2])
-        d = F.relu(self.dec(torch.cat([F.interpolate(h3, scale_factor=2.0), x], dim=1)))
-        out = self.head(d).float()  # flows and mask logits in fp32 under bf16 autocast
+        up = F.interpolate(h3, scale_factor=2.0)
+        d = F.relu(self.dec(torch.cat([up, _same_format(x, up)], dim=1)))
+        out = self.head(d).float().contiguous()  # flows and mask logits in fp32 under bf16 autocast; NCHW
+        # (a slice of a channels-last tensor is strided, on which tanh runs ~10x slower)
         nf = 2 * self.n_flows
         flows = self.config.max_flow * torch.tanh(out[:, :nf]).unflatten(1, (self.n_flows, 2))
         next_robot = robot + self.robot_step(cond) / self.cond_scale[self.config.action_dim:]
@@ -324,12 +326,22 @@ class VideoPredictor(nn.Module):
     def _forward(self, context: Tensor, robot: Tensor, actions: Tensor, dists: Tensor | None,
                  truth: tuple[Tensor, Tensor] | None, teacher_prob: float,
                  generator: torch.Generator | None) -> VideoOutput:
-        """The rollout over `B` sequences (`B*V` with views, each view's items consecutive)."""
-        b, c = context.shape[:2]
+        """The rollout over `B` sequences (`B*V` with views, each view's items consecutive).
+
+        A context (and robot) of one sequence for `B` action sequences whose first c-1 actions agree
+        (planning: every sample starts from the same real frames) runs its first c-1 steps once and
+        then continues as `B` copies; with differing past actions it is copied up front."""
+        b, c, n = actions.shape[0], context.shape[1], context.shape[0]
         horizon = actions.shape[1] - (c - 1)
-        if horizon < 1 or robot.shape[1] != c:
-            raise ConfigError(f"need actions [B,c-1+H,A] with H >= 1 and robot [B,c,R] for c={c} context frames, "
-                              f"got {list(actions.shape)} and {list(robot.shape)}")
+        if horizon < 1 or robot.shape[1] != c or robot.shape[0] != n or b % n:
+            raise ConfigError(f"need actions [B,c-1+H,A] with H >= 1 and robot [B,c,R] (or context and robot of "
+                              f"one sequence) for c={c} context frames, got context {list(context.shape)}, "
+                              f"actions {list(actions.shape)} and robot {list(robot.shape)}")
+        shared = n < b  # one context for every sequence
+        if shared and not bool((actions[:, :c - 1] == actions[:n, :c - 1].repeat(b // n, 1, 1)).all()):
+            context, robot, shared = _tile(context, b // n), _tile(robot, b // n), False
+        if dists is not None and dists.shape[0] < b:
+            dists = _tile(dists, b // dists.shape[0])
         state, sources = None, _Sources()
         images, robots, masks, out_dists = [], [], [], []
         x, r, dist = context[:, 0], robot[:, 0], dists
@@ -341,7 +353,14 @@ class VideoPredictor(nn.Module):
                 use = (torch.rand(b // v, device=x.device, generator=generator) < teacher_prob).repeat_interleave(v)
                 x = torch.where(use[:, None, None, None], truth[0][:, t - c], x)
                 r = torch.where(use[:, None], truth[1][:, t - c], r)
-            flows, logits, r_next, state = self.core(x, actions[:, t], r, state)
+            action = actions[:, t]
+            if shared and t < c - 1:
+                action = action[:n]
+            elif shared:  # the first step whose action differs between sequences: continue as B copies
+                x, r = _tile(x, b // n), _tile(r, b // n)
+                state = None if state is None else [(_tile(h, b // n), _tile(cell, b // n)) for h, cell in state]
+                shared = False
+            flows, logits, r_next, state = self.core(x, action, r, state)
             if t < c - 1:
                 continue
             if t == c - 1:
@@ -355,6 +374,18 @@ class VideoPredictor(nn.Module):
             masks.append(None if m is None else F.pad(m, (0, 0, 0, 0, 0, self.n_masks - m.shape[1])))
             out_dists.append(dist)
         return VideoOutput(torch.stack(images, 1), torch.stack(robots, 1), _stack(masks), _stack(out_dists))
+
+
+def _same_format(x: Tensor, like: Tensor) -> Tensor:
+    """`x` in `like`'s memory format: the composed image (NCHW) beside channels-last features, so
+    their concatenation needs no transposing copy (5% of a channels-last CEM step)."""
+    cl = torch.channels_last
+    return x.contiguous(memory_format=cl) if like.is_contiguous(memory_format=cl) and like.dim() == 4 else x
+
+
+def _tile(x: Tensor, k: int) -> Tensor:
+    """`x [n,...]` -> `[k*n,...]`, the n items repeated k times in order (a view when n == 1)."""
+    return x.unsqueeze(0).expand(k, *x.shape).flatten(0, 1)
 
 
 def _stack(xs: list[Tensor | None]) -> Tensor | None:

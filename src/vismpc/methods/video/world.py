@@ -173,8 +173,7 @@ class VideoWorldModel:
             v = len(self.config.views)
             dists = state.dists if v == 1 else state.dists.unflatten(1, (v, -1))  # [1,V,P,h,w]
             with autocast(self.precision, self.device):
-                out = self.model(state.context.expand(b, *state.context.shape[1:]), state.robot.expand(b, -1, -1),
-                                 acts, dists=dists.expand(b, *dists.shape[1:]))
+                out = self.model(state.context, state.robot, acts, dists=dists)  # one context: run once
             out.images, out.robot = out.images.float(), out.robot.float()
             if v > 1:
                 out.pixel_dists = out.pixel_dists.flatten(2, 3)  # [B,H,V*P,h,w]
