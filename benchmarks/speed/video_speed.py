@@ -8,8 +8,9 @@ between them, torch.compile of the training step included; and one MPC step of t
         --data runs/data/angled-2l-contact-200.zarr
 
 Training: each path's steady-state rate (`training_speed`) on the checkpoint's own training config
-through the shared trainer, best of `--rounds` alternating rounds. CEM: one planning call on each of
-`--states` paper-distance pushing configurations, same planner seed for every path; `plan_agreement`
+through the shared trainer, the median of `--rounds` alternating rounds. CEM: on each of `--states`
+paper-distance pushing configurations, a warm-up call of every path, then `--cem-rounds` interleaved
+timed calls of each (the fastest kept), same planner seed for every path; `plan_agreement`
 is the mean relative difference between the fp32 reference cost of the plan a path chose and that of
 today's path's plan (0: the same quality). Writes results/video_speed.{json,md}; the machine's CPU
 model and flags are in `machine`.
@@ -46,6 +47,7 @@ PATHS = {  # name -> (precision, threads, channels_last, torch.compile of the mo
     "today_fp32_1thread": ("fp32", 1, False, False),
     "auto_1thread_cl": ("auto", 1, True, False),
     "new_auto_2threads_cl": ("auto", 2, True, False),
+    "fp32_2threads_cl": ("fp32", 2, True, False),
     "bf16_2threads_cl": ("bf16", 2, True, False),
     "compiled_fp32_1thread": ("fp32", 1, False, True),   # the warm-up plan pays the compile
     "compiled_auto_2threads": ("auto", 2, False, True),
@@ -68,8 +70,9 @@ DEFAULT_THREADS = torch.get_num_threads()  # what train.threads = 0 leaves in a 
 
 def training_speed(model_path: str, data: str, steps: int, rounds: int, preset: str) -> dict:
     """Steady-state training steps/s of each path (`TRAIN_PATHS`, plus `new_default`: the execution
-    settings of `preset`) on the checkpoint's training config (batch, horizon, lr), best of `rounds`
-    alternating rounds. Each measure is two fresh runs of `steps` and `3 x steps` steps through the
+    settings of `preset`) on the checkpoint's training config (batch, horizon, lr), the median of
+    `rounds` alternating rounds (a difference of two timed runs on a shared VM is noisy both ways, so
+    not the best round). Each measure is two fresh runs of `steps` and `3 x steps` steps through the
     shared trainer: the rate is their step difference over their time difference, so a compile's
     warm-up and the final evaluation (the same in both) cancel."""
     from vismpc.methods.video.model import PRESETS
@@ -87,17 +90,19 @@ def training_speed(model_path: str, data: str, steps: int, rounds: int, preset: 
         with tempfile.TemporaryDirectory() as tmp:
             return train(recipe, tmp, run, progress=False).meta["training"]["train_time_s"]
 
-    best: dict[str, float] = {}
+    rates: dict[str, list[float]] = {name: [] for name in paths}
     names = list(paths)
     for r in range(rounds):
         for name in (names if r % 2 == 0 else names[::-1]):
             threads = torch.get_num_threads()
             rate = 2 * steps / max(seconds(3 * steps, paths[name]) - seconds(steps, paths[name]), 1e-9)
             torch.set_num_threads(threads)
-            best[name] = max(best.get(name, 0.0), rate)
+            rates[name].append(rate)
             print(f"train round {r + 1} {name}: {rate:.3f} steps/s", flush=True)
+    best = {name: float(np.median(v)) for name, v in rates.items()}
     out = {"train_batch": cfg.batch_size, "train_horizon": model.config.horizon, "train_steps_measured": steps,
-           "train_paths": paths, "train_default_preset": preset,
+           "train_paths": paths, "train_default_preset": preset, "train_rounds": rounds,
+           "train_steps_per_s_rounds": {k: [round(x, 4) for x in v] for k, v in rates.items()},
            **{f"train_steps_per_s_{k}": round(v, 4) for k, v in best.items()}}
     out["train_speedup"] = round(best["new_default"] / best["today_fp32_1thread"], 3)
     out["train_compile_speedup"] = round(best["compiled_auto_all_threads"] / best["auto_all_threads"], 3)
@@ -105,8 +110,10 @@ def training_speed(model_path: str, data: str, steps: int, rounds: int, preset: 
     return out
 
 
-def cem_step(model_path: str, states: int, settings: PlanSettings) -> dict:
-    """Time of one planning call per path and the fp32 reference cost of each path's chosen plan."""
+def cem_step(model_path: str, states: int, settings: PlanSettings, rounds: int = 2) -> dict:
+    """Time of one planning call per path (per state the fastest of `rounds` interleaved rounds, after
+    one warm-up call of every path; then the mean over states) and the fp32 reference cost of each
+    path's chosen plan."""
     env = make_benchmark_env()
     times: dict[str, list[float]] = {k: [] for k in PATHS}
     costs: dict[str, list[float]] = {k: [] for k in PATHS}
@@ -116,6 +123,7 @@ def cem_step(model_path: str, states: int, settings: PlanSettings) -> dict:
         obs, _ = ResetToState(env).reset(options={"state": task.state})
         reference.set_designated(task.designated)
         ref_state = reference.observe([obs])  # the fp32 model every path's chosen plan is scored with
+        controllers = {}
         for name, (precision, threads, channels_last, compiled) in PATHS.items():
             torch.set_num_threads(threads)
             world = VideoWorldModel(load_video_model(model_path), repeat=settings.repeat, precision=precision,
@@ -123,22 +131,31 @@ def cem_step(model_path: str, states: int, settings: PlanSettings) -> dict:
             controller = pixel_controller(world, replace(settings, precision=precision), task.weights,
                                          _spec(env))
             world.set_designated(task.designated)
-            goal = world.to_model(task.goals)
             controller.observe(obs)
-            controller.plan(goal)  # warm-up (oneDNN primitives); every path then plans with the same RNG state
-            controller.reset()
-            controller.observe(obs)
-            start = time.perf_counter()
-            record, state = controller.plan(goal)
-            times[name].append(time.perf_counter() - start)
-            torch.set_num_threads(1)
-            costs[name].append(float(controller.cost(reference.rollout(ref_state, record.plan[None]), goal)[0]))
-            print(f"state {i} {name}: {times[name][-1]:.2f} s, reference cost {costs[name][-1]:.2f}", flush=True)
+            controller.plan(world.to_model(task.goals))  # warm-up (oneDNN primitives, a compile)
+            controllers[name] = (controller, world.to_model(task.goals))
+        seconds: dict[str, list[float]] = {k: [] for k in PATHS}
+        for r in range(rounds):
+            for name in (list(PATHS) if r % 2 == 0 else list(PATHS)[::-1]):
+                controller, goal = controllers[name]
+                torch.set_num_threads(PATHS[name][1])
+                controller.reset()  # every path plans with the same RNG state
+                controller.observe(obs)
+                start = time.perf_counter()
+                record, state = controller.plan(goal)
+                seconds[name].append(time.perf_counter() - start)
+                torch.set_num_threads(1)
+                if r == 0:
+                    costs[name].append(float(controller.cost(reference.rollout(ref_state, record.plan[None]), goal)[0]))
+                print(f"state {i} round {r + 1} {name}: {seconds[name][-1]:.2f} s, reference cost "
+                      f"{costs[name][-1]:.2f}", flush=True)
+        for name in PATHS:
+            times[name].append(min(seconds[name]))
     env.close()
     base = np.array(costs["today_fp32_1thread"])
-    out = {"cem_states": states, "cem_setting": {"population": settings.population, "elites": settings.elites,
-                                                 "iterations": settings.iterations, "blocks": settings.blocks,
-                                                 "repeat": settings.repeat}}
+    out = {"cem_states": states, "cem_rounds": rounds,
+           "cem_setting": {"population": settings.population, "elites": settings.elites,
+                           "iterations": settings.iterations, "blocks": settings.blocks, "repeat": settings.repeat}}
     for name in PATHS:
         out[f"cem_step_s_{name}"] = round(float(np.mean(times[name])), 3)
         out[f"plan_agreement_{name}"] = round(float(np.mean(np.abs(np.array(costs[name]) - base) / np.abs(base))), 4)
@@ -161,7 +178,10 @@ def markdown(res: dict) -> str:
              f"{res['machine']['cpu']}, {res['machine']['cores']} cores, flags {' '.join(res['machine']['flags'])}, "
              f"torch {res['machine']['torch']}; native bf16: {res['native_bf16']} "
              f"(so `auto` means {res['auto_precision']}). "
-             f"Model: `{res['model']}` ({res['model_config']}). Command: `{res['command']}`.", "",
+             f"Model: `{res['model']}` ({res['model_config']}). Command: `{res['command']}`. Training: the median "
+             f"of {res.get('train_rounds', '?')} rounds; CEM: per state the fastest of {res.get('cem_rounds', 1)} "
+             f"interleaved calls, the mean over {res['cem_states']} states (times on a shared 2-core VM vary by "
+             f"tens of percent from minute to minute).", "",
              "| measure | value | goal |", "|---|---|---|"]
     for name, changes in res["train_paths"].items():
         how = ", ".join(f"{k} {v}" for k, v in changes.items())
@@ -190,8 +210,10 @@ def main() -> None:
     p.add_argument("--train-steps", type=int, default=8, help="each training measure runs this many and 3x as "
                    "many steps (their difference is timed)")
     p.add_argument("--preset", default="cpu", help="the video preset whose execution settings are `new_default`")
-    p.add_argument("--rounds", type=int, default=2)
-    p.add_argument("--states", type=int, default=3)
+    p.add_argument("--rounds", type=int, default=3, help="training: alternating rounds, the median kept")
+    p.add_argument("--states", type=int, default=3, help="CEM: pushing configurations planned from")
+    p.add_argument("--cem-rounds", type=int, default=2, help="CEM: interleaved timed calls per state and path, "
+                   "the fastest kept")
     p.add_argument("--out", type=Path, default=ROOT / "results" / "video_speed")
     a = p.parse_args()
     start = time.perf_counter()
@@ -204,7 +226,7 @@ def main() -> None:
            "command": "benchmarks/speed/video_speed.py "
                       + " ".join(f"--{k.replace('_', '-')} {v}" for k, v in vars(a).items() if k != "out")}
     res.update(training_speed(a.model, a.data, a.train_steps, a.rounds, a.preset))
-    res.update(cem_step(a.model, a.states, PlanSettings()))
+    res.update(cem_step(a.model, a.states, PlanSettings(), a.cem_rounds))
     res["wall_s"] = round(time.perf_counter() - start, 1)
     res = stamp(res)
     write_report(a.out, res, markdown(res))

@@ -164,12 +164,12 @@ _SMALL = {"model.height": 32, "model.width": 32, "model.channels": (12, 24), "mo
 # alike at both sizes (experiments/2026-12-13-video-push-small-models/), so the budget goes into width (24/48),
 # horizon (10 steps; plans look 15 ahead) and contact-rich data rather than resolution.
 # Its training runs on every core (train.threads 0), bf16 only where the CPU has it natively (the preset's
-# `auto`), NCHW and eager: channels-last and torch.compile of the step measured within the run-to-run noise
-# (about +-10% here; the step is ~83% oneDNN convolutions, which inductor calls alike; results/video_speed.json).
-# Beside other work: --set train.threads=1.
+# `auto`), channels-last (faster since the ConvLSTM's gates take one sigmoid of the whole gate tensor) and
+# eager (torch.compile of the step within the run-to-run noise: the step is mostly oneDNN convolutions, which
+# inductor calls alike; results/video_speed.json). Beside other work: --set train.threads=1.
 _CPU = {**_SMALL, "model.channels": (24, 48), "model.horizon": 10, "model.eval_windows": 64,
         "train.batch_size": 12, "train.steps": 3000, "train.eval_every": 500, "train.schedule": "cosine",
-        "train.threads": 0}
+        "train.threads": 0, "train.channels_last": True}
 # grasp: the two-view model of the gripper scene (front and side cameras, x-y-z velocity + close command);
 # twice the cpu preset's cost per step, so a resume state every 100 steps (about 10 min here)
 _GRASP = {**_CPU, "model.cameras": ("front", "side"), "model.action_dim": 4, "model.robot_dim": 8,
