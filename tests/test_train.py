@@ -340,6 +340,27 @@ def test_a_compiled_training_step_trains_the_eager_steps_weights(video_data, tmp
         assert torch.allclose(eager[k], compiled[k], rtol=1e-3, atol=1e-5), k
 
 
+def test_a_compiled_video_step_does_not_recompile_for_each_steps_teacher_probability(video_data):
+    """Scheduled sampling changes its probability every step; passed as a float, torch.compile guarded on
+    its value and recompiled every step until its limit (8), which cost the compiled path its speed."""
+    from torch._dynamo.utils import counters
+
+    from vismpc.methods.video.model import VideoConfig, VideoRecipe
+    from vismpc.train import StepContext
+
+    recipe = VideoRecipe(video_data, VideoConfig(model="sna", camera="top", height=16, width=16, channels=(4, 8),
+                                                 horizon=3, val_fraction=0.25, ss_k=20.0, foresight_windows=0))
+    torch._dynamo.reset()
+    model = torch.compile(recipe.build(), backend="eager", dynamic=False)
+    frames = []
+    for step in (10, 20, 30):
+        ctx = StepContext(step=step, epoch=0, index=step, total_steps=40, seed=0, batch_size=2,
+                          device=torch.device("cpu"))
+        recipe.loss(model, recipe.batch(ctx), ctx)
+        frames.append(counters["frames"]["total"])
+    assert frames[2] == frames[1], frames  # the third step's new probability compiled nothing new
+
+
 def test_the_same_run_named_by_another_path_to_its_data_is_the_same_run(video_data, tmp_path, monkeypatch):
     """The run key holds the data by fingerprint, not by the path it was given by: the same command
     from another folder finds its finished checkpoint; a key written with the path (before) still does."""

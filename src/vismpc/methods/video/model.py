@@ -299,7 +299,7 @@ class VideoPredictor(nn.Module):
 
     # ---- rollout ---------------------------------------------------------------------------
     def forward(self, context: Tensor, robot: Tensor, actions: Tensor, dists: Tensor | None = None,
-                truth: tuple[Tensor, Tensor] | None = None, teacher_prob: float = 0.0,
+                truth: tuple[Tensor, Tensor] | None = None, teacher_prob: float | Tensor = 0.0,
                 generator: torch.Generator | None = None) -> VideoOutput:
         """Rolls out from `context [B,c,3,h,w]` with robot states `[B,c,R]` and actions
         `[B,c-1+H,A]` (the c-1 actions between context frames, then H future ones).
@@ -324,7 +324,7 @@ class VideoPredictor(nn.Module):
         return self._forward(context, robot, actions, dists, truth, teacher_prob, generator)
 
     def _forward(self, context: Tensor, robot: Tensor, actions: Tensor, dists: Tensor | None,
-                 truth: tuple[Tensor, Tensor] | None, teacher_prob: float,
+                 truth: tuple[Tensor, Tensor] | None, teacher_prob: float | Tensor,
                  generator: torch.Generator | None) -> VideoOutput:
         """The rollout over `B` sequences (`B*V` with views, each view's items consecutive).
 
@@ -348,7 +348,7 @@ class VideoPredictor(nn.Module):
         for t in range(c - 1 + horizon):
             if t < c:
                 x, r = context[:, t], robot[:, t]
-            elif truth is not None and teacher_prob > 0:
+            elif truth is not None and (torch.is_tensor(teacher_prob) or teacher_prob > 0):
                 v = self.n_views  # one draw per sequence, shared by its views
                 use = (torch.rand(b // v, device=x.device, generator=generator) < teacher_prob).repeat_interleave(v)
                 x = torch.where(use[:, None, None, None], truth[0][:, t - c], x)
@@ -598,7 +598,8 @@ class VideoRecipe:
     def loss(self, model: VideoPredictor, batch: dict[str, Tensor], ctx: StepContext) -> tuple[Tensor, dict]:
         ctx_im, rob, act, fut, fut_rob = split_window(batch, self.config.context)
         p = teacher_probability(ctx.step + 1, self.config.ss_k)
-        out = model(ctx_im, rob, act, truth=(fut, fut_rob), teacher_prob=p, generator=ctx.generator)
+        # a tensor, not a float: torch.compile (train.compile) would specialise on every step's value and recompile
+        out = model(ctx_im, rob, act, truth=(fut, fut_rob), teacher_prob=torch.tensor(p), generator=ctx.generator)
         loss, parts = video_loss(out, fut, fut_rob, self.config)
         return loss, {**parts, "teacher_prob": p}
 
