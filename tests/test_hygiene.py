@@ -82,6 +82,37 @@ def test_ray_processes_end_with_a_sigkilled_parent(tmp_path):
 
 
 @pytest.mark.slow
+def test_a_command_detached_beside_a_ray_driver_outlives_its_reaper(tmp_path):
+    """`nohup a & nohup b &` in one shell line puts b in a's process group, re-parented to init and
+    younger than a: the reaper's search for Ray's orphans took b for one and killed it when a ended."""
+    driver = textwrap.dedent("""
+        import time
+        from vismpc.parallel import parallel_imap
+
+        class Worker:
+            def __call__(self, job):
+                return job
+
+        print(list(parallel_imap(Worker, [1, 2], workers=2)), flush=True)
+        time.sleep(3)
+        """)
+    pid_file = tmp_path / "bystander.pid"
+    line = f"{PY} -c '{driver}' & sleep 1; (sleep 300 & echo $! > {pid_file}); wait"
+    subprocess.run(["bash", "-c", line], cwd=ROOT, check=True, timeout=300, stdout=subprocess.DEVNULL)
+    bystander = int(pid_file.read_text())
+    try:
+        with open(f"/proc/{bystander}/stat") as f:
+            assert f.read().rsplit(")", 1)[1].split()[2] == str(os.getpgid(0))  # the driver's group
+        time.sleep(8)  # the reaper's rounds after the driver's end
+        assert Path(f"/proc/{bystander}").exists(), "the reaper killed a command that is not Ray's"
+    finally:
+        try:
+            os.kill(bystander, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+
+
+@pytest.mark.slow
 def test_sigterm_ends_a_parallel_collect_with_one_line(tmp_path):
     out = tmp_path / "d.zarr"
     err = tmp_path / "err.txt"

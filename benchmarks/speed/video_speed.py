@@ -19,6 +19,7 @@ model and flags are in `machine`.
 from __future__ import annotations
 
 import argparse
+import inspect
 import sys
 import tempfile
 import time
@@ -43,10 +44,11 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # benchmarks/: pro
 from provenance import machine, stamp  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[2]
+NEW_CHANNELS_LAST = inspect.signature(VideoWorldModel).parameters["channels_last"].default
 PATHS = {  # name -> (precision, threads, channels_last, torch.compile of the model's core)
     "today_fp32_1thread": ("fp32", 1, False, False),
     "auto_1thread_cl": ("auto", 1, True, False),
-    "new_auto_2threads_cl": ("auto", 2, True, False),
+    "new_auto_2threads_cl": ("auto", 2, NEW_CHANNELS_LAST, False),  # VideoWorldModel's defaults, every core
     "fp32_2threads_cl": ("fp32", 2, True, False),
     "bf16_2threads_cl": ("bf16", 2, True, False),
     "compiled_fp32_1thread": ("fp32", 1, False, True),   # the warm-up plan pays the compile

@@ -105,13 +105,22 @@ def stat(pid):
         return int(fields[1]), int(fields[2]), int(fields[19])  # ppid, pgid, start time
     except (OSError, IndexError, ValueError):
         return None
+def ray_process(pid):
+    try:
+        with open(f"/proc/{pid}/cmdline", "rb") as f:
+            cmd = f.read()
+    except OSError:
+        return False
+    return b"ray::" in cmd or b"/ray/" in cmd
 def orphans():
     # what a dying Ray process spawned after the last scan: re-parented to init, still in the driver's
-    # process group and younger than the driver (another command's living processes have a living parent)
+    # process group, younger than the driver and a Ray program (a command started in the same shell line
+    # after the driver and detached, e.g. `nohup a & nohup b &`, is all of the rest)
     for name in os.listdir("/proc"):
         if name.isdigit() and int(name) not in known and int(name) not in (os.getpid(), driver):
             st = stat(int(name))
-            if st and st[1] == group and since is not None and st[2] >= since and (st[0] == 1 or st[0] in known):
+            if (st and st[1] == group and since is not None and st[2] >= since and (st[0] == 1 or st[0] in known)
+                    and ray_process(int(name))):
                 known[int(name)] = st[2]
 def scan():
     todo = [p for p, t in known.items() if start(p) == t]

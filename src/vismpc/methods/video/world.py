@@ -61,11 +61,12 @@ class VideoWorldModel:
     steps); chunk: most sequences per forward pass (all CEM samples at once by default);
     obs_size: (h, w) of the observation images; precision: 'fp32', 'bf16' (autocast: the
     convolutions in bf16, flows, masks, warping and distributions in fp32) or 'auto' (bf16 where
-    the hardware has it natively, see `vismpc.device.resolve_precision`); channels_last: run the
-    convolutions in NHWC memory format (no faster for the cpu preset here: benchmarks/speed/video_speed.py);
-    compile: the model's per-step core through `torch.compile` (inductor): 1.7-1.9x faster CEM
-    rollouts of the shipped SNA on this CPU (12.2 -> 6.2-7.0 s for 200 samples x 16 steps), outputs
-    within 1e-5 of eager, after a one-off compile of about a minute per process and batch size.
+    the hardware has it natively, see `vismpc.device.resolve_precision`); channels_last (default): run
+    the convolutions in NHWC memory format, the layout oneDNN computes in (the paper's CEM step with the
+    `cpu` preset's SNA: 4.6 s against 15.5 s for the fp32 1-thread NCHW path on a 2-core AMD EPYC,
+    results/video_speed.json); compile: the model's per-step core through `torch.compile` (inductor),
+    outputs within 1e-5 of eager, after a one-off compile of about a minute per process and batch size
+    (4.4 s there).
     `action_map`: None, or `(robot [R], actions [B,T,A]) -> actions [B,T,A]`, what the robot does
     with planned actions on its own (e.g. `vismpc.envs.reflex.GraspReflex.plan`), applied to every
     rollout's model-step actions from the robot vector now.
@@ -73,7 +74,7 @@ class VideoWorldModel:
 
     def __init__(self, model: VideoPredictor, obs_size: tuple[int, int] = (64, 64), repeat: int = 1,
                  chunk: int = 256, device: str | torch.device = "cpu", precision: str = "fp32",
-                 channels_last: bool = False, compile: bool = False):
+                 channels_last: bool = True, compile: bool = False):
         from vismpc.device import resolve_precision
 
         if repeat < 1:
