@@ -16,9 +16,9 @@ class ConvLSTMCell(nn.Module):
     is layer-normalised over (C,h,w) before the output gate, which keeps small models stable.
 
     All four gates go through one sigmoid of the whole gate tensor, tanh written as
-    tanh(x) = 2 sigmoid(2x) - 1 (the candidate's pre-activation doubled by `_gate_scale`): in
+    tanh(x) = 2 sigmoid(2x) - 1 (the candidate's kernel rows and bias doubled by `_gate_scale`): in
     channels-last memory a gate's channels are a strided slice, on which sigmoid and tanh run
-    ~10x slower than on the contiguous tensor (0.8 -> 0.2 of a CEM step's time, results/video_speed.json).
+    ~10x slower than on the contiguous tensor (28% -> 7% of a channels-last CEM step, docs/speed.md).
     """
 
     def __init__(self, in_channels: int, channels: int, kernel: int = 3):
