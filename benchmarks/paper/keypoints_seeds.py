@@ -34,8 +34,8 @@ from provenance import stamp  # noqa: E402
 REFERENCE = "GT-3D"
 
 
-def models_dir(task: str, seed: int) -> Path:
-    return Path(f"runs/models/{task}-trainseed{seed}")
+def models_dir(task: str, seed: int, root: Path = Path("runs")) -> Path:
+    return root / "models" / f"{task}-trainseed{seed}"
 
 
 def summarise(per_seed: dict[int, dict], methods: list[str]) -> dict:
@@ -95,6 +95,9 @@ def main() -> None:
     ap.add_argument("--pairs", type=int, default=200, help="init/goal pairs (default %(default)s)")
     ap.add_argument("--workers", type=int, default=2, help="Ray workers (default %(default)s)")
     ap.add_argument("--out", type=Path, default=Path("results/keypoints_seeds"))
+    ap.add_argument("--root", type=Path, default=Path("runs"), help="where each seed's models and closed-loop "
+                    "results go, ROOT/models/<task>-trainseed<N>/ (default %(default)s; a folder kept in git "
+                    "survives a change of machine)")
     ap.add_argument("--report-only", action="store_true", help="report the seeds whose every method has "
                     "finished (nothing is trained or run)")
     a = ap.parse_args()
@@ -109,13 +112,13 @@ def main() -> None:
     per_seed, train_s = {}, {}
     for seed in seeds:
         suite = KeypointsPushSuite(task=a.task, n_pairs=a.pairs, methods=tuple(methods), train_seed=seed,
-                                   models_dir=str(models_dir(a.task, seed)), workers=a.workers)
+                                   models_dir=str(models_dir(a.task, seed, a.root)), workers=a.workers)
         if a.report_only:
             finished = suite.models_path / "results"
             if not all((finished / f"{m}.json").is_file() for m in suite.methods):
                 print(f"seed {seed}: not finished, left out")
                 continue
-        report = run_suite(suite, Path("runs/keypoints_seeds") / f"{a.task}-trainseed{seed}")
+        report = run_suite(suite, a.root / "keypoints_seeds" / f"{a.task}-trainseed{seed}")
         per_seed[seed] = report
         train_s[seed] = report["training"]
     if not per_seed:
