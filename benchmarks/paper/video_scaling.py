@@ -441,7 +441,7 @@ def plot(res: dict, path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    panels = [("planning_success", "planning success (T1, T2 mean)"),
+    panels = [("planning_success", "planning success (T1, T2 mean; bars: ± 1 standard error)"),
               ("table1_improvement_px", "Table 1 improvement (px)"),
               ("object_step15_px", "foresight error, object pushed by object, 15 steps (px)"),
               ("object_motion_ratio_step15", "predicted / true motion, object pushed by object, 15 steps")]
@@ -452,11 +452,13 @@ def plot(res: dict, path: Path) -> None:
     for ax, (key, title) in zip(axes.flat, panels, strict=True):
         for i, w in enumerate(widths):
             for j, n in enumerate(sizes):
-                pts = sorted((r["compute"], measures(r)[key]) for r in done
+                pts = sorted((r["compute"], measures(r)[key], r.get("planning_success_se") or 0.0) for r in done
                              if (r["width"], r["train_episodes"]) == (w, n) and measures(r)[key] is not None)
-                if pts:
-                    ax.plot(*zip(*pts, strict=True), marker="o", color=f"C{i}", label=f"width {w}, {n} ep.",
-                            linestyle="-" if j == len(sizes) - 1 else "--")
+                if pts:  # planning success with its binomial standard error
+                    x, y, se = zip(*pts, strict=True)
+                    ax.errorbar(x, y, yerr=se if key == "planning_success" else None, marker="o", capsize=3,
+                                color=f"C{i}", label=f"width {w}, {n} ep.",
+                                linestyle="-" if j == len(sizes) - 1 else "--")
         if not ax.lines:
             ax.text(0.5, 0.5, "not measured yet", transform=ax.transAxes, ha="center", color="gray")
         ax.set_xscale("log")
