@@ -37,11 +37,16 @@ def test_every_results_file_is_cited_by_the_readme_or_the_docs():
 
 
 def test_no_job_cache_is_tracked_by_git():
+    """Job caches stay out of git, except a study's own runs kept on purpose so that it survives a change
+    of machine (`experiments/<date>-<slug>/runs/`, explained by that experiment's README)."""
     try:
         tracked = subprocess.run(["git", "ls-files"], cwd=ROOT, capture_output=True, text=True, check=True).stdout
     except (OSError, subprocess.CalledProcessError):
         pytest.skip("not a git checkout")
-    assert not [f for f in tracked.splitlines() if f.endswith(".jobs.jsonl")]
+    kept = re.compile(r"^experiments/[^/]+/runs/")
+    stray = [f for f in tracked.splitlines() if f.endswith(".jobs.jsonl") and not (
+        kept.match(f) and (ROOT / f.split("/runs/")[0] / "README.md").is_file())]
+    assert not stray, stray
 
 
 @pytest.mark.parametrize("page", PAGES, ids=lambda p: str(p.relative_to(ROOT)))
